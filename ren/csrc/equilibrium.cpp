@@ -1,0 +1,149 @@
+// Acyclic equilibrium layer of a REN, forward and implicit backward, plus a whole
+// single-sample step for deployment.
+//
+// The layer solves w = sigma(D11 w + b) with D11 strictly lower triangular, so
+// w_i = sigma(b_i + sum_{j<i} D11[i, j] w_j) is exact in q sequential steps.
+// Batches are processed in tiles of TILE samples stored neuron-major (tile[i][s]),
+// so the inner loop runs across samples, is contiguous and vectorises; a
+// per-sample loop was measured ~28x slower (see shared/reference/ren.md).
+//
+// Backward (implicit-function theorem): with J = diag(sigma'(v)) and incoming g = dL/dw,
+// y = dL/dv solves y_i = J_i (g_i + sum_{k>i} D11[k, i] y_k): the same triangular
+// structure run in reverse, as dot products with rows of D11^T (passed in, computed once
+// per rollout by the caller). dL/db = y and dL/dD11 = tril(y^T w, -1) are formed by the caller.
+//
+// Activations: 0 = tanh, 1 = relu, 2 = identity (all slope-restricted to [0, 1]).
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+#include <algorithm>
+
+namespace {
+
+template <typename T> inline T act_apply(T v, int act) {
+    if (act == 0) return std::tanh(v);
+    if (act == 1) return v > T(0) ? v : T(0);
+    return v;
+}
+
+// sigma'(v) written in terms of w = sigma(v), so the backward needs only the saved output.
+template <typename T> inline T act_slope_from_output(T w, int act) {
+    if (act == 0) return T(1) - w * w;
+    if (act == 1) return w > T(0) ? T(1) : T(0);
+    return T(1);
+}
+
+template <typename T> constexpr int tile_size() { return 64 / (int)sizeof(T) * 2; }  // 16 doubles, 32 floats
+
+template <typename T>
+void eq_forward(int64_t B, int64_t q, const T* __restrict D11, const T* __restrict b,
+                T* __restrict w, int act) {
+    constexpr int TS = tile_size<T>();
+    std::vector<T> buf((size_t)q * TS);
+    T* __restrict wt = buf.data();
+    alignas(64) T acc[TS];
+    for (int64_t s0 = 0; s0 < B; s0 += TS) {
+        const int ns = (int)std::min<int64_t>(TS, B - s0);
+        for (int64_t i = 0; i < q; ++i) {
+            for (int s = 0; s < TS; ++s) acc[s] = s < ns ? b[(s0 + s) * q + i] : T(0);
+            const T* __restrict row = D11 + i * q;
+            for (int64_t j = 0; j < i; ++j) {
+                const T d = row[j];
+                const T* __restrict wj = wt + j * TS;
+#pragma GCC ivdep
+                for (int s = 0; s < TS; ++s) acc[s] += d * wj[s];
+            }
+            T* __restrict wi = wt + i * TS;
+            for (int s = 0; s < TS; ++s) wi[s] = act_apply(acc[s], act);
+        }
+        for (int s = 0; s < ns; ++s)
+            for (int64_t i = 0; i < q; ++i) w[(s0 + s) * q + i] = wt[i * TS + s];
+    }
+}
+
+template <typename T>
+void eq_backward(int64_t B, int64_t q, const T* __restrict D11T, const T* __restrict w,
+                 const T* __restrict g, T* __restrict y, int act) {
+    constexpr int TS = tile_size<T>();
+    std::vector<T> ybuf((size_t)q * TS), jbuf((size_t)q * TS);
+    T* __restrict yt = ybuf.data();
+    T* __restrict jt = jbuf.data();
+    alignas(64) T acc[TS];
+    for (int64_t s0 = 0; s0 < B; s0 += TS) {
+        const int ns = (int)std::min<int64_t>(TS, B - s0);
+        for (int64_t i = 0; i < q; ++i)
+            for (int s = 0; s < TS; ++s)
+                jt[i * TS + s] = s < ns ? act_slope_from_output(w[(s0 + s) * q + i], act) : T(0);
+        for (int64_t i = q - 1; i >= 0; --i) {
+            for (int s = 0; s < TS; ++s) acc[s] = s < ns ? g[(s0 + s) * q + i] : T(0);
+            const T* __restrict col = D11T + i * q;  // D11[k, i] for k > i
+            for (int64_t k = i + 1; k < q; ++k) {
+                const T d = col[k];
+                const T* __restrict yk = yt + k * TS;
+#pragma GCC ivdep
+                for (int s = 0; s < TS; ++s) acc[s] += d * yk[s];
+            }
+            T* __restrict yi = yt + i * TS;
+            const T* __restrict ji = jt + i * TS;
+            for (int s = 0; s < TS; ++s) yi[s] = ji[s] * acc[s];
+        }
+        for (int s = 0; s < ns; ++s)
+            for (int64_t i = 0; i < q; ++i) y[(s0 + s) * q + i] = yt[i * TS + s];
+    }
+}
+
+// One step of one REN instance. Packed row-major inputs:
+//   Cin  (q x (n+m)) = [C1 D12],  bv (q),  D11 (q x q),
+//   Cout ((n+p) x (n+q+m)) = [A B1 B2; C2 D21 D22],  bout (n+p) = [bx; by].
+// work must hold n+q+m values. Writes out (n+p) = [x_next; y].
+template <typename T>
+void ren_step(int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Cin,
+              const T* __restrict bv, const T* __restrict D11, const T* __restrict Cout,
+              const T* __restrict bout, const T* __restrict x, const T* __restrict u,
+              T* __restrict out, T* __restrict work, int act) {
+    T* __restrict z = work;  // z = [x; w; u]
+    for (int64_t k = 0; k < n; ++k) z[k] = x[k];
+    for (int64_t k = 0; k < m; ++k) z[n + q + k] = u[k];
+    const int64_t nin = n + m;
+    for (int64_t i = 0; i < q; ++i) {
+        const T* __restrict r = Cin + i * nin;
+        T v = bv[i];
+        for (int64_t k = 0; k < n; ++k) v += r[k] * x[k];
+        for (int64_t k = 0; k < m; ++k) v += r[n + k] * u[k];
+        const T* __restrict d = D11 + i * q;
+        const T* __restrict wz = z + n;
+        for (int64_t j = 0; j < i; ++j) v += d[j] * wz[j];
+        z[n + i] = act_apply(v, act);
+    }
+    const int64_t nz = n + q + m;
+    for (int64_t i = 0; i < n + p; ++i) {
+        const T* __restrict r = Cout + i * nz;
+        T v = bout[i];
+        for (int64_t k = 0; k < nz; ++k) v += r[k] * z[k];
+        out[i] = v;
+    }
+}
+
+}  // namespace
+
+extern "C" {
+int ren_kernel_abi_version() { return 1; }
+void ren_eq_forward_f64(int64_t B, int64_t q, const double* D11, const double* b, double* w, int act) {
+    eq_forward<double>(B, q, D11, b, w, act);
+}
+void ren_eq_forward_f32(int64_t B, int64_t q, const float* D11, const float* b, float* w, int act) {
+    eq_forward<float>(B, q, D11, b, w, act);
+}
+void ren_eq_backward_f64(int64_t B, int64_t q, const double* D11T, const double* w, const double* g, double* y, int act) {
+    eq_backward<double>(B, q, D11T, w, g, y, act);
+}
+void ren_eq_backward_f32(int64_t B, int64_t q, const float* D11T, const float* w, const float* g, float* y, int act) {
+    eq_backward<float>(B, q, D11T, w, g, y, act);
+}
+void ren_step_f64(int64_t n, int64_t q, int64_t m, int64_t p, const double* Cin, const double* bv,
+                  const double* D11, const double* Cout, const double* bout, const double* x,
+                  const double* u, double* out, double* work, int act) {
+    ren_step<double>(n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
+}
+}
