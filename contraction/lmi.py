@@ -85,83 +85,109 @@ def as_matrices(model) -> ExplicitMatrices:
     return ExplicitMatrices(**{k: np.asarray(model[k], dtype=np.float64) for k in _NAMES})
 
 
-def _err(abs_matrix: np.ndarray, k: int) -> float:
-    """γ_k · ‖|M|‖_F: bounds ‖fl(M) − M‖₂ when every entry of M is a sum of ≤ k products."""
-    if abs_matrix.size == 0:
-        return 0.0
-    return gamma_k(k) * float(np.linalg.norm(abs_matrix))
+_LD = np.longdouble
+_U_LD = float(np.finfo(_LD).eps) / 2 if np.finfo(_LD).eps < np.finfo(np.float64).eps else None
+
+
+def _gamma_ld(k: int) -> float:
+    ku = k * _U_LD
+    return ku / (1.0 - ku)
 
 
 def _sym(M):
     return 0.5 * (M + M.T)
 
 
+def _assemble_lmi(builder, arrays: dict, k: int) -> LMI:
+    """Form an LMI in float64 and bound its forming error.
+
+    ``builder(arrays, sign)`` assembles the matrix from ``arrays`` as a signed sum of products;
+    with ``sign = -1`` it must return the same expression with every subtraction turned into an
+    addition (used on |arrays| for the a-priori bound). The float64 matrix M64 is compared with the
+    same matrix formed in extended precision (x87 80-bit, u ≈ 5.4e-20):
+    ‖M64 − M_exact‖₂ ≤ ‖M64 − M_ld‖_F + γ_k(u_ld)·‖|M|‖_F. Where long double is no wider than
+    double, the plain bound γ_k(u)·‖|M|‖_F is used (valid, more pessimistic).
+    """
+    M64 = _sym(builder({n: np.asarray(a, dtype=np.float64) for n, a in arrays.items()}, 1))
+    absM = builder({n: np.abs(np.asarray(a, dtype=np.float64)) for n, a in arrays.items()}, -1)
+    if M64.size == 0:
+        return LMI(M64, 0.0)
+    if _U_LD is None:
+        return LMI(M64, gamma_k(k) * float(np.linalg.norm(absM)))
+    Mld = builder({n: np.asarray(a, dtype=_LD) for n, a in arrays.items()}, 1)
+    Mld = (Mld + Mld.T) / 2
+    diff = float(np.sqrt(np.sum((M64.astype(_LD) - Mld) ** 2)))
+    bound = diff * (1 + 1e-6) + 2 * _gamma_ld(k) * float(np.linalg.norm(absM))
+    return LMI(M64, bound)
+
+
+def _eye(k, like):
+    return np.eye(k, dtype=like.dtype)
+
+
+def _sector(a, sign, with_input):
+    """The multiplier terms for (x, w[, u]): [[0, −C1ᵀΛ, 0], [−ΛC1, W, −ΛD12], [0, −D12ᵀΛ, 0]]."""
+    n, q = a["A"].shape[0], a["D11"].shape[0]
+    m = a["B2"].shape[1] if with_input else 0
+    lam = a["lam"]
+    k = n + q + m
+    Smat = np.zeros((k, k), dtype=lam.dtype)
+    LC1 = lam[:, None] * a["C1"]
+    LD11 = lam[:, None] * a["D11"]
+    Smat[n:n + q, :n] = -sign * LC1
+    Smat[:n, n:n + q] = -sign * LC1.T
+    Smat[n:n + q, n:n + q] = 2 * np.diag(lam) - sign * (LD11 + LD11.T)
+    if with_input:
+        LD12 = lam[:, None] * a["D12"]
+        Smat[n:n + q, n + q:] = -sign * LD12
+        Smat[n + q:, n:n + q] = -sign * LD12.T
+    return Smat
+
+
 def well_posedness_lmi(D11: np.ndarray, lam: np.ndarray) -> LMI:
     """W = 2Λ − ΛD11 − D11ᵀΛ ≻ 0."""
-    D11 = np.asarray(D11, dtype=np.float64)
-    lam = np.asarray(lam, dtype=np.float64)
-    LD = lam[:, None] * D11
-    W = 2.0 * np.diag(lam) - LD - LD.T
-    Wabs = 2.0 * np.diag(np.abs(lam)) + np.abs(LD) + np.abs(LD.T)
-    return LMI(_sym(W), _err(Wabs, 3))
+    def build(a, sign):
+        LD = a["lam"][:, None] * a["D11"]
+        return 2 * np.diag(a["lam"]) - sign * (LD + LD.T)
+    return _assemble_lmi(build, {"D11": D11, "lam": lam}, 3)
 
 
-def _blocks(M: ExplicitMatrices, P, lam, with_input: bool):
-    """Common pieces: G, its |G|, the sector term and W, for the (x, w[, u]) variables."""
-    n, q, m = M.n, M.q, M.m
-    G = np.hstack([M.A, M.B1] + ([M.B2] if with_input else []))
-    k = n + q + (m if with_input else 0)
-    LC1 = lam[:, None] * M.C1
-    LD11 = lam[:, None] * M.D11
-    S = np.zeros((k, k))
-    S[n:n + q, :n] = -LC1
-    S[:n, n:n + q] = -LC1.T
-    S[n:n + q, n:n + q] = 2.0 * np.diag(lam) - LD11 - LD11.T
-    Sabs = np.abs(S)
-    if with_input:
-        LD12 = lam[:, None] * M.D12
-        S[n:n + q, n + q:] = -LD12
-        S[n + q:, n:n + q] = -LD12.T
-        Sabs[n:n + q, n + q:] = np.abs(LD12)
-        Sabs[n + q:, n:n + q] = np.abs(LD12.T)
-    return G, S, Sabs, k
+def _model_arrays(M: ExplicitMatrices, P, lam) -> dict:
+    return {"A": M.A, "B1": M.B1, "B2": M.B2, "C1": M.C1, "D11": M.D11, "D12": M.D12,
+            "C2": M.C2, "D21": M.D21, "D22": M.D22, "P": P, "lam": lam}
 
 
 def contraction_lmi(model, P, lam, alpha_bar: float = 1.0) -> LMI:
     """Contraction with rate ᾱ: [[ᾱ²P, ·], [·, W]] − [A B1]ᵀ P [A B1] ≻ 0 (size n+q)."""
     M = as_matrices(model)
-    P = np.asarray(P, dtype=np.float64)
-    lam = np.asarray(lam, dtype=np.float64)
-    n = M.n
-    G, S, Sabs, k = _blocks(M, P, lam, with_input=False)
-    L = S.copy()
-    L[:n, :n] += alpha_bar ** 2 * P
-    L -= G.T @ P @ G
-    absL = Sabs.copy()
-    absL[:n, :n] += alpha_bar ** 2 * np.abs(P)
-    absL += np.abs(G).T @ np.abs(P) @ np.abs(G)
-    return LMI(_sym(L), _err(absL, 2 * (n + k) + 4))
+    n, q = M.n, M.q
+
+    def build(a, sign):
+        G = np.hstack([a["A"], a["B1"]])
+        L = _sector(a, sign, with_input=False)
+        L[:n, :n] += alpha_bar ** 2 * a["P"]
+        return L - sign * (G.T @ a["P"] @ G)
+
+    return _assemble_lmi(build, _model_arrays(M, P, lam), 2 * (n + q) + 4)
 
 
 def qsr_lmi(model, P, lam, Q, S, R, alpha_bar: float = 1.0) -> LMI:
     """Incremental (Q, S, R) dissipativity with rate ᾱ (size n+q+m)."""
     M = as_matrices(model)
-    P = np.asarray(P, dtype=np.float64)
-    lam = np.asarray(lam, dtype=np.float64)
-    Q, S_, R = (np.asarray(a, dtype=np.float64) for a in (Q, S, R))
     n, q, m, p = M.n, M.q, M.m, M.p
-    G, Sec, Sabs, k = _blocks(M, P, lam, with_input=True)
-    Cy = np.hstack([M.C2, M.D21, M.D22])  # (p, k)
-    Eu = np.hstack([np.zeros((m, n + q)), np.eye(m)])  # (m, k)
-    Z = np.vstack([Cy, Eu])
-    Pi = np.block([[Q, S_.T], [S_, R]])
-    L = Sec.copy()
-    L[:n, :n] += alpha_bar ** 2 * P
-    L += Z.T @ Pi @ Z - G.T @ P @ G
-    absL = Sabs.copy()
-    absL[:n, :n] += alpha_bar ** 2 * np.abs(P)
-    absL += np.abs(Z).T @ np.abs(Pi) @ np.abs(Z) + np.abs(G).T @ np.abs(P) @ np.abs(G)
-    return LMI(_sym(L), _err(absL, 2 * (n + p + m + k) + 6))
+    arrays = _model_arrays(M, P, lam)
+    arrays.update(Q=Q, S=S, R=R)
+
+    def build(a, sign):
+        G = np.hstack([a["A"], a["B1"], a["B2"]])
+        Cy = np.hstack([a["C2"], a["D21"], a["D22"]])
+        Z = np.vstack([Cy, np.hstack([np.zeros((m, n + q), dtype=Cy.dtype), _eye(m, Cy)])])
+        Pi = np.block([[a["Q"], a["S"].T], [a["S"], a["R"]]])
+        L = _sector(a, sign, with_input=True)
+        L[:n, :n] += alpha_bar ** 2 * a["P"]
+        return L + Z.T @ Pi @ Z - sign * (G.T @ a["P"] @ G)
+
+    return _assemble_lmi(build, arrays, 2 * (n + q + m + p) + 6)
 
 
 def lipschitz_lmi(model, P, lam, gamma: float, alpha_bar: float = 1.0) -> LMI:

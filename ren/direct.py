@@ -70,7 +70,7 @@ class REN(nn.Module):
     zero_output_init : bool, default False
         Start with C2 = 0, D21 = 0 and D22 = 0 where the type allows, so y ≡ by at initialisation.
     eps : float, default 1e-6
-        Strictness margin εI added to H0.
+        Strictness margin: H0 = G + ε·(1 + tr(G)/N)·I with G = XᵀX (or its polar form), N = 2n+q.
     seed : int, optional
         Seed of the initialisation (otherwise torch's global generator).
     dtype : torch.dtype, default torch.float32
@@ -93,7 +93,10 @@ class REN(nn.Module):
         alpha_bar = float(alpha_bar)
         if not (0.0 < alpha_bar <= 1.0):
             raise RENConstructionError(f"alpha_bar must lie in (0, 1], got {alpha_bar}")
-        activation_fn(activation)  # validates
+        try:
+            activation_fn(activation)
+        except ValueError as exc:
+            raise RENConstructionError(str(exc)) from None
         if init not in _INITS:
             raise RENConstructionError(f"init must be one of {_INITS}, got {init!r}")
         if not (eps > 0.0 and math.isfinite(eps)):
@@ -186,7 +189,10 @@ class REN(nn.Module):
         G = X.T @ X
         if self.polar and N > 0:
             G = d["polar_scale"] ** 2 * G / (X * X).sum()
-        return G + self.eps * eye
+        # Scale-aware strictness: ε relative to the mean eigenvalue of G (and at least ε), so the
+        # margin of the certificate does not vanish relative to rounding when the weights grow.
+        scale = 1.0 + torch.diagonal(G).sum().detach() / max(N, 1)
+        return G + self.eps * scale * eye
 
     def _implicit(self, d: dict):
         """Return ``(H, D22)`` for this type. Subclasses implement it."""

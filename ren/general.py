@@ -50,6 +50,12 @@ class GeneralREN(REN):
     R : (m, m) array, symmetric, with R − S Q⁻¹ Sᵀ ≻ 0
     d22_zero : bool, default False
         Fix D22 = 0 (then R ≻ 0 is required as well).
+    feedthrough_margin : float, default 1e-3
+        δ ∈ [0, 1): the Cayley factor N is scaled by (1 − δ), so ℛ = L_Rᵀ(I − NᵀN)L_R ⪰
+        (2δ − δ²)·L_RᵀL_R stays away from singular for every direct parameter value. With δ = 0
+        (the published construction) ‖N‖ → 1 is reachable (e.g. X3 → 0), ℛ⁻¹ blows up and the
+        certificate, exact in real arithmetic, can no longer be verified in float64 (measured:
+        relative LMI margin 3e-16 at X3 ≈ 0.1). Costs at most a factor (1 − δ) of the feedthrough gain.
     **options
         See :class:`ren.direct.REN`.
 
@@ -61,8 +67,13 @@ class GeneralREN(REN):
 
     kind = "general"
 
-    def __init__(self, input_dim, state_dim, hidden_dim, output_dim, *, Q, S, R, d22_zero: bool = False, **options):
+    def __init__(self, input_dim, state_dim, hidden_dim, output_dim, *, Q, S, R, d22_zero: bool = False,
+                 feedthrough_margin: float = 1e-3, **options):
         p, m = int(output_dim), int(input_dim)
+        feedthrough_margin = float(feedthrough_margin)
+        if not (0.0 <= feedthrough_margin < 1.0):
+            raise RENConstructionError(f"feedthrough_margin must lie in [0, 1), got {feedthrough_margin}")
+        self.feedthrough_margin = feedthrough_margin
         Q = _as_matrix("Q", Q, (p, p))
         S = _as_matrix("S", S, (m, p))
         R = _as_matrix("R", R, (m, m))
@@ -112,8 +123,10 @@ class GeneralREN(REN):
         M = X3.T @ X3 + Y3 - Y3.T + Z3.T @ Z3 + self.eps * I
         inv = torch.linalg.inv(I + M)
         if p >= m:
-            return torch.cat([(I - M) @ inv, -2.0 * Z3 @ inv], dim=0)
-        return torch.cat([inv @ (I - M), -2.0 * inv @ Z3.T], dim=1)
+            N = torch.cat([(I - M) @ inv, -2.0 * Z3 @ inv], dim=0)
+        else:
+            N = torch.cat([inv @ (I - M), -2.0 * inv @ Z3.T], dim=1)
+        return (1.0 - self.feedthrough_margin) * N
 
     def _implicit(self, d):
         H0 = self._H0(d)
@@ -144,7 +157,7 @@ class GeneralREN(REN):
 
     def _extra_config(self):
         return {"Q": self.Q_mat.tolist(), "S": self.S_mat.tolist(), "R": self.R_mat.tolist(),
-                "d22_zero": self.d22_zero}
+                "d22_zero": self.d22_zero, "feedthrough_margin": self.feedthrough_margin}
 
 
 class PassiveREN(GeneralREN):
@@ -177,4 +190,5 @@ class PassiveREN(GeneralREN):
                          Q=-2.0 * rho * I, S=I, R=-2.0 * nu * I, **options)
 
     def _extra_config(self):
-        return {"rho": self.rho, "nu": self.nu, "d22_zero": self.d22_zero}
+        return {"rho": self.rho, "nu": self.nu, "d22_zero": self.d22_zero,
+                "feedthrough_margin": self.feedthrough_margin}

@@ -40,8 +40,9 @@ REN_TYPES = ("contracting", "lipschitz", "general", "passive")
 
 _COMMON = ("input_dim", "state_dim", "hidden_dim", "output_dim", "alpha_bar", "activation", "bias",
            "init", "polar", "zero_output_init", "eps")
-_SPECIFIC = {"contracting": ("d22_zero",), "lipschitz": ("gamma", "d22_zero"),
-             "general": ("Q", "S", "R", "d22_zero"), "passive": ("rho", "nu", "d22_zero")}
+_SPECIFIC = {"contracting": ("d22_zero",), "lipschitz": ("gamma", "d22_zero", "feedthrough_margin"),
+             "general": ("Q", "S", "R", "d22_zero", "feedthrough_margin"),
+             "passive": ("rho", "nu", "d22_zero", "feedthrough_margin")}
 
 
 def _package_version() -> str:
@@ -124,7 +125,7 @@ def _check_config(cfg) -> dict:
         v = cfg[k]
         if isinstance(v, bool) or not isinstance(v, int) or v < 0 or v > 1_000_000:
             raise RENFileError(f"config {k} must be a non-negative integer, got {v!r}")
-    for k in ("alpha_bar", "eps") + tuple(k for k in ("gamma", "rho", "nu") if k in _SPECIFIC[kind]):
+    for k in ("alpha_bar", "eps") + tuple(k for k in ("gamma", "rho", "nu", "feedthrough_margin") if k in _SPECIFIC[kind]):
         v = cfg[k]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
             raise RENFileError(f"config {k} must be a finite number, got {v!r}")

@@ -54,4 +54,4 @@ class LipschitzREN(GeneralREN):
         return cert
 
     def _extra_config(self):
-        return {"gamma": self.gamma, "d22_zero": self.d22_zero}
+        return {"gamma": self.gamma, "d22_zero": self.d22_zero, "feedthrough_margin": self.feedthrough_margin}

@@ -1,0 +1,92 @@
+"""save → load → export round trip, and files that must be refused without running their code."""
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+
+import ren
+from ren.errors import RENFileError
+from conftest import build, ren_specs
+
+
+@given(spec=ren_specs())
+def test_save_load_export_round_trip_is_bit_exact(spec, tmp_path_factory):
+    d = tmp_path_factory.mktemp("io")
+    model = build(spec, dtype=torch.float32 if spec["seed"] % 2 else torch.float64)
+    ren.save(model, d / "m.pt")
+    loaded = ren.load(d / "m.pt")
+    assert type(loaded) is type(model) and loaded.config() == model.config()
+    for (na, a), (nb, b) in zip(model.named_parameters(), loaded.named_parameters()):
+        assert na == nb and a.dtype == b.dtype and torch.equal(a, b)
+    ren.export_explicit(model, d / "a.npz")
+    ren.export_explicit(loaded, d / "b.npz")
+    with np.load(d / "a.npz", allow_pickle=False) as a, np.load(d / "b.npz", allow_pickle=False) as b:
+        for name in ren.EXPLICIT_FIELDS:
+            assert a[name].dtype == np.float64
+            assert np.array_equal(a[name], b[name])
+        assert str(a["activation"]) == model.activation
+        ref = model.explicit(torch.float64).numpy()
+        assert all(np.array_equal(a[k], ref[k]) for k in ren.EXPLICIT_FIELDS)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("touch " + os.environ["NGTC_EVIL_MARKER"],))
+
+
+def test_malicious_pickle_is_refused_and_not_executed(tmp_path, monkeypatch):
+    marker = tmp_path / "pwned"
+    monkeypatch.setenv("NGTC_EVIL_MARKER", str(marker))
+    path = tmp_path / "evil.pt"
+    torch.save({"format": "ngtc-ren", "payload": _Evil()}, path)
+    with pytest.raises(RENFileError, match="refused"):
+        ren.load(path)
+    assert not marker.exists()
+    raw = tmp_path / "evil.pkl"
+    raw.write_bytes(pickle.dumps(_Evil()))
+    with pytest.raises(RENFileError):
+        ren.load(raw)
+    assert not marker.exists()
+
+
+def _saved(tmp_path):
+    model = ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=0)
+    path = tmp_path / "m.pt"
+    ren.save(model, path)
+    return model, path
+
+
+def test_truncated_missing_and_foreign_files_are_refused(tmp_path):
+    _, path = _saved(tmp_path)
+    data = path.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
+    (tmp_path / "text.pt").write_text("hello")
+    torch.save({"a": torch.zeros(3)}, tmp_path / "other.pt")
+    torch.save([1, 2, 3], tmp_path / "list.pt")
+    for name in ("trunc.pt", "text.pt", "other.pt", "list.pt", "missing.pt"):
+        with pytest.raises(RENFileError):
+            ren.load(tmp_path / name)
+    with pytest.raises(RENFileError):
+        ren.load(tmp_path)
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda p: p["direct"].__setitem__("X", torch.zeros(3, 3)), "shape"),
+    (lambda p: p["direct"]["X"].__setitem__((0, 0), float("nan")), "NaN"),
+    (lambda p: p["direct"].pop("B2"), "missing"),
+    (lambda p: p["config"].__setitem__("type", "magic"), "unknown model type"),
+    (lambda p: p["config"].__setitem__("gamma", -1.0), "no valid REN"),
+    (lambda p: p["config"].__setitem__("state_dim", "4"), "integer"),
+    (lambda p: p["config"].pop("alpha_bar"), "lacks"),
+    (lambda p: p.__setitem__("format_version", 99), "version"),
+])
+def test_malformed_payloads_are_refused(tmp_path, mutate, message):
+    model, path = _saved(tmp_path)
+    payload = torch.load(path, weights_only=True)
+    mutate(payload)
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(RENFileError, match=message):
+        ren.load(tmp_path / "bad.pt")

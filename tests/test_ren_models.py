@@ -1,0 +1,124 @@
+"""REN models: explicit structure, rollout vs steps, dtypes, options, and refusal of bad requests."""
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, strategies as st
+
+import ren
+from ren.errors import RENConstructionError
+from conftest import build, ren_specs
+
+
+@given(ren_specs())
+def test_output_uses_current_state(spec):
+    """y = C2 x + D21 w + D22 u + by with the CURRENT x (a defect of two public ports)."""
+    model = build(spec)
+    E = model.explicit(torch.float64).detach()
+    g = torch.Generator().manual_seed(spec["seed"])
+    x = torch.randn(4, model.state_dim, generator=g, dtype=torch.float64)
+    u = torch.randn(4, model.input_dim, generator=g, dtype=torch.float64)
+    x_next, y = E.step(x, u)
+    w = ren.equilibrium(x @ E.C1.T + u @ E.D12.T + E.bv, E.D11, E.activation)
+    assert torch.allclose(y, x @ E.C2.T + w @ E.D21.T + u @ E.D22.T + E.by, atol=1e-12)
+    assert torch.allclose(x_next, x @ E.A.T + w @ E.B1.T + u @ E.B2.T + E.bx, atol=1e-12)
+    assert torch.all(torch.triu(E.D11) == 0)  # acyclic
+
+
+@given(ren_specs(), st.integers(1, 12))
+def test_rollout_equals_step_by_step_and_persistent_state(spec, T):
+    model = build(spec)
+    g = torch.Generator().manual_seed(spec["seed"])
+    u = torch.randn(3, T, model.input_dim, generator=g, dtype=torch.float64)
+    x0 = torch.randn(3, model.state_dim, generator=g, dtype=torch.float64)
+    y_roll, x_roll = model.rollout(x0, u)
+    model.reset(x0=x0)
+    with torch.no_grad():
+        y_step = torch.stack([model.step(u[:, t]) for t in range(T)], dim=1)
+    assert torch.allclose(y_roll, y_step, atol=1e-11)
+    assert torch.allclose(x_roll, model.state, atol=1e-11)
+    # unbatched input gives the batch-of-one answer
+    y1, x1 = model.rollout(x0[0], u[0])
+    assert torch.allclose(y1, y_roll[0], atol=1e-12) and torch.allclose(x1, x_roll[0], atol=1e-12)
+
+
+def test_float32_and_float64_rollouts_agree():
+    model = ren.LipschitzREN(4, 8, 32, 2, gamma=2.0, seed=0)
+    u = torch.randn(2, 50, 4)
+    y32, _ = model.rollout(None, u)
+    y64, _ = model.rollout(None, u.double())
+    assert y32.dtype == torch.float32 and y64.dtype == torch.float64
+    assert torch.allclose(y32.double(), y64, atol=1e-4)
+
+
+def test_numpy_stepper_matches_torch():
+    model = ren.ContractingREN(5, 6, 20, 3, seed=2)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    E = model.explicit(torch.float64).detach()
+    stepper = E.stepper()
+    x = np.random.default_rng(0).standard_normal(6)
+    u = np.random.default_rng(1).standard_normal(5)
+    xn, y = stepper.step(x, u)
+    xt, yt = E.step(torch.from_numpy(x), torch.from_numpy(u))
+    assert np.allclose(xn, xt.numpy(), atol=1e-13) and np.allclose(y, yt.numpy(), atol=1e-13)
+    with pytest.raises(ValueError):
+        stepper.step(x, u[:2])
+
+
+def test_explicit_cache_follows_optimiser_steps():
+    model = ren.ContractingREN(2, 3, 4, 1, seed=0)
+    opt = torch.optim.SGD(model.parameters(), lr=0.5)
+    u = torch.ones(1, 2)
+    model.reset(1)
+    model.step(u).sum().backward()
+    opt.step()
+    model.reset(1)
+    with torch.no_grad():
+        y_cached = model.step(u)
+    _, y_fresh = model.explicit().step(torch.zeros(1, 3), u)
+    assert torch.allclose(y_cached, y_fresh.detach())
+
+
+@pytest.mark.parametrize("cls,kw", [(ren.ContractingREN, {}), (ren.LipschitzREN, {"gamma": 1.0})])
+def test_no_bias_maps_zero_to_zero_for_any_parameters(cls, kw):
+    model = cls(3, 4, 8, 2, bias=False, seed=0, **kw)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p))
+    y, x = model.rollout(torch.zeros(4), torch.zeros(20, 3))
+    assert torch.all(y == 0) and torch.all(x == 0)
+
+
+@pytest.mark.parametrize("cls,kw", [(ren.ContractingREN, {}), (ren.LipschitzREN, {"gamma": 3.0})])
+def test_zero_output_init_gives_zero_output(cls, kw):
+    model = cls(3, 4, 8, 2, zero_output_init=True, seed=0, **kw)
+    y, _ = model.rollout(None, torch.randn(5, 20, 3))
+    assert y.abs().max().item() == 0.0
+
+
+def test_long_memory_init_has_slow_modes():
+    model = ren.ContractingREN(2, 6, 10, 1, init="long_memory", alpha_bar=0.9, seed=0)
+    A = model.explicit(torch.float64).A.detach().numpy()
+    rho = np.abs(np.linalg.eigvals(A)).max()
+    assert 0.8 < rho < 0.9
+
+
+@pytest.mark.parametrize("make", [
+    lambda: ren.ContractingREN(2, 3, 4, 1, alpha_bar=1.5),
+    lambda: ren.ContractingREN(2, 3, 4, 1, alpha_bar=0.0),
+    lambda: ren.ContractingREN(-1, 3, 4, 1),
+    lambda: ren.ContractingREN(2, 3, 4, 1, activation="sigmoid"),
+    lambda: ren.LipschitzREN(2, 3, 4, 1, gamma=0.0),
+    lambda: ren.LipschitzREN(2, 3, 4, 1, gamma=float("inf")),
+    lambda: ren.GeneralREN(2, 3, 4, 2, Q=np.eye(2), S=np.zeros((2, 2)), R=np.eye(2)),           # Q not ≺ 0
+    lambda: ren.GeneralREN(2, 3, 4, 2, Q=-np.eye(2), S=np.zeros((2, 2)), R=-np.eye(2)),         # R − SQ⁻¹Sᵀ not ≻ 0
+    lambda: ren.GeneralREN(2, 3, 4, 2, Q=-np.eye(2), S=np.zeros((2, 2)), R=np.eye(3)),          # shape
+    lambda: ren.GeneralREN(2, 3, 4, 2, Q=[[-1, 1], [0, -1]], S=np.zeros((2, 2)), R=np.eye(2)),  # asymmetric
+    lambda: ren.PassiveREN(2, 3, 4, 2, rho=0.0),                                                # Q = 0
+    lambda: ren.PassiveREN(2, 3, 4, 2, rho=1.0, nu=0.3),                                        # ν ≥ 1/(4ρ)
+    lambda: ren.PassiveREN(2, 3, 4, 3, rho=1.0),                                                # m ≠ p
+])
+def test_uncertifiable_requests_are_refused(make):
+    with pytest.raises(RENConstructionError):
+        make()
