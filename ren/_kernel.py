@@ -86,7 +86,7 @@ def load_kernel():
                 if not target.exists():
                     _build(target)
         lib = ctypes.CDLL(str(target))
-        if lib.ren_kernel_abi_version() != 1:
+        if lib.ren_kernel_abi_version() != 2:
             raise RuntimeError("stale kernel ABI")
         _declare(lib)
         _lib = lib

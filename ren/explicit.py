@@ -283,8 +283,10 @@ def explicit_step(E: Explicit, x: torch.Tensor, u: torch.Tensor):
     return x_next, y
 
 
-def explicit_rollout(E: Explicit, x0: Optional[torch.Tensor], u_seq: torch.Tensor):
+def explicit_rollout(E: Explicit, x0: Optional[torch.Tensor], u_seq: torch.Tensor, solver=None):
     """Simulate from ``x0`` ((n,) / (B, n), or None for zeros) over ``u_seq`` ((T, m) / (B, T, m)).
+
+    ``solver`` replaces the equilibrium solve (e.g. :func:`equilibrium_unrolled` as a reference).
 
     Returns ``(y_seq, x_final)`` with ``y_seq`` (T, p) / (B, T, p). The input terms of all time
     steps are one matrix product; each step then costs two small products and the equilibrium.
@@ -307,7 +309,7 @@ def explicit_rollout(E: Explicit, x0: Optional[torch.Tensor], u_seq: torch.Tenso
     ys = []
     for t in range(T):
         b = torch.addmm(pre[:, t, :q], x, C1T)
-        w = equilibrium(b, E.D11, E.activation, D11T)
+        w = equilibrium(b, E.D11, E.activation, D11T) if solver is None else solver(b, E.D11, E.activation)
         out = torch.addmm(pre[:, t, q:], torch.cat([x, w], dim=1), M_out_T)
         x, y = out[:, :n], out[:, n:]
         ys.append(y)
@@ -335,7 +337,7 @@ class NumpyStepper:
         self._D11 = np.ascontiguousarray(np.tril(M["D11"], -1))
         self._Cout = np.ascontiguousarray(np.block([[M["A"], M["B1"], M["B2"]], [M["C2"], M["D21"], M["D22"]]]))
         self._bout = np.ascontiguousarray(np.concatenate([M["bx"], M["by"]]))
-        self._work = np.zeros(self.n + self.q + self.m)
+        self._work = np.zeros(2 * (self.n + self.m) + self.q)
         self._out = np.zeros(self.n + self.p)
         self._lib = load_kernel()
         if self._lib is not None:
@@ -346,8 +348,10 @@ class NumpyStepper:
 
     def step(self, x: np.ndarray, u: np.ndarray):
         """``(x_next, y)`` for state ``x`` (n,) and input ``u`` (m,), float64."""
-        x = np.ascontiguousarray(x, dtype=np.float64)
-        u = np.ascontiguousarray(u, dtype=np.float64)
+        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous):
+            x = np.ascontiguousarray(x, dtype=np.float64)
+        if not (type(u) is np.ndarray and u.dtype == np.float64 and u.flags.c_contiguous):
+            u = np.ascontiguousarray(u, dtype=np.float64)
         if x.shape != (self.n,) or u.shape != (self.m,):
             raise ValueError(f"expected x ({self.n},) and u ({self.m},), got {x.shape} and {u.shape}")
         if self._lib is not None:

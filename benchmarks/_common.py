@@ -1,0 +1,47 @@
+"""Shared helpers of the hand-run benchmarks: timing, machine description, JSON output."""
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "torch": torch.__version__, "threads": torch.get_num_threads()}
+
+
+def time_calls(fn, repeat: int, warmup: int = 5) -> dict:
+    """Median / p10 / p90 of ``repeat`` calls in microseconds."""
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - t0) * 1e6)
+    samples.sort()
+    return {"median_us": statistics.median(samples), "p10_us": samples[len(samples) // 10],
+            "p90_us": samples[(9 * len(samples)) // 10], "calls": repeat}
+
+
+def write(name: str, data: dict) -> Path:
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    data = {"machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M"), **data}
+    path.write_text(json.dumps(data, indent=2))
+    print(json.dumps(data, indent=2))
+    return path

@@ -1,0 +1,79 @@
+"""REN speed at paper size (input 96, state 32, hidden 256, output 3), one CPU thread.
+
+1. Single-sample step (the controller case): the compiled float64 stepper, and torch eager
+   ``model.step`` with the explicit model cached.
+2. Training rollout, batch 256, 100 steps, forward + backward: compiled equilibrium with the
+   implicit backward vs autograd through the unrolled sequential loop, measured in one run.
+
+Run: ``python benchmarks/bench_ren.py [--quick]``; writes benchmarks/results/bench_ren.json.
+"""
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import ren  # noqa: E402
+from ren.explicit import equilibrium_unrolled, explicit_rollout  # noqa: E402
+from benchmarks._common import time_calls, write  # noqa: E402
+
+M, N, Q, P = 96, 32, 256, 3
+
+
+def bench_step(model):
+    E64 = model.explicit(torch.float64).detach()
+    stepper = E64.stepper()
+    x, u = np.zeros(N), np.random.default_rng(0).standard_normal(M)
+    compiled = time_calls(lambda: stepper.step(x, u), repeat=5000)
+    model.reset()
+    ut = torch.randn(M)
+    with torch.no_grad():
+        eager = time_calls(lambda: model.step(ut), repeat=2000)
+    return {"compiled_numpy_stepper": compiled, "torch_eager_step": eager, "target_us": 50.0,
+            "kernel": ren.kernel_available()}
+
+
+def bench_training(model, batch, steps, repeats):
+    u = torch.randn(batch, steps, M)
+    target = torch.randn(batch, steps, P)
+
+    def run(solver):
+        model.zero_grad(set_to_none=True)
+        E = model.explicit(torch.float32)
+        y, _ = explicit_rollout(E, None, u, solver=solver)
+        loss = ((y - target) ** 2).mean()
+        loss.backward()
+        return loss.item()
+
+    out = {}
+    for name, solver in (("compiled_implicit_backward", None), ("autograd_unrolled_loop", equilibrium_unrolled)):
+        run(solver)  # warm-up
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            run(solver)
+            times.append(time.perf_counter() - t0)
+        out[name] = {"median_s": float(np.median(times)), "runs": repeats}
+    out["speedup"] = out["autograd_unrolled_loop"]["median_s"] / out["compiled_implicit_backward"]["median_s"]
+    out["target_speedup"] = 10.0
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    model = ren.LipschitzREN(M, N, Q, P, gamma=1.0, seed=0)
+    step = bench_step(model)
+    train = bench_training(model, batch=256, steps=100, repeats=1 if args.quick else 3)
+    write("bench_ren", {"sizes": {"input": M, "state": N, "hidden": Q, "output": P},
+                        "single_step": step, "training_rollout_b256_t100": train})
+
+
+if __name__ == "__main__":
+    main()
