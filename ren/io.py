@@ -13,6 +13,8 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import re
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Union
@@ -84,13 +86,19 @@ def _safe_torch_load(path) -> object:
     if path.is_dir():
         raise RENFileError(f"{path}: is a directory, not a file")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch warns about pickle protocols on foreign files
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else ""
-        if "GLOBAL" in str(exc) or "global" in str(exc) or "Unsupported" in str(exc):
-            raise RENFileError(f"{path}: refused: the file's pickle references code ({_short(exc)}); "
+        text = str(exc)
+        found = re.search(r"GLOBAL ([\w.]+)", text)
+        if found:
+            raise RENFileError(f"{path}: refused: the file's pickle references code ({found.group(1)}); "
                                "nothing from it was executed") from None
-        raise RENFileError(f"{path}: not a readable torch file ({msg[:200]})") from None
+        if "Unsupported operand" in text or "weights_only" in text:
+            raise RENFileError(f"{path}: refused: not a torch archive of plain data (a raw or foreign pickle, "
+                               "or garbage); nothing from it was executed") from None
+        raise RENFileError(f"{path}: not a readable torch file ({_short(exc)})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError,
             TypeError, KeyError, IndexError, MemoryError, UnicodeDecodeError) as exc:
         raise RENFileError(f"{path}: not a readable torch file (truncated or corrupt?): {_short(exc)}") from None

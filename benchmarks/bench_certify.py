@@ -1,0 +1,66 @@
+"""Certification cost at paper size (input 96, state 32, hidden 256, output 3).
+
+1. Closed-form certificate check (rebuild P = Eᵀ𝒫⁻¹E, Λ; rigorous explicit LMIs).
+2. SDP contraction search (implicit form, solver chosen automatically).
+3. SDP minimum-γ search.
+Peak memory is the process's max RSS after each part (ru_maxrss is monotone, so parts run in
+separate processes). Run: ``python benchmarks/bench_certify.py [--parts closed,sdp,gamma]``.
+"""
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _part(name: str) -> dict:
+    import torch
+    import ren
+    from contraction.lmi import check_certificate
+    from contraction.sdp import search_contraction, search_lipschitz
+    torch.set_num_threads(1)
+    model = ren.LipschitzREN(96, 32, 256, 3, gamma=1.0, seed=0)
+    E = model.explicit(torch.float64).detach()
+    t0 = time.perf_counter()
+    if name == "closed":
+        cert = model.certificate()
+        chk = check_certificate(model.explicit(torch.float64).detach(), cert.P, cert.multiplier, cert.alpha_bar,
+                                gamma=cert.gamma)
+        out = {"verified": chk.verified, "contraction_lambda_min": chk.contraction.lambda_min,
+               "lipschitz_lambda_min": chk.supply.lambda_min, "target_s": 2.0}
+    elif name == "sdp":
+        res = search_contraction(E, 1.0)
+        out = {**res.summary(), "target_s": 60.0, "target_peak_gb": 4.0}
+    else:
+        res = search_lipschitz(E)
+        out = {**res.summary(), "prescribed_gamma": 1.0, "target_s": 120.0}
+    out["wall_s"] = time.perf_counter() - t0
+    out["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--parts", default="closed,sdp,gamma")
+    ap.add_argument("--part", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.part:
+        print(json.dumps(_part(args.part)))
+        return
+    from benchmarks._common import write
+    results = {}
+    for part in args.parts.split(","):
+        proc = subprocess.run([sys.executable, __file__, "--part", part], capture_output=True, text=True)
+        line = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else "{}"
+        results[part] = json.loads(line) if proc.returncode == 0 else {"error": proc.stderr[-500:]}
+        print(part, results[part], flush=True)
+    write("bench_certify", {"sizes": {"input": 96, "state": 32, "hidden": 256, "output": 3}, "parts": results})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""Empirical (β, α): fits on known envelopes, confidence formulas, and never contradicting a certificate."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+import ren
+from contraction.empirical import (adversarial_growth, alpha_for_beta, beta_for_alpha, certificate_contradictions,
+                                   empirical_contraction, log_growth_envelope, pareto_front, scenario_epsilon,
+                                   twin_distances)
+from contraction.sdp import search_contraction
+from conftest import build, ren_specs
+
+
+def test_fits_recover_a_geometric_envelope():
+    t = np.arange(50)
+    dist = np.vstack([3.0 * 0.8 ** t, 1.0 * 0.8 ** t])
+    dist[:, 0] = 1.0
+    M = log_growth_envelope(dist)
+    assert alpha_for_beta(M, 3.0) == pytest.approx(0.8, rel=1e-12)
+    assert beta_for_alpha(M, 0.8) == pytest.approx(3.0, rel=1e-12)
+    for a, b in pareto_front(M):
+        assert np.all(M <= math.log(b) + t * math.log(a) + 1e-12)
+
+
+def test_scenario_epsilon_solves_its_equation():
+    eps = scenario_epsilon(1000, 1e-3)
+    assert (1 - eps) ** 1000 == pytest.approx(1e-3, rel=1e-6)
+    eps2 = scenario_epsilon(1000, 1e-3, fitted_params=2)
+    assert eps2 > eps
+    assert (1 - eps2) ** 1000 + 1000 * eps2 * (1 - eps2) ** 999 == pytest.approx(1e-3, rel=1e-6)
+
+
+@settings(max_examples=15)
+@given(ren_specs(kinds=("contracting", "lipschitz")))
+def test_empirical_alpha_never_exceeds_certified_alpha(spec):
+    model = build(spec)
+    if model.state_dim == 0:
+        return
+    cert = model.certificate()
+    E = model.explicit(torch.float64).detach()
+    ev = np.linalg.eigvalsh(cert.P)
+    beta = math.sqrt(ev[-1] / ev[0])
+    res = empirical_contraction(lambda x, u: E.step(x, u), model.state_dim, model.input_dim, pairs=200,
+                                horizon=40, beta=beta, seed=spec["seed"], certificate_P=cert.P,
+                                certified_alpha=cert.alpha_bar, x_scale=3.0, u_scale=3.0)
+    assert res.contradictions == []
+    assert res.alpha <= cert.alpha_bar * (1 + 1e-9)
+
+
+def _random_nonlinear(n, m, q, seed, scale):
+    """x⁺ = A x + B1 tanh(C1 x + D12 u) + B2 u: not contracting by construction."""
+    g = np.random.default_rng(seed)
+    M = dict(A=g.standard_normal((n, n)) * scale / math.sqrt(n), B1=g.standard_normal((n, q)) * scale / math.sqrt(q),
+             B2=g.standard_normal((n, m)), C1=g.standard_normal((q, n)), D11=np.zeros((q, q)),
+             D12=g.standard_normal((q, m)), C2=np.ones((1, n)), D21=np.zeros((1, q)), D22=np.zeros((1, m)))
+    return M
+
+
+@settings(max_examples=12)
+@given(st.integers(1, 4), st.integers(1, 3), st.integers(0, 4), st.integers(0, 10 ** 6), st.floats(0.3, 1.5))
+def test_contracting_verdict_is_never_contradicted_by_simulation(n, m, q, seed, scale):
+    M = _random_nonlinear(n, m, q, seed, scale)
+    res = search_contraction(M, 1.0)
+    if not res.verified:
+        return
+    E = ren.Explicit(**{k: torch.as_tensor(v) for k, v in M.items()},
+                     bx=torch.zeros(n, dtype=torch.float64), bv=torch.zeros(q, dtype=torch.float64),
+                     by=torch.zeros(1, dtype=torch.float64))
+    step = lambda x, u: E.step(x, u)  # noqa: E731
+    g = np.random.default_rng(seed)
+    x0 = g.standard_normal((300, n)) * 3
+    x1 = x0 + g.standard_normal((300, n)) * 10.0 ** g.integers(-4, 1, (300, 1))
+    U = g.standard_normal((300, 60, m)) * 3
+    dist = twin_distances(step, x0, x1, U)
+    assert certificate_contradictions(dist, res.P, 1.0) == []
+    # falsification: gradient ascent on the growth ratio stays below √cond(P)
+    ev = np.linalg.eigvalsh(res.P)
+    worst = adversarial_growth(step, x0[:16], (x1 - x0)[:16], U[:16, :20], iters=20)
+    assert worst <= 0.5 * math.log(ev[-1] / ev[0]) + 1e-6
+
+
+def test_expanding_system_is_detected():
+    A = torch.tensor([[1.1]], dtype=torch.float64)
+    res = empirical_contraction(lambda x, u: x @ A.T + u, 1, 1, pairs=50, horizon=20, beta=1.0)
+    assert res.alpha == pytest.approx(1.1, rel=1e-9)
+    dist = np.vstack([1.1 ** np.arange(5)])
+    assert certificate_contradictions(dist, np.eye(1), 1.0)  # would be a loud contradiction

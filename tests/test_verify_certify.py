@@ -1,0 +1,172 @@
+"""``python -m verify.certify``: verdicts, JSON fields, exit codes, and every kind of bad input."""
+import json
+import os
+import pickle
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import ren
+from verify.certify import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _lin_npz(path, A):
+    n = A.shape[0]
+    z = lambda r, c: np.zeros((r, c))  # noqa: E731
+    np.savez(path, A=A, B1=z(n, 0), B2=np.ones((n, 1)), C1=z(0, n), D11=z(0, 0), D12=z(0, 1), C2=np.ones((1, n)),
+             D21=z(1, 0), D22=z(1, 1))
+    return path
+
+
+@pytest.mark.parametrize("make", [
+    lambda: ren.ContractingREN(3, 4, 8, 2, alpha_bar=0.9, seed=0),
+    lambda: ren.LipschitzREN(3, 4, 8, 2, gamma=2.0, seed=0),
+    lambda: ren.GeneralREN(3, 4, 8, 2, Q=-np.eye(2), S=0.1 * np.ones((3, 2)), R=np.eye(3), seed=0),
+    lambda: ren.PassiveREN(2, 4, 8, 2, rho=0.5, nu=0.1, seed=0),
+])
+def test_each_ren_type_is_certified(tmp_path, capsys, make):
+    model = make()
+    ren.save(model, tmp_path / "m.pt")
+    code, out, err = _run(capsys, tmp_path / "m.pt", "--json", tmp_path / "r.json")
+    assert code == 0, err
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["verdict"] == "certified" and rep["contracting"] is True
+    assert rep["contraction_rate"] == model.alpha_bar
+    assert rep["lipschitz_bound"] == (2.0 if model.kind == "lipschitz" else None)
+    assert rep["margin"]["contraction_lambda_min"] > rep["margin"]["rounding_bound"] > 0
+    assert rep["sizes"] == {"input_dim": model.input_dim, "state_dim": model.state_dim,
+                            "hidden_dim": model.hidden_dim, "output_dim": model.output_dim}
+    assert len(rep["sha256"]) == 64 and rep["solver"]
+    assert "VERDICT: CERTIFIED" in out
+
+
+def test_sdp_and_empirical_sections(tmp_path, capsys):
+    model = ren.LipschitzREN(3, 4, 8, 2, gamma=2.0, seed=1)
+    ren.save(model, tmp_path / "m.pt")
+    code, _, err = _run(capsys, tmp_path / "m.pt", "--sdp", "--empirical", "--pairs", "200", "--horizon", "30",
+                        "--json", tmp_path / "r.json")
+    assert code == 0, err
+    rep = json.loads((tmp_path / "r.json").read_text())
+    emp = rep["empirical"]
+    assert set(emp) >= {"alpha", "beta", "pairs", "confidence"} and emp["pairs"] == 200
+    assert emp["alpha"] <= rep["contraction_rate"] + 1e-9 and emp["contradictions"] == []
+    assert rep["lipschitz_bound"] <= 2.0  # the SDP may only tighten the prescribed γ
+    assert any(c["check"].startswith("SDP") for c in rep["checks"])
+
+
+def test_checkpoint_containing_a_ren_is_certified(tmp_path, capsys):
+    model = ren.ContractingREN(3, 4, 8, 2, seed=0)
+    from ren.io import payload
+    torch.save({"controller": "ngtc", "step": 10, "modules": {"q_operator": payload(model)}}, tmp_path / "ck.pt")
+    code, out, _ = _run(capsys, tmp_path / "ck.pt")
+    assert code == 0 and "modules.q_operator" in out
+
+
+def test_stable_linear_npz_is_certified_and_unstable_is_not(tmp_path, capsys):
+    code, _, _ = _run(capsys, _lin_npz(tmp_path / "s.npz", np.array([[0.5, 1.0], [0.0, 0.7]])), "--json", tmp_path / "s.json")
+    assert code == 0
+    rep = json.loads((tmp_path / "s.json").read_text())
+    assert 0.7 <= rep["contraction_rate"] <= 0.71 and rep["lipschitz_bound"] is not None
+    code, _, _ = _run(capsys, _lin_npz(tmp_path / "u.npz", np.array([[1.02, 0.0], [0.0, 0.3]])), "--json", tmp_path / "u.json")
+    assert code == 1
+    rep = json.loads((tmp_path / "u.json").read_text())
+    assert rep["verdict"] == "not certified" and rep["contraction_rate"] is None and rep["lipschitz_bound"] is None
+
+
+def test_perturbed_ren_npz_is_not_certified(tmp_path, capsys):
+    model = ren.ContractingREN(3, 4, 8, 2, seed=0)
+    ren.export_explicit(model, tmp_path / "ok.npz")
+    assert _run(capsys, tmp_path / "ok.npz")[0] == 0
+    data = dict(np.load(tmp_path / "ok.npz"))
+    data["A"] = data["A"] + 1.2 * np.eye(4)
+    np.savez(tmp_path / "bad.npz", **data)
+    assert _run(capsys, tmp_path / "bad.npz")[0] == 1
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("touch " + os.environ["NGTC_EVIL_MARKER"],))
+
+
+def _bad_inputs(tmp: Path) -> dict:
+    model = ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=0)
+    ren.save(model, tmp / "good.pt")
+    data = (tmp / "good.pt").read_bytes()
+    cases = {}
+    cases["missing"] = tmp / "nope.pt"
+    (tmp / "trunc.pt").write_bytes(data[: len(data) // 3])
+    cases["truncated"] = tmp / "trunc.pt"
+    (tmp / "empty.pt").write_bytes(b"")
+    cases["empty"] = tmp / "empty.pt"
+    (tmp / "text.txt").write_text("not a model")
+    cases["text"] = tmp / "text.txt"
+    torch.save({"weights": torch.zeros(3)}, tmp / "other.pt")
+    cases["not a checkpoint"] = tmp / "other.pt"
+    p = torch.load(tmp / "good.pt", weights_only=True)
+    p["config"]["type"] = "hyperbolic"
+    torch.save(p, tmp / "unknown.pt")
+    cases["unknown type"] = tmp / "unknown.pt"
+    p = torch.load(tmp / "good.pt", weights_only=True)
+    p["direct"]["X"] = torch.zeros(2, 2)
+    torch.save(p, tmp / "shape.pt")
+    cases["wrong shape (pt)"] = tmp / "shape.pt"
+    p = torch.load(tmp / "good.pt", weights_only=True)
+    p["direct"]["B2"][0, 0] = float("inf")
+    torch.save(p, tmp / "inf.pt")
+    cases["inf (pt)"] = tmp / "inf.pt"
+    torch.save({"format": "ngtc-ren", "x": _Evil()}, tmp / "evil.pt")
+    cases["malicious pickle"] = tmp / "evil.pt"
+    (tmp / "evil.pkl").write_bytes(pickle.dumps(_Evil()))
+    cases["raw malicious pickle"] = tmp / "evil.pkl"
+    ren.export_explicit(model, tmp / "ok.npz")
+    d = dict(np.load(tmp / "ok.npz"))
+    np.savez(tmp / "nan.npz", **{**d, "A": np.full_like(d["A"], np.nan)})
+    cases["nan (npz)"] = tmp / "nan.npz"
+    np.savez(tmp / "shape.npz", **{**d, "B1": np.zeros((3, 3))})
+    cases["wrong shape (npz)"] = tmp / "shape.npz"
+    np.savez(tmp / "lack.npz", **{k: v for k, v in d.items() if k != "C1"})
+    cases["missing matrix (npz)"] = tmp / "lack.npz"
+    np.savez(tmp / "obj.npz", **{**d, "A": np.array([_Evil()], dtype=object)})
+    cases["pickled npz entry"] = tmp / "obj.npz"
+    np.savez(tmp / "act.npz", **{**d, "activation": np.array("sigmoid")})
+    cases["unknown activation"] = tmp / "act.npz"
+    cases["directory"] = tmp
+    return cases
+
+
+def test_every_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    marker = tmp_path / "pwned"
+    monkeypatch.setenv("NGTC_EVIL_MARKER", str(marker))
+    for name, path in _bad_inputs(tmp_path).items():
+        code, out, err = _run(capsys, path)
+        assert code == 2, (name, out, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:"), (name, err)
+        assert "Traceback" not in err and out == "", name
+    assert not marker.exists()
+
+
+def test_command_line_exit_status_and_no_traceback(tmp_path):
+    """The real entry point, in a subprocess."""
+    model = ren.ContractingREN(2, 3, 4, 1, seed=0)
+    ren.save(model, tmp_path / "m.pt")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    ok = subprocess.run([sys.executable, "-m", "verify.certify", str(tmp_path / "m.pt"), "--quiet"],
+                        capture_output=True, text=True, env=env, cwd=ROOT)
+    assert ok.returncode == 0 and ok.stdout.startswith("certified") and ok.stderr == ""
+    (tmp_path / "bad.pt").write_bytes(b"\x80\x04garbage")
+    bad = subprocess.run([sys.executable, "-m", "verify.certify", str(tmp_path / "bad.pt")],
+                         capture_output=True, text=True, env=env, cwd=ROOT)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "Traceback" not in bad.stderr

@@ -1,0 +1,5 @@
+import sys
+
+from .certify import main
+
+sys.exit(main())

@@ -1,0 +1,300 @@
+"""``python -m verify.certify PATH``: a verdict on a recurrent model's stability you can trust.
+
+Load (never executing code from the file) → identify → check → report (text, optional JSON) →
+exit status: 0 certified, 1 not certified, 2 unusable input.
+
+What "certified" means: the float64 explicit model computed from the file is contracting — a
+metric P ≻ 0 and multiplier Λ ≻ 0 were found (in closed form for a REN of this package, by SDP
+otherwise) and the explicit contraction LMI was verified positive definite by a rounding-aware
+Cholesky test. A solver status alone never certifies; an empirical test never certifies either.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["certify", "main"]
+
+EXIT_CERTIFIED, EXIT_NOT_CERTIFIED, EXIT_ERROR = 0, 1, 2
+
+
+def _pd(res) -> dict:
+    return None if res is None else {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                     for k, v in res.as_dict().items()}
+
+
+def _explicit_step(M: dict, activation: str):
+    import torch
+    from ren.explicit import Explicit
+    E = Explicit(**{k: torch.as_tensor(v, dtype=torch.float64) for k, v in M.items()}, activation=activation)
+    return E, (lambda x, u: E.step(x, u))
+
+
+def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: float = 0.0,
+            solver: Optional[str] = None, pairs: int = 1000, horizon: int = 100, seed: int = 0,
+            best_rate: bool = True) -> dict:
+    """Run the checks and return the report dictionary (see the module docstring for the verdict)."""
+    from contraction.lmi import as_matrices, check_certificate
+    from .loading import load_model, sha256_of
+    t_start = time.perf_counter()
+    timings = {}
+    t0 = time.perf_counter()
+    loaded = load_model(path)
+    digest = sha256_of(Path(path))
+    timings["load_s"] = time.perf_counter() - t0
+    M = as_matrices(loaded.matrices)
+    report = {"file": str(path), "sha256": digest, "model": loaded.description, "source": loaded.source,
+              "activation": loaded.activation, "sizes": loaded.sizes, "checks": [], "notes": []}
+    if loaded.location:
+        report["location_in_checkpoint"] = loaded.location
+    D11 = loaded.matrices["D11"]
+    acyclic = bool(np.all(np.triu(D11) == 0))
+    report["acyclic_equilibrium"] = acyclic
+    cert_alpha, cert_gamma, contraction_ok = None, None, False
+    margin_info, solver_used, closed_P = None, "closed form (no solver)", None
+
+    # 1. the model's own certificate, rebuilt in closed form
+    if loaded.ren_model is not None:
+        t0 = time.perf_counter()
+        cert = loaded.ren_model.certificate()
+        Q = S = R = None
+        if cert.gamma is None and cert.Q is not None:
+            Q, S, R = cert.Q, cert.S, cert.R
+        chk = check_certificate(M, cert.P, cert.multiplier, cert.alpha_bar, gamma=cert.gamma, Q=Q, S=S, R=R)
+        timings["closed_form_s"] = time.perf_counter() - t0
+        rel_ok = chk.contraction.margin >= margin
+        entry = {"check": "closed-form certificate", "kind": cert.kind, "alpha_bar": cert.alpha_bar,
+                 "P_positive_definite": _pd(chk.P_positive), "multiplier_positive": chk.multiplier_positive,
+                 "well_posedness": _pd(chk.well_posed), "contraction": _pd(chk.contraction),
+                 "verified": bool(chk.verified and rel_ok)}
+        if cert.gamma is not None:
+            entry["gamma"] = cert.gamma
+            entry["lipschitz"] = _pd(chk.supply)
+        elif cert.Q is not None:
+            entry["supply"] = {"Q": cert.Q.tolist(), "S": cert.S.tolist(), "R": cert.R.tolist()}
+            entry["qsr"] = _pd(chk.supply)
+        report["checks"].append(entry)
+        if chk.contraction.verified and chk.P_positive.verified and chk.multiplier_positive and rel_ok:
+            contraction_ok, cert_alpha = True, cert.alpha_bar
+            margin_info = {"contraction_lambda_min": chk.contraction.lambda_min,
+                           "contraction_relative": chk.contraction.margin, "rounding_bound": chk.contraction.tau}
+            closed_P = cert.P
+            if cert.gamma is not None and chk.supply.verified:
+                cert_gamma = cert.gamma
+                margin_info["lipschitz_lambda_min"] = chk.supply.lambda_min
+        elif not rel_ok:
+            report["notes"].append(f"closed-form margin {chk.contraction.margin:.3g} is below --margin {margin:g}")
+    else:
+        report["notes"].append("the file carries no certificate of its own: only the SDP search can certify it")
+        sdp = True
+
+    # 2. SDP search
+    if sdp:
+        from contraction.sdp import SDPError, best_contraction_rate, search_contraction, search_lipschitz
+        t0 = time.perf_counter()
+        try:
+            res = best_contraction_rate(M, solver=solver) if best_rate else search_contraction(M, 1.0, solver=solver)
+        except SDPError as exc:
+            raise _Unusable(str(exc)) from None
+        timings["sdp_contraction_s"] = time.perf_counter() - t0
+        entry = {"check": "SDP contraction search" + (" (best rate by bisection)" if best_rate else ""),
+                 **res.summary(), "contraction": _pd(res.check.contraction) if res.check else None}
+        ok = res.verified and res.check.contraction.margin >= margin
+        entry["verified"] = bool(ok)
+        report["checks"].append(entry)
+        if ok:
+            if not contraction_ok or res.alpha_bar < (cert_alpha or 2.0):
+                solver_used = res.solver
+                margin_info = {"contraction_lambda_min": res.check.contraction.lambda_min,
+                               "contraction_relative": res.check.contraction.margin,
+                               "rounding_bound": res.check.contraction.tau}
+                cert_alpha = res.alpha_bar if cert_alpha is None else min(cert_alpha, res.alpha_bar)
+                closed_P = res.P if closed_P is None else closed_P
+            contraction_ok = True
+        t0 = time.perf_counter()
+        try:
+            lres = search_lipschitz(M, solver=solver)
+        except SDPError as exc:
+            raise _Unusable(str(exc)) from None
+        timings["sdp_lipschitz_s"] = time.perf_counter() - t0
+        report["checks"].append({"check": "SDP minimum Lipschitz bound", **lres.summary(),
+                                 "lipschitz": _pd(lres.check.supply) if lres.check else None})
+        if lres.verified and lres.gamma is not None:
+            cert_gamma = lres.gamma if cert_gamma is None else min(cert_gamma, lres.gamma)
+            if not contraction_ok and lres.check.contraction.verified:
+                contraction_ok, cert_alpha = True, 1.0
+
+    # 3. empirical twin trajectories
+    if empirical:
+        if not acyclic:
+            report["notes"].append("empirical test skipped: D11 is not strictly lower triangular")
+        else:
+            from contraction.empirical import empirical_contraction
+            t0 = time.perf_counter()
+            _, step = _explicit_step(loaded.matrices, loaded.activation)
+            beta = None
+            if closed_P is not None:
+                ev = np.linalg.eigvalsh(closed_P) if closed_P.size else np.ones(1)
+                beta = float(math.sqrt(ev[-1] / ev[0])) if closed_P.size else 1.0
+            if M.n == 0:
+                report["notes"].append("empirical test skipped: the model has no state")
+            else:
+                er = empirical_contraction(step, M.n, M.m, pairs=pairs, horizon=horizon, seed=seed, beta=beta,
+                                           certificate_P=closed_P if contraction_ok else None,
+                                           certified_alpha=cert_alpha if contraction_ok else None)
+                timings["empirical_s"] = time.perf_counter() - t0
+                report["empirical"] = {"alpha": er.alpha, "beta": er.beta, "pairs": er.pairs, "horizon": er.horizon,
+                                       "confidence": {"epsilon": er.epsilon, "delta": er.delta,
+                                                      "statement": er.confidence_statement()},
+                                       "pareto_front": [{"alpha": a, "beta": b} for a, b in er.front[:10]],
+                                       "contradictions": er.contradictions}
+                if er.contradictions:
+                    report["notes"].append("CONTRADICTION: simulation violated the certified bound "
+                                           "|Δx_t| ≤ √cond(P)·ᾱᵗ|Δx_0| — this is a bug; verdict withdrawn")
+                    contraction_ok = False
+
+    report.update({
+        "verdict": "certified" if contraction_ok else "not certified",
+        "contracting": bool(contraction_ok),
+        "contraction_rate": cert_alpha if contraction_ok else None,
+        "lipschitz_bound": cert_gamma if contraction_ok else None,
+        "margin": margin_info,
+        "solver": solver_used if contraction_ok else (report["checks"][-1].get("solver") if report["checks"] else None),
+        "required_relative_margin": margin,
+    })
+    timings["total_s"] = time.perf_counter() - t_start
+    report["timings"] = {k: round(v, 4) for k, v in timings.items()}
+    try:
+        from importlib.metadata import version
+        report["versions"] = {p: version(p) for p in ("ngtc", "numpy", "scipy", "cvxpy", "torch")}
+    except Exception:
+        pass
+    return report
+
+
+class _Unusable(Exception):
+    pass
+
+
+def _fmt(x, spec=".4g"):
+    return "—" if x is None else format(x, spec)
+
+
+def render(report: dict) -> str:
+    """Human-readable report."""
+    s = report["sizes"]
+    lines = [f"verify.certify — {report['file']}",
+             f"  model      {report['model']}, activation {report['activation']}"
+             + ("" if report.get("acyclic_equilibrium", True) else " (D11 not triangular)"),
+             f"  sizes      input m={s['input_dim']}, state n={s['state_dim']}, hidden q={s['hidden_dim']}, output p={s['output_dim']}",
+             f"  sha256     {report['sha256']}", "", "  checks"]
+    for c in report["checks"]:
+        mark = "verified" if c.get("verified") else "NOT verified"
+        lines.append(f"    - {c['check']}: {mark}")
+        con = c.get("contraction")
+        if con:
+            lines.append(f"        contraction LMI (size {con['size']}): λ_min = {_fmt(con['lambda_min'])}, "
+                         f"relative margin {_fmt(con['relative_margin'])}, rounding bound τ = {_fmt(con['tau'])}")
+        for key, label in (("lipschitz", "Lipschitz LMI"), ("qsr", "(Q,S,R) LMI")):
+            if c.get(key):
+                r = c[key]
+                lines.append(f"        {label} (size {r['size']}): λ_min = {_fmt(r['lambda_min'])}, "
+                             f"{'verified' if r['verified'] else 'NOT verified'}")
+        if "solver" in c:
+            lines.append(f"        solver {c['solver']}, status {c['status']}, {c['solve_time_s']} s"
+                         + (f", ᾱ = {_fmt(c['alpha_bar'])}" if c.get("alpha_bar") is not None else "")
+                         + (f", γ = {_fmt(c['gamma'])}" if c.get("gamma") is not None else ""))
+        elif "alpha_bar" in c:
+            lines.append(f"        prescribed ᾱ = {c['alpha_bar']}" + (f", γ = {c['gamma']}" if "gamma" in c else ""))
+    if "empirical" in report:
+        e = report["empirical"]
+        lines += ["", "  empirical (twin trajectories, same inputs)",
+                  f"    fitted α = {_fmt(e['alpha'])} for β = {_fmt(e['beta'])} over {e['pairs']} pairs × {e['horizon']} steps",
+                  f"    {e['confidence']['statement']}"]
+        if e["contradictions"]:
+            lines.append(f"    !!! {len(e['contradictions'])} CONTRADICTIONS of the certified bound, e.g. {e['contradictions'][0]}")
+    for note in report["notes"]:
+        lines.append(f"  note: {note}")
+    m = report.get("margin") or {}
+    lines += ["", f"  VERDICT: {report['verdict'].upper()}",
+              f"    contracting: {'yes' if report['contracting'] else 'not shown'}"
+              f"; certified rate ᾱ = {_fmt(report['contraction_rate'])}"
+              f"; Lipschitz bound γ = {_fmt(report['lipschitz_bound'])}"]
+    if m:
+        lines.append(f"    margin: λ_min = {_fmt(m.get('contraction_lambda_min'))} "
+                     f"(relative {_fmt(m.get('contraction_relative'))}), rounding bound {_fmt(m.get('rounding_bound'))}; "
+                     f"verified in floating point")
+    lines.append(f"    time: {report['timings']['total_s']:.3f} s")
+    return "\n".join(lines)
+
+
+def _parser():
+    ap = argparse.ArgumentParser(prog="python -m verify.certify", description=(
+        "Certify contraction (and a Lipschitz bound) of a REN file, a checkpoint containing one, "
+        "or an .npz of explicit matrices. Exit 0 certified, 1 not certified, 2 unusable input."))
+    ap.add_argument("path", help="ren.save file (.pt), controller checkpoint, or .npz of explicit matrices")
+    ap.add_argument("--json", metavar="OUT", help="also write the report as JSON to OUT")
+    ap.add_argument("--sdp", action="store_true", help="also search a certificate by SDP (best rate, smallest γ)")
+    ap.add_argument("--empirical", action="store_true", help="also run twin-trajectory tests and fit (β, α)")
+    ap.add_argument("--margin", type=float, default=0.0,
+                    help="smallest relative LMI margin λ_min/‖M‖ accepted (default 0: any verified margin)")
+    ap.add_argument("--solver", choices=["CLARABEL", "SCS", "clarabel", "scs"], help="SDP solver (default: by size)")
+    ap.add_argument("--pairs", type=int, default=1000, help="twin pairs for --empirical (default 1000)")
+    ap.add_argument("--horizon", type=int, default=100, help="steps per pair for --empirical (default 100)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quiet", action="store_true", help="print only the verdict line")
+    ap.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from .loading import InputError
+    if not (math.isfinite(args.margin) and 0 <= args.margin < 1) or args.pairs < 2 or args.horizon < 1:
+        print("error: --margin must lie in [0, 1), --pairs ≥ 2 and --horizon ≥ 1", file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        report = certify(args.path, sdp=args.sdp, empirical=args.empirical, margin=args.margin,
+                         solver=args.solver.upper() if args.solver else None, pairs=args.pairs,
+                         horizon=args.horizon, seed=args.seed)
+    except (InputError, _Unusable) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as exc:  # never a traceback, never a verdict from a half-run check
+        if args.debug:
+            raise
+        print(f"error: could not check {args.path}: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}",
+              file=sys.stderr)
+        return EXIT_ERROR
+    if args.json:
+        try:
+            Path(args.json).write_text(json.dumps(report, indent=2, default=_json_default))
+        except OSError as exc:
+            print(f"error: cannot write {args.json}: {exc.strerror}", file=sys.stderr)
+            return EXIT_ERROR
+    print(f"{report['verdict']}: {args.path}" if args.quiet else render(report))
+    return EXIT_CERTIFIED if report["contracting"] else EXIT_NOT_CERTIFIED
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    raise TypeError(type(o).__name__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
