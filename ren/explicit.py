@@ -299,18 +299,21 @@ def explicit_rollout(E: Explicit, x0: Optional[torch.Tensor], u_seq: torch.Tenso
     else:
         x, _ = _as_batch(x0, 2)
         x = x.expand(Bsz, n) if x.shape[0] == 1 and Bsz > 1 else x
-    # Input contributions and biases for every step at once: (B, T, q + n + p).
-    U_in = torch.cat([E.D12, E.B2, E.D22], dim=0)
-    bias = torch.cat([E.bv, E.bx, E.by])
-    pre = torch.addmm(bias, u_b.reshape(Bsz * T, m), U_in.T).reshape(Bsz, T, q + n + p)
+    # Input contributions and biases for every step at once, split per step with unbind: the
+    # backward of unbind is one stack, whereas indexing pre[:, t] allocates and fills a full-size
+    # zero gradient per step (measured: 80 % of a paper-size training rollout).
+    flat = u_b.reshape(Bsz * T, m)
+    pre_v = torch.addmm(E.bv, flat, E.D12.T).reshape(Bsz, T, q).unbind(1)
+    U_out = torch.cat([E.B2, E.D22], dim=0)
+    pre_o = torch.addmm(torch.cat([E.bx, E.by]), flat, U_out.T).reshape(Bsz, T, n + p).unbind(1)
     M_out_T = torch.cat([torch.cat([E.A, E.B1], 1), torch.cat([E.C2, E.D21], 1)], 0).T  # (n+q, n+p)
     C1T = E.C1.T
     D11T = E.D11.detach().T.contiguous()
     ys = []
     for t in range(T):
-        b = torch.addmm(pre[:, t, :q], x, C1T)
+        b = torch.addmm(pre_v[t], x, C1T)
         w = equilibrium(b, E.D11, E.activation, D11T) if solver is None else solver(b, E.D11, E.activation)
-        out = torch.addmm(pre[:, t, q:], torch.cat([x, w], dim=1), M_out_T)
+        out = torch.addmm(pre_o[t], torch.cat([x, w], dim=1), M_out_T)
         x, y = out[:, :n], out[:, n:]
         ys.append(y)
     y_seq = torch.stack(ys, dim=1) if ys else torch.zeros(Bsz, 0, p, dtype=u_b.dtype, device=u_b.device)
