@@ -210,7 +210,7 @@ def adversarial_growth(step: Callable, x0, dx0, inputs, *, iters: int = 100, lr:
             x1 = r1[0] if isinstance(r1, tuple) else r1
             x2 = r2[0] if isinstance(r2, tuple) else r2
             worst = torch.maximum(worst, torch.log(torch.linalg.norm(x1 - x2, dim=1) / d0))
-        best = max(best, float(worst.max()))
+        best = max(best, float(worst.detach().max()))
         opt.zero_grad()
         (-worst.sum()).backward()
         opt.step()
@@ -226,7 +226,7 @@ def adversarial_gain(io_map: Callable, u0, du0, *, iters: int = 200, lr: float =
     best = 0.0
     for _ in range(iters):
         ratio = torch.linalg.norm((io_map(u + du) - io_map(u)).flatten(1), dim=1) / torch.linalg.norm(du.flatten(1), dim=1)
-        best = max(best, float(ratio.max()))
+        best = max(best, float(ratio.detach().max()))
         opt.zero_grad()
         (-ratio.sum()).backward()
         opt.step()

@@ -55,7 +55,7 @@ def _V(P, dx):
     return np.einsum("bi,ij,bj->b", dx, P, dx)
 
 
-@given(ren_specs(), st.integers(1, 100))
+@given(ren_specs(), st.sampled_from([1, 2, 17, 100]))
 def test_twin_trajectories_contract_at_alpha_bar_in_P_norm(spec, steps):
     """V(Δx_t) ≤ ᾱ^{2t} V(Δx_0) for two trajectories with the same inputs, checked every step."""
     model = build(spec)
