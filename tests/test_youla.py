@@ -1,0 +1,230 @@
+"""Youla / Q-augmentation: exact properties, linear-theory cross-checks, contraction, training."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+import ren
+import youla
+from contraction.empirical import alpha_for_beta, log_growth_envelope
+from youla.plants import LinearPlant, Pendulum
+
+
+def _pendulum_loop(q_model, nominal=None, plant=None):
+    plant = plant or Pendulum()
+    ctrl = youla.YoulaController(plant.base_controller(), nominal or plant, q_model)
+    return plant, ctrl
+
+
+def _random_ren(seed, bias=False, **kw):
+    m = ren.LipschitzREN(2, 4, 8, 1, gamma=kw.pop("gamma", 3.0), bias=bias, seed=seed, dtype=torch.float64, **kw)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return m
+
+
+def test_zero_operator_reproduces_the_base_loop_exactly():
+    plant = Pendulum()
+    base = plant.base_controller()
+    ctrl = youla.YoulaController(base, plant, youla.ZeroOperator(2, 1))
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(5, 2, generator=g, dtype=torch.float64)
+    d = torch.randn(5, 40, 2, generator=g, dtype=torch.float64) * 0.01
+    ro = youla.closed_loop_rollout(plant, ctrl, x0, 40, disturbances=d)
+    x = x0
+    for t in range(40):
+        u = base(x, None)
+        assert torch.equal(ro.u[:, t], u)
+        x = plant.step(x, u, d[:, t])
+        assert torch.equal(ro.x[:, t + 1], x)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_perfect_model_without_disturbance_gives_zero_surprise_and_base_input(seed):
+    q = youla.RENOperator(_random_ren(seed))
+    plant, ctrl = _pendulum_loop(q)
+    x0 = torch.randn(6, 2, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    with torch.no_grad():
+        ro = youla.closed_loop_rollout(plant, ctrl, x0, 60)
+    assert torch.all(ro.surprise == 0)
+    base = plant.base_controller()
+    for t in range(60):
+        assert torch.equal(ro.u[:, t], base(ro.x[:, t], None))
+
+
+def test_biases_break_the_zero_surprise_property():
+    """The property needs Q(0, 0) = 0: a REN with biases moves u even with nothing surprising."""
+    m = _random_ren(0, bias=True)
+    with torch.no_grad():
+        m.by.fill_(0.5)
+    plant, ctrl = _pendulum_loop(youla.RENOperator(m))
+    with torch.no_grad():
+        ro = youla.closed_loop_rollout(plant, ctrl, torch.zeros(1, 2, dtype=torch.float64), 5)
+    assert ro.u.abs().max() > 0.1
+
+
+def _linear_setup():
+    plant = LinearPlant([[0.0, 1.0], [-1.0, -0.2]], [[0.0], [1.0]], dt=0.1)
+    base = plant.lqr(np.eye(2), np.eye(1))
+    return plant, base
+
+
+def _linear_q(seed, scale):
+    m = ren.ContractingREN(2, 3, 0, 1, bias=False, seed=seed, dtype=torch.float64)  # q = 0: a linear system
+    with torch.no_grad():
+        for p in m.parameters():
+            p.mul_(scale)
+    return m
+
+
+def _python_control_closed_loop(plant, base, q_model):
+    """Closed loop d → x built and simulated with python-control (Ĝ = G, so Q sees d_{t−1})."""
+    import control
+    E = q_model.explicit(torch.float64).numpy()
+    Aq, Bq, Cq, Dq = E["A"], E["B2"], E["C2"], E["D22"]
+    n, nq = 2, Aq.shape[0]
+    A, B, K = plant.A, plant.B, base.K
+    # states [x, ξ, z] with z = d_{t−1} (delay), ξ the Q state; u = −Kx + Cq ξ + Dq z
+    Acl = np.block([[A - B @ K, B @ Cq, B @ Dq], [np.zeros((nq, n)), Aq, Bq], [np.zeros((n, n + nq)), np.zeros((n, n))]])
+    Bcl = np.vstack([np.eye(n), np.zeros((nq, n)), np.eye(n)])
+    Ccl = np.hstack([np.eye(n), np.zeros((n, nq + n))])
+    return control.ss(Acl, Bcl, Ccl, np.zeros((n, n)), plant.dt)
+
+
+@settings(max_examples=15)
+@given(st.integers(0, 10 ** 6), st.floats(0.2, 3.0))
+def test_linear_closed_loop_is_stable_and_matches_python_control(seed, scale):
+    import control
+    plant, base = _linear_setup()
+    qm = _linear_q(seed, scale)
+    sys_cl = _python_control_closed_loop(plant, base, qm)
+    assert np.all(np.abs(sys_cl.poles()) < 1)  # stable for every drawn contracting Q
+    ctrl = youla.YoulaController(base, plant, youla.RENOperator(qm))
+    g = np.random.default_rng(seed)
+    T = 50
+    d = g.standard_normal((T, 2)) * 0.1
+    with torch.no_grad():
+        ro = youla.closed_loop_rollout(plant, ctrl, torch.zeros(1, 2, dtype=torch.float64), T,
+                                       disturbances=torch.as_tensor(d)[None])
+    resp = control.forced_response(sys_cl, T=np.arange(T) * plant.dt, U=d.T)
+    # python-control's output at step t is the state before d_t is applied
+    assert np.allclose(ro.x[0, :T].numpy(), np.asarray(resp.outputs).T, atol=1e-10)
+
+
+@pytest.mark.parametrize("theta", [0.0, 0.3, 1.0, 1.7])
+def test_closed_loop_response_is_affine_in_q(theta):
+    plant, base = _linear_setup()
+    q1, q2 = youla.RENOperator(_linear_q(1, 1.0)), youla.RENOperator(_linear_q(2, 2.0))
+    g = torch.Generator().manual_seed(3)
+    x0 = torch.randn(4, 2, generator=g, dtype=torch.float64)
+    d = torch.randn(4, 60, 2, generator=g, dtype=torch.float64) * 0.1
+
+    def run(op):
+        with torch.no_grad():
+            return youla.closed_loop_rollout(plant, youla.YoulaController(base, plant, op), x0, 60, disturbances=d).x
+
+    mix = run(youla.ParallelOperator([q1, q2], [theta, 1 - theta]))
+    assert torch.allclose(mix, theta * run(q1) + (1 - theta) * run(q2), atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nonlinear_loop_with_random_contracting_q_is_contracting(seed):
+    """Twin closed loops (plant state and Q state perturbed) sharing the disturbance converge."""
+    q = youla.RENOperator(_random_ren(seed, gamma=5.0))
+    plant, ctrl = _pendulum_loop(q, nominal=Pendulum(mass=1.2))  # mismatch: Q is in the loop
+    g = torch.Generator().manual_seed(seed)
+    B, T = 64, 300
+    x0 = torch.randn(B, 2, generator=g, dtype=torch.float64)
+    d = torch.randn(B, T, 2, generator=g, dtype=torch.float64) * 0.02
+    step = ctrl.step_fn(torch.float64)
+    joint = []
+    for pert in (0.0, 1.0):
+        st_ = ctrl.initial_state(B, torch.float64)
+        st_.q_state = st_.q_state + pert * torch.randn(B, 4, generator=g, dtype=torch.float64)
+        x = x0 + pert * 0.3 * torch.randn(B, 2, generator=g, dtype=torch.float64)
+        traj = []
+        with torch.no_grad():
+            for t in range(T):
+                traj.append(torch.cat([x, st_.q_state], 1))
+                st_, u = step(st_, x, None)
+                x = plant.step(x, u, d[:, t])
+        joint.append(torch.stack(traj, 1))
+    dist = torch.linalg.norm(joint[0] - joint[1], dim=2).numpy()
+    M = log_growth_envelope(dist)
+    assert dist[:, -1].max() < 1e-3 * dist[:, 0].min()
+    assert alpha_for_beta(M, 10.0 * math.exp(M.max())) < 0.999  # a (β, α) fit with α < 1 exists
+
+
+def test_small_gain_check_sees_the_mismatch_channel():
+    q = youla.RENOperator(_random_ren(0, gamma=2.0))
+    plant, ctrl = _pendulum_loop(q)
+    x0 = torch.randn(8, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    exact = youla.small_gain_check(plant, ctrl, x0, 40, iters=5)
+    assert exact.gamma_delta_estimate == 0.0 and exact.holds
+    mismatched = youla.small_gain_check(Pendulum(mass=1.5), ctrl, x0, 40, iters=10)
+    assert mismatched.gamma_delta_estimate > 0 and mismatched.gamma_q == pytest.approx(2.0)
+    big = youla.small_gain_check(Pendulum(mass=1.5), ctrl, x0, 40, iters=10, gamma_q=1e6)
+    assert big.holds is False
+
+
+def test_deployed_controller_matches_batched_step():
+    q = youla.RENOperator(_random_ren(4))
+    plant, ctrl = _pendulum_loop(q, nominal=Pendulum(mass=1.1))
+    dep = ctrl.deploy()
+    st_ = ctrl.initial_state(1, torch.float64)
+    step = ctrl.step_fn(torch.float64)
+    x = np.array([0.3, -0.2])
+    for _ in range(20):
+        u_np = dep(x)
+        with torch.no_grad():
+            st_, u_t = step(st_, torch.as_tensor(x)[None], None)
+        assert np.allclose(u_np, u_t[0].numpy(), atol=1e-13)
+        x = plant.step(torch.as_tensor(x)[None], torch.as_tensor(u_np)[None])[0].numpy()
+
+
+def test_trainer_resume_is_exact_and_checkpoint_certifies(tmp_path, capsys):
+    from verify.certify import main as certify_main
+
+    def make():
+        torch.manual_seed(0)
+        return youla.RENOperator(ren.LipschitzREN(2, 3, 4, 1, gamma=1.0, seed=0, dtype=torch.float64))
+
+    plant = Pendulum()
+
+    def loss_for(op):
+        ctrl = youla.YoulaController(plant.base_controller(), plant, op)
+
+        def loss(it, gen):
+            x0 = torch.randn(8, 2, generator=gen, dtype=torch.float64)
+            d = torch.randn(8, 20, 2, generator=gen, dtype=torch.float64) * 0.05
+            return (youla.closed_loop_rollout(plant, ctrl, x0, 20, disturbances=d).x ** 2).mean()
+        return loss
+
+    full = make()
+    youla.Trainer(full, loss_for(full), youla.TrainConfig(iterations=8, lr=1e-2, progress=False)).train()
+    part = make()
+    cfg = youla.TrainConfig(iterations=4, lr=1e-2, checkpoint_every=2, checkpoint_dir=str(tmp_path), progress=False)
+    youla.Trainer(part, loss_for(part), cfg).train()
+    resumed = make()
+    cfg.iterations = 8
+    tr = youla.Trainer(resumed, loss_for(resumed), cfg)
+    tr.train()
+    assert tr.iteration == 8 and len(tr.history) >= 1
+    for a, b in zip(full.parameters(), resumed.parameters()):
+        assert torch.allclose(a, b, atol=1e-12)
+    assert certify_main([str(tmp_path / "latest.pt"), "--quiet"]) == 0
+    assert "certified" in capsys.readouterr().out
+
+
+def test_trained_pendulum_example_beats_base_and_stays_certified(tmp_path, capsys):
+    from examples.youla_pendulum import evaluate, train
+    from verify.certify import main as certify_main
+    torch.set_num_threads(1)
+    plant, controller, operator, _ = train(iterations=15, batch=32, progress=False)
+    base, aug = evaluate(plant, controller, batch=128)
+    assert aug <= 0.8 * base, (base, aug)
+    ren.save(operator.ren, tmp_path / "q.pt")
+    assert certify_main([str(tmp_path / "q.pt"), "--quiet"]) == 0

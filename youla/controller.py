@@ -1,0 +1,104 @@
+"""The Q-augmented controller: u_t = k(x_t, r_t [, a_t]) with a_t = Q(x_t − x̂_t, r_t).
+
+x̂_t = Ĝ(x_{t−1}, u_{t−1}) is the nominal prediction; at t = 0 it is matched to x_0, so the first
+surprise is zero. The controller carries its own memory (previous state and command, Q's state)
+and nothing else reaches into it: data flows plant and references in, commands out.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+__all__ = ["YoulaController", "ControllerState", "DeployedController"]
+
+
+@dataclass
+class ControllerState:
+    x_prev: Optional[torch.Tensor]
+    u_prev: Optional[torch.Tensor]
+    q_state: object
+
+
+class YoulaController:
+    """Base controller ``base`` augmented by operator ``operator`` through nominal model ``nominal``.
+
+    Parameters
+    ----------
+    base : BaseController
+    nominal : object with ``step(x, u, d=None)`` (the model Ĝ inside the controller)
+    operator : Operator (e.g. :class:`youla.RENOperator`, :class:`youla.ZeroOperator`)
+    features : callable, optional
+        ``(surprise, r) -> v``. Default: the surprise, with r appended when ``reference_to_q``.
+    reference_to_q : bool
+        Let Q see the reference (bounded and state-independent, so the argument is unchanged).
+
+    Examples
+    --------
+    >>> import torch, ren, youla
+    >>> plant = youla.plants.Pendulum()
+    >>> q = youla.RENOperator(ren.LipschitzREN(2, 4, 8, 1, gamma=1.0, bias=False))
+    >>> ctrl = youla.YoulaController(plant.base_controller(), plant, q)
+    >>> st = ctrl.initial_state(3, torch.float64)
+    >>> st, u = ctrl.step_fn(torch.float64)(st, torch.zeros(3, 2), None)
+    >>> u.shape
+    torch.Size([3, 1])
+    """
+
+    def __init__(self, base, nominal, operator, features: Optional[Callable] = None, reference_to_q: bool = False):
+        self.base, self.nominal, self.operator = base, nominal, operator
+        self.reference_to_q = reference_to_q
+        self.features = features if features is not None else self._default_features
+        self.inside = bool(getattr(base, "accepts_augmentation", False))
+
+    def _default_features(self, surprise, r):
+        if self.reference_to_q and r is not None:
+            return torch.cat([surprise, r], dim=-1)
+        return surprise
+
+    def initial_state(self, batch: int, dtype=torch.float64, device=None) -> ControllerState:
+        return ControllerState(None, None, self.operator.initial_state(batch, dtype, device))
+
+    def step_fn(self, dtype=torch.float64):
+        """A function ``(state, x, r) -> (state, u)``; Q's explicit model is built once, here."""
+        q_step = self.operator.stepper(dtype)
+
+        def step(state: ControllerState, x: torch.Tensor, r: Optional[torch.Tensor]):
+            if state.x_prev is None:
+                surprise = torch.zeros_like(x)
+            else:
+                surprise = x - self.nominal.step(state.x_prev, state.u_prev)
+            q_state, a = q_step(state.q_state, self.features(surprise, r))
+            if self.inside:
+                u = self.base(x, r, a)
+            else:
+                u = self.base(x, r, None) + a
+            return ControllerState(x, u, q_state), u
+
+        return step
+
+    def deploy(self) -> "DeployedController":
+        """Single-instance float64 controller for deployment (numpy in, numpy out)."""
+        return DeployedController(self)
+
+
+class DeployedController:
+    """One instance, numpy arrays in and out: ``u = ctrl(x, r)``; ``ctrl.reset()`` between runs."""
+
+    def __init__(self, controller: YoulaController):
+        self.controller = controller
+        with torch.no_grad():
+            self._step = controller.step_fn(torch.float64)
+        self.reset()
+
+    def reset(self):
+        self._state = self.controller.initial_state(1, torch.float64)
+
+    def __call__(self, x: np.ndarray, r: Optional[np.ndarray] = None) -> np.ndarray:
+        xt = torch.as_tensor(np.asarray(x, dtype=np.float64)).reshape(1, -1)
+        rt = None if r is None else torch.as_tensor(np.asarray(r, dtype=np.float64)).reshape(1, -1)
+        with torch.no_grad():
+            self._state, u = self._step(self._state, xt, rt)
+        return u[0].numpy().copy()

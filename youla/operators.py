@@ -1,0 +1,81 @@
+"""Q operators: a REN adapter, Q ≡ 0, and a parallel (affine) combination."""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from ren import REN
+from ren.explicit import explicit_step
+
+__all__ = ["RENOperator", "ZeroOperator", "ParallelOperator"]
+
+
+class RENOperator(nn.Module):
+    """Any :class:`ren.REN` as a Q operator; the explicit model is built once per rollout.
+
+    ``output_scale`` multiplies Q's output (units of the augmentation channel per unit of REN
+    output); the Lipschitz bound of the operator is then ``output_scale · γ_REN · input scale``.
+    """
+
+    def __init__(self, model: REN, output_scale: float = 1.0):
+        super().__init__()
+        self.ren = model
+        self.input_dim, self.output_dim = model.input_dim, model.output_dim
+        self.output_scale = float(output_scale)
+
+    def initial_state(self, batch, dtype, device=None):
+        return torch.zeros(batch, self.ren.state_dim, dtype=dtype, device=device)
+
+    def stepper(self, dtype):
+        E = self.ren.explicit(dtype)
+        s = self.output_scale
+
+        def f(state, v):
+            x_next, y = explicit_step(E, state, v)
+            return x_next, s * y if s != 1.0 else y
+        return f
+
+    @property
+    def lipschitz_bound(self):
+        gamma = getattr(self.ren, "gamma", None)
+        return None if gamma is None else self.output_scale * gamma
+
+
+class ZeroOperator:
+    """Q ≡ 0: the augmented controller is exactly the base controller."""
+
+    def __init__(self, input_dim: int, output_dim: int):
+        self.input_dim, self.output_dim = input_dim, output_dim
+        self.lipschitz_bound = 0.0
+
+    def initial_state(self, batch, dtype, device=None):
+        return None
+
+    def stepper(self, dtype):
+        p = self.output_dim
+        return lambda state, v: (None, torch.zeros(v.shape[0], p, dtype=v.dtype, device=v.device))
+
+
+class ParallelOperator:
+    """Σᵢ cᵢ·Qᵢ (each Qᵢ with its own state): the closed loop is affine in this combination."""
+
+    def __init__(self, operators: Sequence, weights: Sequence[float]):
+        self.operators, self.weights = list(operators), [float(w) for w in weights]
+        self.input_dim, self.output_dim = self.operators[0].input_dim, self.operators[0].output_dim
+
+    def initial_state(self, batch, dtype, device=None):
+        return [op.initial_state(batch, dtype, device) for op in self.operators]
+
+    def stepper(self, dtype):
+        fs = [op.stepper(dtype) for op in self.operators]
+
+        def f(states, v):
+            new, out = [], 0.0
+            for fi, si, wi in zip(fs, states, self.weights):
+                s, y = fi(si, v)
+                new.append(s)
+                out = out + wi * y
+            return new, out
+        return f
