@@ -1,0 +1,153 @@
+"""Quadrotor dynamics: one set of equations, evaluated by numpy, torch (batched, differentiable)
+or CasADi (the NMPC model).
+
+State ξ (17) = [p (3), v (3), q (4, scalar first), Ω (3), rotor thrusts (4)]:
+
+    ṗ = v
+    v̇ = (T R(q) e_z + R(q) f_aero + f_ext) / m − g e_z
+    q̇ = ½ q ⊗ [0; Ω]
+    Ω̇ = J⁻¹ (τ + τ_ext − Ω × JΩ)
+    u̇ = (u_cmd − u) / τ_mot,  [T; τ] = G u
+
+f_aero (body frame, Sun et al. eq. 9) = [−k_dx v_Bx, −k_dy v_By, −k_dz v_Bz + k_h (v_Bx² + v_By²)],
+v_B = Rᵀ v. Fixed-step RK4 at ``params.dt``, quaternion renormalised after each step. The equations
+are written on components (lists of scalars or of batched columns) so the same code runs in every
+backend.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from .params import QuadParams
+
+__all__ = ["STATE_DIM", "rotation_components", "rigid_body_rhs", "QuadDynamics", "hover_state"]
+
+STATE_DIM = 17
+
+
+def rotation_components(qw, qx, qy, qz):
+    """Rows of R(q) (body → world) as nested lists of component expressions."""
+    return [[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)],
+            [2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)],
+            [2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)]]
+
+
+def rigid_body_rhs(v, q, w, T, tau, par: QuadParams, drag: bool = True, f_ext=(0.0, 0.0, 0.0),
+                   tau_ext=(0.0, 0.0, 0.0)):
+    """Derivatives (ṗ, v̇, q̇, Ω̇) as component lists; inputs are component lists too."""
+    qw, qx, qy, qz = q
+    R = rotation_components(qw, qx, qy, qz)
+    m, g = par.mass, par.gravity
+    fb = [0.0, 0.0, T]
+    if drag:
+        vb = [R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)]  # Rᵀ v
+        kx, ky, kz = par.drag
+        fb = [-kx * vb[0], -ky * vb[1], -kz * vb[2] + par.drag_h * (vb[0] * vb[0] + vb[1] * vb[1]) + T]
+    acc = [(R[i][0] * fb[0] + R[i][1] * fb[1] + R[i][2] * fb[2] + f_ext[i]) / m for i in range(3)]
+    acc[2] = acc[2] - g
+    wx, wy, wz = w
+    dq = [0.5 * (-qx * wx - qy * wy - qz * wz), 0.5 * (qw * wx + qy * wz - qz * wy),
+          0.5 * (qw * wy - qx * wz + qz * wx), 0.5 * (qw * wz + qx * wy - qy * wx)]
+    Jx, Jy, Jz = par.inertia
+    dw = [(tau[0] + tau_ext[0] - (wy * Jz * wz - wz * Jy * wy)) / Jx,
+          (tau[1] + tau_ext[1] - (wz * Jx * wx - wx * Jz * wz)) / Jy,
+          (tau[2] + tau_ext[2] - (wx * Jy * wy - wy * Jx * wx)) / Jz]
+    return list(v), acc, dq, dw
+
+
+def hover_state(params: QuadParams, position=(0.0, 0.0, 0.0), batch: Optional[int] = None, dtype=torch.float64):
+    """Hover at ``position`` with the rotor thrusts that balance gravity. numpy (17,) or torch (B, 17)."""
+    x = np.zeros(STATE_DIM)
+    x[0:3] = position
+    x[6] = 1.0
+    x[13:17] = params.mass * params.gravity / 4.0
+    if batch is None:
+        return x
+    return torch.as_tensor(x, dtype=dtype).repeat(batch, 1)
+
+
+class QuadDynamics:
+    """RK4 integration of the 17-state model, batched torch (``step``) and single-instance numpy
+    (``step_numpy``), both from :func:`rigid_body_rhs`.
+
+    ``u_cmd`` are commanded rotor thrusts [N], clipped to [0, u_max]; ``f_ext`` (world, N) and
+    ``tau_ext`` (body, N·m) default to the parameters' constant external force and torque.
+    """
+
+    state_dim, input_dim = STATE_DIM, 4
+
+    def __init__(self, params: QuadParams = QuadParams(), drag: bool = True, motor_lag: bool = True):
+        self.params, self.drag, self.motor_lag = params, drag, motor_lag
+        self.dt = params.dt
+        self.G = params.allocation
+
+    # -- the derivative on component lists --------------------------------------------------------
+    def _deriv(self, comps: Sequence, u_cmd: Sequence, f_ext, tau_ext):
+        par = self.params
+        v, q, w, ur = comps[3:6], comps[6:10], comps[10:13], comps[13:17]
+        G = self.G
+        T = ur[0] + ur[1] + ur[2] + ur[3]
+        tau = [G[i + 1, 0] * ur[0] + G[i + 1, 1] * ur[1] + G[i + 1, 2] * ur[2] + G[i + 1, 3] * ur[3] for i in range(3)]
+        dp, dv, dq, dw = rigid_body_rhs(v, q, w, T, tau, par, self.drag, f_ext, tau_ext)
+        if self.motor_lag:
+            du = [(u_cmd[i] - ur[i]) / par.tau_mot for i in range(4)]
+        else:
+            du = [0.0 * ur[i] for i in range(4)]
+        return dp + dv + dq + dw + du
+
+    def _externals(self, f_ext, tau_ext):
+        p = self.params
+        return (p.external_force if f_ext is None else f_ext), (p.external_torque if tau_ext is None else tau_ext)
+
+    # -- batched torch ----------------------------------------------------------------------------
+    def step(self, x: torch.Tensor, u_cmd: torch.Tensor, d: Optional[torch.Tensor] = None, f_ext=None, tau_ext=None):
+        """x (B, 17), u_cmd (B, 4) → x⁺ (B, 17); ``d`` an additive state disturbance (youla contract).
+
+        ``f_ext`` / ``tau_ext``: (3,) sequences or (B, 3) tensors.
+        """
+        fe, te = self._externals(f_ext, tau_ext)
+        fe = [fe[:, i] for i in range(3)] if isinstance(fe, torch.Tensor) else list(fe)
+        te = [te[:, i] for i in range(3)] if isinstance(te, torch.Tensor) else list(te)
+        u = u_cmd.clamp(0.0, self.params.u_max)
+        if not self.motor_lag:  # rotor thrusts follow the command instantly
+            x = torch.cat([x[:, :13], u], dim=1)
+        uc = [u[:, i] for i in range(4)]
+        h = self.dt
+
+        def f(z):
+            return torch.stack(self._deriv([z[:, i] for i in range(STATE_DIM)], uc, fe, te), dim=1)
+
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        q = xn[:, 6:10]
+        xn = torch.cat([xn[:, :6], q / torch.linalg.norm(q, dim=1, keepdim=True), xn[:, 10:]], dim=1)
+        return xn if d is None else xn + d
+
+    # -- single instance numpy --------------------------------------------------------------------
+    def step_numpy(self, x: np.ndarray, u_cmd: np.ndarray, f_ext=None, tau_ext=None) -> np.ndarray:
+        """x (17,), u_cmd (4,) → x⁺ (17,), float64 (same equations, scalar arithmetic)."""
+        fe, te = self._externals(f_ext, tau_ext)
+        fe, te = [float(a) for a in fe], [float(a) for a in te]
+        u = np.clip(np.asarray(u_cmd, dtype=np.float64), 0.0, self.params.u_max)
+        x = np.asarray(x, dtype=np.float64)
+        if not self.motor_lag:
+            x = np.concatenate([x[:13], u])
+        uc = [float(a) for a in u]
+        h = self.dt
+
+        def f(z):
+            return np.array(self._deriv(z.tolist(), uc, fe, te))
+
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        xn[6:10] /= np.sqrt(xn[6:10] @ xn[6:10])
+        return xn

@@ -1,0 +1,201 @@
+"""Reference trajectories as data: flat outputs p, v, a, j, s (and heading) as analytic functions
+of time, with a smooth start from hover, plus their actuator-feasibility ratio.
+
+Every trajectory is a sum of terms c·sin(k θ(t) + φ) per axis with a common phase θ(t) whose rate
+ramps from 0 to ω_max: θ̇ = ω (1 − e^{−(t/τ)²}) (velocity and acceleration start at zero). Derivatives up to snap follow from Faà di Bruno's
+formula, so references are exact, not finite-differenced. Heading ψ_ref points along the horizontal
+reference velocity (fixed at 0 for the vertical loop, whose horizontal velocity changes sign).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import List, Tuple
+
+import numpy as np
+
+from .params import QuadParams
+
+__all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "feasibility_ratio", "required_thrusts"]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """``terms[axis]`` is a list of (amplitude c, multiplier k, phase φ) meaning c·sin(k θ + φ);
+    ``center`` offsets the position; θ̇ ramps to ``omega`` rad/s with time constant ``ramp`` s."""
+
+    name: str
+    terms: Tuple[tuple, tuple, tuple]
+    omega: float
+    ramp: float = 1.0
+    duration: float = 10.0
+    center: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+    description: str = ""
+    heading: str = "velocity"  # "velocity": ψ along the horizontal reference velocity; "fixed": ψ ≡ 0
+
+    def _phase(self, t):
+        """θ and its first four derivatives; θ̇ = ω (1 − e^{−(t/τ)²}), so v(0) = a(0) = 0 (hover)."""
+        t = np.asarray(t, dtype=np.float64)
+        w, tau = self.omega, self.ramp
+        E = np.exp(-(t / tau) ** 2)
+        erf = np.vectorize(math.erf)(t / tau) if np.ndim(t) else math.erf(float(t) / tau)
+        th0 = w * (t - tau * math.sqrt(math.pi) / 2 * erf)
+        th1 = w * (1 - E)
+        th2 = w * (2 * t / tau ** 2) * E
+        th3 = w * (2 / tau ** 2) * E * (1 - 2 * t ** 2 / tau ** 2)
+        th4 = w * (4 * t / tau ** 4) * E * (2 * t ** 2 / tau ** 2 - 3)
+        return [th0, th1, th2, th3, th4]
+
+    def sample(self, t) -> dict:
+        """Flat outputs at times ``t`` (array): p, v, a, j, s (…, 3), yaw, yaw_rate (…)."""
+        th = self._phase(t)
+        out = [np.zeros(np.shape(t) + (3,)) for _ in range(5)]
+        for axis, terms in enumerate(self.terms):
+            for c, k, phi in terms:
+                arg = k * th[0] + phi
+                g = [c * np.sin(arg), c * k * np.cos(arg), -c * k ** 2 * np.sin(arg),
+                     -c * k ** 3 * np.cos(arg), c * k ** 4 * np.sin(arg)]  # d^n/dθ^n
+                t1, t2, t3, t4 = th[1], th[2], th[3], th[4]
+                out[0][..., axis] += g[0]
+                out[1][..., axis] += g[1] * t1
+                out[2][..., axis] += g[2] * t1 ** 2 + g[1] * t2
+                out[3][..., axis] += g[3] * t1 ** 3 + 3 * g[2] * t1 * t2 + g[1] * t3
+                out[4][..., axis] += g[4] * t1 ** 4 + 6 * g[3] * t1 ** 2 * t2 + g[2] * (3 * t2 ** 2 + 4 * t1 * t3) + g[1] * t4
+        out[0] = out[0] + np.asarray(self.center)
+        yaw, yaw_rate = self._heading(th)
+        return {"p": out[0], "v": out[1], "a": out[2], "j": out[3], "s": out[4], "yaw": yaw, "yaw_rate": yaw_rate}
+
+    def _heading(self, th):
+        """ψ = atan2(y', x') with ' = d/dθ (θ̇ ≥ 0, so this is the velocity direction and it is
+        defined at the start from hover); ψ̇ = θ̇ (x'y'' − y'x'')/(x'² + y'²)."""
+        if self.heading == "fixed":
+            zero = np.zeros(np.shape(th[0]))
+            return zero, zero
+        d1, d2 = [], []
+        for axis in (0, 1):
+            a1 = np.zeros(np.shape(th[0]))
+            a2 = np.zeros(np.shape(th[0]))
+            for c, k, phi in self.terms[axis]:
+                a1 = a1 + c * k * np.cos(k * th[0] + phi)
+                a2 = a2 - c * k * k * np.sin(k * th[0] + phi)
+            d1.append(a1)
+            d2.append(a2)
+        yaw = np.arctan2(d1[1], d1[0])
+        rate = th[1] * (d1[0] * d2[1] - d1[1] * d2[0]) / (d1[0] ** 2 + d1[1] ** 2 + 1e-9)
+        return yaw, rate
+
+    def reference(self, t) -> np.ndarray:
+        """The DFBC reference vector(s) r = [p, v, a, j, ψ, ψ̇] (…, 14)."""
+        s = self.sample(t)
+        return np.concatenate([s["p"], s["v"], s["a"], s["j"], s["yaw"][..., None], s["yaw_rate"][..., None]], axis=-1)
+
+    def initial_state(self, params: QuadParams) -> np.ndarray:
+        from .dynamics import hover_state
+        return hover_state(params, tuple(self.sample(np.array(0.0))["p"]))
+
+
+def _circle(name, radius, speed, plane="xy", duration=10.0, ramp=1.0, desc=""):
+    w = speed / radius
+    # start at the circle's point nearest the origin is irrelevant: centre it so p(0) = 0
+    if plane == "xy":
+        terms = (((radius, 1.0, math.pi / 2),), ((radius, 1.0, 0.0),), ())
+        center = (-radius, 0.0, 2.0)
+    else:  # vertical loop in x-z
+        terms = (((radius, 1.0, 0.0),), (), ((radius, 1.0, -math.pi / 2),))
+        center = (0.0, 0.0, radius + 2.0)
+    return Trajectory(name, terms, w, ramp, duration, center, desc, "velocity" if plane == "xy" else "fixed")
+
+
+def _lemniscate(name, radius, speed, duration=10.0, ramp=1.0, desc=""):
+    """Heading fixed: along-velocity heading needs yaw accelerations at the crossing beyond the
+    weak yaw authority (κ·2·u_max = 0.27 N·m), which would make every lemniscate "infeasible"."""
+    # Gerono: x = R cos θ, y = R sin θ cos θ = (R/2) sin 2θ; mean speed ≈ speed
+    w = speed / (1.2 * radius)
+    terms = (((radius, 1.0, math.pi / 2),), ((radius / 2, 2.0, 0.0),), ())
+    return Trajectory(name, terms, w, ramp, duration, (0.0, 0.0, 2.0), desc, "fixed")
+
+
+TRAJECTORIES = {
+    "hor_loop": _circle("hor_loop", 5.0, 12.0, "xy", desc="horizontal circle R 5 m, 12 m/s"),
+    "ver_loop": _circle("ver_loop", 4.0, 7.0, "xz", desc="vertical circle R 4 m, 7 m/s"),
+    "lemniscate": _lemniscate("lemniscate", 5.0, 10.0, desc="Gerono lemniscate R 5 m, ~10 m/s"),
+    "hor_loop_inf": _circle("hor_loop_inf", 5.0, 17.5, "xy", desc="horizontal circle R 5 m, 17.5 m/s"),
+    "ver_loop_inf": _circle("ver_loop_inf", 4.0, 14.0, "xz", desc="vertical circle R 4 m, 14 m/s"),
+    "lemniscate_inf": _lemniscate("lemniscate_inf", 5.0, 13.0, desc="Gerono lemniscate R 5 m, ~13 m/s"),
+    "circle_fig2": _circle("circle_fig2", 15.0 ** 2 / 45.0, 15.0, "xy", desc="Fig. 2: 15 m/s, 45 m/s² (R 5 m)"),
+    "circle_fig3": _circle("circle_fig3", 15.0 ** 2 / 40.0, 15.0, "xy", desc="Fig. 3: 15 m/s, 40 m/s² (R 5.6 m)"),
+}
+
+
+def lissajous(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1.1, duration: float = 10.0) -> Trajectory:
+    """A random Lissajous trajectory with the paper's ranges, kept only if its peak required
+    rotor thrust is ≤ ``max_ratio``·u_max (drawing again otherwise)."""
+    g = np.random.default_rng(seed)
+    for _ in range(1000):
+        Ax, Ay = g.uniform(0, 20, 2)
+        Az = g.uniform(0, 3)
+        wx, wy, wz = g.uniform(0, 5, 3)
+        px, py, pz = g.uniform(0, 2 * math.pi, 3)
+        terms = (((Ax, wx, px),), ((Ay, wy, py),), ((Az, wz, pz),))
+        # subtract the start so p(0) is (0, 0, 2)
+        p0 = (Ax * math.sin(px), Ay * math.sin(py), Az * math.sin(pz))
+        traj = Trajectory(f"lissajous_{seed}", terms, 1.0, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
+                          f"Lissajous A=({Ax:.1f},{Ay:.1f},{Az:.1f}) ω=({wx:.2f},{wy:.2f},{wz:.2f})")
+        if feasibility_ratio(traj, params) <= max_ratio:
+            return traj
+    raise RuntimeError("no feasible Lissajous trajectory found")  # pragma: no cover
+
+
+def make_trajectory(name: str, params: QuadParams = QuadParams()) -> Trajectory:
+    """Look up a named trajectory; ``lissajous_<seed>`` draws the Lissajous of that seed."""
+    if name in TRAJECTORIES:
+        return TRAJECTORIES[name]
+    if name.startswith("lissajous_"):
+        try:
+            return lissajous(int(name.split("_", 1)[1]), params)
+        except ValueError:
+            pass
+    raise ValueError(f"unknown trajectory {name!r}; expected one of {', '.join(TRAJECTORIES)} or lissajous_<seed>")
+
+
+def required_thrusts(traj: Trajectory, params: QuadParams = QuadParams(), dt: float = 0.005, drag: bool = True) -> np.ndarray:
+    """Rotor thrusts (N, 4) the trajectory needs, by differential flatness with drag and the
+    (unconstrained) allocation: thrust direction from a fixed point on m(a + g e_z) − R f_aero,
+    attitude from z_B and ψ_ref, body rates and angular accelerations by differentiating R."""
+    t = np.arange(0.0, traj.duration + dt / 2, dt)
+    s = traj.sample(t)
+    m, g = params.mass, params.gravity
+    F = m * (s["a"] + np.array([0.0, 0.0, g]))
+    z = F / np.linalg.norm(F, axis=1, keepdims=True)
+    R = None
+    y_c = np.stack([-np.sin(s["yaw"]), np.cos(s["yaw"]), np.zeros_like(s["yaw"])], 1)
+    for _ in range(6 if drag else 1):
+        x = np.cross(y_c, z)
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z], axis=2)  # columns
+        if not drag:
+            break
+        vb = np.einsum("nji,nj->ni", R, s["v"])
+        kx, ky, kz = params.drag
+        fb = np.stack([-kx * vb[:, 0], -ky * vb[:, 1], -kz * vb[:, 2] + params.drag_h * (vb[:, 0] ** 2 + vb[:, 1] ** 2)], 1)
+        Fw = F - np.einsum("nij,nj->ni", R, fb)
+        z = Fw / np.linalg.norm(Fw, axis=1, keepdims=True)
+    Fw = F if not drag else Fw
+    T = np.einsum("ni,ni->n", Fw, R[:, :, 2])
+    if drag:
+        T = T - fb[:, 2]  # the body-z drag component is carried by the thrust
+    dR = np.gradient(R, dt, axis=0)
+    W = np.einsum("nji,njk->nik", R, dR)  # Rᵀ Ṙ = [Ω]×
+    om = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], 1)
+    dom = np.gradient(om, dt, axis=0)
+    J = np.array(params.inertia)
+    tau = J * dom + np.cross(om, J * om)
+    nu = np.concatenate([T[:, None], tau], 1)
+    # one-sided differences at the two ends are not derivatives: drop them
+    return (nu @ np.linalg.inv(params.allocation).T)[3:-3]
+
+
+def feasibility_ratio(traj: Trajectory, params: QuadParams = QuadParams()) -> float:
+    """Peak required rotor thrust / u_max (feasible ≤ 0.85, infeasible ≥ 1.1)."""
+    return float(required_thrusts(traj, params).max() / params.u_max)

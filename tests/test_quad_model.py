@@ -1,0 +1,117 @@
+"""Quadrotor model, allocation, DFBC and trajectories."""
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+
+from quad import (DFBC, TRAJECTORIES, BoxAllocator, QuadDynamics, QuadParams, feasibility_ratio, hover_state,
+                  lissajous)
+
+P = QuadParams()
+
+
+def test_hover_is_an_exact_equilibrium_of_plant_and_dfbc():
+    dyn, ctl = QuadDynamics(P), DFBC(P)
+    x = hover_state(P, (1.0, -2.0, 3.0))
+    r = np.zeros(14)
+    r[:3] = (1.0, -2.0, 3.0)
+    u = ctl.control(x, r)
+    assert np.array_equal(u, np.full(4, P.mass * P.gravity / 4))
+    assert np.array_equal(dyn.step_numpy(x, u), x)
+    xt = torch.as_tensor(x)[None]
+    assert torch.equal(dyn.step(xt, ctl(xt, torch.as_tensor(r)[None])), xt)
+
+
+@pytest.mark.parametrize("rotors, axis, sign", [((0, 1), 11, -1), ((0, 3), 10, +1), ((0, 2), 12, +1)])
+def test_allocation_signs_against_the_plant(rotors, axis, sign):
+    """Front rotors up → negative pitch rate; left rotors up → positive roll rate; +spin pair → +yaw."""
+    dyn = QuadDynamics(P)
+    x = hover_state(P)
+    u = np.full(4, P.mass * P.gravity / 4)
+    u[list(rotors)] += 0.3
+    for _ in range(5):
+        x = dyn.step_numpy(x, u)
+    assert np.sign(x[axis]) == sign and abs(x[axis]) > 1e-3
+
+
+@settings(max_examples=60)
+@given(st.floats(0, 50), st.floats(-2, 2), st.floats(-2, 2), st.floats(-0.4, 0.4))
+def test_box_qp_allocation_matches_a_reference_qp_solver(T, tx, ty, tz):
+    import cvxpy as cp
+    al = BoxAllocator(P.allocation, P.u_max)
+    nu = np.array([T, tx, ty, tz])
+    u = al.solve(nu)
+    assert np.all(u >= 0) and np.all(u <= P.u_max)
+    x = cp.Variable(4)
+    W = np.diag([1e-3, 10, 10, 0.1])
+    prob = cp.Problem(cp.Minimize(cp.quad_form(P.allocation @ x - nu, W)), [x >= 0, x <= P.u_max])
+    prob.solve(solver="CLARABEL")
+    obj = lambda z: float((P.allocation @ z - nu) @ W @ (P.allocation @ z - nu))  # noqa: E731
+    assert obj(u) <= obj(np.clip(x.value, 0, P.u_max)) + 1e-7 * (1 + obj(u))  # never worse than the reference
+    assert np.allclose(u, x.value, atol=2e-3)
+    ut = al.solve_torch(torch.as_tensor(nu)[None])[0].numpy()
+    assert np.allclose(ut, u, atol=1e-9)
+
+
+def test_clipping_is_not_the_box_qp():
+    al = BoxAllocator(P.allocation, P.u_max)
+    nu = np.array([40.0, 0.6, -0.4, 0.1])
+    W = np.diag([1e-3, 10, 10, 0.1])
+    obj = lambda z: float((P.allocation @ z - nu) @ W @ (P.allocation @ z - nu))  # noqa: E731
+    clipped = np.clip(np.linalg.solve(P.allocation, nu), 0, P.u_max)
+    assert obj(al.solve(nu)) < obj(clipped) - 1e-3
+
+
+def _closed_loop_numpy(traj, params, T=10.0, mismatch_params=None):
+    dyn, ctl = QuadDynamics(mismatch_params or params), DFBC(params)
+    x = traj.initial_state(params)
+    n = int(round(T / params.dt))
+    refs = traj.reference(np.arange(n + 1) * params.dt)
+    xs = [x]
+    for k in range(n):
+        x = dyn.step_numpy(x, ctl.control(x, refs[k]))
+        xs.append(x)
+    return np.array(xs), refs
+
+
+def test_torch_and_numpy_paths_agree_over_10_s():
+    traj = TRAJECTORIES["hor_loop"]
+    xs, refs = _closed_loop_numpy(traj, P)
+    dyn, ctl = QuadDynamics(P), DFBC(P)
+    x = torch.as_tensor(traj.initial_state(P))[None]
+    R = torch.as_tensor(refs)
+    err = 0.0
+    with torch.no_grad():
+        for k in range(len(refs) - 1):
+            x = dyn.step(x, ctl(x, R[k][None]))
+            err = max(err, float((x[0] - torch.as_tensor(xs[k + 1])).abs().max()))
+    assert err <= 1e-9
+
+
+@pytest.mark.parametrize("name", ["hor_loop", "ver_loop", "lemniscate"])
+def test_dfbc_tracks_feasible_trajectories_with_drag(name):
+    xs, refs = _closed_loop_numpy(TRAJECTORIES[name], P)
+    rmse = np.sqrt(np.mean(np.sum((xs[1:, :3] - refs[1:, :3]) ** 2, axis=1)))
+    assert rmse <= 0.3, rmse
+
+
+@pytest.mark.parametrize("name", list(TRAJECTORIES))
+def test_trajectories_start_from_hover_and_have_consistent_derivatives(name):
+    traj = TRAJECTORIES[name]
+    t = np.linspace(0, 4, 4001)
+    s = traj.sample(t)
+    assert np.allclose(s["v"][0], 0) and np.allclose(s["a"][0], 0)
+    for a, b in (("p", "v"), ("v", "a"), ("a", "j"), ("j", "s")):
+        fd = np.gradient(s[a], t, axis=0)[5:-5]
+        assert np.allclose(fd, s[b][5:-5], atol=2e-3 * (1 + np.abs(s[b]).max()))
+
+
+def test_feasibility_ratios_separate_feasible_and_infeasible():
+    for name in ("hor_loop", "ver_loop", "lemniscate"):
+        assert feasibility_ratio(TRAJECTORIES[name]) <= 0.85, name
+        assert feasibility_ratio(TRAJECTORIES[name + "_inf"]) >= 1.1, name
+
+
+def test_lissajous_respects_the_filter_and_is_reproducible():
+    a, b = lissajous(3), lissajous(3)
+    assert a == b and feasibility_ratio(a) <= 1.1
