@@ -1,0 +1,228 @@
+"""Evaluation harness: controllers × trajectories × mismatches → JSON, markdown and PNG plots.
+
+    python -m quad.evaluate --controllers dfbc,nmpc --trajectories hor_loop,lissajous \
+        --lissajous-count 30 --mismatch none,mass_x1.3 --out results/NAME.json
+
+Per run: controller, trajectory, mismatch, position RMSE [m], crashed, median and max compute
+time per control step [µs]. Crash rule: the run is declared crashed, and stopped, when the position
+error exceeds 5 m or the state stops being finite; crashed runs are excluded from RMSE
+aggregates and counted in the crash rate. The plant always simulates drag and the motor lag
+(100 Hz RK4); controllers use the nominal parameters; a mismatch changes only the plant.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import List
+
+import numpy as np
+
+__all__ = ["run_one", "evaluate", "main", "CRASH_ERROR_M"]
+
+CRASH_ERROR_M = 5.0
+
+
+def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = False) -> dict:
+    """Simulate one combination; returns the run record (and the trace if asked)."""
+    from .controllers import make_controller
+    from .dynamics import QuadDynamics
+    from .params import QuadParams, apply_mismatch
+    from .trajectories import make_trajectory
+    nominal = QuadParams()
+    plant = QuadDynamics(apply_mismatch(nominal, mismatch), drag=True, motor_lag=True)
+    traj = make_trajectory(trajectory, nominal)
+    ctl = make_controller(controller, nominal)
+    ctl.reset()
+    dt = nominal.dt
+    n = int(round(traj.duration / dt))
+    x = traj.initial_state(nominal)
+    ts = np.arange(n + 1) * dt
+    p_ref = traj.sample(ts)["p"]
+    pos, times, errs = [x[:3].copy()], [], []
+    crashed = False
+    for k in range(n):
+        t0 = time.perf_counter()
+        u = ctl.control(x, k * dt, traj)
+        times.append(time.perf_counter() - t0)
+        x = plant.step_numpy(x, u)
+        e = float(np.linalg.norm(x[:3] - p_ref[k + 1]))
+        if not (np.all(np.isfinite(x)) and e <= CRASH_ERROR_M):
+            crashed = True
+            break
+        errs.append(e)
+        pos.append(x[:3].copy())
+    rec = {"controller": controller, "trajectory": trajectory, "mismatch": mismatch,
+           "rmse": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan"),
+           "crashed": crashed, "steps": len(errs),
+           "step_time_median_us": float(np.median(times) * 1e6), "step_time_max_us": float(np.max(times) * 1e6)}
+    if keep_trace:
+        rec["_trace"] = {"t": ts[:len(pos)].tolist(), "p": np.array(pos).tolist(), "p_ref": p_ref[:len(pos)].tolist(),
+                         "err": [0.0] + errs}
+    return rec
+
+
+def _run_star(args):
+    return run_one(*args)
+
+
+def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[str], workers: int = 1,
+             progress: bool = True, keep_traces: bool = False) -> list:
+    jobs = [(c, tr, m, keep_traces) for m in mismatches for tr in trajectories for c in controllers]
+    results = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(jobs), desc="runs", file=sys.stderr)
+    if workers <= 1:
+        for j in jobs:
+            results.append(_run_star(j))
+            if bar:
+                bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for rec in pool.map(_run_star, jobs, chunksize=1):
+                results.append(rec)
+                if bar:
+                    bar.update(1)
+    if bar:
+        bar.close()
+    return results
+
+
+def _fmt_cell(rs):
+    ok = [r["rmse"] for r in rs if not r["crashed"]]
+    crash = sum(r["crashed"] for r in rs)
+    if len(rs) == 1:
+        return "crash" if crash else f"{ok[0]:.3f}"
+    mean = f"{np.mean(ok):.2f} ± {np.std(ok):.2f}" if ok else "—"
+    return f"{mean} ({100 * crash / len(rs):.0f} %)"
+
+
+def markdown(runs: list) -> str:
+    """Tables: one per mismatch, rows trajectory groups (Lissajous aggregated), columns controllers."""
+    ctrls = list(dict.fromkeys(r["controller"] for r in runs))
+    out = []
+    for m in dict.fromkeys(r["mismatch"] for r in runs):
+        rows = {}
+        for r in runs:
+            if r["mismatch"] != m:
+                continue
+            key = "lissajous (mean ± std, crash rate)" if r["trajectory"].startswith("lissajous_") else r["trajectory"]
+            rows.setdefault(key, {}).setdefault(r["controller"], []).append(r)
+        out.append(f"### mismatch: {m}\n")
+        out.append("| trajectory | " + " | ".join(ctrls) + " |")
+        out.append("|---|" + "---|" * len(ctrls))
+        for key, cells in rows.items():
+            out.append(f"| {key} | " + " | ".join(_fmt_cell(cells.get(c, [])) if cells.get(c) else "—" for c in ctrls) + " |")
+        out.append("")
+    out.append("compute time per control step, median / max over runs [µs]:\n")
+    out.append("| controller | median | max |")
+    out.append("|---|---|---|")
+    for c in ctrls:
+        rs = [r for r in runs if r["controller"] == c]
+        out.append(f"| {c} | {np.median([r['step_time_median_us'] for r in rs]):.0f} | {max(r['step_time_max_us'] for r in rs):.0f} |")
+    return "\n".join(out) + "\n"
+
+
+def plots(runs: list, out_dir: Path) -> list:
+    """Top and side views and error over time per named trajectory (controllers overlaid)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    files = []
+    by_traj = {}
+    for r in runs:
+        if "_trace" in r and not r["trajectory"].startswith("lissajous_"):
+            by_traj.setdefault((r["trajectory"], r["mismatch"]), []).append(r)
+    for (tr, m), rs in by_traj.items():
+        fig, ax = plt.subplots(1, 3, figsize=(15, 4.5))
+        ref = np.array(rs[0]["_trace"]["p_ref"])
+        ax[0].plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
+        ax[1].plot(ref[:, 0], ref[:, 2], "k--", lw=1, label="reference")
+        for r in rs:
+            p = np.array(r["_trace"]["p"])
+            lab = f"{r['controller']} (RMSE {r['rmse']:.2f} m{', crashed' if r['crashed'] else ''})"
+            ax[0].plot(p[:, 0], p[:, 1], label=lab)
+            ax[1].plot(p[:, 0], p[:, 2], label=lab)
+            ax[2].plot(r["_trace"]["t"], r["_trace"]["err"], label=r["controller"])
+        ax[0].set(xlabel="x [m]", ylabel="y [m]", title=f"{tr} ({m}): top view", aspect="equal")
+        ax[1].set(xlabel="x [m]", ylabel="z [m]", title="side view")
+        ax[2].set(xlabel="t [s]", ylabel="position error [m]", title="error over time")
+        ax[0].legend(fontsize=8)
+        ax[2].legend(fontsize=8)
+        fig.tight_layout()
+        f = out_dir / f"{tr}_{m}.png"
+        fig.savefig(f, dpi=110)
+        plt.close(fig)
+        files.append(str(f))
+    return files
+
+
+def _split(s: str) -> list:
+    return [a.strip() for a in s.split(",") if a.strip()]
+
+
+def main(argv=None) -> int:
+    from .controllers import CONTROLLERS
+    from .params import MISMATCHES
+    from .trajectories import TRAJECTORIES
+    ap = argparse.ArgumentParser(prog="python -m quad.evaluate", description=__doc__.splitlines()[0])
+    ap.add_argument("--controllers", default="dfbc,nmpc")
+    ap.add_argument("--trajectories", default="hor_loop,ver_loop,lemniscate,hor_loop_inf,ver_loop_inf,lemniscate_inf")
+    ap.add_argument("--mismatch", default="none")
+    ap.add_argument("--lissajous-count", type=int, default=30, help="trajectories drawn for 'lissajous'")
+    ap.add_argument("--lissajous-seed", type=int, default=0)
+    ap.add_argument("--out", required=True, help="results JSON path; markdown and plots go beside it")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        ctrls, mism = _split(args.controllers), _split(args.mismatch)
+        trajs = []
+        for t in _split(args.trajectories):
+            if t == "lissajous":
+                trajs += [f"lissajous_{args.lissajous_seed + i}" for i in range(args.lissajous_count)]
+            elif t in TRAJECTORIES or (t.startswith("lissajous_") and t[10:].isdigit()):
+                trajs.append(t)
+            else:
+                raise ValueError(f"unknown trajectory {t!r}; expected one of {', '.join(TRAJECTORIES)}, lissajous")
+        for c in ctrls:
+            if c not in CONTROLLERS:
+                raise ValueError(f"unknown controller {c!r}; expected one of {', '.join(sorted(CONTROLLERS))}")
+        for m in mism:
+            if m not in MISMATCHES:
+                raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
+        if not (ctrls and trajs and mism) or args.workers < 1 or args.lissajous_count < 0:
+            raise ValueError("need at least one controller, trajectory and mismatch, and --workers ≥ 1")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if "nmpc" in ctrls:  # build (and cache) the compiled NMPC once, before workers start
+        from .nmpc import NMPC
+        NMPC()
+    t0 = time.perf_counter()
+    runs = evaluate(ctrls, trajs, mism, workers=args.workers, progress=not args.quiet, keep_traces=not args.no_plots)
+    wall = time.perf_counter() - t0
+    figs = [] if args.no_plots else plots(runs, out.parent)
+    clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs]
+    out.write_text(json.dumps({"runs": clean, "wall_s": wall, "crash_rule": f"position error > {CRASH_ERROR_M} m or non-finite state",
+                               "figures": figs}, indent=2))
+    md = markdown(clean)
+    out.with_suffix(".md").write_text(md)
+    if not args.quiet:
+        print(md)
+        print(f"{len(runs)} runs in {wall:.1f} s → {out}, {out.with_suffix('.md')}" + (f", {len(figs)} figures" if figs else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
