@@ -1,0 +1,75 @@
+"""NMPC baseline and the evaluation harness."""
+import json
+
+import numpy as np
+import pytest
+
+from quad import TRAJECTORIES, QuadDynamics, QuadParams, hover_state
+from quad.evaluate import main as evaluate_main, run_one
+from quad.nmpc import NMPC
+
+P = QuadParams()
+
+
+@pytest.fixture(scope="module")
+def nmpc():
+    return NMPC(P)
+
+
+def test_nmpc_holds_hover(nmpc):
+    class Hover:
+        def sample(self, t):
+            t = np.atleast_1d(t)
+            z = np.zeros(t.shape + (3,))
+            p = z.copy()
+            p[..., 2] = 2.0
+            return {"p": p, "v": z, "a": z, "j": z, "s": z, "yaw": np.zeros(t.shape), "yaw_rate": np.zeros(t.shape)}
+
+    nmpc.reset()
+    dyn = QuadDynamics(P)
+    x = hover_state(P, (0.0, 0.0, 2.0))
+    for k in range(50):
+        u = nmpc.control(x, k * P.dt, Hover())
+        x = dyn.step_numpy(x, u)
+    assert np.allclose(u, P.mass * P.gravity / 4, atol=1e-3)
+    assert np.linalg.norm(x[:3] - [0, 0, 2]) < 1e-3
+
+
+def test_nmpc_tracks_a_feasible_loop(nmpc):
+    nmpc.reset()
+    traj = TRAJECTORIES["hor_loop"]
+    dyn = QuadDynamics(P)
+    x = traj.initial_state(P)
+    errs = []
+    for k in range(300):
+        u = nmpc.control(x, k * P.dt, traj)
+        assert np.all(u >= 0) and np.all(u <= P.u_max)
+        x = dyn.step_numpy(x, u)
+        errs.append(np.linalg.norm(x[:3] - traj.sample(np.array((k + 1) * P.dt))["p"]))
+    assert np.sqrt(np.mean(np.square(errs))) < 0.3
+
+
+def test_run_record_has_the_promised_fields():
+    rec = run_one("dfbc", "hor_loop", "mass_x1.3")
+    assert set(rec) >= {"controller", "trajectory", "mismatch", "rmse", "crashed", "step_time_median_us",
+                        "step_time_max_us"}
+    assert rec["crashed"] is False and 0 < rec["rmse"] < 1.0
+
+
+def test_evaluate_command_writes_json_markdown_and_plots(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    code = evaluate_main(["--controllers", "dfbc", "--trajectories", "hor_loop,lissajous", "--lissajous-count", "2",
+                          "--mismatch", "none,force_10N", "--out", str(out), "--workers", "1", "--quiet"])
+    assert code == 0
+    data = json.loads(out.read_text())
+    assert len(data["runs"]) == 6
+    assert out.with_suffix(".md").exists()
+    assert (tmp_path / "hor_loop_none.png").exists()
+
+
+@pytest.mark.parametrize("args", [["--controllers", "pid"], ["--trajectories", "spiral"], ["--mismatch", "wind"],
+                                  ["--workers", "0"]])
+def test_evaluate_rejects_bad_names_with_one_line(tmp_path, capsys, args):
+    code = evaluate_main(args + ["--out", str(tmp_path / "x.json")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error:")
