@@ -45,3 +45,7 @@ def sign_neg_at_zero(x):
     """sgn(x) with sgn(0) = −1 (the tilt-prioritised law's convention)."""
     one = x * 0 + 1
     return where(x > 0, one, -one)
+
+
+def cat(xs, axis=-1):
+    return torch.cat(xs, dim=axis) if is_torch(xs[0]) else np.concatenate(xs, axis=axis)

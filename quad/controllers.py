@@ -44,6 +44,13 @@ def _nmpc(params: QuadParams, **_):
     return NMPC(params)
 
 
+@register("ngtc")
+def _ngtc(params: QuadParams, model: str = None, **_):
+    import os
+    from .ngtc import load_ngtc
+    return load_ngtc(model or os.environ.get("NGTC_MODEL", "models/ngtc.pt"), params)
+
+
 def make_controller(name: str, params: QuadParams, **options):
     try:
         factory = CONTROLLERS[name]

@@ -89,6 +89,7 @@ class DFBC:
     """
 
     accepts_augmentation = True
+    supports_numpy = True
 
     def __init__(self, params: QuadParams = QuadParams(), gains: DFBCGains = DFBCGains()):
         self.params, self.gains = params, gains

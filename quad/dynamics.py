@@ -78,6 +78,7 @@ class QuadDynamics:
     """
 
     state_dim, input_dim = STATE_DIM, 4
+    supports_numpy = True
 
     def __init__(self, params: QuadParams = QuadParams(), drag: bool = True, motor_lag: bool = True):
         self.params, self.drag, self.motor_lag = params, drag, motor_lag
@@ -106,8 +107,12 @@ class QuadDynamics:
     def step(self, x: torch.Tensor, u_cmd: torch.Tensor, d: Optional[torch.Tensor] = None, f_ext=None, tau_ext=None):
         """x (B, 17), u_cmd (B, 4) → x⁺ (B, 17); ``d`` an additive state disturbance (youla contract).
 
-        ``f_ext`` / ``tau_ext``: (3,) sequences or (B, 3) tensors.
+        ``f_ext`` / ``tau_ext``: (3,) sequences or (B, 3) tensors. numpy arrays go row by row
+        through :meth:`step_numpy` (single-instance deployment).
         """
+        if isinstance(x, np.ndarray):
+            xn = np.stack([self.step_numpy(xi, ui, f_ext, tau_ext) for xi, ui in zip(x, np.asarray(u_cmd))])
+            return xn if d is None else xn + d
         fe, te = self._externals(f_ext, tau_ext)
         fe = [fe[:, i] for i in range(3)] if isinstance(fe, torch.Tensor) else list(fe)
         te = [te[:, i] for i in range(3)] if isinstance(te, torch.Tensor) else list(te)

@@ -199,3 +199,21 @@ def required_thrusts(traj: Trajectory, params: QuadParams = QuadParams(), dt: fl
 def feasibility_ratio(traj: Trajectory, params: QuadParams = QuadParams()) -> float:
     """Peak required rotor thrust / u_max (feasible ≤ 0.85, infeasible ≥ 1.1)."""
     return float(required_thrusts(traj, params).max() / params.u_max)
+
+
+def flat_state(traj: Trajectory, t: float, params: QuadParams = QuadParams()) -> np.ndarray:
+    """The 17-state on the reference at time t (no drag): p, v, attitude from the thrust direction
+    and heading, zero rates, rotor thrusts sharing the collective thrust."""
+    from .dfbc import quat_from_rotation
+    s = traj.sample(np.array([t]))
+    F = params.mass * (s["a"][0] + np.array([0.0, 0.0, params.gravity]))
+    z = F / np.linalg.norm(F)
+    yc = np.array([-np.sin(s["yaw"][0]), np.cos(s["yaw"][0]), 0.0])
+    x = np.cross(yc, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    q = quat_from_rotation(x[None], y[None], z[None])[0]
+    state = np.zeros(17)
+    state[0:3], state[3:6], state[6:10] = s["p"][0], s["v"][0], q
+    state[13:17] = np.clip(np.linalg.norm(F) / 4.0, 0.0, params.u_max)
+    return state

@@ -64,7 +64,7 @@ class REN(nn.Module):
         With ``False`` the model has no biases and maps zero state and zero input to zero for every
         parameter value (required of a Youla operator).
     init : {'random', 'long_memory'}
-        'long_memory' starts with A ≈ 0.99 ᾱ I (slow modes), useful for long-horizon tasks.
+        'long_memory' starts with A ≈ 0.95 ᾱ I (slow modes), useful for long-horizon tasks.
     polar : bool, default True
         Polar parameterisation H0 = ρ² XᵀX / ‖X‖²_F + εI with a trainable scalar ρ.
     zero_output_init : bool, default False
@@ -140,20 +140,20 @@ class REN(nn.Module):
         """Type-specific direct parameters of the feedthrough D22."""
 
     def _long_memory_X(self, gen) -> torch.Tensor:
-        """X with XᵀX + εI = H for E = I/ᾱ², 𝒫 = I, F = 0.99 ᾱ E, so A = E⁻¹F = 0.99 ᾱ I.
+        """X with XᵀX + εI = H for E = I/ᾱ², 𝒫 = I, F = 0.95 ᾱ E, so A = E⁻¹F = 0.95 ᾱ I.
 
-        Positive definite because the (x, x⁺) Schur complement is 2E − 𝒫/ᾱ² − FᵀF = 0.02/ᾱ² > 0;
+        Positive definite because the (x, x⁺) Schur complement is 2E − 𝒫/ᾱ² − FᵀF·… = 0.0975/ᾱ² > 0;
         small random C1, B1, D11 couple the neurons in.
         """
         n, q = self.state_dim, self.hidden_dim
         a = self.alpha_bar
         E = torch.eye(n, dtype=torch.float64) / a ** 2
-        F = 0.99 * a * E
+        F = 0.95 * a * E
         Pcal = torch.eye(n, dtype=torch.float64)
         D11 = torch.tril(torch.randn(q, q, generator=gen, dtype=torch.float64), -1) * (0.2 / math.sqrt(max(q, 1)))
         W = 2.0 * torch.eye(q, dtype=torch.float64) - D11 - D11.T
-        C1 = torch.randn(q, n, generator=gen, dtype=torch.float64) * (0.05 / math.sqrt(max(n, 1)))
-        B1 = torch.randn(n, q, generator=gen, dtype=torch.float64) * (0.05 / math.sqrt(max(q, 1)))
+        C1 = torch.randn(q, n, generator=gen, dtype=torch.float64) * (0.02 / math.sqrt(max(n, 1)))
+        B1 = torch.randn(n, q, generator=gen, dtype=torch.float64) * (0.02 / math.sqrt(max(q, 1)))
         H = torch.zeros(2 * n + q, 2 * n + q, dtype=torch.float64)
         H[:n, :n] = 2 * E - Pcal / a ** 2
         H[n:n + q, :n] = -C1

@@ -61,13 +61,18 @@ class YoulaController:
     def initial_state(self, batch: int, dtype=torch.float64, device=None) -> ControllerState:
         return ControllerState(None, None, self.operator.initial_state(batch, dtype, device))
 
-    def step_fn(self, dtype=torch.float64):
-        """A function ``(state, x, r) -> (state, u)``; Q's explicit model is built once, here."""
-        q_step = self.operator.stepper(dtype)
+    def step_fn(self, dtype=torch.float64, backend: str = "torch"):
+        """A function ``(state, x, r) -> (state, u)``; Q's explicit model is built once, here.
 
-        def step(state: ControllerState, x: torch.Tensor, r: Optional[torch.Tensor]):
+        ``backend="numpy"``: arrays in and out (batch first), Q stepped by its compiled float64
+        stepper (``operator.numpy_stepper()``); base controller, nominal model and features must
+        accept numpy arrays.
+        """
+        q_step = self.operator.numpy_stepper() if backend == "numpy" else self.operator.stepper(dtype)
+
+        def step(state: ControllerState, x, r):
             if state.x_prev is None:
-                surprise = torch.zeros_like(x)
+                surprise = x * 0
             else:
                 surprise = x - self.nominal.step(state.x_prev, state.u_prev)
             q_state, a = q_step(state.q_state, self.features(surprise, r))
@@ -80,7 +85,9 @@ class YoulaController:
         return step
 
     def deploy(self) -> "DeployedController":
-        """Single-instance float64 controller for deployment (numpy in, numpy out)."""
+        """Single-instance float64 controller for deployment (numpy in, numpy out). Runs in numpy
+        when every plug-in supports it (``operator.numpy_stepper`` and ``supports_numpy`` on the base
+        controller and nominal model), else through torch with a batch of one."""
         return DeployedController(self)
 
 
@@ -89,14 +96,25 @@ class DeployedController:
 
     def __init__(self, controller: YoulaController):
         self.controller = controller
+        c = controller
+        self.numpy = (hasattr(c.operator, "numpy_stepper") and getattr(c.base, "supports_numpy", False)
+                      and getattr(c.nominal, "supports_numpy", False))
         with torch.no_grad():
-            self._step = controller.step_fn(torch.float64)
+            self._step = controller.step_fn(torch.float64, "numpy" if self.numpy else "torch")
         self.reset()
 
     def reset(self):
-        self._state = self.controller.initial_state(1, torch.float64)
+        st = self.controller.initial_state(1, torch.float64)
+        if self.numpy:
+            st.q_state = None if st.q_state is None else st.q_state.numpy()
+        self._state = st
 
     def __call__(self, x: np.ndarray, r: Optional[np.ndarray] = None) -> np.ndarray:
+        if self.numpy:
+            xa = np.asarray(x, dtype=np.float64).reshape(1, -1)
+            ra = None if r is None else np.asarray(r, dtype=np.float64).reshape(1, -1)
+            self._state, u = self._step(self._state, xa, ra)
+            return np.asarray(u[0], dtype=np.float64).copy()
         xt = torch.as_tensor(np.asarray(x, dtype=np.float64)).reshape(1, -1)
         rt = None if r is None else torch.as_tensor(np.asarray(r, dtype=np.float64)).reshape(1, -1)
         with torch.no_grad():

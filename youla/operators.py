@@ -37,6 +37,17 @@ class RENOperator(nn.Module):
             return x_next, s * y if s != 1.0 else y
         return f
 
+    def numpy_stepper(self):
+        """``f(state (1, n), v (1, m)) -> (state, y (1, p))`` in numpy float64 via the compiled REN stepper."""
+        with torch.no_grad():
+            st = self.ren.explicit(torch.float64).stepper()
+        s = self.output_scale
+
+        def f(state, v):
+            x_next, y = st.step(state[0], v[0])
+            return x_next[None], (s * y)[None]
+        return f
+
     @property
     def lipschitz_bound(self):
         gamma = getattr(self.ren, "gamma", None)

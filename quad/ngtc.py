@@ -1,0 +1,115 @@
+"""NGTC: DFBC with a Youla REN operator in the position loop (a_Q), built from ``youla`` and ``ren``.
+
+u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, u_{t−1}), r_t))
+
+- Ĝ: :class:`quad.dynamics.QuadDynamics` with the nominal parameters, no drag, with the motor lag
+  (the controller's own model; the simulator exposes the rotor thrusts, so the full 17-state is
+  used as the measurement).
+- Q: :class:`ren.LipschitzREN` with input 96, state 32, hidden 256, output 3, no biases (zero
+  surprise and zero reference features ⇒ a_Q = 0).
+- Features (96, bounded): the surprise scaled per component to O(1) [17], and a window of the
+  future reference in a frame relative to the current reference — 13 samples 0.1 s apart of
+  (p_ref(t+τ) − p_ref(t))/5 m and v_ref(t+τ)/10 m/s [78], plus ψ̇_ref/5 [1]. The reference is
+  state-independent and bounded, so Q's input stays bounded and the contraction argument holds.
+- The certified Lipschitz bound of a_Q with respect to the scaled features is s_out · γ.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+
+import ren
+import youla
+
+from . import _xp as xp
+from .dfbc import DFBC, REF_DIM
+from .dynamics import QuadDynamics
+from .params import QuadParams
+
+__all__ = ["NGTCConfig", "make_ngtc", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController"]
+
+WINDOW, WINDOW_DT = 13, 0.1
+FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
+# per-component scale of the surprise (one 10 ms step): position, velocity, attitude, rates, rotor thrusts
+SURPRISE_SCALE = np.array([1e-2] * 3 + [0.05] * 3 + [1e-2] * 4 + [0.5] * 3 + [0.2] * 4)
+
+
+def make_q(seed: int = 0, gamma: float = 1.0, dtype=torch.float32) -> ren.LipschitzREN:
+    return ren.LipschitzREN(FEATURE_DIM, 32, 256, 3, gamma=gamma, bias=False, zero_output_init=True,
+                            init="long_memory", seed=seed, dtype=dtype)
+
+
+def reference_features(traj, t: np.ndarray) -> np.ndarray:
+    """(…, 79) window features of ``traj`` at times ``t`` (numpy)."""
+    t = np.asarray(t, dtype=np.float64)
+    now = traj.sample(t)
+    taus = WINDOW_DT * np.arange(1, WINDOW + 1)
+    fut = traj.sample(t[..., None] + taus)
+    dp = (fut["p"] - now["p"][..., None, :]) / 5.0
+    v = fut["v"] / 10.0
+    f = np.concatenate([dp, v], axis=-1).reshape(t.shape + (6 * WINDOW,))
+    return np.concatenate([f, now["yaw_rate"][..., None] / 5.0], axis=-1)
+
+
+class NGTCController:
+    """The NGTC wiring: :class:`youla.YoulaController` with the DFBC, the nominal model and a REN.
+
+    The reference handed to the controller is r = [DFBC reference (14), window features (79)].
+    """
+
+    def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0):
+        self.params = params
+        self.dfbc = DFBC(params)
+        self.nominal = QuadDynamics(params, drag=False, motor_lag=True)
+        self.operator = youla.RENOperator(q_model, output_scale=output_scale)
+        base = _SplitReference(self.dfbc)
+
+        def features(surprise, r):
+            return xp.cat([surprise * xp.const(1.0 / SURPRISE_SCALE, surprise), r[:, REF_DIM:]], axis=1)
+
+        self.youla = youla.YoulaController(base, self.nominal, self.operator, features=features)
+
+    @property
+    def lipschitz_bound(self):
+        return self.operator.lipschitz_bound
+
+
+class _SplitReference:
+    """DFBC fed with the first 14 entries of the extended reference."""
+
+    accepts_augmentation = True
+    supports_numpy = True
+
+    def __init__(self, dfbc):
+        self.dfbc = dfbc
+
+    def __call__(self, x, r, a=None):
+        return self.dfbc(x, r[:, :REF_DIM], a)
+
+
+class DeployedNGTC:
+    """Single-instance NGTC for the evaluation harness: ``control(x17, t, traj)``."""
+
+    def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0):
+        self.ctrl = NGTCController(q_model, params, output_scale)
+        self.params = params
+        self._deployed = None
+
+    def reset(self):
+        self._deployed = self.ctrl.youla.deploy()
+
+    def control(self, x, t, traj):
+        r = np.concatenate([traj.reference(np.array(t)), reference_features(traj, np.array(t))])
+        return self._deployed(x, r)
+
+
+def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams()) -> DeployedNGTC:
+    """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
+    from ren.io import from_payload, load_payload
+    obj = load_payload(path)
+    meta = obj.get("metadata", {}) if obj.get("kind") == "ngtc-training-checkpoint" else {}
+    payload = obj["ren"]["ren"] if obj.get("kind") == "ngtc-training-checkpoint" else obj
+    q = from_payload(payload, path).to(torch.float64)
+    return DeployedNGTC(q, params, float(meta.get("output_scale", 10.0)))

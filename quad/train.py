@@ -1,0 +1,165 @@
+"""Train NGTC's operator Q by analytic policy gradient: ``python -m quad.train --config CONFIG``.
+
+Batched differentiable closed-loop rollouts (torch) of the nominal quadrotor (no drag) under NGTC
+on Lissajous references drawn with the paper's ranges and feasibility filter, with a random constant
+external force (|f| < 20 N) and torque (|μ| < 0.1 N·m) per rollout, varied by 20 % Gaussian noise
+per step. Loss: the NMPC stage cost on position, velocity, body rates and rotor thrusts (weights of
+:class:`quad.nmpc.NMPCWeights`, divided by 1000). Checkpoints, resume and the loss log come from
+:class:`youla.Trainer`; under ``torchrun`` (gloo on CPU, nccl on GPU) gradients are averaged over
+processes. The checkpoint holds the REN payload, so ``python -m verify.certify`` certifies it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import youla
+
+from .ngtc import NGTCController, make_q, reference_features
+from .params import QuadParams
+from .trajectories import flat_state, lissajous
+
+__all__ = ["NGTCTrainConfig", "build_dataset", "make_loss", "train", "main"]
+
+
+@dataclass
+class NGTCTrainConfig:
+    iterations: int = 2000
+    batch: int = 32
+    horizon: int = 150            # control steps per rollout (1.5 s)
+    dataset: int = 256            # Lissajous trajectories (the paper: 100 000)
+    lr: float = 2e-3
+    lr_decay: float = 0.9995
+    grad_clip: float = 10.0
+    seed: int = 0
+    gamma: float = 1.0
+    output_scale: float = 10.0    # m/s² of a_Q per unit of REN output
+    force_max: float = 20.0       # N
+    torque_max: float = 0.1       # N·m
+    variation: float = 0.2
+    checkpoint_dir: str = "runs/ngtc"
+    checkpoint_every: int = 25
+    log_every: int = 5
+    dtype: str = "float32"
+    threads: int = 1
+
+
+def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
+    """Reference tensors (N, T_total, 14 + 79) on the 100 Hz grid of each trajectory and the
+    trajectories themselves (for initial states)."""
+    trajs = [lissajous(cfg.seed * 100_003 + i, params) for i in range(cfg.dataset)]
+    t = np.arange(int(round(trajs[0].duration / params.dt)) + 1) * params.dt
+    refs = np.stack([np.concatenate([tr.reference(t), reference_features(tr, t)], axis=1) for tr in trajs])
+    return trajs, torch.as_tensor(refs)
+
+
+def _stage_cost(x, u, r, params):
+    e_p = x[:, 0:3] - r[:, 0:3]
+    e_v = x[:, 3:6] - r[:, 3:6]
+    w = x[:, 10:13]
+    du = u - params.mass * params.gravity / 4
+    qp = torch.tensor([200.0, 200.0, 500.0], dtype=x.dtype)
+    return ((qp * e_p ** 2).sum(1) + (e_v ** 2).sum(1) + (w ** 2).sum(1) + 6.0 * (du ** 2).sum(1)) / 1000.0
+
+
+def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype):
+    """Closed loop over refs (B, T, 93) with per-step external force/torque (B, T, 3); returns the loss."""
+    step = ctrl.youla.step_fn(dtype)
+    state = ctrl.youla.initial_state(x0.shape[0], dtype)
+    x, total = x0, 0.0
+    for t in range(refs.shape[1] - 1):
+        state, u = step(state, x, refs[:, t])
+        x = plant.step(x, u, f_ext=f_ext[:, t], tau_ext=tau_ext[:, t])
+        total = total + _stage_cost(x, u, refs[:, t + 1], params).mean()
+    return total / (refs.shape[1] - 1)
+
+
+def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
+    from .dynamics import QuadDynamics
+    plant = QuadDynamics(params, drag=False, motor_lag=True)
+    dtype = getattr(torch, cfg.dtype)
+    T_total = refs.shape[1]
+
+    def loss(it, gen):
+        idx = torch.randint(0, len(trajs), (cfg.batch,), generator=gen)
+        start = torch.randint(0, T_total - cfg.horizon - 1, (cfg.batch,), generator=gen)
+        r = torch.stack([refs[i, s:s + cfg.horizon + 1] for i, s in zip(idx.tolist(), start.tolist())]).to(dtype)
+        x0 = torch.as_tensor(np.stack([flat_state(trajs[i], s * params.dt, params)
+                                       for i, s in zip(idx.tolist(), start.tolist())])).to(dtype)
+        direction = torch.randn(cfg.batch, 1, 3, generator=gen, dtype=dtype)
+        direction = direction / direction.norm(dim=2, keepdim=True)
+        mag = torch.rand(cfg.batch, 1, 1, generator=gen, dtype=dtype)
+        noise = 1 + cfg.variation * torch.randn(cfg.batch, cfg.horizon, 1, generator=gen, dtype=dtype)
+        f = direction * mag * cfg.force_max * noise
+        tdir = torch.randn(cfg.batch, 1, 3, generator=gen, dtype=dtype)
+        tdir = tdir / tdir.norm(dim=2, keepdim=True)
+        tau = tdir * torch.rand(cfg.batch, 1, 1, generator=gen, dtype=dtype) * cfg.torque_max * noise
+        return rollout(ctrl, plant, x0, r, f, tau, params, dtype)
+
+    return loss
+
+
+def train(cfg: NGTCTrainConfig, progress: bool = True):
+    torch.set_num_threads(cfg.threads)
+    params = QuadParams()
+    q = make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
+    ctrl = NGTCController(q, params, cfg.output_scale)
+    t0 = time.perf_counter()
+    trajs, refs = build_dataset(cfg, params)
+    data_s = time.perf_counter() - t0
+    tcfg = youla.TrainConfig(iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
+                             checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed,
+                             progress=progress, lr_decay=cfg.lr_decay)
+    trainer = youla.Trainer(ctrl.operator, make_loss(cfg, ctrl, trajs, refs, params), tcfg,
+                            metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s})
+    history = trainer.train()
+    return trainer, history
+
+
+def load_config(path: str) -> NGTCTrainConfig:
+    try:
+        raw = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read config {path}: {exc}") from None
+    known = {f.name for f in fields(NGTCTrainConfig)}
+    unknown = set(raw) - known
+    if unknown:
+        raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+    return NGTCTrainConfig(**raw)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m quad.train", description="Train NGTC's Youla REN")
+    ap.add_argument("--config", required=True, help="JSON file with NGTCTrainConfig fields")
+    ap.add_argument("--iterations", type=int, help="override the config's iteration budget")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.config)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.iterations is not None:
+        cfg.iterations = args.iterations
+    dist = torch.distributed
+    if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    t0 = time.perf_counter()
+    trainer, history = train(cfg, progress=True)
+    if trainer.rank == 0:
+        print(f"trained to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; "
+              f"last loss {history[-1]['loss']:.4g}; checkpoint {cfg.checkpoint_dir}/latest.pt")
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
