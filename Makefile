@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo test bench reproduce clean
+.PHONY: demo test bench reproduce train clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,26 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_ren.py
 	$(PY) benchmarks/bench_certify.py
+	$(PY) benchmarks/bench_quad.py
+
+MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
+CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
+comma      := ,
+
+# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~15 min on 2 cores.
+reproduce: $(STAMP)
+	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
+	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories lissajous --lissajous-count 30 \
+		--mismatch $(MISMATCHES) --out results/table3/table3.json --no-plots
+	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories circle_fig2 --out results/fig2/fig2.json
+	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories circle_fig3 --mismatch force_15N_window \
+		--crash-error 30 --out results/fig3/fig3.json
+	$(PY) -m quad.experiments contraction --controllers $(subst nmpc$(comma),,$(CTRLS)) --out results/contraction/contraction.json
+	$(PY) benchmarks/bench_quad.py
+
+# The shipped NGTC model: ~40 min on one core here (configs/ngtc.json); resumable.
+train: $(STAMP)
+	$(PY) -m quad.train --config configs/ngtc.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis

@@ -28,14 +28,18 @@ __all__ = ["run_one", "evaluate", "main", "CRASH_ERROR_M"]
 CRASH_ERROR_M = 5.0
 
 
-def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = False) -> dict:
+def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = False,
+            crash_error: float = CRASH_ERROR_M) -> dict:
     """Simulate one combination; returns the run record (and the trace if asked)."""
     from .controllers import make_controller
     from .dynamics import QuadDynamics
     from .params import QuadParams, apply_mismatch
     from .trajectories import make_trajectory
     nominal = QuadParams()
-    plant = QuadDynamics(apply_mismatch(nominal, mismatch), drag=True, motor_lag=True)
+    plant_params = apply_mismatch(nominal, mismatch)
+    plant = QuadDynamics(plant_params, drag=True, motor_lag=True)
+    window = plant_params.external_force_window
+    zero = (0.0, 0.0, 0.0)
     traj = make_trajectory(trajectory, nominal)
     ctl = make_controller(controller, nominal)
     ctl.reset()
@@ -50,9 +54,10 @@ def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = 
         t0 = time.perf_counter()
         u = ctl.control(x, k * dt, traj)
         times.append(time.perf_counter() - t0)
-        x = plant.step_numpy(x, u)
+        f_ext = None if not window or window[0] <= k * dt < window[1] else zero
+        x = plant.step_numpy(x, u, f_ext=f_ext)
         e = float(np.linalg.norm(x[:3] - p_ref[k + 1]))
-        if not (np.all(np.isfinite(x)) and e <= CRASH_ERROR_M):
+        if not (np.all(np.isfinite(x)) and e <= crash_error):
             crashed = True
             break
         errs.append(e)
@@ -72,8 +77,8 @@ def _run_star(args):
 
 
 def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[str], workers: int = 1,
-             progress: bool = True, keep_traces: bool = False) -> list:
-    jobs = [(c, tr, m, keep_traces) for m in mismatches for tr in trajectories for c in controllers]
+             progress: bool = True, keep_traces: bool = False, crash_error: float = CRASH_ERROR_M) -> list:
+    jobs = [(c, tr, m, keep_traces, crash_error) for m in mismatches for tr in trajectories for c in controllers]
     results = []
     bar = None
     if progress:
@@ -181,6 +186,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="results JSON path; markdown and plots go beside it")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--no-plots", action="store_true")
+    ap.add_argument("--crash-error", type=float, default=CRASH_ERROR_M, help="position error [m] that counts as a crash")
+    ap.add_argument("--ngtc-model", help="NGTC checkpoint (default models/ngtc.pt)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -199,8 +206,14 @@ def main(argv=None) -> int:
         for m in mism:
             if m not in MISMATCHES:
                 raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
-        if not (ctrls and trajs and mism) or args.workers < 1 or args.lissajous_count < 0:
-            raise ValueError("need at least one controller, trajectory and mismatch, and --workers ≥ 1")
+        if not (ctrls and trajs and mism) or args.workers < 1 or args.lissajous_count < 0 or not args.crash_error > 0:
+            raise ValueError("need at least one controller, trajectory and mismatch, --workers ≥ 1, --crash-error > 0")
+        if args.ngtc_model:
+            if not Path(args.ngtc_model).is_file():
+                raise ValueError(f"{args.ngtc_model}: no such NGTC checkpoint")
+            os.environ["NGTC_MODEL"] = args.ngtc_model
+        if "ngtc" in ctrls and not Path(os.environ.get("NGTC_MODEL", "models/ngtc.pt")).is_file():
+            raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -210,11 +223,12 @@ def main(argv=None) -> int:
         from .nmpc import NMPC
         NMPC()
     t0 = time.perf_counter()
-    runs = evaluate(ctrls, trajs, mism, workers=args.workers, progress=not args.quiet, keep_traces=not args.no_plots)
+    runs = evaluate(ctrls, trajs, mism, workers=args.workers, progress=not args.quiet, keep_traces=not args.no_plots,
+                    crash_error=args.crash_error)
     wall = time.perf_counter() - t0
     figs = [] if args.no_plots else plots(runs, out.parent)
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs]
-    out.write_text(json.dumps({"runs": clean, "wall_s": wall, "crash_rule": f"position error > {CRASH_ERROR_M} m or non-finite state",
+    out.write_text(json.dumps({"runs": clean, "wall_s": wall, "crash_rule": f"position error > {args.crash_error} m or non-finite state",
                                "figures": figs}, indent=2))
     md = markdown(clean)
     out.with_suffix(".md").write_text(md)

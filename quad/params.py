@@ -27,6 +27,7 @@ class QuadParams:
     dt: float = 0.01                   # s, control and integration step (100 Hz RK4)
     external_force: tuple = (0.0, 0.0, 0.0)   # N, world frame
     external_torque: tuple = (0.0, 0.0, 0.0)  # N·m, body frame
+    external_force_window: tuple = ()         # (t_start, t_end) s: force acts only then (empty: always)
 
     @property
     def J(self) -> np.ndarray:
@@ -66,6 +67,8 @@ MISMATCHES = {
     "mass_x1.3": lambda p: _scaled(p, mass=1.3 * p.mass),
     "force_10N": lambda p: _scaled(p, external_force=(10.0, 0.0, 0.0)),
     "force_15N": lambda p: _scaled(p, external_force=(15.0, 0.0, 0.0)),
+    # Fig. 3: a 15 N lateral force for 1.5 s on the 15 m/s circle
+    "force_15N_window": lambda p: _scaled(p, external_force=(0.0, 15.0, 0.0), external_force_window=(3.0, 4.5)),
 }
 
 

@@ -1,0 +1,80 @@
+"""NGTC wiring, distributed training smoke test, and certification of its checkpoint."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from quad import DFBC, TRAJECTORIES, QuadDynamics, QuadParams
+from quad.ngtc import FEATURE_DIM, DeployedNGTC, NGTCController, make_q, reference_features
+
+P = QuadParams()
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _random_q(seed=0):
+    q = make_q(seed, dtype=torch.float64)
+    with torch.no_grad():
+        for p in q.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return q
+
+
+def test_operator_has_the_paper_sizes_and_bounded_features():
+    q = make_q(0)
+    assert (q.input_dim, q.state_dim, q.hidden_dim, q.output_dim) == (96, 32, 256, 3) and FEATURE_DIM == 96
+    f = reference_features(TRAJECTORIES["hor_loop_inf"], np.linspace(0, 10, 200))
+    assert f.shape == (200, 79) and np.abs(f).max() < 5
+
+
+def test_surprise_is_exactly_zero_when_the_plant_is_the_nominal_model():
+    ctrl = NGTCController(_random_q(), P)
+    plant = ctrl.nominal  # no drag, motor lag: the controller's own model
+    traj = TRAJECTORIES["hor_loop"]
+    step = ctrl.youla.step_fn(torch.float64)
+    st = ctrl.youla.initial_state(1, torch.float64)
+    x = torch.as_tensor(traj.initial_state(P))[None]
+    with torch.no_grad():
+        for k in range(100):
+            t = k * P.dt
+            r = np.concatenate([traj.reference(np.array(t)), reference_features(traj, np.array(t))])
+            prev = st
+            st, u = step(st, x, torch.as_tensor(r)[None])
+            if prev.x_prev is not None:
+                assert torch.equal(x, plant.step(prev.x_prev, prev.u_prev))
+            x = plant.step(x, u)
+
+
+def test_zero_output_operator_reduces_ngtc_to_dfbc_exactly():
+    ngtc = DeployedNGTC(make_q(0, dtype=torch.float64), P)
+    ngtc.reset()
+    dfbc = DFBC(P)
+    traj = TRAJECTORIES["lemniscate"]
+    dyn = QuadDynamics(P)
+    x = traj.initial_state(P)
+    for k in range(50):
+        u = ngtc.control(x, k * P.dt, traj)
+        assert np.array_equal(u, dfbc.control(x, traj.reference(np.array(k * P.dt))))
+        x = dyn.step_numpy(x, u)
+
+
+def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_certifies(tmp_path):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"iterations": 2, "batch": 2, "horizon": 5, "dataset": 2,
+                               "checkpoint_dir": str(tmp_path / "ck"), "checkpoint_every": 1}))
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                           "29533", "-m", "quad.train", "--config", str(cfg)], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    ck = tmp_path / "ck" / "latest.pt"
+    assert ck.exists()
+    history = json.loads((tmp_path / "ck" / "history.json").read_text())
+    assert history[-1]["iteration"] == 2
+    cert = subprocess.run([sys.executable, "-m", "verify.certify", str(ck), "--quiet"], capture_output=True,
+                          text=True, env=env, cwd=ROOT)
+    assert cert.returncode == 0 and cert.stdout.startswith("certified")
