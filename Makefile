@@ -24,9 +24,9 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_certify.py
 	$(PY) benchmarks/bench_quad.py
 
+comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
-comma      := ,
 
 # Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~15 min on 2 cores.
 reproduce: $(STAMP)
