@@ -39,6 +39,13 @@ def main():
     nmpc = NMPC(P)
     res["nmpc_rti_hpipm"] = closed_loop(nmpc.control)
     res["nmpc_rti_hpipm"]["target_median_us"] = 2000.0
+    model = Path(__file__).resolve().parents[1] / "models" / "ngtc.pt"
+    if model.exists():
+        from quad.ngtc import load_ngtc
+        ngtc = load_ngtc(str(model), P)
+        ngtc.reset()
+        res["ngtc_numpy"] = closed_loop(ngtc.control)
+        res["ngtc_numpy"]["target_median_us"] = 100.0
     dyn = QuadDynamics(P)
     x, u = TRAJECTORIES["hor_loop"].initial_state(P), np.full(4, 2.0)
     t0 = time.perf_counter()

@@ -1,4 +1,5 @@
-"""Main job (``make demo``): build the paper-size REN operator, save it, and certify the file.
+"""Main job (``make demo``): certify the shipped NGTC checkpoint and compare it with DFBC on an
+infeasible loop (when ``models/ngtc.pt`` exists); then build a paper-size REN, save it, certify it.
 
 Until the quadrotor controller lands, the demo exercises the path a user takes with a trained
 model: a Lipschitz REN of the NGTC operator's size (input 96, state 32, hidden 256, output 3,
@@ -16,8 +17,32 @@ import ren
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def ngtc_demo(out: Path) -> int:
+    """Certify the shipped NGTC checkpoint and compare DFBC with NGTC on an infeasible loop."""
+    from quad.evaluate import plots, run_one
+    model = ROOT / "models" / "ngtc.pt"
+    cmd = [sys.executable, "-m", "verify.certify", str(model), "--json", str(out / "ngtc_certificate.json")]
+    print("$ python -m verify.certify models/ngtc.pt", flush=True)
+    code = subprocess.call(cmd, cwd=ROOT)
+    runs = [run_one(c, "hor_loop_inf", "none", keep_trace=True) for c in ("dfbc", "ngtc")]
+    for r in runs:
+        state = "crashed" if r["crashed"] else "flew"
+        print(f"  {r['controller']:5s} on hor_loop_inf: RMSE {r['rmse']:.3f} m ({state}), "
+              f"{r['step_time_median_us']:.0f} µs per step")
+    figs = plots(runs, out)
+    print(f"  plot: {Path(figs[0]).relative_to(ROOT)}")
+    return code
+
+
 def main() -> int:
     torch.manual_seed(0)
+    if (ROOT / "models" / "ngtc.pt").exists():
+        out = ROOT / "results" / "demo"
+        out.mkdir(parents=True, exist_ok=True)
+        code = ngtc_demo(out)
+        print()
+        if code != 0:
+            return code
     out = ROOT / "results" / "demo"
     out.mkdir(parents=True, exist_ok=True)
     model = ren.LipschitzREN(input_dim=96, state_dim=32, hidden_dim=256, output_dim=3, gamma=1.0,

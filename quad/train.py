@@ -50,24 +50,39 @@ class NGTCTrainConfig:
     log_every: int = 5
     dtype: str = "float32"
     threads: int = 1
+    max_ratio: float = 0.85       # feasibility filter of the training references
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
     """Reference tensors (N, T_total, 14 + 79) on the 100 Hz grid of each trajectory and the
     trajectories themselves (for initial states)."""
-    trajs = [lissajous(cfg.seed * 100_003 + i, params) for i in range(cfg.dataset)]
+    trajs = [lissajous(cfg.seed * 100_003 + i, params, max_ratio=cfg.max_ratio) for i in range(cfg.dataset)]
     t = np.arange(int(round(trajs[0].duration / params.dt)) + 1) * params.dt
     refs = np.stack([np.concatenate([tr.reference(t), reference_features(tr, t)], axis=1) for tr in trajs])
     return trajs, torch.as_tensor(refs)
 
 
+INPUT_WEIGHT = 0.1
+LOSS_SCALE = 0.05
+DIVERGED = 1.0
+
+
 def _stage_cost(x, u, r, params):
+    """NMPC-style stage cost on position (200, 200, 500), velocity (1), body rates (1) and rotor
+    thrusts about the flatness reference u_ref = m‖a_ref + g e_z‖/4, all divided by 1000.
+
+    The input weight is 0.1, not the NMPC's 6: with 6, cancelling a 10 N force (2.5 N more per rotor)
+    costs more than the position offset it removes, and a Q trained on that cost learns to leave
+    disturbances alone (measured: the exact cancelling gain raised the loss from 0.30 to 0.40).
+    """
     e_p = x[:, 0:3] - r[:, 0:3]
     e_v = x[:, 3:6] - r[:, 3:6]
     w = x[:, 10:13]
-    du = u - params.mass * params.gravity / 4
+    g = torch.tensor([0.0, 0.0, params.gravity], dtype=x.dtype)
+    u_ref = params.mass * torch.linalg.norm(r[:, 6:9] + g, dim=1, keepdim=True) / 4
     qp = torch.tensor([200.0, 200.0, 500.0], dtype=x.dtype)
-    return ((qp * e_p ** 2).sum(1) + (e_v ** 2).sum(1) + (w ** 2).sum(1) + 6.0 * (du ** 2).sum(1)) / 1000.0
+    return ((qp * e_p ** 2).sum(1) + (e_v ** 2).sum(1) + (w ** 2).sum(1)
+            + INPUT_WEIGHT * ((u - u_ref) ** 2).sum(1)) / 1000.0
 
 
 def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype):
@@ -78,8 +93,14 @@ def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype
     for t in range(refs.shape[1] - 1):
         state, u = step(state, x, refs[:, t])
         x = plant.step(x, u, f_ext=f_ext[:, t], tau_ext=tau_ext[:, t])
-        total = total + _stage_cost(x, u, refs[:, t + 1], params).mean()
-    return total / (refs.shape[1] - 1)
+        total = total + _stage_cost(x, u, refs[:, t + 1], params)
+    per_rollout = total / (refs.shape[1] - 1)
+    # log(1 + c/c0) per rollout, and no gradient from rollouts that lost control (cost > DIVERGED):
+    # a tumbling quadrotor is chaotic and its gradient is noise that swamps the batch (measured: with
+    # them, autograd and finite differences disagreed in sign; without, they agree)
+    ok = (per_rollout.detach() < DIVERGED).to(per_rollout.dtype)
+    soft = torch.log1p(per_rollout / LOSS_SCALE)
+    return (ok * soft + (1 - ok) * soft.detach()).mean()
 
 
 def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
