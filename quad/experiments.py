@@ -69,6 +69,75 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
     return out
 
 
+def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 100, seed: int = 0,
+                        ngtc_log: str = "models/ngtc_training_log.json") -> dict:
+    """Train the end-to-end policy with and without a curriculum on NGTC's rollouts and loss; compare
+    loss curves and the fraction of diverged rollouts with NGTC's own training log."""
+    import torch
+    import youla
+    from .baselines import EndToEndPolicy
+    from .dynamics import QuadDynamics
+    from .params import QuadParams
+    from .train import DIVERGED, LOSS_SCALE, NGTCTrainConfig, _stage_cost, build_dataset
+    from .trajectories import flat_state
+    torch.set_num_threads(1)
+    P = QuadParams()
+    cfg = NGTCTrainConfig(batch=batch, horizon=horizon, dataset=256, seed=seed)
+    trajs, refs = build_dataset(cfg, P)
+    plant = QuadDynamics(P, drag=False, motor_lag=True)
+    out = {}
+    for name, curriculum in (("end_to_end", False), ("end_to_end_curriculum", True)):
+        policy = EndToEndPolicy(P, seed=seed)
+        diverged = []
+
+        def loss(it, gen, policy=policy, curriculum=curriculum, diverged=diverged):
+            frac = min(1.0, (it + 1) / (0.5 * iterations)) if curriculum else 1.0
+            H = max(10, int(horizon * frac))
+            idx = torch.randint(0, len(trajs), (batch,), generator=gen)
+            start = torch.randint(0, refs.shape[1] - H - 1, (batch,), generator=gen)
+            r = torch.stack([refs[i, s:s + H + 1] for i, s in zip(idx.tolist(), start.tolist())]).float()
+            x = torch.as_tensor(np.stack([flat_state(trajs[i], s * P.dt, P) for i, s in zip(idx.tolist(), start.tolist())])).float()
+            d = torch.randn(batch, 3, generator=gen)
+            f = d / d.norm(dim=1, keepdim=True) * torch.rand(batch, 1, generator=gen) * cfg.force_max * frac
+            total = 0.0
+            for t in range(H):
+                u = policy(x, r[:, t])
+                x = plant.step(x, u, f_ext=f)
+                total = total + _stage_cost(x, u, r[:, t + 1], P)
+            c = total / H
+            ok = (c.detach() < DIVERGED).float()
+            diverged.append(float(1 - ok.mean()))
+            soft = torch.log1p(c / LOSS_SCALE)
+            return (ok * soft + (1 - ok) * soft.detach()).mean()
+
+        tr = youla.Trainer(policy, loss, youla.TrainConfig(iterations=iterations, lr=2e-3, grad_clip=10.0, log_every=5,
+                                                           checkpoint_every=0, progress=False, seed=seed))
+        hist = tr.train()
+        out[name] = {"loss": [(h["iteration"], h["loss"]) for h in hist], "diverged_fraction_last20": float(np.mean(diverged[-20:])),
+                     "diverged_fraction_first20": float(np.mean(diverged[:20])), "wall_s": hist[-1]["wall_s"]}
+    p = Path(ngtc_log)
+    if p.exists():
+        h = json.loads(p.read_text())
+        out["ngtc"] = {"loss": [(r["iteration"], r["loss"]) for r in h if r["iteration"] <= iterations]}
+    return out
+
+
+def _plot_prior(res, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, v in res.items():
+        if v["loss"]:
+            it, l = zip(*v["loss"])
+            ax.plot(it, l, label=k)
+    ax.set(xlabel="iteration", ylabel="training loss (log cost per rollout)", title="learning with a prior on stability")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -76,7 +145,21 @@ def main(argv=None) -> int:
     c.add_argument("--controllers", default="dfbc,ngtc")
     c.add_argument("--pairs", type=int, default=40)
     c.add_argument("--out", required=True)
+    pr = sub.add_parser("prior", help="learning with a prior on stability: NGTC vs an end-to-end policy")
+    pr.add_argument("--iterations", type=int, default=150)
+    pr.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    if args.cmd == "prior":
+        res = learning_with_prior(args.iterations)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2))
+        _plot_prior(res, out.with_suffix(".png"))
+        for k, v in res.items():
+            last = v["loss"][-1][1] if v["loss"] else float("nan")
+            extra = f", diverged rollouts {v['diverged_fraction_first20']:.0%} → {v['diverged_fraction_last20']:.0%}" if "diverged_fraction_last20" in v else ""
+            print(f"{k}: final loss {last:.3f}{extra}")
+        return 0
     try:
         res = closed_loop_contraction(tuple(a for a in args.controllers.split(",") if a), pairs=args.pairs)
     except (ValueError, FileNotFoundError) as exc:
