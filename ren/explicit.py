@@ -232,9 +232,11 @@ def equilibrium(b: torch.Tensor, D11: torch.Tensor, activation: str = "tanh",
     Examples
     --------
     >>> import torch
-    >>> D = torch.tril(torch.randn(4, 4), -1)
-    >>> w = equilibrium(torch.randn(2, 4), D)
-    >>> bool(torch.allclose(w, torch.tanh(w @ D.T + (w - w))))  # doctest: +SKIP
+    >>> D = torch.tril(torch.randn(4, 4, dtype=torch.float64), -1)
+    >>> b = torch.randn(2, 4, dtype=torch.float64)
+    >>> w = equilibrium(b, D)
+    >>> bool(torch.allclose(w, torch.tanh(w @ D.T + b)))
+    True
     """
     if b.shape[-1] == 0:
         return b.clone()
