@@ -51,6 +51,7 @@ class NGTCTrainConfig:
     dtype: str = "float32"
     threads: int = 1
     max_ratio: float = 0.85       # feasibility filter of the training references
+    drag_scale_max: float = 0.0   # 0: no drag in training (the paper); > 0: drag × U(0, max) per iteration
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -104,6 +105,8 @@ def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype
 
 
 def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
+    from dataclasses import replace
+
     from .dynamics import QuadDynamics
     plant = QuadDynamics(params, drag=False, motor_lag=True)
     dtype = getattr(torch, cfg.dtype)
@@ -123,7 +126,12 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
         tdir = torch.randn(cfg.batch, 1, 3, generator=gen, dtype=dtype)
         tdir = tdir / tdir.norm(dim=2, keepdim=True)
         tau = tdir * torch.rand(cfg.batch, 1, 1, generator=gen, dtype=dtype) * cfg.torque_max * noise
-        return rollout(ctrl, plant, x0, r, f, tau, params, dtype)
+        sim = plant
+        if cfg.drag_scale_max > 0:  # domain randomisation of the drag the controller does not model
+            k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
+            sim = QuadDynamics(replace(params, drag=tuple(k * d for d in params.drag), drag_h=k * params.drag_h),
+                               drag=True, motor_lag=True)
+        return rollout(ctrl, sim, x0, r, f, tau, params, dtype)
 
     return loss
 
