@@ -138,13 +138,6 @@ def _implicit_blocks(M, E, Pc, lam, alpha_bar, with_input: bool):
     return rows, EG
 
 
-def _bmat(rows):
-    import cvxpy as cp
-    # drop empty blocks so cvxpy never sees 0-sized expressions
-    rows = [[b for b in r] for r in rows]
-    return cp.bmat(rows)
-
-
 def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] = None, margin: float = 1e-7,
                        verbose: bool = False, scs_eps: float = 1e-7) -> SDPResult:
     """Search (P, Λ) certifying contraction with rate ``alpha_bar``.

@@ -149,6 +149,9 @@ def main(argv=None) -> int:
     pr.add_argument("--iterations", type=int, default=150)
     pr.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
+        print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
+        return 2
     if args.cmd == "prior":
         res = learning_with_prior(args.iterations)
         out = Path(args.out)

@@ -158,11 +158,26 @@ def load_config(path: str) -> NGTCTrainConfig:
         raw = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"cannot read config {path}: {exc}") from None
-    known = {f.name for f in fields(NGTCTrainConfig)}
-    unknown = set(raw) - known
+    if not isinstance(raw, dict):
+        raise ValueError(f"config {path} must be a JSON object")
+    types = {f.name: f.type for f in fields(NGTCTrainConfig)}
+    unknown = set(raw) - set(types)
     if unknown:
         raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
-    return NGTCTrainConfig(**raw)
+    defaults = NGTCTrainConfig()
+    for k, v in raw.items():
+        want = type(getattr(defaults, k))
+        ok = isinstance(v, want) or (want is float and isinstance(v, int))
+        if not ok or isinstance(v, bool) != (want is bool):
+            raise ValueError(f"config {k} must be {want.__name__}, got {v!r}")
+    cfg = NGTCTrainConfig(**raw)
+    positive = ("iterations", "batch", "horizon", "dataset", "lr", "grad_clip", "log_every", "threads")
+    bad = [k for k in positive if getattr(cfg, k) <= 0]
+    if bad or cfg.dtype not in ("float32", "float64") or not (0 < cfg.max_ratio) or cfg.drag_scale_max < 0:
+        raise ValueError(f"config values out of range: {', '.join(bad) or 'dtype/max_ratio/drag_scale_max'}")
+    if cfg.horizon + 2 > int(round(10.0 / 0.01)):
+        raise ValueError("config horizon must be shorter than the 10 s references (≤ 998 steps)")
+    return cfg
 
 
 def main(argv=None) -> int:
@@ -176,6 +191,9 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.iterations is not None:
+        if args.iterations < 1:
+            print("error: --iterations must be ≥ 1", file=sys.stderr)
+            return 2
         cfg.iterations = args.iterations
     dist = torch.distributed
     if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():

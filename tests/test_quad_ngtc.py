@@ -78,3 +78,19 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
     cert = subprocess.run([sys.executable, "-m", "verify.certify", str(ck), "--quiet"], capture_output=True,
                           text=True, env=env, cwd=ROOT)
     assert cert.returncode == 0 and cert.stdout.startswith("certified")
+
+
+@pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json"])
+def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
+    from quad.train import main as train_main
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(text)
+    assert train_main(["--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:")
+
+
+def test_shipped_configs_load():
+    from quad.train import load_config
+    for name in ("ngtc.json", "ngtc_paper.json", "ngtc_drag.json", "ngtc_smoke.json"):
+        load_config(str(ROOT / "configs" / name))
