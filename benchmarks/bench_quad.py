@@ -1,5 +1,9 @@
-"""Compute time per control step of DFBC and NMPC on one core (single instance, numpy/CasADi),
-tracking the horizontal loop for 300 closed-loop steps, plus the plant step for reference.
+"""Compute time per control step of DFBC, NMPC and NGTC on one core (single instance), tracking the
+horizontal loop for 300 closed-loop steps, plus the plant step for reference.
+
+DFBC and NGTC are timed twice in the same run: their numpy path and the deployed path (DFBC and
+nominal model as generated C, reference tabulated per trajectory); ``speedup`` is the ratio.
+The time is that of ``control(x, t, trajectory)``: reference lookup and controller together.
 
 Run: ``python benchmarks/bench_quad.py``; writes benchmarks/results/bench_quad.json.
 """
@@ -13,6 +17,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import write  # noqa: E402
 from quad import DFBC, TRAJECTORIES, QuadDynamics, QuadParams  # noqa: E402
+from quad.controllers import make_controller  # noqa: E402
 from quad.nmpc import NMPC  # noqa: E402
 
 
@@ -35,23 +40,36 @@ def main():
     torch.set_num_threads(1)
     P = QuadParams()
     dfbc = DFBC(P)
-    res = {"dfbc": closed_loop(lambda x, t, tr: dfbc.control(x, tr.reference(np.array(t))))}
+    res = {"dfbc_numpy": closed_loop(lambda x, t, tr: dfbc.control(x, tr.reference(np.array(t))))}
+    deployed = make_controller("dfbc", P)
+    res["dfbc"] = closed_loop(deployed.control)
+    res["dfbc"]["speedup_vs_numpy"] = res["dfbc_numpy"]["median_us"] / res["dfbc"]["median_us"]
     nmpc = NMPC(P)
     res["nmpc_rti_hpipm"] = closed_loop(nmpc.control)
     res["nmpc_rti_hpipm"]["target_median_us"] = 2000.0
     model = Path(__file__).resolve().parents[1] / "models" / "ngtc.pt"
     if model.exists():
-        from quad.ngtc import load_ngtc
+        from quad.ngtc import load_ngtc, reference_features
+        slow = load_ngtc(str(model), P, compiled=False)
+        slow.reset()
+        slow._reference = lambda tr, t: np.concatenate([tr.reference(np.array(t)), reference_features(tr, np.array(t))])
+        res["ngtc_numpy"] = closed_loop(slow.control)
         ngtc = load_ngtc(str(model), P)
         ngtc.reset()
-        res["ngtc_numpy"] = closed_loop(ngtc.control)
-        res["ngtc_numpy"]["target_median_us"] = 100.0
+        res["ngtc"] = closed_loop(ngtc.control)
+        res["ngtc"]["target_median_us"] = 100.0
+        res["ngtc"]["speedup_vs_numpy"] = res["ngtc_numpy"]["median_us"] / res["ngtc"]["median_us"]
     dyn = QuadDynamics(P)
     x, u = TRAJECTORIES["hor_loop"].initial_state(P), np.full(4, 2.0)
     t0 = time.perf_counter()
     for _ in range(2000):
         dyn.step_numpy(x, u)
     res["plant_step_numpy_us"] = (time.perf_counter() - t0) / 2000 * 1e6
+    fast = dyn.compiled()
+    t0 = time.perf_counter()
+    for _ in range(2000):
+        fast.step(x, u)
+    res["plant_step_generated_c_us"] = (time.perf_counter() - t0) / 2000 * 1e6
     write("bench_quad", res)
 
 

@@ -73,6 +73,37 @@ class BoxAllocator:
         cost = np.where(valid, np.einsum("si,si,i->s", R, R, w), np.inf)
         return np.clip(U[int(np.argmin(cost))], self.u_min, self.u_max)
 
+    def solve_symbolic(self, nu, tol: float = 1e-9):
+        """CasADi SX ``nu`` (4×1) → (4×1): :meth:`solve` as an expression for generated C (every
+        active set evaluated, the first valid minimiser selected, exactly as ``solve`` does)."""
+        import casadi as ca
+        G, w = ca.DM(self.G), self._w
+        span = self.u_max - self.u_min
+        u_free = ca.mtimes(ca.DM(self.G_inv), nu)
+        inside = ca.logic_and(ca.mmin(u_free) >= self.u_min, ca.mmax(u_free) <= self.u_max)
+        best_u, best_cost = ca.SX.zeros(4, 1), ca.SX(np.inf)
+        grads, Us, Rs = [], [], []
+        for A, b in zip(self.A_sets, self.b_sets):
+            U = ca.mtimes(ca.DM(A), nu) + ca.DM(b)
+            R = ca.mtimes(G, U) - nu
+            Us.append(U), Rs.append(R), grads.append(2.0 * ca.mtimes(G.T, R * ca.DM(w)))
+        gs = tol * (1.0 + ca.mmax(ca.fabs(ca.vertcat(*grads))))  # one scale over all sets, as in solve
+        for s_idx, (U, R, grad) in enumerate(zip(Us, Rs, grads)):
+            ok = ca.SX(1)
+            for i, pat in enumerate(self.patterns[s_idx]):
+                if pat == 0:
+                    ok = ca.logic_and(ok, ca.logic_and(U[i] >= self.u_min - tol * span, U[i] <= self.u_max + tol * span))
+                elif pat == 1:
+                    ok = ca.logic_and(ok, grad[i] >= -gs)
+                else:
+                    ok = ca.logic_and(ok, grad[i] <= gs)
+            cost = ca.sum1(R * R * ca.DM(w))
+            better = ca.logic_and(ok, cost < best_cost)
+            best_u = ca.if_else(better, U, best_u)
+            best_cost = ca.if_else(better, cost, best_cost)
+        clipped = ca.fmin(ca.fmax(best_u, self.u_min), self.u_max)
+        return ca.if_else(inside, u_free, clipped)
+
     def solve_torch(self, nu: torch.Tensor, tol: float = 1e-9) -> torch.Tensor:
         """Batched ``nu`` (B, 4) → (B, 4); differentiable (piecewise linear in ν)."""
         dt = nu.dtype

@@ -23,19 +23,24 @@ def register(name: str):
 
 
 class _DFBCAdapter:
-    def __init__(self, params):
-        self.ctl = DFBC(params)
+    """DFBC for the harness: generated C by default (``compiled=False``: the numpy path), the
+    reference tabulated once per trajectory, as for NGTC."""
+
+    def __init__(self, params, compiled: bool = True):
+        from .trajectories import GridReference
+        self.ctl = DFBC(params).compiled() if compiled else DFBC(params)
+        self._reference = GridReference(lambda tr, t: tr.reference(t), params.dt)
 
     def reset(self):
         pass
 
     def control(self, x, t, traj):
-        return self.ctl.control(x, traj.reference(np.array(t)))
+        return self.ctl.control(x, self._reference(traj, t))
 
 
 @register("dfbc")
-def _dfbc(params: QuadParams, **_):
-    return _DFBCAdapter(params)
+def _dfbc(params: QuadParams, compiled: bool = True, **_):
+    return _DFBCAdapter(params, compiled)
 
 
 @register("nmpc")
@@ -45,10 +50,10 @@ def _nmpc(params: QuadParams, **_):
 
 
 @register("ngtc")
-def _ngtc(params: QuadParams, model: str = None, **_):
+def _ngtc(params: QuadParams, model: str = None, compiled: bool = True, **_):
     import os
     from .ngtc import load_ngtc
-    return load_ngtc(model or os.environ.get("NGTC_MODEL", "models/ngtc.pt"), params)
+    return load_ngtc(model or os.environ.get("NGTC_MODEL", "models/ngtc.pt"), params, compiled)
 
 
 def make_controller(name: str, params: QuadParams, **options):

@@ -23,7 +23,7 @@ from . import _xp as xp
 from .allocation import BoxAllocator
 from .params import QuadParams
 
-__all__ = ["DFBC", "DFBCGains", "REF_DIM", "quat_from_rotation", "quat_mul", "quat_conj"]
+__all__ = ["DFBC", "DFBCGains", "FastDFBC", "REF_DIM", "quat_from_rotation", "quat_mul", "quat_conj"]
 
 REF_DIM = 14
 
@@ -113,7 +113,7 @@ class DFBC:
         T = xp.dot(F, z_b)
         z_d = F / xp.norm(F)[..., None]
         zero = yaw * 0
-        y_c = xp.stack([-_sin(yaw), _cos(yaw), zero])
+        y_c = xp.stack([-xp.sin(yaw), xp.cos(yaw), zero])
         x_d = xp.cross(y_c, z_d)
         nx = xp.norm(x_d)[..., None]
         # guard ‖y_C × z_des‖ → 0 (z_des along y_C): keep the current body x projected
@@ -146,10 +146,43 @@ class DFBC:
         nu = self.wrench(x[None], r[None], None if a is None else np.asarray(a)[None])[0]
         return self.allocator.solve(nu)
 
+    def compiled(self) -> "FastDFBC":
+        """This controller as generated C (see :class:`FastDFBC`)."""
+        return FastDFBC(self)
 
-def _sin(a):
-    return torch.sin(a) if xp.is_torch(a) else np.sin(a)
 
+class FastDFBC:
+    """One DFBC instance evaluated by generated C: :meth:`DFBC.wrench` traced symbolically
+    (``quad._xp.Sym``) and :meth:`BoxAllocator.solve_symbolic`, compiled by :mod:`quad.codegen`.
 
-def _cos(a):
-    return torch.cos(a) if xp.is_torch(a) else np.cos(a)
+    Same contract as :class:`DFBC` for one instance: ``ctl(x (1, 17), r (1, ≥14), a (1, 3))`` →
+    u (1, 4), and ``control(x (17,), r (14,), a=None)`` → (4,). Agrees with the numpy path to
+    rounding (tested).
+    """
+
+    accepts_augmentation = True
+    supports_numpy = True
+
+    def __init__(self, dfbc: DFBC):
+        import casadi as ca
+
+        from .codegen import FastFunction
+        self.params, self.gains = dfbc.params, dfbc.gains
+        x, r, a = ca.SX.sym("x", 17), ca.SX.sym("r", REF_DIM), ca.SX.sym("a", 3)
+        nu = dfbc.wrench(xp.Sym(x), xp.Sym(r), xp.Sym(a)).sx
+        u = dfbc.allocator.solve_symbolic(nu)
+        self._f = FastFunction(ca.Function("dfbc_step", [x, r, a], [u]), "dfbc")
+        self.compiled = self._f.compiled
+        self._zero = np.zeros(3)
+
+    def control(self, x: np.ndarray, r: np.ndarray, a=None) -> np.ndarray:
+        return self._f(x, np.ravel(r)[:REF_DIM], self._zero if a is None else a)[0]
+
+    def __call__(self, x, r, a=None):
+        x, r = np.asarray(x), np.asarray(r)
+        if x.ndim == 2:
+            if x.shape[0] != 1:
+                raise ValueError("FastDFBC steps one instance; use DFBC for batches")
+            return self.control(x[0], r[0], None if a is None else np.asarray(a)[0])[None]
+        return self.control(x, r, a)
+

@@ -23,7 +23,7 @@ import torch
 
 from .params import QuadParams
 
-__all__ = ["STATE_DIM", "rotation_components", "rigid_body_rhs", "QuadDynamics", "hover_state"]
+__all__ = ["STATE_DIM", "rotation_components", "rigid_body_rhs", "QuadDynamics", "FastDynamics", "hover_state"]
 
 STATE_DIM = 17
 
@@ -156,3 +156,58 @@ class QuadDynamics:
         xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
         xn[6:10] /= np.sqrt(xn[6:10] @ xn[6:10])
         return xn
+
+    # -- symbolic (CasADi), for generated C -------------------------------------------------------
+    def step_symbolic(self, x, u_cmd):
+        """x (SX 17), u_cmd (SX 4) → x⁺ (SX 17): :meth:`step_numpy` as an expression, with the
+        parameters' constant external force and torque."""
+        import casadi as ca
+        fe, te = self._externals(None, None)
+        fe, te = [float(a) for a in fe], [float(a) for a in te]
+        u = ca.fmin(ca.fmax(u_cmd, 0.0), self.params.u_max)
+        if not self.motor_lag:
+            x = ca.vertcat(x[:13], u)
+        uc = [u[i] for i in range(4)]
+        h = self.dt
+
+        def f(z):
+            return ca.vertcat(*self._deriv([z[i] for i in range(STATE_DIM)], uc, fe, te))
+
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        q = xn[6:10]
+        return ca.vertcat(xn[:6], q / ca.sqrt(ca.dot(q, q)), xn[10:])
+
+    def compiled(self) -> "FastDynamics":
+        """This model's single-instance step as generated C (see :class:`FastDynamics`)."""
+        return FastDynamics(self)
+
+
+class FastDynamics:
+    """One-instance RK4 step of a :class:`QuadDynamics` as generated C (:mod:`quad.codegen`), with
+    the parameters' constant external force and torque. ``step(x, u, d=None)`` takes (17,) or
+    (1, 17) and answers in the same shape; agrees with :meth:`QuadDynamics.step_numpy` to rounding."""
+
+    state_dim, input_dim = STATE_DIM, 4
+    supports_numpy = True
+
+    def __init__(self, model: QuadDynamics):
+        import casadi as ca
+
+        from .codegen import FastFunction
+        self.params, self.dt = model.params, model.dt
+        x, u = ca.SX.sym("x", STATE_DIM), ca.SX.sym("u", 4)
+        self._f = FastFunction(ca.Function("quad_step", [x, u], [model.step_symbolic(x, u)]), "dynamics")
+        self.compiled = self._f.compiled
+
+    def step(self, x, u_cmd, d=None):
+        x = np.asarray(x)
+        xn = self._f(x, u_cmd)[0]
+        if x.ndim == 2:
+            if x.shape[0] != 1:
+                raise ValueError("FastDynamics steps one instance; use QuadDynamics for batches")
+            xn = xn[None]
+        return xn if d is None else xn + d

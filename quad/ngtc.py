@@ -75,6 +75,16 @@ class NGTCController:
     def lipschitz_bound(self):
         return self.operator.lipschitz_bound
 
+    def deploy(self, compiled: bool = True):
+        """One instance, numpy in and out (:meth:`youla.YoulaController.deploy`). With ``compiled``
+        the DFBC and the nominal model run as generated C (:mod:`quad.codegen`) — same equations,
+        same wiring, about 50× faster than their numpy path — and Q runs in its compiled stepper."""
+        if not compiled:
+            return self.youla.deploy()
+        fast = youla.YoulaController(_SplitReference(self.dfbc.compiled()), self.nominal.compiled(), self.operator,
+                                     features=self.youla.features)
+        return fast.deploy()
+
 
 class _SplitReference:
     """DFBC fed with the first 14 entries of the extended reference."""
@@ -89,27 +99,37 @@ class _SplitReference:
         return self.dfbc(x, r[:, :REF_DIM], a)
 
 
-class DeployedNGTC:
-    """Single-instance NGTC for the evaluation harness: ``control(x17, t, traj)``."""
+def ngtc_reference(traj, t: np.ndarray) -> np.ndarray:
+    """NGTC's extended reference rows (…, 14 + 79): the DFBC reference and the window features."""
+    return np.concatenate([traj.reference(t), reference_features(traj, t)], axis=-1)
 
-    def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0):
+
+class DeployedNGTC:
+    """Single-instance NGTC for the evaluation harness: ``control(x17, t, traj)``.
+
+    ``compiled``: DFBC and nominal model as generated C (default); the reference rows are
+    tabulated once per trajectory on the control grid (:class:`quad.trajectories.GridReference`).
+    """
+
+    def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0, compiled: bool = True):
+        from .trajectories import GridReference
         self.ctrl = NGTCController(q_model, params, output_scale)
         self.params = params
-        self._deployed = None
+        self._deployed = self.ctrl.deploy(compiled)
+        self._reference = GridReference(ngtc_reference, params.dt)
 
     def reset(self):
-        self._deployed = self.ctrl.youla.deploy()
+        self._deployed.reset()
 
     def control(self, x, t, traj):
-        r = np.concatenate([traj.reference(np.array(t)), reference_features(traj, np.array(t))])
-        return self._deployed(x, r)
+        return self._deployed(x, self._reference(traj, t))
 
 
-def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams()) -> DeployedNGTC:
+def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True) -> DeployedNGTC:
     """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
     from ren.io import from_payload, load_payload
     obj = load_payload(path)
     meta = obj.get("metadata", {}) if obj.get("kind") == "ngtc-training-checkpoint" else {}
     payload = obj["ren"]["ren"] if obj.get("kind") == "ngtc-training-checkpoint" else obj
     q = from_payload(payload, path).to(torch.float64)
-    return DeployedNGTC(q, params, float(meta.get("output_scale", 10.0)))
+    return DeployedNGTC(q, params, float(meta.get("output_scale", 10.0)), compiled)

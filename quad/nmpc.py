@@ -15,13 +15,7 @@ the system compiler once, cached outside the repository (``$NGTC_CACHE_DIR``, de
 """
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import shutil
-import subprocess
-import tempfile
-from pathlib import Path
 from typing import Optional
 
 import casadi as ca
@@ -54,11 +48,6 @@ def _quat_err(q, qr):
     z = w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1
     s = ca.sqrt(w * w + z * z + 1e-3)
     return ca.vertcat(w * x - y * z, w * y + x * z, z) / s
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get("NGTC_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "ngtc")
-    return Path(root) / "nmpc"
 
 
 class NMPC:
@@ -136,31 +125,10 @@ class NMPC:
         self.compiled = compile and not isinstance(self._fun, ca.Function) or getattr(self, "_is_external", False)
 
     def _compiled(self, fun: ca.Function):
-        cc = shutil.which(os.environ.get("CC", "gcc"))
-        if cc is None:
-            return fun
-        src_text = None
-        with tempfile.TemporaryDirectory() as tmp:
-            cwd = os.getcwd()
-            try:
-                os.chdir(tmp)
-                fun.generate("nmpc_rti.c", {"with_header": False})
-                src_text = Path("nmpc_rti.c").read_text()
-            finally:
-                os.chdir(cwd)
-        key = hashlib.sha256((src_text + ca.__version__).encode()).hexdigest()[:16]
-        target = _cache_dir() / key / "nmpc_rti.so"
-        if not target.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            src = target.parent / "nmpc_rti.c"
-            src.write_text(src_text)
-            tmp_so = target.parent / f".nmpc_rti.{os.getpid()}.so"
-            proc = subprocess.run([cc, "-O1", "-fPIC", "-shared", str(src), "-o", str(tmp_so)], capture_output=True, text=True)
-            if proc.returncode != 0:
-                return fun
-            os.replace(tmp_so, target)
-        self._is_external = True
-        return ca.external("nmpc_rti", str(target))
+        from .codegen import compile_casadi
+        ext, ok = compile_casadi(fun, "nmpc", flags=("-O1",))
+        self._is_external = ok
+        return ext
 
     # -- references ---------------------------------------------------------------------------
     def references(self, t: float, traj, q_now: np.ndarray) -> np.ndarray:

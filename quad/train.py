@@ -25,9 +25,9 @@ import youla
 
 from .ngtc import NGTCController, make_q, reference_features
 from .params import QuadParams
-from .trajectories import flat_state, lissajous
+from .trajectories import flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "build_dataset", "make_loss", "train", "main"]
+__all__ = ["NGTCTrainConfig", "build_dataset", "make_loss", "make_validation", "train", "main"]
 
 
 @dataclass
@@ -52,15 +52,71 @@ class NGTCTrainConfig:
     threads: int = 1
     max_ratio: float = 0.85       # feasibility filter of the training references
     drag_scale_max: float = 0.0   # 0: no drag in training (the paper); > 0: drag × U(0, max) per iteration
+    loop_fraction: float = 0.0    # share of the dataset drawn by quad.trajectories.random_loop (paper: 0)
+    validation: int = 0           # held-out references for model selection (0: none)
+    validate_every: int = 25      # iterations between validations
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
     """Reference tensors (N, T_total, 14 + 79) on the 100 Hz grid of each trajectory and the
     trajectories themselves (for initial states)."""
-    trajs = [lissajous(cfg.seed * 100_003 + i, params, max_ratio=cfg.max_ratio) for i in range(cfg.dataset)]
+    trajs = _draw_references(cfg, params, cfg.dataset, offset=0)
+    return trajs, _reference_tensor(trajs, params)
+
+
+def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offset: int):
+    """``count`` references, the last round(loop_fraction·count) of them random loops; ``offset``
+    shifts the seeds (the validation set uses seeds the training set never draws)."""
+    loops = int(round(cfg.loop_fraction * count))
+    base = cfg.seed * 100_003 + offset
+    return ([lissajous(base + i, params, max_ratio=cfg.max_ratio) for i in range(count - loops)]
+            + [random_loop(base + i, params, max_ratio=cfg.max_ratio) for i in range(loops)])
+
+
+def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
     t = np.arange(int(round(trajs[0].duration / params.dt)) + 1) * params.dt
     refs = np.stack([np.concatenate([tr.reference(t), reference_features(tr, t)], axis=1) for tr in trajs])
-    return trajs, torch.as_tensor(refs)
+    return torch.as_tensor(refs)
+
+
+VALIDATION_SEED_OFFSET = 50_000  # > any dataset size used: validation seeds never overlap training
+VALIDATION_CRASH_M = 5.0
+
+
+def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadParams):
+    """A held-out score for model selection, or None when ``cfg.validation`` is 0.
+
+    Full-length (10 s) closed loops from hover on ``cfg.validation`` references drawn like the
+    training set but with other seeds, in the evaluation's conditions (drag and motor lag in the
+    plant, no external force). Score: the mean over references of the position RMSE [m], a run
+    whose error exceeds 5 m (the harness's crash rule) counting as 5 m.
+    """
+    if cfg.validation <= 0:
+        return None
+    from .dynamics import QuadDynamics
+    trajs = _draw_references(cfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET)
+    refs = _reference_tensor(trajs, params).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([tr.initial_state(params) for tr in trajs]))
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+
+    def validate() -> float:
+        step = ctrl.youla.step_fn(torch.float64)
+        state = ctrl.youla.initial_state(len(trajs), torch.float64)
+        x = x0
+        sq = torch.zeros(len(trajs), dtype=torch.float64)
+        crashed = torch.zeros(len(trajs), dtype=torch.bool)
+        for t in range(refs.shape[1] - 1):
+            state, u = step(state, x, refs[:, t])
+            x = plant.step(x, u)
+            e = torch.linalg.norm(x[:, :3] - refs[:, t + 1, :3], dim=1)
+            crashed |= ~(e <= VALIDATION_CRASH_M)  # NaN counts as a crash
+            sq = sq + torch.where(crashed, torch.zeros_like(e), e) ** 2
+            # keep crashed rows finite (rows do not interact; this only avoids NaN warnings)
+            x = torch.where(crashed[:, None], x0, x)
+        rmse = torch.sqrt(sq / (refs.shape[1] - 1))
+        return float(torch.where(crashed, torch.full_like(rmse, VALIDATION_CRASH_M), rmse).mean())
+
+    return validate
 
 
 INPUT_WEIGHT = 0.1
@@ -146,9 +202,11 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     data_s = time.perf_counter() - t0
     tcfg = youla.TrainConfig(iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
                              checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed,
-                             progress=progress, lr_decay=cfg.lr_decay)
+                             progress=progress, lr_decay=cfg.lr_decay,
+                             validate_every=cfg.validate_every if cfg.validation > 0 else 0)
     trainer = youla.Trainer(ctrl.operator, make_loss(cfg, ctrl, trajs, refs, params), tcfg,
-                            metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s})
+                            metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s},
+                            validate=make_validation(cfg, ctrl, params))
     history = trainer.train()
     return trainer, history
 
@@ -171,10 +229,20 @@ def load_config(path: str) -> NGTCTrainConfig:
         if not ok or isinstance(v, bool) != (want is bool):
             raise ValueError(f"config {k} must be {want.__name__}, got {v!r}")
     cfg = NGTCTrainConfig(**raw)
-    positive = ("iterations", "batch", "horizon", "dataset", "lr", "grad_clip", "log_every", "threads")
+    positive = ("iterations", "batch", "horizon", "dataset", "lr", "grad_clip", "log_every", "threads", "validate_every")
     bad = [k for k in positive if getattr(cfg, k) <= 0]
-    if bad or cfg.dtype not in ("float32", "float64") or not (0 < cfg.max_ratio) or cfg.drag_scale_max < 0:
-        raise ValueError(f"config values out of range: {', '.join(bad) or 'dtype/max_ratio/drag_scale_max'}")
+    if cfg.dtype not in ("float32", "float64"):
+        bad.append("dtype")
+    if not 0 < cfg.max_ratio:
+        bad.append("max_ratio")
+    if cfg.drag_scale_max < 0:
+        bad.append("drag_scale_max")
+    if not 0 <= cfg.loop_fraction <= 1:
+        bad.append("loop_fraction")
+    if cfg.validation < 0:
+        bad.append("validation")
+    if bad:
+        raise ValueError(f"config values out of range: {', '.join(bad)}")
     if cfg.horizon + 2 > int(round(10.0 / 0.01)):
         raise ValueError("config horizon must be shorter than the 10 s references (≤ 998 steps)")
     return cfg
@@ -201,8 +269,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     trainer, history = train(cfg, progress=True)
     if trainer.rank == 0:
+        last = [h["loss"] for h in history if "loss" in h]
+        best = (f"; best validation {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "
+                f"({cfg.checkpoint_dir}/best.pt)" if trainer.best_iteration is not None else "")
         print(f"trained to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; "
-              f"last loss {history[-1]['loss']:.4g}; checkpoint {cfg.checkpoint_dir}/latest.pt")
+              f"last loss {last[-1] if last else float('nan'):.4g}; checkpoint {cfg.checkpoint_dir}/latest.pt{best}")
     if dist.is_initialized():
         dist.destroy_process_group()
     return 0

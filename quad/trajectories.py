@@ -13,10 +13,12 @@ from dataclasses import dataclass, field
 from typing import List, Tuple
 
 import numpy as np
+from scipy.special import erf as _erf
 
 from .params import QuadParams
 
-__all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "feasibility_ratio", "required_thrusts"]
+__all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "random_loop", "feasibility_ratio",
+           "required_thrusts", "GridReference"]
 
 
 @dataclass(frozen=True)
@@ -38,7 +40,7 @@ class Trajectory:
         t = np.asarray(t, dtype=np.float64)
         w, tau = self.omega, self.ramp
         E = np.exp(-(t / tau) ** 2)
-        erf = np.vectorize(math.erf)(t / tau) if np.ndim(t) else math.erf(float(t) / tau)
+        erf = _erf(t / tau)
         th0 = w * (t - tau * math.sqrt(math.pi) / 2 * erf)
         th1 = w * (1 - E)
         th2 = w * (2 * t / tau ** 2) * E
@@ -146,16 +148,54 @@ def lissajous(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1
     raise RuntimeError("no feasible Lissajous trajectory found")  # pragma: no cover
 
 
+def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1.1, duration: float = 10.0) -> Trajectory:
+    """A random closed loop — a circle or a Gerono figure-eight — in a random plane (horizontal,
+    vertical or tilted: ¼, ½, ¼), radius 2–8 m, speed 3–18 m/s, kept only if its peak required
+    rotor thrust is ≤ ``max_ratio``·u_max.
+
+    Not in the paper's training set: with A_z ≤ 3 m the paper's Lissajous ranges almost never ask
+    for inverted flight (measured: none of 256 draws at ratio ≤ 0.85 has a_z < −g), which the
+    vertical loop does. Heading along the velocity when the plane is within 25° of horizontal,
+    else fixed (the horizontal velocity of a steep loop changes sign).
+    """
+    g = np.random.default_rng(10_000_019 + seed)
+    for _ in range(1000):
+        tilt = [0.0, math.pi / 2, math.pi / 2, g.uniform(0.0, math.pi / 2)][int(g.integers(4))]
+        az = g.uniform(0.0, 2 * math.pi)
+        n = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
+        u = np.array([-math.sin(az), math.cos(az), 0.0])      # horizontal, in the plane
+        w = np.cross(n, u) * (1 if g.uniform() < 0.5 else -1)  # direction of travel
+        radius, speed = g.uniform(2.0, 8.0), g.uniform(3.0, 18.0)
+        eight = g.uniform() < 0.5
+        terms = []
+        for i in range(3):
+            if eight:  # R cos θ along u, (R/2) sin 2θ along w
+                terms.append(((radius * u[i], 1.0, math.pi / 2), (radius / 2 * w[i], 2.0, 0.0)))
+            else:      # R (cos θ u + sin θ w)
+                terms.append(((radius * math.hypot(u[i], w[i]), 1.0, math.atan2(u[i], w[i])),))
+        p0 = [sum(c * math.sin(ph) for c, _, ph in tt) for tt in terms]
+        omega = speed / (1.2 * radius if eight else radius)
+        kind = "figure-eight" if eight else "circle"
+        traj = Trajectory(f"loop_{seed}", tuple(terms), omega, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
+                          f"{kind} R {radius:.1f} m, {speed:.1f} m/s, plane tilt {math.degrees(tilt):.0f}°",
+                          "velocity" if tilt < math.radians(25) else "fixed")
+        if feasibility_ratio(traj, params) <= max_ratio:
+            return traj
+    raise RuntimeError("no feasible loop found")  # pragma: no cover
+
+
 def make_trajectory(name: str, params: QuadParams = QuadParams()) -> Trajectory:
-    """Look up a named trajectory; ``lissajous_<seed>`` draws the Lissajous of that seed."""
+    """Look up a named trajectory; ``lissajous_<seed>`` / ``loop_<seed>`` draw the random Lissajous /
+    loop of that seed."""
     if name in TRAJECTORIES:
         return TRAJECTORIES[name]
-    if name.startswith("lissajous_"):
-        try:
-            return lissajous(int(name.split("_", 1)[1]), params)
-        except ValueError:
-            pass
-    raise ValueError(f"unknown trajectory {name!r}; expected one of {', '.join(TRAJECTORIES)} or lissajous_<seed>")
+    for prefix, draw in (("lissajous_", lissajous), ("loop_", random_loop)):
+        if name.startswith(prefix):
+            try:
+                return draw(int(name.split("_", 1)[1]), params)
+            except ValueError:
+                pass
+    raise ValueError(f"unknown trajectory {name!r}; expected one of {', '.join(TRAJECTORIES)} or lissajous_<seed> or loop_<seed>")
 
 
 def required_thrusts(traj: Trajectory, params: QuadParams = QuadParams(), dt: float = 0.005, drag: bool = True) -> np.ndarray:
@@ -217,3 +257,28 @@ def flat_state(traj: Trajectory, t: float, params: QuadParams = QuadParams()) ->
     state[0:3], state[3:6], state[6:10] = s["p"][0], s["v"][0], q
     state[13:17] = np.clip(np.linalg.norm(F) / 4.0, 0.0, params.u_max)
     return state
+
+
+class GridReference:
+    """Reference rows of a trajectory on the control grid t_k = k·dt, computed once per trajectory.
+
+    A planner hands a controller its reference in advance; sampling the analytic trajectory anew
+    at every step costs ~40 µs of Python per call, more than a compiled controller step. The table
+    covers [0, duration]; times off the grid or outside it are sampled directly.
+
+    ``rows(traj, t (n,)) -> (n, d)`` makes the rows, e.g. ``lambda tr, t: tr.reference(t)``.
+    """
+
+    def __init__(self, rows, dt: float):
+        self.rows, self.dt = rows, float(dt)
+        self._traj, self._table = None, None
+
+    def __call__(self, traj: Trajectory, t: float) -> np.ndarray:
+        if traj is not self._traj:
+            n = int(round(traj.duration / self.dt)) + 1
+            self._table = np.ascontiguousarray(self.rows(traj, np.arange(n) * self.dt))
+            self._traj = traj
+        k = int(round(t / self.dt))
+        if 0 <= k < len(self._table) and abs(t - k * self.dt) <= 1e-9:
+            return self._table[k]
+        return self.rows(traj, np.array([float(t)]))[0]

@@ -115,3 +115,70 @@ def test_feasibility_ratios_separate_feasible_and_infeasible():
 def test_lissajous_respects_the_filter_and_is_reproducible():
     a, b = lissajous(3), lissajous(3)
     assert a == b and feasibility_ratio(a) <= 1.1
+
+
+def test_random_loops_respect_the_filter_start_at_hover_and_include_inverted_flight():
+    from quad.trajectories import random_loop
+    inverted = 0
+    t = np.linspace(0, 10, 1001)
+    for seed in range(12):
+        tr = random_loop(seed, max_ratio=0.85)
+        assert tr == random_loop(seed, max_ratio=0.85) and feasibility_ratio(tr) <= 0.85
+        s = tr.sample(t)
+        assert np.allclose(s["p"][0], [0, 0, 2]) and np.allclose(s["v"][0], 0)
+        inverted += bool((s["a"][:, 2] < -P.gravity).any())
+    assert inverted >= 1  # the point of the family: the Lissajous ranges almost never need it
+
+
+def test_grid_reference_table_equals_direct_sampling_on_and_off_the_grid():
+    from quad.trajectories import GridReference
+    traj = TRAJECTORIES["lemniscate_inf"]
+    table = GridReference(lambda tr, t: tr.reference(t), P.dt)
+    for t in (0.0, 0.01 * 371, 9.99, 10.0, 0.0137, 12.5):
+        assert np.array_equal(table(traj, t), traj.reference(np.array([t]))[0])
+    other = TRAJECTORIES["hor_loop"]
+    assert np.array_equal(table(other, 1.0), other.reference(np.array([1.0]))[0])  # new trajectory, new table
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.floats(0.0, 3.0))
+def test_generated_c_dfbc_and_model_agree_with_the_numpy_path(seed, spread):
+    """Random states (tumbling, inverted, saturating wrenches included) and random a_Q: the traced
+    generated C must give the numpy answer to rounding, on the same active set of the allocation."""
+    dfbc, model = DFBC(P), QuadDynamics(P, drag=False, motor_lag=True)
+    fast_dfbc, fast_model = _fast_pair()
+    g = np.random.default_rng(seed)
+    traj = TRAJECTORIES[["hor_loop_inf", "ver_loop", "lemniscate_inf"][seed % 3]]
+    r = traj.reference(np.array(g.uniform(0, 10)))
+    x = traj.initial_state(P) + spread * g.normal(size=17)
+    x[0:3] = r[0:3] + spread * g.normal(size=3)
+    x[6:10] /= np.linalg.norm(x[6:10])
+    x[13:17] = np.clip(x[13:17], 0, P.u_max)
+    a = 5 * spread * g.normal(size=3)
+    u_np, u_c = dfbc.control(x, r, a), fast_dfbc.control(x, r, a)
+    assert np.allclose(u_c, u_np, rtol=0, atol=1e-9 * P.u_max), (u_c, u_np)
+    assert np.allclose(fast_model.step(x, u_np), model.step_numpy(x, u_np), rtol=0, atol=1e-12)
+
+
+_FAST = {}
+
+
+def _fast_pair():
+    if not _FAST:
+        _FAST["pair"] = (DFBC(P).compiled(), QuadDynamics(P, drag=False, motor_lag=True).compiled())
+    return _FAST["pair"]
+
+
+def test_generated_c_allocation_reaches_saturated_active_sets():
+    """The wrenches above must actually saturate rotors, or the agreement says nothing about the
+    81-set selection in generated C."""
+    fast, _ = _fast_pair()
+    dfbc = DFBC(P)
+    x = hover_state(P)
+    saturated = 0
+    for a in ([0, 0, 40.0], [30.0, 0, 0], [0, -30.0, -5.0], [0, 0, -9.0]):
+        r = np.zeros(14)
+        u_c, u_np = fast.control(x, r, np.array(a)), dfbc.control(x, r, np.array(a))
+        assert np.allclose(u_c, u_np, atol=1e-9)
+        saturated += bool(np.any((u_np <= 0) | (u_np >= P.u_max)))
+    assert saturated >= 2

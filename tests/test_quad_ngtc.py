@@ -49,10 +49,11 @@ def test_surprise_is_exactly_zero_when_the_plant_is_the_nominal_model():
             x = plant.step(x, u)
 
 
-def test_zero_output_operator_reduces_ngtc_to_dfbc_exactly():
-    ngtc = DeployedNGTC(make_q(0, dtype=torch.float64), P)
+@pytest.mark.parametrize("compiled", [False, True])
+def test_zero_output_operator_reduces_ngtc_to_dfbc_exactly(compiled):
+    ngtc = DeployedNGTC(make_q(0, dtype=torch.float64), P, compiled=compiled)
     ngtc.reset()
-    dfbc = DFBC(P)
+    dfbc = DFBC(P).compiled() if compiled else DFBC(P)
     traj = TRAJECTORIES["lemniscate"]
     dyn = QuadDynamics(P)
     x = traj.initial_state(P)
@@ -94,3 +95,38 @@ def test_shipped_configs_load():
     from quad.train import load_config
     for name in ("ngtc.json", "ngtc_paper.json", "ngtc_drag.json", "ngtc_smoke.json"):
         load_config(str(ROOT / "configs" / name))
+
+
+def test_compiled_deployment_matches_the_numpy_youla_path():
+    q = _random_q(3)
+    ctrl = NGTCController(q, P)
+    slow, fast = ctrl.deploy(compiled=False), ctrl.deploy(compiled=True)
+    traj = TRAJECTORIES["ver_loop"]
+    dyn = QuadDynamics(P)
+    x = traj.initial_state(P)
+    for k in range(120):
+        t = k * P.dt
+        r = np.concatenate([traj.reference(np.array(t)), reference_features(traj, np.array(t))])
+        u_s, u_f = slow(x, r), fast(x, r)
+        assert np.allclose(u_f, u_s, rtol=0, atol=1e-9), k
+        x = dyn.step_numpy(x, u_s)
+    assert np.linalg.norm(x[:3] - traj.sample(np.array(120 * P.dt))["p"]) < 1.0  # it flew
+
+
+def test_training_keeps_the_best_validated_checkpoint_and_it_certifies(tmp_path):
+    cfg = {"iterations": 4, "batch": 2, "horizon": 10, "dataset": 4, "checkpoint_dir": str(tmp_path / "run"),
+           "checkpoint_every": 2, "validation": 2, "validate_every": 2, "loop_fraction": 0.5, "log_every": 1}
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps(cfg))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = subprocess.run([sys.executable, "-m", "quad.train", "--config", str(path)], capture_output=True, text=True,
+                         env=env, cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    hist = json.loads((tmp_path / "run" / "history.json").read_text())
+    vals = {h["iteration"]: h["validation"] for h in hist if "validation" in h}
+    assert set(vals) == {2, 4} and all(np.isfinite(v) and v >= 0 for v in vals.values())
+    best = torch.load(tmp_path / "run" / "best.pt", weights_only=True)
+    assert best["iteration"] == min(vals, key=vals.get) and best["best_validation"] == min(vals.values())
+    rc = subprocess.run([sys.executable, "-m", "verify.certify", str(tmp_path / "run" / "best.pt"), "--quiet"],
+                        env=env, cwd=ROOT, capture_output=True, text=True).returncode
+    assert rc == 0

@@ -228,3 +228,33 @@ def test_trained_pendulum_example_beats_base_and_stays_certified(tmp_path, capsy
     assert aug <= 0.8 * base, (base, aug)
     ren.save(operator.ren, tmp_path / "q.pt")
     assert certify_main([str(tmp_path / "q.pt"), "--quiet"]) == 0
+
+
+def test_trainer_keeps_the_best_validated_module_across_resume(tmp_path):
+    """Scores 3, 1, 2, 5 at iterations 2, 4, 6, 8: best.pt must hold iteration 4 before and after a
+    resume, and its weights must be those of iteration 4 (not a later, worse iterate)."""
+    torch.manual_seed(0)
+    op = youla.RENOperator(ren.LipschitzREN(2, 3, 4, 1, gamma=1.0, seed=0, dtype=torch.float64))
+    scores = iter([3.0, 1.0, 2.0, 5.0])
+    snapshots = {}
+
+    def validate():
+        snapshots[trainer.iteration] = {k: v.clone() for k, v in op.state_dict().items()}
+        return next(scores)
+
+    def loss(it, gen):
+        return sum((p ** 2).sum() for p in op.parameters())
+
+    cfg = youla.TrainConfig(iterations=4, lr=1e-2, checkpoint_every=2, checkpoint_dir=str(tmp_path), progress=False,
+                            validate_every=2)
+    trainer = youla.Trainer(op, loss, cfg, validate=validate)
+    trainer.train()
+    cfg.iterations = 8
+    trainer = youla.Trainer(op, loss, cfg, validate=validate)
+    trainer.train()
+    assert trainer.best_validation == 1.0 and trainer.best_iteration == 4
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert best["iteration"] == 4
+    for k, v in snapshots[4].items():
+        assert torch.equal(best["model"][k], v)
+    assert [h.get("validation") for h in trainer.history if "validation" in h] == [3.0, 1.0, 2.0, 5.0]

@@ -29,6 +29,7 @@ class TrainConfig:
     seed: int = 0
     progress: bool = True
     lr_decay: float = 1.0  # multiplicative per iteration (1.0: constant)
+    validate_every: int = 0  # 0: never; else run ``validate`` every that many iterations
 
 
 class Trainer:
@@ -39,11 +40,20 @@ class Trainer:
     ``python -m verify.certify <dir>/latest.pt`` certifies the operator being trained. If a
     checkpoint exists, training resumes from it. Under torch.distributed (``torchrun``), gradients
     are averaged across processes and only rank 0 logs and writes.
+
+    ``validate() -> float`` (lower is better), called every ``config.validate_every`` iterations
+    and at the end, scores the module on held-out data; the score goes into the log and the
+    best-scoring module is kept as ``<dir>/best.pt`` (same format as ``latest.pt``), so the
+    model can be chosen on data the gradient never saw rather than on the last iterate.
     """
 
-    def __init__(self, module: nn.Module, loss_fn: Callable, config: TrainConfig, metadata: Optional[dict] = None):
+    def __init__(self, module: nn.Module, loss_fn: Callable, config: TrainConfig, metadata: Optional[dict] = None,
+                 validate: Optional[Callable[[], float]] = None):
         self.module, self.loss_fn, self.cfg = module, loss_fn, config
         self.metadata = metadata or {}
+        self.validate = validate
+        self.best_validation = math.inf
+        self.best_iteration = None
         self.opt = torch.optim.Adam(module.parameters(), lr=config.lr)
         self.sched = torch.optim.lr_scheduler.ExponentialLR(self.opt, gamma=config.lr_decay)
         self.history: list = []
@@ -71,9 +81,10 @@ class Trainer:
                 "model": {k: v.detach().cpu() for k, v in self.module.state_dict().items()},
                 "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
                 "history": self.history, "rng": self.gen.get_state(), "config": asdict(self.cfg),
-                "metadata": self.metadata, "ren": rens}
+                "metadata": self.metadata, "ren": rens,
+                "best_validation": self.best_validation, "best_iteration": self.best_iteration}
 
-    def save(self, path: Optional[Path] = None) -> Optional[Path]:
+    def save(self, path: Optional[Path] = None, write_history: bool = True) -> Optional[Path]:
         path = path or self._path()
         if path is None or self.rank != 0:
             return None
@@ -81,7 +92,8 @@ class Trainer:
         tmp = path.with_suffix(".tmp")
         torch.save(self.state(), tmp)
         os.replace(tmp, path)  # never leave a half-written checkpoint
-        (path.parent / "history.json").write_text(json.dumps(self.history))
+        if write_history:
+            (path.parent / "history.json").write_text(json.dumps(self.history))
         return path
 
     def resume(self) -> bool:
@@ -95,7 +107,27 @@ class Trainer:
         self.history = list(ck["history"])
         self.iteration = int(ck["iteration"])
         self.gen.set_state(ck["rng"])
+        self.best_validation = float(ck.get("best_validation", math.inf))
+        self.best_iteration = ck.get("best_iteration")
         return True
+
+    def _run_validation(self):
+        """Score the module; log it; keep ``best.pt`` when it improves (rank 0 writes)."""
+        was_training = self.module.training
+        self.module.eval()
+        with torch.no_grad():
+            score = float(self.validate())
+        self.module.train(was_training)
+        if self.history and self.history[-1]["iteration"] == self.iteration:
+            self.history[-1]["validation"] = score
+        else:
+            self.history.append({"iteration": self.iteration, "validation": score})
+        if math.isfinite(score) and score < self.best_validation:
+            self.best_validation, self.best_iteration = score, self.iteration
+            path = self._path()
+            if path is not None:
+                self.save(path.parent / "best.pt", write_history=False)
+        return score
 
     def _average_gradients(self):
         if self.world == 1:
@@ -128,15 +160,24 @@ class Trainer:
             self.opt.step()
             self.sched.step()
             self.iteration += 1
-            if self.iteration % self.cfg.log_every == 0 or self.iteration == self.cfg.iterations:
+            validating = (self.validate is not None and self.cfg.validate_every
+                          and self.iteration % self.cfg.validate_every == 0)
+            if self.iteration % self.cfg.log_every == 0 or self.iteration == self.cfg.iterations or validating:
                 self.history.append({"iteration": self.iteration, "loss": loss_value, "grad_norm": gnorm,
                                      "wall_s": time.perf_counter() - t_start})
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss_value:.4g}")
+            if validating:
+                score = self._run_validation()
+                if bar is not None:
+                    bar.set_postfix(loss=f"{loss_value:.4g}", val=f"{score:.4g}")
             if self.cfg.checkpoint_every and self.iteration % self.cfg.checkpoint_every == 0:
                 self.save()
         if bar is not None:
             bar.close()
+        if self.validate is not None and not any(h["iteration"] == self.iteration and "validation" in h
+                                                 for h in self.history):
+            self._run_validation()
         self.save()
         return self.history

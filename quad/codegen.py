@@ -1,0 +1,90 @@
+"""CasADi functions as fast single-instance numpy callables: generated C compiled with the system
+C compiler (cached outside the repository), called through CasADi's buffer interface.
+
+The expressions come from the same Python code as the numpy and torch paths (``quad._xp.Sym``
+traces :mod:`quad.dfbc`; :mod:`quad.dynamics` is written on components), so there is one
+implementation of each idea and generated C is only a faster way to evaluate it. Without a
+compiler (or with ``NGTC_NO_CODEGEN=1``) the same functions run in CasADi's SX virtual machine.
+
+Cache: ``$NGTC_CACHE_DIR`` or ``~/.cache/ngtc``, one folder per hash of the generated source.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["cache_dir", "compile_casadi", "FastFunction"]
+
+
+def cache_dir(kind: str) -> Path:
+    root = os.environ.get("NGTC_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "ngtc")
+    return Path(root) / kind
+
+
+def compile_casadi(fun, kind: str = "codegen", flags: Sequence[str] = ("-O2",)):
+    """``fun`` (casadi.Function) as an external function from generated, compiled C; ``(fun, False)``
+    if no C compiler is found, code generation is disabled or compilation fails.
+
+    Returns ``(function, compiled: bool)``.
+    """
+    import casadi as ca
+    cc = shutil.which(os.environ.get("CC", "gcc"))
+    if cc is None or os.environ.get("NGTC_NO_CODEGEN") == "1":
+        return fun, False
+    name = fun.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            fun.generate(f"{name}.c", {"with_header": False})
+            src_text = Path(f"{name}.c").read_text()
+        finally:
+            os.chdir(cwd)
+    key = hashlib.sha256((src_text + ca.__version__ + " ".join(flags)).encode()).hexdigest()[:16]
+    target = cache_dir(kind) / key / f"{name}.so"
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        src = target.parent / f"{name}.c"
+        src.write_text(src_text)
+        tmp_so = target.parent / f".{name}.{os.getpid()}.so"
+        proc = subprocess.run([cc, *flags, "-fPIC", "-shared", str(src), "-o", str(tmp_so)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            return fun, False
+        os.replace(tmp_so, target)  # atomic: concurrent builders never see a partial library
+    return ca.external(name, str(target)), True
+
+
+class FastFunction:
+    """A CasADi function with dense vector inputs and outputs as ``f(*arrays) -> tuple of arrays``.
+
+    Calls go through ``Function.buffer`` (about 1 µs of overhead, against tens of µs for a call
+    with DM conversion). Outputs are fresh copies. ``compiled`` says whether generated C runs.
+    """
+
+    def __init__(self, fun, kind: str = "codegen", compile: bool = True):
+        import casadi as ca
+        outs = [ca.densify(o) for o in fun.call(fun.sx_in())] if fun.is_a("SXFunction") else None
+        if outs is not None:
+            fun = ca.Function(fun.name(), fun.sx_in(), outs, fun.name_in(), fun.name_out())
+        self.fun, self.compiled = compile_casadi(fun, kind) if compile else (fun, False)
+        self._in = [np.zeros(self.fun.nnz_in(i)) for i in range(self.fun.n_in())]
+        self._out = [np.zeros(self.fun.nnz_out(i)) for i in range(self.fun.n_out())]
+        self._buf, self._trigger = self.fun.buffer()
+        for i, a in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out):
+            self._buf.set_res(i, memoryview(a))
+
+    def __call__(self, *args):
+        for dst, src in zip(self._in, args):
+            dst[:] = np.ravel(src)
+        self._trigger()
+        return tuple(o.copy() for o in self._out)
