@@ -28,7 +28,7 @@ comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
-# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~15 min on 2 cores.
+# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~30 min on 2 cores.
 reproduce: $(STAMP)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories lissajous --lissajous-count 30 \
@@ -37,6 +37,7 @@ reproduce: $(STAMP)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories circle_fig3 --mismatch force_15N_window \
 		--crash-error 30 --out results/fig3/fig3.json
 	$(PY) -m quad.experiments contraction --controllers $(subst nmpc$(comma),,$(CTRLS)) --out results/contraction/contraction.json
+	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) benchmarks/bench_quad.py
 
 # The shipped NGTC model: ~40 min on one core here (configs/ngtc.json); resumable.

@@ -70,27 +70,47 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
 
 
 def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 100, seed: int = 0,
-                        ngtc_log: str = "models/ngtc_training_log.json") -> dict:
-    """Train the end-to-end policy with and without a curriculum on NGTC's rollouts and loss; compare
-    loss curves and the fraction of diverged rollouts with NGTC's own training log."""
+                        dataset: int = 256) -> dict:
+    """NGTC against an end-to-end policy (with and without a curriculum), trained here with one
+    loss, one dataset and one disturbance sampler, so only the policy class differs.
+
+    Every learner: Lissajous references (NGTC's training set, seed ``seed``), rollouts of
+    ``horizon`` steps of the nominal plant from the flat state, a random constant force < 20 N per
+    rollout, the log cost of :mod:`quad.train` with no gradient from diverged rollouts. The
+    curriculum ramps horizon and force magnitude up over the first half. Logged: loss curve,
+    fraction of diverged rollouts (cost > 1) at the start and at the end, wall time.
+    """
     import torch
     import youla
     from .baselines import EndToEndPolicy
     from .dynamics import QuadDynamics
+    from .ngtc import NGTCController, make_q
     from .params import QuadParams
     from .train import DIVERGED, LOSS_SCALE, NGTCTrainConfig, _stage_cost, build_dataset
     from .trajectories import flat_state
     torch.set_num_threads(1)
     P = QuadParams()
-    cfg = NGTCTrainConfig(batch=batch, horizon=horizon, dataset=256, seed=seed)
+    cfg = NGTCTrainConfig(batch=batch, horizon=horizon, dataset=dataset, seed=seed)
     trajs, refs = build_dataset(cfg, P)
     plant = QuadDynamics(P, drag=False, motor_lag=True)
+
+    def e2e(policy):
+        return lambda: (None, lambda state, x, r: (None, policy(x, r[:, :14])))
+
+    def ngtc(ctrl):
+        return lambda: (ctrl.youla.initial_state(batch, torch.float32), ctrl.youla.step_fn(torch.float32))
+
+    q = make_q(seed, cfg.gamma, torch.float32)
+    ngtc_ctrl = NGTCController(q, P, cfg.output_scale)
+    learners = (("end_to_end", EndToEndPolicy(P, seed=seed), False, None),
+                ("end_to_end_curriculum", EndToEndPolicy(P, seed=seed), True, None),
+                ("ngtc", ngtc_ctrl.operator, False, ngtc(ngtc_ctrl)))
     out = {}
-    for name, curriculum in (("end_to_end", False), ("end_to_end_curriculum", True)):
-        policy = EndToEndPolicy(P, seed=seed)
+    for name, module, curriculum, make_step in learners:
+        make_step = make_step or e2e(module)
         diverged = []
 
-        def loss(it, gen, policy=policy, curriculum=curriculum, diverged=diverged):
+        def loss(it, gen, curriculum=curriculum, diverged=diverged, make_step=make_step):
             frac = min(1.0, (it + 1) / (0.5 * iterations)) if curriculum else 1.0
             H = max(10, int(horizon * frac))
             idx = torch.randint(0, len(trajs), (batch,), generator=gen)
@@ -99,9 +119,10 @@ def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 1
             x = torch.as_tensor(np.stack([flat_state(trajs[i], s * P.dt, P) for i, s in zip(idx.tolist(), start.tolist())])).float()
             d = torch.randn(batch, 3, generator=gen)
             f = d / d.norm(dim=1, keepdim=True) * torch.rand(batch, 1, generator=gen) * cfg.force_max * frac
+            state, step = make_step()
             total = 0.0
             for t in range(H):
-                u = policy(x, r[:, t])
+                state, u = step(state, x, r[:, t])
                 x = plant.step(x, u, f_ext=f)
                 total = total + _stage_cost(x, u, r[:, t + 1], P)
             c = total / H
@@ -110,15 +131,12 @@ def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 1
             soft = torch.log1p(c / LOSS_SCALE)
             return (ok * soft + (1 - ok) * soft.detach()).mean()
 
-        tr = youla.Trainer(policy, loss, youla.TrainConfig(iterations=iterations, lr=2e-3, grad_clip=10.0, log_every=5,
+        tr = youla.Trainer(module, loss, youla.TrainConfig(iterations=iterations, lr=2e-3, grad_clip=10.0, log_every=5,
                                                            checkpoint_every=0, progress=False, seed=seed))
         hist = tr.train()
-        out[name] = {"loss": [(h["iteration"], h["loss"]) for h in hist], "diverged_fraction_last20": float(np.mean(diverged[-20:])),
+        out[name] = {"loss": [(h["iteration"], h["loss"]) for h in hist if "loss" in h],
+                     "diverged_fraction_last20": float(np.mean(diverged[-20:])),
                      "diverged_fraction_first20": float(np.mean(diverged[:20])), "wall_s": hist[-1]["wall_s"]}
-    p = Path(ngtc_log)
-    if p.exists():
-        h = json.loads(p.read_text())
-        out["ngtc"] = {"loss": [(r["iteration"], r["loss"]) for r in h if r["iteration"] <= iterations]}
     return out
 
 

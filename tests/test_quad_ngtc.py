@@ -130,3 +130,12 @@ def test_training_keeps_the_best_validated_checkpoint_and_it_certifies(tmp_path)
     rc = subprocess.run([sys.executable, "-m", "verify.certify", str(tmp_path / "run" / "best.pt"), "--quiet"],
                         env=env, cwd=ROOT, capture_output=True, text=True).returncode
     assert rc == 0
+
+
+def test_learning_with_prior_trains_all_three_learners_on_one_loss():
+    from quad.experiments import learning_with_prior
+    res = learning_with_prior(iterations=5, batch=2, horizon=10, dataset=3)
+    assert set(res) == {"end_to_end", "end_to_end_curriculum", "ngtc"}
+    for v in res.values():
+        assert v["loss"] and all(np.isfinite(l) for _, l in v["loss"])
+        assert 0.0 <= v["diverged_fraction_last20"] <= 1.0
