@@ -12,6 +12,12 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
   (p_ref(t+τ) − p_ref(t))/5 m and v_ref(t+τ)/10 m/s [78], plus ψ̇_ref/5 [1]. The reference is
   state-independent and bounded, so Q's input stays bounded and the contraction argument holds.
 - The certified Lipschitz bound of a_Q with respect to the scaled features is s_out · γ.
+- Optional thrust-aware attenuation (``attenuate=True``): a_Q enters DFBC as
+  min(1, ‖a_ref + g e_z‖/g) · a_Q. DFBC turns a_Q into an attitude change of about ‖a_Q‖/‖F/m‖,
+  so near the top of a fast vertical loop (‖a_ref + g e_z‖ ≈ 2.5 m/s²) an unattenuated a_Q tilts
+  the thrust four times more than at hover (measured: the torque saturates and the vehicle
+  tumbles). The factor depends on the reference only and is ≤ 1: Q's certificate and the
+  Lipschitz bound s_out · γ (per fixed reference) are unchanged.
 """
 from __future__ import annotations
 
@@ -59,12 +65,13 @@ class NGTCController:
     The reference handed to the controller is r = [DFBC reference (14), window features (79)].
     """
 
-    def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0):
-        self.params = params
+    def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0,
+                 attenuate: bool = False):
+        self.params, self.attenuate = params, attenuate
         self.dfbc = DFBC(params)
         self.nominal = QuadDynamics(params, drag=False, motor_lag=True)
         self.operator = youla.RENOperator(q_model, output_scale=output_scale)
-        base = _SplitReference(self.dfbc)
+        base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
 
         def features(surprise, r):
             return xp.cat([surprise * xp.const(1.0 / SURPRISE_SCALE, surprise), r[:, REF_DIM:]], axis=1)
@@ -81,21 +88,26 @@ class NGTCController:
         same wiring, about 50× faster than their numpy path — and Q runs in its compiled stepper."""
         if not compiled:
             return self.youla.deploy()
-        fast = youla.YoulaController(_SplitReference(self.dfbc.compiled()), self.nominal.compiled(), self.operator,
-                                     features=self.youla.features)
+        fast = youla.YoulaController(_SplitReference(self.dfbc.compiled(), self.youla.base.attenuation_g),
+                                     self.nominal.compiled(), self.operator, features=self.youla.features)
         return fast.deploy()
 
 
 class _SplitReference:
-    """DFBC fed with the first 14 entries of the extended reference."""
+    """DFBC fed with the first 14 entries of the extended reference; with ``attenuation_g`` set,
+    a_Q is scaled by min(1, ‖a_ref + g e_z‖/g) (see the module docstring)."""
 
     accepts_augmentation = True
     supports_numpy = True
 
-    def __init__(self, dfbc):
-        self.dfbc = dfbc
+    def __init__(self, dfbc, attenuation_g=None):
+        self.dfbc, self.attenuation_g = dfbc, attenuation_g
 
     def __call__(self, x, r, a=None):
+        if a is not None and self.attenuation_g is not None:
+            g = self.attenuation_g
+            thrust = xp.norm(r[:, 6:9] + xp.const([0.0, 0.0, g], r)) / g
+            a = a * xp.where(thrust < 1.0, thrust, thrust * 0 + 1.0)[:, None]
         return self.dfbc(x, r[:, :REF_DIM], a)
 
 
@@ -111,9 +123,10 @@ class DeployedNGTC:
     tabulated once per trajectory on the control grid (:class:`quad.trajectories.GridReference`).
     """
 
-    def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0, compiled: bool = True):
+    def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0, compiled: bool = True,
+                 attenuate: bool = False):
         from .trajectories import GridReference
-        self.ctrl = NGTCController(q_model, params, output_scale)
+        self.ctrl = NGTCController(q_model, params, output_scale, attenuate)
         self.params = params
         self._deployed = self.ctrl.deploy(compiled)
         self._reference = GridReference(ngtc_reference, params.dt)
@@ -132,4 +145,5 @@ def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), c
     meta = obj.get("metadata", {}) if obj.get("kind") == "ngtc-training-checkpoint" else {}
     payload = obj["ren"]["ren"] if obj.get("kind") == "ngtc-training-checkpoint" else obj
     q = from_payload(payload, path).to(torch.float64)
-    return DeployedNGTC(q, params, float(meta.get("output_scale", 10.0)), compiled)
+    attenuate = bool(meta.get("config", {}).get("attenuate", False))
+    return DeployedNGTC(q, params, float(meta.get("output_scale", 10.0)), compiled, attenuate)

@@ -55,6 +55,7 @@ class NGTCTrainConfig:
     loop_fraction: float = 0.0    # share of the dataset drawn by quad.trajectories.random_loop (paper: 0)
     validation: int = 0           # held-out references for model selection (0: none)
     validate_every: int = 25      # iterations between validations
+    attenuate: bool = False       # thrust-aware attenuation of a_Q (quad.ngtc; paper: no)
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -196,7 +197,7 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     torch.set_num_threads(cfg.threads)
     params = QuadParams()
     q = make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
-    ctrl = NGTCController(q, params, cfg.output_scale)
+    ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
     t0 = time.perf_counter()
     trajs, refs = build_dataset(cfg, params)
     data_s = time.perf_counter() - t0

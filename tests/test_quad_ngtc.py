@@ -139,3 +139,18 @@ def test_learning_with_prior_trains_all_three_learners_on_one_loss():
     for v in res.values():
         assert v["loss"] and all(np.isfinite(l) for _, l in v["loss"])
         assert 0.0 <= v["diverged_fraction_last20"] <= 1.0
+
+
+def test_thrust_aware_attenuation_scales_a_q_by_the_reference_thrust_only():
+    from quad.ngtc import _SplitReference
+    dfbc = DFBC(P)
+    base = _SplitReference(dfbc, P.gravity)
+    x = np.tile(TRAJECTORIES["ver_loop"].initial_state(P), (3, 1))
+    r = np.zeros((3, 93))
+    r[:, 6:9] = [[0, 0, 0], [0, 0, -0.75 * P.gravity], [3.0, 0, 5.0]]  # ‖a + g‖/g = 1, 0.25, > 1
+    a = np.array([[1.0, -2.0, 0.5]] * 3)
+    u = base(x, r, a)
+    for i, factor in enumerate([1.0, 0.25, 1.0]):
+        assert np.allclose(u[i], dfbc(x[i:i + 1], r[i:i + 1, :14], factor * a[i:i + 1])[0], atol=1e-12)
+    fast = _SplitReference(dfbc.compiled(), P.gravity)
+    assert np.allclose(fast(x[1:2], r[1:2], a[1:2]), u[1:2], atol=1e-9)
