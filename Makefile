@@ -40,7 +40,7 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) benchmarks/bench_quad.py
 
-# The shipped NGTC model: ~40 min on one core here (configs/ngtc.json); resumable.
+# The shipped NGTC model: ~65 min on one core here (configs/ngtc.json; ships runs/ngtc/best.pt); resumable.
 train: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc.json
 

@@ -91,10 +91,19 @@ def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     assert len(err) == 1 and err[0].startswith("error:")
 
 
-def test_shipped_configs_load():
+def test_shipped_configs_load_and_the_model_config_is_the_make_train_config():
     from quad.train import load_config
-    for name in ("ngtc.json", "ngtc_paper.json", "ngtc_drag.json", "ngtc_smoke.json"):
-        load_config(str(ROOT / "configs" / name))
+    for path in sorted((ROOT / "configs").glob("*.json")):
+        load_config(str(path))
+    shipped = json.loads((ROOT / "models" / "ngtc_config.json").read_text())
+    assert shipped == json.loads((ROOT / "configs" / "ngtc.json").read_text())
+    from dataclasses import asdict
+
+    from quad.train import NGTCTrainConfig
+    # fields added after the run started take their defaults (the behaviour the run had)
+    meta = {**asdict(NGTCTrainConfig()), **torch.load(ROOT / "models" / "ngtc.pt", weights_only=True)["metadata"]["config"]}
+    assert {k: v for k, v in meta.items() if k != "checkpoint_dir"} == \
+        {k: v for k, v in load_config(str(ROOT / "configs" / "ngtc.json")).__dict__.items() if k != "checkpoint_dir"}
 
 
 def test_compiled_deployment_matches_the_numpy_youla_path():
