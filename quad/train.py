@@ -27,7 +27,7 @@ from .ngtc import NGTCController, make_q, reference_features
 from .params import QuadParams
 from .trajectories import flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "build_dataset", "make_loss", "make_validation", "train", "main"]
+__all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "make_loss", "make_validation", "train", "main"]
 
 
 @dataclass
@@ -56,6 +56,9 @@ class NGTCTrainConfig:
     validation: int = 0           # held-out references for model selection (0: none)
     validate_every: int = 25      # iterations between validations
     attenuate: bool = False       # thrust-aware attenuation of a_Q (quad.ngtc; paper: no)
+    low_thrust_fraction: float = 0.0  # share of each batch whose window reaches ‖a_ref + g‖ < low_thrust_level
+    low_thrust_level: float = 4.0     # m/s²: near free fall, the rotors sit at their lower bound
+    init_from: str = ""           # start Q from this checkpoint's REN (fine-tuning); "" = fresh init
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -161,17 +164,45 @@ def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype
     return (ok * soft + (1 - ok) * soft.detach()).mean()
 
 
+def window_sampler(cfg: NGTCTrainConfig, refs: torch.Tensor, params: QuadParams):
+    """``sample(gen) -> (idx, start)``: which reference and which start step for each rollout.
+
+    Uniform over references and start steps, except that the first round(low_thrust_fraction·batch)
+    rollouts are drawn among windows whose reference reaches a specific thrust ‖a_ref + g e_z‖ below
+    ``low_thrust_level`` (near free fall, where the rotors sit at their lower bound and NGTC was
+    seen to crash).
+    """
+    n_refs, n_start = refs.shape[0], refs.shape[1] - cfg.horizon - 1
+    g_vec = torch.tensor([0.0, 0.0, params.gravity], dtype=refs.dtype)
+    low = torch.linalg.norm(refs[:, :, 6:9] + g_vec, dim=2) < cfg.low_thrust_level          # (N, T)
+    csum = torch.cat([torch.zeros(n_refs, 1, dtype=torch.long), low.long().cumsum(1)], dim=1)
+    # start s is hard when a step in [s, s + horizon] is low-thrust
+    hard = ((csum[:, cfg.horizon + 1:cfg.horizon + 1 + n_start] - csum[:, :n_start]) > 0).nonzero()
+    n_hard = int(round(cfg.low_thrust_fraction * cfg.batch)) if len(hard) else 0
+
+    def sample(gen):
+        idx = torch.randint(0, n_refs, (cfg.batch,), generator=gen)
+        start = torch.randint(0, n_start, (cfg.batch,), generator=gen)
+        if n_hard:
+            pick = hard[torch.randint(0, len(hard), (n_hard,), generator=gen)]
+            idx, start = idx.clone(), start.clone()
+            idx[:n_hard], start[:n_hard] = pick[:, 0], pick[:, 1]
+        return idx, start
+
+    return sample
+
+
 def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
     from dataclasses import replace
 
     from .dynamics import QuadDynamics
     plant = QuadDynamics(params, drag=False, motor_lag=True)
     dtype = getattr(torch, cfg.dtype)
-    T_total = refs.shape[1]
+
+    sample_windows = window_sampler(cfg, refs, params)
 
     def loss(it, gen):
-        idx = torch.randint(0, len(trajs), (cfg.batch,), generator=gen)
-        start = torch.randint(0, T_total - cfg.horizon - 1, (cfg.batch,), generator=gen)
+        idx, start = sample_windows(gen)
         r = torch.stack([refs[i, s:s + cfg.horizon + 1] for i, s in zip(idx.tolist(), start.tolist())]).to(dtype)
         x0 = torch.as_tensor(np.stack([flat_state(trajs[i], s * params.dt, params)
                                        for i, s in zip(idx.tolist(), start.tolist())])).to(dtype)
@@ -197,6 +228,11 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     torch.set_num_threads(cfg.threads)
     params = QuadParams()
     q = make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
+    if cfg.init_from:
+        from ren.io import from_payload, load_payload
+        obj = load_payload(cfg.init_from)
+        start = from_payload(obj["ren"]["ren"] if obj.get("kind") == "ngtc-training-checkpoint" else obj, cfg.init_from)
+        q.load_state_dict({k: v.to(getattr(torch, cfg.dtype)) for k, v in start.state_dict().items()})
     ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
     t0 = time.perf_counter()
     trajs, refs = build_dataset(cfg, params)
@@ -240,6 +276,10 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("drag_scale_max")
     if not 0 <= cfg.loop_fraction <= 1:
         bad.append("loop_fraction")
+    if not 0 <= cfg.low_thrust_fraction <= 1 or cfg.low_thrust_level <= 0:
+        bad.append("low_thrust_fraction/low_thrust_level")
+    if cfg.init_from and not Path(cfg.init_from).is_file():
+        bad.append(f"init_from (no file {cfg.init_from})")
     if cfg.validation < 0:
         bad.append("validation")
     if bad:

@@ -163,3 +163,31 @@ def test_thrust_aware_attenuation_scales_a_q_by_the_reference_thrust_only():
         assert np.allclose(u[i], dfbc(x[i:i + 1], r[i:i + 1, :14], factor * a[i:i + 1])[0], atol=1e-12)
     fast = _SplitReference(dfbc.compiled(), P.gravity)
     assert np.allclose(fast(x[1:2], r[1:2], a[1:2]), u[1:2], atol=1e-9)
+
+
+def test_low_thrust_windows_are_sampled_where_the_reference_nears_free_fall():
+    from quad.train import NGTCTrainConfig, build_dataset, window_sampler
+    cfg = NGTCTrainConfig(batch=16, horizon=50, dataset=8, loop_fraction=0.5, max_ratio=1.1, low_thrust_fraction=0.5)
+    trajs, refs = build_dataset(cfg, P)
+    specific = np.linalg.norm(refs[:, :, 6:9].numpy() + [0, 0, P.gravity], axis=2)
+    assert (specific < cfg.low_thrust_level).any()  # else the test says nothing
+    idx, start = window_sampler(cfg, refs, P)(torch.Generator().manual_seed(0))
+    for k, (i, s) in enumerate(zip(idx.tolist(), start.tolist())):
+        assert 0 <= s and s + cfg.horizon + 1 <= refs.shape[1]
+        if k < 8:
+            assert specific[i, s:s + cfg.horizon + 1].min() < cfg.low_thrust_level
+
+
+def test_fine_tuning_starts_from_the_given_checkpoint(tmp_path):
+    from quad.train import load_config, train
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps({"iterations": 1, "batch": 2, "horizon": 10, "dataset": 2, "lr": 1e-12,
+                                "checkpoint_dir": str(tmp_path / "run"), "init_from": str(ROOT / "models" / "ngtc.pt")}))
+    trainer, _ = train(load_config(str(path)), progress=False)
+    shipped = torch.load(ROOT / "models" / "ngtc.pt", weights_only=True)["model"]
+    for k, v in trainer.module.state_dict().items():
+        assert torch.allclose(v.double(), shipped[k].double(), atol=1e-6), k
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"init_from": str(tmp_path / "missing.pt")}))
+    with pytest.raises(ValueError, match="init_from"):
+        load_config(str(bad))
