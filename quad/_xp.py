@@ -92,12 +92,17 @@ def is_sym(x) -> bool:
     return isinstance(x, Sym)
 
 
+def _sym_vertcat(xs):
+    """stack and cat of Sym columns are both a vertical concatenation (one instance, last axis)."""
+    import casadi as ca
+    return Sym(ca.vertcat(*[Sym._raw(x) for x in xs]))
+
+
 def stack(xs, axis=-1):
     if is_torch(xs[0]):
         return torch.stack(xs, dim=axis)
     if any(is_sym(x) for x in xs):
-        import casadi as ca
-        return Sym(ca.vertcat(*[Sym._raw(x) for x in xs]))
+        return _sym_vertcat(xs)
     return np.stack(xs, axis=axis)
 
 
@@ -164,6 +169,5 @@ def cat(xs, axis=-1):
     if is_torch(xs[0]):
         return torch.cat(xs, dim=axis)
     if any(is_sym(x) for x in xs):
-        import casadi as ca
-        return Sym(ca.vertcat(*[Sym._raw(x) for x in xs]))
+        return _sym_vertcat(xs)
     return np.concatenate(xs, axis=axis)

@@ -23,6 +23,8 @@ from typing import List
 
 import numpy as np
 
+from ren.errors import RENFileError
+
 __all__ = ["run_one", "evaluate", "main", "CRASH_ERROR_M"]
 
 CRASH_ERROR_M = 5.0
@@ -212,9 +214,13 @@ def main(argv=None) -> int:
             if not Path(args.ngtc_model).is_file():
                 raise ValueError(f"{args.ngtc_model}: no such NGTC checkpoint")
             os.environ["NGTC_MODEL"] = args.ngtc_model
-        if "ngtc" in ctrls and not Path(os.environ.get("NGTC_MODEL", "models/ngtc.pt")).is_file():
-            raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
-    except ValueError as exc:
+        if "ngtc" in ctrls:
+            model = os.environ.get("NGTC_MODEL", "models/ngtc.pt")
+            if not Path(model).is_file():
+                raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
+            from .ngtc import load_q
+            load_q(model)  # an unusable or wrong-size file fails here, in one line, not inside a worker
+    except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)

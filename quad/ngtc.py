@@ -138,12 +138,23 @@ class DeployedNGTC:
         return self._deployed(x, self._reference(traj, t))
 
 
-def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True) -> DeployedNGTC:
-    """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
+def load_q(path: str):
+    """(Q, training metadata) from a training checkpoint or a ``ren.save`` file (metadata ``{}``).
+    Raises :class:`ren.errors.RENFileError` for unusable files, ValueError for a REN of other sizes."""
     from ren.io import from_payload, load_payload
     obj = load_payload(path)
-    meta = obj.get("metadata", {}) if obj.get("kind") == "ngtc-training-checkpoint" else {}
-    payload = obj["ren"]["ren"] if obj.get("kind") == "ngtc-training-checkpoint" else obj
-    q = from_payload(payload, path).to(torch.float64)
+    is_checkpoint = obj.get("kind") == "ngtc-training-checkpoint"
+    q = from_payload(obj["ren"]["ren"] if is_checkpoint else obj, path)
+    sizes = (q.input_dim, q.state_dim, q.hidden_dim, q.output_dim)
+    if not isinstance(q, ren.LipschitzREN) or sizes != (FEATURE_DIM, 32, 256, 3):
+        raise ValueError(f"{path}: NGTC's Q must be a LipschitzREN of sizes ({FEATURE_DIM}, 32, 256, 3), "
+                         f"got {type(q).__name__} {sizes}")
+    return q, (obj.get("metadata", {}) if is_checkpoint else {})
+
+
+def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True) -> DeployedNGTC:
+    """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
+    q, meta = load_q(path)
+    q = q.to(torch.float64)
     attenuate = bool(meta.get("config", {}).get("attenuate", False))
     return DeployedNGTC(q, params, float(meta.get("output_scale", 10.0)), compiled, attenuate)

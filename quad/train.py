@@ -23,7 +23,7 @@ import torch
 
 import youla
 
-from .ngtc import NGTCController, make_q, reference_features
+from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import flat_state, lissajous, random_loop
 
@@ -229,9 +229,7 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     params = QuadParams()
     q = make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
     if cfg.init_from:
-        from ren.io import from_payload, load_payload
-        obj = load_payload(cfg.init_from)
-        start = from_payload(obj["ren"]["ren"] if obj.get("kind") == "ngtc-training-checkpoint" else obj, cfg.init_from)
+        start, _ = load_q(cfg.init_from)
         q.load_state_dict({k: v.to(getattr(torch, cfg.dtype)) for k, v in start.state_dict().items()})
     ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
     t0 = time.perf_counter()
@@ -278,8 +276,12 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("loop_fraction")
     if not 0 <= cfg.low_thrust_fraction <= 1 or cfg.low_thrust_level <= 0:
         bad.append("low_thrust_fraction/low_thrust_level")
-    if cfg.init_from and not Path(cfg.init_from).is_file():
-        bad.append(f"init_from (no file {cfg.init_from})")
+    if cfg.init_from:
+        from ren.errors import RENFileError
+        try:
+            load_q(cfg.init_from)
+        except (RENFileError, ValueError) as exc:
+            bad.append(f"init_from ({exc})")
     if cfg.validation < 0:
         bad.append("validation")
     if bad:

@@ -191,3 +191,22 @@ def test_fine_tuning_starts_from_the_given_checkpoint(tmp_path):
     bad.write_text(json.dumps({"init_from": str(tmp_path / "missing.pt")}))
     with pytest.raises(ValueError, match="init_from"):
         load_config(str(bad))
+
+
+@pytest.mark.parametrize("kind", ["wrong_size", "garbage", "missing"])
+def test_unusable_q_files_get_one_line_and_exit_2_from_train_and_evaluate(tmp_path, capsys, kind):
+    import ren
+    from quad.evaluate import main as evaluate_main
+    from quad.train import main as train_main
+    path = tmp_path / "q.pt"
+    if kind == "wrong_size":
+        ren.save(ren.LipschitzREN(4, 3, 5, 2, gamma=1.0), path)
+    elif kind == "garbage":
+        path.write_text("not a model")
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"init_from": str(path)}))
+    assert train_main(["--config", str(cfg)]) == 2
+    assert evaluate_main(["--controllers", "ngtc", "--trajectories", "hor_loop", "--ngtc-model", str(path),
+                          "--out", str(tmp_path / "out.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error:") for line in err)
