@@ -1,12 +1,16 @@
 """Train NGTC's operator Q by analytic policy gradient: ``python -m quad.train --config CONFIG``.
 
-Batched differentiable closed-loop rollouts (torch) of the nominal quadrotor (no drag) under NGTC
-on Lissajous references drawn with the paper's ranges and feasibility filter, with a random constant
+Batched differentiable closed-loop rollouts (torch) of the nominal quadrotor (no drag, or drag scaled
+by U(0, ``drag_scale_max``)) under NGTC on Lissajous references drawn with the paper's ranges and
+feasibility filter — plus a ``loop_fraction`` of random loops — with a random constant
 external force (|f| < 20 N) and torque (|μ| < 0.1 N·m) per rollout, varied by 20 % Gaussian noise
 per step. Loss: the NMPC stage cost on position, velocity, body rates and rotor thrusts (weights of
 :class:`quad.nmpc.NMPCWeights`, divided by 1000). Checkpoints, resume and the loss log come from
 :class:`youla.Trainer`; under ``torchrun`` (gloo on CPU, nccl on GPU) gradients are averaged over
 processes. The checkpoint holds the REN payload, so ``python -m verify.certify`` certifies it.
+With ``validation`` > 0 the module is scored on held-out references every ``validate_every``
+iterations and the best is kept as ``best.pt`` (:func:`make_validation`); ``init_from`` fine-tunes
+a given checkpoint; ``low_thrust_fraction`` oversamples near-free-fall windows (:func:`window_sampler`).
 """
 from __future__ import annotations
 
