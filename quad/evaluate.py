@@ -17,6 +17,7 @@ import math
 import os
 import sys
 import time
+import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import List
@@ -78,6 +79,12 @@ def _run_star(args):
     return run_one(*args)
 
 
+def _one_thread():
+    # runs are independent and the pool already uses every worker: one thread each avoids oversubscription
+    import torch
+    torch.set_num_threads(1)
+
+
 def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[str], workers: int = 1,
              progress: bool = True, keep_traces: bool = False, crash_error: float = CRASH_ERROR_M) -> list:
     jobs = [(c, tr, m, keep_traces, crash_error) for m in mismatches for tr in trajectories for c in controllers]
@@ -92,7 +99,10 @@ def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[s
             if bar:
                 bar.update(1)
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawn, not fork: a fork after torch has started its OpenMP pool in this process deadlocks
+        # the children in gomp barriers (seen with OMP_NUM_THREADS unset)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_one_thread) as pool:
             for rec in pool.map(_run_star, jobs, chunksize=1):
                 results.append(rec)
                 if bar:

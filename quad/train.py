@@ -63,6 +63,7 @@ class NGTCTrainConfig:
     low_thrust_fraction: float = 0.0  # share of each batch whose window reaches ‖a_ref + g‖ < low_thrust_level
     low_thrust_level: float = 4.0     # m/s²: near free fall, the rotors sit at their lower bound
     init_from: str = ""           # start Q from this checkpoint's REN (fine-tuning); "" = fresh init
+    lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -130,6 +131,10 @@ def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadPara
 INPUT_WEIGHT = 0.1
 LOSS_SCALE = 0.05
 DIVERGED = 1.0
+LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as out of control
+LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
+LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
+LOST_RULES = ("drop", "truncate")
 
 
 def _stage_cost(x, u, r, params):
@@ -150,21 +155,51 @@ def _stage_cost(x, u, r, params):
             + INPUT_WEIGHT * ((u - u_ref) ** 2).sum(1)) / 1000.0
 
 
-def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype):
-    """Closed loop over refs (B, T, 93) with per-step external force/torque (B, T, 3); returns the loss."""
+def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype, lost_rule: str = "drop",
+            per_rollout: bool = False):
+    """Closed loop over refs (B, T, 93) with per-step external force/torque (B, T, 3); returns the loss
+    (or, with ``per_rollout``, the (B,) mean stage costs and the (B,) steps spent in control).
+
+    What a rollout that loses control contributes (``lost_rule``):
+
+    * ``"drop"`` — its whole cost, but no gradient, once its mean stage cost exceeds ``DIVERGED``.
+    * ``"truncate"`` — control counts as lost at the first step with a position error above
+      ``LOST_ERROR_M`` or a body rate above ``LOST_RATE``; stage costs up to and including that step
+      keep their gradient, every later step costs the constant ``LOST_COST`` (no gradient), and the
+      lost row is held at its last in-control state, so its chaotic remainder never enters the gradient. The hard cases
+      then still teach Q what led to the loss.
+    """
     step = ctrl.youla.step_fn(dtype)
     state = ctrl.youla.initial_state(x0.shape[0], dtype)
     x, total = x0, 0.0
+    alive = torch.ones(x0.shape[0], dtype=torch.bool)
+    in_control = torch.zeros(x0.shape[0], dtype=dtype)
     for t in range(refs.shape[1] - 1):
         state, u = step(state, x, refs[:, t])
-        x = plant.step(x, u, f_ext=f_ext[:, t], tau_ext=tau_ext[:, t])
-        total = total + _stage_cost(x, u, refs[:, t + 1], params)
-    per_rollout = total / (refs.shape[1] - 1)
-    # log(1 + c/c0) per rollout, and no gradient from rollouts that lost control (cost > DIVERGED):
-    # a tumbling quadrotor is chaotic and its gradient is noise that swamps the batch (measured: with
-    # them, autograd and finite differences disagreed in sign; without, they agree)
-    ok = (per_rollout.detach() < DIVERGED).to(per_rollout.dtype)
-    soft = torch.log1p(per_rollout / LOSS_SCALE)
+        x_next = plant.step(x, u, f_ext=f_ext[:, t], tau_ext=tau_ext[:, t])
+        c = _stage_cost(x_next, u, refs[:, t + 1], params)
+        if lost_rule == "truncate":
+            total = total + torch.where(alive, c, torch.full_like(c, LOST_COST))
+            in_control = in_control + alive.to(dtype)
+            with torch.no_grad():
+                e = torch.linalg.norm(x_next[:, :3] - refs[:, t + 1, :3], dim=1)
+                alive = alive & (e <= LOST_ERROR_M) & (torch.linalg.norm(x_next[:, 10:13], dim=1) <= LOST_RATE)
+            # a lost row keeps its last in-control state: finite, and cut from the gradient
+            x = torch.where(alive[:, None], x_next, x.detach())
+        else:
+            x = x_next
+            total = total + c
+            in_control = in_control + 1
+    mean_cost = total / (refs.shape[1] - 1)
+    if per_rollout:
+        return mean_cost, in_control
+    soft = torch.log1p(mean_cost / LOSS_SCALE)
+    if lost_rule == "truncate":
+        return soft.mean()
+    # no gradient from rollouts that lost control (cost > DIVERGED): a tumbling quadrotor is chaotic
+    # and its gradient is noise that swamps the batch (measured: with them, autograd and finite
+    # differences disagreed in sign; without, they agree)
+    ok = (mean_cost.detach() < DIVERGED).to(mean_cost.dtype)
     return (ok * soft + (1 - ok) * soft.detach()).mean()
 
 
@@ -223,7 +258,7 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
             k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
             sim = QuadDynamics(replace(params, drag=tuple(k * d for d in params.drag), drag_h=k * params.drag_h),
                                drag=True, motor_lag=True)
-        return rollout(ctrl, sim, x0, r, f, tau, params, dtype)
+        return rollout(ctrl, sim, x0, r, f, tau, params, dtype, cfg.lost_rule)
 
     return loss
 
@@ -280,6 +315,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("loop_fraction")
     if not 0 <= cfg.low_thrust_fraction <= 1 or cfg.low_thrust_level <= 0:
         bad.append("low_thrust_fraction/low_thrust_level")
+    if cfg.lost_rule not in LOST_RULES:
+        bad.append(f"lost_rule (one of {', '.join(LOST_RULES)})")
     if cfg.init_from:
         from ren.errors import RENFileError
         try:

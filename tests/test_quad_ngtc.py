@@ -210,3 +210,41 @@ def test_unusable_q_files_get_one_line_and_exit_2_from_train_and_evaluate(tmp_pa
                           "--out", str(tmp_path / "out.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error:") for line in err)
+
+
+def test_truncated_rollouts_keep_exactly_the_gradient_of_their_in_control_prefix():
+    from quad.train import LOSS_SCALE, LOST_COST, _reference_tensor, rollout
+    from quad.trajectories import flat_state
+    ctrl = NGTCController(_random_q(5), P)
+    traj, T = TRAJECTORIES["hor_loop"], 60
+    refs = _reference_tensor([traj], P)[:, 100:100 + T].repeat(2, 1, 1)
+    x0 = torch.as_tensor(np.stack([flat_state(traj, 1.0, P)] * 2))
+    f = torch.zeros(2, T, 3)
+    f[1, :, 0] = 120.0  # row 1 is blown away: more than twice the vehicle's thrust
+    tau = torch.zeros(2, T, 3)
+    plant = QuadDynamics(P, drag=False, motor_lag=True)
+    args = (ctrl, plant, x0, refs, f.double(), tau.double(), P, torch.float64)
+    _, steps = rollout(*args, "truncate", per_rollout=True)
+    k = [int(s) for s in steps]
+    assert k[0] == T - 1 and 0 < k[1] < T - 1  # one row stays in control, the other is lost mid-window
+    params = list(ctrl.operator.parameters())
+    loss = rollout(*args, "truncate")
+    grad = torch.autograd.grad(loss, params)
+    # the same loss composed by hand: each row's cost over its in-control steps only, then LOST_COST per step
+    composed = 0.0
+    for row in range(2):
+        sub = (ctrl, plant, x0[row:row + 1], refs[row:row + 1, :k[row] + 1], f[row:row + 1].double(),
+               tau[row:row + 1].double(), P, torch.float64)
+        prefix_mean, _ = rollout(*sub, "drop", per_rollout=True)
+        total = prefix_mean * k[row] + (T - 1 - k[row]) * LOST_COST
+        composed = composed + torch.log1p(total / (T - 1) / LOSS_SCALE).sum() / 2
+    grad_ref = torch.autograd.grad(composed, params)
+    assert torch.allclose(loss, composed, rtol=1e-12)
+    assert all(torch.isfinite(g).all() for g in grad)
+    assert sum(float(g.abs().sum()) for g in grad) > 0
+    for g, h in zip(grad, grad_ref):
+        assert torch.allclose(g, h, rtol=1e-9, atol=1e-12)
+    # the drop rule gives the lost row no gradient at all; truncation keeps its prefix
+    drop_lost = torch.autograd.grad(rollout(*(a[1:2] if torch.is_tensor(a) and a.dim() and a.shape[0] == 2 else a
+                                              for a in args), "drop"), params, allow_unused=True)
+    assert all(g is None or float(g.abs().max()) == 0.0 for g in drop_lost)

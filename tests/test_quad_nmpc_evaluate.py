@@ -67,6 +67,23 @@ def test_evaluate_command_writes_json_markdown_and_plots(tmp_path, capsys):
     assert (tmp_path / "hor_loop_none.png").exists()
 
 
+def test_parallel_workers_finish_when_the_parent_has_started_torch_threads(tmp_path):
+    # regression: forked workers deadlocked in OpenMP barriers once the parent had run torch with
+    # several threads (OMP_NUM_THREADS unset, as outside the Makefile)
+    import os
+    import subprocess
+    import sys
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = tmp_path / "p.json"
+    code = ("import torch, sys; torch.set_num_threads(2); torch.linalg.cholesky(torch.eye(300, dtype=torch.float64)); "
+            "torch.tril(torch.ones(2000, 2000)); from quad.evaluate import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.run([sys.executable, "-c", code, "--controllers", "dfbc,ngtc", "--trajectories", "hor_loop,ver_loop",
+                           "--out", str(out), "--workers", "2", "--quiet", "--no-plots"],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert len(json.loads(out.read_text())["runs"]) == 4
+
+
 @pytest.mark.parametrize("args", [["--controllers", "pid"], ["--trajectories", "spiral"], ["--mismatch", "wind"],
                                   ["--workers", "0"]])
 def test_evaluate_rejects_bad_names_with_one_line(tmp_path, capsys, args):
