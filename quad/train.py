@@ -63,6 +63,8 @@ class NGTCTrainConfig:
     low_thrust_fraction: float = 0.0  # share of each batch whose window reaches ‖a_ref + g‖ < low_thrust_level
     low_thrust_level: float = 4.0     # m/s²: near free fall, the rotors sit at their lower bound
     init_from: str = ""           # start Q from this checkpoint's REN (fine-tuning); "" = fresh init
+    infeasible_fraction: float = 0.0  # share of the dataset drawn as infeasible loops (thrust ratio 1.1 … below)
+    infeasible_max_ratio: float = 1.4
     lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
 
 
@@ -76,10 +78,13 @@ def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
 def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offset: int):
     """``count`` references, the last round(loop_fraction·count) of them random loops; ``offset``
     shifts the seeds (the validation set uses seeds the training set never draws)."""
-    loops = int(round(cfg.loop_fraction * count))
+    hard = int(round(cfg.infeasible_fraction * count))
+    loops = int(round(cfg.loop_fraction * (count - hard)))
     base = cfg.seed * 100_003 + offset
-    return ([lissajous(base + i, params, max_ratio=cfg.max_ratio) for i in range(count - loops)]
-            + [random_loop(base + i, params, max_ratio=cfg.max_ratio) for i in range(loops)])
+    return ([lissajous(base + i, params, max_ratio=cfg.max_ratio) for i in range(count - hard - loops)]
+            + [random_loop(base + i, params, max_ratio=cfg.max_ratio) for i in range(loops)]
+            + [random_loop(base + 1_000_000 + i, params, max_ratio=cfg.infeasible_max_ratio, min_ratio=INFEASIBLE_RATIO)
+               for i in range(hard)])
 
 
 def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
@@ -135,6 +140,7 @@ LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as 
 LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
 LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
 LOST_RULES = ("drop", "truncate")
+INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
 
 
 def _stage_cost(x, u, r, params):
@@ -311,6 +317,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("max_ratio")
     if cfg.drag_scale_max < 0:
         bad.append("drag_scale_max")
+    if not 0 <= cfg.infeasible_fraction <= 1 or (cfg.infeasible_fraction > 0 and cfg.infeasible_max_ratio <= INFEASIBLE_RATIO + 0.05):
+        bad.append("infeasible_fraction/infeasible_max_ratio")
     if not 0 <= cfg.loop_fraction <= 1:
         bad.append("loop_fraction")
     if not 0 <= cfg.low_thrust_fraction <= 1 or cfg.low_thrust_level <= 0:

@@ -148,10 +148,12 @@ def lissajous(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1
     raise RuntimeError("no feasible Lissajous trajectory found")  # pragma: no cover
 
 
-def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1.1, duration: float = 10.0) -> Trajectory:
+def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1.1, duration: float = 10.0,
+                min_ratio: float = 0.0) -> Trajectory:
     """A random closed loop — a circle or a Gerono figure-eight — in a random plane (horizontal,
     vertical or tilted: ¼, ½, ¼), radius 2–8 m, speed 3–18 m/s, kept only if its peak required
-    rotor thrust is ≤ ``max_ratio``·u_max.
+    rotor thrust is ≤ ``max_ratio``·u_max (and ≥ ``min_ratio``·u_max: with ``min_ratio`` > 1 the
+    loop is infeasible, like the starred trajectories of Table II).
 
     Not in the paper's training set: with A_z ≤ 3 m the paper's Lissajous ranges almost never ask
     for inverted flight (measured: none of 256 draws at ratio ≤ 0.85 has a_z < −g), which the
@@ -179,9 +181,9 @@ def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float =
         traj = Trajectory(f"loop_{seed}", tuple(terms), omega, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
                           f"{kind} R {radius:.1f} m, {speed:.1f} m/s, plane tilt {math.degrees(tilt):.0f}°",
                           "velocity" if tilt < math.radians(25) else "fixed")
-        if feasibility_ratio(traj, params) <= max_ratio:
+        if min_ratio <= feasibility_ratio(traj, params) <= max_ratio:
             return traj
-    raise RuntimeError("no feasible loop found")  # pragma: no cover
+    raise RuntimeError(f"no loop with a thrust ratio in [{min_ratio}, {max_ratio}] found")  # pragma: no cover
 
 
 def make_trajectory(name: str, params: QuadParams = QuadParams()) -> Trajectory:

@@ -81,7 +81,8 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
     assert cert.returncode == 0 and cert.stdout.startswith("certified")
 
 
-@pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json"])
+@pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json",
+                                  '{"lost_rule": "ignore"}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}'])
 def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     from quad.train import main as train_main
     cfg = tmp_path / "cfg.json"
@@ -248,3 +249,15 @@ def test_truncated_rollouts_keep_exactly_the_gradient_of_their_in_control_prefix
     drop_lost = torch.autograd.grad(rollout(*(a[1:2] if torch.is_tensor(a) and a.dim() and a.shape[0] == 2 else a
                                               for a in args), "drop"), params, allow_unused=True)
     assert all(g is None or float(g.abs().max()) == 0.0 for g in drop_lost)
+
+
+def test_infeasible_training_loops_really_exceed_the_rotor_limit():
+    from quad.train import INFEASIBLE_RATIO, NGTCTrainConfig, _draw_references
+    from quad.trajectories import feasibility_ratio
+    cfg = NGTCTrainConfig(max_ratio=1.1, loop_fraction=0.5, infeasible_fraction=0.5, infeasible_max_ratio=1.3)
+    trajs = _draw_references(cfg, P, 8, offset=0)
+    ratios = [feasibility_ratio(t, P) for t in trajs]
+    assert all(r <= 1.1 for r in ratios[:4]) and all(INFEASIBLE_RATIO <= r <= 1.3 for r in ratios[4:])
+    assert [t.name.split("_")[0] for t in trajs] == ["lissajous"] * 2 + ["loop"] * 6
+    held_out = _draw_references(cfg, P, 8, offset=50_000)
+    assert not {t.description for t in trajs} & {t.description for t in held_out}
