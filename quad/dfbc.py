@@ -5,7 +5,8 @@
 3. R_des from heading ψ_ref: x_des ∝ y_C × z_des, y_C = [−sin ψ, cos ψ, 0]
 4. tilt-prioritised attitude law (Brescianini & D'Andrea): q_e = q⁻¹ ⊗ q_des = (w, x, y, z),
    Ω_att = 2/√(w² + z²) · diag(k_xy, k_xy, k_z) · [w x − y z, w y + x z, sgn(w) z]
-5. rate feed-forward from jerk: h = (m/T)(j − (z_B·j) z_B), Ω_ff = [−h·y_B, h·x_B, ψ̇ (e_z·z_B)]
+5. rate feed-forward from jerk: h = (m/T)(j − (z_B·j) z_B), Ω_ff = [−h·y_B, h·x_B, ψ̇ (e_z·z_B)],
+   with T floored at ``FF_THRUST_FLOOR``·m·g
 6. rate loop: τ = J K_Ω (Ω_att + Ω_ff − Ω) + Ω × JΩ
 7. exact box-QP allocation (:class:`quad.allocation.BoxAllocator`).
 
@@ -26,6 +27,9 @@ from .params import QuadParams
 __all__ = ["DFBC", "DFBCGains", "FastDFBC", "REF_DIM", "quat_from_rotation", "quat_mul", "quat_conj"]
 
 REF_DIM = 14
+
+
+FF_THRUST_FLOOR = 0.25  # fraction of m·g: the thrust below which the rate feed-forward stops growing
 
 
 @dataclass(frozen=True)
@@ -126,7 +130,11 @@ class DFBC:
         scale = 2.0 / xp.where(nrm > 1e-6, nrm, nrm * 0 + 1e-6)  # guard: 180° tilt error
         om_att = xp.stack([scale * k.k_xy * (ew * ex - ey * ez), scale * k.k_xy * (ew * ey + ex * ez),
                            scale * k.k_z * xp.sign_neg_at_zero(ew) * ez])
-        T_safe = xp.where(T > 1e-3, T, T * 0 + 1e-3)
+        # the flatness rate feed-forward m/T·j⊥ is singular as T → 0: below a quarter of the hover
+        # thrust it uses that floor (with the former 1e-3 N floor it reached ~10³ rad/s in near-free-fall
+        # phases of Lissajous references and tumbled NGTC: measured, README)
+        t_min = FF_THRUST_FLOOR * par.mass * par.gravity
+        T_safe = xp.where(T > t_min, T, T * 0 + t_min)
         h = (par.mass / T_safe)[..., None] * (j_r - xp.dot(z_b, j_r)[..., None] * z_b)
         om_ff = xp.stack([-xp.dot(h, y_b), xp.dot(h, x_b), yaw_rate * z_b[..., 2]])
         J = xp.const(par.inertia, x)

@@ -186,6 +186,18 @@ def _split(s: str) -> list:
 
 
 def main(argv=None) -> int:
+    # --ngtc-model reaches the workers through NGTC_MODEL; put the caller's value back afterwards
+    previous = os.environ.get("NGTC_MODEL")
+    try:
+        return _main(argv)
+    finally:
+        if previous is None:
+            os.environ.pop("NGTC_MODEL", None)
+        else:
+            os.environ["NGTC_MODEL"] = previous
+
+
+def _main(argv=None) -> int:
     from .controllers import CONTROLLERS
     from .params import MISMATCHES
     from .trajectories import TRAJECTORIES

@@ -261,3 +261,11 @@ def test_infeasible_training_loops_really_exceed_the_rotor_limit():
     assert [t.name.split("_")[0] for t in trajs] == ["lissajous"] * 2 + ["loop"] * 6
     held_out = _draw_references(cfg, P, 8, offset=50_000)
     assert not {t.description for t in trajs} & {t.description for t in held_out}
+
+
+def test_shipped_ngtc_holds_attitude_through_the_near_free_fall_phase_that_used_to_tumble_it():
+    # lissajous_13 reaches a reference specific thrust of 1.5 m/s² near t = 5.75 s; with the former
+    # 1e-3 N floor in DFBC's rate feed-forward the shipped NGTC spun up to 50 rad/s there and crashed
+    from quad.evaluate import run_one
+    rec = run_one("ngtc", "lissajous_13", "none")
+    assert not rec["crashed"] and rec["rmse"] < 0.3
