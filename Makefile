@@ -31,6 +31,8 @@ CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 # Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~30 min on 2 cores.
 reproduce: $(STAMP)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
+	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories hor_loop_inf,ver_loop_inf,lemniscate_inf \
+		--crash-error 30 --out results/table2_no_cutoff/table2_no_cutoff.json
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories lissajous --lissajous-count 30 \
 		--mismatch $(MISMATCHES) --out results/table3/table3.json --no-plots
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories circle_fig2 --out results/fig2/fig2.json

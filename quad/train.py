@@ -65,6 +65,7 @@ class NGTCTrainConfig:
     init_from: str = ""           # start Q from this checkpoint's REN (fine-tuning); "" = fresh init
     infeasible_fraction: float = 0.0  # share of the dataset drawn as infeasible loops (thrust ratio 1.1 … below)
     infeasible_max_ratio: float = 1.4
+    lost_error: float = 2.0       # m: position error at which "truncate" counts a rollout as lost
     lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
 
 
@@ -162,7 +163,7 @@ def _stage_cost(x, u, r, params):
 
 
 def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype, lost_rule: str = "drop",
-            per_rollout: bool = False):
+            per_rollout: bool = False, lost_error: float = None):
     """Closed loop over refs (B, T, 93) with per-step external force/torque (B, T, 3); returns the loss
     (or, with ``per_rollout``, the (B,) mean stage costs and the (B,) steps spent in control).
 
@@ -175,6 +176,7 @@ def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype
       lost row is held at its last in-control state, so its chaotic remainder never enters the gradient. The hard cases
       then still teach Q what led to the loss.
     """
+    lost_error = LOST_ERROR_M if lost_error is None else lost_error
     step = ctrl.youla.step_fn(dtype)
     state = ctrl.youla.initial_state(x0.shape[0], dtype)
     x, total = x0, 0.0
@@ -189,7 +191,7 @@ def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype
             in_control = in_control + alive.to(dtype)
             with torch.no_grad():
                 e = torch.linalg.norm(x_next[:, :3] - refs[:, t + 1, :3], dim=1)
-                alive = alive & (e <= LOST_ERROR_M) & (torch.linalg.norm(x_next[:, 10:13], dim=1) <= LOST_RATE)
+                alive = alive & (e <= lost_error) & (torch.linalg.norm(x_next[:, 10:13], dim=1) <= LOST_RATE)
             # a lost row keeps its last in-control state: finite, and cut from the gradient
             x = torch.where(alive[:, None], x_next, x.detach())
         else:
@@ -264,7 +266,7 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
             k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
             sim = QuadDynamics(replace(params, drag=tuple(k * d for d in params.drag), drag_h=k * params.drag_h),
                                drag=True, motor_lag=True)
-        return rollout(ctrl, sim, x0, r, f, tau, params, dtype, cfg.lost_rule)
+        return rollout(ctrl, sim, x0, r, f, tau, params, dtype, cfg.lost_rule, lost_error=cfg.lost_error)
 
     return loss
 
@@ -323,6 +325,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("loop_fraction")
     if not 0 <= cfg.low_thrust_fraction <= 1 or cfg.low_thrust_level <= 0:
         bad.append("low_thrust_fraction/low_thrust_level")
+    if cfg.lost_error <= 0:
+        bad.append("lost_error")
     if cfg.lost_rule not in LOST_RULES:
         bad.append(f"lost_rule (one of {', '.join(LOST_RULES)})")
     if cfg.init_from:
