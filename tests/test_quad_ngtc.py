@@ -93,18 +93,24 @@ def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
 
 
 def test_shipped_configs_load_and_the_model_config_is_the_make_train_config():
-    from quad.train import load_config
-    for path in sorted((ROOT / "configs").glob("*.json")):
-        load_config(str(path))
-    shipped = json.loads((ROOT / "models" / "ngtc_config.json").read_text())
-    assert shipped == json.loads((ROOT / "configs" / "ngtc.json").read_text())
     from dataclasses import asdict
 
-    from quad.train import NGTCTrainConfig
-    # fields added after the run started take their defaults (the behaviour the run had)
-    meta = {**asdict(NGTCTrainConfig()), **torch.load(ROOT / "models" / "ngtc.pt", weights_only=True)["metadata"]["config"]}
-    assert {k: v for k, v in meta.items() if k != "checkpoint_dir"} == \
-        {k: v for k, v in load_config(str(ROOT / "configs" / "ngtc.json")).__dict__.items() if k != "checkpoint_dir"}
+    from quad.train import NGTCTrainConfig, load_config
+    for path in sorted((ROOT / "configs").glob("*.json")):
+        load_config(str(path))
+    # the shipped model (make train) fine-tunes stage 1 (make train-stage1); each file's recorded
+    # config is its make target's config — fields added after a run started take their defaults
+    for model, config, own in (("ngtc.pt", "ngtc.json", "ngtc_config.json"),
+                               ("ngtc_stage1.pt", "ngtc_drag_lr1.json", "ngtc_stage1_config.json")):
+        shipped = json.loads((ROOT / "models" / own).read_text())
+        assert shipped == json.loads((ROOT / "configs" / config).read_text())
+        meta = torch.load(ROOT / "models" / model, weights_only=True)["metadata"]["config"]
+        meta = {**asdict(NGTCTrainConfig()), **meta}
+        want = load_config(str(ROOT / "configs" / config)).__dict__
+        # checkpoint_dir differs by design; init_from named the stage-1 file by its former name (models/ngtc.pt)
+        assert {k: v for k, v in meta.items() if k not in ("checkpoint_dir", "init_from")} == \
+            {k: v for k, v in want.items() if k not in ("checkpoint_dir", "init_from")}
+        assert bool(meta["init_from"]) == bool(want["init_from"])
 
 
 def test_compiled_deployment_matches_the_numpy_youla_path():
