@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo test bench reproduce train clean
+.PHONY: demo test bench reproduce train train-stage1 clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -42,9 +42,14 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) benchmarks/bench_quad.py
 
-# The shipped NGTC model: ~65 min on one core here (configs/ngtc.json; ships runs/ngtc/best.pt); resumable.
+# The shipped NGTC model: fine-tunes models/ngtc_stage1.pt (configs/ngtc.json; ships runs/ngtc/best.pt),
+# ~35 min on one core here; resumable. train-stage1 regenerates the starting point from scratch (~65 min).
 train: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc.json
+
+train-stage1: $(STAMP)
+	$(PY) -m quad.train --config configs/ngtc_drag_lr1.json
+	cp runs/ngtc_stage1/best.pt models/ngtc_stage1.pt
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .hypothesis
