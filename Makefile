@@ -30,6 +30,7 @@ CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
 # Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~30 min on 2 cores.
 reproduce: $(STAMP)
+	$(if $(wildcard models/ngtc.pt),$(PY) -m verify.certify models/ngtc.pt --json results/ngtc_certificate.json > results/ngtc_certificate.txt,)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories hor_loop_inf,ver_loop_inf,lemniscate_inf \
 		--crash-error 30 --out results/table2_no_cutoff/table2_no_cutoff.json
