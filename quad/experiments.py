@@ -86,7 +86,7 @@ def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 1
     from .dynamics import QuadDynamics
     from .ngtc import NGTCController, make_q
     from .params import QuadParams
-    from .train import DIVERGED, LOSS_SCALE, NGTCTrainConfig, _stage_cost, build_dataset
+    from .train import DIVERGED, NGTCTrainConfig, build_dataset, closed_loop_costs, rollout_loss
     from .trajectories import flat_state
     torch.set_num_threads(1)
     P = QuadParams()
@@ -120,16 +120,10 @@ def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 1
             d = torch.randn(batch, 3, generator=gen)
             f = d / d.norm(dim=1, keepdim=True) * torch.rand(batch, 1, generator=gen) * cfg.force_max * frac
             state, step = make_step()
-            total = 0.0
-            for t in range(H):
-                state, u = step(state, x, r[:, t])
-                x = plant.step(x, u, f_ext=f)
-                total = total + _stage_cost(x, u, r[:, t + 1], P)
-            c = total / H
-            ok = (c.detach() < DIVERGED).float()
-            diverged.append(float(1 - ok.mean()))
-            soft = torch.log1p(c / LOSS_SCALE)
-            return (ok * soft + (1 - ok) * soft.detach()).mean()
+            c, _ = closed_loop_costs(state, step, plant, x, r, f[:, None].expand(batch, H, 3),
+                                     torch.zeros(batch, H, 3), P)
+            diverged.append(float((~(c.detach() < DIVERGED)).float().mean()))  # NaN counts
+            return rollout_loss(c)
 
         tr = youla.Trainer(module, loss, youla.TrainConfig(iterations=iterations, lr=2e-3, grad_clip=10.0, log_every=5,
                                                            checkpoint_every=0, progress=False, seed=seed))

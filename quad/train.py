@@ -10,7 +10,9 @@ per step. Loss: the NMPC stage cost on position, velocity, body rates and rotor 
 processes. The checkpoint holds the REN payload, so ``python -m verify.certify`` certifies it.
 With ``validation`` > 0 the module is scored on held-out references every ``validate_every``
 iterations and the best is kept as ``best.pt`` (:func:`make_validation`); ``init_from`` fine-tunes
-a given checkpoint; ``low_thrust_fraction`` oversamples near-free-fall windows (:func:`window_sampler`).
+a given checkpoint; ``low_thrust_fraction`` oversamples near-free-fall windows (:func:`window_sampler`);
+``lost_rule`` says what rollouts that lose control teach (:func:`closed_loop_costs`);
+``infeasible_fraction`` adds loops beyond the rotor limit to the data.
 """
 from __future__ import annotations
 
@@ -31,7 +33,15 @@ from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "make_loss", "make_validation", "train", "main"]
+__all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss",
+           "make_loss", "make_validation", "train", "main"]
+
+
+LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as out of control
+LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
+LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
+LOST_RULES = ("drop", "truncate")
+INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
 
 
 @dataclass
@@ -63,9 +73,9 @@ class NGTCTrainConfig:
     low_thrust_fraction: float = 0.0  # share of each batch whose window reaches ‖a_ref + g‖ < low_thrust_level
     low_thrust_level: float = 4.0     # m/s²: near free fall, the rotors sit at their lower bound
     init_from: str = ""           # start Q from this checkpoint's REN (fine-tuning); "" = fresh init
-    infeasible_fraction: float = 0.0  # share of the dataset drawn as infeasible loops (thrust ratio 1.1 … below)
-    infeasible_max_ratio: float = 1.4
-    lost_error: float = 2.0       # m: position error at which "truncate" counts a rollout as lost
+    infeasible_fraction: float = 0.0  # share of the dataset drawn as infeasible loops (quad.train._draw_references)
+    infeasible_max_ratio: float = 1.4 # their thrust ratio lies in [INFEASIBLE_RATIO, infeasible_max_ratio]
+    lost_error: float = LOST_ERROR_M  # m: position error at which "truncate" counts a rollout as lost
     lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
 
 
@@ -77,8 +87,10 @@ def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
 
 
 def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offset: int):
-    """``count`` references, the last round(loop_fraction·count) of them random loops; ``offset``
-    shifts the seeds (the validation set uses seeds the training set never draws)."""
+    """``count`` references: round(infeasible_fraction·count) infeasible loops (thrust ratio in
+    [INFEASIBLE_RATIO, infeasible_max_ratio]) last, before them round(loop_fraction·rest) feasible
+    loops, Lissajous first; ``offset`` shifts the seeds (the validation set uses seeds the training
+    set never draws)."""
     hard = int(round(cfg.infeasible_fraction * count))
     loops = int(round(cfg.loop_fraction * (count - hard)))
     base = cfg.seed * 100_003 + offset
@@ -137,11 +149,6 @@ def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadPara
 INPUT_WEIGHT = 0.1
 LOSS_SCALE = 0.05
 DIVERGED = 1.0
-LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as out of control
-LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
-LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
-LOST_RULES = ("drop", "truncate")
-INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
 
 
 def _stage_cost(x, u, r, params):
@@ -163,50 +170,58 @@ def _stage_cost(x, u, r, params):
 
 
 def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype, lost_rule: str = "drop",
-            per_rollout: bool = False, lost_error: float = None):
-    """Closed loop over refs (B, T, 93) with per-step external force/torque (B, T, 3); returns the loss
-    (or, with ``per_rollout``, the (B,) mean stage costs and the (B,) steps spent in control).
+            per_rollout: bool = False, lost_error: float = LOST_ERROR_M):
+    """NGTC's closed loop over refs (B, T, 93) with per-step external force/torque (B, T, 3); returns
+    the loss (or, with ``per_rollout``, the (B,) mean stage costs and the (B,) steps in control).
+    See :func:`closed_loop_costs` and :func:`rollout_loss`."""
+    mean_cost, in_control = closed_loop_costs(ctrl.youla.initial_state(x0.shape[0], dtype), ctrl.youla.step_fn(dtype),
+                                              plant, x0, refs, f_ext, tau_ext, params, lost_rule, lost_error)
+    return (mean_cost, in_control) if per_rollout else rollout_loss(mean_cost, lost_rule)
 
-    What a rollout that loses control contributes (``lost_rule``):
 
-    * ``"drop"`` — its whole cost, but no gradient, once its mean stage cost exceeds ``DIVERGED``.
-    * ``"truncate"`` — control counts as lost at the first step with a position error above
-      ``LOST_ERROR_M`` or a body rate above ``LOST_RATE``; stage costs up to and including that step
-      keep their gradient, every later step costs the constant ``LOST_COST`` (no gradient), and the
-      lost row is held at its last in-control state, so its chaotic remainder never enters the gradient. The hard cases
-      then still teach Q what led to the loss.
+def closed_loop_costs(state, step, plant, x0, refs, f_ext, tau_ext, params, lost_rule: str = "drop",
+                      lost_error: float = LOST_ERROR_M):
+    """Any policy ``step(state, x, r) -> (state, u)`` in closed loop with ``plant``: the (B,) mean
+    stage costs and the (B,) steps spent in control.
+
+    With ``lost_rule="truncate"`` control counts as lost at the first step with a position error
+    above ``lost_error`` or a body rate above ``LOST_RATE``; stage costs up to and including that
+    step keep their gradient, every later step costs the constant ``LOST_COST`` (no gradient), and
+    the lost row is held at its last in-control state, so its chaotic remainder never enters the
+    gradient. The hard cases then still teach Q what led to the loss.
     """
-    lost_error = LOST_ERROR_M if lost_error is None else lost_error
-    step = ctrl.youla.step_fn(dtype)
-    state = ctrl.youla.initial_state(x0.shape[0], dtype)
     x, total = x0, 0.0
     alive = torch.ones(x0.shape[0], dtype=torch.bool)
-    in_control = torch.zeros(x0.shape[0], dtype=dtype)
+    in_control = torch.zeros(x0.shape[0], dtype=x0.dtype)
     for t in range(refs.shape[1] - 1):
         state, u = step(state, x, refs[:, t])
         x_next = plant.step(x, u, f_ext=f_ext[:, t], tau_ext=tau_ext[:, t])
         c = _stage_cost(x_next, u, refs[:, t + 1], params)
         if lost_rule == "truncate":
             total = total + torch.where(alive, c, torch.full_like(c, LOST_COST))
-            in_control = in_control + alive.to(dtype)
+            in_control = in_control + alive.to(x0.dtype)
             with torch.no_grad():
                 e = torch.linalg.norm(x_next[:, :3] - refs[:, t + 1, :3], dim=1)
                 alive = alive & (e <= lost_error) & (torch.linalg.norm(x_next[:, 10:13], dim=1) <= LOST_RATE)
-            # a lost row keeps its last in-control state: finite, and cut from the gradient
             x = torch.where(alive[:, None], x_next, x.detach())
         else:
             x = x_next
             total = total + c
             in_control = in_control + 1
-    mean_cost = total / (refs.shape[1] - 1)
-    if per_rollout:
-        return mean_cost, in_control
+    return total / (refs.shape[1] - 1), in_control
+
+
+def rollout_loss(mean_cost: torch.Tensor, lost_rule: str = "drop") -> torch.Tensor:
+    """The training loss from the (B,) mean stage costs: mean of log(1 + c/LOSS_SCALE).
+
+    ``"drop"``: a rollout whose mean cost exceeds ``DIVERGED`` counts in the value but not in the
+    gradient — a tumbling quadrotor is chaotic and its gradient is noise that swamps the batch
+    (measured: with them, autograd and finite differences disagreed in sign; without, they agree).
+    ``"truncate"``: every rollout keeps its gradient (the lost part was cut in :func:`closed_loop_costs`).
+    """
     soft = torch.log1p(mean_cost / LOSS_SCALE)
     if lost_rule == "truncate":
         return soft.mean()
-    # no gradient from rollouts that lost control (cost > DIVERGED): a tumbling quadrotor is chaotic
-    # and its gradient is noise that swamps the batch (measured: with them, autograd and finite
-    # differences disagreed in sign; without, they agree)
     ok = (mean_cost.detach() < DIVERGED).to(mean_cost.dtype)
     return (ok * soft + (1 - ok) * soft.detach()).mean()
 
@@ -319,7 +334,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("max_ratio")
     if cfg.drag_scale_max < 0:
         bad.append("drag_scale_max")
-    if not 0 <= cfg.infeasible_fraction <= 1 or (cfg.infeasible_fraction > 0 and cfg.infeasible_max_ratio <= INFEASIBLE_RATIO + 0.05):
+    # a range narrower than 0.05 makes random_loop's rejection sampling run out of draws
+    if not 0 <= cfg.infeasible_fraction <= 1 or (cfg.infeasible_fraction > 0 and cfg.infeasible_max_ratio < INFEASIBLE_RATIO + 0.05):
         bad.append("infeasible_fraction/infeasible_max_ratio")
     if not 0 <= cfg.loop_fraction <= 1:
         bad.append("loop_fraction")
