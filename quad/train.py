@@ -12,7 +12,8 @@ With ``validation`` > 0 the module is scored on held-out references every ``vali
 iterations and the best is kept as ``best.pt`` (:func:`make_validation`); ``init_from`` fine-tunes
 a given checkpoint; ``low_thrust_fraction`` oversamples near-free-fall windows (:func:`window_sampler`);
 ``lost_rule`` says what rollouts that lose control teach (:func:`closed_loop_costs`);
-``infeasible_fraction`` adds loops beyond the rotor limit to the data.
+``infeasible_fraction`` adds loops beyond the rotor limit to the data; ``on_policy_fraction`` starts
+rollouts from states the current Q reaches when flying references from hover (:class:`OnPolicyStarts`).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss",
+__all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
            "make_loss", "make_validation", "train", "main"]
 
 
@@ -77,6 +78,9 @@ class NGTCTrainConfig:
     infeasible_max_ratio: float = 1.4 # their thrust ratio lies in [INFEASIBLE_RATIO, infeasible_max_ratio]
     lost_error: float = LOST_ERROR_M  # m: position error at which "truncate" counts a rollout as lost
     lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
+    on_policy_fraction: float = 0.0  # share of each batch started from states the current Q reaches (OnPolicyStarts)
+    on_policy_refresh: int = 10   # iterations between re-flying the on-policy start pool
+    on_policy_pool: int = 64      # references flown from hover per refresh
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -254,34 +258,119 @@ def window_sampler(cfg: NGTCTrainConfig, refs: torch.Tensor, params: QuadParams)
     return sample
 
 
-def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
+def _disturbance(cfg: NGTCTrainConfig, gen, batch: int, steps: int, dtype):
+    """Per-step external force (B, steps, 3) [N] and torque (B, steps, 3) [N·m]: a random constant
+    per rollout (|f| < force_max, |μ| < torque_max) times one shared 20 % Gaussian variation per step."""
+    direction = torch.randn(batch, 1, 3, generator=gen, dtype=dtype)
+    direction = direction / direction.norm(dim=2, keepdim=True)
+    mag = torch.rand(batch, 1, 1, generator=gen, dtype=dtype)
+    noise = 1 + cfg.variation * torch.randn(batch, steps, 1, generator=gen, dtype=dtype)
+    f = direction * mag * cfg.force_max * noise
+    tdir = torch.randn(batch, 1, 3, generator=gen, dtype=dtype)
+    tdir = tdir / tdir.norm(dim=2, keepdim=True)
+    return f, tdir * torch.rand(batch, 1, 1, generator=gen, dtype=dtype) * cfg.torque_max * noise
+
+
+def _training_plant(cfg: NGTCTrainConfig, gen, params: QuadParams):
+    """The training simulator: nominal, motor lag, drag × U(0, drag_scale_max) when that is > 0."""
     from dataclasses import replace
 
     from .dynamics import QuadDynamics
-    plant = QuadDynamics(params, drag=False, motor_lag=True)
-    dtype = getattr(torch, cfg.dtype)
+    if cfg.drag_scale_max > 0:  # domain randomisation of the drag the controller does not model
+        k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
+        return QuadDynamics(replace(params, drag=tuple(k * d for d in params.drag), drag_h=k * params.drag_h),
+                            drag=True, motor_lag=True)
+    return QuadDynamics(params, drag=False, motor_lag=True)
 
+
+class OnPolicyStarts:
+    """Window starts drawn from closed loops of the current Q, flown from hover like the evaluation.
+
+    Windows that start on the reference (the flat state, zero error, Q's memory empty) never show Q
+    the states it reaches when a reference is beyond the rotor limit: seconds of accumulated error
+    and a memory that has seen them. Every ``cfg.on_policy_refresh`` iterations :meth:`refresh`
+    flies ``cfg.on_policy_pool`` dataset references from their hover start under the current Q
+    (no gradient; the training plant and disturbances) and records every step's plant state and
+    controller state. :meth:`sample` then starts rollouts at a uniformly drawn recorded step before
+    the pool run lost control (position error > ``lost_error`` or body rate > ``LOST_RATE``), with
+    the recorded controller state and the pool run's own disturbance sequence and plant. The starts lag the
+    trained Q by at most ``on_policy_refresh`` iterations.
+    """
+
+    def __init__(self, cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs: torch.Tensor, params: QuadParams):
+        self.cfg, self.ctrl, self.params, self.refs = cfg, ctrl, params, refs
+        self.dtype = getattr(torch, cfg.dtype)
+        self.x0 = torch.as_tensor(np.stack([tr.initial_state(params) for tr in trajs])).to(self.dtype)
+        self.pool = None
+
+    @torch.no_grad()
+    def refresh(self, gen):
+        cfg, dtype = self.cfg, self.dtype
+        n = min(cfg.on_policy_pool, self.refs.shape[0])
+        idx = torch.randperm(self.refs.shape[0], generator=gen)[:n]
+        steps = self.refs.shape[1] - cfg.horizon - 1      # the last step a window may start at
+        r = self.refs[idx, :steps + 1].to(dtype)
+        f, tau = _disturbance(cfg, gen, n, self.refs.shape[1] - 1, dtype)
+        plant = _training_plant(cfg, gen, self.params)
+        step = self.ctrl.youla.step_fn(dtype)
+        state = self.ctrl.youla.initial_state(n, dtype)
+        x = self.x0[idx]
+        xs, us, qs = [x], [], [state.q_state]
+        lost_at = torch.full((n,), steps + 1, dtype=torch.long)
+        alive = torch.ones(n, dtype=torch.bool)
+        for t in range(steps):
+            state, u = step(state, x, r[:, t])
+            x_next = plant.step(x, u, f_ext=f[:, t], tau_ext=tau[:, t])
+            ok = (torch.isfinite(x_next).all(1)
+                  & (torch.linalg.norm(x_next[:, :3] - r[:, t + 1, :3], dim=1) <= cfg.lost_error)
+                  & (torch.linalg.norm(x_next[:, 10:13], dim=1) <= LOST_RATE))
+            lost_at = torch.where(alive & ~ok, torch.full_like(lost_at, t + 1), lost_at)
+            alive = alive & ok
+            x = torch.where(alive[:, None], x_next, x)    # lost rows hold (never sampled past the loss)
+            xs.append(x), us.append(u), qs.append(state.q_state)
+        self.pool = dict(idx=idx, x=torch.stack(xs, 1), u=torch.stack(us, 1), q=torch.stack(qs, 1),
+                         last=torch.clamp(torch.minimum(lost_at - 1, torch.tensor(steps)), min=1),
+                         f=f, tau=tau, plant=plant, lost=int((~alive).sum()))
+
+    def sample(self, gen, batch: int):
+        """``(state, x0, refs, f, tau, plant, rows, steps)`` for ``batch`` rollouts of ``cfg.horizon``
+        steps: controller state, plant state (B, 17), references (B, horizon + 1, 93), force and
+        torque (B, horizon, 3), the pool run's plant, and which pool run and recorded step each starts at."""
+        pool, cfg = self.pool, self.cfg
+        j = torch.randint(0, len(pool["idx"]), (batch,), generator=gen)
+        s = 1 + (torch.rand(batch, generator=gen, dtype=torch.float64) * pool["last"][j]).long()  # in [1, last]
+        state = youla.ControllerState(pool["x"][j, s - 1], pool["u"][j, s - 1], pool["q"][j, s])
+        window = torch.arange(cfg.horizon + 1)
+        refs = self.refs[pool["idx"][j][:, None], s[:, None] + window].to(self.dtype)
+        # the pool run's own disturbance sequence continues into the window
+        f, tau = pool["f"][j[:, None], s[:, None] + window[:-1]], pool["tau"][j[:, None], s[:, None] + window[:-1]]
+        return state, pool["x"][j, s], refs, f, tau, pool["plant"], j, s
+
+
+def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
+    dtype = getattr(torch, cfg.dtype)
     sample_windows = window_sampler(cfg, refs, params)
+    n_on = int(round(cfg.on_policy_fraction * cfg.batch))
+    starts = OnPolicyStarts(cfg, ctrl, trajs, refs, params) if n_on else None
 
     def loss(it, gen):
-        idx, start = sample_windows(gen)
-        r = torch.stack([refs[i, s:s + cfg.horizon + 1] for i, s in zip(idx.tolist(), start.tolist())]).to(dtype)
-        x0 = torch.as_tensor(np.stack([flat_state(trajs[i], s * params.dt, params)
-                                       for i, s in zip(idx.tolist(), start.tolist())])).to(dtype)
-        direction = torch.randn(cfg.batch, 1, 3, generator=gen, dtype=dtype)
-        direction = direction / direction.norm(dim=2, keepdim=True)
-        mag = torch.rand(cfg.batch, 1, 1, generator=gen, dtype=dtype)
-        noise = 1 + cfg.variation * torch.randn(cfg.batch, cfg.horizon, 1, generator=gen, dtype=dtype)
-        f = direction * mag * cfg.force_max * noise
-        tdir = torch.randn(cfg.batch, 1, 3, generator=gen, dtype=dtype)
-        tdir = tdir / tdir.norm(dim=2, keepdim=True)
-        tau = tdir * torch.rand(cfg.batch, 1, 1, generator=gen, dtype=dtype) * cfg.torque_max * noise
-        sim = plant
-        if cfg.drag_scale_max > 0:  # domain randomisation of the drag the controller does not model
-            k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
-            sim = QuadDynamics(replace(params, drag=tuple(k * d for d in params.drag), drag_h=k * params.drag_h),
-                               drag=True, motor_lag=True)
-        return rollout(ctrl, sim, x0, r, f, tau, params, dtype, cfg.lost_rule, lost_error=cfg.lost_error)
+        costs = []
+        if n_on:
+            if starts.pool is None or it % cfg.on_policy_refresh == 0:
+                starts.refresh(gen)
+            state, x0, r, f, tau, plant, _, _ = starts.sample(gen, n_on)
+            costs.append(closed_loop_costs(state, ctrl.youla.step_fn(dtype), plant, x0, r, f, tau, params,
+                                           cfg.lost_rule, cfg.lost_error)[0])
+        if cfg.batch - n_on:
+            idx, start = sample_windows(gen)
+            idx, start = idx[n_on:], start[n_on:]
+            r = torch.stack([refs[i, s:s + cfg.horizon + 1] for i, s in zip(idx.tolist(), start.tolist())]).to(dtype)
+            x0 = torch.as_tensor(np.stack([flat_state(trajs[i], s * params.dt, params)
+                                           for i, s in zip(idx.tolist(), start.tolist())])).to(dtype)
+            f, tau = _disturbance(cfg, gen, len(idx), cfg.horizon, dtype)
+            costs.append(rollout(ctrl, _training_plant(cfg, gen, params), x0, r, f, tau, params, dtype,
+                                 cfg.lost_rule, per_rollout=True, lost_error=cfg.lost_error)[0])
+        return rollout_loss(torch.cat(costs), cfg.lost_rule)
 
     return loss
 
@@ -341,6 +430,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("loop_fraction")
     if not 0 <= cfg.low_thrust_fraction <= 1 or cfg.low_thrust_level <= 0:
         bad.append("low_thrust_fraction/low_thrust_level")
+    if not 0 <= cfg.on_policy_fraction <= 1 or cfg.on_policy_refresh < 1 or cfg.on_policy_pool < 1:
+        bad.append("on_policy_fraction/on_policy_refresh/on_policy_pool")
     if cfg.lost_error <= 0:
         bad.append("lost_error")
     if cfg.lost_rule not in LOST_RULES:

@@ -82,7 +82,7 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
 
 
 @pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json",
-                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}'])
+                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}'])
 def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     from quad.train import main as train_main
     cfg = tmp_path / "cfg.json"
@@ -275,3 +275,44 @@ def test_shipped_ngtc_holds_attitude_through_the_near_free_fall_phase_that_used_
     from quad.evaluate import run_one
     rec = run_one("ngtc", "lissajous_13", "none")
     assert not rec["crashed"] and rec["rmse"] < 0.3
+
+
+def test_on_policy_starts_resume_the_recorded_closed_loop_exactly_and_stop_before_control_is_lost():
+    from quad.train import LOST_RATE, NGTCTrainConfig, OnPolicyStarts, _reference_tensor
+    lost_error = 0.4  # tight enough that the infeasible vertical loop loses control within the 1.5 s kept here
+    cfg = NGTCTrainConfig(horizon=20, on_policy_pool=3, lost_error=lost_error, dtype="float64", drag_scale_max=1.5,
+                          force_max=2.0)
+    trajs = [TRAJECTORIES["hor_loop"], TRAJECTORIES["hor_loop_inf"], TRAJECTORIES["ver_loop_inf"]]
+    refs = _reference_tensor(trajs, P)[:, :151]
+    torch.manual_seed(0)
+    ctrl = NGTCController(_random_q(5), P)
+    starts = OnPolicyStarts(cfg, ctrl, trajs, refs, P)
+    gen = torch.Generator().manual_seed(0)
+    starts.refresh(gen)
+    pool = starts.pool
+    last_possible = refs.shape[1] - cfg.horizon - 1
+    assert 0 < pool["lost"] < 3 and (pool["last"] < last_possible).any() and (pool["last"] == last_possible).any()
+    state, x0, r, f, tau, plant, rows, steps = starts.sample(gen, 64)
+    last = pool["last"][rows]
+    assert (steps >= 1).all() and (steps <= last).all() and (steps < last).any()
+    # every start is an in-control state on its own reference at its own step
+    ref_rows = pool["idx"][rows]
+    assert torch.equal(r[:, 0], refs[ref_rows, steps])
+    assert (torch.linalg.norm(x0[:, :3] - r[:, 0, :3], dim=1) <= lost_error).all()
+    # one closed-loop step from a sampled start lands on the pool's next recorded state: plant state,
+    # controller memory (previous state, command, Q's state) and disturbance are aligned step by step
+    step = ctrl.youla.step_fn(torch.float64)
+    new_state, u = step(state, x0, r[:, 0])
+    x1 = plant.step(x0, u, f_ext=f[:, 0], tau_ext=tau[:, 0])
+    inside = steps < last
+    assert torch.allclose(x1[inside], pool["x"][rows, steps + 1][inside], rtol=0, atol=1e-12)
+    assert torch.allclose(new_state.q_state[inside], pool["q"][rows, steps + 1][inside], rtol=0, atol=1e-12)
+    # from the last recorded state of a run that was lost, the next step is out of control
+    import youla
+    lost = (pool["last"] < last_possible).nonzero()[:, 0]
+    k = pool["last"][lost]
+    edge = youla.ControllerState(pool["x"][lost, k - 1], pool["u"][lost, k - 1], pool["q"][lost, k])
+    _, u = step(edge, pool["x"][lost, k], refs[pool["idx"][lost], k])
+    x1 = plant.step(pool["x"][lost, k], u, f_ext=pool["f"][lost, k], tau_ext=pool["tau"][lost, k])
+    e = torch.linalg.norm(x1[:, :3] - refs[pool["idx"][lost], k + 1, :3], dim=1)
+    assert ((e > lost_error) | (torch.linalg.norm(x1[:, 10:13], dim=1) > LOST_RATE)).all()
