@@ -38,6 +38,7 @@ __all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "rollout", "clo
            "make_loss", "make_validation", "train", "main"]
 
 
+LOSS_SCALE = 0.05     # mean stage cost at which log(1 + c/scale) turns from linear to logarithmic
 LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as out of control
 LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
 LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
@@ -78,6 +79,7 @@ class NGTCTrainConfig:
     infeasible_max_ratio: float = 1.4 # their thrust ratio lies in [INFEASIBLE_RATIO, infeasible_max_ratio]
     lost_error: float = LOST_ERROR_M  # m: position error at which "truncate" counts a rollout as lost
     lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
+    loss_scale: float = LOSS_SCALE   # rollout_loss: a rollout's gradient weight is 1/(loss_scale + its mean cost)
     on_policy_fraction: float = 0.0  # share of each batch started from states the current Q reaches (OnPolicyStarts)
     on_policy_refresh: int = 10   # iterations between re-flying the on-policy start pool
     on_policy_pool: int = 64      # references flown from hover per refresh
@@ -151,7 +153,6 @@ def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadPara
 
 
 INPUT_WEIGHT = 0.1
-LOSS_SCALE = 0.05
 DIVERGED = 1.0
 
 
@@ -215,15 +216,19 @@ def closed_loop_costs(state, step, plant, x0, refs, f_ext, tau_ext, params, lost
     return total / (refs.shape[1] - 1), in_control
 
 
-def rollout_loss(mean_cost: torch.Tensor, lost_rule: str = "drop") -> torch.Tensor:
-    """The training loss from the (B,) mean stage costs: mean of log(1 + c/LOSS_SCALE).
+def rollout_loss(mean_cost: torch.Tensor, lost_rule: str = "drop", scale: float = LOSS_SCALE) -> torch.Tensor:
+    """The training loss from the (B,) mean stage costs: mean of log(1 + c/scale).
+
+    Each rollout's gradient is weighted by 1/(scale + c): with the default 0.05 a rollout of a
+    reference beyond the rotor limit (c ≈ 1–3) counts 20–60× less than a well-tracked one
+    (c ≈ 0.01–0.05); a larger ``scale`` moves the loss towards the plain mean cost.
 
     ``"drop"``: a rollout whose mean cost exceeds ``DIVERGED`` counts in the value but not in the
     gradient — a tumbling quadrotor is chaotic and its gradient is noise that swamps the batch
     (measured: with them, autograd and finite differences disagreed in sign; without, they agree).
     ``"truncate"``: every rollout keeps its gradient (the lost part was cut in :func:`closed_loop_costs`).
     """
-    soft = torch.log1p(mean_cost / LOSS_SCALE)
+    soft = torch.log1p(mean_cost / scale)
     if lost_rule == "truncate":
         return soft.mean()
     ok = (mean_cost.detach() < DIVERGED).to(mean_cost.dtype)
@@ -370,7 +375,7 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
             f, tau = _disturbance(cfg, gen, len(idx), cfg.horizon, dtype)
             costs.append(rollout(ctrl, _training_plant(cfg, gen, params), x0, r, f, tau, params, dtype,
                                  cfg.lost_rule, per_rollout=True, lost_error=cfg.lost_error)[0])
-        return rollout_loss(torch.cat(costs), cfg.lost_rule)
+        return rollout_loss(torch.cat(costs), cfg.lost_rule, cfg.loss_scale)
 
     return loss
 
@@ -432,6 +437,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("low_thrust_fraction/low_thrust_level")
     if not 0 <= cfg.on_policy_fraction <= 1 or cfg.on_policy_refresh < 1 or cfg.on_policy_pool < 1:
         bad.append("on_policy_fraction/on_policy_refresh/on_policy_pool")
+    if cfg.loss_scale <= 0:
+        bad.append("loss_scale")
     if cfg.lost_error <= 0:
         bad.append("lost_error")
     if cfg.lost_rule not in LOST_RULES:
