@@ -35,6 +35,7 @@ from .params import QuadParams
 from .trajectories import flat_state, lissajous, random_loop
 
 __all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
+           "cost_targets", "TARGET_DIM",
            "make_loss", "make_validation", "train", "main"]
 
 
@@ -79,6 +80,7 @@ class NGTCTrainConfig:
     infeasible_max_ratio: float = 1.4 # their thrust ratio lies in [INFEASIBLE_RATIO, infeasible_max_ratio]
     lost_error: float = LOST_ERROR_M  # m: position error at which "truncate" counts a rollout as lost
     lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
+    feasible_target_ratio: float = 0.0  # > 0: the infeasible loops' cost tracks their feasible_copy at this ratio (cost_targets)
     loss_scale: float = LOSS_SCALE   # rollout_loss: a rollout's gradient weight is 1/(loss_scale + its mean cost)
     on_policy_fraction: float = 0.0  # share of each batch started from states the current Q reaches (OnPolicyStarts)
     on_policy_refresh: int = 10   # iterations between re-flying the on-policy start pool
@@ -110,6 +112,33 @@ def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
     t = np.arange(int(round(trajs[0].duration / params.dt)) + 1) * params.dt
     refs = np.stack([np.concatenate([tr.reference(t), reference_features(tr, t)], axis=1) for tr in trajs])
     return torch.as_tensor(refs)
+
+
+TARGET_DIM = 9  # p, v, a: what the stage cost reads from a reference row
+
+
+def cost_targets(cfg: NGTCTrainConfig, trajs, refs: torch.Tensor, params: QuadParams) -> torch.Tensor:
+    """(N, T, 9) positions, velocities and accelerations the training cost measures against.
+
+    The references' own, except with ``feasible_target_ratio`` > 0: then each reference beyond the
+    rotor limit (thrust ratio > INFEASIBLE_RATIO, the infeasible loops) is scored against its
+    :func:`quad.trajectories.feasible_copy` — the same path shrunk about its centre until it needs
+    ``feasible_target_ratio``·u_max, flown with the same phase — while Q and DFBC still see the
+    original. Why: Q sees the reference and the surprise, not the tracking error, so what it can learn
+    on such a reference is a reference-dependent feed-forward; the one that helps is to fly a feasible
+    inner copy (DFBC flying the inner copy of ``hor_loop_inf`` at ratio 0.98: RMSE 1.22 m to the
+    original, against 5.96 m for DFBC on the original, which lags half a lap behind), but a 1.5 s
+    window from a state on the reference scores cutting inside as worse than chasing the reference.
+    The copy's cost states the long-run trade-off within the window. Validation still scores the
+    original references."""
+    targets = refs[..., :TARGET_DIM].clone()
+    if cfg.feasible_target_ratio > 0:
+        from .trajectories import feasible_copy, feasibility_ratio
+        t = np.arange(refs.shape[1]) * params.dt
+        for i, tr in enumerate(trajs):
+            if feasibility_ratio(tr, params) > INFEASIBLE_RATIO - 1e-9:
+                targets[i] = torch.as_tensor(feasible_copy(tr, cfg.feasible_target_ratio, params).reference(t)[:, :TARGET_DIM])
+    return targets
 
 
 VALIDATION_SEED_OFFSET = 50_000  # > any dataset size used: validation seeds never overlap training
@@ -175,17 +204,17 @@ def _stage_cost(x, u, r, params):
 
 
 def rollout(ctrl: NGTCController, plant, x0, refs, f_ext, tau_ext, params, dtype, lost_rule: str = "drop",
-            per_rollout: bool = False, lost_error: float = LOST_ERROR_M):
+            per_rollout: bool = False, lost_error: float = LOST_ERROR_M, targets=None):
     """NGTC's closed loop over refs (B, T, 93) with per-step external force/torque (B, T, 3); returns
     the loss (or, with ``per_rollout``, the (B,) mean stage costs and the (B,) steps in control).
     See :func:`closed_loop_costs` and :func:`rollout_loss`."""
     mean_cost, in_control = closed_loop_costs(ctrl.youla.initial_state(x0.shape[0], dtype), ctrl.youla.step_fn(dtype),
-                                              plant, x0, refs, f_ext, tau_ext, params, lost_rule, lost_error)
+                                              plant, x0, refs, f_ext, tau_ext, params, lost_rule, lost_error, targets)
     return (mean_cost, in_control) if per_rollout else rollout_loss(mean_cost, lost_rule)
 
 
 def closed_loop_costs(state, step, plant, x0, refs, f_ext, tau_ext, params, lost_rule: str = "drop",
-                      lost_error: float = LOST_ERROR_M):
+                      lost_error: float = LOST_ERROR_M, targets=None):
     """Any policy ``step(state, x, r) -> (state, u)`` in closed loop with ``plant``: the (B,) mean
     stage costs and the (B,) steps spent in control.
 
@@ -194,19 +223,23 @@ def closed_loop_costs(state, step, plant, x0, refs, f_ext, tau_ext, params, lost
     step keep their gradient, every later step costs the constant ``LOST_COST`` (no gradient), and
     the lost row is held at its last in-control state, so its chaotic remainder never enters the
     gradient. The hard cases then still teach Q what led to the loss.
+
+    ``targets`` (B, T, 9): the p, v, a the cost and the lost test measure against (default: the
+    first 9 entries of ``refs``; see :func:`cost_targets`).
     """
+    targets = refs if targets is None else targets
     x, total = x0, 0.0
     alive = torch.ones(x0.shape[0], dtype=torch.bool)
     in_control = torch.zeros(x0.shape[0], dtype=x0.dtype)
     for t in range(refs.shape[1] - 1):
         state, u = step(state, x, refs[:, t])
         x_next = plant.step(x, u, f_ext=f_ext[:, t], tau_ext=tau_ext[:, t])
-        c = _stage_cost(x_next, u, refs[:, t + 1], params)
+        c = _stage_cost(x_next, u, targets[:, t + 1], params)
         if lost_rule == "truncate":
             total = total + torch.where(alive, c, torch.full_like(c, LOST_COST))
             in_control = in_control + alive.to(x0.dtype)
             with torch.no_grad():
-                e = torch.linalg.norm(x_next[:, :3] - refs[:, t + 1, :3], dim=1)
+                e = torch.linalg.norm(x_next[:, :3] - targets[:, t + 1, :3], dim=1)
                 alive = alive & (e <= lost_error) & (torch.linalg.norm(x_next[:, 10:13], dim=1) <= LOST_RATE)
             x = torch.where(alive[:, None], x_next, x.detach())
         else:
@@ -302,8 +335,10 @@ class OnPolicyStarts:
     trained Q by at most ``on_policy_refresh`` iterations.
     """
 
-    def __init__(self, cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs: torch.Tensor, params: QuadParams):
+    def __init__(self, cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs: torch.Tensor, params: QuadParams,
+                 targets: torch.Tensor = None):
         self.cfg, self.ctrl, self.params, self.refs = cfg, ctrl, params, refs
+        self.targets = refs[..., :TARGET_DIM] if targets is None else targets
         self.dtype = getattr(torch, cfg.dtype)
         self.x0 = torch.as_tensor(np.stack([tr.initial_state(params) for tr in trajs])).to(self.dtype)
         self.pool = None
@@ -315,6 +350,7 @@ class OnPolicyStarts:
         idx = torch.randperm(self.refs.shape[0], generator=gen)[:n]
         steps = self.refs.shape[1] - cfg.horizon - 1      # the last step a window may start at
         r = self.refs[idx, :steps + 1].to(dtype)
+        goal = self.targets[idx, :steps + 1].to(dtype)
         f, tau = _disturbance(cfg, gen, n, self.refs.shape[1] - 1, dtype)
         plant = _training_plant(cfg, gen, self.params)
         step = self.ctrl.youla.step_fn(dtype)
@@ -327,7 +363,7 @@ class OnPolicyStarts:
             state, u = step(state, x, r[:, t])
             x_next = plant.step(x, u, f_ext=f[:, t], tau_ext=tau[:, t])
             ok = (torch.isfinite(x_next).all(1)
-                  & (torch.linalg.norm(x_next[:, :3] - r[:, t + 1, :3], dim=1) <= cfg.lost_error)
+                  & (torch.linalg.norm(x_next[:, :3] - goal[:, t + 1, :3], dim=1) <= cfg.lost_error)
                   & (torch.linalg.norm(x_next[:, 10:13], dim=1) <= LOST_RATE))
             lost_at = torch.where(alive & ~ok, torch.full_like(lost_at, t + 1), lost_at)
             alive = alive & ok
@@ -338,8 +374,9 @@ class OnPolicyStarts:
                          f=f, tau=tau, plant=plant, lost=int((~alive).sum()))
 
     def sample(self, gen, batch: int):
-        """``(state, x0, refs, f, tau, plant, rows, steps)`` for ``batch`` rollouts of ``cfg.horizon``
-        steps: controller state, plant state (B, 17), references (B, horizon + 1, 93), force and
+        """``(state, x0, refs, targets, f, tau, plant, rows, steps)`` for ``batch`` rollouts of
+        ``cfg.horizon`` steps: controller state, plant state (B, 17), references (B, horizon + 1, 93)
+        and cost targets (B, horizon + 1, 9), force and
         torque (B, horizon, 3), the pool run's plant, and which pool run and recorded step each starts at."""
         pool, cfg = self.pool, self.cfg
         j = torch.randint(0, len(pool["idx"]), (batch,), generator=gen)
@@ -347,34 +384,37 @@ class OnPolicyStarts:
         state = youla.ControllerState(pool["x"][j, s - 1], pool["u"][j, s - 1], pool["q"][j, s])
         window = torch.arange(cfg.horizon + 1)
         refs = self.refs[pool["idx"][j][:, None], s[:, None] + window].to(self.dtype)
+        targets = self.targets[pool["idx"][j][:, None], s[:, None] + window].to(self.dtype)
         # the pool run's own disturbance sequence continues into the window
         f, tau = pool["f"][j[:, None], s[:, None] + window[:-1]], pool["tau"][j[:, None], s[:, None] + window[:-1]]
-        return state, pool["x"][j, s], refs, f, tau, pool["plant"], j, s
+        return state, pool["x"][j, s], refs, targets, f, tau, pool["plant"], j, s
 
 
-def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params):
+def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params, targets=None):
     dtype = getattr(torch, cfg.dtype)
+    targets = refs[..., :TARGET_DIM] if targets is None else targets
     sample_windows = window_sampler(cfg, refs, params)
     n_on = int(round(cfg.on_policy_fraction * cfg.batch))
-    starts = OnPolicyStarts(cfg, ctrl, trajs, refs, params) if n_on else None
+    starts = OnPolicyStarts(cfg, ctrl, trajs, refs, params, targets) if n_on else None
 
     def loss(it, gen):
         costs = []
         if n_on:
             if starts.pool is None or it % cfg.on_policy_refresh == 0:
                 starts.refresh(gen)
-            state, x0, r, f, tau, plant, _, _ = starts.sample(gen, n_on)
+            state, x0, r, goal, f, tau, plant, _, _ = starts.sample(gen, n_on)
             costs.append(closed_loop_costs(state, ctrl.youla.step_fn(dtype), plant, x0, r, f, tau, params,
-                                           cfg.lost_rule, cfg.lost_error)[0])
+                                           cfg.lost_rule, cfg.lost_error, goal)[0])
         if cfg.batch - n_on:
             idx, start = sample_windows(gen)
             idx, start = idx[n_on:], start[n_on:]
             r = torch.stack([refs[i, s:s + cfg.horizon + 1] for i, s in zip(idx.tolist(), start.tolist())]).to(dtype)
+            goal = torch.stack([targets[i, s:s + cfg.horizon + 1] for i, s in zip(idx.tolist(), start.tolist())]).to(dtype)
             x0 = torch.as_tensor(np.stack([flat_state(trajs[i], s * params.dt, params)
                                            for i, s in zip(idx.tolist(), start.tolist())])).to(dtype)
             f, tau = _disturbance(cfg, gen, len(idx), cfg.horizon, dtype)
             costs.append(rollout(ctrl, _training_plant(cfg, gen, params), x0, r, f, tau, params, dtype,
-                                 cfg.lost_rule, per_rollout=True, lost_error=cfg.lost_error)[0])
+                                 cfg.lost_rule, per_rollout=True, lost_error=cfg.lost_error, targets=goal)[0])
         return rollout_loss(torch.cat(costs), cfg.lost_rule, cfg.loss_scale)
 
     return loss
@@ -395,7 +435,8 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
                              checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed,
                              progress=progress, lr_decay=cfg.lr_decay,
                              validate_every=cfg.validate_every if cfg.validation > 0 else 0)
-    trainer = youla.Trainer(ctrl.operator, make_loss(cfg, ctrl, trajs, refs, params), tcfg,
+    targets = cost_targets(cfg, trajs, refs, params)
+    trainer = youla.Trainer(ctrl.operator, make_loss(cfg, ctrl, trajs, refs, params, targets), tcfg,
                             metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s},
                             validate=make_validation(cfg, ctrl, params))
     history = trainer.train()
@@ -437,6 +478,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("low_thrust_fraction/low_thrust_level")
     if not 0 <= cfg.on_policy_fraction <= 1 or cfg.on_policy_refresh < 1 or cfg.on_policy_pool < 1:
         bad.append("on_policy_fraction/on_policy_refresh/on_policy_pool")
+    if cfg.feasible_target_ratio < 0 or cfg.feasible_target_ratio > INFEASIBLE_RATIO:
+        bad.append("feasible_target_ratio")
     if cfg.loss_scale <= 0:
         bad.append("loss_scale")
     if cfg.lost_error <= 0:

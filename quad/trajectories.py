@@ -9,7 +9,7 @@ reference velocity (fixed at 0 for the vertical loop, whose horizontal velocity 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import List, Tuple
 
 import numpy as np
@@ -18,6 +18,7 @@ from scipy.special import erf as _erf
 from .params import QuadParams
 
 __all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "random_loop", "feasibility_ratio",
+           "scaled_copy", "feasible_copy",
            "required_thrusts", "GridReference"]
 
 
@@ -241,6 +242,26 @@ def required_thrusts(traj: Trajectory, params: QuadParams = QuadParams(), dt: fl
 def feasibility_ratio(traj: Trajectory, params: QuadParams = QuadParams()) -> float:
     """Peak required rotor thrust / u_max (feasible ≤ 0.85, infeasible ≥ 1.1)."""
     return float(required_thrusts(traj, params).max() / params.u_max)
+
+
+def scaled_copy(traj: Trajectory, scale: float) -> Trajectory:
+    """``traj`` with every oscillating term's amplitude × ``scale``: the same path shrunk about its
+    centre (the mean position), flown with the same phase θ(t)."""
+    terms = tuple(tuple((c * scale, k, phi) for c, k, phi in axis) for axis in traj.terms)
+    return replace(traj, terms=terms, name=f"{traj.name}_x{scale:.3f}",
+                   description=f"{traj.description} scaled ×{scale:.3f}".strip())
+
+
+def feasible_copy(traj: Trajectory, ratio: float = 1.0, params: QuadParams = QuadParams()) -> Trajectory:
+    """The largest :func:`scaled_copy` of ``traj`` whose peak required rotor thrust is ≤ ``ratio``·u_max
+    (``traj`` itself when it already is). Bisection on the scale (the thrust ratio grows with it)."""
+    if feasibility_ratio(traj, params) <= ratio:
+        return traj
+    lo, hi = 0.0, 1.0
+    for _ in range(20):  # scale to within 1e-6
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if feasibility_ratio(scaled_copy(traj, mid), params) <= ratio else (lo, mid)
+    return scaled_copy(traj, lo)
 
 
 def flat_state(traj: Trajectory, t: float, params: QuadParams = QuadParams()) -> np.ndarray:

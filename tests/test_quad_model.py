@@ -112,6 +112,25 @@ def test_feasibility_ratios_separate_feasible_and_infeasible():
         assert feasibility_ratio(TRAJECTORIES[name + "_inf"]) >= 1.1, name
 
 
+@pytest.mark.parametrize("name", ["hor_loop_inf", "ver_loop_inf", "lemniscate_inf", "infeasible random loop"])
+def test_feasible_copy_is_the_largest_shrunk_copy_within_the_ratio_with_the_same_centre_and_phase(name):
+    from quad.trajectories import feasible_copy, random_loop, scaled_copy
+    traj = TRAJECTORIES[name] if name in TRAJECTORIES else random_loop(1_000_007, P, max_ratio=1.3, min_ratio=1.1)
+    copy = feasible_copy(traj, 1.0, P)
+    scale = copy.terms[next(i for i, ax in enumerate(copy.terms) if ax)][0][0] / \
+        traj.terms[next(i for i, ax in enumerate(traj.terms) if ax)][0][0]
+    assert 0.5 < scale < 1.0
+    assert 1.0 - 1e-3 < feasibility_ratio(copy, P) <= 1.0
+    assert feasibility_ratio(scaled_copy(traj, scale + 1e-3), P) > 1.0  # the largest such copy
+    t = np.linspace(0.0, traj.duration, 401)
+    a, b = traj.sample(t), copy.sample(t)
+    centre = np.asarray(traj.center)
+    assert np.allclose(b["p"] - centre, scale * (a["p"] - centre), atol=1e-12)
+    assert np.allclose(b["v"], scale * a["v"], atol=1e-12) and np.allclose(b["a"], scale * a["a"], atol=1e-12)
+    feasible = TRAJECTORIES["hor_loop"]
+    assert feasible_copy(feasible, 1.0, P) is feasible
+
+
 def test_lissajous_respects_the_filter_and_is_reproducible():
     a, b = lissajous(3), lissajous(3)
     assert a == b and feasibility_ratio(a) <= 1.1

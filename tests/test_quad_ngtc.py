@@ -292,7 +292,7 @@ def test_on_policy_starts_resume_the_recorded_closed_loop_exactly_and_stop_befor
     pool = starts.pool
     last_possible = refs.shape[1] - cfg.horizon - 1
     assert 0 < pool["lost"] < 3 and (pool["last"] < last_possible).any() and (pool["last"] == last_possible).any()
-    state, x0, r, f, tau, plant, rows, steps = starts.sample(gen, 64)
+    state, x0, r, goal, f, tau, plant, rows, steps = starts.sample(gen, 64)
     last = pool["last"][rows]
     assert (steps >= 1).all() and (steps <= last).all() and (steps < last).any()
     # every start is an in-control state on its own reference at its own step
@@ -316,3 +316,39 @@ def test_on_policy_starts_resume_the_recorded_closed_loop_exactly_and_stop_befor
     x1 = plant.step(pool["x"][lost, k], u, f_ext=pool["f"][lost, k], tau_ext=pool["tau"][lost, k])
     e = torch.linalg.norm(x1[:, :3] - refs[pool["idx"][lost], k + 1, :3], dim=1)
     assert ((e > lost_error) | (torch.linalg.norm(x1[:, 10:13], dim=1) > LOST_RATE)).all()
+
+
+def test_cost_targets_replace_only_the_infeasible_references_and_the_cost_and_lost_test_use_them():
+    from quad.train import (INFEASIBLE_RATIO, NGTCTrainConfig, TARGET_DIM, _draw_references, _reference_tensor,
+                            cost_targets, rollout)
+    from quad.trajectories import feasibility_ratio, feasible_copy, flat_state
+    cfg = NGTCTrainConfig(max_ratio=1.1, loop_fraction=0.5, infeasible_fraction=0.5, infeasible_max_ratio=1.3,
+                          feasible_target_ratio=1.0)
+    trajs = _draw_references(cfg, P, 4, offset=0)
+    refs = _reference_tensor(trajs, P)
+    targets = cost_targets(cfg, trajs, refs, P)
+    t = np.arange(refs.shape[1]) * P.dt
+    for i, tr in enumerate(trajs):
+        if feasibility_ratio(tr, P) > INFEASIBLE_RATIO:
+            want = feasible_copy(tr, 1.0, P).reference(t)[:, :TARGET_DIM]
+            assert np.allclose(targets[i].numpy(), want, atol=1e-12)
+            assert float((targets[i] - refs[i, :, :TARGET_DIM]).abs().max()) > 0.1
+        else:
+            assert torch.equal(targets[i], refs[i, :, :TARGET_DIM])
+    assert sum(feasibility_ratio(tr, P) > INFEASIBLE_RATIO for tr in trajs) == 2
+    assert torch.equal(cost_targets(NGTCTrainConfig(), trajs, refs, P), refs[..., :TARGET_DIM])
+    # the rollout's cost and its lost test read the targets, not the reference Q and DFBC see
+    ctrl = NGTCController(_random_q(5), P)
+    T = 30
+    r = refs[:1, 100:100 + T]
+    x0 = torch.as_tensor(flat_state(trajs[0], 1.0, P))[None]
+    zero = torch.zeros(1, T, 3, dtype=torch.float64)
+    plant = QuadDynamics(P, drag=False, motor_lag=True)
+    args = (ctrl, plant, x0, r, zero, zero, P, torch.float64, "truncate")
+    same, k_same = rollout(*args, per_rollout=True, targets=r[..., :TARGET_DIM].clone())
+    default, k_default = rollout(*args, per_rollout=True)
+    assert torch.equal(same, default) and torch.equal(k_same, k_default) and int(k_default) == T - 1
+    away = r[..., :TARGET_DIM].clone()
+    away[..., 0] += 3.0  # 3 m off: beyond the 2 m lost error from the first step
+    far, k_far = rollout(*args, per_rollout=True, targets=away)
+    assert int(k_far) == 1 and float(far.detach()) > float(default.detach())
