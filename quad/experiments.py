@@ -1,6 +1,9 @@
-"""Experiments beyond the tables: closed-loop twin-trajectory contraction of the quadrotor.
+"""Experiments beyond the tables: closed-loop twin-trajectory contraction of the quadrotor, learning
+with a prior on stability, and what a reference-only feed-forward can reach on infeasible references.
 
     python -m quad.experiments contraction --out results/contraction/contraction.json
+    python -m quad.experiments prior --out results/prior/prior.json
+    python -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
 same disturbance (a constant 5 N force with 20 % per-step noise), from initial states perturbed
@@ -19,7 +22,9 @@ import numpy as np
 
 from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_envelope, pareto_front, scenario_epsilon
 
-__all__ = ["closed_loop_contraction", "main"]
+__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "main"]
+
+INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 
 
 def _fly(controller, traj, x0, forces, params):
@@ -150,6 +155,65 @@ def _plot_prior(res, path):
     plt.close(fig)
 
 
+def inner_copy(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), scales=INNER_COPY_SCALES) -> dict:
+    """DFBC flying shrunk copies of each reference (:func:`quad.trajectories.scaled_copy`: same centre,
+    same phase), scored by the position RMSE [m] to the *original* reference, in the evaluation's
+    conditions (drag, motor lag, from the original's hover start, 5 m crash rule lifted to 30 m).
+
+    NGTC's Q sees the reference and the surprise, not the tracking error, so on a nominal plant its
+    a_Q is in effect a feed-forward of the reference; one it can represent is the a_Q that turns
+    DFBC into a tracker of such a copy, (a′ − a) + K_x (p′ − p) + K_v (v′ − v) (up to the rate
+    feed-forward). The best scale is therefore a yardstick of what this family of feed-forwards
+    reaches, not a bound on Q (which may do other things).
+    """
+    from .controllers import make_controller
+    from .dynamics import QuadDynamics
+    from .evaluate import run_one
+    from .params import QuadParams
+    from .trajectories import TRAJECTORIES, feasibility_ratio, scaled_copy
+    params = QuadParams()
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    out = {}
+    for name in trajectories:
+        ref = TRAJECTORIES[name]
+        n = int(round(ref.duration / params.dt))
+        p_ref = ref.sample(np.arange(n + 1) * params.dt)["p"]
+        rows = []
+        for scale in scales:
+            copy = scaled_copy(ref, scale)
+            ctl = make_controller("dfbc", params)
+            ctl.reset()
+            x = ref.initial_state(params)
+            errs = []
+            for k in range(n):
+                x = plant.step_numpy(x, ctl.control(x, k * params.dt, copy))
+                errs.append(float(np.linalg.norm(x[:3] - p_ref[k + 1])))
+                if not (np.all(np.isfinite(x)) and errs[-1] <= 30.0):
+                    break
+            crashed = len(errs) < n or not np.isfinite(errs[-1]) or errs[-1] > 30.0
+            rows.append({"scale": scale, "thrust_ratio": feasibility_ratio(copy, params),
+                         "rmse": float("nan") if crashed else float(np.sqrt(np.mean(np.square(errs)))),
+                         "crashed": crashed})
+        best = min((r for r in rows if not r["crashed"]), key=lambda r: r["rmse"])
+        out[name] = {"rows": rows, "best_scale": best["scale"], "best_rmse": best["rmse"],
+                     "dfbc_rmse": run_one("dfbc", name, "none", crash_error=30.0)["rmse"]}
+    return out
+
+
+def _inner_copy_markdown(res: dict) -> str:
+    scales = [r["scale"] for r in next(iter(res.values()))["rows"]]
+    lines = ["DFBC flying a copy of the reference shrunk about its centre (same phase); position RMSE [m] to the "
+             "original reference, no cutoff (thrust ratio of the copy in brackets).", "",
+             "| trajectory | " + " | ".join(f"×{s:.2f}" for s in scales) + " | best vs DFBC |",
+             "|---|" + "---|" * (len(scales) + 1)]
+    for name, v in res.items():
+        cells = ["crash" if r["crashed"] else f"{r['rmse']:.2f} ({r['thrust_ratio']:.2f})" for r in v["rows"]]
+        change = v["best_rmse"] / v["dfbc_rmse"] - 1.0
+        lines.append(f"| {name} | " + " | ".join(cells) +
+                     f" | {v['best_rmse']:.2f} at ×{v['best_scale']:.2f} ({change:+.0%} vs {v['dfbc_rmse']:.2f}) |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -160,10 +224,21 @@ def main(argv=None) -> int:
     pr = sub.add_parser("prior", help="learning with a prior on stability: NGTC vs an end-to-end policy")
     pr.add_argument("--iterations", type=int, default=150)
     pr.add_argument("--out", required=True)
+    ic = sub.add_parser("inner-copy", help="DFBC on shrunk copies of the infeasible references (a feed-forward yardstick)")
+    ic.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
         return 2
+    if args.cmd == "inner-copy":
+        res = inner_copy()
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2))
+        md = _inner_copy_markdown(res)
+        out.with_suffix(".md").write_text(md)
+        print(md, end="")
+        return 0
     if args.cmd == "prior":
         res = learning_with_prior(args.iterations)
         out = Path(args.out)

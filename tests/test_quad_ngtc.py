@@ -352,3 +352,14 @@ def test_cost_targets_replace_only_the_infeasible_references_and_the_cost_and_lo
     away[..., 0] += 3.0  # 3 m off: beyond the 2 m lost error from the first step
     far, k_far = rollout(*args, per_rollout=True, targets=away)
     assert int(k_far) == 1 and float(far.detach()) > float(default.detach())
+
+
+def test_inner_copy_scale_one_is_dfbc_itself_and_a_shrunk_copy_halves_its_error_on_the_infeasible_loop():
+    from quad.evaluate import run_one
+    from quad.experiments import inner_copy
+    res = inner_copy(("hor_loop_inf",), scales=(1.0, 0.8))["hor_loop_inf"]
+    same, shrunk = res["rows"]
+    assert same["rmse"] == pytest.approx(run_one("dfbc", "hor_loop_inf", "none", crash_error=30.0)["rmse"], rel=1e-12)
+    assert same["thrust_ratio"] > 1.1 and shrunk["thrust_ratio"] < 1.0
+    assert not shrunk["crashed"] and shrunk["rmse"] < 0.5 * same["rmse"]
+    assert res["best_scale"] == 0.8
