@@ -331,8 +331,8 @@ class OnPolicyStarts:
     (no gradient; the training plant and disturbances) and records every step's plant state and
     controller state. :meth:`sample` then starts rollouts at a uniformly drawn recorded step before
     the pool run lost control (position error > ``lost_error`` or body rate > ``LOST_RATE``), with
-    the recorded controller state and the pool run's own disturbance sequence and plant. The starts lag the
-    trained Q by at most ``on_policy_refresh`` iterations.
+    the recorded controller state and the pool run's own disturbance sequence and plant. The starts
+    lag the trained Q by at most ``on_policy_refresh`` iterations.
     """
 
     def __init__(self, cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs: torch.Tensor, params: QuadParams,
@@ -375,9 +375,9 @@ class OnPolicyStarts:
 
     def sample(self, gen, batch: int):
         """``(state, x0, refs, targets, f, tau, plant, rows, steps)`` for ``batch`` rollouts of
-        ``cfg.horizon`` steps: controller state, plant state (B, 17), references (B, horizon + 1, 93)
-        and cost targets (B, horizon + 1, 9), force and
-        torque (B, horizon, 3), the pool run's plant, and which pool run and recorded step each starts at."""
+        ``cfg.horizon`` steps: controller state, plant state (B, 17), references (B, horizon + 1, 93),
+        cost targets (B, horizon + 1, 9), force and torque (B, horizon, 3), the pool run's plant, and
+        which pool run and recorded step each starts at."""
         pool, cfg = self.pool, self.cfg
         j = torch.randint(0, len(pool["idx"]), (batch,), generator=gen)
         s = 1 + (torch.rand(batch, generator=gen, dtype=torch.float64) * pool["last"][j]).long()  # in [1, last]
