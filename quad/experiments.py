@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -164,15 +165,14 @@ def inner_copy(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), 
     a_Q is in effect a feed-forward of the reference; one it can represent is the a_Q that turns
     DFBC into a tracker of such a copy, (a′ − a) + K_x (p′ − p) + K_v (v′ − v) (up to the rate
     feed-forward). The best scale is therefore a yardstick of what this family of feed-forwards
-    reaches, not a bound on Q (which may do other things).
+    reaches, not a bound on Q (which may do other things). Scale 1 (always flown, first) is DFBC on
+    the reference itself.
     """
     from .controllers import make_controller
-    from .dynamics import QuadDynamics
-    from .evaluate import run_one
     from .params import QuadParams
     from .trajectories import TRAJECTORIES, feasibility_ratio, scaled_copy
     params = QuadParams()
-    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    scales = (1.0,) + tuple(s for s in scales if s != 1.0)
     out = {}
     for name in trajectories:
         ref = TRAJECTORIES[name]
@@ -181,22 +181,14 @@ def inner_copy(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), 
         rows = []
         for scale in scales:
             copy = scaled_copy(ref, scale)
-            ctl = make_controller("dfbc", params)
-            ctl.reset()
-            x = ref.initial_state(params)
-            errs = []
-            for k in range(n):
-                x = plant.step_numpy(x, ctl.control(x, k * params.dt, copy))
-                errs.append(float(np.linalg.norm(x[:3] - p_ref[k + 1])))
-                if not (np.all(np.isfinite(x)) and errs[-1] <= 30.0):
-                    break
-            crashed = len(errs) < n or not np.isfinite(errs[-1]) or errs[-1] > 30.0
+            xs = _fly(make_controller("dfbc", params), copy, ref.initial_state(params), np.zeros((n, 3)), params)
+            errs = np.linalg.norm(xs[1:, :3] - p_ref[1:], axis=1)
+            crashed = not bool(np.all(errs <= 30.0))  # NaN counts as a crash
             rows.append({"scale": scale, "thrust_ratio": feasibility_ratio(copy, params),
-                         "rmse": float("nan") if crashed else float(np.sqrt(np.mean(np.square(errs)))),
-                         "crashed": crashed})
+                         "rmse": float("nan") if crashed else float(np.sqrt(np.mean(errs ** 2))), "crashed": crashed})
         best = min((r for r in rows if not r["crashed"]), key=lambda r: r["rmse"])
         out[name] = {"rows": rows, "best_scale": best["scale"], "best_rmse": best["rmse"],
-                     "dfbc_rmse": run_one("dfbc", name, "none", crash_error=30.0)["rmse"]}
+                     "dfbc_rmse": rows[0]["rmse"]}
     return out
 
 
@@ -230,10 +222,16 @@ def main(argv=None) -> int:
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
         return 2
+    out = Path(args.out)
+    try:  # before the work: a long run must not end in an unwritable path
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.is_dir() or not os.access(out.parent, os.W_OK):
+            raise OSError("not a writable file path")
+    except OSError as exc:
+        print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     if args.cmd == "inner-copy":
         res = inner_copy()
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=2))
         md = _inner_copy_markdown(res)
         out.with_suffix(".md").write_text(md)
@@ -241,8 +239,6 @@ def main(argv=None) -> int:
         return 0
     if args.cmd == "prior":
         res = learning_with_prior(args.iterations)
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=2))
         _plot_prior(res, out.with_suffix(".png"))
         for k, v in res.items():
@@ -255,8 +251,6 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))
     for k, v in res.items():
         print(f"{k}: α = {v['alpha_per_step']:.5f} per step ({v['alpha_per_second']:.3g} per s) for β = {v['beta']:.3g}; "

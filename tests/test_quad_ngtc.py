@@ -363,3 +363,14 @@ def test_inner_copy_scale_one_is_dfbc_itself_and_a_shrunk_copy_halves_its_error_
     assert same["thrust_ratio"] > 1.1 and shrunk["thrust_ratio"] < 1.0
     assert not shrunk["crashed"] and shrunk["rmse"] < 0.5 * same["rmse"]
     assert res["best_scale"] == 0.8
+
+
+@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction"])
+def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work(tmp_path, capsys, cmd):
+    from quad.experiments import main as experiments_main
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert experiments_main([cmd, "--out", str(blocker / "sub" / "x.json")]) == 2  # parent is a file
+    assert experiments_main([cmd, "--out", str(tmp_path)]) == 2                    # a directory
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error: cannot write --out") for line in err)
