@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import ren
 import youla
 
 from .ngtc import NGTCController, load_q, make_q, reference_features
@@ -75,7 +76,8 @@ class NGTCTrainConfig:
     attenuate: bool = False       # thrust-aware attenuation of a_Q (quad.ngtc; paper: no)
     low_thrust_fraction: float = 0.0  # share of each batch whose window reaches ‖a_ref + g‖ < low_thrust_level
     low_thrust_level: float = 4.0     # m/s²: near free fall, the rotors sit at their lower bound
-    init_from: str = ""           # start Q from this checkpoint's REN (fine-tuning); "" = fresh init
+    init_from: str = ""           # start Q from this checkpoint's REN (fine-tuning); "" = fresh init;
+                                  # a different gamma / output_scale keeps its a_Q (LipschitzREN.rescaled)
     infeasible_fraction: float = 0.0  # share of the dataset drawn as infeasible loops (quad.train._draw_references)
     infeasible_max_ratio: float = 1.4 # their thrust ratio lies in [INFEASIBLE_RATIO, infeasible_max_ratio]
     lost_error: float = LOST_ERROR_M  # m: position error at which "truncate" counts a rollout as lost
@@ -420,13 +422,26 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params, t
     return loss
 
 
+def warm_start(cfg: NGTCTrainConfig) -> ren.LipschitzREN:
+    """Q from ``cfg.init_from`` in the class of ``cfg`` (γ = ``cfg.gamma``, a_Q scaled by ``cfg.output_scale``),
+    computing the same a_Q as the checkpoint: re-parameterised exactly by
+    :meth:`ren.LipschitzREN.rescaled` with factor s_old/s_new when the bound or scale differ.
+    Raises :class:`ren.RENConstructionError` when s_old·γ_old > s_new·γ_new (it would not fit)."""
+    start, meta = load_q(cfg.init_from)
+    old_scale = float(meta.get("output_scale", 10.0))
+    if start.gamma != cfg.gamma or old_scale != cfg.output_scale:
+        start = start.rescaled(cfg.gamma, old_scale / cfg.output_scale)
+    q = make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
+    q.load_state_dict({k: v.to(getattr(torch, cfg.dtype)) for k, v in start.state_dict().items()})
+    return q
+
+
 def train(cfg: NGTCTrainConfig, progress: bool = True):
     torch.set_num_threads(cfg.threads)
     params = QuadParams()
     q = make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
     if cfg.init_from:
-        start, _ = load_q(cfg.init_from)
-        q.load_state_dict({k: v.to(getattr(torch, cfg.dtype)) for k, v in start.state_dict().items()})
+        q = warm_start(cfg)
     ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
     t0 = time.perf_counter()
     trajs, refs = build_dataset(cfg, params)
@@ -489,9 +504,13 @@ def load_config(path: str) -> NGTCTrainConfig:
     if cfg.init_from:
         from ren.errors import RENFileError
         try:
-            load_q(cfg.init_from)
+            start, meta = load_q(cfg.init_from)
         except (RENFileError, ValueError) as exc:
             bad.append(f"init_from ({exc})")
+        else:
+            fits = float(meta.get("output_scale", 10.0)) * start.gamma <= cfg.output_scale * cfg.gamma * (1 + 1e-12)
+            if not fits:
+                bad.append("init_from (its Lipschitz bound output_scale·gamma exceeds this config's)")
     if cfg.validation < 0:
         bad.append("validation")
     if bad:

@@ -194,6 +194,22 @@ class REN(nn.Module):
         scale = 1.0 + torch.diagonal(G).sum().detach() / max(N, 1)
         return G + self.eps * scale * eye
 
+    def _X_for_H0(self, H0: torch.Tensor):
+        """Direct ``X`` (and ``polar_scale`` when polar), float64, whose :meth:`_H0` is ``H0``.
+
+        Inverts H0 = G + ε(1 + tr(G)/N)·I; raises :class:`RENConstructionError` when the G this
+        needs is not positive definite.
+        """
+        H0 = 0.5 * (H0 + H0.T).to(torch.float64)
+        N = H0.shape[0]
+        trace_G = (torch.diagonal(H0).sum() - self.eps * N) / (1.0 + self.eps)
+        G = H0 - self.eps * (1.0 + trace_G / max(N, 1)) * torch.eye(N, dtype=torch.float64)
+        try:
+            X = torch.linalg.cholesky(G).T.contiguous()
+        except RuntimeError:
+            raise RENConstructionError("H0 − ε·I is not positive definite: no direct X reaches it") from None
+        return X, (torch.linalg.norm(X).reshape(()) if self.polar else None)
+
     def _implicit(self, d: dict):
         """Return ``(H, D22)`` for this type. Subclasses implement it."""
         raise NotImplementedError

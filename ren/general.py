@@ -128,17 +128,50 @@ class GeneralREN(REN):
             N = torch.cat([inv @ (I - M), -2.0 * inv @ Z3.T], dim=1)
         return (1.0 - self.feedthrough_margin) * N
 
+    def _cayley_inverse(self, N: torch.Tensor):
+        """Direct (X3, Y3, Z3), float64, whose :meth:`_contraction_N` is ``N`` ((p, m), ‖N‖₂ < 1 − δ).
+
+        Raises :class:`RENConstructionError` if ``N`` is too close to the unit ball's edge for the
+        strictness margin ε.
+        """
+        m, p = self.input_dim, self.output_dim
+        k = min(m, p)
+        N = N.to(torch.float64) / (1.0 - self.feedthrough_margin)
+        I = torch.eye(k, dtype=torch.float64)
+        if p >= m:  # N = [(I − M); −2 Z3] (I + M)⁻¹
+            N1, N2 = N[:k], N[k:]
+            M = torch.linalg.solve(I + N1, I - N1)
+            Z3 = -0.5 * N2 @ (I + M)
+        else:  # N = (I + M)⁻¹ [(I − M), −2 Z3ᵀ]
+            N1, N2 = N[:, :k], N[:, k:]
+            M = (I - N1) @ torch.linalg.inv(I + N1)
+            Z3 = (-0.5 * (I + M) @ N2).T
+        sym = 0.5 * (M + M.T) - Z3.T @ Z3 - self.eps * I
+        try:
+            X3 = torch.linalg.cholesky(0.5 * (sym + sym.T)).T
+        except RuntimeError:
+            raise RENConstructionError("the feedthrough D22 is too close to the edge of its bound to be "
+                                       "re-parameterised") from None
+        return X3, 0.25 * (M - M.T), Z3
+
     def _implicit(self, d):
         H0 = self._H0(d)
         dtype, dev = H0.dtype, H0.device
-        n, q, m, p = self.state_dim, self.hidden_dim, self.input_dim, self.output_dim
-        Q, S, R = (self._Q.to(dtype), self._S.to(dtype), self._R.to(dtype))
+        m, p = self.input_dim, self.output_dim
         if self.d22_zero:
             D22 = torch.zeros(p, m, dtype=dtype, device=dev)
         else:
             N = self._contraction_N(d, dtype, dev)
             LQ_inv_N = torch.linalg.solve_triangular(self._LQ.to(dtype), N, upper=True)
             D22 = -self._Qinv_St.to(dtype) + LQ_inv_N @ self._LR.to(dtype)
+        return H0 + self._supply_terms(d, D22), D22
+
+    def _supply_terms(self, d, D22):
+        """Γ2 − Γ1: what the (Q, S, R) supply adds to H0 (H = H0 + Γ2 − Γ1), from the output and input
+        direct parameters and D22."""
+        dtype, dev = D22.dtype, D22.device
+        n, p, m = self.state_dim, self.output_dim, self.input_dim
+        Q, S, R = (self._Q.to(dtype), self._S.to(dtype), self._R.to(dtype))
         C2, D21, B2i, D12i = d["C2"], d["D21"], d["B2"], d["D12"]
         Rcal = R + S @ D22 + D22.T @ S.T + D22.T @ Q @ D22
         Rcal = 0.5 * (Rcal + Rcal.T)
@@ -148,8 +181,10 @@ class GeneralREN(REN):
         left = torch.cat([C2, D21, torch.zeros(p, n, dtype=dtype, device=dev)], dim=1)  # (p, 2n+q)
         right = torch.cat([C2hat, D21hat, B2i.T], dim=1)  # (m, 2n+q)
         Gamma1 = left.T @ Q @ left
-        Gamma2 = right.T @ torch.linalg.solve(Rcal, right) if m > 0 else torch.zeros_like(H0)
-        return H0 + Gamma2 - Gamma1, D22
+        N = 2 * n + self.hidden_dim
+        Gamma2 = (right.T @ torch.linalg.solve(Rcal, right) if m > 0
+                  else torch.zeros(N, N, dtype=dtype, device=dev))
+        return Gamma2 - Gamma1
 
     def _make_certificate(self, P, lam):
         return Certificate(kind=self.kind, P=P, multiplier=lam, alpha_bar=self.alpha_bar,

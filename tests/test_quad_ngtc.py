@@ -200,6 +200,34 @@ def test_fine_tuning_starts_from_the_given_checkpoint(tmp_path):
         load_config(str(bad))
 
 
+@pytest.mark.parametrize("gamma, output_scale", [(3.0, 10.0), (2.0, 20.0)])
+def test_warm_start_in_a_wider_lipschitz_class_keeps_a_q(gamma, output_scale):
+    """Fine-tuning with another γ or output scale starts from the checkpoint's own a_Q (re-parameterised,
+    not re-interpreted: loading the γ = 1 direct parameters into a γ = 3 REN would change a_Q)."""
+    from quad.train import NGTCTrainConfig, load_config, warm_start
+    from quad.ngtc import load_q
+    shipped, meta = load_q(str(ROOT / "models" / "ngtc.pt"))
+    cfg = NGTCTrainConfig(gamma=gamma, output_scale=output_scale, init_from=str(ROOT / "models" / "ngtc.pt"))
+    q = warm_start(cfg)
+    assert q.gamma == gamma
+    u = torch.randn(2, 60, shipped.input_dim, generator=torch.Generator().manual_seed(0)) * 0.5
+    a_old = meta["output_scale"] * shipped.rollout(None, u)[0]
+    a_new = output_scale * q.rollout(None, u)[0]
+    assert a_old.abs().max() > 0.1  # else the comparison says nothing
+    assert torch.allclose(a_new, a_old, atol=1e-4)
+    reinterpreted = make_q(0, gamma)
+    reinterpreted.load_state_dict(shipped.state_dict())
+    assert not torch.allclose(output_scale * reinterpreted.rollout(None, u)[0], a_old, atol=1e-2)
+
+
+def test_a_warm_start_that_does_not_fit_the_bound_is_refused(tmp_path):
+    from quad.train import load_config
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"gamma": 0.5, "init_from": str(ROOT / "models" / "ngtc.pt")}))
+    with pytest.raises(ValueError, match="init_from"):
+        load_config(str(cfg))
+
+
 @pytest.mark.parametrize("kind", ["wrong_size", "garbage", "missing"])
 def test_unusable_q_files_get_one_line_and_exit_2_from_train_and_evaluate(tmp_path, capsys, kind):
     import ren

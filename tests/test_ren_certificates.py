@@ -145,3 +145,20 @@ def test_gradient_ascent_worst_case_gain_below_gamma(seed, sizes):
         opt.step()
     assert best <= gamma * (1 + 1e-9)
     assert best > 0.05 * gamma  # the search found something: it is not a vacuous check
+
+
+@given(ren_specs(kinds=("lipschitz",), scales=(1.0, 3.0)), st.sampled_from([1.0, 3.0]))
+def test_rescaled_lipschitz_ren_is_certified_at_its_new_bound(spec, widen):
+    """After :meth:`ren.LipschitzREN.rescaled` the closed-form certificate of the new direct
+    parameters passes the independent LMI re-check at the new γ (not only the old one)."""
+    model = build(spec)
+    _, before = _check(model)
+    new = model.rescaled(spec["gamma"] * widen, widen)  # output × widen: the new bound is tight
+    cert, chk = _check(new)
+    assert cert.gamma == spec["gamma"] * widen
+    for old, res in ((before.well_posed, chk.well_posed), (before.contraction, chk.contraction),
+                     (before.supply, chk.supply)):
+        if old.verified:  # a certificate the original had is not lost
+            assert res.verified, res
+        else:  # too ill-conditioned to verify in float64 (as the original): never contradicted
+            assert res.lambda_min >= -res.tau, res

@@ -122,3 +122,39 @@ def test_long_memory_init_has_slow_modes():
 def test_uncertifiable_requests_are_refused(make):
     with pytest.raises(RENConstructionError):
         make()
+
+
+@given(ren_specs(kinds=("lipschitz",), scales=(0.3, 1.0, 3.0)), st.sampled_from([1.0, 1.5, 4.0]),
+       st.sampled_from([1.0, 1.4]))
+def test_rescaled_lipschitz_ren_computes_the_scaled_output(spec, widen, factor):
+    """γ → widen·γ with output ×factor (factor ≤ widen): same function up to the factor, for random
+    direct parameters (not only initialisations) and inputs large enough to saturate tanh."""
+    model = build(spec)
+    if factor > widen:
+        with pytest.raises(RENConstructionError):
+            model.rescaled(spec["gamma"] * widen, factor)
+        return
+    new = model.rescaled(spec["gamma"] * widen, factor)
+    assert new.gamma == spec["gamma"] * widen and type(new) is ren.LipschitzREN
+    u = torch.randn(3, 12, spec["m"], generator=torch.Generator().manual_seed(spec["seed"]), dtype=torch.float64) * 5
+    x0 = torch.randn(3, spec["n"], dtype=torch.float64)
+    y_old, x_old = model.rollout(x0, u)
+    y_new, x_new = new.rollout(x0, u)
+    scale = 1.0 + y_old.abs().amax().item()
+    assert torch.allclose(y_new, factor * y_old, atol=1e-9 * scale, rtol=0)
+    x_scale = 1.0 + (x_old.abs().max().item() if x_old.numel() else 0.0)
+    assert torch.allclose(x_new, x_old, atol=1e-9 * x_scale, rtol=0)
+
+
+def test_rescaled_into_a_smaller_class_and_refusals():
+    """Halving the output fits the class γ/2 exactly; a bound the scaled model would exceed, a
+    non-positive factor and a non-finite γ are refused."""
+    model = ren.LipschitzREN(4, 3, 6, 2, gamma=2.0, seed=3, dtype=torch.float64)
+    with torch.no_grad():
+        model.C2.normal_(); model.D21.normal_(); model.X3.add_(0.3)
+    half = model.rescaled(gamma=1.0, output_factor=0.5)
+    u = torch.randn(2, 9, 4, dtype=torch.float64)
+    assert torch.allclose(half.rollout(None, u)[0], 0.5 * model.rollout(None, u)[0], atol=1e-10)
+    for gamma, factor in ((0.9, 0.5), (2.0, 0.0), (2.0, -1.0), (float("nan"), 1.0), (1.9, 1.0)):
+        with pytest.raises(RENConstructionError):
+            model.rescaled(gamma, factor)
