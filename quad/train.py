@@ -84,6 +84,7 @@ class NGTCTrainConfig:
     lost_rule: str = "drop"       # rollouts that lose control: "drop" their gradient or "truncate" at the loss (rollout)
     feasible_target_ratio: float = 0.0  # > 0: the infeasible loops' cost tracks their feasible_copy at this ratio (cost_targets)
     loss_scale: float = LOSS_SCALE   # rollout_loss: a rollout's gradient weight is 1/(loss_scale + its mean cost)
+    infeasible_loss_scale: float = 0.0  # > 0: the loss_scale of rollouts on references beyond the rotor limit
     on_policy_fraction: float = 0.0  # share of each batch started from states the current Q reaches (OnPolicyStarts)
     on_policy_refresh: int = 10   # iterations between re-flying the on-policy start pool
     on_policy_pool: int = 64      # references flown from hover per refresh
@@ -251,8 +252,9 @@ def closed_loop_costs(state, step, plant, x0, refs, f_ext, tau_ext, params, lost
     return total / (refs.shape[1] - 1), in_control
 
 
-def rollout_loss(mean_cost: torch.Tensor, lost_rule: str = "drop", scale: float = LOSS_SCALE) -> torch.Tensor:
-    """The training loss from the (B,) mean stage costs: mean of log(1 + c/scale).
+def rollout_loss(mean_cost: torch.Tensor, lost_rule: str = "drop", scale=LOSS_SCALE) -> torch.Tensor:
+    """The training loss from the (B,) mean stage costs: mean of log(1 + c/scale) (``scale`` a float
+    or one per rollout, (B,)).
 
     Each rollout's gradient is weighted by 1/(scale + c): with the default 0.05 a rollout of a
     reference beyond the rotor limit (c ≈ 1–3) counts 20–60× less than a well-tracked one
@@ -392,6 +394,19 @@ class OnPolicyStarts:
         return state, pool["x"][j, s], refs, targets, f, tau, pool["plant"], j, s
 
 
+def loss_scales(cfg: NGTCTrainConfig, trajs, params: QuadParams) -> torch.Tensor:
+    """(N,) float64: the :func:`rollout_loss` scale of each dataset reference — ``cfg.loss_scale``, or
+    ``cfg.infeasible_loss_scale`` (when > 0) for references beyond the rotor limit. Why two: with one
+    small scale the infeasible rollouts (c ≈ 1) count 20× less than the feasible ones; with one large
+    scale the feasible ones lose the relative weighting that makes their tracking precise."""
+    scale = torch.full((len(trajs),), float(cfg.loss_scale), dtype=torch.float64)
+    if cfg.infeasible_loss_scale > 0:
+        from .trajectories import feasibility_ratio
+        hard = torch.tensor([feasibility_ratio(tr, params) > INFEASIBLE_RATIO - 1e-9 for tr in trajs])
+        scale[hard] = float(cfg.infeasible_loss_scale)
+    return scale
+
+
 def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params, targets=None):
     dtype = getattr(torch, cfg.dtype)
     targets = refs[..., :TARGET_DIM] if targets is None else targets
@@ -399,14 +414,17 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params, t
     n_on = int(round(cfg.on_policy_fraction * cfg.batch))
     starts = OnPolicyStarts(cfg, ctrl, trajs, refs, params, targets) if n_on else None
 
+    row_scale = loss_scales(cfg, trajs, params)
+
     def loss(it, gen):
-        costs = []
+        costs, scales = [], []
         if n_on:
             if starts.pool is None or it % cfg.on_policy_refresh == 0:
                 starts.refresh(gen)
-            state, x0, r, goal, f, tau, plant, _, _ = starts.sample(gen, n_on)
+            state, x0, r, goal, f, tau, plant, rows, _ = starts.sample(gen, n_on)
             costs.append(closed_loop_costs(state, ctrl.youla.step_fn(dtype), plant, x0, r, f, tau, params,
                                            cfg.lost_rule, cfg.lost_error, goal)[0])
+            scales.append(row_scale[starts.pool["idx"][rows]])
         if cfg.batch - n_on:
             idx, start = sample_windows(gen)
             idx, start = idx[n_on:], start[n_on:]
@@ -417,7 +435,8 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params, t
             f, tau = _disturbance(cfg, gen, len(idx), cfg.horizon, dtype)
             costs.append(rollout(ctrl, _training_plant(cfg, gen, params), x0, r, f, tau, params, dtype,
                                  cfg.lost_rule, per_rollout=True, lost_error=cfg.lost_error, targets=goal)[0])
-        return rollout_loss(torch.cat(costs), cfg.lost_rule, cfg.loss_scale)
+            scales.append(row_scale[idx])
+        return rollout_loss(torch.cat(costs), cfg.lost_rule, torch.cat(scales).to(dtype))
 
     return loss
 
@@ -497,6 +516,8 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("feasible_target_ratio")
     if cfg.loss_scale <= 0:
         bad.append("loss_scale")
+    if cfg.infeasible_loss_scale < 0:
+        bad.append("infeasible_loss_scale")
     if cfg.lost_error <= 0:
         bad.append("lost_error")
     if cfg.lost_rule not in LOST_RULES:

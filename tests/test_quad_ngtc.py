@@ -82,7 +82,7 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
 
 
 @pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json",
-                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}'])
+                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"infeasible_loss_scale": -1}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}'])
 def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     from quad.train import main as train_main
     cfg = tmp_path / "cfg.json"
@@ -380,6 +380,25 @@ def test_cost_targets_replace_only_the_infeasible_references_and_the_cost_and_lo
     away[..., 0] += 3.0  # 3 m off: beyond the 2 m lost error from the first step
     far, k_far = rollout(*args, per_rollout=True, targets=away)
     assert int(k_far) == 1 and float(far.detach()) > float(default.detach())
+
+
+def test_infeasible_loss_scale_weights_only_the_references_beyond_the_rotor_limit():
+    from quad.train import INFEASIBLE_RATIO, NGTCTrainConfig, _draw_references, loss_scales, rollout_loss
+    from quad.trajectories import feasibility_ratio
+    cfg = NGTCTrainConfig(max_ratio=1.1, loop_fraction=0.5, infeasible_fraction=0.5, infeasible_max_ratio=1.3,
+                          loss_scale=0.05, infeasible_loss_scale=0.5)
+    trajs = _draw_references(cfg, P, 4, offset=0)
+    scale = loss_scales(cfg, trajs, P)
+    hard = [feasibility_ratio(tr, P) > INFEASIBLE_RATIO for tr in trajs]
+    assert sum(hard) == 2
+    assert scale.tolist() == [0.5 if h else 0.05 for h in hard]
+    assert torch.all(loss_scales(NGTCTrainConfig(loss_scale=0.05), trajs, P) == 0.05)
+    # per-rollout scales: each rollout's log term uses its own scale
+    c = torch.tensor([0.01, 2.0, 0.02, 1.0], dtype=torch.float64, requires_grad=True)
+    loss = rollout_loss(c, "truncate", scale)
+    assert float(loss.detach()) == pytest.approx(float(torch.log1p(c.detach() / scale).mean()), rel=1e-15)
+    loss.backward()
+    assert torch.allclose(c.grad, 0.25 / (scale + c.detach()))
 
 
 def test_inner_copy_scale_one_is_dfbc_itself_and_a_shrunk_copy_halves_its_error_on_the_infeasible_loop():
