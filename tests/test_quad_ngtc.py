@@ -92,12 +92,19 @@ def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     assert len(err) == 1 and err[0].startswith("error:")
 
 
-def test_shipped_configs_load_and_the_model_config_is_the_make_train_config():
+def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_path):
     from dataclasses import asdict
 
     from quad.train import NGTCTrainConfig, load_config
     for path in sorted((ROOT / "configs").glob("*.json")):
         load_config(str(path))
+    # configs/chained/ start from a checkpoint another run writes under runs/: valid apart from that file
+    for path in sorted((ROOT / "configs" / "chained").glob("*.json")):
+        cfg = json.loads(path.read_text())
+        assert cfg["init_from"].startswith("runs/")
+        cfg["init_from"] = str(ROOT / "models" / "ngtc.pt")
+        (tmp_path / path.name).write_text(json.dumps(cfg))
+        load_config(str(tmp_path / path.name))
     # the shipped model (make train) fine-tunes stage 1 (make train-stage1); each file's recorded
     # config is its make target's config — fields added after a run started take their defaults
     for model, config, own in (("ngtc.pt", "ngtc.json", "ngtc_config.json"),
