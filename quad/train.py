@@ -120,6 +120,14 @@ def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
 TARGET_DIM = 9  # p, v, a: what the stage cost reads from a reference row
 
 
+def beyond_rotor_limit(trajs, params: QuadParams) -> list:
+    """Which references are beyond the rotor limit as the training data counts it (thrust ratio
+    ≥ INFEASIBLE_RATIO, the infeasible loops): the rows :func:`cost_targets` retargets and
+    :func:`loss_scales` weights."""
+    from .trajectories import feasibility_ratio
+    return [feasibility_ratio(tr, params) > INFEASIBLE_RATIO - 1e-9 for tr in trajs]
+
+
 def cost_targets(cfg: NGTCTrainConfig, trajs, refs: torch.Tensor, params: QuadParams) -> torch.Tensor:
     """(N, T, 9) positions, velocities and accelerations the training cost measures against.
 
@@ -136,10 +144,10 @@ def cost_targets(cfg: NGTCTrainConfig, trajs, refs: torch.Tensor, params: QuadPa
     original references."""
     targets = refs[..., :TARGET_DIM].clone()
     if cfg.feasible_target_ratio > 0:
-        from .trajectories import feasible_copy, feasibility_ratio
+        from .trajectories import feasible_copy
         t = np.arange(refs.shape[1]) * params.dt
-        for i, tr in enumerate(trajs):
-            if feasibility_ratio(tr, params) > INFEASIBLE_RATIO - 1e-9:
+        for i, (tr, hard) in enumerate(zip(trajs, beyond_rotor_limit(trajs, params))):
+            if hard:
                 targets[i] = torch.as_tensor(feasible_copy(tr, cfg.feasible_target_ratio, params).reference(t)[:, :TARGET_DIM])
     return targets
 
@@ -401,8 +409,7 @@ def loss_scales(cfg: NGTCTrainConfig, trajs, params: QuadParams) -> torch.Tensor
     scale the feasible ones lose the relative weighting that makes their tracking precise."""
     scale = torch.full((len(trajs),), float(cfg.loss_scale), dtype=torch.float64)
     if cfg.infeasible_loss_scale > 0:
-        from .trajectories import feasibility_ratio
-        hard = torch.tensor([feasibility_ratio(tr, params) > INFEASIBLE_RATIO - 1e-9 for tr in trajs])
+        hard = torch.tensor(beyond_rotor_limit(trajs, params), dtype=torch.bool)
         scale[hard] = float(cfg.infeasible_loss_scale)
     return scale
 
@@ -445,7 +452,8 @@ def warm_start(cfg: NGTCTrainConfig) -> ren.LipschitzREN:
     """Q from ``cfg.init_from`` in the class of ``cfg`` (γ = ``cfg.gamma``, a_Q scaled by ``cfg.output_scale``),
     computing the same a_Q as the checkpoint: re-parameterised exactly by
     :meth:`ren.LipschitzREN.rescaled` with factor s_old/s_new when the bound or scale differ.
-    Raises :class:`ren.RENConstructionError` when s_old·γ_old > s_new·γ_new (it would not fit)."""
+    Raises :class:`ren.RENFileError` / ValueError for an unusable file, :class:`ren.RENConstructionError`
+    (a ValueError) when s_old·γ_old > s_new·γ_new (it would not fit)."""
     start, meta = load_q(cfg.init_from)
     old_scale = float(meta.get("output_scale", 10.0))
     if start.gamma != cfg.gamma or old_scale != cfg.output_scale:
@@ -458,9 +466,7 @@ def warm_start(cfg: NGTCTrainConfig) -> ren.LipschitzREN:
 def train(cfg: NGTCTrainConfig, progress: bool = True):
     torch.set_num_threads(cfg.threads)
     params = QuadParams()
-    q = make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
-    if cfg.init_from:
-        q = warm_start(cfg)
+    q = warm_start(cfg) if cfg.init_from else make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
     ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
     t0 = time.perf_counter()
     trajs, refs = build_dataset(cfg, params)
@@ -496,7 +502,8 @@ def load_config(path: str) -> NGTCTrainConfig:
             raise ValueError(f"config {k} must be {want.__name__}, got {v!r}")
     cfg = NGTCTrainConfig(**raw)
     positive = ("iterations", "batch", "horizon", "dataset", "lr", "grad_clip", "log_every", "threads", "validate_every")
-    bad = [k for k in positive if getattr(cfg, k) <= 0]
+    bad = [k for k in positive if not getattr(cfg, k) > 0]  # `not > 0` also catches NaN
+    bad += [k for k in ("gamma", "output_scale") if not 0 < getattr(cfg, k) < float("inf")]
     if cfg.dtype not in ("float32", "float64"):
         bad.append("dtype")
     if not 0 < cfg.max_ratio:
@@ -522,16 +529,12 @@ def load_config(path: str) -> NGTCTrainConfig:
         bad.append("lost_error")
     if cfg.lost_rule not in LOST_RULES:
         bad.append(f"lost_rule (one of {', '.join(LOST_RULES)})")
-    if cfg.init_from:
+    if cfg.init_from and not {"gamma", "output_scale"} & set(bad):
         from ren.errors import RENFileError
-        try:
-            start, meta = load_q(cfg.init_from)
+        try:  # the warm start itself: a file it cannot read, or a Q that does not fit this config's bound
+            warm_start(cfg)
         except (RENFileError, ValueError) as exc:
             bad.append(f"init_from ({exc})")
-        else:
-            fits = float(meta.get("output_scale", 10.0)) * start.gamma <= cfg.output_scale * cfg.gamma * (1 + 1e-12)
-            if not fits:
-                bad.append("init_from (its Lipschitz bound output_scale·gamma exceeds this config's)")
     if cfg.validation < 0:
         bad.append("validation")
     if bad:

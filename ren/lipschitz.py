@@ -101,14 +101,15 @@ class LipschitzREN(GeneralREN):
             cfg.pop(k, None)
         dtype = self.X.dtype  # the new direct parameters are stored in the old model's dtype
         new = LipschitzREN(**sizes, gamma=gamma, dtype=dtype, **cfg)
-        s = c
         with torch.no_grad():
             d = self._direct(torch.float64)
             H, D22 = self._implicit(d)
             H = 0.5 * (H + H.T)
-            nd = {"Y1": s * d["Y1"], "B2": s * d["B2"], "D12": s * d["D12"], "C2": c * d["C2"], "D21": c * d["D21"]}
+            # the implicit model scales with the certificate (s = c): H, Y1, B2, D12 by c leave the
+            # explicit A, B, C1, D11, D12 unchanged; the output matrices scale by c as asked
+            nd = {"Y1": c * d["Y1"], "B2": c * d["B2"], "D12": c * d["D12"], "C2": c * d["C2"], "D21": c * d["D21"]}
             D22_new = c * D22
-            H0_new = s * H - new._supply_terms(nd, D22_new)
+            H0_new = c * H - new._supply_terms(nd, D22_new)
             nd["X"], rho = new._X_for_H0(H0_new)
             if new.polar:
                 nd["polar_scale"] = rho
