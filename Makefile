@@ -42,6 +42,7 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments contraction --controllers $(subst nmpc$(comma),,$(CTRLS)) --out results/contraction/contraction.json
 	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
+	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
 	$(PY) benchmarks/bench_quad.py
 
 # The shipped NGTC model: fine-tunes models/ngtc_stage1.pt (configs/ngtc.json; ships runs/ngtc/best.pt),

@@ -4,6 +4,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments contraction --out results/contraction/contraction.json
     python -m quad.experiments prior --out results/prior/prior.json
     python -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
+    python -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
 same disturbance (a constant 5 N force with 20 % per-step noise), from initial states perturbed
@@ -23,9 +24,11 @@ import numpy as np
 
 from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_envelope, pareto_front, scenario_epsilon
 
-__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "main"]
+__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
+FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
+TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
 
 
 def _fly(controller, traj, x0, forces, params):
@@ -206,6 +209,63 @@ def _inner_copy_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), inits=FEEDFORWARD_INITS,
+                      iterations: int = 40, log=None) -> dict:
+    """The best feed-forward a(t) in NGTC's channel found per trajectory (:mod:`quad.feedforward`), from
+    each scaled-copy offset in ``inits``, every result re-flown in numpy (float64) by
+    :func:`quad.feedforward.fly_feedforward`. A witness that a target is reachable by some a_Q,
+    not a bound from below: the search is local, and it uses the whole reference with hindsight."""
+    from .feedforward import fly_feedforward, optimal_feedforward
+    from .params import QuadParams
+    from .trajectories import TRAJECTORIES
+    params = QuadParams()
+    rows = [(name, s) for name in trajectories for s in inits]
+    res = optimal_feedforward([TRAJECTORIES[n] for n, _ in rows], [s for _, s in rows], iterations, params=params, log=log)
+    out = {}
+    for name in trajectories:
+        dfbc = fly_feedforward(TRAJECTORIES[name], np.zeros((int(round(TRAJECTORIES[name].duration / params.dt)), 3)),
+                               params)["rmse"]
+        runs = []
+        for b, (n, s) in enumerate(rows):
+            if n != name:
+                continue
+            check = fly_feedforward(TRAJECTORIES[name], res["a"][b], params)
+            norms = np.linalg.norm(res["a"][b], axis=1)
+            runs.append({"init_scale": s, "rmse_search": res["rmse"][b], "rmse": check["rmse"],
+                         "start_rmse": res["history"][0][b], "max_error": check["max_error"],
+                         "max_rate": check["max_rate"], "a_mean": float(norms.mean()), "a_max": float(norms.max())})
+        best = min(runs, key=lambda r: r["rmse"])
+        out[name] = {"dfbc_rmse": dfbc, "target_rmse": (1 - TARGET_REDUCTION) * dfbc, "runs": runs,
+                     "best_rmse": best["rmse"], "best_init_scale": best["init_scale"],
+                     "reachable": bool(best["rmse"] <= (1 - TARGET_REDUCTION) * dfbc)}
+    out["_settings"] = {"iterations": iterations, "inits": list(inits), "knot_dt_s": 0.1, "lr": 2e-3}
+    return out
+
+
+def _feedforward_markdown(res: dict) -> str:
+    s = res["_settings"]
+    lines = [f"Best feed-forward a(t) in NGTC's channel (DFBC's position loop) found per trajectory: Adam on a "
+             f"cubic-spline reference offset (knots {s['knot_dt_s']} s), {s['iterations']} iterations from each "
+             "scaled-copy start, back-propagating through the evaluation plant (drag, motor lag); every result "
+             "re-flown in numpy. Position RMSE [m], no cutoff.", "",
+             "| trajectory | DFBC | target (−40 %) | start ×" + " | start ×".join(f"{x:.2f}" for x in s["inits"])
+             + " | best | reached |", "|---|---|---|" + "---|" * len(s["inits"]) + "---|---|"]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        cells = [f"{r['start_rmse']:.2f} → {r['rmse']:.2f}" for r in v["runs"]]
+        lines.append(f"| {name} | {v['dfbc_rmse']:.2f} | {v['target_rmse']:.2f} | " + " | ".join(cells)
+                     + f" | **{v['best_rmse']:.2f}** ({v['best_rmse'] / v['dfbc_rmse'] - 1:+.0%}) | "
+                     + ("yes" if v["reachable"] else "no") + " |")
+    lines += ["", "Feed-forward size of the best row, ‖a‖ mean / max [m/s²], and its peak body rate [rad/s]:", ""]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        b = min(v["runs"], key=lambda r: r["rmse"])
+        lines.append(f"- {name}: {b['a_mean']:.1f} / {b['a_max']:.1f}, {b['max_rate']:.0f} rad/s")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -218,9 +278,15 @@ def main(argv=None) -> int:
     pr.add_argument("--out", required=True)
     ic = sub.add_parser("inner-copy", help="DFBC on shrunk copies of the infeasible references (a feed-forward yardstick)")
     ic.add_argument("--out", required=True)
+    fb = sub.add_parser("feedforward-bound", help="the best feed-forward in NGTC's channel per infeasible trajectory")
+    fb.add_argument("--iterations", type=int, default=40)
+    fb.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
+        return 2
+    if args.cmd == "feedforward-bound" and not 0 <= args.iterations <= 10_000:
+        print("error: --iterations must be in [0, 10000]", file=sys.stderr)
         return 2
     out = Path(args.out)
     try:  # before the work: a long run must not end in an unwritable path
@@ -234,6 +300,13 @@ def main(argv=None) -> int:
         res = inner_copy()
         out.write_text(json.dumps(res, indent=2))
         md = _inner_copy_markdown(res)
+        out.with_suffix(".md").write_text(md)
+        print(md, end="")
+        return 0
+    if args.cmd == "feedforward-bound":
+        res = feedforward_bound(iterations=args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True))
+        out.write_text(json.dumps(res, indent=2))
+        md = _feedforward_markdown(res)
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0

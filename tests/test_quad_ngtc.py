@@ -419,7 +419,7 @@ def test_inner_copy_scale_one_is_dfbc_itself_and_a_shrunk_copy_halves_its_error_
     assert res["best_scale"] == 0.8
 
 
-@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction"])
+@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound"])
 def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work(tmp_path, capsys, cmd):
     from quad.experiments import main as experiments_main
     blocker = tmp_path / "file"

@@ -1,0 +1,70 @@
+"""quad.feedforward: the per-trajectory search of the best feed-forward in NGTC's channel."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from quad import TRAJECTORIES, QuadParams
+from quad.feedforward import fly_feedforward, optimal_feedforward, spline_basis
+
+P = QuadParams()
+
+
+def _short(name, seconds):
+    return replace(TRAJECTORIES[name], duration=seconds)
+
+
+def test_spline_basis_derivatives_are_the_derivatives_of_the_basis():
+    t = np.linspace(0.0, 2.0, 2001)
+    Bp, Bv, Ba = spline_basis(t, 2.0, 0.1)
+    c = np.random.default_rng(0).standard_normal(Bp.shape[1])
+    p, v, a = Bp @ c, Bv @ c, Ba @ c
+    h = t[1] - t[0]
+    assert np.allclose(np.gradient(p, h)[5:-5], v[5:-5], atol=1e-3 * np.abs(v).max())
+    assert np.allclose(np.gradient(v, h)[5:-5], a[5:-5], atol=2e-2 * np.abs(a).max())
+    assert np.allclose(Bp.sum(1), 1.0)  # partition of unity: a constant offset is representable
+
+
+def test_zero_offset_is_dfbc_and_the_numpy_recheck_flies_the_same_closed_loop():
+    traj = _short("hor_loop_inf", 2.0)
+    res = optimal_feedforward([traj, traj], [1.0, 0.85], iterations=0, params=P)
+    assert np.all(res["a"][0] == 0.0)
+    dfbc = fly_feedforward(traj, np.zeros((200, 3)), P)["rmse"]
+    assert res["rmse"][0] == pytest.approx(dfbc, rel=1e-9)
+    # a non-zero feed-forward: the batched torch search and the float64 numpy re-flight agree
+    assert np.abs(res["a"][1]).max() > 1.0
+    assert res["rmse"][1] == pytest.approx(fly_feedforward(traj, res["a"][1], P)["rmse"], rel=1e-9)
+
+
+def test_a_constant_offset_feedforward_moves_the_flown_path_by_that_offset():
+    # a = k_x·c is "fly p_ref + c": on a feasible reference the flown path settles at c from DFBC's own
+    from quad.dfbc import DFBCGains
+    traj = _short("ver_loop", 4.0)
+    c = np.array([0.3, -0.2, 0.1])
+    shifted = fly_feedforward(traj, np.tile(DFBCGains().k_x * c, (400, 1)), P)["p"]
+    plain = fly_feedforward(traj, np.zeros((400, 3)), P)["p"]
+    assert np.allclose(shifted[-100:] - plain[-100:], c, atol=0.02)
+    assert np.linalg.norm(shifted[1] - plain[1]) < 0.05  # it starts where DFBC does
+
+
+def test_the_search_lowers_the_error_on_an_infeasible_reference():
+    traj = _short("ver_loop_inf", 3.0)
+    res = optimal_feedforward([traj], [1.0], iterations=6, lr=1e-2, params=P)
+    hist = [h[0] for h in res["history"]]
+    assert hist[-1] < 0.9 * hist[0] and res["rmse"][0] == min(hist)
+
+
+@pytest.mark.parametrize("argv", [["feedforward-bound", "--iterations", "-1"], ["feedforward-bound", "--iterations", "x"]])
+def test_feedforward_bound_refuses_bad_iterations(tmp_path, capsys, argv):
+    from quad.experiments import main
+    with pytest.raises(SystemExit) if argv[-1] == "x" else _noop():
+        assert main(argv + ["--out", str(tmp_path / "f.json")]) == 2
+    assert not (tmp_path / "f.json").exists()
+
+
+class _noop:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
