@@ -28,7 +28,7 @@ comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
-# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~30 min on 2 cores.
+# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~40 min on 2 cores.
 reproduce: $(STAMP)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m verify.certify models/ngtc.pt --json results/ngtc_certificate.json > results/ngtc_certificate.txt,)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
