@@ -8,8 +8,10 @@ the architecture? It is a reachability witness, not a controller — the signal 
 whole 10 s of one reference, with hindsight.
 
 Parameterisation: a(t) = k_x δp + k_v δṗ + δp̈ for a cubic-spline offset δp(t) of the reference
-(knots every ``knot_dt`` s) — a position-loop feed-forward written as "fly p_ref + δp", which
-conditions the search far better than a free a(t) (measured: Adam on free per-step a diverged).
+(knots every ``knot_dt`` s) — a position-loop feed-forward written as "fly p_ref + δp". In that form the search
+can start from a shrunk copy of the path (1.11 m on ``hor_loop_inf`` before any step) and a step
+moves the flown path by about its own size; a free piecewise-linear a(t) started from zero only
+went from 5.96 to 5.53 m in 10 Adam steps there (measured, 2026-12-15).
 DFBC's body-rate feed-forward still uses the original reference's jerk, as it does under NGTC.
 Rows start from :func:`quad.trajectories.scaled_copy` offsets; the best iterate of each row is kept
 (the loss over 1000 steps is not smooth where rotors saturate).
