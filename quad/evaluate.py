@@ -26,9 +26,23 @@ import numpy as np
 
 from ren.errors import RENFileError
 
-__all__ = ["run_one", "evaluate", "main", "CRASH_ERROR_M"]
+__all__ = ["run_one", "fly", "evaluate", "main", "CRASH_ERROR_M"]
 
 CRASH_ERROR_M = 5.0
+
+
+def fly(controller, traj, x0, forces, params) -> np.ndarray:
+    """One closed loop on the evaluation plant (drag, motor lag; numpy float64) with no crash rule:
+    ``controller.control(x, t, traj)`` for ``forces.shape[0]`` steps under the external force
+    ``forces`` (steps, 3) [N]. Returns the states [p, v, q, Ω] (steps + 1, 13), the start first."""
+    from .dynamics import QuadDynamics
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    controller.reset()
+    x, xs = x0, [x0[:13]]
+    for k in range(forces.shape[0]):
+        x = plant.step_numpy(x, controller.control(x, k * params.dt, traj), f_ext=forces[k])
+        xs.append(x[:13])
+    return np.array(xs)
 
 
 def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = False,

@@ -24,23 +24,13 @@ import numpy as np
 
 from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_envelope, pareto_front, scenario_epsilon
 
+from .evaluate import fly
+
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
 TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
-
-
-def _fly(controller, traj, x0, forces, params):
-    from .dynamics import QuadDynamics
-    plant = QuadDynamics(params, drag=True, motor_lag=True)
-    ctl = controller
-    ctl.reset()
-    x, xs = x0, [x0[:13]]
-    for k in range(forces.shape[0]):
-        x = plant.step_numpy(x, ctl.control(x, k * params.dt, traj), f_ext=forces[k])
-        xs.append(x[:13])
-    return np.array(xs)
 
 
 def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, seconds: float = 5.0, seed: int = 0,
@@ -63,7 +53,7 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
             x1 = x0.copy()
             x1[0:3] += gg.uniform(-0.5, 0.5, 3)
             x1[3:6] += gg.uniform(-0.5, 0.5, 3)
-            a, b = _fly(ctl, traj, x0, f, P), _fly(ctl, traj, x1, f, P)
+            a, b = fly(ctl, traj, x0, f, P), fly(ctl, traj, x1, f, P)
             dists.append(np.linalg.norm(a - b, axis=1))
         D = np.array(dists)
         D = np.where(D > 1e-12, D, np.nan)
@@ -184,7 +174,7 @@ def inner_copy(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), 
         rows = []
         for scale in scales:
             copy = scaled_copy(ref, scale)
-            xs = _fly(make_controller("dfbc", params), copy, ref.initial_state(params), np.zeros((n, 3)), params)
+            xs = fly(make_controller("dfbc", params), copy, ref.initial_state(params), np.zeros((n, 3)), params)
             errs = np.linalg.norm(xs[1:, :3] - p_ref[1:], axis=1)
             crashed = not bool(np.all(errs <= 30.0))  # NaN counts as a crash
             rows.append({"scale": scale, "thrust_ratio": feasibility_ratio(copy, params),
@@ -210,7 +200,7 @@ def _inner_copy_markdown(res: dict) -> str:
 
 
 def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), inits=FEEDFORWARD_INITS,
-                      iterations: int = 40, log=None) -> dict:
+                      iterations: int = 40, lr: float = 2e-3, knot_dt: float = 0.1, log=None) -> dict:
     """The best feed-forward a(t) in NGTC's channel found per trajectory (:mod:`quad.feedforward`), from
     each scaled-copy offset in ``inits``, every result re-flown in numpy (float64) by
     :func:`quad.feedforward.fly_feedforward`. A witness that a target is reachable by some a_Q,
@@ -220,7 +210,8 @@ def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_
     from .trajectories import TRAJECTORIES
     params = QuadParams()
     rows = [(name, s) for name in trajectories for s in inits]
-    res = optimal_feedforward([TRAJECTORIES[n] for n, _ in rows], [s for _, s in rows], iterations, params=params, log=log)
+    res = optimal_feedforward([TRAJECTORIES[n] for n, _ in rows], [s for _, s in rows], iterations, lr=lr,
+                              knot_dt=knot_dt, params=params, log=log)
     out = {}
     for name in trajectories:
         dfbc = fly_feedforward(TRAJECTORIES[name], np.zeros((int(round(TRAJECTORIES[name].duration / params.dt)), 3)),
@@ -238,7 +229,7 @@ def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_
         out[name] = {"dfbc_rmse": dfbc, "target_rmse": (1 - TARGET_REDUCTION) * dfbc, "runs": runs,
                      "best_rmse": best["rmse"], "best_init_scale": best["init_scale"],
                      "reachable": bool(best["rmse"] <= (1 - TARGET_REDUCTION) * dfbc)}
-    out["_settings"] = {"iterations": iterations, "inits": list(inits), "knot_dt_s": 0.1, "lr": 2e-3}
+    out["_settings"] = {"iterations": iterations, "inits": list(inits), "knot_dt_s": knot_dt, "lr": lr}
     return out
 
 

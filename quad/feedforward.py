@@ -114,21 +114,30 @@ def optimal_feedforward(trajs: Sequence[Trajectory], init_scales: Sequence[float
     return {"rmse": best, "a": np.array(best_a), "history": history}
 
 
+class _TabulatedFeedforward:
+    """DFBC plus a feed-forward tabulated on the control grid: the controller contract of
+    :func:`quad.evaluate.fly` (``reset``, ``control(x, t, traj)``)."""
+
+    def __init__(self, traj: Trajectory, a: np.ndarray, params: QuadParams):
+        self.dfbc, self.dt, self.a = DFBC(params), params.dt, a
+        self.reference = traj.reference(np.arange(a.shape[0]) * params.dt)
+
+    def reset(self):
+        pass
+
+    def control(self, x, t, traj):
+        k = int(round(t / self.dt))
+        return self.dfbc.control(x, self.reference[k], self.a[k])
+
+
 def fly_feedforward(traj: Trajectory, a: np.ndarray, params: QuadParams = QuadParams()) -> dict:
-    """DFBC plus the tabulated feed-forward ``a`` (n, 3) on the evaluation plant (numpy, float64):
-    the independent re-check of a search result. Returns rmse [m], max error [m], max body rate [rad/s]
-    and the flown positions ``p`` (n + 1, 3) [m]."""
-    dfbc = DFBC(params)
-    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    """DFBC plus the tabulated feed-forward ``a`` (n, 3) on the evaluation plant (numpy, float64,
+    :func:`quad.evaluate.fly`): the independent re-check of a search result. Returns rmse [m],
+    max error [m], max body rate [rad/s] and the flown positions ``p`` (n + 1, 3) [m]."""
+    from .evaluate import fly
     n = a.shape[0]
-    ts = np.arange(n + 1) * params.dt
-    R, P = traj.reference(ts), traj.sample(ts)["p"]
-    x, err, rate = traj.initial_state(params), [], []
-    pos = [x[:3].copy()]
-    for k in range(n):
-        x = plant.step_numpy(x, dfbc.control(x, R[k], a[k]))
-        pos.append(x[:3].copy())
-        err.append(float(np.linalg.norm(x[:3] - P[k + 1])))
-        rate.append(float(np.linalg.norm(x[10:13])))
-    return {"rmse": float(np.sqrt(np.mean(np.square(err)))), "max_error": max(err), "max_rate": max(rate),
-            "p": np.array(pos)}
+    xs = fly(_TabulatedFeedforward(traj, a, params), traj, traj.initial_state(params), np.zeros((n, 3)), params)
+    err = np.linalg.norm(xs[1:, :3] - traj.sample(np.arange(1, n + 1) * params.dt)["p"], axis=1)
+    rate = np.linalg.norm(xs[1:, 10:13], axis=1)
+    return {"rmse": float(np.sqrt(np.mean(err ** 2))), "max_error": float(err.max()), "max_rate": float(rate.max()),
+            "p": xs[:, :3]}

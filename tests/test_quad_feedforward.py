@@ -1,4 +1,5 @@
 """quad.feedforward: the per-trajectory search of the best feed-forward in NGTC's channel."""
+from contextlib import nullcontext
 from dataclasses import replace
 
 import numpy as np
@@ -57,14 +58,7 @@ def test_the_search_lowers_the_error_on_an_infeasible_reference():
 @pytest.mark.parametrize("argv", [["feedforward-bound", "--iterations", "-1"], ["feedforward-bound", "--iterations", "x"]])
 def test_feedforward_bound_refuses_bad_iterations(tmp_path, capsys, argv):
     from quad.experiments import main
-    with pytest.raises(SystemExit) if argv[-1] == "x" else _noop():
+    with pytest.raises(SystemExit) if argv[-1] == "x" else nullcontext():
         assert main(argv + ["--out", str(tmp_path / "f.json")]) == 2
     assert not (tmp_path / "f.json").exists()
 
-
-class _noop:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
