@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -282,8 +281,13 @@ def main(argv=None) -> int:
     out = Path(args.out)
     try:  # before the work: a long run must not end in an unwritable path
         out.parent.mkdir(parents=True, exist_ok=True)
-        if out.is_dir() or not os.access(out.parent, os.W_OK):
+        if out.is_dir():
             raise OSError("not a writable file path")
+        existed = out.exists()
+        with out.open("a"):  # a real probe: os.access says yes to root on read-only or virtual file systems
+            pass
+        if not existed:
+            out.unlink()
     except OSError as exc:
         print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2

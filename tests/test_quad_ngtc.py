@@ -426,5 +426,6 @@ def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work
     blocker.write_text("")
     assert experiments_main([cmd, "--out", str(blocker / "sub" / "x.json")]) == 2  # parent is a file
     assert experiments_main([cmd, "--out", str(tmp_path)]) == 2                    # a directory
+    assert experiments_main([cmd, "--out", "/proc/ngtc-test.json"]) == 2             # refused even to root
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(line.startswith("error: cannot write --out") for line in err)
+    assert len(err) == 3 and all(line.startswith("error: cannot write --out") for line in err)
