@@ -483,6 +483,21 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     return trainer, history
 
 
+def typed_config(raw: dict, cls):
+    """``cls(**raw)`` for a plain-data config class, after refusing unknown keys and values whose JSON type
+    differs from the field default's (an int is a float; a bool is only a bool) — ValueError, one line."""
+    unknown = set(raw) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+    defaults = cls()
+    for k, v in raw.items():
+        want = type(getattr(defaults, k))
+        ok = isinstance(v, want) or (want is float and isinstance(v, int))
+        if not ok or isinstance(v, bool) != (want is bool):
+            raise ValueError(f"config {k} must be {want.__name__}, got {v!r}")
+    return cls(**raw)
+
+
 def load_config(path: str) -> NGTCTrainConfig:
     try:
         raw = json.loads(Path(path).read_text())
@@ -490,17 +505,7 @@ def load_config(path: str) -> NGTCTrainConfig:
         raise ValueError(f"cannot read config {path}: {exc}") from None
     if not isinstance(raw, dict):
         raise ValueError(f"config {path} must be a JSON object")
-    types = {f.name: f.type for f in fields(NGTCTrainConfig)}
-    unknown = set(raw) - set(types)
-    if unknown:
-        raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
-    defaults = NGTCTrainConfig()
-    for k, v in raw.items():
-        want = type(getattr(defaults, k))
-        ok = isinstance(v, want) or (want is float and isinstance(v, int))
-        if not ok or isinstance(v, bool) != (want is bool):
-            raise ValueError(f"config {k} must be {want.__name__}, got {v!r}")
-    cfg = NGTCTrainConfig(**raw)
+    cfg = typed_config(raw, NGTCTrainConfig)
     positive = ("iterations", "batch", "horizon", "dataset", "lr", "grad_clip", "log_every", "threads", "validate_every")
     bad = [k for k in positive if not getattr(cfg, k) > 0]  # `not > 0` also catches NaN
     bad += [k for k in ("gamma", "output_scale") if not 0 < getattr(cfg, k) < float("inf")]
@@ -549,15 +554,23 @@ def main(argv=None) -> int:
     ap.add_argument("--config", required=True, help="JSON file with NGTCTrainConfig fields")
     ap.add_argument("--iterations", type=int, help="override the config's iteration budget")
     args = ap.parse_args(argv)
+    if args.iterations is not None and args.iterations < 1:
+        print("error: --iterations must be ≥ 1", file=sys.stderr)
+        return 2
+    try:
+        raw = json.loads(Path(args.config).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        print(f"error: cannot read config {args.config}: {exc}", file=sys.stderr)
+        return 2
+    if isinstance(raw, dict) and raw.get("method") == "distill":  # quad.distill: one command for every recipe
+        from .distill import main as distill_main
+        return distill_main(raw, args.config, args.iterations)
     try:
         cfg = load_config(args.config)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.iterations is not None:
-        if args.iterations < 1:
-            print("error: --iterations must be ≥ 1", file=sys.stderr)
-            return 2
         cfg.iterations = args.iterations
     dist = torch.distributed
     if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():

@@ -95,9 +95,14 @@ def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
 def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_path):
     from dataclasses import asdict
 
+    from quad.distill import load_distill_config
     from quad.train import NGTCTrainConfig, load_config
     for path in sorted((ROOT / "configs").glob("*.json")):
-        load_config(str(path))
+        raw = json.loads(path.read_text())
+        if raw.get("method") == "distill":   # quad.train hands these to quad.distill
+            load_distill_config(raw, str(path))
+        else:
+            load_config(str(path))
     # configs/chained/ start from a checkpoint another run writes under runs/: valid apart from that file
     for path in sorted((ROOT / "configs" / "chained").glob("*.json")):
         cfg = json.loads(path.read_text())

@@ -61,12 +61,15 @@ class YoulaController:
     def initial_state(self, batch: int, dtype=torch.float64, device=None) -> ControllerState:
         return ControllerState(None, None, self.operator.initial_state(batch, dtype, device))
 
-    def step_fn(self, dtype=torch.float64, backend: str = "torch"):
+    def step_fn(self, dtype=torch.float64, backend: str = "torch", with_io: bool = False):
         """A function ``(state, x, r) -> (state, u)``; Q's explicit model is built once, here.
 
         ``backend="numpy"``: arrays in and out (batch first), Q stepped by its compiled float64
         stepper (``operator.numpy_stepper()``); base controller, nominal model and features must
         accept numpy arrays.
+
+        ``with_io``: the function returns ``(state, u, (v, a))`` with Q's input features ``v`` and
+        output ``a`` of this step — what a distillation records along a closed loop.
         """
         q_step = self.operator.numpy_stepper() if backend == "numpy" else self.operator.stepper(dtype)
 
@@ -75,11 +78,14 @@ class YoulaController:
                 surprise = x * 0
             else:
                 surprise = x - self.nominal.step(state.x_prev, state.u_prev)
-            q_state, a = q_step(state.q_state, self.features(surprise, r))
+            v = self.features(surprise, r)
+            q_state, a = q_step(state.q_state, v)
             if self.inside:
                 u = self.base(x, r, a)
             else:
                 u = self.base(x, r, None) + a
+            if with_io:
+                return ControllerState(x, u, q_state), u, (v, a)
             return ControllerState(x, u, q_state), u
 
         return step

@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from ren import REN
-from ren.explicit import explicit_step
+from ren.explicit import explicit_rollout, explicit_step
 
 __all__ = ["RENOperator", "ZeroOperator", "ParallelOperator"]
 
@@ -36,6 +36,13 @@ class RENOperator(nn.Module):
             x_next, y = explicit_step(E, state, v)
             return x_next, s * y if s != 1.0 else y
         return f
+
+    def rollout(self, v_seq: torch.Tensor, dtype=None) -> torch.Tensor:
+        """Q's output sequence (B, T, p) for the input sequence ``v_seq`` (B, T, m) from a zero state —
+        e.g. a teacher's labels on features another controller's closed loop produced."""
+        E = self.ren.explicit(dtype or v_seq.dtype)
+        y, _ = explicit_rollout(E, None, v_seq.to(dtype or v_seq.dtype))
+        return self.output_scale * y
 
     def numpy_stepper(self):
         """``f(state (1, n), v (1, m)) -> (state, y (1, p))`` in numpy float64 via the compiled REN stepper."""

@@ -1,0 +1,291 @@
+"""Distil several trained Qs into one: per-reference teacher choice, regression on recorded closed loops, DAgger.
+
+Why: every analytic-gradient recipe (``quad.train``) trades the feasible references' precision for the infeasible
+ones' feed-forward — the shipped Q tracks the feasible loops, long-horizon snapshots fly the loops beyond the rotor
+limit, none does both. Q's inputs are the reference window (exogenous) and the surprise, so a teacher Q's output
+along a closed loop is a function of an input sequence that barely depends on which Q flies: matching a teacher's
+a_Q on those inputs is close to matching its closed loop, and a teacher (a REN) can label any input sequence,
+including the ones the student's own flights produce (DAgger relabelling, no search needed).
+
+Recipe (:func:`distill`):
+
+1. Fly every teacher from hover on each training reference (evaluation plant: drag, motor lag, no force) and
+   keep, per reference, the teacher with the lowest position RMSE — teacher 0 unless another beats it by
+   ``margin`` (a consistent labelling: similar references keep the same teacher).
+2. Record the chosen teacher's Q input features and a_Q along its clean flight and along a disturbed one
+   (drag × U(0, 1.5), random force and torque, as in training).
+3. Minimise the mean squared a_Q error [m²/s⁴] of the student over whole 10 s sequences (Adam, clipping).
+4. Every ``dagger_every`` iterations fly the student (clean and disturbed), label its features with the
+   chosen teacher run open loop on them, and add them to the data.
+5. Keep the best student on held-out references (other seeds) by the geometric mean of their RMSE, so a
+   50 % change counts the same on a feasible (cm) and an infeasible (m) reference.
+
+The student is a :class:`ren.LipschitzREN` of NGTC's sizes in the class ``gamma``: certified by construction like
+every Q, and ``python -m verify.certify`` reads its checkpoints. Run it with ``python -m quad.train --config C``
+where C has ``"method": "distill"`` (see :class:`DistillConfig`).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import torch
+
+import youla
+
+from .dynamics import QuadDynamics
+from .ngtc import NGTCController, load_q, make_q
+from .params import QuadParams
+
+__all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "distill", "main"]
+
+VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
+RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
+
+
+@dataclass
+class DistillConfig:
+    """Plain data; every field can come from the JSON config (``"method": "distill"`` selects this class)."""
+
+    method: str = "distill"
+    teachers: list = field(default_factory=list)   # checkpoint / ren.save paths; teachers[0] is the default
+    init_from: str = ""            # the student's start ("" = teachers[1], or teachers[0] if alone)
+    margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
+    references: int = 192          # training references (quad.train's draw, seeds from 0)
+    validation: int = 64           # held-out references (seeds from VALIDATION_SEED_OFFSET)
+    infeasible_fraction: float = 0.25
+    loop_fraction: float = 0.5
+    max_ratio: float = 1.1
+    infeasible_max_ratio: float = 1.3
+    drag_scale_max: float = 1.5    # disturbed flights: drag × U(0, drag_scale_max), force and torque as in training
+    iterations: int = 1500
+    batch: int = 32
+    lr: float = 1e-3
+    lr_decay: float = 1.0
+    grad_clip: float = 10.0
+    dagger_every: int = 300        # iterations between student flights relabelled by the teachers (0: never)
+    validate_every: int = 100
+    checkpoint_every: int = 100
+    log_every: int = 10
+    gamma: float = 3.0
+    output_scale: float = 10.0
+    seed: int = 0
+    threads: int = 1
+    checkpoint_dir: str = "runs/ngtc_distill"
+
+    def train_config(self):
+        """The :class:`quad.train.NGTCTrainConfig` whose reference draw and disturbances this run uses."""
+        from .train import NGTCTrainConfig
+        return NGTCTrainConfig(seed=self.seed, infeasible_fraction=self.infeasible_fraction,
+                               loop_fraction=self.loop_fraction, max_ratio=self.max_ratio,
+                               infeasible_max_ratio=self.infeasible_max_ratio, drag_scale_max=self.drag_scale_max)
+
+
+def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
+    """A checked :class:`DistillConfig` from a parsed JSON object; ValueError with one line otherwise."""
+    from .train import INFEASIBLE_RATIO, typed_config
+    cfg = typed_config(raw, DistillConfig)
+    bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
+                       "checkpoint_every", "log_every", "threads") if not getattr(cfg, k) > 0]
+    bad += [k for k in ("gamma", "output_scale") if not 0 < getattr(cfg, k) < math.inf]
+    if not 0 < cfg.margin <= 1:
+        bad.append("margin")
+    if cfg.dagger_every < 0:
+        bad.append("dagger_every")
+    if not 0 <= cfg.infeasible_fraction <= 1 or not 0 <= cfg.loop_fraction <= 1 or cfg.max_ratio <= 0:
+        bad.append("infeasible_fraction/loop_fraction/max_ratio")
+    if cfg.infeasible_fraction > 0 and cfg.infeasible_max_ratio < INFEASIBLE_RATIO + 0.05:
+        bad.append("infeasible_max_ratio")
+    if cfg.drag_scale_max < 0:
+        bad.append("drag_scale_max")
+    if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
+        bad.append("teachers (a non-empty list of checkpoint paths)")
+    if bad:
+        raise ValueError(f"config values out of range: {', '.join(bad)}")
+    from ren.errors import RENFileError
+    for path in cfg.teachers + ([cfg.init_from] if cfg.init_from else []):
+        try:
+            load_q(path)
+        except (RENFileError, ValueError) as exc:
+            raise ValueError(f"{source}: unusable teacher / init_from: {exc}") from None
+    return cfg
+
+
+def _controller(path: str, params: QuadParams, dtype=torch.float64) -> NGTCController:
+    q, meta = load_q(path)
+    return NGTCController(q.to(dtype), params, float(meta.get("output_scale", 10.0)),
+                          bool(meta.get("config", {}).get("attenuate", False)))
+
+
+def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, force=None, torque=None):
+    """Closed loop from ``x0`` (B, 17) along ``refs`` (B, T + 1, 93), float64, no gradient.
+
+    Returns Q's input features (B, T, 96) and output a_Q (B, T, 3) [m/s²] as float32 — the distillation data —
+    and the position RMSE (B,) [m] with each step's error capped at ``RMSE_CAP_M`` (a tumbling run scores high,
+    not NaN). ``force`` / ``torque``: (B, T, 3) external disturbances [N], [N·m], or None.
+    """
+    step = ctrl.youla.step_fn(torch.float64, with_io=True)
+    state = ctrl.youla.initial_state(refs.shape[0], torch.float64)
+    x, feats, acts = x0.to(torch.float64), [], []
+    sq = torch.zeros(refs.shape[0], dtype=torch.float64)
+    steps = refs.shape[1] - 1
+    with torch.no_grad():
+        for t in range(steps):
+            state, u, (v, a) = step(state, x, refs[:, t])
+            feats.append(v.float())
+            acts.append(a.float())
+            if force is None:
+                x = plant.step(x, u)
+            else:
+                x = plant.step(x, u, f_ext=force[:, t], tau_ext=torque[:, t])
+            e = torch.linalg.norm(x[:, :3] - refs[:, t + 1, :3], dim=1)
+            sq += torch.nan_to_num(e, nan=RMSE_CAP_M).clamp(max=RMSE_CAP_M) ** 2
+            # rows do not interact; a tumbled row is kept finite so its features stay finite
+            x = torch.where(torch.isfinite(x).all(1, keepdim=True), x, x0.to(torch.float64))
+    return torch.stack(feats, 1), torch.stack(acts, 1), torch.sqrt(sq / steps)
+
+
+def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
+    """(N,) index of the teacher labelling each reference from the teachers' RMSE (K, N): the best one if it
+    beats teacher 0 by ``margin`` (its RMSE < margin × teacher 0's), else teacher 0.
+
+    >>> choose_teachers(torch.tensor([[1.0, 1.0, 1.0], [0.5, 0.9, 2.0]]), 0.8).tolist()
+    [1, 0, 0]
+    """
+    best = rmse.argmin(0)
+    return torch.where(rmse.min(0).values < margin * rmse[0], best, torch.zeros_like(best))
+
+
+class _Data:
+    """The growing distillation set: features (N, T, 96), labels (N, T, 3) [m/s²], both float32."""
+
+    def __init__(self):
+        self.v = self.a = None
+
+    def add(self, v, a):
+        self.v = v if self.v is None else torch.cat([self.v, v])
+        self.a = a if self.a is None else torch.cat([self.a, a])
+
+    def __len__(self):
+        return 0 if self.v is None else self.v.shape[0]
+
+
+def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: bool = True, say=print):
+    """Run the recipe of the module docstring; returns the :class:`youla.Trainer` (best student in
+    ``<checkpoint_dir>/best.pt``) and its history."""
+    from .train import _disturbance, _draw_references, _reference_tensor
+    torch.set_num_threads(cfg.threads)
+    tcfg = cfg.train_config()
+    t0 = time.perf_counter()
+    train_trajs = _draw_references(tcfg, params, cfg.references, offset=0)
+    val_trajs = _draw_references(tcfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET)
+    refs, vrefs = (_reference_tensor(t, params).to(torch.float64) for t in (train_trajs, val_trajs))
+    x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in train_trajs]))
+    vx0 = torch.as_tensor(np.stack([t.initial_state(params) for t in val_trajs]))
+    clean = QuadDynamics(params, drag=True, motor_lag=True)
+    teachers = [_controller(p, params) for p in cfg.teachers]
+    gen = torch.Generator().manual_seed(cfg.seed)
+
+    def disturbed():
+        k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
+        plant = QuadDynamics(replace(params, drag=tuple(k * d for d in params.drag), drag_h=k * params.drag_h),
+                             drag=True, motor_lag=True)
+        f, tau = _disturbance(tcfg, gen, refs.shape[0], refs.shape[1] - 1, torch.float64)
+        return plant, f, tau
+
+    flights = [fly(c, refs, x0, clean) for c in teachers]
+    rmse = torch.stack([fl[2] for fl in flights])
+    choice = choose_teachers(rmse, cfg.margin)
+    rows = torch.arange(len(train_trajs))
+    data = _Data()
+    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows])
+    del flights
+    plant, f, tau = disturbed()
+    flights = [fly(c, refs, x0, plant, f, tau) for c in teachers]
+    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows])
+    del flights
+    hard = torch.zeros(len(train_trajs), dtype=torch.bool)
+    hard[len(train_trajs) - int(round(cfg.infeasible_fraction * len(train_trajs))):] = True
+    teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
+                       "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
+                       "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}
+                      for k, p in enumerate(cfg.teachers)]
+    best = rmse.gather(0, choice[None])[0]
+    say(f"teachers flown and chosen in {time.perf_counter() - t0:.0f} s; labelled RMSE feasible "
+        f"{float(best[~hard].mean()):.3f} m, infeasible {float(best[hard].mean()):.3f} m")
+
+    start = cfg.init_from or cfg.teachers[min(1, len(cfg.teachers) - 1)]
+    student = make_q(cfg.seed, cfg.gamma, torch.float32)
+    q0, meta0 = load_q(start)
+    old = float(meta0.get("output_scale", 10.0))
+    if q0.gamma != cfg.gamma or old != cfg.output_scale:
+        q0 = q0.rescaled(cfg.gamma, old / cfg.output_scale)   # same a_Q in the student's class
+    student.load_state_dict({k: v.float() for k, v in q0.state_dict().items()})
+    ctrl = NGTCController(student, params, cfg.output_scale)
+    operators = [c.operator for c in teachers]
+    seen = set()   # iterations this process has run (a resumed run has seen none)
+
+    def relabel(v, teacher):
+        a = torch.empty(v.shape[:2] + (3,))
+        with torch.no_grad():
+            for k, op in enumerate(operators):
+                m = teacher == k
+                if m.any():
+                    a[m] = op.rollout(v[m].double()).float()
+        return a
+
+    def student_round():
+        s64 = NGTCController(make_q(cfg.seed, cfg.gamma, torch.float64), params, cfg.output_scale)
+        s64.operator.ren.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
+        v, _, r = fly(s64, refs, x0, clean)
+        data.add(v, relabel(v, choice))
+        plant, f, tau = disturbed()
+        v, _, _ = fly(s64, refs, x0, plant, f, tau)
+        data.add(v, relabel(v, choice))
+        return r
+
+    def loss(iteration, g):
+        resumed = iteration > 0 and not seen   # the aggregate is not in the checkpoint: rebuild it from the student
+        if cfg.dagger_every and iteration > 0 and iteration not in seen and (iteration % cfg.dagger_every == 0 or resumed):
+            r = student_round()
+            say(f"DAgger at iteration {iteration}: student RMSE feasible {float(r[~hard].mean()):.3f} m, "
+                f"infeasible {float(r[hard].mean()):.3f} m; {len(data)} sequences")
+        seen.add(iteration)
+        idx = torch.randint(len(data), (cfg.batch,), generator=g)
+        v, a = data.v[idx], data.a[idx]
+        return ((ctrl.operator.rollout(v) - a) ** 2).sum(-1).mean()
+
+    def validate():
+        s64 = NGTCController(make_q(cfg.seed, cfg.gamma, torch.float64), params, cfg.output_scale)
+        s64.operator.ren.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
+        r = fly(s64, vrefs, vx0, clean)[2]
+        return float(torch.exp(torch.log(r.clamp(min=1e-6)).mean()))
+
+    trainer = youla.Trainer(ctrl.operator, loss, youla.TrainConfig(
+        iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
+        checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed, progress=progress,
+        lr_decay=cfg.lr_decay, validate_every=cfg.validate_every),
+        metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "teachers": teacher_report},
+        validate=validate)
+    history = trainer.train()
+    return trainer, history
+
+
+def main(raw: dict, source: str, iterations=None) -> int:
+    """``python -m quad.train --config C`` with ``"method": "distill"`` in C."""
+    try:
+        cfg = load_distill_config(raw, source)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if iterations is not None:
+        cfg.iterations = iterations
+    t0 = time.perf_counter()
+    trainer, _ = distill(cfg, say=lambda s: print(s, file=sys.stderr, flush=True))
+    print(f"distilled to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; best validation "
+          f"(geometric mean RMSE) {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "
+          f"({cfg.checkpoint_dir}/best.pt)")
+    return 0

@@ -1,0 +1,80 @@
+"""quad.distill: teacher choice, the relabelling identity DAgger relies on, config errors, a run that certifies."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from quad import QuadDynamics, QuadParams, TRAJECTORIES
+from quad.distill import choose_teachers, fly, load_distill_config
+from quad.ngtc import NGTCController, load_q, make_q
+from quad.train import _reference_tensor
+
+P = QuadParams()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 5), st.integers(1, 8), st.floats(0.05, 1.0), st.integers(0, 10_000))
+def test_teacher_choice_keeps_teacher_0_unless_another_beats_it_by_the_margin(k, n, margin, seed):
+    g = torch.Generator().manual_seed(seed)
+    rmse = torch.rand(k, n, generator=g, dtype=torch.float64) * 3
+    if k > 1:   # ties and near-ties at the margin are where a rule breaks
+        rmse[1, : n // 2] = margin * rmse[0, : n // 2]
+    pick = choose_teachers(rmse, margin)
+    for j in range(n):
+        others = rmse[:, j].min()
+        if others < margin * rmse[0, j]:
+            assert rmse[pick[j], j] == others
+        else:
+            assert pick[j] == 0
+
+
+def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
+    """DAgger labels the student's features with a teacher run open loop on them; on the teacher's own
+    closed loop that must reproduce the a_Q it flew with (Q sees only features, never the plant state)."""
+    q, meta = load_q("models/ngtc.pt")
+    ctrl = NGTCController(q.to(torch.float64), P, float(meta["output_scale"]))
+    trajs = [TRAJECTORIES["hor_loop"], TRAJECTORIES["ver_loop_inf"]]
+    refs = _reference_tensor(trajs, P)[:, :151].to(torch.float64)   # 1.5 s
+    x0 = torch.as_tensor(np.stack([t.initial_state(P) for t in trajs]))
+    v, a, rmse = fly(ctrl, refs, x0, QuadDynamics(P, drag=True, motor_lag=True))
+    assert v.shape == (2, 150, 96) and a.shape == (2, 150, 3) and torch.isfinite(rmse).all()
+    assert a.abs().max() > 0.1     # Q acts: the identity below is not 0 = 0
+    again = ctrl.operator.rollout(v.double())
+    assert torch.allclose(again.float(), a, atol=1e-4)
+    # another Q labels the same features differently — the labels are the teacher's, not the recording's
+    other = NGTCController(make_q(1, 3.0, torch.float64), P, 10.0)
+    with torch.no_grad():
+        for p in other.operator.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    assert (other.operator.rollout(v.double()).float() - a).abs().max() > 0.1
+
+
+@pytest.mark.parametrize("patch, words", [({"typo": 1}, "unknown"), ({"margin": 1.5}, "margin"),
+                                          ({"teachers": []}, "teachers"), ({"teachers": ["nope.pt"]}, "unusable"),
+                                          ({"batch": 0}, "batch"), ({"gamma": "3"}, "gamma")])
+def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
+    from quad.train import main as train_main
+    raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
+    with pytest.raises(ValueError, match=words):
+        load_distill_config(raw)
+    cfg = tmp_path / "d.json"
+    cfg.write_text(json.dumps(raw))
+    assert train_main(["--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:")
+
+
+def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_and_certifies(tmp_path, capsys):
+    from quad.distill import DistillConfig, distill
+    from verify.certify import main as certify_main
+    cfg = DistillConfig(teachers=["models/ngtc.pt"], references=2, validation=1, infeasible_fraction=0.0,
+                        iterations=2, batch=2, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
+                        gamma=1.0, checkpoint_dir=str(tmp_path / "run"))
+    trainer, history = distill(cfg, P, progress=False, say=lambda s: None)
+    losses = [h["loss"] for h in history if "loss" in h]
+    assert len(losses) == 2 and losses[0] < 1e-6   # float32 rollout of the same REN: no error to speak of
+    assert trainer.best_iteration == 2 and (tmp_path / "run" / "best.pt").exists()
+    assert certify_main([str(tmp_path / "run" / "best.pt")]) == 0
