@@ -551,7 +551,7 @@ def load_config(path: str) -> NGTCTrainConfig:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.train", description="Train NGTC's Youla REN")
-    ap.add_argument("--config", required=True, help="JSON file with NGTCTrainConfig fields")
+    ap.add_argument("--config", required=True, help="JSON file with NGTCTrainConfig fields, or quad.distill.DistillConfig fields with \"method\": \"distill\"")
     ap.add_argument("--iterations", type=int, help="override the config's iteration budget")
     args = ap.parse_args(argv)
     if args.iterations is not None and args.iterations < 1:

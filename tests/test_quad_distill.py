@@ -67,7 +67,7 @@ def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, wo
     assert len(err) == 1 and err[0].startswith("error:")
 
 
-def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_and_certifies(tmp_path, capsys):
+def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_certifies_and_resumes(tmp_path, capsys):
     from quad.distill import DistillConfig, distill
     from verify.certify import main as certify_main
     cfg = DistillConfig(teachers=["models/ngtc.pt"], references=2, validation=1, infeasible_fraction=0.0,
@@ -78,3 +78,9 @@ def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_and_certifie
     assert len(losses) == 2 and losses[0] < 1e-6   # float32 rollout of the same REN: no error to speak of
     assert trainer.best_iteration == 2 and (tmp_path / "run" / "best.pt").exists()
     assert certify_main([str(tmp_path / "run" / "best.pt")]) == 0
+    # resume: the aggregate is not in the checkpoint, so the resumed run relabels a flight of the resumed student
+    said = []
+    cfg.iterations, cfg.dagger_every = 3, 50
+    trainer, history = distill(cfg, P, progress=False, say=said.append)
+    assert trainer.iteration == 3 and [h["iteration"] for h in history if "loss" in h] == [1, 2, 3]
+    assert sum(s.startswith("DAgger at iteration 2") for s in said) == 1
