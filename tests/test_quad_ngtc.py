@@ -92,8 +92,9 @@ def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     assert len(err) == 1 and err[0].startswith("error:")
 
 
-def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_path):
+def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_path, monkeypatch):
     from dataclasses import asdict
+    monkeypatch.chdir(ROOT)   # configs name their files relative to the repository root, as `make` runs them
 
     from quad.distill import load_distill_config
     from quad.train import NGTCTrainConfig, load_config
@@ -106,6 +107,11 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
     # configs/chained/ start from a checkpoint another run writes under runs/: valid apart from that file
     for path in sorted((ROOT / "configs" / "chained").glob("*.json")):
         cfg = json.loads(path.read_text())
+        if cfg.get("method") == "distill":   # teachers from runs/: swapped for a file that is always there
+            assert any(t.startswith("runs/") for t in cfg["teachers"])
+            cfg["teachers"] = [t if not t.startswith("runs/") else "models/ngtc.pt" for t in cfg["teachers"]]
+            load_distill_config(cfg, str(path))
+            continue
         assert cfg["init_from"].startswith("runs/")
         cfg["init_from"] = str(ROOT / "models" / "ngtc.pt")
         (tmp_path / path.name).write_text(json.dumps(cfg))
