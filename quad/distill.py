@@ -37,7 +37,7 @@ import torch
 import youla
 
 from .dynamics import QuadDynamics
-from .ngtc import NGTCController, load_q, make_q
+from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
 from .params import QuadParams
 
 __all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "distill", "main"]
@@ -73,8 +73,14 @@ class DistillConfig:
     gamma: float = 3.0
     output_scale: float = 10.0
     seed: int = 0
+    dtype: str = "float32"         # the student's training precision (flights and labels are float64)
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
+
+    @property
+    def start(self) -> str:
+        """The checkpoint the student starts from: ``init_from``, else teachers[1] (teachers[0] when alone)."""
+        return self.init_from or self.teachers[min(1, len(self.teachers) - 1)]
 
     def train_config(self):
         """The :class:`quad.train.NGTCTrainConfig` whose reference draw and disturbances this run uses."""
@@ -86,7 +92,7 @@ class DistillConfig:
 
 def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     """A checked :class:`DistillConfig` from a parsed JSON object; ValueError with one line otherwise."""
-    from .train import INFEASIBLE_RATIO, typed_config
+    from .train import INFEASIBLE_RATIO, typed_config, warm_start
     cfg = typed_config(raw, DistillConfig)
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
                        "checkpoint_every", "log_every", "threads") if not getattr(cfg, k) > 0]
@@ -101,23 +107,28 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("infeasible_max_ratio")
     if cfg.drag_scale_max < 0:
         bad.append("drag_scale_max")
+    if cfg.dtype not in ("float32", "float64"):
+        bad.append("dtype")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
         bad.append("teachers (a non-empty list of checkpoint paths)")
     if bad:
         raise ValueError(f"config values out of range: {', '.join(bad)}")
     from ren.errors import RENFileError
-    for path in cfg.teachers + ([cfg.init_from] if cfg.init_from else []):
+    for path in cfg.teachers:
         try:
             load_q(path)
         except (RENFileError, ValueError) as exc:
-            raise ValueError(f"{source}: unusable teacher / init_from: {exc}") from None
+            raise ValueError(f"{source}: unusable teacher: {exc}") from None
+    try:  # the student's start must load and fit the class gamma (RENConstructionError is a ValueError)
+        warm_start(replace(cfg, init_from=cfg.start))
+    except (RENFileError, ValueError) as exc:
+        raise ValueError(f"{source}: unusable init_from: {exc}") from None
     return cfg
 
 
-def _controller(path: str, params: QuadParams, dtype=torch.float64) -> NGTCController:
+def _controller(path: str, params: QuadParams) -> NGTCController:
     q, meta = load_q(path)
-    return NGTCController(q.to(dtype), params, float(meta.get("output_scale", 10.0)),
-                          bool(meta.get("config", {}).get("attenuate", False)))
+    return NGTCController(q.to(torch.float64), params, *checkpoint_wiring(meta))
 
 
 def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, force=None, torque=None):
@@ -129,7 +140,8 @@ def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadD
     """
     step = ctrl.youla.step_fn(torch.float64, with_io=True)
     state = ctrl.youla.initial_state(refs.shape[0], torch.float64)
-    x, feats, acts = x0.to(torch.float64), [], []
+    x0 = x0.to(torch.float64)
+    x, feats, acts = x0, [], []
     sq = torch.zeros(refs.shape[0], dtype=torch.float64)
     steps = refs.shape[1] - 1
     with torch.no_grad():
@@ -144,7 +156,7 @@ def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadD
             e = torch.linalg.norm(x[:, :3] - refs[:, t + 1, :3], dim=1)
             sq += torch.nan_to_num(e, nan=RMSE_CAP_M).clamp(max=RMSE_CAP_M) ** 2
             # rows do not interact; a tumbled row is kept finite so its features stay finite
-            x = torch.where(torch.isfinite(x).all(1, keepdim=True), x, x0.to(torch.float64))
+            x = torch.where(torch.isfinite(x).all(1, keepdim=True), x, x0)
     return torch.stack(feats, 1), torch.stack(acts, 1), torch.sqrt(sq / steps)
 
 
@@ -176,7 +188,7 @@ class _Data:
 def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: bool = True, say=print):
     """Run the recipe of the module docstring; returns the :class:`youla.Trainer` (best student in
     ``<checkpoint_dir>/best.pt``) and its history."""
-    from .train import _disturbance, _draw_references, _reference_tensor
+    from .train import _disturbance, _draw_references, _reference_tensor, _training_plant, beyond_rotor_limit, warm_start
     torch.set_num_threads(cfg.threads)
     tcfg = cfg.train_config()
     t0 = time.perf_counter()
@@ -189,10 +201,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     teachers = [_controller(p, params) for p in cfg.teachers]
     gen = torch.Generator().manual_seed(cfg.seed)
 
-    def disturbed():
-        k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
-        plant = QuadDynamics(replace(params, drag=tuple(k * d for d in params.drag), drag_h=k * params.drag_h),
-                             drag=True, motor_lag=True)
+    def disturbed():   # the training plant and disturbances of quad.train, one draw per flight of the set
+        plant = _training_plant(tcfg, gen, params)
         f, tau = _disturbance(tcfg, gen, refs.shape[0], refs.shape[1] - 1, torch.float64)
         return plant, f, tau
 
@@ -207,8 +217,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     flights = [fly(c, refs, x0, plant, f, tau) for c in teachers]
     data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows])
     del flights
-    hard = torch.zeros(len(train_trajs), dtype=torch.bool)
-    hard[len(train_trajs) - int(round(cfg.infeasible_fraction * len(train_trajs))):] = True
+    hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
     teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
                        "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
                        "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}
@@ -217,15 +226,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     say(f"teachers flown and chosen in {time.perf_counter() - t0:.0f} s; labelled RMSE feasible "
         f"{float(best[~hard].mean()):.3f} m, infeasible {float(best[hard].mean()):.3f} m")
 
-    start = cfg.init_from or cfg.teachers[min(1, len(cfg.teachers) - 1)]
-    student = make_q(cfg.seed, cfg.gamma, torch.float32)
-    q0, meta0 = load_q(start)
-    old = float(meta0.get("output_scale", 10.0))
-    if q0.gamma != cfg.gamma or old != cfg.output_scale:
-        q0 = q0.rescaled(cfg.gamma, old / cfg.output_scale)   # same a_Q in the student's class
-    student.load_state_dict({k: v.float() for k, v in q0.state_dict().items()})
+    student = warm_start(replace(cfg, init_from=cfg.start))   # same a_Q as its start, in the class gamma
     ctrl = NGTCController(student, params, cfg.output_scale)
     operators = [c.operator for c in teachers]
+    student_dtype = getattr(torch, cfg.dtype)
     seen = set()   # iterations this process has run (a resumed run has seen none)
 
     def relabel(v, teacher):
@@ -237,9 +241,13 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                     a[m] = op.rollout(v[m].double()).float()
         return a
 
+    def student64():   # the current student for float64 flights
+        q = make_q(cfg.seed, cfg.gamma, torch.float64)
+        q.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
+        return NGTCController(q, params, cfg.output_scale)
+
     def student_round():
-        s64 = NGTCController(make_q(cfg.seed, cfg.gamma, torch.float64), params, cfg.output_scale)
-        s64.operator.ren.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
+        s64 = student64()
         v, _, r = fly(s64, refs, x0, clean)
         data.add(v, relabel(v, choice))
         plant, f, tau = disturbed()
@@ -256,12 +264,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         seen.add(iteration)
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
-        return ((ctrl.operator.rollout(v) - a) ** 2).sum(-1).mean()
+        return ((ctrl.operator.rollout(v.to(student_dtype)) - a.to(student_dtype)) ** 2).sum(-1).mean()
 
     def validate():
-        s64 = NGTCController(make_q(cfg.seed, cfg.gamma, torch.float64), params, cfg.output_scale)
-        s64.operator.ren.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
-        r = fly(s64, vrefs, vx0, clean)[2]
+        r = fly(student64(), vrefs, vx0, clean)[2]
         return float(torch.exp(torch.log(r.clamp(min=1e-6)).mean()))
 
     trainer = youla.Trainer(ctrl.operator, loss, youla.TrainConfig(

@@ -155,6 +155,11 @@ def load_q(path: str):
 def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True) -> DeployedNGTC:
     """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
     q, meta = load_q(path)
-    q = q.to(torch.float64)
-    attenuate = bool(meta.get("config", {}).get("attenuate", False))
-    return DeployedNGTC(q, params, float(meta.get("output_scale", 10.0)), compiled, attenuate)
+    scale, attenuate = checkpoint_wiring(meta)
+    return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate)
+
+
+def checkpoint_wiring(meta: dict):
+    """(output_scale [m/s² per unit of Q's output], attenuate) a checkpoint's Q was trained with, from its
+    metadata (:func:`load_q`); a bare ``ren.save`` file (no metadata) gets the defaults (10, False)."""
+    return float(meta.get("output_scale", 10.0)), bool(meta.get("config", {}).get("attenuate", False))

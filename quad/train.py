@@ -24,6 +24,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -448,8 +449,9 @@ def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params, t
     return loss
 
 
-def warm_start(cfg: NGTCTrainConfig) -> ren.LipschitzREN:
-    """Q from ``cfg.init_from`` in the class of ``cfg`` (γ = ``cfg.gamma``, a_Q scaled by ``cfg.output_scale``),
+def warm_start(cfg) -> ren.LipschitzREN:
+    """Q from ``cfg.init_from`` in the class of ``cfg`` (any config with ``init_from``, ``gamma``,
+    ``output_scale``, ``seed``, ``dtype``: :class:`NGTCTrainConfig`, :class:`quad.distill.DistillConfig`) (γ = ``cfg.gamma``, a_Q scaled by ``cfg.output_scale``),
     computing the same a_Q as the checkpoint: re-parameterised exactly by
     :meth:`ren.LipschitzREN.rescaled` with factor s_old/s_new when the bound or scale differ.
     Raises :class:`ren.RENFileError` / ValueError for an unusable file, :class:`ren.RENConstructionError`
@@ -498,14 +500,20 @@ def typed_config(raw: dict, cls):
     return cls(**raw)
 
 
-def load_config(path: str) -> NGTCTrainConfig:
+def read_config(path: str) -> dict:
+    """The JSON object in ``path``; ValueError with one line for a file that is missing, not JSON or not an object."""
     try:
         raw = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"cannot read config {path}: {exc}") from None
     if not isinstance(raw, dict):
         raise ValueError(f"config {path} must be a JSON object")
-    cfg = typed_config(raw, NGTCTrainConfig)
+    return raw
+
+
+def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
+    """A checked :class:`NGTCTrainConfig` from ``path`` (or from its already parsed object ``raw``)."""
+    cfg = typed_config(read_config(path) if raw is None else raw, NGTCTrainConfig)
     positive = ("iterations", "batch", "horizon", "dataset", "lr", "grad_clip", "log_every", "threads", "validate_every")
     bad = [k for k in positive if not getattr(cfg, k) > 0]  # `not > 0` also catches NaN
     bad += [k for k in ("gamma", "output_scale") if not 0 < getattr(cfg, k) < float("inf")]
@@ -558,15 +566,11 @@ def main(argv=None) -> int:
         print("error: --iterations must be ≥ 1", file=sys.stderr)
         return 2
     try:
-        raw = json.loads(Path(args.config).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        print(f"error: cannot read config {args.config}: {exc}", file=sys.stderr)
-        return 2
-    if isinstance(raw, dict) and raw.get("method") == "distill":  # quad.distill: one command for every recipe
-        from .distill import main as distill_main
-        return distill_main(raw, args.config, args.iterations)
-    try:
-        cfg = load_config(args.config)
+        raw = read_config(args.config)
+        if raw.get("method") == "distill":  # quad.distill: one command for every recipe
+            from .distill import main as distill_main
+            return distill_main(raw, args.config, args.iterations)
+        cfg = load_config(args.config, raw)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -54,7 +54,10 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
 
 @pytest.mark.parametrize("patch, words", [({"typo": 1}, "unknown"), ({"margin": 1.5}, "margin"),
                                           ({"teachers": []}, "teachers"), ({"teachers": ["nope.pt"]}, "unusable"),
-                                          ({"batch": 0}, "batch"), ({"gamma": "3"}, "gamma")])
+                                          ({"batch": 0}, "batch"), ({"gamma": "3"}, "gamma"), ({"dtype": "half"}, "dtype"),
+                                          ({"start": "x"}, "unknown"),
+                                          # a γ = 3 start does not fit the class γ = 1: refused before any flight
+                                          ({"init_from": "models/ngtc_long_L1_it80.pt", "gamma": 1.0}, "init_from")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
     raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
