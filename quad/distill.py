@@ -23,6 +23,11 @@ Recipe (:func:`distill`):
 The student is a :class:`ren.LipschitzREN` of NGTC's sizes in the class ``gamma``: certified by construction like
 every Q, and ``python -m verify.certify`` reads its checkpoints. Run it with ``python -m quad.train --config C``
 where C has ``"method": "distill"`` (see :class:`DistillConfig`).
+
+A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
+(``eight_heading="fixed"``, ratio 1.1–1.3; 24 draws) DFBC flies 0.24 m mean RMSE and every trained Q worse
+(shipped 0.87, with five of 24 above 1 m) — the same failure as ``lemniscate_inf`` (DFBC 0.71, shipped 2.23) —
+so "leave DFBC alone" is a label worth teaching where no trained Q beats it.
 """
 from __future__ import annotations
 
@@ -43,6 +48,7 @@ from .params import QuadParams
 __all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
+ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
 
 
@@ -51,13 +57,14 @@ class DistillConfig:
     """Plain data; every field can come from the JSON config (``"method": "distill"`` selects this class)."""
 
     method: str = "distill"
-    teachers: list = field(default_factory=list)   # checkpoint / ren.save paths; teachers[0] is the default
+    teachers: list = field(default_factory=list)   # checkpoint / ren.save paths or "zero"; teachers[0] is the default
     init_from: str = ""            # the student's start ("" = teachers[1], or teachers[0] if alone)
     margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
     references: int = 192          # training references (quad.train's draw, seeds from 0)
     validation: int = 64           # held-out references (seeds from VALIDATION_SEED_OFFSET)
     infeasible_fraction: float = 0.25
     loop_fraction: float = 0.5
+    eight_heading: str = "velocity"  # heading on the random figure-eights (quad.trajectories.random_loop)
     max_ratio: float = 1.1
     infeasible_max_ratio: float = 1.3
     drag_scale_max: float = 1.5    # disturbed flights: drag × U(0, drag_scale_max), force and torque as in training
@@ -87,12 +94,13 @@ class DistillConfig:
         from .train import NGTCTrainConfig
         return NGTCTrainConfig(seed=self.seed, infeasible_fraction=self.infeasible_fraction,
                                loop_fraction=self.loop_fraction, max_ratio=self.max_ratio,
-                               infeasible_max_ratio=self.infeasible_max_ratio, drag_scale_max=self.drag_scale_max)
+                               infeasible_max_ratio=self.infeasible_max_ratio, drag_scale_max=self.drag_scale_max,
+                               eight_heading=self.eight_heading)
 
 
 def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     """A checked :class:`DistillConfig` from a parsed JSON object; ValueError with one line otherwise."""
-    from .train import INFEASIBLE_RATIO, typed_config, warm_start
+    from .train import EIGHT_HEADINGS, INFEASIBLE_RATIO, typed_config, warm_start
     cfg = typed_config(raw, DistillConfig)
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
                        "checkpoint_every", "log_every", "threads") if not getattr(cfg, k) > 0]
@@ -109,12 +117,16 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("drag_scale_max")
     if cfg.dtype not in ("float32", "float64"):
         bad.append("dtype")
+    if cfg.eight_heading not in EIGHT_HEADINGS:
+        bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
         bad.append("teachers (a non-empty list of checkpoint paths)")
     if bad:
         raise ValueError(f"config values out of range: {', '.join(bad)}")
     from ren.errors import RENFileError
     for path in cfg.teachers:
+        if path == ZERO_TEACHER:
+            continue
         try:
             load_q(path)
         except (RENFileError, ValueError) as exc:
@@ -127,6 +139,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
 
 
 def _controller(path: str, params: QuadParams) -> NGTCController:
+    if path == ZERO_TEACHER:   # a_Q ≡ 0: the base controller alone
+        return NGTCController(make_q(0, 1.0, torch.float64), params, 0.0)
     q, meta = load_q(path)
     return NGTCController(q.to(torch.float64), params, *checkpoint_wiring(meta))
 

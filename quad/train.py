@@ -46,6 +46,7 @@ LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as 
 LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
 LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
 LOST_RULES = ("drop", "truncate")
+EIGHT_HEADINGS = ("velocity", "fixed")  # quad.trajectories.random_loop's eight_heading
 INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
 
 
@@ -89,6 +90,7 @@ class NGTCTrainConfig:
     on_policy_fraction: float = 0.0  # share of each batch started from states the current Q reaches (OnPolicyStarts)
     on_policy_refresh: int = 10   # iterations between re-flying the on-policy start pool
     on_policy_pool: int = 64      # references flown from hover per refresh
+    eight_heading: str = "velocity"  # heading on the random figure-eights: "velocity" or "fixed" (random_loop)
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -107,9 +109,10 @@ def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offse
     loops = int(round(cfg.loop_fraction * (count - hard)))
     base = cfg.seed * 100_003 + offset
     return ([lissajous(base + i, params, max_ratio=cfg.max_ratio) for i in range(count - hard - loops)]
-            + [random_loop(base + i, params, max_ratio=cfg.max_ratio) for i in range(loops)]
-            + [random_loop(base + 1_000_000 + i, params, max_ratio=cfg.infeasible_max_ratio, min_ratio=INFEASIBLE_RATIO)
-               for i in range(hard)])
+            + [random_loop(base + i, params, max_ratio=cfg.max_ratio, eight_heading=cfg.eight_heading)
+               for i in range(loops)]
+            + [random_loop(base + 1_000_000 + i, params, max_ratio=cfg.infeasible_max_ratio, min_ratio=INFEASIBLE_RATIO,
+                           eight_heading=cfg.eight_heading) for i in range(hard)])
 
 
 def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
@@ -540,6 +543,8 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
         bad.append("infeasible_loss_scale")
     if cfg.lost_error <= 0:
         bad.append("lost_error")
+    if cfg.eight_heading not in EIGHT_HEADINGS:
+        bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
     if cfg.lost_rule not in LOST_RULES:
         bad.append(f"lost_rule (one of {', '.join(LOST_RULES)})")
     if cfg.init_from and not {"gamma", "output_scale"} & set(bad):

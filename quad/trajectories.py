@@ -150,7 +150,7 @@ def lissajous(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1
 
 
 def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1.1, duration: float = 10.0,
-                min_ratio: float = 0.0) -> Trajectory:
+                min_ratio: float = 0.0, eight_heading: str = "velocity") -> Trajectory:
     """A random closed loop — a circle or a Gerono figure-eight — in a random plane (horizontal,
     vertical or tilted: ¼, ½, ¼), radius 2–8 m, speed 3–18 m/s, kept only if its peak required
     rotor thrust is ≤ ``max_ratio``·u_max (and ≥ ``min_ratio``·u_max: with ``min_ratio`` > 1 the
@@ -160,7 +160,16 @@ def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float =
     for inverted flight (measured: none of 256 draws at ratio ≤ 0.85 has a_z < −g), which the
     vertical loop does. Heading along the velocity when the plane is within 25° of horizontal,
     else fixed (the horizontal velocity of a steep loop changes sign).
+
+    ``eight_heading="fixed"`` keeps ψ ≡ 0 on every figure-eight, as Table II's lemniscates do. Why:
+    along the velocity, a near-horizontal eight turns the heading by 180° at its crossing, and the yaw
+    torque that takes (weak yaw authority) is what makes most "infeasible" eights infeasible — measured
+    on 12 such draws at ratio 1.12–1.26: the same paths at fixed heading need 0.52–0.73·u_max — so an
+    infeasible eight drawn along the velocity asks for rotor thrust a_Q cannot help with, not for the
+    thrust-limited lobes of ``lemniscate_inf``. The default keeps the draws every earlier run used.
     """
+    if eight_heading not in ("velocity", "fixed"):
+        raise ValueError(f"eight_heading must be 'velocity' or 'fixed', not {eight_heading!r}")
     g = np.random.default_rng(10_000_019 + seed)
     for _ in range(1000):
         tilt = [0.0, math.pi / 2, math.pi / 2, g.uniform(0.0, math.pi / 2)][int(g.integers(4))]
@@ -181,7 +190,7 @@ def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float =
         kind = "figure-eight" if eight else "circle"
         traj = Trajectory(f"loop_{seed}", tuple(terms), omega, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
                           f"{kind} R {radius:.1f} m, {speed:.1f} m/s, plane tilt {math.degrees(tilt):.0f}°",
-                          "velocity" if tilt < math.radians(25) else "fixed")
+                          "velocity" if tilt < math.radians(25) and not (eight and eight_heading == "fixed") else "fixed")
         if min_ratio <= feasibility_ratio(traj, params) <= max_ratio:
             return traj
     raise RuntimeError(f"no loop with a thrust ratio in [{min_ratio}, {max_ratio}] found")  # pragma: no cover

@@ -57,7 +57,10 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"batch": 0}, "batch"), ({"gamma": "3"}, "gamma"), ({"dtype": "half"}, "dtype"),
                                           ({"start": "x"}, "unknown"),
                                           # a γ = 3 start does not fit the class γ = 1: refused before any flight
-                                          ({"init_from": "models/ngtc_long_L1_it80.pt", "gamma": 1.0}, "init_from")])
+                                          ({"init_from": "models/ngtc_long_L1_it80.pt", "gamma": 1.0}, "init_from"),
+                                          # the zero teacher labels, it is no checkpoint to start a student from
+                                          ({"teachers": ["models/ngtc.pt", "zero"]}, "init_from"),
+                                          ({"eight_heading": "north"}, "eight_heading")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
     raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
@@ -87,3 +90,23 @@ def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_certifies_an
     trainer, history = distill(cfg, P, progress=False, say=said.append)
     assert trainer.iteration == 3 and [h["iteration"] for h in history if "loss" in h] == [1, 2, 3]
     assert sum(s.startswith("DAgger at iteration 2") for s in said) == 1
+
+
+def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
+    """"zero" labels a_Q ≡ 0: its flight is DFBC's own (numpy path, drag and motor lag) to round-off."""
+    from quad import DFBC
+    from quad.distill import _controller
+    cfg = load_distill_config({"method": "distill", "teachers": ["models/ngtc.pt", "zero"], "init_from": "models/ngtc.pt",
+                               "eight_heading": "fixed"})
+    assert cfg.teachers[1] == "zero" and cfg.train_config().eight_heading == "fixed"
+    traj = TRAJECTORIES["lemniscate_inf"]
+    refs = _reference_tensor([traj], P)[:, :301].to(torch.float64)   # 3 s, into the first lobe
+    x0 = torch.as_tensor(traj.initial_state(P))[None]
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    v, a, rmse = fly(_controller("zero", P), refs, x0, plant)
+    assert torch.equal(a, torch.zeros_like(a)) and v.abs().max() > 0.1   # features flow, nothing comes out
+    dfbc, x, sq = DFBC(P), traj.initial_state(P), 0.0
+    for k in range(300):
+        x = plant.step_numpy(x, dfbc.control(x, traj.reference(np.array(k * P.dt))))
+        sq += float(np.sum((x[:3] - traj.reference(np.array((k + 1) * P.dt))[:3]) ** 2))
+    assert abs(float(rmse[0]) - (sq / 300) ** 0.5) < 1e-9 and float(rmse[0]) > 0.01

@@ -149,6 +149,29 @@ def test_random_loops_respect_the_filter_start_at_hover_and_include_inverted_fli
     assert inverted >= 1  # the point of the family: the Lissajous ranges almost never need it
 
 
+def test_yaw_not_thrust_makes_velocity_heading_eights_infeasible_and_fixed_heading_eights_keep_psi_zero():
+    import dataclasses
+    from quad.trajectories import random_loop
+    t = np.linspace(0, 10, 1001)
+    # seeds whose infeasible draw is a horizontal eight along the velocity (found by drawing 40)
+    for seed in (1_000_000, 1_000_004, 1_000_019):
+        tr = random_loop(seed, max_ratio=1.3, min_ratio=1.1)
+        assert tr == random_loop(seed, max_ratio=1.3, min_ratio=1.1, eight_heading="velocity")   # the old draws
+        assert "figure-eight" in tr.description and tr.heading == "velocity" and feasibility_ratio(tr) >= 1.1
+        # the same path at ψ ≡ 0 is well inside the rotor limit: the yaw torque at the crossing was the excess
+        assert feasibility_ratio(dataclasses.replace(tr, heading="fixed")) < 0.9
+    eights = 0
+    for seed in range(1_000_000, 1_000_012):
+        tr = random_loop(seed, max_ratio=1.3, min_ratio=1.1, eight_heading="fixed")
+        assert 1.1 <= feasibility_ratio(tr) <= 1.3
+        if "figure-eight" in tr.description:
+            eights += 1
+            assert tr.heading == "fixed" and np.all(tr.sample(t)["yaw_rate"] == 0)
+    assert eights >= 2
+    with pytest.raises(ValueError, match="eight_heading"):
+        random_loop(0, eight_heading="north")
+
+
 def test_grid_reference_table_equals_direct_sampling_on_and_off_the_grid():
     from quad.trajectories import GridReference
     traj = TRAJECTORIES["lemniscate_inf"]
