@@ -5,6 +5,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments prior --out results/prior/prior.json
     python -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
     python -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
+    python -m quad.experiments eights --out results/eights/eights.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
 same disturbance (a constant 5 N force with 20 % per-step noise), from initial states perturbed
@@ -21,11 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ren.errors import RENError
 from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_envelope, pareto_front, scenario_epsilon
 
 from .evaluate import fly
 
-__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "main"]
+__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights",
+           "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -256,6 +259,69 @@ def _feedforward_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: int = 3_000_000) -> dict:
+    """Which figure-eights beyond the rotor limit are limited by thrust, and who flies those.
+
+    Part 1: the first ``count`` random figure-eights (:func:`quad.trajectories.random_loop`, seeds from ``seed``)
+    at ratio 1.1–1.3 drawn as the training data draws them with the heading along the velocity (planes within
+    25° of horizontal), with the thrust ratio of the same path at ψ ≡ 0. Part 2: the first ``count`` eights drawn with ``eight_heading="fixed"`` at ratio
+    1.1–1.3 — thrust-limited, like ``lemniscate_inf`` — flown by each controller from hover in the evaluation
+    plant (drag, motor lag, no force; numpy path), position RMSE [m] over 10 s with each step's error capped
+    at 30 m. ``controllers``: names for :func:`quad.controllers.make_controller`, or ``ngtc:<checkpoint>``.
+    """
+    import dataclasses
+    from .controllers import make_controller
+    from .params import QuadParams
+    from .trajectories import feasibility_ratio, random_loop
+    params = QuadParams()
+    ctrls = {}
+    for spec in controllers:   # first: an unknown name or an unusable checkpoint fails before any work
+        name, _, model = spec.partition(":")
+        ctrls[spec] = make_controller(name, params, **({"model": model} if model else {}))
+
+    def eights(heading, keep=lambda tr: True):
+        out, k = [], seed
+        while len(out) < count:
+            tr = random_loop(k, params, max_ratio=1.3, min_ratio=1.1, eight_heading=heading)
+            k += 1
+            if "figure-eight" in tr.description and keep(tr):
+                out.append(tr)
+        return out
+
+    yaw_limited = [{"name": tr.name, "description": tr.description, "heading": tr.heading,
+                    "ratio": feasibility_ratio(tr, params),
+                    "ratio_fixed_heading": feasibility_ratio(dataclasses.replace(tr, heading="fixed"), params)}
+                   for tr in eights("velocity", lambda tr: tr.heading == "velocity")]
+    fixed = eights("fixed")
+    flown = {}
+    for spec, ctrl in ctrls.items():
+        rmse = []
+        for tr in fixed:
+            n = int(round(tr.duration / params.dt))
+            xs = fly(ctrl, tr, tr.initial_state(params), np.zeros((n, 3)), params)
+            e = np.linalg.norm(xs[1:, :3] - tr.sample(np.arange(1, n + 1) * params.dt)["p"], axis=1)
+            rmse.append(float(np.sqrt(np.mean(np.minimum(np.nan_to_num(e, nan=30.0), 30.0) ** 2))))
+        flown[spec] = {"rmse": rmse, "mean": float(np.mean(rmse)), "median": float(np.median(rmse)),
+                       "above_1m": int(np.sum(np.array(rmse) > 1.0))}
+    return {"yaw_limited": yaw_limited,
+            "thrust_limited": {"references": [{"name": t.name, "description": t.description,
+                                               "ratio": feasibility_ratio(t, params)} for t in fixed],
+                               "controllers": flown}}
+
+
+def _eights_markdown(res: dict) -> str:
+    yl = res["yaw_limited"]
+    lo, hi = min(r["ratio_fixed_heading"] for r in yl), max(r["ratio_fixed_heading"] for r in yl)
+    lines = [f"{len(yl)} figure-eights at thrust ratio {min(r['ratio'] for r in yl):.2f}–{max(r['ratio'] for r in yl):.2f} "
+             f"drawn as the training data draws them (heading along the velocity): at ψ ≡ 0 the same paths need "
+             f"{lo:.2f}–{hi:.2f}·u_max — yaw-limited, not thrust-limited.", "",
+             f"{len(res['thrust_limited']['references'])} thrust-limited eights (ψ ≡ 0, ratio 1.1–1.3), position RMSE [m], "
+             "10 s from hover, no cutoff:", "", "| controller | mean | median | runs > 1 m |", "|---|---|---|---|"]
+    for k, v in res["thrust_limited"]["controllers"].items():
+        lines.append(f"| {k} | {v['mean']:.3f} | {v['median']:.3f} | {v['above_1m']} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -271,9 +337,16 @@ def main(argv=None) -> int:
     fb = sub.add_parser("feedforward-bound", help="the best feed-forward in NGTC's channel per infeasible trajectory")
     fb.add_argument("--iterations", type=int, default=40)
     fb.add_argument("--out", required=True)
+    ei = sub.add_parser("eights", help="yaw- vs thrust-limited figure-eights, and who flies the thrust-limited ones")
+    ei.add_argument("--count", type=int, default=24)
+    ei.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
+    ei.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
+        return 2
+    if args.cmd == "eights" and not 1 <= args.count <= 1000:
+        print("error: --count must be in [1, 1000]", file=sys.stderr)
         return 2
     if args.cmd == "feedforward-bound" and not 0 <= args.iterations <= 10_000:
         print("error: --iterations must be in [0, 10000]", file=sys.stderr)
@@ -295,6 +368,17 @@ def main(argv=None) -> int:
         res = inner_copy()
         out.write_text(json.dumps(res, indent=2))
         md = _inner_copy_markdown(res)
+        out.with_suffix(".md").write_text(md)
+        print(md, end="")
+        return 0
+    if args.cmd == "eights":
+        try:
+            res = thrust_limited_eights(args.count, tuple(c for c in args.controllers.split(",") if c))
+        except (ValueError, RENError) as exc:   # unknown controller, unusable checkpoint
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        out.write_text(json.dumps(res, indent=2))
+        md = _eights_markdown(res)
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0

@@ -430,7 +430,22 @@ def test_inner_copy_scale_one_is_dfbc_itself_and_a_shrunk_copy_halves_its_error_
     assert res["best_scale"] == 0.8
 
 
-@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound"])
+def test_eights_experiment_separates_yaw_limited_from_thrust_limited_eights_and_refuses_bad_controllers(tmp_path, capsys):
+    from quad.experiments import main as experiments_main, thrust_limited_eights
+    res = thrust_limited_eights(count=2, controllers=("dfbc",))
+    for r in res["yaw_limited"]:    # drawn beyond the limit along the velocity; well inside it at ψ ≡ 0
+        assert r["heading"] == "velocity" and r["ratio"] >= 1.1 and r["ratio_fixed_heading"] < 0.9
+    assert all(1.1 <= r["ratio"] <= 1.3 for r in res["thrust_limited"]["references"])
+    dfbc = res["thrust_limited"]["controllers"]["dfbc"]
+    assert len(dfbc["rmse"]) == 2 and 0.01 < dfbc["mean"] < 1.0    # flyable, not exact: the rotors saturate
+    assert experiments_main(["eights", "--controllers", "dfbc,ngtc:" + str(tmp_path / "none.pt"),
+                             "--out", str(tmp_path / "e.json")]) == 2
+    assert experiments_main(["eights", "--controllers", "pid", "--out", str(tmp_path / "e.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error:") for line in err) and not (tmp_path / "e.json").exists()
+
+
+@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights"])
 def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work(tmp_path, capsys, cmd):
     from quad.experiments import main as experiments_main
     blocker = tmp_path / "file"
