@@ -43,6 +43,8 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
+	$(PY) -m quad.experiments eights --out results/eights/eights.json \
+		--controllers dfbc,ngtc,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) benchmarks/bench_quad.py
 
 # The shipped NGTC model: fine-tunes models/ngtc_stage1.pt (configs/ngtc.json; ships runs/ngtc/best.pt),
