@@ -25,9 +25,9 @@ every Q, and ``python -m verify.certify`` reads its checkpoints. Run it with ``p
 where C has ``"method": "distill"`` (see :class:`DistillConfig`).
 
 A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
-(``eight_heading="fixed"``, ratio 1.1–1.3; 24 draws) DFBC flies 0.24 m mean RMSE and every trained Q worse
-(shipped 0.87, with five of 24 above 1 m) — the same failure as ``lemniscate_inf`` (DFBC 0.71, shipped 2.23) —
-so "leave DFBC alone" is a label worth teaching where no trained Q beats it.
+(``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
+mean RMSE and every trained Q worse (shipped 0.57, five of 24 above 1 m) — the failure of ``lemniscate_inf``
+(DFBC 0.71, shipped 2.23) — so "leave DFBC alone" is a label worth teaching where no trained Q beats it.
 """
 from __future__ import annotations
 

@@ -271,6 +271,7 @@ def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: i
     """
     import dataclasses
     from .controllers import make_controller
+    from .distill import RMSE_CAP_M
     from .params import QuadParams
     from .trajectories import feasibility_ratio, random_loop
     params = QuadParams()
@@ -300,7 +301,7 @@ def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: i
             n = int(round(tr.duration / params.dt))
             xs = fly(ctrl, tr, tr.initial_state(params), np.zeros((n, 3)), params)
             e = np.linalg.norm(xs[1:, :3] - tr.sample(np.arange(1, n + 1) * params.dt)["p"], axis=1)
-            rmse.append(float(np.sqrt(np.mean(np.minimum(np.nan_to_num(e, nan=30.0), 30.0) ** 2))))
+            rmse.append(float(np.sqrt(np.mean(np.minimum(np.nan_to_num(e, nan=RMSE_CAP_M), RMSE_CAP_M) ** 2))))
         flown[spec] = {"rmse": rmse, "mean": float(np.mean(rmse)), "median": float(np.median(rmse)),
                        "above_1m": int(np.sum(np.array(rmse) > 1.0))}
     return {"yaw_limited": yaw_limited,
