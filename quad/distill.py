@@ -45,9 +45,10 @@ from .dynamics import QuadDynamics
 from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
 from .params import QuadParams
 
-__all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "distill", "main"]
+__all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "sequence_loss", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
+ROW_WEIGHTINGS = ("none", "label_scale")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
 
@@ -81,6 +82,7 @@ class DistillConfig:
     output_scale: float = 10.0
     seed: int = 0
     dtype: str = "float32"         # the student's training precision (flights and labels are float64)
+    row_weighting: str = "none"    # "label_scale": each sequence's error / (its mean squared label + 1 m²/s⁴)
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
 
@@ -119,6 +121,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("dtype")
     if cfg.eight_heading not in EIGHT_HEADINGS:
         bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
+    if cfg.row_weighting not in ROW_WEIGHTINGS:
+        bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
         bad.append("teachers (a non-empty list of checkpoint paths)")
     if bad:
@@ -183,6 +187,23 @@ def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
     """
     best = rmse.argmin(0)
     return torch.where(rmse.min(0).values < margin * rmse[0], best, torch.zeros_like(best))
+
+
+def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none") -> torch.Tensor:
+    """Mean squared a_Q error [m²/s⁴] of (B, T, 3) predictions against labels.
+
+    ``"label_scale"`` divides each sequence's error by its mean squared label + 1 m²/s⁴. Why: the loops beyond
+    the rotor limit carry labels of 5–10 m/s², so their errors dominate the plain mean, and the students fit the
+    thrust-limited eights (labels small or zero) worst — 0.35–0.44 m against labels flying 0.12 on the training set.
+
+    >>> p, a = torch.ones(1, 2, 3), torch.zeros(1, 2, 3)
+    >>> float(sequence_loss(p, a)), float(sequence_loss(p, a, "label_scale"))
+    (3.0, 3.0)
+    """
+    err = ((pred - label) ** 2).sum(-1)
+    if weighting == "label_scale":
+        err = err / ((label ** 2).sum(-1).mean(-1, keepdim=True) + 1.0)
+    return err.mean()
 
 
 class _Data:
@@ -278,7 +299,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         seen.add(iteration)
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
-        return ((ctrl.operator.rollout(v.to(student_dtype)) - a.to(student_dtype)) ** 2).sum(-1).mean()
+        return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting)
 
     def validate():
         r = fly(student64(), vrefs, vx0, clean)[2]

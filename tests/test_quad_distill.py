@@ -60,7 +60,8 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"init_from": "models/ngtc_long_L1_it80.pt", "gamma": 1.0}, "init_from"),
                                           # the zero teacher labels, it is no checkpoint to start a student from
                                           ({"teachers": ["models/ngtc.pt", "zero"]}, "init_from"),
-                                          ({"eight_heading": "north"}, "eight_heading")])
+                                          ({"eight_heading": "north"}, "eight_heading"),
+                                          ({"row_weighting": "max"}, "row_weighting")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
     raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
@@ -110,3 +111,27 @@ def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
         x = plant.step_numpy(x, dfbc.control(x, traj.reference(np.array(k * P.dt))))
         sq += float(np.sum((x[:3] - traj.reference(np.array((k + 1) * P.dt))[:3]) ** 2))
     assert abs(float(rmse[0]) - (sq / 300) ** 0.5) < 1e-9 and float(rmse[0]) > 0.01
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.integers(0, 10_000))
+def test_label_scale_weighting_divides_each_sequence_by_its_own_label_energy(batch, steps, scale, seed):
+    from quad.distill import sequence_loss
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    err = ((pred - label) ** 2).sum(-1)
+    assert torch.isclose(sequence_loss(pred, label), err.mean())
+    weighted = sequence_loss(pred, label, "label_scale")
+    energy = (label ** 2).sum(-1).mean(-1) + 1.0
+    assert torch.isclose(weighted, (err.mean(-1) / energy).mean())
+    # a sequence with large labels weighs less than the same error on a sequence with small labels
+    if batch >= 2 and scale > 1.0:
+        small = label.clone()
+        small[0] = 0.0
+        p0 = pred.clone()
+        p0[0] = pred[1] - label[1]            # row 0 gets row 1's error pattern against zero labels
+        assert torch.isclose(sequence_loss(p0[:1], small[:1]), sequence_loss(pred[1:2], label[1:2]))   # same error
+        w_small, w_large = (sequence_loss(p0[:1], small[:1], "label_scale"),
+                            sequence_loss(pred[1:2], label[1:2], "label_scale"))
+        assert w_small >= w_large and (w_small > w_large or float((label[1] ** 2).sum(-1).mean()) < 1e-9)
