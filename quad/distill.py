@@ -102,7 +102,8 @@ class DistillConfig:
 
 def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     """A checked :class:`DistillConfig` from a parsed JSON object; ValueError with one line otherwise."""
-    from .train import EIGHT_HEADINGS, INFEASIBLE_RATIO, typed_config, warm_start
+    from .train import INFEASIBLE_RATIO, typed_config, warm_start
+    from .trajectories import EIGHT_HEADINGS
     cfg = typed_config(raw, DistillConfig)
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
                        "checkpoint_every", "log_every", "threads") if not getattr(cfg, k) > 0]

@@ -34,7 +34,7 @@ import youla
 
 from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
-from .trajectories import flat_state, lissajous, random_loop
+from .trajectories import EIGHT_HEADINGS, flat_state, lissajous, random_loop
 
 __all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
            "cost_targets", "TARGET_DIM",
@@ -46,7 +46,6 @@ LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as 
 LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
 LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
 LOST_RULES = ("drop", "truncate")
-EIGHT_HEADINGS = ("velocity", "fixed")  # quad.trajectories.random_loop's eight_heading
 INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
 
 

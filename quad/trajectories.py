@@ -149,6 +149,9 @@ def lissajous(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1
     raise RuntimeError("no feasible Lissajous trajectory found")  # pragma: no cover
 
 
+EIGHT_HEADINGS = ("velocity", "fixed")  # random_loop's eight_heading
+
+
 def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1.1, duration: float = 10.0,
                 min_ratio: float = 0.0, eight_heading: str = "velocity") -> Trajectory:
     """A random closed loop — a circle or a Gerono figure-eight — in a random plane (horizontal,
@@ -163,12 +166,13 @@ def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float =
 
     ``eight_heading="fixed"`` keeps ψ ≡ 0 on every figure-eight, as Table II's lemniscates do. Why:
     along the velocity, a near-horizontal eight turns the heading by 180° at its crossing, and the yaw
-    torque that takes (weak yaw authority) is what makes most "infeasible" eights infeasible — measured
-    on 12 such draws at ratio 1.12–1.26: the same paths at fixed heading need 0.52–0.73·u_max — so an
-    infeasible eight drawn along the velocity asks for rotor thrust a_Q cannot help with, not for the
-    thrust-limited lobes of ``lemniscate_inf``. The default keeps the draws every earlier run used.
+    torque that takes (weak yaw authority) is what makes most "infeasible" eights infeasible — on 24 such
+    draws at ratio 1.11–1.29 the same paths at fixed heading need 0.53–0.73·u_max
+    (``python -m quad.experiments eights``) — so an infeasible eight drawn along the velocity asks for
+    yaw torque, which a_Q (a position-loop term) cannot help with, not for the thrust-limited lobes of
+    ``lemniscate_inf``. The default keeps the draws every earlier run used.
     """
-    if eight_heading not in ("velocity", "fixed"):
+    if eight_heading not in EIGHT_HEADINGS:
         raise ValueError(f"eight_heading must be 'velocity' or 'fixed', not {eight_heading!r}")
     g = np.random.default_rng(10_000_019 + seed)
     for _ in range(1000):
