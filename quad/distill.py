@@ -136,6 +136,9 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
             load_q(path)
         except (RENFileError, ValueError) as exc:
             raise ValueError(f"{source}: unusable teacher: {exc}") from None
+    if cfg.start == ZERO_TEACHER:
+        raise ValueError(f"{source}: unusable init_from: the zero teacher is no checkpoint to start a student from; "
+                         "name one in init_from")
     try:  # the student's start must load and fit the class gamma (RENConstructionError is a ValueError)
         warm_start(replace(cfg, init_from=cfg.start))
     except (RENFileError, ValueError) as exc:

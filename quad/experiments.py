@@ -346,8 +346,8 @@ def main(argv=None) -> int:
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
         return 2
-    if args.cmd == "eights" and not 1 <= args.count <= 1000:
-        print("error: --count must be in [1, 1000]", file=sys.stderr)
+    if args.cmd == "eights" and (not 1 <= args.count <= 1000 or not [c for c in args.controllers.split(",") if c]):
+        print("error: --count must be in [1, 1000] and --controllers must name at least one controller", file=sys.stderr)
         return 2
     if args.cmd == "feedforward-bound" and not 0 <= args.iterations <= 10_000:
         print("error: --iterations must be in [0, 10000]", file=sys.stderr)

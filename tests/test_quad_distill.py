@@ -59,7 +59,7 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           # a γ = 3 start does not fit the class γ = 1: refused before any flight
                                           ({"init_from": "models/ngtc_long_L1_it80.pt", "gamma": 1.0}, "init_from"),
                                           # the zero teacher labels, it is no checkpoint to start a student from
-                                          ({"teachers": ["models/ngtc.pt", "zero"]}, "init_from"),
+                                          ({"teachers": ["models/ngtc.pt", "zero"]}, "zero teacher is no checkpoint"),
                                           ({"eight_heading": "north"}, "eight_heading"),
                                           ({"row_weighting": "max"}, "row_weighting")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):

@@ -441,8 +441,9 @@ def test_eights_experiment_separates_yaw_limited_from_thrust_limited_eights_and_
     assert experiments_main(["eights", "--controllers", "dfbc,ngtc:" + str(tmp_path / "none.pt"),
                              "--out", str(tmp_path / "e.json")]) == 2
     assert experiments_main(["eights", "--controllers", "pid", "--out", str(tmp_path / "e.json")]) == 2
+    assert experiments_main(["eights", "--controllers", ",", "--out", str(tmp_path / "e.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(line.startswith("error:") for line in err) and not (tmp_path / "e.json").exists()
+    assert len(err) == 3 and all(line.startswith("error:") for line in err) and not (tmp_path / "e.json").exists()
 
 
 @pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights"])
