@@ -82,7 +82,8 @@ class DistillConfig:
     output_scale: float = 10.0
     seed: int = 0
     dtype: str = "float32"         # the student's training precision (flights and labels are float64)
-    row_weighting: str = "none"    # "label_scale": each sequence's error / (its mean squared label + 1 m²/s⁴)
+    row_weighting: str = "none"    # "label_scale": each sequence's error / (its mean squared label + floor)
+    label_scale_floor: float = 1.0  # the floor above [m²/s⁴]: large → close to "none", small → labels weigh alone
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
 
@@ -107,7 +108,7 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     cfg = typed_config(raw, DistillConfig)
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
                        "checkpoint_every", "log_every", "threads") if not getattr(cfg, k) > 0]
-    bad += [k for k in ("gamma", "output_scale") if not 0 < getattr(cfg, k) < math.inf]
+    bad += [k for k in ("gamma", "output_scale", "label_scale_floor") if not 0 < getattr(cfg, k) < math.inf]
     if not 0 < cfg.margin <= 1:
         bad.append("margin")
     if cfg.dagger_every < 0:
@@ -193,10 +194,12 @@ def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
     return torch.where(rmse.min(0).values < margin * rmse[0], best, torch.zeros_like(best))
 
 
-def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none") -> torch.Tensor:
+def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none", floor: float = 1.0) -> torch.Tensor:
     """Mean squared a_Q error [m²/s⁴] of (B, T, 3) predictions against labels.
 
-    ``"label_scale"`` divides each sequence's error by its mean squared label + 1 m²/s⁴. Why: the loops beyond
+    ``"label_scale"`` divides each sequence's error by its mean squared label + ``floor`` [m²/s⁴]; a larger floor
+    moves the weighting towards the plain mean (a floor far above every label energy is the plain mean over the
+    floor). Why: the loops beyond
     the rotor limit carry labels of 5–10 m/s², so their errors dominate the plain mean, and the students fit the
     thrust-limited eights (labels small or zero) worst — 0.35–0.44 m against labels flying 0.12 on the training set.
 
@@ -206,7 +209,7 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
     """
     err = ((pred - label) ** 2).sum(-1)
     if weighting == "label_scale":
-        err = err / ((label ** 2).sum(-1).mean(-1, keepdim=True) + 1.0)
+        err = err / ((label ** 2).sum(-1).mean(-1, keepdim=True) + floor)
     return err.mean()
 
 
@@ -303,7 +306,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         seen.add(iteration)
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
-        return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting)
+        return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
+                             cfg.label_scale_floor)
 
     def validate():
         r = fly(student64(), vrefs, vx0, clean)[2]

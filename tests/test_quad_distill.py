@@ -61,7 +61,9 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           # the zero teacher labels, it is no checkpoint to start a student from
                                           ({"teachers": ["models/ngtc.pt", "zero"]}, "zero teacher is no checkpoint"),
                                           ({"eight_heading": "north"}, "eight_heading"),
-                                          ({"row_weighting": "max"}, "row_weighting")])
+                                          ({"row_weighting": "max"}, "row_weighting"),
+                                          ({"label_scale_floor": 0.0}, "label_scale_floor"),
+                                          ({"label_scale_floor": float("inf")}, "label_scale_floor")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
     raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
@@ -111,6 +113,31 @@ def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
         x = plant.step_numpy(x, dfbc.control(x, traj.reference(np.array(k * P.dt))))
         sq += float(np.sum((x[:3] - traj.reference(np.array((k + 1) * P.dt))[:3]) ** 2))
     assert abs(float(rmse[0]) - (sq / 300) ** 0.5) < 1e-9 and float(rmse[0]) > 0.01
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.floats(1e-3, 1e3), st.integers(0, 10_000))
+def test_the_label_scale_floor_interpolates_between_label_weighting_and_the_plain_mean(batch, steps, scale, floor,
+                                                                                      seed):
+    from quad.distill import sequence_loss
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    energy = (label ** 2).sum(-1).mean(-1)
+    err = ((pred - label) ** 2).sum(-1).mean(-1)
+    assert torch.isclose(sequence_loss(pred, label, "label_scale", floor), (err / (energy + floor)).mean())
+    # a floor far above every label energy: the plain mean over the floor, to the ratio energy / floor
+    huge = 1e6 * (float(energy.max()) + 1.0)
+    rel = float(sequence_loss(pred, label, "label_scale", huge) * huge / sequence_loss(pred, label)) - 1.0
+    assert -2e-6 < rel <= 1e-12
+    # the same error on a zero-label sequence and on this one: the zero-label one's extra weight shrinks as the
+    # floor grows (towards 1, the plain mean's)
+    if float(energy[0]) > 1e-9:
+        err0 = pred[:1] - label[:1]
+        def share(f):
+            return float(sequence_loss(err0, torch.zeros_like(err0), "label_scale", f)
+                         / sequence_loss(pred[:1], label[:1], "label_scale", f))
+        assert share(floor) > share(2 * floor) >= 1.0 - 1e-12
 
 
 @settings(max_examples=40, deadline=None)
