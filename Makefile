@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo test bench reproduce train train-stage1 clean
+.PHONY: demo test bench reproduce train train-apg train-stage1 clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -44,13 +44,20 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \
-		--controllers dfbc,ngtc,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
+		--controllers dfbc,ngtc,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) benchmarks/bench_quad.py
 
-# The shipped NGTC model: fine-tunes models/ngtc_stage1.pt (configs/ngtc.json; ships runs/ngtc/best.pt),
-# ~35 min on one core here; resumable. train-stage1 regenerates the starting point from scratch (~65 min).
+# The shipped NGTC model: distils six teachers (the APG model, L1, W2, DFBC alone, students F and H) into one
+# γ = 3 student (configs/ngtc_distill_J.json; ships runs/ngtc_distill_J/best.pt), ~25 min on one core here;
+# resumable. train-apg regenerates the analytic-policy-gradient model models/ngtc_apg.pt (~35 min from stage 1),
+# train-stage1 that model's starting point from scratch (~65 min).
 train: $(STAMP)
+	$(PY) -m quad.train --config configs/ngtc_distill_J.json
+	cp runs/ngtc_distill_J/best.pt models/ngtc.pt
+
+train-apg: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc.json
+	cp runs/ngtc/best.pt models/ngtc_apg.pt
 
 train-stage1: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc_drag_lr1.json

@@ -15,6 +15,7 @@ import torch
 import ren
 
 ROOT = Path(__file__).resolve().parents[1]
+DEMO_TRAJECTORY = "ver_loop_inf"
 
 
 def ngtc_demo(out: Path) -> int:
@@ -24,10 +25,12 @@ def ngtc_demo(out: Path) -> int:
     cmd = [sys.executable, "-m", "verify.certify", str(model), "--json", str(out / "ngtc_certificate.json")]
     print("$ python -m verify.certify models/ngtc.pt", flush=True)
     code = subprocess.call(cmd, cwd=ROOT)
-    runs = [run_one(c, "hor_loop_inf", "none", keep_trace=True) for c in ("dfbc", "ngtc")]
+    # the vertical loop beyond the rotor limit: DFBC leaves the 5 m tube, the shipped NGTC does not (README,
+    # Table II, has all six trajectories, including the horizontal one where both do)
+    runs = [run_one(c, DEMO_TRAJECTORY, "none", keep_trace=True) for c in ("dfbc", "ngtc")]
     for r in runs:
         state = "crashed" if r["crashed"] else "flew"
-        print(f"  {r['controller']:5s} on hor_loop_inf: RMSE {r['rmse']:.3f} m ({state}), "
+        print(f"  {r['controller']:5s} on {DEMO_TRAJECTORY}: RMSE {r['rmse']:.3f} m ({state}), "
               f"{r['step_time_median_us']:.0f} µs per step")
     figs = plots(runs, out)
     print(f"  plot: {Path(figs[0]).relative_to(ROOT)}")

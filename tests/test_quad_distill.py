@@ -79,7 +79,7 @@ def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, wo
 def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_certifies_and_resumes(tmp_path, capsys):
     from quad.distill import DistillConfig, distill
     from verify.certify import main as certify_main
-    cfg = DistillConfig(teachers=["models/ngtc.pt"], references=2, validation=1, infeasible_fraction=0.0,
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
                         iterations=2, batch=2, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
                         gamma=1.0, checkpoint_dir=str(tmp_path / "run"))
     trainer, history = distill(cfg, P, progress=False, say=lambda s: None)

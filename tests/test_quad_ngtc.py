@@ -96,7 +96,7 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
     from dataclasses import asdict
     monkeypatch.chdir(ROOT)   # configs name their files relative to the repository root, as `make` runs them
 
-    from quad.distill import load_distill_config
+    from quad.distill import DistillConfig, load_distill_config
     from quad.train import NGTCTrainConfig, load_config
     for path in sorted((ROOT / "configs").glob("*.json")):
         raw = json.loads(path.read_text())
@@ -109,20 +109,30 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
         cfg = json.loads(path.read_text())
         if cfg.get("method") == "distill":   # teachers from runs/: swapped for a file that is always there
             assert any(t.startswith("runs/") for t in cfg["teachers"])
-            cfg["teachers"] = [t if not t.startswith("runs/") else "models/ngtc.pt" for t in cfg["teachers"]]
+            cfg["teachers"] = [t if not t.startswith("runs/") else "models/ngtc_apg.pt" for t in cfg["teachers"]]
             load_distill_config(cfg, str(path))
             continue
         assert cfg["init_from"].startswith("runs/")
-        cfg["init_from"] = str(ROOT / "models" / "ngtc.pt")
+        cfg["init_from"] = str(ROOT / "models" / "ngtc_apg.pt")
         (tmp_path / path.name).write_text(json.dumps(cfg))
         load_config(str(tmp_path / path.name))
-    # the shipped model (make train) fine-tunes stage 1 (make train-stage1); each file's recorded
-    # config is its make target's config — fields added after a run started take their defaults
-    for model, config, own in (("ngtc.pt", "ngtc.json", "ngtc_config.json"),
+    # the shipped model (make train) distils teachers, among them the APG model (make train-apg), which
+    # fine-tunes stage 1 (make train-stage1); each file's recorded config is its make target's config — fields
+    # added after a run started take their defaults
+    for model, config, own in (("ngtc.pt", "ngtc_distill_J.json", "ngtc_config.json"),
+                               ("ngtc_apg.pt", "ngtc.json", "ngtc_apg_config.json"),
                                ("ngtc_stage1.pt", "ngtc_drag_lr1.json", "ngtc_stage1_config.json")):
         shipped = json.loads((ROOT / "models" / own).read_text())
         assert shipped == json.loads((ROOT / "configs" / config).read_text())
         meta = torch.load(ROOT / "models" / model, weights_only=True)["metadata"]["config"]
+        if shipped.get("method") == "distill":
+            # the run named the APG model by its former name, models/ngtc.pt
+            meta = {**asdict(DistillConfig()), **meta,
+                    "teachers": [t.replace("models/ngtc.pt", "models/ngtc_apg.pt") for t in meta["teachers"]]}
+            want = asdict(load_distill_config(shipped, own))
+            assert {k: v for k, v in meta.items() if k != "checkpoint_dir"} == \
+                {k: v for k, v in want.items() if k != "checkpoint_dir"}
+            continue
         meta = {**asdict(NGTCTrainConfig()), **meta}
         want = load_config(str(ROOT / "configs" / config)).__dict__
         # checkpoint_dir differs by design; init_from named the stage-1 file by its former name (models/ngtc.pt)
@@ -207,9 +217,9 @@ def test_fine_tuning_starts_from_the_given_checkpoint(tmp_path):
     from quad.train import load_config, train
     path = tmp_path / "cfg.json"
     path.write_text(json.dumps({"iterations": 1, "batch": 2, "horizon": 10, "dataset": 2, "lr": 1e-12,
-                                "checkpoint_dir": str(tmp_path / "run"), "init_from": str(ROOT / "models" / "ngtc.pt")}))
+                                "checkpoint_dir": str(tmp_path / "run"), "init_from": str(ROOT / "models" / "ngtc_apg.pt")}))
     trainer, _ = train(load_config(str(path)), progress=False)
-    shipped = torch.load(ROOT / "models" / "ngtc.pt", weights_only=True)["model"]
+    shipped = torch.load(ROOT / "models" / "ngtc_apg.pt", weights_only=True)["model"]
     for k, v in trainer.module.state_dict().items():
         assert torch.allclose(v.double(), shipped[k].double(), atol=1e-6), k
     bad = tmp_path / "bad.json"
@@ -224,8 +234,8 @@ def test_warm_start_in_a_wider_lipschitz_class_keeps_a_q(gamma, output_scale):
     not re-interpreted: loading the γ = 1 direct parameters into a γ = 3 REN would change a_Q)."""
     from quad.train import NGTCTrainConfig, load_config, warm_start
     from quad.ngtc import load_q
-    shipped, meta = load_q(str(ROOT / "models" / "ngtc.pt"))
-    cfg = NGTCTrainConfig(gamma=gamma, output_scale=output_scale, init_from=str(ROOT / "models" / "ngtc.pt"))
+    shipped, meta = load_q(str(ROOT / "models" / "ngtc_apg.pt"))
+    cfg = NGTCTrainConfig(gamma=gamma, output_scale=output_scale, init_from=str(ROOT / "models" / "ngtc_apg.pt"))
     q = warm_start(cfg)
     assert q.gamma == gamma
     u = torch.randn(2, 60, shipped.input_dim, generator=torch.Generator().manual_seed(0)) * 0.5
@@ -241,7 +251,7 @@ def test_warm_start_in_a_wider_lipschitz_class_keeps_a_q(gamma, output_scale):
 def test_a_warm_start_that_does_not_fit_the_bound_is_refused(tmp_path):
     from quad.train import load_config
     cfg = tmp_path / "cfg.json"
-    cfg.write_text(json.dumps({"gamma": 0.5, "init_from": str(ROOT / "models" / "ngtc.pt")}))
+    cfg.write_text(json.dumps({"gamma": 0.5, "init_from": str(ROOT / "models" / "ngtc_apg.pt")}))
     with pytest.raises(ValueError, match="init_from"):
         load_config(str(cfg))
 
