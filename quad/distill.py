@@ -48,7 +48,7 @@ from .params import QuadParams
 __all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "sequence_loss", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
-ROW_WEIGHTINGS = ("none", "label_scale")
+ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
 
@@ -82,7 +82,8 @@ class DistillConfig:
     output_scale: float = 10.0
     seed: int = 0
     dtype: str = "float32"         # the student's training precision (flights and labels are float64)
-    row_weighting: str = "none"    # "label_scale": each sequence's error / (its mean squared label + floor)
+    row_weighting: str = "none"    # "label_scale": each sequence's error / (its mean squared label + floor);
+                                   # "label_scale_clean": the same on clean flights, disturbed ones / floor alone
     label_scale_floor: float = 1.0  # the floor above [m²/s⁴]: large → close to "none", small → labels weigh alone
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
@@ -194,7 +195,8 @@ def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
     return torch.where(rmse.min(0).values < margin * rmse[0], best, torch.zeros_like(best))
 
 
-def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none", floor: float = 1.0) -> torch.Tensor:
+def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none", floor: float = 1.0,
+                  disturbed: torch.Tensor | None = None) -> torch.Tensor:
     """Mean squared a_Q error [m²/s⁴] of (B, T, 3) predictions against labels.
 
     ``"label_scale"`` divides each sequence's error by its mean squared label + ``floor`` [m²/s⁴]; a larger floor
@@ -202,26 +204,37 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
     floor). Why: the loops beyond
     the rotor limit carry labels of 5–10 m/s², so their errors dominate the plain mean, and the students fit the
     thrust-limited eights (labels small or zero) worst — 0.35–0.44 m against labels flying 0.12 on the training set.
+    ``"label_scale_clean"`` weighs the rows flagged in ``disturbed`` (B,) by ``1 / floor`` alone: a disturbed
+    flight's labels are large because they compensate the force, and that size is what the student must match
+    (label_scale cost students H–J their force rejection, 0.07 → 0.29–0.49 m at 10 N in Table III).
 
     >>> p, a = torch.ones(1, 2, 3), torch.zeros(1, 2, 3)
     >>> float(sequence_loss(p, a)), float(sequence_loss(p, a, "label_scale"))
     (3.0, 3.0)
     """
     err = ((pred - label) ** 2).sum(-1)
-    if weighting == "label_scale":
-        err = err / ((label ** 2).sum(-1).mean(-1, keepdim=True) + floor)
+    if weighting in ("label_scale", "label_scale_clean"):
+        energy = (label ** 2).sum(-1).mean(-1, keepdim=True)
+        if weighting == "label_scale_clean":
+            if disturbed is None:
+                raise ValueError("label_scale_clean needs the disturbed flags of the rows")
+            energy = torch.where(disturbed.reshape(-1, 1), torch.zeros_like(energy), energy)
+        err = err / (energy + floor)
     return err.mean()
 
 
 class _Data:
-    """The growing distillation set: features (N, T, 96), labels (N, T, 3) [m/s²], both float32."""
+    """The growing distillation set: features (N, T, 96), labels (N, T, 3) [m/s²], both float32, and whether
+    each sequence was flown with disturbances (N,)."""
 
     def __init__(self):
-        self.v = self.a = None
+        self.v = self.a = self.disturbed = None
 
-    def add(self, v, a):
+    def add(self, v, a, disturbed: bool):
+        flags = torch.full((v.shape[0],), disturbed)
         self.v = v if self.v is None else torch.cat([self.v, v])
         self.a = a if self.a is None else torch.cat([self.a, a])
+        self.disturbed = flags if self.disturbed is None else torch.cat([self.disturbed, flags])
 
     def __len__(self):
         return 0 if self.v is None else self.v.shape[0]
@@ -253,11 +266,13 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     choice = choose_teachers(rmse, cfg.margin)
     rows = torch.arange(len(train_trajs))
     data = _Data()
-    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows])
+    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
+             disturbed=False)
     del flights
     plant, f, tau = disturbed()
     flights = [fly(c, refs, x0, plant, f, tau) for c in teachers]
-    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows])
+    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
+             disturbed=True)
     del flights
     hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
     teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
@@ -291,10 +306,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     def student_round():
         s64 = student64()
         v, _, r = fly(s64, refs, x0, clean)
-        data.add(v, relabel(v, choice))
+        data.add(v, relabel(v, choice), disturbed=False)
         plant, f, tau = disturbed()
         v, _, _ = fly(s64, refs, x0, plant, f, tau)
-        data.add(v, relabel(v, choice))
+        data.add(v, relabel(v, choice), disturbed=True)
         return r
 
     def loss(iteration, g):
@@ -307,7 +322,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
         return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
-                             cfg.label_scale_floor)
+                             cfg.label_scale_floor, data.disturbed[idx])
 
     def validate():
         r = fly(student64(), vrefs, vx0, clean)[2]

@@ -141,6 +141,28 @@ def test_the_label_scale_floor_interpolates_between_label_weighting_and_the_plai
 
 
 @settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.floats(1e-3, 1e3), st.integers(0, 10_000))
+def test_label_scale_clean_weighs_disturbed_flights_by_the_floor_alone(batch, steps, scale, floor, seed):
+    from quad.distill import sequence_loss
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    flags = torch.rand(batch, generator=g) < 0.5
+    energy = (label ** 2).sum(-1).mean(-1)
+    err = ((pred - label) ** 2).sum(-1).mean(-1)
+    want = torch.where(flags, err / floor, err / (energy + floor)).mean()
+    assert torch.isclose(sequence_loss(pred, label, "label_scale_clean", floor, flags), want)
+    none, every = torch.zeros(batch, dtype=torch.bool), torch.ones(batch, dtype=torch.bool)
+    # no disturbed row: label_scale; every row disturbed: the plain mean over the floor
+    assert torch.isclose(sequence_loss(pred, label, "label_scale_clean", floor, none),
+                         sequence_loss(pred, label, "label_scale", floor))
+    assert torch.isclose(sequence_loss(pred, label, "label_scale_clean", floor, every) * floor,
+                         sequence_loss(pred, label))
+    with pytest.raises(ValueError, match="disturbed"):
+        sequence_loss(pred, label, "label_scale_clean", floor)
+
+
+@settings(max_examples=40, deadline=None)
 @given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.integers(0, 10_000))
 def test_label_scale_weighting_divides_each_sequence_by_its_own_label_energy(batch, steps, scale, seed):
     from quad.distill import sequence_loss
