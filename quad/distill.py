@@ -48,7 +48,7 @@ from .params import QuadParams
 __all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "sequence_loss", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
-ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean")
+ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean", "label_scale_reference")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
 
@@ -83,7 +83,8 @@ class DistillConfig:
     seed: int = 0
     dtype: str = "float32"         # the student's training precision (flights and labels are float64)
     row_weighting: str = "none"    # "label_scale": each sequence's error / (its mean squared label + floor);
-                                   # "label_scale_clean": the same on clean flights, disturbed ones / floor alone
+                                   # "label_scale_clean": the same on clean flights, disturbed ones / floor alone;
+                                   # "label_scale_reference": every flight / (its reference's clean label energy + floor)
     label_scale_floor: float = 1.0  # the floor above [m²/s⁴]: large → close to "none", small → labels weigh alone
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
@@ -196,7 +197,7 @@ def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
 
 
 def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none", floor: float = 1.0,
-                  disturbed: torch.Tensor | None = None) -> torch.Tensor:
+                  disturbed: torch.Tensor | None = None, reference_energy: torch.Tensor | None = None) -> torch.Tensor:
     """Mean squared a_Q error [m²/s⁴] of (B, T, 3) predictions against labels.
 
     ``"label_scale"`` divides each sequence's error by its mean squared label + ``floor`` [m²/s⁴]; a larger floor
@@ -207,13 +208,19 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
     ``"label_scale_clean"`` weighs the rows flagged in ``disturbed`` (B,) by ``1 / floor`` alone: a disturbed
     flight's labels are large because they compensate the force, and that size is what the student must match
     (label_scale cost students H–J their force rejection, 0.07 → 0.29–0.49 m at 10 N in Table III).
+    ``"label_scale_reference"`` divides by ``reference_energy`` (B,) + ``floor`` instead: the mean squared clean
+    label of each row's reference, so a reference's disturbed flights weigh as its clean flight does.
 
     >>> p, a = torch.ones(1, 2, 3), torch.zeros(1, 2, 3)
     >>> float(sequence_loss(p, a)), float(sequence_loss(p, a, "label_scale"))
     (3.0, 3.0)
     """
     err = ((pred - label) ** 2).sum(-1)
-    if weighting in ("label_scale", "label_scale_clean"):
+    if weighting == "label_scale_reference":
+        if reference_energy is None:
+            raise ValueError("label_scale_reference needs the clean label energy of each row's reference")
+        err = err / (reference_energy.reshape(-1, 1).to(err.dtype) + floor)
+    elif weighting in ("label_scale", "label_scale_clean"):
         energy = (label ** 2).sum(-1).mean(-1, keepdim=True)
         if weighting == "label_scale_clean":
             if disturbed is None:
@@ -231,6 +238,7 @@ class _Data:
         self.v = self.a = self.disturbed = None
 
     def add(self, v, a, disturbed: bool):
+        """Append one flight of every training reference, in reference order (row i of v is reference i)."""
         flags = torch.full((v.shape[0],), disturbed)
         self.v = v if self.v is None else torch.cat([self.v, v])
         self.a = a if self.a is None else torch.cat([self.a, a])
@@ -268,6 +276,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     data = _Data()
     data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
              disturbed=False)
+    clean_energy = (data.a ** 2).sum(-1).mean(-1)   # (N,) [m²/s⁴]: each reference's clean label energy
     del flights
     plant, f, tau = disturbed()
     flights = [fly(c, refs, x0, plant, f, tau) for c in teachers]
@@ -322,7 +331,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
         return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
-                             cfg.label_scale_floor, data.disturbed[idx])
+                             cfg.label_scale_floor, data.disturbed[idx], clean_energy[idx % len(train_trajs)])
 
     def validate():
         r = fly(student64(), vrefs, vx0, clean)[2]

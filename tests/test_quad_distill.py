@@ -95,6 +95,19 @@ def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_certifies_an
     assert sum(s.startswith("DAgger at iteration 2") for s in said) == 1
 
 
+def test_the_weighting_by_reference_energy_runs_in_a_distillation(tmp_path):
+    """The disturbed flags and reference energies come from the distillation set itself (rows in reference
+    order, clean and disturbed flights alternating): a student at its only teacher still has nothing to learn."""
+    from quad.distill import DistillConfig, distill
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
+                        iterations=2, batch=4, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
+                        gamma=1.0, row_weighting="label_scale_reference", checkpoint_dir=str(tmp_path / "run"))
+    _, history = distill(cfg, P, progress=False, say=lambda s: None)
+    losses = [h["loss"] for h in history if "loss" in h]
+    # step 1: the student is its teacher; step 2 (after an Adam step and a DAgger round): finite
+    assert len(losses) == 2 and 0 <= losses[0] < 1e-6 and np.isfinite(losses[1])
+
+
 def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
     """"zero" labels a_Q ≡ 0: its flight is DFBC's own (numpy path, drag and motor lag) to round-off."""
     from quad import DFBC
@@ -160,6 +173,25 @@ def test_label_scale_clean_weighs_disturbed_flights_by_the_floor_alone(batch, st
                          sequence_loss(pred, label))
     with pytest.raises(ValueError, match="disturbed"):
         sequence_loss(pred, label, "label_scale_clean", floor)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.floats(1e-3, 1e3), st.integers(0, 10_000))
+def test_label_scale_reference_weighs_each_row_by_its_references_clean_label_energy(batch, steps, scale, floor, seed):
+    from quad.distill import sequence_loss
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    clean = scale * torch.rand(batch, generator=g, dtype=torch.float64) ** 2
+    err = ((pred - label) ** 2).sum(-1).mean(-1)
+    got = sequence_loss(pred, label, "label_scale_reference", floor, reference_energy=clean)
+    assert torch.isclose(got, (err / (clean + floor)).mean())
+    # each row's own label energy in place of its reference's: label_scale itself
+    own = (label ** 2).sum(-1).mean(-1)
+    assert torch.isclose(sequence_loss(pred, label, "label_scale_reference", floor, reference_energy=own),
+                         sequence_loss(pred, label, "label_scale", floor))
+    with pytest.raises(ValueError, match="clean label energy"):
+        sequence_loss(pred, label, "label_scale_reference", floor)
 
 
 @settings(max_examples=40, deadline=None)
