@@ -128,14 +128,19 @@ def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
     assert abs(float(rmse[0]) - (sq / 300) ** 0.5) < 1e-9 and float(rmse[0]) > 0.01
 
 
+def _predictions_and_labels(batch, steps, scale, seed):
+    """A seeded generator, (B, T, 3) standard-normal predictions and labels of size ``scale`` [m/s²]."""
+    g = torch.Generator().manual_seed(seed)
+    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    return g, pred, scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.floats(1e-3, 1e3), st.integers(0, 10_000))
 def test_the_label_scale_floor_interpolates_between_label_weighting_and_the_plain_mean(batch, steps, scale, floor,
                                                                                       seed):
     from quad.distill import sequence_loss
-    g = torch.Generator().manual_seed(seed)
-    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
-    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    g, pred, label = _predictions_and_labels(batch, steps, scale, seed)
     energy = (label ** 2).sum(-1).mean(-1)
     err = ((pred - label) ** 2).sum(-1).mean(-1)
     assert torch.isclose(sequence_loss(pred, label, "label_scale", floor), (err / (energy + floor)).mean())
@@ -157,9 +162,7 @@ def test_the_label_scale_floor_interpolates_between_label_weighting_and_the_plai
 @given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.floats(1e-3, 1e3), st.integers(0, 10_000))
 def test_label_scale_clean_weighs_disturbed_flights_by_the_floor_alone(batch, steps, scale, floor, seed):
     from quad.distill import sequence_loss
-    g = torch.Generator().manual_seed(seed)
-    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
-    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    g, pred, label = _predictions_and_labels(batch, steps, scale, seed)
     flags = torch.rand(batch, generator=g) < 0.5
     energy = (label ** 2).sum(-1).mean(-1)
     err = ((pred - label) ** 2).sum(-1).mean(-1)
@@ -179,9 +182,7 @@ def test_label_scale_clean_weighs_disturbed_flights_by_the_floor_alone(batch, st
 @given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.floats(1e-3, 1e3), st.integers(0, 10_000))
 def test_label_scale_reference_weighs_each_row_by_its_references_clean_label_energy(batch, steps, scale, floor, seed):
     from quad.distill import sequence_loss
-    g = torch.Generator().manual_seed(seed)
-    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
-    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    g, pred, label = _predictions_and_labels(batch, steps, scale, seed)
     clean = scale * torch.rand(batch, generator=g, dtype=torch.float64) ** 2
     err = ((pred - label) ** 2).sum(-1).mean(-1)
     got = sequence_loss(pred, label, "label_scale_reference", floor, reference_energy=clean)
@@ -198,9 +199,7 @@ def test_label_scale_reference_weighs_each_row_by_its_references_clean_label_ene
 @given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.integers(0, 10_000))
 def test_label_scale_weighting_divides_each_sequence_by_its_own_label_energy(batch, steps, scale, seed):
     from quad.distill import sequence_loss
-    g = torch.Generator().manual_seed(seed)
-    pred = torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
-    label = scale * torch.randn(batch, steps, 3, generator=g, dtype=torch.float64)
+    g, pred, label = _predictions_and_labels(batch, steps, scale, seed)
     err = ((pred - label) ** 2).sum(-1)
     assert torch.isclose(sequence_loss(pred, label), err.mean())
     weighted = sequence_loss(pred, label, "label_scale")
