@@ -25,8 +25,7 @@ def ngtc_demo(out: Path) -> int:
     cmd = [sys.executable, "-m", "verify.certify", str(model), "--json", str(out / "ngtc_certificate.json")]
     print("$ python -m verify.certify models/ngtc.pt", flush=True)
     code = subprocess.call(cmd, cwd=ROOT)
-    # the vertical loop beyond the rotor limit: DFBC leaves the 5 m tube, the shipped NGTC does not (README,
-    # Table II, has all six trajectories, including the horizontal one where both do)
+    # one loop beyond the rotor limit; the README's Table II has all six trajectories
     runs = [run_one(c, DEMO_TRAJECTORY, "none", keep_trace=True) for c in ("dfbc", "ngtc")]
     for r in runs:
         state = "crashed" if r["crashed"] else "flew"

@@ -231,18 +231,28 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
 
 
 class _Data:
-    """The growing distillation set: features (N, T, 96), labels (N, T, 3) [m/s²], both float32, and whether
-    each sequence was flown with disturbances (N,)."""
+    """The growing distillation set: features (N, T, 96), labels (N, T, 3) [m/s²], both float32.
 
-    def __init__(self):
-        self.v = self.a = self.disturbed = None
+    Rows come in blocks of one flight per training reference, in reference order, clean and disturbed blocks
+    alternating (the teachers' two flights, then each DAgger round's two); row i is reference ``i % n`` and
+    disturbed when its block index is odd. ``add`` checks that layout, so nothing else needs storing.
+    """
+
+    def __init__(self, references: int):
+        self.n = references
+        self.v = self.a = None
 
     def add(self, v, a, disturbed: bool):
-        """Append one flight of every training reference, in reference order (row i of v is reference i)."""
-        flags = torch.full((v.shape[0],), disturbed)
+        assert v.shape[0] == self.n and disturbed == (len(self) // self.n % 2 == 1), \
+            "distillation rows must come in clean / disturbed blocks of every reference"
         self.v = v if self.v is None else torch.cat([self.v, v])
         self.a = a if self.a is None else torch.cat([self.a, a])
-        self.disturbed = flags if self.disturbed is None else torch.cat([self.disturbed, flags])
+
+    def reference(self, idx):
+        return idx % self.n
+
+    def disturbed(self, idx):
+        return idx // self.n % 2 == 1
 
     def __len__(self):
         return 0 if self.v is None else self.v.shape[0]
@@ -273,7 +283,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     rmse = torch.stack([fl[2] for fl in flights])
     choice = choose_teachers(rmse, cfg.margin)
     rows = torch.arange(len(train_trajs))
-    data = _Data()
+    data = _Data(len(train_trajs))
     data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
              disturbed=False)
     clean_energy = (data.a ** 2).sum(-1).mean(-1)   # (N,) [m²/s⁴]: each reference's clean label energy
@@ -331,7 +341,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
         return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
-                             cfg.label_scale_floor, data.disturbed[idx], clean_energy[idx % len(train_trajs)])
+                             cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)])
 
     def validate():
         r = fly(student64(), vrefs, vx0, clean)[2]

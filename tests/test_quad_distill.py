@@ -108,6 +108,22 @@ def test_the_weighting_by_reference_energy_runs_in_a_distillation(tmp_path):
     assert len(losses) == 2 and 0 <= losses[0] < 1e-6 and np.isfinite(losses[1])
 
 
+def test_the_distillation_set_knows_each_rows_reference_and_whether_it_was_disturbed():
+    from quad.distill import _Data
+    data, n = _Data(3), 3
+    for block in range(4):
+        labels = torch.arange(n, dtype=torch.float32)[:, None, None].expand(n, 2, 3)   # row i: reference i
+        data.add(torch.full((n, 2, 96), float(block)), labels, disturbed=block % 2 == 1)
+    idx = torch.arange(len(data))
+    assert len(data) == 12 and torch.equal(data.v[idx, 0, 0], (idx // n).float())   # rows in blocks, in order
+    assert torch.equal(data.reference(idx), idx % n) and torch.equal(data.a[idx, 0, 0], (idx % n).float())
+    assert data.disturbed(idx).tolist() == [False] * 3 + [True] * 3 + [False] * 3 + [True] * 3
+    with pytest.raises(AssertionError, match="blocks"):
+        data.add(data.v[:n], data.a[:n], disturbed=True)    # two disturbed blocks in a row
+    with pytest.raises(AssertionError, match="blocks"):
+        data.add(data.v[:2], data.a[:2], disturbed=False)   # not every reference
+
+
 def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
     """"zero" labels a_Q ≡ 0: its flight is DFBC's own (numpy path, drag and motor lag) to round-off."""
     from quad import DFBC
