@@ -86,6 +86,7 @@ class DistillConfig:
                                    # "label_scale_clean": the same on clean flights, disturbed ones / floor alone;
                                    # "label_scale_reference": every flight / (its reference's clean label energy + floor)
     label_scale_floor: float = 1.0  # the floor above [m²/s⁴]: large → close to "none", small → labels weigh alone
+    infeasible_weight: float = 1.0  # extra factor on the sequences of references beyond the rotor limit (1: none)
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
 
@@ -110,7 +111,7 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     cfg = typed_config(raw, DistillConfig)
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
                        "checkpoint_every", "log_every", "threads") if not getattr(cfg, k) > 0]
-    bad += [k for k in ("gamma", "output_scale", "label_scale_floor") if not 0 < getattr(cfg, k) < math.inf]
+    bad += [k for k in ("gamma", "output_scale", "label_scale_floor", "infeasible_weight") if not 0 < getattr(cfg, k) < math.inf]
     if not 0 < cfg.margin <= 1:
         bad.append("margin")
     if cfg.dagger_every < 0:
@@ -197,7 +198,8 @@ def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
 
 
 def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none", floor: float = 1.0,
-                  disturbed: torch.Tensor | None = None, reference_energy: torch.Tensor | None = None) -> torch.Tensor:
+                  disturbed: torch.Tensor | None = None, reference_energy: torch.Tensor | None = None,
+                  row_weight: torch.Tensor | None = None) -> torch.Tensor:
     """Mean squared a_Q error [m²/s⁴] of (B, T, 3) predictions against labels.
 
     ``"label_scale"`` divides each sequence's error by its mean squared label + ``floor`` [m²/s⁴]; a larger floor
@@ -210,6 +212,7 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
     (label_scale cost students H–J their force rejection, 0.07 → 0.29–0.49 m at 10 N in Table III).
     ``"label_scale_reference"`` divides by ``reference_energy`` (B,) + ``floor`` instead: the mean squared clean
     label of each row's reference, so a reference's disturbed flights weigh as its clean flight does.
+    ``row_weight`` (B,), if given, multiplies each sequence's term after the weighting (the mean stays over B).
 
     >>> p, a = torch.ones(1, 2, 3), torch.zeros(1, 2, 3)
     >>> float(sequence_loss(p, a)), float(sequence_loss(p, a, "label_scale"))
@@ -227,6 +230,8 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
                 raise ValueError("label_scale_clean needs the disturbed flags of the rows")
             energy = torch.where(disturbed.reshape(-1, 1), torch.zeros_like(energy), energy)
         err = err / (energy + floor)
+    if row_weight is not None:
+        err = err * row_weight.reshape(-1, 1).to(err.dtype)
     return err.mean()
 
 
@@ -298,6 +303,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                        "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
                        "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}
                       for k, p in enumerate(cfg.teachers)]
+    row_weight = torch.where(hard, cfg.infeasible_weight, 1.0)   # (N,) per training reference
     best = rmse.gather(0, choice[None])[0]
     say(f"teachers flown and chosen in {time.perf_counter() - t0:.0f} s; labelled RMSE feasible "
         f"{float(best[~hard].mean()):.3f} m, infeasible {float(best[hard].mean()):.3f} m")
@@ -341,7 +347,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
         return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
-                             cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)])
+                             cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)],
+                             None if cfg.infeasible_weight == 1 else row_weight[data.reference(idx)])
 
     def validate():
         r = fly(student64(), vrefs, vx0, clean)[2]

@@ -185,9 +185,10 @@ def plots(runs: list, out_dir: Path) -> list:
         ax[0].set(xlabel="x [m]", ylabel="y [m]", title=f"{tr} ({m}): top view", aspect="equal")
         ax[1].set(xlabel="x [m]", ylabel="z [m]", title="side view")
         ax[2].set(xlabel="t [s]", ylabel="position error [m]", title="error over time")
-        ax[0].legend(fontsize=8)
+        # one legend below the panels: inside the top view it covers the path on the large loops
+        fig.legend(*ax[0].get_legend_handles_labels(), loc="lower center", ncol=len(rs) + 1, fontsize=8, frameon=False)
         ax[2].legend(fontsize=8)
-        fig.tight_layout()
+        fig.tight_layout(rect=(0, 0.06, 1, 1))
         f = out_dir / f"{tr}_{m}.png"
         fig.savefig(f, dpi=110)
         plt.close(fig)

@@ -63,7 +63,9 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"eight_heading": "north"}, "eight_heading"),
                                           ({"row_weighting": "max"}, "row_weighting"),
                                           ({"label_scale_floor": 0.0}, "label_scale_floor"),
-                                          ({"label_scale_floor": float("inf")}, "label_scale_floor")])
+                                          ({"label_scale_floor": float("inf")}, "label_scale_floor"),
+                                          ({"infeasible_weight": 0.0}, "infeasible_weight"),
+                                          ({"infeasible_weight": -2.0}, "infeasible_weight")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
     raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
@@ -231,3 +233,22 @@ def test_label_scale_weighting_divides_each_sequence_by_its_own_label_energy(bat
         w_small, w_large = (sequence_loss(p0[:1], small[:1], "label_scale"),
                             sequence_loss(pred[1:2], label[1:2], "label_scale"))
         assert w_small >= w_large and (w_small > w_large or float((label[1] ** 2).sum(-1).mean()) < 1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6), st.integers(1, 20), st.floats(0.0, 30.0), st.floats(1e-3, 1e3), st.floats(1e-2, 1e2),
+       st.sampled_from(["none", "label_scale", "label_scale_clean", "label_scale_reference"]), st.integers(0, 10_000))
+def test_a_row_weight_scales_each_sequences_term_after_any_weighting(batch, steps, scale, floor, w, weighting, seed):
+    from quad.distill import sequence_loss
+    g, pred, label = _predictions_and_labels(batch, steps, scale, seed)
+    flags = torch.rand(batch, generator=g) < 0.5
+    clean = scale * torch.rand(batch, generator=g, dtype=torch.float64) ** 2
+    def loss(rows, row_weight=None):
+        return sequence_loss(pred[rows], label[rows], weighting, floor, flags[rows], clean[rows], row_weight)
+    rows = torch.arange(batch)
+    # the weight as the loss of each row alone times its weight, averaged over the batch
+    weights = torch.where(torch.rand(batch, generator=g) < 0.5, w, 1.0)
+    want = torch.stack([weights[i] * loss(rows[i:i + 1]) for i in range(batch)]).mean()
+    assert torch.isclose(loss(rows, weights), want)
+    assert torch.isclose(loss(rows, torch.ones(batch)), loss(rows))     # weight 1: no change
+    assert torch.isclose(loss(rows, torch.full((batch,), w)), w * loss(rows))
