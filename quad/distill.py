@@ -50,6 +50,11 @@ __all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "se
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean", "label_scale_reference")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
+# quad.train.NGTCTrainConfig fields the APG term may set; the draw, bound, scale, seed and dtype are the student's
+APG_KEYS = ("batch", "horizon", "loss_scale", "infeasible_loss_scale", "lost_rule", "lost_error",
+            "feasible_target_ratio", "on_policy_fraction", "on_policy_refresh", "on_policy_pool",
+            "low_thrust_fraction", "low_thrust_level", "force_max", "torque_max", "variation")
+APG_REFERENCES = ("infeasible", "all")
 RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
 
 
@@ -87,6 +92,9 @@ class DistillConfig:
                                    # "label_scale_reference": every flight / (its reference's clean label energy + floor)
     label_scale_floor: float = 1.0  # the floor above [m²/s⁴]: large → close to "none", small → labels weigh alone
     infeasible_weight: float = 1.0  # extra factor on the sequences of references beyond the rotor limit (1: none)
+    apg_weight: float = 0.0        # > 0: add this × quad.train's closed-loop loss (analytic policy gradient)
+    apg_references: str = "infeasible"  # the training references that term flies: "infeasible" or "all"
+    apg: dict = field(default_factory=dict)  # that term's quad.train settings (APG_KEYS), e.g. horizon, lost_rule
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
 
@@ -95,13 +103,15 @@ class DistillConfig:
         """The checkpoint the student starts from: ``init_from``, else teachers[1] (teachers[0] when alone)."""
         return self.init_from or self.teachers[min(1, len(self.teachers) - 1)]
 
-    def train_config(self):
-        """The :class:`quad.train.NGTCTrainConfig` whose reference draw and disturbances this run uses."""
+    def train_config(self, apg: bool = False):
+        """The :class:`quad.train.NGTCTrainConfig` whose reference draw and disturbances this run uses; with
+        ``apg``, the APG term's, its settings ``apg`` included (they touch neither the draw nor the data set)."""
         from .train import NGTCTrainConfig
         return NGTCTrainConfig(seed=self.seed, infeasible_fraction=self.infeasible_fraction,
                                loop_fraction=self.loop_fraction, max_ratio=self.max_ratio,
                                infeasible_max_ratio=self.infeasible_max_ratio, drag_scale_max=self.drag_scale_max,
-                               eight_heading=self.eight_heading)
+                               eight_heading=self.eight_heading, gamma=self.gamma, output_scale=self.output_scale,
+                               dtype=self.dtype, **(self.apg if apg else {}))
 
 
 def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
@@ -126,6 +136,19 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("dtype")
     if cfg.eight_heading not in EIGHT_HEADINGS:
         bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
+    if not 0 <= cfg.apg_weight < math.inf:
+        bad.append("apg_weight")
+    if cfg.apg_references not in APG_REFERENCES:
+        bad.append(f"apg_references (one of {', '.join(APG_REFERENCES)})")
+    if set(cfg.apg) - set(APG_KEYS):
+        bad.append(f"apg ({', '.join(sorted(set(cfg.apg) - set(APG_KEYS)))} not among {', '.join(APG_KEYS)})")
+    else:
+        from .train import load_config
+        try:   # the term's settings, checked as quad.train checks its own configs
+            load_config(source, {k: v for k, v in asdict(cfg.train_config(apg=True)).items()
+                                 if k in ("batch", "horizon", *cfg.apg)})
+        except ValueError as exc:
+            bad.append(f"apg ({exc})")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
@@ -266,7 +289,8 @@ class _Data:
 def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: bool = True, say=print):
     """Run the recipe of the module docstring; returns the :class:`youla.Trainer` (best student in
     ``<checkpoint_dir>/best.pt``) and its history."""
-    from .train import _disturbance, _draw_references, _reference_tensor, _training_plant, beyond_rotor_limit, warm_start
+    from .train import (_disturbance, _draw_references, _reference_tensor, _training_plant, beyond_rotor_limit,
+                        cost_targets, make_loss, warm_start)
     torch.set_num_threads(cfg.threads)
     tcfg = cfg.train_config()
     t0 = time.perf_counter()
@@ -337,6 +361,16 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         data.add(v, relabel(v, choice), disturbed=True)
         return r
 
+    apg_loss = None
+    if cfg.apg_weight > 0:   # quad.train's loss on the same references, through the same student
+        acfg = cfg.train_config(apg=True)
+        rows_apg = torch.nonzero(hard).flatten() if cfg.apg_references == "infeasible" else torch.arange(len(hard))
+        if len(rows_apg) == 0:
+            raise ValueError("apg_references 'infeasible', but the draw has no reference beyond the rotor limit")
+        apg_trajs = [train_trajs[i] for i in rows_apg.tolist()]
+        apg_refs = refs[rows_apg]
+        apg_loss = make_loss(acfg, ctrl, apg_trajs, apg_refs, params, cost_targets(acfg, apg_trajs, apg_refs, params))
+
     def loss(iteration, g):
         resumed = iteration > 0 and not seen   # the aggregate is not in the checkpoint: rebuild it from the student
         if cfg.dagger_every and iteration > 0 and iteration not in seen and (iteration % cfg.dagger_every == 0 or resumed):
@@ -346,9 +380,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         seen.add(iteration)
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]
-        return sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
-                             cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)],
-                             None if cfg.infeasible_weight == 1 else row_weight[data.reference(idx)])
+        regression = sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
+                                   cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)],
+                                   None if cfg.infeasible_weight == 1 else row_weight[data.reference(idx)])
+        return regression if apg_loss is None else regression + cfg.apg_weight * apg_loss(iteration, g)
 
     def validate():
         r = fly(student64(), vrefs, vx0, clean)[2]

@@ -65,7 +65,12 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"label_scale_floor": 0.0}, "label_scale_floor"),
                                           ({"label_scale_floor": float("inf")}, "label_scale_floor"),
                                           ({"infeasible_weight": 0.0}, "infeasible_weight"),
-                                          ({"infeasible_weight": -2.0}, "infeasible_weight")])
+                                          ({"infeasible_weight": -2.0}, "infeasible_weight"),
+                                          ({"apg_weight": -1.0}, "apg_weight"),
+                                          ({"apg_references": "some"}, "apg_references"),
+                                          # the draw, bound and scale are the student's, not the APG term's
+                                          ({"apg": {"gamma": 1.0}}, "apg"), ({"apg": {"horizon": 0}}, "apg"),
+                                          ({"apg": {"lost_rule": "ignore"}}, "apg"), ({"apg": [1]}, "apg")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
     raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
@@ -108,6 +113,25 @@ def test_the_weighting_by_reference_energy_runs_in_a_distillation(tmp_path):
     losses = [h["loss"] for h in history if "loss" in h]
     # step 1: the student is its teacher; step 2 (after an Adam step and a DAgger round): finite
     assert len(losses) == 2 and 0 <= losses[0] < 1e-6 and np.isfinite(losses[1])
+
+
+def test_the_apg_term_adds_its_weight_times_quad_trains_closed_loop_loss(tmp_path):
+    """A student at its only teacher has no regression error, so the first loss is the APG term alone:
+    positive (a closed loop under disturbance costs something) and proportional to its weight (the same draws)."""
+    from quad.distill import DistillConfig, distill
+    first = {}
+    for w in (1.0, 2.5):
+        cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
+                            iterations=1, batch=2, dagger_every=0, validate_every=1, checkpoint_every=1, log_every=1,
+                            gamma=1.0, apg_weight=w, apg_references="all", apg={"batch": 2, "horizon": 20},
+                            checkpoint_dir=str(tmp_path / f"run{w}"))
+        _, history = distill(cfg, P, progress=False, say=lambda s: None)
+        first[w] = [h["loss"] for h in history if "loss" in h][0]
+    assert first[1.0] > 1e-4 and abs(first[2.5] / first[1.0] - 2.5) < 1e-3
+    # only the references beyond the rotor limit, and the draw has none: refused before training
+    cfg.apg_references, cfg.checkpoint_dir = "infeasible", str(tmp_path / "none")
+    with pytest.raises(ValueError, match="no reference beyond the rotor limit"):
+        distill(cfg, P, progress=False, say=lambda s: None)
 
 
 def test_the_distillation_set_knows_each_rows_reference_and_whether_it_was_disturbed():
