@@ -44,6 +44,7 @@ import youla
 from .dynamics import QuadDynamics
 from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
 from .params import QuadParams
+from .trajectories import mirrored
 
 __all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "sequence_loss", "distill", "main"]
 
@@ -67,6 +68,7 @@ class DistillConfig:
     init_from: str = ""            # the student's start ("" = teachers[1], or teachers[0] if alone)
     margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
     references: int = 192          # training references (quad.train's draw, seeds from 0)
+    mirror: bool = False           # also every training reference's mirror image (quad.trajectories.mirrored)
     validation: int = 64           # held-out references (seeds from VALIDATION_SEED_OFFSET)
     infeasible_fraction: float = 0.25
     loop_fraction: float = 0.5
@@ -295,6 +297,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     tcfg = cfg.train_config()
     t0 = time.perf_counter()
     train_trajs = _draw_references(tcfg, params, cfg.references, offset=0)
+    if cfg.mirror:   # the vehicle and DFBC are symmetric under y → −y, the teachers' world-frame features are not
+        train_trajs = train_trajs + [mirrored(t) for t in train_trajs]
     val_trajs = _draw_references(tcfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET)
     refs, vrefs = (_reference_tensor(t, params).to(torch.float64) for t in (train_trajs, val_trajs))
     x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in train_trajs]))

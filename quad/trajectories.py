@@ -18,7 +18,7 @@ from scipy.special import erf as _erf
 from .params import QuadParams
 
 __all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "random_loop", "feasibility_ratio",
-           "scaled_copy", "feasible_copy",
+           "scaled_copy", "feasible_copy", "mirrored",
            "required_thrusts", "GridReference"]
 
 
@@ -263,6 +263,18 @@ def scaled_copy(traj: Trajectory, scale: float) -> Trajectory:
     terms = tuple(tuple((c * scale, k, phi) for c, k, phi in axis) for axis in traj.terms)
     return replace(traj, terms=terms, name=f"{traj.name}_x{scale:.3f}",
                    description=f"{traj.description} scaled ×{scale:.3f}".strip())
+
+
+def mirrored(traj: Trajectory) -> Trajectory:
+    """``traj`` reflected in the x–z plane (y → −y): the same path with the other sense of rotation about
+    the vertical. Its heading is ψ → −ψ (along the reflected velocity, or still ψ ≡ 0 when fixed). The
+    vehicle and DFBC are symmetric under this reflection (DFBC flies both to the same RMSE, tested),
+    a learnt Q need not be: Q's window features are world-frame, so a reference and its mirror image are
+    different inputs (the student F flies ``hor_loop_inf`` at 4.6 m and its mirror image at 1.05)."""
+    terms = (traj.terms[0], tuple((-c, k, phi) for c, k, phi in traj.terms[1]), traj.terms[2])
+    cx, cy, cz = traj.center
+    return replace(traj, terms=terms, center=(cx, -cy, cz), name=f"{traj.name}_mirror",
+                   description=f"{traj.description} mirrored (y → −y)".strip())
 
 
 def feasible_copy(traj: Trajectory, ratio: float = 1.0, params: QuadParams = QuadParams()) -> Trajectory:

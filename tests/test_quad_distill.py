@@ -134,6 +134,17 @@ def test_the_apg_term_adds_its_weight_times_quad_trains_closed_loop_loss(tmp_pat
         distill(cfg, P, progress=False, say=lambda s: None)
 
 
+def test_mirror_adds_every_training_references_mirror_image_to_the_distillation_set(tmp_path):
+    from quad.distill import DistillConfig, distill
+    said = []
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
+                        iterations=2, batch=2, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
+                        gamma=1.0, mirror=True, checkpoint_dir=str(tmp_path / "run"))
+    distill(cfg, P, progress=False, say=said.append)
+    # 2 references and their 2 mirror images, a clean and a disturbed flight each, then one DAgger round as many
+    assert any(s.startswith("DAgger at iteration 1") and s.endswith("16 sequences") for s in said), said
+
+
 def test_the_distillation_set_knows_each_rows_reference_and_whether_it_was_disturbed():
     from quad.distill import _Data
     data, n = _Data(3), 3

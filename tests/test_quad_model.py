@@ -224,3 +224,28 @@ def test_generated_c_allocation_reaches_saturated_active_sets():
         assert np.allclose(u_c, u_np, atol=1e-9)
         saturated += bool(np.any((u_np <= 0) | (u_np >= P.u_max)))
     assert saturated >= 2
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.sampled_from(["lissajous", "loop_velocity", "loop_fixed", "hor_loop_inf", "lemniscate_inf", "ver_loop"]),
+       st.integers(0, 10_000))
+def test_the_mirror_image_reflects_the_reference_and_dfbc_flies_it_as_the_reflection_of_the_original(kind, seed):
+    from quad.distill import fly, _controller
+    from quad.train import _reference_tensor
+    from quad.trajectories import mirrored, random_loop
+    traj = (lissajous(seed, P) if kind == "lissajous" else
+            random_loop(seed, P, eight_heading=kind[5:]) if kind.startswith("loop") else TRAJECTORIES[kind])
+    m = mirrored(traj)
+    t = np.linspace(0.0, 10.0, 201)
+    a, b = traj.sample(t), m.sample(t)
+    flip = np.array([1.0, -1.0, 1.0])
+    for key in ("p", "v", "a", "j", "s"):
+        assert np.allclose(b[key], a[key] * flip, atol=1e-9)
+    assert np.allclose(np.cos(b["yaw"]), np.cos(a["yaw"])) and np.allclose(np.sin(b["yaw"]), -np.sin(a["yaw"]))
+    assert np.allclose(b["yaw_rate"], -a["yaw_rate"], atol=1e-9)
+    assert mirrored(m).terms == traj.terms and mirrored(m).center == traj.center
+    # the closed loop under DFBC is the reflection of the original (the vehicle is symmetric), 3 s with drag
+    refs = _reference_tensor([traj, m], P)[:, :301]
+    x0 = torch.as_tensor(np.stack([traj.initial_state(P), m.initial_state(P)]))
+    _, _, rmse = fly(_controller("zero", P), refs, x0, QuadDynamics(P, drag=True, motor_lag=True))
+    assert abs(float(rmse[0] - rmse[1])) < 1e-9 * (1.0 + float(rmse[0])) and float(rmse[0]) > 1e-3
