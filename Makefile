@@ -45,6 +45,8 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
+	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \
+		--controllers dfbc,ngtc,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_gamma_W2_it150.pt,ngtc:models/ngtc_distill_F_it1800.pt
 	$(PY) benchmarks/bench_quad.py
 
 # The shipped NGTC model: distils six teachers (the APG model, L1, W2, DFBC alone, students F and H) into one

@@ -6,6 +6,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
     python -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
     python -m quad.experiments eights --out results/eights/eights.json
+    python -m quad.experiments mirror --out results/mirror/mirror.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
 same disturbance (a constant 5 N force with 20 % per-step noise), from initial states perturbed
@@ -27,7 +28,7 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 
 from .evaluate import fly
 
-__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights",
+__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights", "mirror_symmetry",
            "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
@@ -259,6 +260,56 @@ def _feedforward_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _controllers(specs, params):
+    """{spec: controller} for names of :func:`quad.controllers.make_controller` or ``ngtc:<checkpoint>``; an
+    unknown name or an unusable checkpoint fails here, before any flight."""
+    from .controllers import make_controller
+    ctrls = {}
+    for spec in specs:
+        name, _, model = spec.partition(":")
+        ctrls[spec] = make_controller(name, params, **({"model": model} if model else {}))
+    return ctrls
+
+
+def _capped_rmse(ctrl, tr, params) -> float:
+    """Position RMSE [m] of ``ctrl`` flying ``tr`` from hover for its whole duration in the evaluation plant
+    (drag, motor lag, no force; numpy path), each step's error capped at ``quad.distill.RMSE_CAP_M``."""
+    from .distill import RMSE_CAP_M
+    n = int(round(tr.duration / params.dt))
+    xs = fly(ctrl, tr, tr.initial_state(params), np.zeros((n, 3)), params)
+    e = np.linalg.norm(xs[1:, :3] - tr.sample(np.arange(1, n + 1) * params.dt)["p"], axis=1)
+    return float(np.sqrt(np.mean(np.minimum(np.nan_to_num(e, nan=RMSE_CAP_M), RMSE_CAP_M) ** 2)))
+
+
+def mirror_symmetry(controllers=("dfbc", "ngtc"), trajectories=("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf",
+                                                                "ver_loop_inf", "lemniscate_inf")) -> dict:
+    """Each Table II trajectory and its mirror image (:func:`quad.trajectories.mirrored`, y → −y: the other
+    sense of rotation) flown by each controller, RMSE as :func:`_capped_rmse` (no cutoff). The vehicle and DFBC
+    are symmetric under the reflection; a Q whose window features are world-frame need not be, and the
+    difference is what its training data taught it about each sense of rotation."""
+    from .params import QuadParams
+    from .trajectories import TRAJECTORIES, mirrored
+    params = QuadParams()
+    ctrls = _controllers(controllers, params)
+    out = {}
+    for spec, ctrl in ctrls.items():
+        out[spec] = {name: {"rmse": _capped_rmse(ctrl, TRAJECTORIES[name], params),
+                            "rmse_mirrored": _capped_rmse(ctrl, mirrored(TRAJECTORIES[name]), params)}
+                     for name in trajectories}
+    return out
+
+
+def _mirror_markdown(res: dict) -> str:
+    names = list(next(iter(res.values())))
+    lines = ["Table II trajectories and their mirror images (y → −y), position RMSE [m] over 10 s from hover, "
+             "no cutoff: original / mirrored.", "",
+             "| controller | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for spec, rows in res.items():
+        lines.append(f"| {spec} | " + " | ".join(f"{rows[n]['rmse']:.2f} / {rows[n]['rmse_mirrored']:.2f}"
+                                              for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: int = 3_000_000) -> dict:
     """Which figure-eights beyond the rotor limit are limited by thrust, and who flies those.
 
@@ -270,15 +321,10 @@ def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: i
     at 30 m. ``controllers``: names for :func:`quad.controllers.make_controller`, or ``ngtc:<checkpoint>``.
     """
     import dataclasses
-    from .controllers import make_controller
-    from .distill import RMSE_CAP_M
     from .params import QuadParams
     from .trajectories import feasibility_ratio, random_loop
     params = QuadParams()
-    ctrls = {}
-    for spec in controllers:   # first: an unknown name or an unusable checkpoint fails before any work
-        name, _, model = spec.partition(":")
-        ctrls[spec] = make_controller(name, params, **({"model": model} if model else {}))
+    ctrls = _controllers(controllers, params)
 
     def eights(heading, keep=lambda tr: True):
         out, k = [], seed
@@ -296,12 +342,7 @@ def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: i
     fixed = eights("fixed")
     flown = {}
     for spec, ctrl in ctrls.items():
-        rmse = []
-        for tr in fixed:
-            n = int(round(tr.duration / params.dt))
-            xs = fly(ctrl, tr, tr.initial_state(params), np.zeros((n, 3)), params)
-            e = np.linalg.norm(xs[1:, :3] - tr.sample(np.arange(1, n + 1) * params.dt)["p"], axis=1)
-            rmse.append(float(np.sqrt(np.mean(np.minimum(np.nan_to_num(e, nan=RMSE_CAP_M), RMSE_CAP_M) ** 2))))
+        rmse = [_capped_rmse(ctrl, tr, params) for tr in fixed]
         flown[spec] = {"rmse": rmse, "mean": float(np.mean(rmse)), "median": float(np.median(rmse)),
                        "above_1m": int(np.sum(np.array(rmse) > 1.0))}
     return {"yaw_limited": yaw_limited,
@@ -342,9 +383,15 @@ def main(argv=None) -> int:
     ei.add_argument("--count", type=int, default=24)
     ei.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
     ei.add_argument("--out", required=True)
+    mi = sub.add_parser("mirror", help="Table II trajectories and their mirror images: is a controller symmetric")
+    mi.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
+    mi.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
+        return 2
+    if args.cmd == "mirror" and not [c for c in args.controllers.split(",") if c]:
+        print("error: --controllers must name at least one controller", file=sys.stderr)
         return 2
     if args.cmd == "eights" and (not 1 <= args.count <= 1000 or not [c for c in args.controllers.split(",") if c]):
         print("error: --count must be in [1, 1000] and --controllers must name at least one controller", file=sys.stderr)
@@ -369,6 +416,17 @@ def main(argv=None) -> int:
         res = inner_copy()
         out.write_text(json.dumps(res, indent=2))
         md = _inner_copy_markdown(res)
+        out.with_suffix(".md").write_text(md)
+        print(md, end="")
+        return 0
+    if args.cmd == "mirror":
+        try:
+            res = mirror_symmetry(tuple(c for c in args.controllers.split(",") if c))
+        except (ValueError, RENError) as exc:   # unknown controller, unusable checkpoint
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        out.write_text(json.dumps(res, indent=2))
+        md = _mirror_markdown(res)
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0

@@ -456,7 +456,19 @@ def test_eights_experiment_separates_yaw_limited_from_thrust_limited_eights_and_
     assert len(err) == 3 and all(line.startswith("error:") for line in err) and not (tmp_path / "e.json").exists()
 
 
-@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights"])
+def test_the_mirror_experiment_finds_dfbc_symmetric_and_refuses_bad_controllers(tmp_path, capsys):
+    from quad.experiments import main as experiments_main, mirror_symmetry
+    res = mirror_symmetry(("dfbc",), ("lemniscate_inf", "hor_loop"))
+    for row in res["dfbc"].values():   # the vehicle and DFBC are symmetric: the same RMSE, and not a trivial one
+        assert abs(row["rmse"] - row["rmse_mirrored"]) < 1e-9 and row["rmse"] > 0.05
+    assert experiments_main(["mirror", "--controllers", "ngtc:" + str(tmp_path / "none.pt"),
+                             "--out", str(tmp_path / "m.json")]) == 2
+    assert experiments_main(["mirror", "--controllers", ",", "--out", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error:") for line in err) and not (tmp_path / "m.json").exists()
+
+
+@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights", "mirror"])
 def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work(tmp_path, capsys, cmd):
     from quad.experiments import main as experiments_main
     blocker = tmp_path / "file"
