@@ -419,25 +419,15 @@ def main(argv=None) -> int:
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0
-    if args.cmd == "mirror":
+    if args.cmd in ("mirror", "eights"):   # experiments over named controllers
+        specs = tuple(c for c in args.controllers.split(",") if c)
         try:
-            res = mirror_symmetry(tuple(c for c in args.controllers.split(",") if c))
+            res = mirror_symmetry(specs) if args.cmd == "mirror" else thrust_limited_eights(args.count, specs)
         except (ValueError, RENError) as exc:   # unknown controller, unusable checkpoint
             print(f"error: {exc}", file=sys.stderr)
             return 2
         out.write_text(json.dumps(res, indent=2))
-        md = _mirror_markdown(res)
-        out.with_suffix(".md").write_text(md)
-        print(md, end="")
-        return 0
-    if args.cmd == "eights":
-        try:
-            res = thrust_limited_eights(args.count, tuple(c for c in args.controllers.split(",") if c))
-        except (ValueError, RENError) as exc:   # unknown controller, unusable checkpoint
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        out.write_text(json.dumps(res, indent=2))
-        md = _eights_markdown(res)
+        md = (_mirror_markdown if args.cmd == "mirror" else _eights_markdown)(res)
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0
