@@ -119,16 +119,20 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
     # the shipped model (make train) distils teachers, among them the APG model (make train-apg), which
     # fine-tunes stage 1 (make train-stage1); each file's recorded config is its make target's config — fields
     # added after a run started take their defaults
-    for model, config, own in (("ngtc.pt", "ngtc_distill_J.json", "ngtc_config.json"),
-                               ("ngtc_apg.pt", "ngtc.json", "ngtc_apg_config.json"),
-                               ("ngtc_stage1.pt", "ngtc_drag_lr1.json", "ngtc_stage1_config.json")):
-        shipped = json.loads((ROOT / "models" / own).read_text())
+    # (R fine-tunes J, which distils; J's file has no config beside it: its config is configs/ngtc_distill_J.json)
+    for model, config, own in (("ngtc.pt", "ngtc_distill_R.json", "models/ngtc_config.json"),
+                               ("ngtc_distill_J_it1400.pt", "ngtc_distill_J.json", "configs/ngtc_distill_J.json"),
+                               ("ngtc_apg.pt", "ngtc.json", "models/ngtc_apg_config.json"),
+                               ("ngtc_stage1.pt", "ngtc_drag_lr1.json", "models/ngtc_stage1_config.json")):
+        shipped = json.loads((ROOT / own).read_text())
         assert shipped == json.loads((ROOT / "configs" / config).read_text())
         meta = torch.load(ROOT / "models" / model, weights_only=True)["metadata"]["config"]
         if shipped.get("method") == "distill":
-            # the run named the APG model by its former name, models/ngtc.pt
+            # the runs named the model shipped at the time by its name then, models/ngtc.pt: for J the APG model
+            # (a teacher), for R its start J
             meta = {**asdict(DistillConfig()), **meta,
-                    "teachers": [t.replace("models/ngtc.pt", "models/ngtc_apg.pt") for t in meta["teachers"]]}
+                    "teachers": [t.replace("models/ngtc.pt", "models/ngtc_apg.pt") for t in meta["teachers"]],
+                    "init_from": meta["init_from"].replace("models/ngtc.pt", "models/ngtc_distill_J_it1400.pt")}
             want = asdict(load_distill_config(shipped, own))
             assert {k: v for k, v in meta.items() if k != "checkpoint_dir"} == \
                 {k: v for k, v in want.items() if k != "checkpoint_dir"}
