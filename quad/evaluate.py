@@ -182,7 +182,8 @@ def plots(runs: list, out_dir: Path) -> list:
             ax[0].plot(p[:, 0], p[:, 1], label=lab)
             ax[1].plot(p[:, 0], p[:, 2], label=lab)
             ax[2].plot(r["_trace"]["t"], r["_trace"]["err"], label=r["controller"])
-        ax[0].set(xlabel="x [m]", ylabel="y [m]", title=f"{tr} ({m}): top view", aspect="equal")
+        ax[0].set(xlabel="x [m]", ylabel="y [m]", title=f"{tr} ({m}): top view")
+        ax[0].set_aspect("equal", adjustable="datalim")   # a vertical loop's top view keeps a full-size panel
         ax[1].set(xlabel="x [m]", ylabel="z [m]", title="side view")
         ax[2].set(xlabel="t [s]", ylabel="position error [m]", title="error over time")
         # one legend below the panels: inside the top view it covers the path on the large loops
