@@ -24,6 +24,12 @@ The student is a :class:`ren.LipschitzREN` of NGTC's sizes in the class ``gamma`
 every Q, and ``python -m verify.certify`` reads its checkpoints. Run it with ``python -m quad.train --config C``
 where C has ``"method": "distill"`` (see :class:`DistillConfig`).
 
+Options beyond the recipe (:class:`DistillConfig`): ``row_weighting`` / ``label_scale_floor`` (how each sequence's
+error counts, :func:`sequence_loss`), ``infeasible_weight`` (extra weight on the references beyond the rotor limit),
+``apg_weight`` / ``apg`` / ``apg_references`` (``quad.train``'s closed-loop loss added on the same student: analytic
+policy gradient beside the regression), and ``mirror`` (every training reference's mirror image y → −y added: the
+vehicle and DFBC are symmetric under it, Q's world-frame features are not).
+
 A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
 (``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
 mean RMSE and every trained Q worse (shipped 0.57, five of 24 above 1 m) — the failure of ``lemniscate_inf``
