@@ -152,11 +152,12 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append(f"apg ({', '.join(sorted(set(cfg.apg) - set(APG_KEYS)))} not among {', '.join(APG_KEYS)})")
     else:
         from .train import load_config
-        try:   # the term's settings, checked as quad.train checks its own configs
-            load_config(source, {k: v for k, v in asdict(cfg.train_config(apg=True)).items()
-                                 if k in ("batch", "horizon", *cfg.apg)})
+        try:   # the term's settings, checked as quad.train checks its own configs (the rest: valid defaults)
+            load_config(source, dict(cfg.apg))
         except ValueError as exc:
             bad.append(f"apg ({exc})")
+    if cfg.apg_weight > 0 and cfg.apg_references == "infeasible" and round(cfg.infeasible_fraction * cfg.references) < 1:
+        bad.append("apg_references ('infeasible', but the draw has no reference beyond the rotor limit)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
@@ -392,7 +393,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         v, a = data.v[idx], data.a[idx]
         regression = sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
                                    cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)],
-                                   None if cfg.infeasible_weight == 1 else row_weight[data.reference(idx)])
+                                   row_weight[data.reference(idx)])
         return regression if apg_loss is None else regression + cfg.apg_weight * apg_loss(iteration, g)
 
     def validate():

@@ -70,7 +70,8 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"apg_references": "some"}, "apg_references"),
                                           # the draw, bound and scale are the student's, not the APG term's
                                           ({"apg": {"gamma": 1.0}}, "apg"), ({"apg": {"horizon": 0}}, "apg"),
-                                          ({"apg": {"lost_rule": "ignore"}}, "apg"), ({"apg": [1]}, "apg")])
+                                          ({"apg": {"lost_rule": "ignore"}}, "apg"), ({"apg": [1]}, "apg"),
+                                          ({"apg_weight": 1.0, "infeasible_fraction": 0.0}, "no reference beyond")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
     raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
@@ -128,10 +129,14 @@ def test_the_apg_term_adds_its_weight_times_quad_trains_closed_loop_loss(tmp_pat
         _, history = distill(cfg, P, progress=False, say=lambda s: None)
         first[w] = [h["loss"] for h in history if "loss" in h][0]
     assert first[1.0] > 1e-4 and abs(first[2.5] / first[1.0] - 2.5) < 1e-3
-    # only the references beyond the rotor limit, and the draw has none: refused before training
+    # only the references beyond the rotor limit, and the draw has none: refused before training, by the
+    # config check (one line, exit 2: test_bad_distill_configs_…) and by distill itself
     cfg.apg_references, cfg.checkpoint_dir = "infeasible", str(tmp_path / "none")
     with pytest.raises(ValueError, match="no reference beyond the rotor limit"):
         distill(cfg, P, progress=False, say=lambda s: None)
+    with pytest.raises(ValueError, match="no reference beyond the rotor limit"):
+        load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt"], "gamma": 1.0, "apg_weight": 1.0,
+                             "references": 2, "infeasible_fraction": 0.0})
 
 
 def test_mirror_adds_every_training_references_mirror_image_to_the_distillation_set(tmp_path):
