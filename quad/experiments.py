@@ -28,8 +28,8 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 
 from .evaluate import fly
 
-__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights", "mirror_symmetry",
-           "main"]
+__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights",
+           "mirror_symmetry", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
