@@ -30,6 +30,11 @@ error counts, :func:`sequence_loss`), ``infeasible_weight`` (extra weight on the
 policy gradient beside the regression), and ``mirror`` (every training reference's mirror image y → −y added: the
 vehicle and DFBC are symmetric under it, Q's world-frame features are not).
 
+A teacher may be ``"mirror:PATH"``: the mirror image of PATH's Q (:func:`quad.ngtc.mirror_operator`), which flies
+every reference as PATH flies its mirror image. Why: the learnt Qs are not symmetric — F flies ``hor_loop_inf``
+(counter-clockwise) at 4.6 m and its mirror image at 1.05 — so "F mirrored" is the better label for that loop,
+and the per-reference choice finds it.
+
 A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
 (``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
 mean RMSE and every trained Q worse (shipped 0.57, five of 24 above 1 m) — the failure of ``lemniscate_inf``
@@ -57,6 +62,7 @@ __all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "se
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean", "label_scale_reference")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
+MIRROR_PREFIX = "mirror:"         # "mirror:PATH": the mirror image of PATH's Q (quad.ngtc.mirror_operator)
 # quad.train.NGTCTrainConfig fields the APG term may set; the draw, bound, scale, seed and dtype are the student's
 APG_KEYS = ("batch", "horizon", "loss_scale", "infeasible_loss_scale", "lost_rule", "lost_error",
             "feasible_target_ratio", "on_policy_fraction", "on_policy_refresh", "on_policy_pool",
@@ -169,12 +175,12 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         if path == ZERO_TEACHER:
             continue
         try:
-            load_q(path)
+            load_q(path.removeprefix(MIRROR_PREFIX))
         except (RENFileError, ValueError) as exc:
             raise ValueError(f"{source}: unusable teacher: {exc}") from None
-    if cfg.start == ZERO_TEACHER:
-        raise ValueError(f"{source}: unusable init_from: the zero teacher is no checkpoint to start a student from; "
-                         "name one in init_from")
+    if cfg.start == ZERO_TEACHER or cfg.start.startswith(MIRROR_PREFIX):
+        raise ValueError(f"{source}: unusable init_from: {cfg.start!r} is a teacher, not a checkpoint to start a "
+                         "student from; name one in init_from")
     try:  # the student's start must load and fit the class gamma (RENConstructionError is a ValueError)
         warm_start(replace(cfg, init_from=cfg.start))
     except (RENFileError, ValueError) as exc:
@@ -185,8 +191,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
 def _controller(path: str, params: QuadParams) -> NGTCController:
     if path == ZERO_TEACHER:   # a_Q ≡ 0: the base controller alone
         return NGTCController(make_q(0, 1.0, torch.float64), params, 0.0)
-    q, meta = load_q(path)
-    return NGTCController(q.to(torch.float64), params, *checkpoint_wiring(meta))
+    q, meta = load_q(path.removeprefix(MIRROR_PREFIX))
+    return NGTCController(q.to(torch.float64), params, *checkpoint_wiring(meta), mirror=path.startswith(MIRROR_PREFIX))
 
 
 def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, force=None, torque=None):

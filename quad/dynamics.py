@@ -23,7 +23,8 @@ import torch
 
 from .params import QuadParams
 
-__all__ = ["STATE_DIM", "rotation_components", "rigid_body_rhs", "QuadDynamics", "FastDynamics", "hover_state"]
+__all__ = ["STATE_DIM", "rotation_components", "rigid_body_rhs", "QuadDynamics", "FastDynamics", "hover_state",
+           "mirror_state_matrix"]
 
 STATE_DIM = 17
 
@@ -56,6 +57,25 @@ def rigid_body_rhs(v, q, w, T, tau, par: QuadParams, drag: bool = True, f_ext=(0
           (tau[1] + tau_ext[1] - (wz * Jx * wx - wx * Jz * wz)) / Jy,
           (tau[2] + tau_ext[2] - (wx * Jy * wy - wy * Jx * wx)) / Jz]
     return list(v), acc, dq, dw
+
+
+def mirror_state_matrix() -> np.ndarray:
+    """(17, 17) signed permutation S: the vehicle's state reflected in the x–z plane (y → −y).
+
+    p, v: y negated; q (scalar first): R → M R M with M = diag(1, −1, 1), i.e. (w, −x, y, −z); Ω, a
+    pseudo-vector in the body frame: (−Ω_x, Ω_y, −Ω_z); rotor thrusts: left and right swapped (front-left ↔
+    front-right, rear-right ↔ rear-left of the X layout, whose spin senses the swap also exchanges, so the yaw
+    torque changes sign as a reflected Ω_z needs). The equations are symmetric under S when the reference is
+    reflected with :func:`quad.trajectories.mirrored` (tested: DFBC's closed loop maps to S times itself).
+
+    >>> S = mirror_state_matrix(); bool(np.allclose(S @ S, np.eye(17)))
+    True
+    """
+    sign = np.array([1, -1, 1] * 2 + [1, -1, 1, -1] + [-1, 1, -1] + [1] * 4, dtype=np.float64)
+    perm = np.array(list(range(13)) + [14, 13, 16, 15])
+    S = np.zeros((STATE_DIM, STATE_DIM))
+    S[np.arange(STATE_DIM), perm] = sign
+    return S
 
 
 def hover_state(params: QuadParams, position=(0.0, 0.0, 0.0), batch: Optional[int] = None, dtype=torch.float64):

@@ -31,10 +31,11 @@ import youla
 
 from . import _xp as xp
 from .dfbc import DFBC, REF_DIM
-from .dynamics import QuadDynamics
+from .dynamics import QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
-__all__ = ["NGTCConfig", "make_ngtc", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController"]
+__all__ = ["NGTCConfig", "make_ngtc", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController",
+           "mirror_feature_matrix", "mirror_operator"]
 
 WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
@@ -59,18 +60,40 @@ def reference_features(traj, t: np.ndarray) -> np.ndarray:
     return np.concatenate([f, now["yaw_rate"][..., None] / 5.0], axis=-1)
 
 
+def mirror_feature_matrix() -> np.ndarray:
+    """(96, 96) signed permutation: Q's features reflected in the x–z plane (y → −y) — the surprise by
+    :func:`quad.dynamics.mirror_state_matrix` (the nominal model is symmetric, so the surprise reflects as the
+    state does), each window sample's Δp and v with y negated, ψ̇_ref negated."""
+    window = np.tile([1.0, -1.0, 1.0, 1.0, -1.0, 1.0], WINDOW)
+    M = np.zeros((FEATURE_DIM, FEATURE_DIM))
+    M[:17, :17] = mirror_state_matrix()
+    M[17:, 17:] = np.diag(np.concatenate([window, [-1.0]]))
+    return M
+
+
+def mirror_operator(operator):
+    """Q's mirror image, a_Q'(v) = M_out · Q(M_feat · v) (M_out = diag(1, −1, 1)): flies the mirror image of
+    every reference (:func:`quad.trajectories.mirrored`) as Q flies the original, reflected — certified as Q is
+    (:class:`youla.FramedOperator`). Why: learnt Qs are not symmetric (the student F flies ``hor_loop_inf`` at
+    4.6 m and its mirror image at 1.05), so a Q and its image are two teachers with different strengths."""
+    return youla.FramedOperator(operator, mirror_feature_matrix(), np.diag([1.0, -1.0, 1.0]))
+
+
 class NGTCController:
     """The NGTC wiring: :class:`youla.YoulaController` with the DFBC, the nominal model and a REN.
 
     The reference handed to the controller is r = [DFBC reference (14), window features (79)].
+    ``mirror``: Q replaced by its mirror image (:func:`mirror_operator`).
     """
 
     def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0,
-                 attenuate: bool = False):
+                 attenuate: bool = False, mirror: bool = False):
         self.params, self.attenuate = params, attenuate
         self.dfbc = DFBC(params)
         self.nominal = QuadDynamics(params, drag=False, motor_lag=True)
         self.operator = youla.RENOperator(q_model, output_scale=output_scale)
+        if mirror:   # Q's mirror image (mirror_operator)
+            self.operator = mirror_operator(self.operator)
         base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
 
         def features(surprise, r):

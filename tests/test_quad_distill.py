@@ -59,7 +59,10 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           # a γ = 3 start does not fit the class γ = 1: refused before any flight
                                           ({"init_from": "models/ngtc_long_L1_it80.pt", "gamma": 1.0}, "init_from"),
                                           # the zero teacher labels, it is no checkpoint to start a student from
-                                          ({"teachers": ["models/ngtc.pt", "zero"]}, "zero teacher is no checkpoint"),
+                                          ({"teachers": ["models/ngtc.pt", "zero"]}, "is a teacher, not a checkpoint"),
+                                          # nor is a mirror image, whose file must exist as any teacher's
+                                          ({"teachers": ["models/ngtc.pt", "mirror:models/ngtc.pt"]}, "is a teacher, not"),
+                                          ({"teachers": ["mirror:nope.pt"]}, "unusable teacher"),
                                           ({"eight_heading": "north"}, "eight_heading"),
                                           ({"row_weighting": "max"}, "row_weighting"),
                                           ({"label_scale_floor": 0.0}, "label_scale_floor"),
@@ -292,3 +295,26 @@ def test_a_row_weight_scales_each_sequences_term_after_any_weighting(batch, step
     assert torch.isclose(loss(rows, weights), want)
     assert torch.isclose(loss(rows, torch.ones(batch)), loss(rows))     # weight 1: no change
     assert torch.isclose(loss(rows, torch.full((batch,), w)), w * loss(rows))
+
+
+@pytest.mark.parametrize("name", ["lemniscate_inf", "hor_loop"])
+def test_a_mirrored_teacher_flies_the_mirror_image_as_the_teacher_flies_the_original(name):
+    # "mirror:PATH" on mirrored(ref) must be PATH's flight on ref, reflected: same RMSE, features reflected by
+    # mirror_feature_matrix, a_Q with y negated — step by step for 2 s, with drag, for a trained (asymmetric) Q
+    from quad.distill import _controller
+    from quad.ngtc import mirror_feature_matrix
+    from quad.trajectories import mirrored
+    traj = TRAJECTORIES[name]
+    m = mirrored(traj)
+    refs = _reference_tensor([traj, m], P)[:, :201]
+    x0 = torch.as_tensor(np.stack([traj.initial_state(P), m.initial_state(P)]))
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    path = "models/ngtc_distill_F_it1800.pt"
+    v, a, r = fly(_controller(path, P), refs, x0, plant)
+    vm, am, rm = fly(_controller("mirror:" + path, P), refs[[1, 0]], x0[[1, 0]], plant)
+    M = torch.as_tensor(mirror_feature_matrix(), dtype=torch.float32)
+    flip = torch.tensor([1.0, -1.0, 1.0])
+    assert abs(float(rm[0] - r[0])) < 1e-9 and abs(float(rm[1] - r[1])) < 1e-9
+    assert torch.allclose(vm[0], v[0] @ M.T, atol=1e-4) and torch.allclose(am[0], a[0] * flip, atol=1e-4)
+    # and the learnt Q is not symmetric itself: on the mirror image the plain teacher's a_Q differs
+    assert float((a[1] - a[0] * flip).abs().max()) > 0.1

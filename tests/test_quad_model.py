@@ -232,6 +232,7 @@ def test_generated_c_allocation_reaches_saturated_active_sets():
 def test_the_mirror_image_reflects_the_reference_and_dfbc_flies_it_as_the_reflection_of_the_original(kind, seed):
     from quad.distill import fly, _controller
     from quad.train import _reference_tensor
+    from quad.ngtc import mirror_feature_matrix
     from quad.trajectories import mirrored, random_loop
     traj = (lissajous(seed, P) if kind == "lissajous" else
             random_loop(seed, P, eight_heading=kind[5:]) if kind.startswith("loop") else TRAJECTORIES[kind])
@@ -247,5 +248,30 @@ def test_the_mirror_image_reflects_the_reference_and_dfbc_flies_it_as_the_reflec
     # the closed loop under DFBC is the reflection of the original (the vehicle is symmetric), 3 s with drag
     refs = _reference_tensor([traj, m], P)[:, :301]
     x0 = torch.as_tensor(np.stack([traj.initial_state(P), m.initial_state(P)]))
-    _, _, rmse = fly(_controller("zero", P), refs, x0, QuadDynamics(P, drag=True, motor_lag=True))
+    v, _, rmse = fly(_controller("zero", P), refs, x0, QuadDynamics(P, drag=True, motor_lag=True))
     assert abs(float(rmse[0] - rmse[1])) < 1e-9 * (1.0 + float(rmse[0])) and float(rmse[0]) > 1e-3
+    # step by step: Q's features (the surprise — the state's reflection, mirror_state_matrix — and the window)
+    # along the mirror image are the reflection of the original's; a wrong sign or rotor swap breaks this
+    M = torch.as_tensor(mirror_feature_matrix(), dtype=torch.float32)
+    assert float(v[0].abs().max()) > 0.1
+    assert torch.allclose(v[1], v[0] @ M.T, atol=1e-4, rtol=1e-4)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10 ** 6), st.booleans())
+def test_the_vehicle_is_symmetric_under_the_mirror_state_matrix(seed, with_force):
+    # one RK4 step with drag from a random state: step(S x, Π u, M f, −M τ) = S step(x, u, f, τ), Π the rotor
+    # swap of S; a wrong sign of a quaternion or rate component, or a wrong rotor pair, breaks it
+    from quad.dynamics import mirror_state_matrix
+    rng = np.random.default_rng(seed)
+    x = np.concatenate([rng.normal(0, 3, 3), rng.normal(0, 8, 3), rng.normal(size=4), rng.normal(0, 5, 3),
+                        rng.uniform(0, P.u_max, 4)])
+    x[6:10] /= np.linalg.norm(x[6:10])
+    u = rng.uniform(0, P.u_max, 4)
+    f, tau = (rng.normal(0, 5, 3), rng.normal(0, 0.05, 3)) if with_force else (np.zeros(3), np.zeros(3))
+    S, flip = mirror_state_matrix(), np.array([1.0, -1.0, 1.0])
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    a = plant.step_numpy(x, u, f_ext=f, tau_ext=tau)
+    b = plant.step_numpy(S @ x, u[[1, 0, 3, 2]], f_ext=flip * f, tau_ext=-flip * tau)
+    assert np.allclose(b, S @ a, atol=1e-10 * (1 + np.abs(a).max()))
+    assert not np.allclose(S @ a, a)   # the reflection is not the identity on this state

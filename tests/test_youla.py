@@ -258,3 +258,47 @@ def test_trainer_keeps_the_best_validated_module_across_resume(tmp_path):
     for k, v in snapshots[4].items():
         assert torch.equal(best["model"][k], v)
     assert [h.get("validation") for h in trainer.history if "validation" in h] == [3.0, 1.0, 2.0, 5.0]
+
+
+def _orthogonal(rng, d):
+    q, r = np.linalg.qr(rng.normal(size=(d, d)))
+    return q * np.sign(np.diag(r))
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10 ** 6))
+def test_a_framed_operator_keeps_the_lipschitz_bound_and_its_steppers_agree(seed):
+    # y = P_out Q(P_in v) with random orthogonal maps: the incremental gain over whole sequences stays ≤ γ of the
+    # REN (pairs of nearby inputs, where a too-large gain would show), and the torch stepper, the rollout and the
+    # numpy stepper give one output sequence
+    rng = np.random.default_rng(seed)
+    q = _random_ren(seed, gamma=2.0)
+    op = youla.FramedOperator(youla.RENOperator(q, output_scale=1.5), _orthogonal(rng, 2), _orthogonal(rng, 1))
+    assert op.lipschitz_bound == pytest.approx(3.0)
+    v = torch.as_tensor(rng.normal(size=(8, 40, 2)))
+    dv = torch.as_tensor(rng.normal(size=(8, 40, 2)) * 10.0 ** rng.uniform(-4, 0, size=(8, 1, 1)))
+    with torch.no_grad():
+        y0, y1 = op.rollout(v), op.rollout(v + dv)
+        gain = torch.linalg.norm((y1 - y0).flatten(1), dim=1) / torch.linalg.norm(dv.flatten(1), dim=1)
+        assert float(gain.max()) <= 3.0 * (1 + 1e-9)
+        f, state, ys = op.stepper(torch.float64), op.initial_state(8, torch.float64), []
+        for t in range(40):
+            state, y = f(state, v[:, t])
+            ys.append(y)
+        assert torch.allclose(torch.stack(ys, 1), y0, atol=1e-10)
+        g, s = op.numpy_stepper(), np.zeros((1, 4))
+        for t in range(40):
+            s, y = g(s, v[0, t].numpy()[None])
+        assert np.allclose(y[0], y0[0, -1].numpy(), atol=1e-9)
+
+
+def test_a_framed_operator_refuses_maps_that_are_not_orthogonal():
+    op = youla.RENOperator(_random_ren(0))
+    with pytest.raises(ValueError, match="orthogonal"):
+        youla.FramedOperator(op, 2 * np.eye(2), np.eye(1))
+    with pytest.raises(ValueError, match="orthogonal"):
+        youla.FramedOperator(op, np.eye(2), np.eye(2))
+    # a reflection is orthogonal and changes the output
+    v = torch.randn(1, 10, 2, dtype=torch.float64)
+    with torch.no_grad():
+        assert not torch.allclose(youla.FramedOperator(op, np.diag([1.0, -1.0]), np.eye(1)).rollout(v), op.rollout(v))

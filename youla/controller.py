@@ -42,7 +42,7 @@ class YoulaController:
     >>> q = youla.RENOperator(ren.LipschitzREN(2, 4, 8, 1, gamma=1.0, bias=False))
     >>> ctrl = youla.YoulaController(plant.base_controller(), plant, q)
     >>> st = ctrl.initial_state(3, torch.float64)
-    >>> st, u = ctrl.step_fn(torch.float64)(st, torch.zeros(3, 2), None)
+    >>> st, u = ctrl.step_fn(torch.float64)(st, torch.zeros(3, 2, dtype=torch.float64), None)
     >>> u.shape
     torch.Size([3, 1])
     """

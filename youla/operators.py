@@ -1,15 +1,16 @@
-"""Q operators: a REN adapter, Q ≡ 0, and a parallel (affine) combination."""
+"""Q operators: a REN adapter, Q ≡ 0, a parallel (affine) combination, and a change of frame."""
 from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 
 from ren import REN
 from ren.explicit import explicit_rollout, explicit_step
 
-__all__ = ["RENOperator", "ZeroOperator", "ParallelOperator"]
+__all__ = ["RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator"]
 
 
 class RENOperator(nn.Module):
@@ -97,3 +98,59 @@ class ParallelOperator:
                 out = out + wi * y
             return new, out
         return f
+
+
+class FramedOperator:
+    """``y = P_out · Q(P_in · v)``: an operator seen in another frame, ``P_in`` (m × m) and ``P_out`` (p × p)
+    orthogonal.
+
+    Why: a plant symmetric under a reflection or rotation S gives, from any Q, its image under S (e.g. the
+    quadrotor's mirror image y → −y, :func:`quad.ngtc.mirror_operator`). Orthogonal maps keep every guarantee:
+    Q's state update is untouched (contraction in the state, uniformly in the input, holds as it did) and
+    ``|P_out (Q(P_in v) − Q(P_in v'))| = |Q(P_in v) − Q(P_in v')| ≤ γ |v − v'|``: the Lipschitz bound is Q's.
+
+    >>> op = FramedOperator(ZeroOperator(2, 1), np.diag([1.0, -1.0]), -np.eye(1))
+    >>> op.lipschitz_bound, op.input_dim, op.output_dim
+    (0.0, 2, 1)
+    """
+
+    def __init__(self, operator, input_map, output_map):
+        self.operator = operator
+        self.input_dim, self.output_dim = operator.input_dim, operator.output_dim
+        maps = []
+        for name, M, d in (("input_map", input_map, self.input_dim), ("output_map", output_map, self.output_dim)):
+            M = np.asarray(M, dtype=np.float64)
+            if M.shape != (d, d) or not np.allclose(M.T @ M, np.eye(d), atol=1e-12):
+                raise ValueError(f"{name} must be an orthogonal {d} × {d} matrix")
+            maps.append(M)
+        self.input_map, self.output_map = maps
+        self.lipschitz_bound = getattr(operator, "lipschitz_bound", None)
+
+    def _maps(self, like: torch.Tensor):
+        return (torch.as_tensor(self.input_map, dtype=like.dtype, device=like.device),
+                torch.as_tensor(self.output_map, dtype=like.dtype, device=like.device))
+
+    def initial_state(self, batch, dtype, device=None):
+        return self.operator.initial_state(batch, dtype, device)
+
+    def stepper(self, dtype):
+        f = self.operator.stepper(dtype)
+
+        def step(state, v):
+            P_in, P_out = self._maps(v)
+            state, y = f(state, v @ P_in.T)
+            return state, y @ P_out.T
+        return step
+
+    def rollout(self, v_seq: torch.Tensor, dtype=None) -> torch.Tensor:
+        """The framed operator's output sequence (B, T, p) from a zero state (needs ``operator.rollout``)."""
+        P_in, P_out = self._maps(v_seq if dtype is None else v_seq.to(dtype))
+        return self.operator.rollout(v_seq.to(P_in.dtype) @ P_in.T, dtype) @ P_out.T
+
+    def numpy_stepper(self):
+        f = self.operator.numpy_stepper()
+
+        def step(state, v):
+            state, y = f(state, v @ self.input_map.T)
+            return state, y @ self.output_map.T
+        return step
