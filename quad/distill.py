@@ -27,8 +27,9 @@ where C has ``"method": "distill"`` (see :class:`DistillConfig`).
 Options beyond the recipe (:class:`DistillConfig`): ``row_weighting`` / ``label_scale_floor`` (how each sequence's
 error counts, :func:`sequence_loss`), ``infeasible_weight`` (extra weight on the references beyond the rotor limit),
 ``apg_weight`` / ``apg`` / ``apg_references`` (``quad.train``'s closed-loop loss added on the same student: analytic
-policy gradient beside the regression), and ``mirror`` (every training reference's mirror image y → −y added: the
-vehicle and DFBC are symmetric under it, Q's world-frame features are not).
+policy gradient beside the regression), ``mirror`` (every training reference's mirror image y → −y added: the
+vehicle and DFBC are symmetric under it, Q's world-frame features are not), and ``symmetric`` (the student flies
+as ½ (Q + its mirror image), :func:`quad.ngtc.symmetrised`, and its checkpoint says so: exactly symmetric).
 
 A teacher may be ``"mirror:PATH"``: the mirror image of PATH's Q (:func:`quad.ngtc.mirror_operator`), which flies
 every reference as PATH flies its mirror image. Why: the learnt Qs are not symmetric — F flies ``hor_loop_inf``
@@ -81,6 +82,8 @@ class DistillConfig:
     margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
     references: int = 192          # training references (quad.train's draw, seeds from 0)
     mirror: bool = False           # also every training reference's mirror image (quad.trajectories.mirrored)
+    symmetric: bool = False        # the student flies as ½ (Q + its mirror image) (quad.ngtc.symmetrised); in its
+                                   # checkpoint, so every loader wires it so (quad.ngtc.checkpoint_wiring)
     validation: int = 64           # held-out references (seeds from VALIDATION_SEED_OFFSET)
     infeasible_fraction: float = 0.25
     loop_fraction: float = 0.5
@@ -350,7 +353,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         f"{float(best[~hard].mean()):.3f} m, infeasible {float(best[hard].mean()):.3f} m")
 
     student = warm_start(replace(cfg, init_from=cfg.start))   # same a_Q as its start, in the class gamma
-    ctrl = NGTCController(student, params, cfg.output_scale)
+    ctrl = NGTCController(student, params, cfg.output_scale, False, cfg.symmetric)
     operators = [c.operator for c in teachers]
     student_dtype = getattr(torch, cfg.dtype)
     seen = set()   # iterations this process has run (a resumed run has seen none)
@@ -367,7 +370,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     def student64():   # the current student for float64 flights
         q = make_q(cfg.seed, cfg.gamma, torch.float64)
         q.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
-        return NGTCController(q, params, cfg.output_scale)
+        return NGTCController(q, params, cfg.output_scale, False, cfg.symmetric)
 
     def student_round():
         s64 = student64()
@@ -406,7 +409,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         r = fly(student64(), vrefs, vx0, clean)[2]
         return float(torch.exp(torch.log(r.clamp(min=1e-6)).mean()))
 
-    trainer = youla.Trainer(ctrl.operator, loss, youla.TrainConfig(
+    trainer = youla.Trainer(ctrl.q_operator, loss, youla.TrainConfig(
         iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
         checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed, progress=progress,
         lr_decay=cfg.lr_decay, validate_every=cfg.validate_every),

@@ -12,6 +12,10 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
   (p_ref(t+τ) − p_ref(t))/5 m and v_ref(t+τ)/10 m/s [78], plus ψ̇_ref/5 [1]. The reference is
   state-independent and bounded, so Q's input stays bounded and the contraction argument holds.
 - The certified Lipschitz bound of a_Q with respect to the scaled features is s_out · γ.
+- Optional mirror symmetry (``symmetric=True``, recorded in the checkpoint): a_Q = ½ (Q(v) + M_a Q(M_v v)) with
+  the reflection y → −y of the features (M_v) and of a_Q (M_a) — one REN run on two states. NGTC then flies every
+  reference's mirror image as the reflection of the original, like DFBC and the vehicle; Q's certificate and
+  the bound s_out · γ are unchanged (orthogonal maps, a convex combination).
 - Optional thrust-aware attenuation (``attenuate=True``): a_Q enters DFBC as
   min(1, ‖a_ref + g e_z‖/g) · a_Q. DFBC turns a_Q into an attitude change of about ‖a_Q‖/‖F/m‖,
   so near the top of a fast vertical loop (‖a_ref + g e_z‖ ≈ 2.5 m/s²) an unattenuated a_Q tilts
@@ -35,7 +39,7 @@ from .dynamics import QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
 __all__ = ["NGTCConfig", "make_ngtc", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController",
-           "mirror_feature_matrix", "mirror_operator"]
+           "mirror_feature_matrix", "mirror_operator", "symmetrised"]
 
 WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
@@ -79,19 +83,31 @@ def mirror_operator(operator):
     return youla.FramedOperator(operator, mirror_feature_matrix(), np.diag([1.0, -1.0, 1.0]))
 
 
+def symmetrised(operator):
+    """½ (Q + mirror_operator(Q)): one REN, two states — exactly mirror-equivariant (the closed loop on a
+    reference's mirror image is the reflection of the original's), contracting as Q is (the two states do not
+    interact) and Lipschitz with Q's bound (½ γ + ½ γ). Why: trained world-frame Qs fly a loop and its mirror image
+    to different errors (F: 4.6 m vs 1.05 m on ``hor_loop_inf``); the symmetrised student R, untrained, already
+    scored 0.0443 m on the held-out draw against R's 0.0492. Costs a second REN step per control step."""
+    return youla.ParallelOperator([operator, mirror_operator(operator)], [0.5, 0.5])
+
+
 class NGTCController:
     """The NGTC wiring: :class:`youla.YoulaController` with the DFBC, the nominal model and a REN.
 
     The reference handed to the controller is r = [DFBC reference (14), window features (79)].
-    ``mirror``: Q replaced by its mirror image (:func:`mirror_operator`).
+    ``symmetric``: a_Q = ½ (Q + its mirror image) (:func:`symmetrised`); ``mirror``: the operator replaced by
+    its mirror image (:func:`mirror_operator`). ``q_operator`` is Q itself (what training updates),
+    ``operator`` what the loop runs.
     """
 
     def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0,
-                 attenuate: bool = False, mirror: bool = False):
-        self.params, self.attenuate = params, attenuate
+                 attenuate: bool = False, symmetric: bool = False, *, mirror: bool = False):
+        self.params, self.attenuate, self.symmetric = params, attenuate, symmetric
         self.dfbc = DFBC(params)
         self.nominal = QuadDynamics(params, drag=False, motor_lag=True)
-        self.operator = youla.RENOperator(q_model, output_scale=output_scale)
+        self.q_operator = youla.RENOperator(q_model, output_scale=output_scale)   # the trained module
+        self.operator = symmetrised(self.q_operator) if symmetric else self.q_operator
         if mirror:   # Q's mirror image (mirror_operator)
             self.operator = mirror_operator(self.operator)
         base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
@@ -147,9 +163,9 @@ class DeployedNGTC:
     """
 
     def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0, compiled: bool = True,
-                 attenuate: bool = False):
+                 attenuate: bool = False, symmetric: bool = False):
         from .trajectories import GridReference
-        self.ctrl = NGTCController(q_model, params, output_scale, attenuate)
+        self.ctrl = NGTCController(q_model, params, output_scale, attenuate, symmetric)
         self.params = params
         self._deployed = self.ctrl.deploy(compiled)
         self._reference = GridReference(ngtc_reference, params.dt)
@@ -178,11 +194,12 @@ def load_q(path: str):
 def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True) -> DeployedNGTC:
     """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
     q, meta = load_q(path)
-    scale, attenuate = checkpoint_wiring(meta)
-    return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate)
+    scale, attenuate, symmetric = checkpoint_wiring(meta)
+    return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate, symmetric)
 
 
 def checkpoint_wiring(meta: dict):
-    """(output_scale [m/s² per unit of Q's output], attenuate) a checkpoint's Q was trained with, from its
-    metadata (:func:`load_q`); a bare ``ren.save`` file (no metadata) gets the defaults (10, False)."""
-    return float(meta.get("output_scale", 10.0)), bool(meta.get("config", {}).get("attenuate", False))
+    """(output_scale [m/s² per unit of Q's output], attenuate, symmetric) a checkpoint's Q was trained with, from
+    its metadata (:func:`load_q`); a bare ``ren.save`` file (no metadata) gets the defaults (10, False, False)."""
+    config = meta.get("config", {})
+    return float(meta.get("output_scale", 10.0)), bool(config.get("attenuate", False)), bool(config.get("symmetric", False))

@@ -480,7 +480,7 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
                              progress=progress, lr_decay=cfg.lr_decay,
                              validate_every=cfg.validate_every if cfg.validation > 0 else 0)
     targets = cost_targets(cfg, trajs, refs, params)
-    trainer = youla.Trainer(ctrl.operator, make_loss(cfg, ctrl, trajs, refs, params, targets), tcfg,
+    trainer = youla.Trainer(ctrl.q_operator, make_loss(cfg, ctrl, trajs, refs, params, targets), tcfg,
                             metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s},
                             validate=make_validation(cfg, ctrl, params))
     history = trainer.train()

@@ -318,3 +318,55 @@ def test_a_mirrored_teacher_flies_the_mirror_image_as_the_teacher_flies_the_orig
     assert torch.allclose(vm[0], v[0] @ M.T, atol=1e-4) and torch.allclose(am[0], a[0] * flip, atol=1e-4)
     # and the learnt Q is not symmetric itself: on the mirror image the plain teacher's a_Q differs
     assert float((a[1] - a[0] * flip).abs().max()) > 0.1
+
+
+@pytest.mark.parametrize("name", ["hor_loop_inf", "lemniscate"])
+def test_a_symmetrised_q_flies_a_reference_and_its_mirror_image_as_reflections_of_each_other(name):
+    # ½ (Q + mirror(Q)) is mirror-equivariant by construction, for any Q: here the asymmetric trained F (whose plain
+    # wiring is not, test_a_mirrored_teacher_…), 2 s with drag, step by step; its bound is Q's
+    from quad.ngtc import mirror_feature_matrix
+    from quad.trajectories import mirrored
+    traj = TRAJECTORIES[name]
+    m = mirrored(traj)
+    refs = _reference_tensor([traj, m], P)[:, :201]
+    x0 = torch.as_tensor(np.stack([traj.initial_state(P), m.initial_state(P)]))
+    q, meta = load_q("models/ngtc_distill_F_it1800.pt")
+    ctrl = NGTCController(q.to(torch.float64), P, float(meta["output_scale"]), symmetric=True)
+    assert ctrl.lipschitz_bound == pytest.approx(NGTCController(q, P, float(meta["output_scale"])).lipschitz_bound)
+    v, a, r = fly(ctrl, refs, x0, QuadDynamics(P, drag=True, motor_lag=True))
+    M = torch.as_tensor(mirror_feature_matrix(), dtype=torch.float32)
+    assert abs(float(r[0] - r[1])) < 1e-9
+    assert torch.allclose(v[1], v[0] @ M.T, atol=1e-4) and torch.allclose(a[1], a[0] * torch.tensor([1.0, -1.0, 1.0]), atol=1e-4)
+    assert float(a.abs().max()) > 0.1   # Q acts
+
+
+def test_a_symmetric_student_is_saved_as_such_and_loads_symmetric_deployed_as_trained(tmp_path, capsys):
+    # the wiring is in the checkpoint: quad.ngtc.load_ngtc (the harness's loader) builds the symmetrised Q, whose
+    # single-instance compiled controller gives the batched torch controller's commands; the file certifies
+    from quad.distill import DistillConfig, distill
+    from quad.ngtc import checkpoint_wiring, load_ngtc, ngtc_reference
+    from verify.certify import main as certify_main
+    cfg = DistillConfig(teachers=["models/ngtc_distill_F_it1800.pt", "mirror:models/ngtc_distill_F_it1800.pt"],
+                        references=2, validation=1, infeasible_fraction=0.0, iterations=1, batch=2, dagger_every=0,
+                        validate_every=1, checkpoint_every=1, log_every=1, gamma=3.0, symmetric=True,
+                        init_from="models/ngtc_distill_F_it1800.pt",
+                        checkpoint_dir=str(tmp_path / "run"))
+    distill(cfg, P, progress=False, say=lambda s: None)
+    path = str(tmp_path / "run" / "best.pt")
+    q, meta = load_q(path)
+    assert checkpoint_wiring(meta)[2] is True
+    deployed = load_ngtc(path, P)
+    assert deployed.ctrl.symmetric
+    traj = TRAJECTORIES["hor_loop_inf"]
+    batched = NGTCController(q.to(torch.float64), P, *checkpoint_wiring(meta))
+    step, st = batched.youla.step_fn(torch.float64), batched.youla.initial_state(1, torch.float64)
+    dyn, x = QuadDynamics(P), traj.initial_state(P)
+    deployed.reset()
+    for k in range(60):
+        t = k * P.dt
+        u = deployed.control(x, t, traj)
+        with torch.no_grad():
+            st, ub = step(st, torch.as_tensor(x)[None], torch.as_tensor(ngtc_reference(traj, np.array(t)))[None])
+        assert np.allclose(u, ub[0].numpy(), atol=1e-9)
+        x = dyn.step_numpy(x, u)
+    assert certify_main([path]) == 0

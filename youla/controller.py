@@ -111,8 +111,8 @@ class DeployedController:
 
     def reset(self):
         st = self.controller.initial_state(1, torch.float64)
-        if self.numpy:
-            st.q_state = None if st.q_state is None else st.q_state.numpy()
+        if self.numpy:   # tensors to arrays; a combination of operators keeps a list of states
+            st.q_state = _to_numpy(st.q_state)
         self._state = st
 
     def __call__(self, x: np.ndarray, r: Optional[np.ndarray] = None) -> np.ndarray:
@@ -126,3 +126,11 @@ class DeployedController:
         with torch.no_grad():
             self._state, u = self._step(self._state, xt, rt)
         return u[0].numpy().copy()
+
+
+def _to_numpy(state):
+    if state is None:
+        return None
+    if isinstance(state, (list, tuple)):
+        return [_to_numpy(s) for s in state]
+    return state.numpy()

@@ -78,26 +78,42 @@ class ZeroOperator:
 
 
 class ParallelOperator:
-    """Σᵢ cᵢ·Qᵢ (each Qᵢ with its own state): the closed loop is affine in this combination."""
+    """Σᵢ cᵢ·Qᵢ (each Qᵢ with its own state): the closed loop is affine in this combination.
+
+    Contracting when every Qᵢ is (the states do not interact); Lipschitz with Σᵢ |cᵢ| γᵢ when every γᵢ is known.
+    """
 
     def __init__(self, operators: Sequence, weights: Sequence[float]):
         self.operators, self.weights = list(operators), [float(w) for w in weights]
         self.input_dim, self.output_dim = self.operators[0].input_dim, self.operators[0].output_dim
+        bounds = [getattr(op, "lipschitz_bound", None) for op in self.operators]
+        self.lipschitz_bound = (None if any(b is None for b in bounds)
+                                else sum(abs(w) * b for w, b in zip(self.weights, bounds)))
+
+    def rollout(self, v_seq: torch.Tensor, dtype=None) -> torch.Tensor:
+        """Σᵢ cᵢ·Qᵢ's output sequence (B, T, p) from zero states (needs every ``Qᵢ.rollout``)."""
+        return sum(w * op.rollout(v_seq, dtype) for op, w in zip(self.operators, self.weights))
+
+    def numpy_stepper(self):
+        return _combined([op.numpy_stepper() for op in self.operators], self.weights)
 
     def initial_state(self, batch, dtype, device=None):
         return [op.initial_state(batch, dtype, device) for op in self.operators]
 
     def stepper(self, dtype):
-        fs = [op.stepper(dtype) for op in self.operators]
+        return _combined([op.stepper(dtype) for op in self.operators], self.weights)
 
-        def f(states, v):
-            new, out = [], 0.0
-            for fi, si, wi in zip(fs, states, self.weights):
-                s, y = fi(si, v)
-                new.append(s)
-                out = out + wi * y
-            return new, out
-        return f
+
+def _combined(steppers, weights):
+    """One step of Σᵢ cᵢ·Qᵢ from the steppers of the Qᵢ (torch or numpy alike)."""
+    def f(states, v):
+        new, out = [], 0.0
+        for fi, si, wi in zip(steppers, states, weights):
+            s, y = fi(si, v)
+            new.append(s)
+            out = out + wi * y
+        return new, out
+    return f
 
 
 class FramedOperator:
