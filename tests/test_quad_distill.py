@@ -297,23 +297,28 @@ def test_a_row_weight_scales_each_sequences_term_after_any_weighting(batch, step
     assert torch.isclose(loss(rows, torch.full((batch,), w)), w * loss(rows))
 
 
-@pytest.mark.parametrize("name", ["lemniscate_inf", "hor_loop"])
-def test_a_mirrored_teacher_flies_the_mirror_image_as_the_teacher_flies_the_original(name):
-    # "mirror:PATH" on mirrored(ref) must be PATH's flight on ref, reflected: same RMSE, features reflected by
-    # mirror_feature_matrix, a_Q with y negated — step by step for 2 s, with drag, for a trained (asymmetric) Q
-    from quad.distill import _controller
+def _mirror_pair(name):
+    """A Table II reference and its mirror image, 2 s: references (2, 201, 93), start states (2, 17), the feature
+    reflection (96, 96) and a_Q's (3,)."""
     from quad.ngtc import mirror_feature_matrix
     from quad.trajectories import mirrored
     traj = TRAJECTORIES[name]
     m = mirrored(traj)
     refs = _reference_tensor([traj, m], P)[:, :201]
     x0 = torch.as_tensor(np.stack([traj.initial_state(P), m.initial_state(P)]))
+    return refs, x0, torch.as_tensor(mirror_feature_matrix(), dtype=torch.float32), torch.tensor([1.0, -1.0, 1.0])
+
+
+@pytest.mark.parametrize("name", ["lemniscate_inf", "hor_loop"])
+def test_a_mirrored_teacher_flies_the_mirror_image_as_the_teacher_flies_the_original(name):
+    # "mirror:PATH" on mirrored(ref) must be PATH's flight on ref, reflected: same RMSE, features reflected by
+    # mirror_feature_matrix, a_Q with y negated — step by step for 2 s, with drag, for a trained (asymmetric) Q
+    from quad.distill import _controller
+    refs, x0, M, flip = _mirror_pair(name)
     plant = QuadDynamics(P, drag=True, motor_lag=True)
     path = "models/ngtc_distill_F_it1800.pt"
     v, a, r = fly(_controller(path, P), refs, x0, plant)
     vm, am, rm = fly(_controller("mirror:" + path, P), refs[[1, 0]], x0[[1, 0]], plant)
-    M = torch.as_tensor(mirror_feature_matrix(), dtype=torch.float32)
-    flip = torch.tensor([1.0, -1.0, 1.0])
     assert abs(float(rm[0] - r[0])) < 1e-9 and abs(float(rm[1] - r[1])) < 1e-9
     assert torch.allclose(vm[0], v[0] @ M.T, atol=1e-4) and torch.allclose(am[0], a[0] * flip, atol=1e-4)
     # and the learnt Q is not symmetric itself: on the mirror image the plain teacher's a_Q differs
@@ -324,19 +329,13 @@ def test_a_mirrored_teacher_flies_the_mirror_image_as_the_teacher_flies_the_orig
 def test_a_symmetrised_q_flies_a_reference_and_its_mirror_image_as_reflections_of_each_other(name):
     # ½ (Q + mirror(Q)) is mirror-equivariant by construction, for any Q: here the asymmetric trained F (whose plain
     # wiring is not, test_a_mirrored_teacher_…), 2 s with drag, step by step; its bound is Q's
-    from quad.ngtc import mirror_feature_matrix
-    from quad.trajectories import mirrored
-    traj = TRAJECTORIES[name]
-    m = mirrored(traj)
-    refs = _reference_tensor([traj, m], P)[:, :201]
-    x0 = torch.as_tensor(np.stack([traj.initial_state(P), m.initial_state(P)]))
+    refs, x0, M, flip = _mirror_pair(name)
     q, meta = load_q("models/ngtc_distill_F_it1800.pt")
     ctrl = NGTCController(q.to(torch.float64), P, float(meta["output_scale"]), symmetric=True)
     assert ctrl.lipschitz_bound == pytest.approx(NGTCController(q, P, float(meta["output_scale"])).lipschitz_bound)
     v, a, r = fly(ctrl, refs, x0, QuadDynamics(P, drag=True, motor_lag=True))
-    M = torch.as_tensor(mirror_feature_matrix(), dtype=torch.float32)
     assert abs(float(r[0] - r[1])) < 1e-9
-    assert torch.allclose(v[1], v[0] @ M.T, atol=1e-4) and torch.allclose(a[1], a[0] * torch.tensor([1.0, -1.0, 1.0]), atol=1e-4)
+    assert torch.allclose(v[1], v[0] @ M.T, atol=1e-4) and torch.allclose(a[1], a[0] * flip, atol=1e-4)
     assert float(a.abs().max()) > 0.1   # Q acts
 
 
