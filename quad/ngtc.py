@@ -89,7 +89,8 @@ def symmetrised(operator):
     interact) and Lipschitz with Q's bound (½ γ + ½ γ). Why: trained world-frame Qs fly a loop and its mirror image
     to different errors (F: 4.6 m vs 1.05 m on ``hor_loop_inf``); the symmetrised student R, untrained, already
     scored 0.0443 m on the held-out draw against R's 0.0492. Costs a second REN step per control step."""
-    return youla.ParallelOperator([operator, mirror_operator(operator)], [0.5, 0.5])
+    return youla.GroupAverageOperator(operator, [(np.eye(FEATURE_DIM), np.eye(3)),
+                                                 (mirror_feature_matrix(), np.diag([1.0, -1.0, 1.0]))])
 
 
 class NGTCController:

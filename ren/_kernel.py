@@ -66,6 +66,8 @@ def _declare(lib) -> None:
         getattr(lib, name).restype = None
     lib.ren_step_f64.argtypes = [i64, i64, i64, i64] + [vp] * 9 + [c_int]
     lib.ren_step_f64.restype = None
+    lib.ren_step_batch_f64.argtypes = [i64, i64, i64, i64, i64] + [vp] * 9 + [c_int]
+    lib.ren_step_batch_f64.restype = None
 
 
 def load_kernel():
@@ -86,7 +88,7 @@ def load_kernel():
                 if not target.exists():
                     _build(target)
         lib = ctypes.CDLL(str(target))
-        if lib.ren_kernel_abi_version() != 2:
+        if lib.ren_kernel_abi_version() != 3:
             raise RuntimeError("stale kernel ABI")
         _declare(lib)
         _lib = lib

@@ -343,6 +343,7 @@ class NumpyStepper:
         self._Cout = np.ascontiguousarray(np.block([[M["A"], M["B1"], M["B2"]], [M["C2"], M["D21"], M["D22"]]]))
         self._bout = np.ascontiguousarray(np.concatenate([M["bx"], M["by"]]))
         self._work = np.zeros(2 * (self.n + self.m) + self.q)
+        self._work_batch = np.zeros((2, self._work.shape[0]))
         self._out = np.zeros(self.n + self.p)
         self._lib = load_kernel()
         if self._lib is not None:
@@ -366,6 +367,24 @@ class NumpyStepper:
         else:
             out = self._step_numpy(x, u)
         return out[:self.n], out[self.n:]
+
+    def step_batch(self, x: np.ndarray, u: np.ndarray):
+        """``(x_next (B, n), y (B, p))`` for B instances at once, states ``x`` (B, n) and inputs ``u`` (B, m),
+        float64 — one kernel call, each matrix row read once for all B (a symmetrised Q steps two)."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        if x.ndim != 2 or u.ndim != 2 or x.shape[1] != self.n or u.shape[1] != self.m or x.shape[0] != u.shape[0]:
+            raise ValueError(f"expected x (B, {self.n}) and u (B, {self.m}), got {x.shape} and {u.shape}")
+        B = x.shape[0]
+        if self._lib is None:
+            out = np.stack([self._step_numpy(x[b], u[b]) for b in range(B)])
+        else:
+            if self._work_batch.shape[0] < B:
+                self._work_batch = np.zeros((B, self._work.shape[0]))
+            out = np.empty((B, self.n + self.p))
+            self._lib.ren_step_batch_f64(B, *self._static, x.ctypes.data, u.ctypes.data, out.ctypes.data,
+                                         self._work_batch.ctypes.data, self.act_code)
+        return out[:, :self.n], out[:, self.n:]
 
     def _step_numpy(self, x, u):
         n, q = self.n, self.q

@@ -107,9 +107,11 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
     # configs/chained/ start from a checkpoint another run writes under runs/: valid apart from that file
     for path in sorted((ROOT / "configs" / "chained").glob("*.json")):
         cfg = json.loads(path.read_text())
-        if cfg.get("method") == "distill":   # teachers from runs/: swapped for a file that is always there
-            assert any(t.startswith("runs/") for t in cfg["teachers"])
+        if cfg.get("method") == "distill":   # teachers or start from runs/: swapped for a file that is always there
+            assert any(t.startswith("runs/") for t in cfg["teachers"] + [cfg.get("init_from", "")])
             cfg["teachers"] = [t if not t.startswith("runs/") else "models/ngtc_apg.pt" for t in cfg["teachers"]]
+            if cfg.get("init_from", "").startswith("runs/"):
+                cfg["init_from"] = "models/ngtc_apg.pt"
             load_distill_config(cfg, str(path))
             continue
         assert cfg["init_from"].startswith("runs/")
@@ -119,8 +121,10 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
     # the shipped model (make train) distils teachers, among them the APG model (make train-apg), which
     # fine-tunes stage 1 (make train-stage1); each file's recorded config is its make target's config — fields
     # added after a run started take their defaults
-    # (R fine-tunes J, which distils; J's file has no config beside it: its config is configs/ngtc_distill_J.json)
-    for model, config, own in (("ngtc.pt", "ngtc_distill_R.json", "models/ngtc_config.json"),
+    # (V fine-tunes R, R fine-tunes J, which distils; R's and J's files have no config beside them: theirs are in
+    # configs/)
+    for model, config, own in (("ngtc.pt", "ngtc_distill_V.json", "models/ngtc_config.json"),
+                               ("ngtc_distill_R_it500.pt", "ngtc_distill_R.json", "configs/ngtc_distill_R.json"),
                                ("ngtc_distill_J_it1400.pt", "ngtc_distill_J.json", "configs/ngtc_distill_J.json"),
                                ("ngtc_apg.pt", "ngtc.json", "models/ngtc_apg_config.json"),
                                ("ngtc_stage1.pt", "ngtc_drag_lr1.json", "models/ngtc_stage1_config.json")):

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 import ren
 from ren.errors import RENConstructionError
@@ -64,6 +64,31 @@ def test_numpy_stepper_matches_torch():
     assert np.allclose(xn, xt.numpy(), atol=1e-13) and np.allclose(y, yt.numpy(), atol=1e-13)
     with pytest.raises(ValueError):
         stepper.step(x, u[:2])
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(1, 5), st.integers(0, 10 ** 6), st.booleans())
+def test_the_batched_numpy_step_is_the_single_step_of_every_instance(B, seed, compiled):
+    # one kernel call for B instances (row by row across them) against B single steps and the torch step;
+    # compiled=False: the numpy fallback of the same method
+    model = ren.LipschitzREN(7, 6, 33, 3, gamma=2.0, seed=seed % 100, dtype=torch.float64)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    E = model.explicit(torch.float64).detach()
+    stepper = E.stepper()
+    if not compiled:
+        stepper._lib = None
+    rng = np.random.default_rng(seed)
+    X, U = rng.standard_normal((B, 6)), 3 * rng.standard_normal((B, 7))
+    Xn, Y = stepper.step_batch(X, U)
+    xt, yt = E.step(torch.from_numpy(X), torch.from_numpy(U))
+    assert np.allclose(Xn, xt.numpy(), atol=1e-12) and np.allclose(Y, yt.numpy(), atol=1e-12)
+    for b in range(B):
+        xb, yb = stepper.step(X[b], U[b])
+        assert np.allclose(Xn[b], xb, atol=1e-13) and np.allclose(Y[b], yb, atol=1e-13)
+    with pytest.raises(ValueError):
+        stepper.step_batch(X, U[:, :2])
 
 
 def test_explicit_cache_follows_optimiser_steps():

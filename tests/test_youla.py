@@ -302,3 +302,39 @@ def test_a_framed_operator_refuses_maps_that_are_not_orthogonal():
     v = torch.randn(1, 10, 2, dtype=torch.float64)
     with torch.no_grad():
         assert not torch.allclose(youla.FramedOperator(op, np.diag([1.0, -1.0]), np.eye(1)).rollout(v), op.rollout(v))
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 10 ** 6), st.integers(1, 3))
+def test_a_group_average_is_the_parallel_combination_of_its_frames_in_every_path(seed, batch):
+    # two implementations of (1/k) Σ P_out,j Q(P_in,j v): GroupAverageOperator (one batch of k·B through Q) and
+    # ParallelOperator of FramedOperators — torch stepper, rollout and numpy stepper agree; the bound is Q's
+    rng = np.random.default_rng(seed)
+    q = youla.RENOperator(_random_ren(seed, gamma=2.0), output_scale=1.5)
+    maps = [(np.eye(2), np.eye(1)), (_orthogonal(rng, 2), -np.eye(1)), (_orthogonal(rng, 2), np.eye(1))]
+    avg = youla.GroupAverageOperator(q, maps)
+    ref = youla.ParallelOperator([youla.FramedOperator(q, a, b) for a, b in maps], [1 / 3] * 3)
+    assert avg.lipschitz_bound == pytest.approx(3.0) and ref.lipschitz_bound == pytest.approx(3.0)
+    v = torch.as_tensor(rng.normal(size=(batch, 25, 2)))
+    with torch.no_grad():
+        y = avg.rollout(v)
+        assert torch.allclose(y, ref.rollout(v), atol=1e-12) and float(y.abs().max()) > 1e-3
+        outs = []
+        for op in (avg, ref):
+            f, s, ys = op.stepper(torch.float64), op.initial_state(batch, torch.float64), []
+            for t in range(25):
+                s, yt = f(s, v[:, t])
+                ys.append(yt)
+            outs.append(torch.stack(ys, 1))
+        assert torch.allclose(outs[0], y, atol=1e-12) and torch.allclose(outs[1], y, atol=1e-12)
+        for op in (avg, ref):
+            g = op.numpy_stepper()
+            s = op.initial_state(batch, torch.float64)
+            s = [si.numpy() for si in s] if isinstance(s, list) else s.numpy()
+            for t in range(25):
+                s, yn = g(s, v[:, t].numpy())
+            assert np.allclose(yn, y[:, -1].numpy(), atol=1e-10)
+    with pytest.raises(ValueError, match="at least one"):
+        youla.GroupAverageOperator(q, [])
+    with pytest.raises(ValueError, match="orthogonal"):
+        youla.GroupAverageOperator(q, [(np.eye(2), 2 * np.eye(1))])

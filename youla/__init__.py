@@ -6,12 +6,12 @@ See :mod:`youla.interfaces` for the plug-in contracts.
 from . import plants
 from .controller import ControllerState, DeployedController, YoulaController
 from .interfaces import BaseController, Operator, Plant
-from .operators import FramedOperator, ParallelOperator, RENOperator, ZeroOperator
+from .operators import FramedOperator, GroupAverageOperator, ParallelOperator, RENOperator, ZeroOperator
 from .robustness import SmallGainReport, small_gain_check
 from .simulate import Rollout, closed_loop_rollout, constant_plus_noise, gaussian_disturbance
 from .train import TrainConfig, Trainer
 
 __all__ = ["YoulaController", "DeployedController", "ControllerState", "Plant", "BaseController", "Operator",
-           "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "closed_loop_rollout", "Rollout",
+           "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "closed_loop_rollout", "Rollout",
            "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "small_gain_check",
            "SmallGainReport", "plants"]

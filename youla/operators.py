@@ -1,4 +1,4 @@
-"""Q operators: a REN adapter, Q ≡ 0, a parallel (affine) combination, and a change of frame."""
+"""Q operators: a REN adapter, Q ≡ 0, a parallel (affine) combination, a change of frame, a group average."""
 from __future__ import annotations
 
 from typing import Sequence
@@ -10,7 +10,7 @@ from torch import nn
 from ren import REN
 from ren.explicit import explicit_rollout, explicit_step
 
-__all__ = ["RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator"]
+__all__ = ["RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator"]
 
 
 class RENOperator(nn.Module):
@@ -46,14 +46,18 @@ class RENOperator(nn.Module):
         return self.output_scale * y
 
     def numpy_stepper(self):
-        """``f(state (1, n), v (1, m)) -> (state, y (1, p))`` in numpy float64 via the compiled REN stepper."""
+        """``f(state (B, n), v (B, m)) -> (state, y (B, p))`` in numpy float64 via the compiled REN stepper
+        (B = 1: one instance; B > 1: one batched kernel call)."""
         with torch.no_grad():
             st = self.ren.explicit(torch.float64).stepper()
         s = self.output_scale
 
         def f(state, v):
-            x_next, y = st.step(state[0], v[0])
-            return x_next[None], (s * y)[None]
+            if state.shape[0] == 1:
+                x_next, y = st.step(state[0], v[0])
+                return x_next[None], (s * y)[None]
+            x_next, y = st.step_batch(state, v)
+            return x_next, s * y
         return f
 
     @property
@@ -169,4 +173,67 @@ class FramedOperator:
         def step(state, v):
             state, y = f(state, v @ self.input_map.T)
             return state, y @ self.output_map.T
+        return step
+
+
+class GroupAverageOperator:
+    """``y = (1/k) Σⱼ P_out,j · Q(P_in,j · v)``: Q averaged over k orthogonal changes of frame (e.g. a symmetry
+    group of the plant: the identity and a reflection), one copy of Q's state per frame.
+
+    If the maps form a group that the plant, base controller and features respect, the loop with this operator is
+    exactly equivariant under it, whatever Q is. The guarantees carry over: the k states do not interact (each
+    contracts as Q's does), and the average of k maps each Lipschitz with γ is Lipschitz with γ. The k copies run
+    as one batch of k·B through Q (one kernel call per step when deployed; one rollout in training).
+    Same outputs as ``ParallelOperator([FramedOperator(Q, P_in,j, P_out,j) …], [1/k] * k)``, faster (tested).
+
+    >>> op = GroupAverageOperator(ZeroOperator(2, 1), [(np.eye(2), np.eye(1)), (np.diag([1.0, -1.0]), -np.eye(1))])
+    >>> op.lipschitz_bound, len(op.frames)
+    (0.0, 2)
+    """
+
+    def __init__(self, operator, maps):
+        self.operator = operator
+        self.input_dim, self.output_dim = operator.input_dim, operator.output_dim
+        self.frames = [FramedOperator(operator, a, b) for a, b in maps]   # checks each map; the reference form
+        if not self.frames:
+            raise ValueError("a group average needs at least one pair of maps")
+        self.lipschitz_bound = getattr(operator, "lipschitz_bound", None)
+        self._P_in = np.stack([f.input_map for f in self.frames])     # (k, m, m)
+        self._P_out = np.stack([f.output_map for f in self.frames])   # (k, p, p)
+
+    def initial_state(self, batch, dtype, device=None):
+        return self.operator.initial_state(len(self.frames) * batch, dtype, device)
+
+    def _spread(self, v, P_in):          # (B, …, m) → (k·B, …, m), frame-major
+        return torch.cat([v @ P.T for P in P_in])
+
+    def _gather(self, y, P_out):         # (k·B, …, p) → (B, …, p): the average of the outputs seen back
+        k = len(self.frames)
+        return sum(Y @ P.T for Y, P in zip(y.chunk(k), P_out)) / k
+
+    def stepper(self, dtype):
+        f = self.operator.stepper(dtype)
+
+        def step(state, v):
+            P_in, P_out = (torch.as_tensor(M, dtype=v.dtype, device=v.device) for M in (self._P_in, self._P_out))
+            state, y = f(state, self._spread(v, P_in))
+            return state, self._gather(y, P_out)
+        return step
+
+    def rollout(self, v_seq: torch.Tensor, dtype=None) -> torch.Tensor:
+        """The averaged operator's output sequence (B, T, p) from zero states (needs ``operator.rollout``)."""
+        dt = dtype or v_seq.dtype
+        P_in, P_out = (torch.as_tensor(M, dtype=dt, device=v_seq.device) for M in (self._P_in, self._P_out))
+        return self._gather(self.operator.rollout(self._spread(v_seq.to(dt), P_in), dtype), P_out)
+
+    def numpy_stepper(self):
+        f, k = self.operator.numpy_stepper(), len(self.frames)
+        m, p = self.input_dim, self.output_dim
+        spread_T = np.ascontiguousarray(self._P_in.reshape(k * m, m).T)              # v ↦ [P_in,j v]ⱼ
+        gather_T = np.ascontiguousarray(np.concatenate(list(self._P_out), 1).T / k)  # [yⱼ]ⱼ ↦ Σ P_out,j yⱼ / k
+
+        def step(state, v):             # v (B, m), state (k·B, n) frame-major; two small products per step
+            B = v.shape[0]
+            state, y = f(state, (v @ spread_T).reshape(B, k, m).transpose(1, 0, 2).reshape(k * B, m))
+            return state, y.reshape(k, B, p).transpose(1, 0, 2).reshape(B, k * p) @ gather_T
         return step

@@ -135,10 +135,39 @@ void ren_step(int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Ci
     }
 }
 
+// B instances of one REN in one call (x (B x n), u (B x m), out (B x (n+p)), work B x (2(n+m)+q)),
+// row by row across the instances: each matrix row is read once from memory and reused from L1
+// for the others (the matrices, ~0.6 MB for NGTC's Q, do not fit in L1; a symmetrised Q runs 2).
+template <typename T>
+void ren_step_batch(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Cin,
+                    const T* __restrict bv, const T* __restrict D11, const T* __restrict Cout,
+                    const T* __restrict bout, const T* __restrict x, const T* __restrict u,
+                    T* __restrict out, T* __restrict work, int act) {
+    const int64_t nin = n + m, nz = n + q + m, nwork = 2 * (n + m) + q;
+    for (int64_t b = 0; b < B; ++b) {
+        T* __restrict z = work + b * nwork;       // [x; w; u]
+        T* __restrict z_in = z + nz;              // [x; u]
+        for (int64_t k = 0; k < n; ++k) z[k] = z_in[k] = x[b * n + k];
+        for (int64_t k = 0; k < m; ++k) z[n + q + k] = z_in[n + k] = u[b * m + k];
+    }
+    for (int64_t i = 0; i < q; ++i) {
+        const T* __restrict r = Cin + i * nin;
+        for (int64_t b = 0; b < B; ++b) {
+            T* __restrict z = work + b * nwork;
+            const T v = bv[i] + dot(r, z + nz, nin) + dot(D11 + i * q, z + n, i);
+            z[n + i] = act_apply(v, act);
+        }
+    }
+    for (int64_t i = 0; i < n + p; ++i) {
+        const T* __restrict r = Cout + i * nz;
+        for (int64_t b = 0; b < B; ++b) out[b * (n + p) + i] = bout[i] + dot(r, work + b * nwork, nz);
+    }
+}
+
 }  // namespace
 
 extern "C" {
-int ren_kernel_abi_version() { return 2; }
+int ren_kernel_abi_version() { return 3; }
 void ren_eq_forward_f64(int64_t B, int64_t q, const double* D11, const double* b, double* w, int act) {
     eq_forward<double>(B, q, D11, b, w, act);
 }
@@ -155,5 +184,10 @@ void ren_step_f64(int64_t n, int64_t q, int64_t m, int64_t p, const double* Cin,
                   const double* D11, const double* Cout, const double* bout, const double* x,
                   const double* u, double* out, double* work, int act) {
     ren_step<double>(n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
+}
+void ren_step_batch_f64(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const double* Cin,
+                        const double* bv, const double* D11, const double* Cout, const double* bout,
+                        const double* x, const double* u, double* out, double* work, int act) {
+    ren_step_batch<double>(B, n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
 }
 }
