@@ -44,20 +44,20 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \
-		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
+		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \
-		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_gamma_W2_it150.pt,ngtc:models/ngtc_distill_F_it1800.pt
+		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_gamma_W2_it150.pt,ngtc:models/ngtc_distill_F_it1800.pt
 	$(PY) benchmarks/bench_quad.py
 
-# The shipped NGTC model: student R, student J (six teachers — the APG model, L1, W2, DFBC alone, students F
-# and H — distilled into one γ = 3 REN, configs/ngtc_distill_J.json, models/ngtc_distill_J_it1400.pt) fine-tuned
-# with every training reference's mirror image added (configs/ngtc_distill_R.json; ships
-# runs/ngtc_distill_R/best.pt), ~16 min on one core here; resumable. train-apg regenerates the
-# analytic-policy-gradient model models/ngtc_apg.pt (~35 min from stage 1),
-# train-stage1 that model's starting point from scratch (~65 min).
+# The shipped NGTC model: student V, the mirror-symmetric Q — student R (models/ngtc_distill_R_it500.pt,
+# configs/ngtc_distill_R.json: student J with every training reference's mirror image; J distils six teachers,
+# configs/ngtc_distill_J.json) fine-tuned as ½ (Q + its mirror image) on labels from eleven teachers, the six and
+# the mirror images of the five trained ones (configs/ngtc_distill_V.json; ships runs/ngtc_distill_V/best.pt),
+# ~25 min on one core here; resumable. train-apg regenerates the analytic-policy-gradient model
+# models/ngtc_apg.pt (~35 min from stage 1), train-stage1 that model's starting point from scratch (~65 min).
 train: $(STAMP)
-	$(PY) -m quad.train --config configs/ngtc_distill_R.json
-	cp runs/ngtc_distill_R/best.pt models/ngtc.pt
+	$(PY) -m quad.train --config configs/ngtc_distill_V.json
+	cp runs/ngtc_distill_V/best.pt models/ngtc.pt
 
 train-apg: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc.json
