@@ -25,11 +25,14 @@ def ngtc_demo(out: Path) -> int:
     cmd = [sys.executable, "-m", "verify.certify", str(model), "--json", str(out / "ngtc_certificate.json")]
     print("$ python -m verify.certify models/ngtc.pt", flush=True)
     code = subprocess.call(cmd, cwd=ROOT)
-    # one loop beyond the rotor limit; the README's Table II has all six trajectories
-    runs = [run_one(c, DEMO_TRAJECTORY, "none", keep_trace=True) for c in ("dfbc", "ngtc")]
+    # one loop beyond the rotor limit; the README's Table II has all six trajectories. A crashed run's RMSE
+    # under the 5 m rule covers only the flight until the crash, so the comparison is on the whole 10 s
+    # (the cutoff raised to 30 m, as Table II's "no cutoff" column), the crash flag from the 5 m rule
+    runs = [run_one(c, DEMO_TRAJECTORY, "none", keep_trace=True, crash_error=30.0) for c in ("dfbc", "ngtc")]
     for r in runs:
-        state = "crashed" if r["crashed"] else "flew"
-        print(f"  {r['controller']:5s} on {DEMO_TRAJECTORY}: RMSE {r['rmse']:.3f} m ({state}), "
+        crashed = run_one(r["controller"], DEMO_TRAJECTORY, "none")["crashed"]
+        state = "lost the track (error > 5 m)" if crashed else "flew (error < 5 m throughout)"
+        print(f"  {r['controller']:5s} on {DEMO_TRAJECTORY}: {state}; RMSE over the whole 10 s {r['rmse']:.3f} m, "
               f"{r['step_time_median_us']:.0f} µs per step")
     figs = plots(runs, out)
     print(f"  plot: {Path(figs[0]).relative_to(ROOT)}")
