@@ -170,8 +170,15 @@ def test_small_gain_check_sees_the_mismatch_channel():
     assert big.holds is False
 
 
-def test_deployed_controller_matches_batched_step():
+@pytest.mark.parametrize("kind", ["ren", "parallel", "group_average"])
+def test_deployed_controller_matches_batched_step(kind):
+    # the single-instance deployment of every operator kind (a combination keeps a list of states, a group
+    # average a stacked one) against the batched torch step (the pendulum runs it through torch; NGTC's numpy
+    # path with the group average: test_a_symmetric_student_is_saved_…)
     q = youla.RENOperator(_random_ren(4))
+    flip = (np.diag([1.0, -1.0]), -np.eye(1))
+    q = {"ren": q, "parallel": youla.ParallelOperator([q, youla.RENOperator(_random_ren(5))], [0.7, -0.4]),
+         "group_average": youla.GroupAverageOperator(q, [(np.eye(2), np.eye(1)), flip])}[kind]
     plant, ctrl = _pendulum_loop(q, nominal=Pendulum(mass=1.1))
     dep = ctrl.deploy()
     st_ = ctrl.initial_state(1, torch.float64)
