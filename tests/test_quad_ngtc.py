@@ -234,6 +234,16 @@ def test_fine_tuning_starts_from_the_given_checkpoint(tmp_path):
     bad.write_text(json.dumps({"init_from": str(tmp_path / "missing.pt")}))
     with pytest.raises(ValueError, match="init_from"):
         load_config(str(bad))
+    # the shipped model is wired symmetric: quad.train's plain wiring would not start from its a_Q — refused in
+    # one line, and so is a distillation that does not keep the wiring (one that does is valid)
+    from quad.distill import load_distill_config
+    bad.write_text(json.dumps({"init_from": str(ROOT / "models" / "ngtc.pt"), "gamma": 3.0}))
+    with pytest.raises(ValueError, match="symmetric-wiring"):
+        load_config(str(bad))
+    raw = {"method": "distill", "teachers": ["models/ngtc_apg.pt"], "init_from": str(ROOT / "models" / "ngtc.pt")}
+    with pytest.raises(ValueError, match="symmetric-wiring"):
+        load_distill_config(raw)
+    assert load_distill_config({**raw, "symmetric": True}).symmetric
 
 
 @pytest.mark.parametrize("gamma, output_scale", [(3.0, 10.0), (2.0, 20.0)])
