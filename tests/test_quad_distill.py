@@ -77,7 +77,7 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"apg_weight": 1.0, "infeasible_fraction": 0.0}, "no reference beyond")])
 def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, words):
     from quad.train import main as train_main
-    raw = {"method": "distill", "teachers": ["models/ngtc.pt"], **patch}
+    raw = {"method": "distill", "teachers": ["models/ngtc_apg.pt"], **patch}
     with pytest.raises(ValueError, match=words):
         load_distill_config(raw)
     cfg = tmp_path / "d.json"
@@ -173,7 +173,7 @@ def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
     """"zero" labels a_Q ≡ 0: its flight is DFBC's own (numpy path, drag and motor lag) to round-off."""
     from quad import DFBC
     from quad.distill import _controller
-    cfg = load_distill_config({"method": "distill", "teachers": ["models/ngtc.pt", "zero"], "init_from": "models/ngtc.pt",
+    cfg = load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt", "zero"], "init_from": "models/ngtc_apg.pt",
                                "eight_heading": "fixed"})
     assert cfg.teachers[1] == "zero" and cfg.train_config().eight_heading == "fixed"
     traj = TRAJECTORIES["lemniscate_inf"]
