@@ -17,6 +17,14 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 KINDS = ("contracting", "lipschitz", "general", "passive")
 
 
+@pytest.fixture(autouse=True)
+def _fresh_global_rng():
+    """Each test starts from the same global RNG state, whichever tests ran before it (a test that draws
+    from torch's or numpy's global generator must not pass or fail by the order of the suite)."""
+    torch.manual_seed(0)
+    np.random.seed(0)
+
+
 @st.composite
 def ren_specs(draw, kinds=KINDS, max_dim=6, max_hidden=10, scales=(0.1, 0.3, 1.0)):
     """A REN type, sizes (p < m, p = m, p > m, n = 0, q = 0 all reachable), bounds and options."""

@@ -19,10 +19,12 @@ def _pendulum_loop(q_model, nominal=None, plant=None):
 
 
 def _random_ren(seed, bias=False, **kw):
+    # its own generator: the global RNG's state depends on which tests ran before (the doctests draw from it)
     m = ren.LipschitzREN(2, 4, 8, 1, gamma=kw.pop("gamma", 3.0), bias=bias, seed=seed, dtype=torch.float64, **kw)
+    g = torch.Generator().manual_seed(seed + 7919)
     with torch.no_grad():
         for p in m.parameters():
-            p.add_(0.3 * torch.randn_like(p))
+            p.add_(0.3 * torch.randn(p.shape, generator=g, dtype=p.dtype))
     return m
 
 
