@@ -353,7 +353,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         f"{float(best[~hard].mean()):.3f} m, infeasible {float(best[hard].mean()):.3f} m")
 
     student = warm_start(replace(cfg, init_from=cfg.start))   # same a_Q as its start, in the class gamma
-    ctrl = NGTCController(student, params, cfg.output_scale, False, cfg.symmetric)
+    ctrl = NGTCController(student, params, cfg.output_scale, symmetric=cfg.symmetric)
     operators = [c.operator for c in teachers]
     student_dtype = getattr(torch, cfg.dtype)
     seen = set()   # iterations this process has run (a resumed run has seen none)
@@ -370,7 +370,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     def student64():   # the current student for float64 flights
         q = make_q(cfg.seed, cfg.gamma, torch.float64)
         q.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
-        return NGTCController(q, params, cfg.output_scale, False, cfg.symmetric)
+        return NGTCController(q, params, cfg.output_scale, symmetric=cfg.symmetric)
 
     def student_round():
         s64 = student64()

@@ -75,12 +75,17 @@ def mirror_feature_matrix() -> np.ndarray:
     return M
 
 
+def _mirror_maps():
+    """(features (96, 96), a_Q (3, 3)): the reflection y → −y on Q's input and on its output."""
+    return mirror_feature_matrix(), np.diag([1.0, -1.0, 1.0])
+
+
 def mirror_operator(operator):
     """Q's mirror image, a_Q'(v) = M_out · Q(M_feat · v) (M_out = diag(1, −1, 1)): flies the mirror image of
     every reference (:func:`quad.trajectories.mirrored`) as Q flies the original, reflected — certified as Q is
     (:class:`youla.FramedOperator`). Why: learnt Qs are not symmetric (the student F flies ``hor_loop_inf`` at
     4.6 m and its mirror image at 1.05), so a Q and its image are two teachers with different strengths."""
-    return youla.FramedOperator(operator, mirror_feature_matrix(), np.diag([1.0, -1.0, 1.0]))
+    return youla.FramedOperator(operator, *_mirror_maps())
 
 
 def symmetrised(operator):
@@ -89,8 +94,7 @@ def symmetrised(operator):
     interact) and Lipschitz with Q's bound (½ γ + ½ γ). Why: trained world-frame Qs fly a loop and its mirror image
     to different errors (F: 4.6 m vs 1.05 m on ``hor_loop_inf``); the symmetrised student R, untrained, already
     scored 0.0443 m on the held-out draw against R's 0.0492. Costs a second REN step per control step."""
-    return youla.GroupAverageOperator(operator, [(np.eye(FEATURE_DIM), np.eye(3)),
-                                                 (mirror_feature_matrix(), np.diag([1.0, -1.0, 1.0]))])
+    return youla.GroupAverageOperator(operator, [(np.eye(FEATURE_DIM), np.eye(3)), _mirror_maps()])
 
 
 class NGTCController:

@@ -120,6 +120,14 @@ def _combined(steppers, weights):
     return f
 
 
+def _orthogonal(M, d: int, name: str) -> np.ndarray:
+    """``M`` as a float64 array, checked to be an orthogonal d × d matrix (ValueError naming it otherwise)."""
+    M = np.asarray(M, dtype=np.float64)
+    if M.shape != (d, d) or not np.allclose(M.T @ M, np.eye(d), atol=1e-12):
+        raise ValueError(f"{name} must be an orthogonal {d} × {d} matrix")
+    return M
+
+
 class FramedOperator:
     """``y = P_out · Q(P_in · v)``: an operator seen in another frame, ``P_in`` (m × m) and ``P_out`` (p × p)
     orthogonal.
@@ -137,18 +145,13 @@ class FramedOperator:
     def __init__(self, operator, input_map, output_map):
         self.operator = operator
         self.input_dim, self.output_dim = operator.input_dim, operator.output_dim
-        maps = []
-        for name, M, d in (("input_map", input_map, self.input_dim), ("output_map", output_map, self.output_dim)):
-            M = np.asarray(M, dtype=np.float64)
-            if M.shape != (d, d) or not np.allclose(M.T @ M, np.eye(d), atol=1e-12):
-                raise ValueError(f"{name} must be an orthogonal {d} × {d} matrix")
-            maps.append(M)
-        self.input_map, self.output_map = maps
+        self.input_map = _orthogonal(input_map, self.input_dim, "input_map")
+        self.output_map = _orthogonal(output_map, self.output_dim, "output_map")
         self.lipschitz_bound = getattr(operator, "lipschitz_bound", None)
 
-    def _maps(self, like: torch.Tensor):
-        return (torch.as_tensor(self.input_map, dtype=like.dtype, device=like.device),
-                torch.as_tensor(self.output_map, dtype=like.dtype, device=like.device))
+    def _maps(self, dtype, device=None):
+        return (torch.as_tensor(self.input_map, dtype=dtype, device=device),
+                torch.as_tensor(self.output_map, dtype=dtype, device=device))
 
     def initial_state(self, batch, dtype, device=None):
         return self.operator.initial_state(batch, dtype, device)
@@ -156,15 +159,16 @@ class FramedOperator:
     def stepper(self, dtype):
         f = self.operator.stepper(dtype)
 
+        P_in, P_out = self._maps(dtype)   # once per stepper, as the REN's explicit model is
+
         def step(state, v):
-            P_in, P_out = self._maps(v)
             state, y = f(state, v @ P_in.T)
             return state, y @ P_out.T
         return step
 
     def rollout(self, v_seq: torch.Tensor, dtype=None) -> torch.Tensor:
         """The framed operator's output sequence (B, T, p) from a zero state (needs ``operator.rollout``)."""
-        P_in, P_out = self._maps(v_seq if dtype is None else v_seq.to(dtype))
+        P_in, P_out = self._maps(dtype or v_seq.dtype, v_seq.device)
         return self.operator.rollout(v_seq.to(P_in.dtype) @ P_in.T, dtype) @ P_out.T
 
     def numpy_stepper(self):
@@ -187,35 +191,35 @@ class GroupAverageOperator:
     Same outputs as ``ParallelOperator([FramedOperator(Q, P_in,j, P_out,j) …], [1/k] * k)``, faster (tested).
 
     >>> op = GroupAverageOperator(ZeroOperator(2, 1), [(np.eye(2), np.eye(1)), (np.diag([1.0, -1.0]), -np.eye(1))])
-    >>> op.lipschitz_bound, len(op.frames)
+    >>> op.lipschitz_bound, op.k
     (0.0, 2)
     """
 
     def __init__(self, operator, maps):
         self.operator = operator
         self.input_dim, self.output_dim = operator.input_dim, operator.output_dim
-        self.frames = [FramedOperator(operator, a, b) for a, b in maps]   # checks each map; the reference form
-        if not self.frames:
+        if not maps:
             raise ValueError("a group average needs at least one pair of maps")
+        self.k = len(maps)
         self.lipschitz_bound = getattr(operator, "lipschitz_bound", None)
-        self._P_in = np.stack([f.input_map for f in self.frames])     # (k, m, m)
-        self._P_out = np.stack([f.output_map for f in self.frames])   # (k, p, p)
+        self._P_in = np.stack([_orthogonal(a, self.input_dim, "input_map") for a, _ in maps])     # (k, m, m)
+        self._P_out = np.stack([_orthogonal(b, self.output_dim, "output_map") for _, b in maps])  # (k, p, p)
 
     def initial_state(self, batch, dtype, device=None):
-        return self.operator.initial_state(len(self.frames) * batch, dtype, device)
+        return self.operator.initial_state(self.k * batch, dtype, device)
 
     def _spread(self, v, P_in):          # (B, …, m) → (k·B, …, m), frame-major
         return torch.cat([v @ P.T for P in P_in])
 
     def _gather(self, y, P_out):         # (k·B, …, p) → (B, …, p): the average of the outputs seen back
-        k = len(self.frames)
-        return sum(Y @ P.T for Y, P in zip(y.chunk(k), P_out)) / k
+        return sum(Y @ P.T for Y, P in zip(y.chunk(self.k), P_out)) / self.k
 
     def stepper(self, dtype):
         f = self.operator.stepper(dtype)
 
+        P_in, P_out = (torch.as_tensor(M, dtype=dtype) for M in (self._P_in, self._P_out))   # once per stepper
+
         def step(state, v):
-            P_in, P_out = (torch.as_tensor(M, dtype=v.dtype, device=v.device) for M in (self._P_in, self._P_out))
             state, y = f(state, self._spread(v, P_in))
             return state, self._gather(y, P_out)
         return step
@@ -227,7 +231,7 @@ class GroupAverageOperator:
         return self._gather(self.operator.rollout(self._spread(v_seq.to(dt), P_in), dtype), P_out)
 
     def numpy_stepper(self):
-        f, k = self.operator.numpy_stepper(), len(self.frames)
+        f, k = self.operator.numpy_stepper(), self.k
         m, p = self.input_dim, self.output_dim
         spread_T = np.ascontiguousarray(self._P_in.reshape(k * m, m).T)              # v ↦ [P_in,j v]ⱼ
         gather_T = np.ascontiguousarray(np.concatenate(list(self._P_out), 1).T / k)  # [yⱼ]ⱼ ↦ Σ P_out,j yⱼ / k
