@@ -1,7 +1,8 @@
 """REN speed at paper size (input 96, state 32, hidden 256, output 3), one CPU thread.
 
 1. Single-sample step (the controller case): the compiled float64 stepper, and torch eager
-   ``model.step`` with the explicit model cached.
+   ``model.step`` with the explicit model cached; two instances in one batched kernel call (what
+   NGTC's symmetric wiring steps), with its cost relative to one instance measured in the same run.
 2. Training rollout, batch 256, 100 steps, forward + backward: compiled equilibrium with the
    implicit backward vs autograd through the unrolled sequential loop, measured in one run.
 
@@ -28,11 +29,14 @@ def bench_step(model):
     stepper = E64.stepper()
     x, u = np.zeros(N), np.random.default_rng(0).standard_normal(M)
     compiled = time_calls(lambda: stepper.step(x, u), repeat=5000)
+    X, U = np.zeros((2, N)), np.random.default_rng(1).standard_normal((2, M))
+    pair = time_calls(lambda: stepper.step_batch(X, U), repeat=5000)
+    pair["relative_to_one_instance"] = pair["median_us"] / compiled["median_us"]
     model.reset()
     ut = torch.randn(M)
     with torch.no_grad():
         eager = time_calls(lambda: model.step(ut), repeat=2000)
-    return {"compiled_numpy_stepper": compiled, "torch_eager_step": eager, "target_us": 50.0,
+    return {"compiled_numpy_stepper": compiled, "compiled_numpy_stepper_two_instances": pair, "torch_eager_step": eager, "target_us": 50.0,
             "kernel": ren.kernel_available()}
 
 

@@ -66,12 +66,14 @@ def test_numpy_stepper_matches_torch():
         stepper.step(x, u[:2])
 
 
-@settings(max_examples=10, deadline=None)
-@given(st.integers(1, 5), st.integers(0, 10 ** 6), st.booleans())
-def test_the_batched_numpy_step_is_the_single_step_of_every_instance(B, seed, compiled):
-    # one kernel call for B instances (row by row across them) against B single steps and the torch step;
+@settings(max_examples=20, deadline=None)
+@given(st.integers(1, 5), st.integers(0, 10 ** 6), st.booleans(), st.integers(1, 12), st.integers(1, 70),
+       st.integers(1, 20))
+def test_the_batched_numpy_step_is_the_single_step_of_every_instance(B, seed, compiled, n, q, m):
+    # one kernel call for B instances (pairs share each matrix row, an odd one steps alone) against B single
+    # steps and the torch step; the sizes vary so every vector-chunk tail of the kernel's dot products is hit;
     # compiled=False: the numpy fallback of the same method
-    model = ren.LipschitzREN(7, 6, 33, 3, gamma=2.0, seed=seed % 100, dtype=torch.float64)
+    model = ren.LipschitzREN(m, n, q, 3, gamma=2.0, seed=seed % 100, dtype=torch.float64)
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.2 * torch.randn_like(p))
@@ -80,7 +82,7 @@ def test_the_batched_numpy_step_is_the_single_step_of_every_instance(B, seed, co
     if not compiled:
         stepper._lib = None
     rng = np.random.default_rng(seed)
-    X, U = rng.standard_normal((B, 6)), 3 * rng.standard_normal((B, 7))
+    X, U = rng.standard_normal((B, n)), 3 * rng.standard_normal((B, m))
     Xn, Y = stepper.step_batch(X, U)
     xt, yt = E.step(torch.from_numpy(X), torch.from_numpy(U))
     assert np.allclose(Xn, xt.numpy(), atol=1e-12) and np.allclose(Y, yt.numpy(), atol=1e-12)
@@ -88,7 +90,7 @@ def test_the_batched_numpy_step_is_the_single_step_of_every_instance(B, seed, co
         xb, yb = stepper.step(X[b], U[b])
         assert np.allclose(Xn[b], xb, atol=1e-13) and np.allclose(Y[b], yb, atol=1e-13)
     with pytest.raises(ValueError):
-        stepper.step_batch(X, U[:, :2])
+        stepper.step_batch(X, np.hstack([U, U]))
 
 
 def test_explicit_cache_follows_optimiser_steps():

@@ -34,15 +34,38 @@ template <typename T> inline T act_slope_from_output(T w, int act) {
     return T(1);
 }
 
-// Dot product with eight independent accumulators: vectorises without -ffast-math and hides
-// FMA latency (measured 5x faster than a single-accumulator loop for the step below).
+// Dot product in GCC vector extensions (any target), four independent vector accumulators: hides FMA
+// latency without -ffast-math (a single-accumulator loop was measured 5x slower for the step below).
 template <typename T>
 inline T dot(const T* __restrict a, const T* __restrict b, int64_t len) {
-    T acc[8] = {T(0), T(0), T(0), T(0), T(0), T(0), T(0), T(0)};
+    typedef T vec __attribute__((vector_size(32)));
+    constexpr int W = 32 / sizeof(T);
+    vec p0 = {}, p1 = {}, p2 = {}, p3 = {};
     int64_t k = 0;
-    for (; k + 8 <= len; k += 8)
-        for (int j = 0; j < 8; ++j) acc[j] += a[k + j] * b[k + j];
-    T s = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]));
+    for (; k + 4 * W <= len; k += 4 * W) {
+        vec a0, a1, a2, a3, x0, x1, x2, x3;
+        std::memcpy(&a0, a + k, sizeof(vec));
+        std::memcpy(&a1, a + k + W, sizeof(vec));
+        std::memcpy(&a2, a + k + 2 * W, sizeof(vec));
+        std::memcpy(&a3, a + k + 3 * W, sizeof(vec));
+        std::memcpy(&x0, b + k, sizeof(vec));
+        std::memcpy(&x1, b + k + W, sizeof(vec));
+        std::memcpy(&x2, b + k + 2 * W, sizeof(vec));
+        std::memcpy(&x3, b + k + 3 * W, sizeof(vec));
+        p0 += a0 * x0;
+        p1 += a1 * x1;
+        p2 += a2 * x2;
+        p3 += a3 * x3;
+    }
+    for (; k + W <= len; k += W) {
+        vec a0, x0;
+        std::memcpy(&a0, a + k, sizeof(vec));
+        std::memcpy(&x0, b + k, sizeof(vec));
+        p0 += a0 * x0;
+    }
+    vec pv = (p0 + p1) + (p2 + p3);
+    T s = T(0);
+    for (int j = 0; j < W; ++j) s += pv[j];
     for (; k < len; ++k) s += a[k] * b[k];
     return s;
 }
@@ -135,9 +158,48 @@ void ren_step(int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Ci
     }
 }
 
+// Two dot products sharing one operand: a[k] is loaded once for both (the matrix rows are the
+// memory traffic of a step; the two instances' vectors stay in L1).
+template <typename T>
+inline void dot2(const T* __restrict a, const T* __restrict b0, const T* __restrict b1, int64_t len,
+                 T& s0, T& s1) {
+    // GCC vector extensions (any target): the auto-vectoriser leaves this two-output loop scalar.
+    typedef T vec __attribute__((vector_size(32)));
+    constexpr int W = 32 / sizeof(T);
+    vec p0 = {}, p1 = {}, r0 = {}, r1 = {};
+    int64_t k = 0;
+    for (; k + 2 * W <= len; k += 2 * W) {
+        vec a0, a1, x0, x1, y0, y1;
+        std::memcpy(&a0, a + k, sizeof(vec));
+        std::memcpy(&a1, a + k + W, sizeof(vec));
+        std::memcpy(&x0, b0 + k, sizeof(vec));
+        std::memcpy(&x1, b0 + k + W, sizeof(vec));
+        std::memcpy(&y0, b1 + k, sizeof(vec));
+        std::memcpy(&y1, b1 + k + W, sizeof(vec));
+        p0 += a0 * x0;
+        p1 += a1 * x1;
+        r0 += a0 * y0;
+        r1 += a1 * y1;
+    }
+    vec pv = p0 + p1, rv = r0 + r1;
+    T u = T(0), v = T(0);
+    for (int j = 0; j < W; ++j) {
+        u += pv[j];
+        v += rv[j];
+    }
+    for (; k < len; ++k) {
+        u += a[k] * b0[k];
+        v += a[k] * b1[k];
+    }
+    s0 = u;
+    s1 = v;
+}
+
 // B instances of one REN in one call (x (B x n), u (B x m), out (B x (n+p)), work B x (2(n+m)+q)),
-// row by row across the instances: each matrix row is read once from memory and reused from L1
-// for the others (the matrices, ~0.6 MB for NGTC's Q, do not fit in L1; a symmetrised Q runs 2).
+// row by row across the instances, two at a time: each matrix row is read once for a pair (the
+// matrices, ~0.6 MB for NGTC's Q, do not fit in L1; a symmetrised Q runs 2). Measured for NGTC's Q, the
+// kernel call alone, old and new builds interleaved in one process: two instances 25.4 us with one dot per
+// instance, 18.6 us with dot2; one instance 13.2 us -> 11.7 us with the vector-extension dot.
 template <typename T>
 void ren_step_batch(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Cin,
                     const T* __restrict bv, const T* __restrict D11, const T* __restrict Cout,
@@ -150,17 +212,29 @@ void ren_step_batch(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const
         for (int64_t k = 0; k < n; ++k) z[k] = z_in[k] = x[b * n + k];
         for (int64_t k = 0; k < m; ++k) z[n + q + k] = z_in[n + k] = u[b * m + k];
     }
-    for (int64_t i = 0; i < q; ++i) {
-        const T* __restrict r = Cin + i * nin;
-        for (int64_t b = 0; b < B; ++b) {
-            T* __restrict z = work + b * nwork;
-            const T v = bv[i] + dot(r, z + nz, nin) + dot(D11 + i * q, z + n, i);
-            z[n + i] = act_apply(v, act);
+    int64_t b0 = 0;
+    for (; b0 + 2 <= B; b0 += 2) {
+        T* __restrict za = work + b0 * nwork;
+        T* __restrict zb = za + nwork;
+        for (int64_t i = 0; i < q; ++i) {
+            T ia, ib, ta, tb;
+            dot2(Cin + i * nin, za + nz, zb + nz, nin, ia, ib);
+            dot2(D11 + i * q, za + n, zb + n, i, ta, tb);
+            za[n + i] = act_apply(bv[i] + ia + ta, act);
+            zb[n + i] = act_apply(bv[i] + ib + tb, act);
+        }
+        for (int64_t i = 0; i < n + p; ++i) {
+            T ya, yb;
+            dot2(Cout + i * nz, za, zb, nz, ya, yb);
+            out[b0 * (n + p) + i] = bout[i] + ya;
+            out[(b0 + 1) * (n + p) + i] = bout[i] + yb;
         }
     }
-    for (int64_t i = 0; i < n + p; ++i) {
-        const T* __restrict r = Cout + i * nz;
-        for (int64_t b = 0; b < B; ++b) out[b * (n + p) + i] = bout[i] + dot(r, work + b * nwork, nz);
+    if (b0 < B) {  // an odd instance left over: the single-instance step on its own work row
+        T* __restrict z = work + b0 * nwork;
+        for (int64_t i = 0; i < q; ++i)
+            z[n + i] = act_apply(bv[i] + dot(Cin + i * nin, z + nz, nin) + dot(D11 + i * q, z + n, i), act);
+        for (int64_t i = 0; i < n + p; ++i) out[b0 * (n + p) + i] = bout[i] + dot(Cout + i * nz, z, nz);
     }
 }
 
