@@ -36,6 +36,15 @@ every reference as PATH flies its mirror image. Why: the learnt Qs are not symme
 (counter-clockwise) at 4.6 m and its mirror image at 1.05 — so "F mirrored" is the better label for that loop,
 and the per-reference choice finds it.
 
+A teacher may be ``"nmpc"``: the NMPC baseline (:class:`quad.nmpc.NMPC`), which flies Table II's infeasible loops
+at 0.99 / 0.45 / 0.25 m where every learnt Q loses the horizontal one. Its label is the a_Q that makes DFBC ask for
+the NMPC's own thrust: a_Q = a_T(x, u_NMPC) − a_PD(x, r), with a_T the thrust acceleration of one step of the
+drag-free model (:func:`nmpc_labels`). Replayed as a feed-forward on the NMPC's flight, DFBC then flies the three
+loops at 1.25 / 0.56 / 0.26 m (with drag in a_T: 1.44 / 0.71 / 0.38). It labels clean flights only, its own and,
+in DAgger, the student's (the NMPC queried along the student's states); a disturbed flight of a reference it
+labels gets the best Q teacher's labels (the NMPC has no disturbance estimate: Table III's worst under forces).
+It may not be teacher 0, the margin's reference.
+
 A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
 (``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
 mean RMSE and every trained Q worse (shipped 0.57, five of 24 above 1 m) — the failure of ``lemniscate_inf``
@@ -58,12 +67,14 @@ from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
 from .params import QuadParams
 from .trajectories import mirrored
 
-__all__ = ["DistillConfig", "load_distill_config", "fly", "choose_teachers", "sequence_loss", "distill", "main"]
+__all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "nmpc_labels", "choose_teachers", "sequence_loss",
+           "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean", "label_scale_reference")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 MIRROR_PREFIX = "mirror:"         # "mirror:PATH": the mirror image of PATH's Q (quad.ngtc.mirror_operator)
+NMPC_TEACHER = "nmpc"             # the NMPC baseline as a teacher of clean flights (labels from its thrust)
 # quad.train.NGTCTrainConfig fields the APG term may set; the draw, bound, scale, seed and dtype are the student's
 APG_KEYS = ("batch", "horizon", "loss_scale", "infeasible_loss_scale", "lost_rule", "lost_error",
             "feasible_target_ratio", "on_policy_fraction", "on_policy_refresh", "on_policy_pool",
@@ -77,7 +88,7 @@ class DistillConfig:
     """Plain data; every field can come from the JSON config (``"method": "distill"`` selects this class)."""
 
     method: str = "distill"
-    teachers: list = field(default_factory=list)   # checkpoint / ren.save paths or "zero"; teachers[0] is the default
+    teachers: list = field(default_factory=list)   # checkpoint / ren.save paths, "zero", "mirror:PATH" or "nmpc"; teachers[0] is the default
     init_from: str = ""            # the student's start ("" = teachers[1], or teachers[0] if alone)
     margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
     references: int = 192          # training references (quad.train's draw, seeds from 0)
@@ -174,14 +185,17 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     if bad:
         raise ValueError(f"config values out of range: {', '.join(bad)}")
     from ren.errors import RENFileError
+    if cfg.teachers[0] == NMPC_TEACHER or cfg.teachers.count(NMPC_TEACHER) > 1:
+        raise ValueError(f"{source}: unusable teachers: {NMPC_TEACHER!r} may appear once and not first (teacher 0 is "
+                         "the margin's reference and labels the disturbed flights)")
     for path in cfg.teachers:
-        if path == ZERO_TEACHER:
+        if path in (ZERO_TEACHER, NMPC_TEACHER):
             continue
         try:
             load_q(path.removeprefix(MIRROR_PREFIX))
         except (RENFileError, ValueError) as exc:
             raise ValueError(f"{source}: unusable teacher: {exc}") from None
-    if cfg.start == ZERO_TEACHER or cfg.start.startswith(MIRROR_PREFIX):
+    if cfg.start in (ZERO_TEACHER, NMPC_TEACHER) or cfg.start.startswith(MIRROR_PREFIX):
         raise ValueError(f"{source}: unusable init_from: {cfg.start!r} is a teacher, not a checkpoint to start a "
                          "student from; name one in init_from")
     try:  # the student's start must load and fit the class gamma (RENConstructionError is a ValueError)
@@ -198,21 +212,25 @@ def _controller(path: str, params: QuadParams) -> NGTCController:
     return NGTCController(q.to(torch.float64), params, *checkpoint_wiring(meta), mirror=path.startswith(MIRROR_PREFIX))
 
 
-def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, force=None, torque=None):
+def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, force=None, torque=None,
+        states: bool = False):
     """Closed loop from ``x0`` (B, 17) along ``refs`` (B, T + 1, 93), float64, no gradient.
 
     Returns Q's input features (B, T, 96) and output a_Q (B, T, 3) [m/s²] as float32 — the distillation data —
     and the position RMSE (B,) [m] with each step's error capped at ``RMSE_CAP_M`` (a tumbling run scores high,
-    not NaN). ``force`` / ``torque``: (B, T, 3) external disturbances [N], [N·m], or None.
+    not NaN). ``force`` / ``torque``: (B, T, 3) external disturbances [N], [N·m], or None. With ``states`` also the
+    plant states the controller saw (B, T, 17), float64 (what the NMPC teacher relabels).
     """
     step = ctrl.youla.step_fn(torch.float64, with_io=True)
     state = ctrl.youla.initial_state(refs.shape[0], torch.float64)
     x0 = x0.to(torch.float64)
-    x, feats, acts = x0, [], []
+    x, feats, acts, seen = x0, [], [], []
     sq = torch.zeros(refs.shape[0], dtype=torch.float64)
     steps = refs.shape[1] - 1
     with torch.no_grad():
         for t in range(steps):
+            if states:
+                seen.append(x)
             state, u, (v, a) = step(state, x, refs[:, t])
             feats.append(v.float())
             acts.append(a.float())
@@ -224,7 +242,66 @@ def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadD
             sq += torch.nan_to_num(e, nan=RMSE_CAP_M).clamp(max=RMSE_CAP_M) ** 2
             # rows do not interact; a tumbled row is kept finite so its features stay finite
             x = torch.where(torch.isfinite(x).all(1, keepdim=True), x, x0)
-    return torch.stack(feats, 1), torch.stack(acts, 1), torch.sqrt(sq / steps)
+    out = torch.stack(feats, 1), torch.stack(acts, 1), torch.sqrt(sq / steps)
+    return out + (torch.stack(seen, 1),) if states else out
+
+
+def nmpc_labels(X: torch.Tensor, refs: torch.Tensor, params: QuadParams, trajs=None, U=None) -> torch.Tensor:
+    """The NMPC teacher's a_Q labels (B, T, 3) [m/s²], float32, at the plant states ``X`` (B, T, 17).
+
+    a_Q = a_T(x, u) − a_PD(x, r): DFBC's position loop a_PD = k_x (p_r − p) + k_v (v_r − v) + a_r plus this a_Q
+    asks for the specific force the NMPC's command u produces — a_T, the velocity change over one step of the
+    drag-free nominal model (motor lag included) from x under u, gravity included. ``U`` (B, T, 4): the NMPC's
+    commands if known (its own flight); else an NMPC (reset per row) is queried along each row of ``X``, whose
+    trajectories ``trajs`` (B) it needs — the DAgger relabelling of a student's flight.
+    """
+    from .dfbc import DFBCGains
+    from .nmpc import NMPC
+    B, T = X.shape[:2]
+    X = X.to(torch.float64)
+    if U is None:
+        U = torch.empty(B, T, 4, dtype=torch.float64)
+        nmpc = NMPC(params)
+        for b in range(B):
+            nmpc.reset()
+            xb = X[b].numpy()
+            for t in range(T):
+                U[b, t] = torch.from_numpy(np.asarray(nmpc.control(xb[t], t * params.dt, trajs[b]), dtype=np.float64))
+    model = QuadDynamics(params, drag=False, motor_lag=True)
+    x, u = X.reshape(B * T, -1), U.to(torch.float64).reshape(B * T, -1)
+    with torch.no_grad():
+        a_thrust = (model.step(x, u)[:, 3:6] - x[:, 3:6]) / params.dt
+    k, r = DFBCGains(), refs[:, :T].to(torch.float64).reshape(B * T, -1)
+    a_pd = k.k_x * (r[:, 0:3] - x[:, 0:3]) + k.k_v * (r[:, 3:6] - x[:, 3:6]) + r[:, 6:9]
+    return torch.nan_to_num(a_thrust - a_pd).reshape(B, T, 3).float()
+
+
+def fly_nmpc(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, ctrl: NGTCController, params: QuadParams):
+    """The NMPC teacher's clean flights (no disturbance) from ``x0`` (B, 17) along ``trajs``: what :func:`fly`
+    returns for a Q — the features an NGTC of ``ctrl``'s wiring would see on this closed loop (its nominal model
+    driven by the applied NMPC commands), the labels of :func:`nmpc_labels` and the capped position RMSE (B,)."""
+    from .nmpc import NMPC
+    B, steps = refs.shape[0], refs.shape[1] - 1
+    X = torch.empty(B, steps + 1, x0.shape[1], dtype=torch.float64)
+    U = torch.empty(B, steps, 4, dtype=torch.float64)
+    nmpc = NMPC(params)
+    for b in range(B):
+        nmpc.reset()
+        x = x0[b].to(torch.float64).numpy()
+        X[b, 0] = torch.from_numpy(x)
+        for t in range(steps):
+            u = np.asarray(nmpc.control(x, t * params.dt, trajs[b]), dtype=np.float64)
+            x_next = plant.step_numpy(x, u)
+            x = x_next if np.all(np.isfinite(x_next)) else x0[b].numpy()   # a tumbled row restarts, as in fly
+            U[b, t], X[b, t + 1] = torch.from_numpy(u), torch.from_numpy(x)
+    e = torch.linalg.norm(X[:, 1:, :3] - refs[:, 1:, :3].to(torch.float64), dim=2)
+    rmse = torch.sqrt((e.clamp(max=RMSE_CAP_M) ** 2).mean(1))
+    with torch.no_grad():
+        surprise = torch.zeros_like(X[:, :steps])
+        flat = ctrl.nominal.step(X[:, :steps - 1].reshape(-1, X.shape[2]), U[:, :steps - 1].reshape(-1, 4))
+        surprise[:, 1:] = X[:, 1:steps] - flat.reshape(B, steps - 1, -1)
+        v = ctrl.youla.features(surprise.reshape(B * steps, -1), refs[:, :steps].to(torch.float64).reshape(B * steps, -1))
+    return v.reshape(B, steps, -1).float(), nmpc_labels(X[:, :steps], refs, params, U=U), rmse
 
 
 def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
@@ -320,7 +397,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in train_trajs]))
     vx0 = torch.as_tensor(np.stack([t.initial_state(params) for t in val_trajs]))
     clean = QuadDynamics(params, drag=True, motor_lag=True)
-    teachers = [_controller(p, params) for p in cfg.teachers]
+    teachers = [None if p == NMPC_TEACHER else _controller(p, params) for p in cfg.teachers]
+    nmpc_index = cfg.teachers.index(NMPC_TEACHER) if NMPC_TEACHER in cfg.teachers else None
     gen = torch.Generator().manual_seed(cfg.seed)
 
     def disturbed():   # the training plant and disturbances of quad.train, one draw per flight of the set
@@ -328,9 +406,13 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         f, tau = _disturbance(tcfg, gen, refs.shape[0], refs.shape[1] - 1, torch.float64)
         return plant, f, tau
 
-    flights = [fly(c, refs, x0, clean) for c in teachers]
+    flights = [fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params) if c is None else fly(c, refs, x0, clean)
+               for c in teachers]
     rmse = torch.stack([fl[2] for fl in flights])
     choice = choose_teachers(rmse, cfg.margin)
+    # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
+    choice_disturbed = choice if nmpc_index is None else choose_teachers(
+        torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, rmse), cfg.margin)
     rows = torch.arange(len(train_trajs))
     data = _Data(len(train_trajs))
     data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
@@ -338,9 +420,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     clean_energy = (data.a ** 2).sum(-1).mean(-1)   # (N,) [m²/s⁴]: each reference's clean label energy
     del flights
     plant, f, tau = disturbed()
-    flights = [fly(c, refs, x0, plant, f, tau) for c in teachers]
-    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
-             disturbed=True)
+    flights = [fly(teachers[0] if c is None else c, refs, x0, plant, f, tau)   # the NMPC slot: never chosen
+               for c in teachers]
+    data.add(torch.stack([fl[0] for fl in flights])[choice_disturbed, rows],
+             torch.stack([fl[1] for fl in flights])[choice_disturbed, rows], disturbed=True)
     del flights
     hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
     teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
@@ -354,16 +437,21 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
 
     student = warm_start(replace(cfg, init_from=cfg.start))   # same a_Q as its start, in the class gamma
     ctrl = NGTCController(student, params, cfg.output_scale, symmetric=cfg.symmetric)
-    operators = [c.operator for c in teachers]
+    operators = [None if c is None else c.operator for c in teachers]
     student_dtype = getattr(torch, cfg.dtype)
     seen = set()   # iterations this process has run (a resumed run has seen none)
 
-    def relabel(v, teacher):
+    def relabel(v, teacher, X=None):   # X: the flight's states, for the NMPC's rows (clean flights)
         a = torch.empty(v.shape[:2] + (3,))
         with torch.no_grad():
             for k, op in enumerate(operators):
                 m = teacher == k
-                if m.any():
+                if not m.any():
+                    continue
+                if op is None:
+                    idx = torch.nonzero(m).flatten()
+                    a[m] = nmpc_labels(X[m], refs[m], params, [train_trajs[i] for i in idx.tolist()])
+                else:
                     a[m] = op.rollout(v[m].double()).float()
         return a
 
@@ -374,11 +462,12 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
 
     def student_round():
         s64 = student64()
-        v, _, r = fly(s64, refs, x0, clean)
-        data.add(v, relabel(v, choice), disturbed=False)
+        v, _, r, X = fly(s64, refs, x0, clean, states=True)
+        data.add(v, relabel(v, choice, X), disturbed=False)
+        del X
         plant, f, tau = disturbed()
         v, _, _ = fly(s64, refs, x0, plant, f, tau)
-        data.add(v, relabel(v, choice), disturbed=True)
+        data.add(v, relabel(v, choice_disturbed), disturbed=True)
         return r
 
     apg_loss = None

@@ -63,6 +63,13 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           # nor is a mirror image, whose file must exist as any teacher's
                                           ({"teachers": ["models/ngtc.pt", "mirror:models/ngtc.pt"]}, "is a teacher, not"),
                                           ({"teachers": ["mirror:nope.pt"]}, "unusable teacher"),
+                                          # the NMPC labels clean flights only: never teacher 0, once at most,
+                                          # and no checkpoint to start from
+                                          ({"teachers": ["nmpc", "models/ngtc_apg.pt"],
+                                            "init_from": "models/ngtc_apg.pt"}, "not first"),
+                                          ({"teachers": ["models/ngtc_apg.pt", "nmpc", "nmpc"],
+                                            "init_from": "models/ngtc_apg.pt"}, "may appear once"),
+                                          ({"teachers": ["models/ngtc_apg.pt", "nmpc"]}, "is a teacher, not"),
                                           ({"eight_heading": "north"}, "eight_heading"),
                                           ({"row_weighting": "max"}, "row_weighting"),
                                           ({"label_scale_floor": 0.0}, "label_scale_floor"),
@@ -369,3 +376,54 @@ def test_a_symmetric_student_is_saved_as_such_and_loads_symmetric_deployed_as_tr
         assert np.allclose(u, ub[0].numpy(), atol=1e-9)
         x = dyn.step_numpy(x, u)
     assert certify_main([path]) == 0
+
+
+def _short(name, seconds):
+    from dataclasses import replace
+    return replace(TRAJECTORIES[name], duration=seconds)
+
+
+def test_nmpc_labels_make_dfbc_fly_the_nmpcs_own_path_and_relabelling_its_states_gives_them_back():
+    """The NMPC teacher's label is the a_Q with which DFBC asks for the NMPC's thrust. Replayed as a feed-forward
+    (DFBC on the evaluation plant, its own feedback closing the loop), it must fly the NMPC's path — which cuts
+    inside the infeasible loop, where plain DFBC chases the reference: a sign, frame or drag error in the label
+    would not. Querying a fresh NMPC along the NMPC's own states (the DAgger path) gives back the same labels."""
+    from quad.distill import fly_nmpc, nmpc_labels
+    from quad.feedforward import fly_feedforward
+    from quad.nmpc import NMPC
+    traj = _short("ver_loop_inf", 4.0)
+    refs = _reference_tensor([traj], P).double()
+    x0 = torch.as_tensor(traj.initial_state(P))[None]
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    ctrl = NGTCController(make_q(0, 1.0, torch.float64), P, 0.0)
+    v, a, rmse = fly_nmpc([traj], refs, x0, plant, ctrl, P)
+    steps = refs.shape[1] - 1
+    assert v.shape == (1, steps, 96) and a.shape == (1, steps, 3) and torch.isfinite(v).all()
+    nmpc, x, nmpc_path = NMPC(P), traj.initial_state(P), [traj.initial_state(P)]
+    for t in range(steps):
+        x = plant.step_numpy(x, nmpc.control(x, t * P.dt, traj))
+        nmpc_path.append(x)
+    nmpc_path = np.array(nmpc_path)   # (steps + 1, 17): the full state the labels are computed at
+    replay = fly_feedforward(traj, a[0].double().numpy(), P)["p"]
+    dfbc = fly_feedforward(traj, np.zeros((steps, 3)), P)["p"]
+    off_replay = np.linalg.norm(replay - nmpc_path[:, :3], axis=1).max()
+    off_dfbc = np.linalg.norm(dfbc - nmpc_path[:, :3], axis=1).max()
+    assert off_replay < 0.5 * off_dfbc, (off_replay, off_dfbc)   # measured 0.47 m against 1.27 m
+    again = nmpc_labels(torch.as_tensor(nmpc_path[None, :steps]), refs, P, [traj])
+    assert torch.allclose(again, a, atol=1e-4)
+
+
+def test_a_distillation_with_the_nmpc_teacher_labels_its_clean_flights_and_the_disturbed_ones_by_a_q(tmp_path):
+    from quad.distill import DistillConfig, distill
+    said = []
+    cfg = DistillConfig(teachers=["zero", "nmpc"], init_from="models/ngtc_apg.pt", references=4,
+                        validation=1, infeasible_fraction=1.0, margin=1.0, iterations=2, batch=2, dagger_every=1,
+                        validate_every=2, checkpoint_every=2, log_every=1, gamma=1.0, checkpoint_dir=str(tmp_path / "run"))
+    trainer, history = distill(cfg, P, progress=False, say=said.append)
+    report = trainer.metadata["teachers"]
+    assert [r["teacher"] for r in report] == ["zero", "nmpc"]
+    # four loops beyond the rotor limit: DFBC alone loses some (measured 2.43 m mean), the NMPC cuts inside (0.56)
+    assert report[1]["labels_infeasible"] >= 1 and report[1]["rmse_infeasible"] < 0.5 * report[0]["rmse_infeasible"]
+    # 4 references, a clean and a disturbed flight each, then one DAgger round (the NMPC relabels its clean rows)
+    assert any(s.startswith("DAgger at iteration 1") and s.endswith("16 sequences") for s in said), said
+    assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
