@@ -108,6 +108,8 @@ class DistillConfig:
     lr_decay: float = 1.0
     grad_clip: float = 10.0
     dagger_every: int = 300        # iterations between student flights relabelled by the teachers (0: never)
+    dagger_cutoff_m: float = 0.0   # a relabelled flight's steps from the first one with position error above this
+    #                                [m] carry no label (the loss skips them); 0: every step is labelled
     validate_every: int = 100
     checkpoint_every: int = 100
     log_every: int = 10
@@ -154,6 +156,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("margin")
     if cfg.dagger_every < 0:
         bad.append("dagger_every")
+    if not 0 <= cfg.dagger_cutoff_m < math.inf:
+        bad.append("dagger_cutoff_m")
     if not 0 <= cfg.infeasible_fraction <= 1 or not 0 <= cfg.loop_fraction <= 1 or cfg.max_ratio <= 0:
         bad.append("infeasible_fraction/loop_fraction/max_ratio")
     if cfg.infeasible_fraction > 0 and cfg.infeasible_max_ratio < INFEASIBLE_RATIO + 0.05:
@@ -331,18 +335,21 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
     ``"label_scale_reference"`` divides by ``reference_energy`` (B,) + ``floor`` instead: the mean squared clean
     label of each row's reference, so a reference's disturbed flights weigh as its clean flight does.
     ``row_weight`` (B,), if given, multiplies each sequence's term after the weighting (the mean stays over B).
+    A NaN label marks a step without a label (``dagger_cutoff_m``): it adds nothing, to the error or to the energy.
 
     >>> p, a = torch.ones(1, 2, 3), torch.zeros(1, 2, 3)
     >>> float(sequence_loss(p, a)), float(sequence_loss(p, a, "label_scale"))
     (3.0, 3.0)
     """
-    err = ((pred - label) ** 2).sum(-1)
+    labelled = torch.isfinite(label).all(-1)                      # (B, T)
+    label = torch.where(labelled[..., None], label, torch.zeros_like(label))
+    err = torch.where(labelled, ((pred - label) ** 2).sum(-1), torch.zeros_like(labelled, dtype=pred.dtype))
     if weighting == "label_scale_reference":
         if reference_energy is None:
             raise ValueError("label_scale_reference needs the clean label energy of each row's reference")
         err = err / (reference_energy.reshape(-1, 1).to(err.dtype) + floor)
     elif weighting in ("label_scale", "label_scale_clean"):
-        energy = (label ** 2).sum(-1).mean(-1, keepdim=True)
+        energy = (label ** 2).sum(-1).sum(-1, keepdim=True) / labelled.sum(-1, keepdim=True).clamp(min=1)
         if weighting == "label_scale_clean":
             if disturbed is None:
                 raise ValueError("label_scale_clean needs the disturbed flags of the rows")
@@ -460,15 +467,21 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         q.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
         return NGTCController(q, params, cfg.output_scale, symmetric=cfg.symmetric)
 
+    def cut(a, X):   # no labels from the first step the student is dagger_cutoff_m off on
+        if cfg.dagger_cutoff_m > 0:
+            lost = torch.linalg.norm(X[:, :, :3] - refs[:, :X.shape[1], :3], dim=2) > cfg.dagger_cutoff_m
+            a[torch.cumsum(lost, 1) > 0] = math.nan
+        return a
+
     def student_round():
         s64 = student64()
         v, _, r, X = fly(s64, refs, x0, clean, states=True)
-        data.add(v, relabel(v, choice, X), disturbed=False)
-        del X
+        data.add(v, cut(relabel(v, choice, X), X), disturbed=False)
         plant, f, tau = disturbed()
-        v, _, _ = fly(s64, refs, x0, plant, f, tau)
-        data.add(v, relabel(v, choice_disturbed), disturbed=True)
-        return r
+        v, _, _, X = fly(s64, refs, x0, plant, f, tau, states=True)
+        data.add(v, cut(relabel(v, choice_disturbed), X), disturbed=True)
+        kept = float(torch.isfinite(data.a[-2 * len(train_trajs):]).all(-1).float().mean())
+        return r, kept
 
     apg_loss = None
     if cfg.apg_weight > 0:   # quad.train's loss on the same references, through the same student
@@ -483,9 +496,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     def loss(iteration, g):
         resumed = iteration > 0 and not seen   # the aggregate is not in the checkpoint: rebuild it from the student
         if cfg.dagger_every and iteration > 0 and iteration not in seen and (iteration % cfg.dagger_every == 0 or resumed):
-            r = student_round()
+            r, kept = student_round()
             say(f"DAgger at iteration {iteration}: student RMSE feasible {float(r[~hard].mean()):.3f} m, "
-                f"infeasible {float(r[hard].mean()):.3f} m; {len(data)} sequences")
+                f"infeasible {float(r[hard].mean()):.3f} m; {len(data)} sequences"
+                + (f" ({100 * kept:.0f} % of the new steps labelled)" if cfg.dagger_cutoff_m > 0 else ""))
         seen.add(iteration)
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]

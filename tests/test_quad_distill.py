@@ -1,5 +1,6 @@
 """quad.distill: teacher choice, the relabelling identity DAgger relies on, config errors, a run that certifies."""
 import json
+import math
 
 import numpy as np
 import pytest
@@ -427,3 +428,48 @@ def test_a_distillation_with_the_nmpc_teacher_labels_its_clean_flights_and_the_d
     # 4 references, a clean and a disturbed flight each, then one DAgger round (the NMPC relabels its clean rows)
     assert any(s.startswith("DAgger at iteration 1") and s.endswith("16 sequences") for s in said), said
     assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 4), st.integers(2, 9), st.integers(0, 10 ** 6), st.sampled_from(["none", "label_scale"]),
+       st.floats(0.1, 10.0))
+def test_steps_without_a_label_add_nothing_to_the_error_or_the_label_energy(batch, steps, seed, weighting, floor):
+    from quad.distill import sequence_loss
+    g = torch.Generator().manual_seed(seed)
+    pred, label = torch.randn(batch, steps, 3, generator=g), 3 * torch.randn(batch, steps, 3, generator=g)
+    cut = torch.rand(batch, steps, generator=g) < 0.4
+    cut[:, 0] = False   # at least one labelled step per row
+    marked = label.clone()
+    marked[cut] = math.nan
+    loss = sequence_loss(pred, marked, weighting, floor)
+    # what the predictions do at an unlabelled step does not matter
+    wild = torch.where(cut[..., None], 1e3 * torch.randn(batch, steps, 3, generator=g), pred)
+    assert torch.isfinite(loss) and torch.allclose(sequence_loss(wild, marked, weighting, floor), loss)
+    # by hand: the squared error over the labelled steps, over the labelled label energy + floor, mean over B·T
+    err = ((pred - label) ** 2).sum(-1) * ~cut
+    if weighting == "label_scale":
+        energy = ((label ** 2).sum(-1) * ~cut).sum(-1, keepdim=True) / (~cut).sum(-1, keepdim=True)
+        err = err / (energy + floor)
+    assert torch.allclose(loss, err.mean(), rtol=1e-5)
+    # the gradient at an unlabelled step is zero, not NaN
+    p = pred.clone().requires_grad_(True)
+    sequence_loss(p, marked, weighting, floor).backward()
+    assert torch.isfinite(p.grad).all() and (p.grad[cut] == 0).all()
+
+
+def test_a_dagger_cutoff_leaves_the_lost_part_of_a_relabelled_flight_without_labels(tmp_path):
+    import re
+    from quad.distill import DistillConfig, distill
+    base = dict(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5, iterations=2,
+                batch=8, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1, gamma=1.0)
+    kept = {}
+    for cutoff in (1e-3, 1e3):   # 1 mm: every relabelled flight is cut within its first steps; 1 km: none is
+        said = []
+        cfg = DistillConfig(**base, dagger_cutoff_m=cutoff, checkpoint_dir=str(tmp_path / f"run{cutoff}"))
+        _, history = distill(cfg, P, progress=False, say=said.append)
+        assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
+        line = next(s for s in said if s.startswith("DAgger at iteration 1"))
+        kept[cutoff] = int(re.search(r"\((\d+) % of the new steps labelled\)", line).group(1))
+    assert kept[1e-3] < 10 and kept[1e3] == 100, kept
+    with pytest.raises(ValueError, match="dagger_cutoff_m"):
+        load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt"], "dagger_cutoff_m": -1.0})
