@@ -2,7 +2,8 @@
 horizontal loop for 300 closed-loop steps, plus the plant step for reference.
 
 DFBC and NGTC are timed twice in the same run: their numpy path and the deployed path (DFBC and
-nominal model as generated C, reference tabulated per trajectory); ``speedup`` is the ratio.
+nominal model as generated C, reference tabulated per trajectory); ``speedup`` is the ratio. Each
+controller flies five loops (``loop_medians_us``: their medians, the run-to-run spread).
 The time is that of ``control(x, t, trajectory)``: reference lookup and controller together.
 
 Run: ``python benchmarks/bench_quad.py``; writes benchmarks/results/bench_quad.json.
@@ -21,19 +22,28 @@ from quad.controllers import make_controller  # noqa: E402
 from quad.nmpc import NMPC  # noqa: E402
 
 
-def closed_loop(control, steps=300):
+def closed_loop(control, steps=300, repeats=5):
+    """``repeats`` closed loops of ``steps`` steps: the median over all steps, and each loop's median (this
+    shared machine's noise moves a single loop's median by up to ±25 %: the spread says how much it did)."""
     P = QuadParams()
     dyn = QuadDynamics(P)
     traj = TRAJECTORIES["hor_loop"]
-    x = traj.initial_state(P)
-    times = []
-    for k in range(steps):
-        t0 = time.perf_counter()
-        u = control(x, k * P.dt, traj)
-        times.append(time.perf_counter() - t0)
-        x = dyn.step_numpy(x, u)
+    times, medians = [], []
+    for _ in range(repeats):
+        if hasattr(control, "__self__") and hasattr(control.__self__, "reset"):
+            control.__self__.reset()
+        x = traj.initial_state(P)
+        loop = []
+        for k in range(steps):
+            t0 = time.perf_counter()
+            u = control(x, k * P.dt, traj)
+            loop.append(time.perf_counter() - t0)
+            x = dyn.step_numpy(x, u)
+        times += loop
+        medians.append(float(np.median(loop) * 1e6))
     t = np.array(times) * 1e6
-    return {"median_us": float(np.median(t)), "p90_us": float(np.percentile(t, 90)), "max_us": float(t.max()), "steps": steps}
+    return {"median_us": float(np.median(t)), "p90_us": float(np.percentile(t, 90)), "max_us": float(t.max()),
+            "loop_medians_us": medians, "steps": steps, "loops": repeats}
 
 
 def main():
