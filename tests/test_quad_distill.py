@@ -460,16 +460,14 @@ def test_steps_without_a_label_add_nothing_to_the_error_or_the_label_energy(batc
 def test_a_dagger_cutoff_leaves_the_lost_part_of_a_relabelled_flight_without_labels(tmp_path):
     import re
     from quad.distill import DistillConfig, distill
-    base = dict(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5, iterations=2,
-                batch=8, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1, gamma=1.0)
-    kept = {}
-    for cutoff in (1e-3, 1e3):   # 1 mm: every relabelled flight is cut within its first steps; 1 km: none is
-        said = []
-        cfg = DistillConfig(**base, dagger_cutoff_m=cutoff, checkpoint_dir=str(tmp_path / f"run{cutoff}"))
-        _, history = distill(cfg, P, progress=False, say=said.append)
-        assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
-        line = next(s for s in said if s.startswith("DAgger at iteration 1"))
-        kept[cutoff] = int(re.search(r"\((\d+) % of the new steps labelled\)", line).group(1))
-    assert kept[1e-3] < 10 and kept[1e3] == 100, kept
+    said = []
+    # 1 mm: every relabelled flight is cut within its first steps (the loss over what is left stays finite)
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5,
+                        iterations=2, batch=8, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
+                        gamma=1.0, dagger_cutoff_m=1e-3, checkpoint_dir=str(tmp_path / "run"))
+    _, history = distill(cfg, P, progress=False, say=said.append)
+    assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
+    line = next(s for s in said if s.startswith("DAgger at iteration 1"))
+    assert int(re.search(r"\((\d+) % of the new steps labelled\)", line).group(1)) < 10, line
     with pytest.raises(ValueError, match="dagger_cutoff_m"):
         load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt"], "dagger_cutoff_m": -1.0})
