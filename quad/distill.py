@@ -27,7 +27,8 @@ where C has ``"method": "distill"`` (see :class:`DistillConfig`).
 Options beyond the recipe (:class:`DistillConfig`): ``row_weighting`` / ``label_scale_floor`` (how each sequence's
 error counts, :func:`sequence_loss`), ``infeasible_weight`` (extra weight on the references beyond the rotor limit),
 ``apg_weight`` / ``apg`` / ``apg_references`` (``quad.train``'s closed-loop loss added on the same student: analytic
-policy gradient beside the regression), ``mirror`` (every training reference's mirror image y → −y added: the
+policy gradient beside the regression), ``dagger_cutoff_m`` (a relabelled flight carries no labels from the first
+step its position error exceeds this: a lost student's labels only cancel DFBC's PD term), ``mirror`` (every training reference's mirror image y → −y added: the
 vehicle and DFBC are symmetric under it, Q's world-frame features are not), and ``symmetric`` (the student flies
 as ½ (Q + its mirror image), :func:`quad.ngtc.symmetrised`, and its checkpoint says so: exactly symmetric).
 
