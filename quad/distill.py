@@ -254,7 +254,8 @@ def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadD
 def nmpc_labels(X: torch.Tensor, refs: torch.Tensor, params: QuadParams, trajs=None, U=None) -> torch.Tensor:
     """The NMPC teacher's a_Q labels (B, T, 3) [m/s²], float32, at the plant states ``X`` (B, T, 17).
 
-    a_Q = a_T(x, u) − a_PD(x, r): DFBC's position loop a_PD = k_x (p_r − p) + k_v (v_r − v) + a_r plus this a_Q
+    a_Q = a_T(x, u) − a_PD(x, r): DFBC's position loop a_PD = k_x (p_r − p) + k_v (v_r − v) + a_r (the default
+    :class:`quad.dfbc.DFBCGains`, NGTC's) plus this a_Q
     asks for the specific force the NMPC's command u produces — a_T, the velocity change over one step of the
     drag-free nominal model (motor lag included) from x under u, gravity included. ``U`` (B, T, 4): the NMPC's
     commands if known (its own flight); else an NMPC (reset per row) is queried along each row of ``X``, whose
