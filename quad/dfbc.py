@@ -99,13 +99,19 @@ class DFBC:
         self.params, self.gains = params, gains
         self.allocator = BoxAllocator(params.allocation, params.u_max)
 
+    def pd_acceleration(self, x, r):
+        """Step 1, the position loop: a_PD = K_x (p_ref − p) + K_v (v_ref − v) + a_ref (…, 3) [m/s²] — what
+        a_Q is added to (the NMPC teacher's labels are taken against it, ``quad.distill.nmpc_labels``)."""
+        k = self.gains
+        return k.k_x * (r[..., 0:3] - x[..., 0:3]) + k.k_v * (r[..., 3:6] - x[..., 3:6]) + r[..., 6:9]
+
     def wrench(self, x, r, a=None):
         """Desired collective thrust and body torques ν = [T; τ] (B, 4)."""
         par, k = self.params, self.gains
-        p, v, q, w = x[..., 0:3], x[..., 3:6], x[..., 6:10], x[..., 10:13]
-        p_r, v_r, a_r, j_r = r[..., 0:3], r[..., 3:6], r[..., 6:9], r[..., 9:12]
+        q, w = x[..., 6:10], x[..., 10:13]
+        j_r = r[..., 9:12]
         yaw, yaw_rate = r[..., 12], r[..., 13]
-        acc = k.k_x * (p_r - p) + k.k_v * (v_r - v) + a_r
+        acc = self.pd_acceleration(x, r)
         if a is not None:
             acc = acc + a
         g_vec = xp.const([0.0, 0.0, par.gravity], x)

@@ -254,14 +254,14 @@ def fly(ctrl: NGTCController, refs: torch.Tensor, x0: torch.Tensor, plant: QuadD
 def nmpc_labels(X: torch.Tensor, refs: torch.Tensor, params: QuadParams, trajs=None, U=None) -> torch.Tensor:
     """The NMPC teacher's a_Q labels (B, T, 3) [m/s²], float32, at the plant states ``X`` (B, T, 17).
 
-    a_Q = a_T(x, u) − a_PD(x, r): DFBC's position loop a_PD = k_x (p_r − p) + k_v (v_r − v) + a_r (the default
-    :class:`quad.dfbc.DFBCGains`, NGTC's) plus this a_Q
+    a_Q = a_T(x, u) − a_PD(x, r): DFBC's position loop a_PD = k_x (p_r − p) + k_v (v_r − v) + a_r (NGTC's DFBC,
+    :meth:`quad.dfbc.DFBC.pd_acceleration`) plus this a_Q
     asks for the specific force the NMPC's command u produces — a_T, the velocity change over one step of the
     drag-free nominal model (motor lag included) from x under u, gravity included. ``U`` (B, T, 4): the NMPC's
     commands if known (its own flight); else an NMPC (reset per row) is queried along each row of ``X``, whose
     trajectories ``trajs`` (B) it needs — the DAgger relabelling of a student's flight.
     """
-    from .dfbc import DFBCGains
+    from .dfbc import DFBC
     from .nmpc import NMPC
     B, T = X.shape[:2]
     X = X.to(torch.float64)
@@ -277,8 +277,7 @@ def nmpc_labels(X: torch.Tensor, refs: torch.Tensor, params: QuadParams, trajs=N
     x, u = X.reshape(B * T, -1), U.to(torch.float64).reshape(B * T, -1)
     with torch.no_grad():
         a_thrust = (model.step(x, u)[:, 3:6] - x[:, 3:6]) / params.dt
-    k, r = DFBCGains(), refs[:, :T].to(torch.float64).reshape(B * T, -1)
-    a_pd = k.k_x * (r[:, 0:3] - x[:, 0:3]) + k.k_v * (r[:, 3:6] - x[:, 3:6]) + r[:, 6:9]
+    a_pd = DFBC(params).pd_acceleration(x, refs[:, :T].to(torch.float64).reshape(B * T, -1))
     return torch.nan_to_num(a_thrust - a_pd).reshape(B, T, 3).float()
 
 
@@ -429,11 +428,11 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     clean_energy = (data.a ** 2).sum(-1).mean(-1)   # (N,) [m²/s⁴]: each reference's clean label energy
     del flights
     plant, f, tau = disturbed()
-    flights = [fly(teachers[0] if c is None else c, refs, x0, plant, f, tau)   # the NMPC slot: never chosen
-               for c in teachers]
+    flown = {k: fly(c, refs, x0, plant, f, tau) for k, c in enumerate(teachers) if c is not None}
+    flights = [flown.get(k, flown[0]) for k in range(len(teachers))]   # the NMPC's slot (never chosen): teacher 0's
     data.add(torch.stack([fl[0] for fl in flights])[choice_disturbed, rows],
              torch.stack([fl[1] for fl in flights])[choice_disturbed, rows], disturbed=True)
-    del flights
+    del flights, flown
     hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
     teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
                        "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
