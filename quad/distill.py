@@ -45,6 +45,12 @@ loops at 1.25 / 0.56 / 0.26 m (with drag in a_T: 1.44 / 0.71 / 0.38). It labels 
 in DAgger, the student's (the NMPC queried along the student's states); a disturbed flight of a reference it
 labels gets the best Q teacher's labels (the NMPC has no disturbance estimate: Table III's worst under forces).
 It may not be teacher 0, the margin's reference.
+With ``nmpc_dagger: false`` the NMPC labels its own flights only. Why: along a student's flight of a reference Q's
+features differ from those on the NMPC's flight only in the surprise (the reference window is state-independent),
+by 0.01–0.1 in the first 2 s on ``hor_loop_inf``, while the NMPC's labels along the two flights differ by
+1.3–16 m/s²: telling them apart needs an a_Q gain of 130–220 per unit of feature, where a γ = 3 student has 30
+(README, *what Q can see*). A Q teacher's relabelling has no such conflict: its labels are a function of the
+features.
 
 A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
 (``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
@@ -111,6 +117,8 @@ class DistillConfig:
     dagger_every: int = 300        # iterations between student flights relabelled by the teachers (0: never)
     dagger_cutoff_m: float = 0.0   # a relabelled flight's steps from the first one with position error above this
     #                                [m] carry no label (the loss skips them); 0: every step is labelled
+    nmpc_dagger: bool = True       # false: the NMPC does not relabel the student's clean flights (those rows carry no
+    #                                label); its labels depend on the state, Q sees only features (module docstring)
     validate_every: int = 100
     checkpoint_every: int = 100
     log_every: int = 10
@@ -477,7 +485,13 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     def student_round():
         s64 = student64()
         v, _, r, X = fly(s64, refs, x0, clean, states=True)
-        data.add(v, cut(relabel(v, choice, X), X), disturbed=False)
+        if cfg.nmpc_dagger or nmpc_index is None:
+            a = relabel(v, choice, X)
+        else:   # the NMPC's rows: no label (relabel would query it); the Q teachers' rows as usual
+            q_rows = choice != nmpc_index
+            a = torch.full(v.shape[:2] + (3,), math.nan)
+            a[q_rows] = relabel(v[q_rows], choice[q_rows])
+        data.add(v, cut(a, X), disturbed=False)
         plant, f, tau = disturbed()
         v, _, _, X = fly(s64, refs, x0, plant, f, tau, states=True)
         data.add(v, cut(relabel(v, choice_disturbed), X), disturbed=True)
@@ -500,7 +514,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
             r, kept = student_round()
             say(f"DAgger at iteration {iteration}: student RMSE feasible {float(r[~hard].mean()):.3f} m, "
                 f"infeasible {float(r[hard].mean()):.3f} m; {len(data)} sequences"
-                + (f" ({100 * kept:.0f} % of the new steps labelled)" if cfg.dagger_cutoff_m > 0 else ""))
+                + (f" ({100 * kept:.0f} % of the new steps labelled)" if cfg.dagger_cutoff_m > 0 or not cfg.nmpc_dagger else ""))
         seen.add(iteration)
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
         v, a = data.v[idx], data.a[idx]

@@ -430,6 +430,34 @@ def test_a_distillation_with_the_nmpc_teacher_labels_its_clean_flights_and_the_d
     assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
 
 
+def test_without_nmpc_dagger_the_nmpc_never_relabels_and_its_rows_of_a_student_flight_carry_no_label(tmp_path,
+                                                                                                     monkeypatch):
+    import re
+    import quad.distill as distill_module
+    from quad.distill import DistillConfig, distill
+    queried = []
+    real = distill_module.nmpc_labels
+
+    def spy(X, refs, params, trajs=None, U=None):
+        queried.append(U is None)   # U None: an NMPC queried along given states (the DAgger relabelling)
+        return real(X, refs, params, trajs, U)
+
+    monkeypatch.setattr(distill_module, "nmpc_labels", spy)
+    said = []
+    cfg = DistillConfig(teachers=["zero", "nmpc"], init_from="models/ngtc_apg.pt", references=4, validation=1,
+                        infeasible_fraction=1.0, margin=1.0, iterations=2, batch=4, dagger_every=1, validate_every=2,
+                        checkpoint_every=2, log_every=1, gamma=1.0, nmpc_dagger=False,
+                        checkpoint_dir=str(tmp_path / "run"))
+    trainer, history = distill(cfg, P, progress=False, say=said.append)
+    nmpc_rows = trainer.metadata["teachers"][1]["labels_infeasible"]
+    assert nmpc_rows >= 1 and queried == [False], queried   # its own flight's labels only
+    line = next(s for s in said if s.startswith("DAgger at iteration 1"))
+    # the round adds 4 clean and 4 disturbed rows; the NMPC's clean rows are the unlabelled ones
+    kept = float(re.search(r"\((\d+) % of the new steps labelled\)", line).group(1))
+    assert kept == round(100 * (8 - nmpc_rows) / 8), line
+    assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(1, 4), st.integers(2, 9), st.integers(0, 10 ** 6), st.sampled_from(["none", "label_scale"]),
        st.floats(0.1, 10.0))
