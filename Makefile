@@ -43,6 +43,7 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
+	$(PY) -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \

@@ -7,6 +7,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
     python -m quad.experiments eights --out results/eights/eights.json
     python -m quad.experiments mirror --out results/mirror/mirror.json
+    python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
 same disturbance (a constant 5 N force with 20 % per-step noise), from initial states perturbed
@@ -29,10 +30,13 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights",
-           "mirror_symmetry", "main"]
+           "mirror_symmetry", "nmpc_label_margin", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
+LABEL_SCALES = (1.0, 0.8, 0.7, 0.5, 0.0)  # the NMPC label replayed × these (0: DFBC alone)
+LABEL_BLENDS = (0.25, 0.5, 1.0)          # the label moved this far towards the student's a_Q on the same flight
+SURPRISE_FEATURES = 17                   # Q's first features: the scaled surprise; the rest: the reference window
 TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
 
 
@@ -364,6 +368,85 @@ def _eights_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def nmpc_label_margin(model: str = "models/ngtc.pt", trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"),
+                      window_s: float = 2.5) -> dict:
+    """How far a Q is from flying like the NMPC, and what it can see, per trajectory.
+
+    The NMPC's label (:func:`quad.distill.nmpc_labels` on its own flight) replayed as DFBC's feed-forward
+    (:func:`quad.feedforward.fly_feedforward`) × each of ``LABEL_SCALES``, and moved towards the Q's own a_Q on the
+    NMPC's features by each of ``LABEL_BLENDS`` (1: the Q's a_Q replayed): how precise a fit must be. Then the Q's
+    own flight against the NMPC's, over the first ``window_s`` seconds: the feature difference split into the
+    surprise and the reference window (state-independent: zero by construction), the difference of the NMPC's
+    labels along the two flights, and their ratio — the a_Q gain per unit of feature a Q would need to produce both,
+    against its bound output_scale × γ.
+    """
+    import torch
+    from .distill import _controller, fly as fly_batch, fly_nmpc, nmpc_labels
+    from .dynamics import QuadDynamics
+    from .feedforward import fly_feedforward
+    from .ngtc import checkpoint_wiring, load_q
+    from .params import QuadParams
+    from .train import _reference_tensor
+    from .trajectories import TRAJECTORIES
+    params = QuadParams()
+    ctrl = _controller(model, params)
+    q, meta = load_q(model)
+    bound = float(q.gamma) * float(checkpoint_wiring(meta)[0])
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    k = int(round(window_s / params.dt))
+    out = {"_settings": {"model": model, "window_s": window_s, "a_q_gain_bound": bound}}
+    for name in trajectories:
+        tr = TRAJECTORIES[name]
+        refs = _reference_tensor([tr], params).to(torch.float64)
+        x0 = torch.as_tensor(tr.initial_state(params))[None]
+        v_n, a_n, rmse_n = fly_nmpc([tr], refs, x0, plant, ctrl, params)
+        v_q, _, rmse_q, x_q = fly_batch(ctrl, refs, x0, plant, states=True)
+        with torch.no_grad():
+            a_q = ctrl.operator.rollout(v_n.double()).float()
+        a_nq = nmpc_labels(x_q, refs, params, [tr])   # the NMPC asked along the Q's own flight
+        a = a_n[0].double().numpy()
+        dv, da = (v_q - v_n)[0, :k], (a_nq - a_n)[0, :k]
+        row = {"nmpc_rmse": float(rmse_n), "q_rmse": float(rmse_q),
+               "replay": {f"{s:g}": fly_feedforward(tr, s * a, params)["rmse"] for s in LABEL_SCALES},
+               "towards_q": {f"{b:g}": fly_feedforward(tr, a + b * (a_q[0].double().numpy() - a), params)["rmse"]
+                             for b in LABEL_BLENDS},
+               "q_relative_error": float(torch.linalg.norm(a_q - a_n) / torch.linalg.norm(a_n)),
+               "q_relative_error_window": float(torch.linalg.norm(a_q[0, :k] - a_n[0, :k]) / torch.linalg.norm(a_n[0, :k])),
+               "feature_diff_surprise": float(torch.linalg.norm(dv[:, :SURPRISE_FEATURES])),
+               "feature_diff_reference": float(torch.linalg.norm(dv[:, SURPRISE_FEATURES:])),
+               "label_diff": float(torch.linalg.norm(da)),
+               "q_error_window_m": float(torch.linalg.norm(x_q[0, k, :3] - refs[0, k, :3]))}
+        row["gain_needed"] = row["label_diff"] / max(row["feature_diff_surprise"] + row["feature_diff_reference"], 1e-12)
+        out[name] = row
+    return out
+
+
+def _nmpc_labels_markdown(res: dict) -> str:
+    s = res["_settings"]
+    lines = [f"The NMPC's label replayed as DFBC's feed-forward, and {s['model']} against it; position RMSE [m], no "
+             "cutoff.", "",
+             "| trajectory | NMPC | Q | label ×" + " | label ×".join(f"{x:g}" for x in LABEL_SCALES)
+             + " | " + " | ".join(f"{b:g} towards Q" for b in LABEL_BLENDS) + " |",
+             "|---|---|---|" + "---|" * (len(LABEL_SCALES) + len(LABEL_BLENDS))]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        lines.append(f"| {name} | {v['nmpc_rmse']:.2f} | {v['q_rmse']:.2f} | "
+                     + " | ".join(f"{x:.2f}" for x in v["replay"].values()) + " | "
+                     + " | ".join(f"{x:.2f}" for x in v["towards_q"].values()) + " |")
+    lines += ["", f"Over the first {s['window_s']:g} s of the Q's own flight against the NMPC's (ℓ2 over the window): "
+              f"Q's feature difference (surprise / reference window), the NMPC labels' difference [m/s²], their "
+              f"ratio (the a_Q gain a Q would need for both; this Q's bound: {s['a_q_gain_bound']:g}), and the Q's "
+              "relative a_Q error on the NMPC's own features (window / whole flight):", ""]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        lines.append(f"- {name}: {v['feature_diff_surprise']:.3f} / {v['feature_diff_reference']:.3g}, "
+                     f"{v['label_diff']:.1f}, gain {v['gain_needed']:.0f}; error {v['q_relative_error_window']:.0%} / "
+                     f"{v['q_relative_error']:.0%} (position error at {s['window_s']:g} s: {v['q_error_window_m']:.2f} m)")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -386,6 +469,9 @@ def main(argv=None) -> int:
     mi = sub.add_parser("mirror", help="Table II trajectories and their mirror images: is a controller symmetric")
     mi.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
     mi.add_argument("--out", required=True)
+    nl = sub.add_parser("nmpc-labels", help="the NMPC's label as a feed-forward, and how close a Q is to it")
+    nl.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
+    nl.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
@@ -428,6 +514,17 @@ def main(argv=None) -> int:
             return 2
         out.write_text(json.dumps(res, indent=2))
         md = (_mirror_markdown if args.cmd == "mirror" else _eights_markdown)(res)
+        out.with_suffix(".md").write_text(md)
+        print(md, end="")
+        return 0
+    if args.cmd == "nmpc-labels":
+        try:
+            res = nmpc_label_margin(args.model)
+        except (ValueError, RENError) as exc:   # unusable checkpoint
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        out.write_text(json.dumps(res, indent=2))
+        md = _nmpc_labels_markdown(res)
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0

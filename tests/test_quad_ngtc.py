@@ -486,7 +486,28 @@ def test_the_mirror_experiment_finds_dfbc_symmetric_and_refuses_bad_controllers(
     assert len(err) == 2 and all(line.startswith("error:") for line in err) and not (tmp_path / "m.json").exists()
 
 
-@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights", "mirror"])
+def test_q_sees_a_flight_only_through_the_surprise_the_reference_window_features_are_the_same_for_any_q(tmp_path,
+                                                                                                      capsys):
+    """The premise of ``nmpc_dagger: false`` and of the nmpc-labels experiment: two different closed loops on one
+    reference give Q the same reference-window features, step for step, and differ in the surprise."""
+    from quad.distill import _controller, fly
+    from quad.experiments import SURPRISE_FEATURES, main as experiments_main
+    from quad.train import _reference_tensor
+    tr = TRAJECTORIES["hor_loop_inf"]
+    refs = _reference_tensor([tr], P).to(torch.float64)[:, :151]   # 1.5 s
+    x0 = torch.as_tensor(tr.initial_state(P))[None]
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    v_zero, _, _, x_zero = fly(_controller("zero", P), refs, x0, plant, states=True)
+    v_q, _, _, x_q = fly(_controller("models/ngtc.pt", P), refs, x0, plant, states=True)
+    assert torch.linalg.norm(x_q[0, -1, :3] - x_zero[0, -1, :3]) > 0.05          # the two flights differ
+    assert torch.equal(v_q[..., SURPRISE_FEATURES:], v_zero[..., SURPRISE_FEATURES:])
+    assert (v_q[..., :SURPRISE_FEATURES] - v_zero[..., :SURPRISE_FEATURES]).abs().max() > 1e-4
+    assert experiments_main(["nmpc-labels", "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path / "n.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "n.json").exists()
+
+
+@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights", "mirror", "nmpc-labels"])
 def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work(tmp_path, capsys, cmd):
     from quad.experiments import main as experiments_main
     blocker = tmp_path / "file"
