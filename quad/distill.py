@@ -78,6 +78,7 @@ __all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "nmpc_labe
            "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
+NMPC_ROWS = ("best", "infeasible")
 ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean", "label_scale_reference")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 MIRROR_PREFIX = "mirror:"         # "mirror:PATH": the mirror image of PATH's Q (quad.ngtc.mirror_operator)
@@ -117,6 +118,8 @@ class DistillConfig:
     dagger_every: int = 300        # iterations between student flights relabelled by the teachers (0: never)
     dagger_cutoff_m: float = 0.0   # a relabelled flight's steps from the first one with position error above this
     #                                [m] carry no label (the loss skips them); 0: every step is labelled
+    nmpc_rows: str = "best"        # the references the NMPC labels: "best" (where the teacher choice picks it) or
+    #                                "infeasible" (every one beyond the rotor limit, one consistent teacher there)
     nmpc_dagger: bool = True       # false: the NMPC does not relabel the student's clean flights (those rows carry no
     #                                label); its labels depend on the state, Q sees only features (module docstring)
     validate_every: int = 100
@@ -191,6 +194,10 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
             bad.append(f"apg ({exc})")
     if cfg.apg_weight > 0 and cfg.apg_references == "infeasible" and round(cfg.infeasible_fraction * cfg.references) < 1:
         bad.append("apg_references ('infeasible', but the draw has no reference beyond the rotor limit)")
+    if cfg.nmpc_rows not in NMPC_ROWS:
+        bad.append(f"nmpc_rows (one of {', '.join(NMPC_ROWS)})")
+    elif cfg.nmpc_rows != "best" and NMPC_TEACHER not in cfg.teachers:
+        bad.append(f"nmpc_rows ({cfg.nmpc_rows!r} needs {NMPC_TEACHER!r} among the teachers)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
@@ -426,6 +433,9 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                for c in teachers]
     rmse = torch.stack([fl[2] for fl in flights])
     choice = choose_teachers(rmse, cfg.margin)
+    hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
+    if nmpc_index is not None and cfg.nmpc_rows == "infeasible":
+        choice = torch.where(hard, nmpc_index, choice)
     # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
     choice_disturbed = choice if nmpc_index is None else choose_teachers(
         torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, rmse), cfg.margin)
@@ -441,7 +451,6 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     data.add(torch.stack([fl[0] for fl in flights])[choice_disturbed, rows],
              torch.stack([fl[1] for fl in flights])[choice_disturbed, rows], disturbed=True)
     del flights, flown
-    hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
     teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
                        "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
                        "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}

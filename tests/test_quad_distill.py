@@ -71,6 +71,9 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"teachers": ["models/ngtc_apg.pt", "nmpc", "nmpc"],
                                             "init_from": "models/ngtc_apg.pt"}, "may appear once"),
                                           ({"teachers": ["models/ngtc_apg.pt", "nmpc"]}, "is a teacher, not"),
+                                          ({"nmpc_rows": "all"}, "nmpc_rows"),
+                                          ({"nmpc_rows": "infeasible"}, "needs 'nmpc' among the teachers"),
+                                          ({"nmpc_dagger": "no"}, "nmpc_dagger"),
                                           ({"eight_heading": "north"}, "eight_heading"),
                                           ({"row_weighting": "max"}, "row_weighting"),
                                           ({"label_scale_floor": 0.0}, "label_scale_floor"),
@@ -430,8 +433,8 @@ def test_a_distillation_with_the_nmpc_teacher_labels_its_clean_flights_and_the_d
     assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
 
 
-def test_without_nmpc_dagger_the_nmpc_never_relabels_and_its_rows_of_a_student_flight_carry_no_label(tmp_path,
-                                                                                                     monkeypatch):
+def test_without_nmpc_dagger_the_nmpc_never_relabels_and_with_nmpc_rows_infeasible_it_labels_every_loop_beyond_the_limit(
+        tmp_path, monkeypatch):
     import re
     import quad.distill as distill_module
     from quad.distill import DistillConfig, distill
@@ -444,17 +447,20 @@ def test_without_nmpc_dagger_the_nmpc_never_relabels_and_its_rows_of_a_student_f
 
     monkeypatch.setattr(distill_module, "nmpc_labels", spy)
     said = []
+    # two feasible references, two beyond the rotor limit; margin 0.5: the NMPC would have to halve DFBC's RMSE
     cfg = DistillConfig(teachers=["zero", "nmpc"], init_from="models/ngtc_apg.pt", references=4, validation=1,
-                        infeasible_fraction=1.0, margin=1.0, iterations=2, batch=4, dagger_every=1, validate_every=2,
-                        checkpoint_every=2, log_every=1, gamma=1.0, nmpc_dagger=False,
+                        infeasible_fraction=0.5, margin=0.5, iterations=2, batch=4, dagger_every=1, validate_every=2,
+                        checkpoint_every=2, log_every=1, gamma=1.0, nmpc_dagger=False, nmpc_rows="infeasible",
                         checkpoint_dir=str(tmp_path / "run"))
     trainer, history = distill(cfg, P, progress=False, say=said.append)
-    nmpc_rows = trainer.metadata["teachers"][1]["labels_infeasible"]
-    assert nmpc_rows >= 1 and queried == [False], queried   # its own flight's labels only
+    zero, nmpc = trainer.metadata["teachers"]
+    assert nmpc["labels_infeasible"] == 2 and zero["labels_infeasible"] == 0   # every loop beyond the limit
+    assert nmpc["labels_feasible"] == 0 and zero["labels_feasible"] == 2
+    assert queried == [False], queried   # its own flight's labels only, never a relabelling
     line = next(s for s in said if s.startswith("DAgger at iteration 1"))
-    # the round adds 4 clean and 4 disturbed rows; the NMPC's clean rows are the unlabelled ones
+    # the round adds 4 clean and 4 disturbed rows; the NMPC's two clean rows are the unlabelled ones
     kept = float(re.search(r"\((\d+) % of the new steps labelled\)", line).group(1))
-    assert kept == round(100 * (8 - nmpc_rows) / 8), line
+    assert kept == 75, line
     assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
 
 
