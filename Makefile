@@ -28,7 +28,7 @@ comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
-# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~40 min on 2 cores.
+# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~55 min on 2 cores.
 reproduce: $(STAMP)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m verify.certify models/ngtc.pt --json results/ngtc_certificate.json > results/ngtc_certificate.txt,)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
@@ -44,6 +44,7 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
 	$(PY) -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
+	$(PY) -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \

@@ -8,6 +8,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments eights --out results/eights/eights.json
     python -m quad.experiments mirror --out results/mirror/mirror.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
+    python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
 same disturbance (a constant 5 N force with 20 % per-step noise), from initial states perturbed
@@ -30,7 +31,7 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights",
-           "mirror_symmetry", "nmpc_label_margin", "main"]
+           "mirror_symmetry", "nmpc_label_margin", "nmpc_fit", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -447,6 +448,93 @@ def _nmpc_labels_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def nmpc_fit(model: str = "models/ngtc.pt", config: str = "models/ngtc_config.json", iterations: int = 400,
+             every: int = 100, batch: int = 16, lr: float = 1e-3, seed: int = 0, log=None) -> dict:
+    """Fit ``model``'s Q (its class and wiring) to the NMPC's labels on the infeasible training loops of
+    ``config``'s draw alone (plain mean squared error, Adam), and fly Table II's three infeasible loops and the
+    feasible horizontal loop every ``every`` iterations. A question, not a recipe: with one consistent teacher
+    on the loops beyond the rotor limit, does a certified Q generalise to loops it never saw — and what does
+    it cost on a feasible one? The flights are from hover, 10 s, no cutoff (capped RMSE, :func:`quad.distill.fly`).
+    """
+    import time
+    import torch
+    from .distill import _controller, fly as fly_batch, fly_nmpc, load_distill_config
+    from .dynamics import QuadDynamics
+    from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
+    from .params import QuadParams
+    from .train import _draw_references, _reference_tensor, beyond_rotor_limit, warm_start
+    from .trajectories import TRAJECTORIES
+    from dataclasses import replace
+    params = QuadParams()
+    torch.manual_seed(seed)
+    cfg = load_distill_config(json.loads(Path(config).read_text()), config)
+    q0, meta = load_q(model)
+    scale, _, symmetric = checkpoint_wiring(meta)
+    cfg = replace(cfg, init_from=model, gamma=float(q0.gamma), output_scale=scale, symmetric=symmetric)
+    trajs = _draw_references(cfg.train_config(), params, cfg.references, offset=0)
+    trajs = [t for t, h in zip(trajs, beyond_rotor_limit(trajs, params)) if h]
+    if not trajs:
+        raise ValueError(f"{config}: its draw has no reference beyond the rotor limit")
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    start = _controller(model, params)
+    t0 = time.perf_counter()
+
+    def nmpc_data(ts):
+        refs = _reference_tensor(ts, params).to(torch.float64)
+        x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in ts]))
+        v, a, rmse = fly_nmpc(ts, refs, x0, plant, start, params)
+        return refs, x0, v, a, rmse
+
+    _, _, v, a, rmse = nmpc_data(trajs)
+    tests = {name: nmpc_data([TRAJECTORIES[name]]) for name in ("hor_loop_inf", "ver_loop_inf", "lemniscate_inf", "hor_loop")}
+    q = warm_start(cfg)
+    ctrl = NGTCController(q, params, scale, symmetric=symmetric)
+    opt = torch.optim.Adam(q.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    rel = lambda pred, label: float(torch.linalg.norm(pred - label) / torch.linalg.norm(label))
+    rows = []
+    for it in range(iterations + 1):
+        if it % every == 0 or it == iterations:
+            q64 = make_q(0, q.gamma, torch.float64)
+            q64.load_state_dict({k: w.double() for k, w in q.state_dict().items()})
+            c64 = NGTCController(q64, params, scale, symmetric=symmetric)
+            with torch.no_grad():
+                row = {"iteration": it, "train_relative_error": rel(ctrl.operator.rollout(v), a),
+                       "flights": {n: {"rmse": float(fly_batch(c64, refs, x0, plant)[2][0]),
+                                       "relative_error": rel(ctrl.operator.rollout(tv), ta)}
+                                   for n, (refs, x0, tv, ta, _) in tests.items()}}
+            rows.append(row)
+            if log:
+                log(f"iteration {it}: " + ", ".join(f"{n} {f['rmse']:.2f} m" for n, f in row["flights"].items())
+                    + f" ({time.perf_counter() - t0:.0f} s)")
+        if it == iterations:
+            break
+        idx = torch.randint(len(trajs), (batch,), generator=g)
+        opt.zero_grad()
+        ((ctrl.operator.rollout(v[idx]) - a[idx]) ** 2).sum(-1).mean().backward()
+        torch.nn.utils.clip_grad_norm_(q.parameters(), cfg.grad_clip)
+        opt.step()
+    return {"_settings": {"model": model, "config": config, "loops": len(trajs), "iterations": iterations,
+                          "batch": batch, "lr": lr, "nmpc_rmse_training_loops": float(rmse.mean()),
+                          "nmpc_rmse": {n: float(t[4][0]) for n, t in tests.items()}, "wall_s": time.perf_counter() - t0},
+            "checkpoints": rows}
+
+
+def _nmpc_fit_markdown(res: dict) -> str:
+    s = res["_settings"]
+    names = list(res["checkpoints"][0]["flights"])
+    lines = [f"{s['model']}'s Q fitted to the NMPC's labels on the {s['loops']} infeasible training loops of "
+             f"{s['config']}'s draw alone (plain MSE, batch {s['batch']}, lr {s['lr']:g}); position RMSE [m] from "
+             "hover, 10 s, no cutoff; in brackets the relative a_Q error on the NMPC's own flight.", "",
+             "| iteration | training loops (rel. error) | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names),
+             "| NMPC | " + f"{s['nmpc_rmse_training_loops']:.2f} m mean | "
+             + " | ".join(f"{s['nmpc_rmse'][n]:.2f}" for n in names) + " |"]
+    for r in res["checkpoints"]:
+        lines.append(f"| {r['iteration']} | {r['train_relative_error']:.2f} | "
+                     + " | ".join(f"{r['flights'][n]['rmse']:.2f} ({r['flights'][n]['relative_error']:.2f})" for n in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -472,6 +560,11 @@ def main(argv=None) -> int:
     nl = sub.add_parser("nmpc-labels", help="the NMPC's label as a feed-forward, and how close a Q is to it")
     nl.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     nl.add_argument("--out", required=True)
+    nf = sub.add_parser("nmpc-fit", help="a Q fitted to the NMPC's labels on the infeasible training loops alone")
+    nf.add_argument("--model", default="models/ngtc.pt", help="the Q to start from (default models/ngtc.pt)")
+    nf.add_argument("--config", default="models/ngtc_config.json", help="the distillation config whose draw to use")
+    nf.add_argument("--iterations", type=int, default=400)
+    nf.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
@@ -482,7 +575,7 @@ def main(argv=None) -> int:
     if args.cmd == "eights" and (not 1 <= args.count <= 1000 or not [c for c in args.controllers.split(",") if c]):
         print("error: --count must be in [1, 1000] and --controllers must name at least one controller", file=sys.stderr)
         return 2
-    if args.cmd == "feedforward-bound" and not 0 <= args.iterations <= 10_000:
+    if args.cmd in ("feedforward-bound", "nmpc-fit") and not 0 <= args.iterations <= 10_000:
         print("error: --iterations must be in [0, 10000]", file=sys.stderr)
         return 2
     out = Path(args.out)
@@ -517,14 +610,15 @@ def main(argv=None) -> int:
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0
-    if args.cmd == "nmpc-labels":
+    if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:
-            res = nmpc_label_margin(args.model)
-        except (ValueError, RENError) as exc:   # unusable checkpoint
+            res = (nmpc_label_margin(args.model) if args.cmd == "nmpc-labels" else
+                   nmpc_fit(args.model, args.config, args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True)))
+        except (ValueError, RENError, OSError) as exc:   # unusable checkpoint or config
             print(f"error: {exc}", file=sys.stderr)
             return 2
         out.write_text(json.dumps(res, indent=2))
-        md = _nmpc_labels_markdown(res)
+        md = (_nmpc_labels_markdown if args.cmd == "nmpc-labels" else _nmpc_fit_markdown)(res)
         out.with_suffix(".md").write_text(md)
         print(md, end="")
         return 0

@@ -503,11 +503,21 @@ def test_q_sees_a_flight_only_through_the_surprise_the_reference_window_features
     assert torch.equal(v_q[..., SURPRISE_FEATURES:], v_zero[..., SURPRISE_FEATURES:])
     assert (v_q[..., :SURPRISE_FEATURES] - v_zero[..., :SURPRISE_FEATURES]).abs().max() > 1e-4
     assert experiments_main(["nmpc-labels", "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path / "n.json")]) == 2
+    # nmpc-fit: an unusable model, a missing, unparsable or invalid config, a draw without infeasible loops
+    (tmp_path / "junk.json").write_text("{")
+    (tmp_path / "bad.json").write_text('{"method": "distill"}')
+    feasible = json.loads(Path("models/ngtc_config.json").read_text()) | {"infeasible_fraction": 0.0}
+    (tmp_path / "feasible.json").write_text(json.dumps(feasible))
+    for extra in (["--model", str(tmp_path / "none.pt")], ["--config", str(tmp_path / "missing.json")],
+                  ["--config", str(tmp_path / "junk.json")], ["--config", str(tmp_path / "bad.json")],
+                  ["--config", str(tmp_path / "feasible.json")], ["--iterations", "-1"]):
+        assert experiments_main(["nmpc-fit", *extra, "--out", str(tmp_path / "n.json")]) == 2, extra
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "n.json").exists()
+    assert len(err) == 7 and all(line.startswith("error:") for line in err) and not (tmp_path / "n.json").exists()
 
 
-@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights", "mirror", "nmpc-labels"])
+@pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights", "mirror", "nmpc-labels",
+                                 "nmpc-fit"])
 def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work(tmp_path, capsys, cmd):
     from quad.experiments import main as experiments_main
     blocker = tmp_path / "file"
