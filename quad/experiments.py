@@ -467,8 +467,8 @@ def nmpc_fit(model: str = "models/ngtc.pt", config: str = "models/ngtc_config.js
     from dataclasses import replace
     params = QuadParams()
     torch.manual_seed(seed)
+    q0, meta = load_q(model)   # before the config, whose check loads every teacher
     cfg = load_distill_config(json.loads(Path(config).read_text()), config)
-    q0, meta = load_q(model)
     scale, _, symmetric = checkpoint_wiring(meta)
     cfg = replace(cfg, init_from=model, gamma=float(q0.gamma), output_scale=scale, symmetric=symmetric)
     trajs = _draw_references(cfg.train_config(), params, cfg.references, offset=0)
@@ -535,6 +535,15 @@ def _nmpc_fit_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _write_results(out: Path, res: dict, markdown) -> int:
+    """Write ``res`` as JSON to ``out`` and ``markdown(res)`` beside it (.md), print the markdown; exit code 0."""
+    out.write_text(json.dumps(res, indent=2))
+    md = markdown(res)
+    out.with_suffix(".md").write_text(md)
+    print(md, end="")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -593,11 +602,7 @@ def main(argv=None) -> int:
         return 2
     if args.cmd == "inner-copy":
         res = inner_copy()
-        out.write_text(json.dumps(res, indent=2))
-        md = _inner_copy_markdown(res)
-        out.with_suffix(".md").write_text(md)
-        print(md, end="")
-        return 0
+        return _write_results(out, res, _inner_copy_markdown)
     if args.cmd in ("mirror", "eights"):   # experiments over named controllers
         specs = tuple(c for c in args.controllers.split(",") if c)
         try:
@@ -605,11 +610,7 @@ def main(argv=None) -> int:
         except (ValueError, RENError) as exc:   # unknown controller, unusable checkpoint
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        out.write_text(json.dumps(res, indent=2))
-        md = (_mirror_markdown if args.cmd == "mirror" else _eights_markdown)(res)
-        out.with_suffix(".md").write_text(md)
-        print(md, end="")
-        return 0
+        return _write_results(out, res, (_mirror_markdown if args.cmd == "mirror" else _eights_markdown))
     if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:
             res = (nmpc_label_margin(args.model) if args.cmd == "nmpc-labels" else
@@ -617,18 +618,10 @@ def main(argv=None) -> int:
         except (ValueError, RENError, OSError) as exc:   # unusable checkpoint or config
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        out.write_text(json.dumps(res, indent=2))
-        md = (_nmpc_labels_markdown if args.cmd == "nmpc-labels" else _nmpc_fit_markdown)(res)
-        out.with_suffix(".md").write_text(md)
-        print(md, end="")
-        return 0
+        return _write_results(out, res, (_nmpc_labels_markdown if args.cmd == "nmpc-labels" else _nmpc_fit_markdown))
     if args.cmd == "feedforward-bound":
         res = feedforward_bound(iterations=args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True))
-        out.write_text(json.dumps(res, indent=2))
-        md = _feedforward_markdown(res)
-        out.with_suffix(".md").write_text(md)
-        print(md, end="")
-        return 0
+        return _write_results(out, res, _feedforward_markdown)
     if args.cmd == "prior":
         res = learning_with_prior(args.iterations)
         out.write_text(json.dumps(res, indent=2))
