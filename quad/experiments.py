@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import sys
+from typing import Optional
 from pathlib import Path
 
 import numpy as np
@@ -448,8 +449,22 @@ def _nmpc_labels_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def save_q_checkpoint(ctrl, cfg, path: Path, iteration: int, source: str) -> Path:
+    """Write ``ctrl``'s Q (a :class:`quad.ngtc.NGTCController`) in the trainer's checkpoint format, with ``cfg``
+    (a :class:`quad.distill.DistillConfig`) and the output scale as metadata, so that ``verify.certify`` reads it,
+    :func:`quad.ngtc.load_q` gives back its class and wiring, and a config can start from it with ``init_from``."""
+    from dataclasses import asdict
+    from youla import TrainConfig, Trainer
+    saver = Trainer(ctrl.q_operator, None, TrainConfig(progress=False),
+                    metadata={"config": asdict(cfg), "output_scale": float(ctrl.q_operator.output_scale),
+                              "source": source})
+    saver.iteration = iteration
+    return saver.save(Path(path), write_history=False)
+
+
 def nmpc_fit(model: str = "models/ngtc.pt", config: str = "models/ngtc_config.json", iterations: int = 400,
-             every: int = 100, batch: int = 16, lr: float = 1e-3, seed: int = 0, log=None) -> dict:
+             every: int = 100, batch: int = 16, lr: float = 1e-3, seed: int = 0, log=None,
+             save_dir: Optional[str] = None) -> dict:
     """Fit ``model``'s Q (its class and wiring) to the NMPC's labels on the infeasible training loops of
     ``config``'s draw alone (plain mean squared error, Adam), and fly Table II's three infeasible loops and the
     feasible horizontal loop every ``every`` iterations. A question, not a recipe: with one consistent teacher
@@ -504,6 +519,8 @@ def nmpc_fit(model: str = "models/ngtc.pt", config: str = "models/ngtc_config.js
                                        "relative_error": rel(ctrl.operator.rollout(tv), ta)}
                                    for n, (refs, x0, tv, ta, _) in tests.items()}}
             rows.append(row)
+            if save_dir is not None:
+                save_q_checkpoint(ctrl, cfg, Path(save_dir) / f"it{it}.pt", it, source=f"nmpc-fit of {model}")
             if log:
                 log(f"iteration {it}: " + ", ".join(f"{n} {f['rmse']:.2f} m" for n, f in row["flights"].items())
                     + f" ({time.perf_counter() - t0:.0f} s)")
@@ -574,6 +591,7 @@ def main(argv=None) -> int:
     nf.add_argument("--config", default="models/ngtc_config.json", help="the distillation config whose draw to use")
     nf.add_argument("--iterations", type=int, default=400)
     nf.add_argument("--out", required=True)
+    nf.add_argument("--save-dir", default=None, help="write the Q of every flown checkpoint here as it<N>.pt")
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
@@ -600,6 +618,15 @@ def main(argv=None) -> int:
     except OSError as exc:
         print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
+    if getattr(args, "save_dir", None) is not None:
+        try:
+            Path(args.save_dir).mkdir(parents=True, exist_ok=True)
+            probe = Path(args.save_dir) / ".write-probe"
+            probe.touch()
+            probe.unlink()
+        except OSError as exc:
+            print(f"error: cannot write --save-dir {args.save_dir}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
     if args.cmd == "inner-copy":
         res = inner_copy()
         return _write_results(out, res, _inner_copy_markdown)
@@ -614,7 +641,8 @@ def main(argv=None) -> int:
     if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:
             res = (nmpc_label_margin(args.model) if args.cmd == "nmpc-labels" else
-                   nmpc_fit(args.model, args.config, args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True)))
+                   nmpc_fit(args.model, args.config, args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True),
+                            save_dir=args.save_dir))
         except (ValueError, RENError, OSError) as exc:   # unusable checkpoint or config
             print(f"error: {exc}", file=sys.stderr)
             return 2

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from quad import DFBC, TRAJECTORIES, QuadDynamics, QuadParams
-from quad.ngtc import FEATURE_DIM, DeployedNGTC, NGTCController, make_q, reference_features
+from quad.ngtc import FEATURE_DIM, DeployedNGTC, NGTCController, load_q, make_q, reference_features
 
 P = QuadParams()
 ROOT = Path(__file__).resolve().parents[1]
@@ -510,10 +510,11 @@ def test_q_sees_a_flight_only_through_the_surprise_the_reference_window_features
     (tmp_path / "feasible.json").write_text(json.dumps(feasible))
     for extra in (["--model", str(tmp_path / "none.pt")], ["--config", str(tmp_path / "missing.json")],
                   ["--config", str(tmp_path / "junk.json")], ["--config", str(tmp_path / "bad.json")],
-                  ["--config", str(tmp_path / "feasible.json")], ["--iterations", "-1"]):
+                  ["--config", str(tmp_path / "feasible.json")], ["--iterations", "-1"],
+                  ["--save-dir", str(tmp_path / "junk.json" / "sub")]):   # below a file
         assert experiments_main(["nmpc-fit", *extra, "--out", str(tmp_path / "n.json")]) == 2, extra
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 7 and all(line.startswith("error:") for line in err) and not (tmp_path / "n.json").exists()
+    assert len(err) == 8 and all(line.startswith("error:") for line in err) and not (tmp_path / "n.json").exists()
 
 
 @pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights", "mirror", "nmpc-labels",
@@ -527,3 +528,32 @@ def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work
     assert experiments_main([cmd, "--out", "/proc/ngtc-test.json"]) == 2             # refused even to root
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("error: cannot write --out") for line in err)
+
+
+def test_a_q_saved_by_nmpc_fit_loads_with_its_wiring_starts_a_distillation_where_it_was_and_certifies(tmp_path):
+    # the saved file is the curriculum's hand-over: a config's init_from must get back the same a_Q, not the
+    # plain wiring of a symmetric Q or another output scale
+    import copy
+    from quad.distill import DistillConfig
+    from quad.experiments import save_q_checkpoint
+    from quad.ngtc import checkpoint_wiring
+    from quad.train import warm_start
+    from verify.certify import main as certify_main
+    q, meta = load_q("models/ngtc.pt")
+    scale, _, symmetric = checkpoint_wiring(meta)
+    assert symmetric and scale == 10.0
+    moved = copy.deepcopy(q)
+    with torch.no_grad():   # not the shipped Q: a file that saved the original would pass as well
+        next(moved.parameters()).add_(0.01)
+    cfg = DistillConfig(teachers=["zero"], init_from="models/ngtc.pt", gamma=float(q.gamma), output_scale=scale,
+                        symmetric=True)
+    path = save_q_checkpoint(NGTCController(moved, P, scale, symmetric=True), cfg, tmp_path / "it7.pt", 7, "test")
+    back, back_meta = load_q(str(path))
+    assert checkpoint_wiring(back_meta) == (scale, False, True)
+    assert all(torch.equal(back.state_dict()[k], w) for k, w in moved.state_dict().items())
+    started = warm_start(DistillConfig(teachers=["zero"], init_from=str(path), gamma=float(q.gamma),
+                                       output_scale=scale, symmetric=True))
+    assert all(torch.allclose(started.state_dict()[k].double(), w.double()) for k, w in moved.state_dict().items())
+    with pytest.raises(ValueError, match="symmetric"):   # a plain-wired run refuses it, as it refuses V
+        warm_start(DistillConfig(teachers=["zero"], init_from=str(path), gamma=float(q.gamma), output_scale=scale))
+    assert certify_main([str(path)]) == 0
