@@ -120,6 +120,9 @@ class DistillConfig:
     #                                [m] carry no label (the loss skips them); 0: every step is labelled
     nmpc_rows: str = "best"        # the references the NMPC labels: "best" (where the teacher choice picks it) or
     #                                "infeasible" (every one beyond the rotor limit, one consistent teacher there)
+    infeasible_teacher: str = ""   # one of ``teachers`` that labels every training reference beyond the rotor limit,
+    #                                clean and disturbed flights, whatever the choice ("": the choice decides); for
+    #                                "nmpc" it is ``nmpc_rows: "infeasible"`` (the NMPC labels clean flights only)
     nmpc_dagger: bool = True       # false: the NMPC does not relabel the student's clean flights (those rows carry no
     #                                label); its labels depend on the state, Q sees only features (module docstring)
     validate_every: int = 100
@@ -198,6 +201,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append(f"nmpc_rows (one of {', '.join(NMPC_ROWS)})")
     elif cfg.nmpc_rows != "best" and NMPC_TEACHER not in cfg.teachers:
         bad.append(f"nmpc_rows ({cfg.nmpc_rows!r} needs {NMPC_TEACHER!r} among the teachers)")
+    if cfg.infeasible_teacher and cfg.infeasible_teacher not in cfg.teachers:
+        bad.append(f"infeasible_teacher ({cfg.infeasible_teacher!r} is not among the teachers)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
@@ -434,11 +439,14 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     rmse = torch.stack([fl[2] for fl in flights])
     choice = choose_teachers(rmse, cfg.margin)
     hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
-    if nmpc_index is not None and cfg.nmpc_rows == "infeasible":
-        choice = torch.where(hard, nmpc_index, choice)
+    forced = cfg.infeasible_teacher or (NMPC_TEACHER if cfg.nmpc_rows == "infeasible" else "")
+    if forced:   # one consistent teacher beyond the rotor limit, instead of the per-reference choice
+        choice = torch.where(hard, cfg.teachers.index(forced), choice)
     # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
     choice_disturbed = choice if nmpc_index is None else choose_teachers(
         torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, rmse), cfg.margin)
+    if forced and forced != NMPC_TEACHER:
+        choice_disturbed = torch.where(hard, cfg.teachers.index(forced), choice_disturbed)
     rows = torch.arange(len(train_trajs))
     data = _Data(len(train_trajs))
     data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],

@@ -74,6 +74,7 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"nmpc_rows": "all"}, "nmpc_rows"),
                                           ({"nmpc_rows": "infeasible"}, "needs 'nmpc' among the teachers"),
                                           ({"nmpc_dagger": "no"}, "nmpc_dagger"),
+                                          ({"infeasible_teacher": "zero"}, "is not among the teachers"),
                                           ({"eight_heading": "north"}, "eight_heading"),
                                           ({"row_weighting": "max"}, "row_weighting"),
                                           ({"label_scale_floor": 0.0}, "label_scale_floor"),
@@ -505,3 +506,33 @@ def test_a_dagger_cutoff_leaves_the_lost_part_of_a_relabelled_flight_without_lab
     assert int(re.search(r"\((\d+) % of the new steps labelled\)", line).group(1)) < 10, line
     with pytest.raises(ValueError, match="dagger_cutoff_m"):
         load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt"], "dagger_cutoff_m": -1.0})
+
+
+def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_clean_and_disturbed(tmp_path, monkeypatch):
+    # teacher 0 wins every reference by the choice (margin 0.01: another would have to fly 100× better); the
+    # forced teacher (zero: its labels are exactly 0) takes every loop beyond the limit, on both flights, and
+    # no feasible one
+    import quad.distill as distill_module
+    from quad.distill import DistillConfig, distill
+    from quad.train import _draw_references, beyond_rotor_limit
+    added = []
+    real_add = distill_module._Data.add
+
+    def spy(self, v, a, disturbed):
+        added.append((a.clone(), disturbed))
+        return real_add(self, v, a, disturbed)
+
+    monkeypatch.setattr(distill_module._Data, "add", spy)
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt", "zero"], init_from="models/ngtc_apg.pt", references=4,
+                        validation=1, infeasible_fraction=0.5, margin=0.01, iterations=1, batch=2, dagger_every=0,
+                        validate_every=1, checkpoint_every=1, log_every=1, gamma=1.0, infeasible_teacher="zero",
+                        checkpoint_dir=str(tmp_path / "run"))
+    trainer, _ = distill(cfg, P, progress=False, say=lambda s: None)
+    apg, zero = trainer.metadata["teachers"]
+    assert (zero["labels_infeasible"], zero["labels_feasible"]) == (2, 0)
+    assert (apg["labels_infeasible"], apg["labels_feasible"]) == (0, 2)
+    hard = torch.tensor(beyond_rotor_limit(_draw_references(cfg.train_config(), P, 4, offset=0), P))
+    assert [d for _, d in added] == [False, True] and int(hard.sum()) == 2
+    for a, _ in added:   # clean, then disturbed: zero labels exactly on the loops beyond the limit
+        per_row = a.abs().amax(dim=(1, 2))
+        assert torch.all(per_row[hard] == 0) and torch.all(per_row[~hard] > 0), per_row
