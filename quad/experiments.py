@@ -38,6 +38,7 @@ INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
 LABEL_SCALES = (1.0, 0.8, 0.7, 0.5, 0.0)  # the NMPC label replayed × these (0: DFBC alone)
 LABEL_BLENDS = (0.25, 0.5, 1.0)          # the label moved this far towards the student's a_Q on the same flight
+TWIN_BLENDS = (0.0, 0.5, 1.0)            # the same, for the gain to a feasible twin (0: the label, 1: the Q itself)
 SURPRISE_FEATURES = 17                   # Q's first features: the scaled surprise; the rest: the reference window
 TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
 
@@ -419,6 +420,18 @@ def nmpc_label_margin(model: str = "models/ngtc.pt", trajectories=("hor_loop_inf
                "label_diff": float(torch.linalg.norm(da)),
                "q_error_window_m": float(torch.linalg.norm(x_q[0, k, :3] - refs[0, k, :3]))}
         row["gain_needed"] = row["label_diff"] / max(row["feature_diff_surprise"] + row["feature_diff_reference"], 1e-12)
+        twin = name.removesuffix("_inf")
+        if twin != name and twin in TRAJECTORIES:   # the feasible twin, flown by the Q: what carrying both would take
+            tt = TRAJECTORIES[twin]
+            v_f, a_f, rmse_f = fly_batch(ctrl, _reference_tensor([tt], params).to(torch.float64),
+                                         torch.as_tensor(tt.initial_state(params))[None], plant)[:3]
+            gains = {}
+            for b in TWIN_BLENDS:
+                target = a_n + b * (a_q - a_n)
+                gains[f"{b:g}"] = {f"{w:g}": float(torch.linalg.norm((target - a_f)[0, :n])
+                                                  / torch.linalg.norm((v_n - v_f)[0, :n]))
+                                   for w, n in ((window_s, k), (tr.duration, a_f.shape[1]))}
+            row["twin"] = {"trajectory": twin, "q_rmse": float(rmse_f), "gain_needed": gains}
         out[name] = row
     return out
 
@@ -446,6 +459,15 @@ def _nmpc_labels_markdown(res: dict) -> str:
         lines.append(f"- {name}: {v['feature_diff_surprise']:.3f} / {v['feature_diff_reference']:.3g}, "
                      f"{v['label_diff']:.1f}, gain {v['gain_needed']:.0f}; error {v['q_relative_error_window']:.0%} / "
                      f"{v['q_relative_error']:.0%} (position error at {s['window_s']:g} s: {v['q_error_window_m']:.2f} m)")
+    twins = {n: v["twin"] for n, v in res.items() if not n.startswith("_") and "twin" in v}
+    if twins:
+        lines += ["", "Carrying an infeasible loop and its feasible twin in one Q: the a_Q gain between the Q's own "
+                  "flight of the twin and the label moved that far towards the Q on the NMPC's flight (1: the Q itself, "
+                  f"which its certificate bounds by {s['a_q_gain_bound']:g}), ℓ2 over the first "
+                  f"{s['window_s']:g} s / the whole flight:", ""]
+        for name, t in twins.items():
+            lines.append(f"- {name} / {t['trajectory']} (Q flies the twin at {t['q_rmse']:.3f} m): " + ", ".join(
+                f"{b} towards Q {'/'.join(f'{x:.1f}' for x in g.values())}" for b, g in t["gain_needed"].items()))
     return "\n".join(lines) + "\n"
 
 

@@ -112,6 +112,8 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
             cfg["teachers"] = [t if not t.startswith("runs/") else "models/ngtc_apg.pt" for t in cfg["teachers"]]
             if cfg.get("init_from", "").startswith("runs/"):
                 cfg["init_from"] = "models/ngtc_apg.pt"
+            if cfg.get("infeasible_teacher", "").startswith("runs/"):
+                cfg["infeasible_teacher"] = "models/ngtc_apg.pt"
             load_distill_config(cfg, str(path))
             continue
         assert cfg["init_from"].startswith("runs/")
