@@ -16,8 +16,9 @@ $(STAMP): pyproject.toml constraints.txt
 demo: $(STAMP)
 	$(PY) -m examples.demo
 
+# workers (pytest-xdist): a dozen single-threaded distillation tests of ~30 s each dominate the suite
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest -n auto --maxprocesses=4 --dist worksteal tests
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_ren.py
