@@ -440,13 +440,14 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     choice = choose_teachers(rmse, cfg.margin)
     hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
     forced = cfg.infeasible_teacher or (NMPC_TEACHER if cfg.nmpc_rows == "infeasible" else "")
+    forced_index = cfg.teachers.index(forced) if forced else None
     if forced:   # one consistent teacher beyond the rotor limit, instead of the per-reference choice
-        choice = torch.where(hard, cfg.teachers.index(forced), choice)
+        choice = torch.where(hard, forced_index, choice)
     # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
     choice_disturbed = choice if nmpc_index is None else choose_teachers(
         torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, rmse), cfg.margin)
-    if forced and forced != NMPC_TEACHER:
-        choice_disturbed = torch.where(hard, cfg.teachers.index(forced), choice_disturbed)
+    if forced and forced_index != nmpc_index:   # a Q teacher forced there labels the disturbed flights too
+        choice_disturbed = torch.where(hard, forced_index, choice_disturbed)
     rows = torch.arange(len(train_trajs))
     data = _Data(len(train_trajs))
     data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
