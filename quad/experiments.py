@@ -9,6 +9,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments mirror --out results/mirror/mirror.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
     python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
+    python -m quad.experiments training-fit --config C --teacher T --models A,B --out results/training_fit/training_fit.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
 same disturbance (a constant 5 N force with 20 % per-step noise), from initial states perturbed
@@ -32,7 +33,7 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights",
-           "mirror_symmetry", "nmpc_label_margin", "nmpc_fit", "main"]
+           "mirror_symmetry", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -41,6 +42,7 @@ LABEL_BLENDS = (0.25, 0.5, 1.0)          # the label moved this far towards the 
 TWIN_BLENDS = (0.0, 0.5, 1.0)            # the same, for the gain to a feasible twin (0: the label, 1: the Q itself)
 SURPRISE_FEATURES = 17                   # Q's first features: the scaled surprise; the rest: the reference window
 TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
+FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
 def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, seconds: float = 5.0, seed: int = 0,
@@ -574,6 +576,97 @@ def _nmpc_fit_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def loop_group(traj) -> str:
+    """``"<plane> <kind>"`` of a loop from its description: plane horizontal / vertical / tilted (the tilt of
+    :func:`quad.trajectories.random_loop`, or Table II's "horizontal" / "vertical"), kind circle / eight
+    (Table II's Gerono lemniscates lie in the horizontal plane: horizontal eights); ``"other"`` for anything else
+    (a Lissajous curve, the figure circles)."""
+    import re
+    d = traj.description
+    kind = "eight" if ("figure-eight" in d or "lemniscate" in d) else "circle" if "circle" in d else None
+    tilt = re.search(r"plane tilt (\d+)°", d)
+    if tilt:
+        plane = {0: "horizontal", 90: "vertical"}.get(int(tilt.group(1)), "tilted")
+    elif d.startswith(("horizontal", "Gerono lemniscate")):
+        plane = "horizontal"
+    elif d.startswith("vertical"):
+        plane = "vertical"
+    else:
+        plane = None
+    return f"{plane} {kind}" if plane and kind else "other"
+
+
+def training_fit(config: str, teacher: str, models, window_s: float = FIT_WINDOW_S) -> dict:
+    """How well do ``models`` (Q checkpoints, ``"zero"``, ``"mirror:PATH"``) carry ``teacher``'s flights of the
+    references beyond the rotor limit in ``config``'s training draw (a :mod:`quad.distill` config), beside
+    Table II's three infeasible loops (never trained on)? Per loop group (:func:`loop_group`) and per Table II
+    loop: the mean position RMSE [m] of each closed loop (clean plant, from hover, 10 s, capped as in
+    :func:`quad.distill.fly`) and each model's relative a_Q error ‖a_model − a_teacher‖ / ‖a_teacher‖ over the
+    first ``window_s`` s of the teacher's own flight. The question it answers: does a student that loses a loop it
+    was taught lose it on the training references already (the fit) or only on new ones (generalisation)?
+    ``teacher`` may be ``"nmpc"`` (its labels: :func:`quad.distill.nmpc_labels`, features as the first model's
+    wiring sees the NMPC's flight).
+    """
+    import time
+    import torch
+    from .distill import NMPC_TEACHER, _controller, fly as fly_batch, fly_nmpc, load_distill_config
+    from .dynamics import QuadDynamics
+    from .params import QuadParams
+    from .train import _draw_references, _reference_tensor, beyond_rotor_limit
+    from .trajectories import TRAJECTORIES
+    models = list(models)
+    if not models:
+        raise ValueError("training-fit needs at least one model")
+    params = QuadParams()
+    cfg = load_distill_config(json.loads(Path(config).read_text()), config)
+    drawn = _draw_references(cfg.train_config(), params, cfg.references, offset=0)
+    trajs = [t for t, h in zip(drawn, beyond_rotor_limit(drawn, params)) if h]
+    if not trajs:
+        raise ValueError(f"{config}: its draw has no reference beyond the rotor limit")
+    table = ("hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
+    trajs = trajs + [TRAJECTORIES[n] for n in table]
+    refs = _reference_tensor(trajs, params).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in trajs]))
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    t0 = time.perf_counter()
+    controllers = [_controller(m, params) for m in models]
+    if teacher == NMPC_TEACHER:
+        v, a, teacher_rmse = fly_nmpc(trajs, refs, x0, plant, controllers[0], params)
+    else:
+        v, a, teacher_rmse = fly_batch(_controller(teacher, params), refs, x0, plant)
+    steps = int(round(window_s / params.dt))
+    label_norm = torch.linalg.norm(a[:, :steps].reshape(len(trajs), -1), dim=1)
+    rmse, rel = {}, {}
+    for name, ctrl in zip(models, controllers):
+        rmse[name] = fly_batch(ctrl, refs, x0, plant)[2]
+        with torch.no_grad():
+            pred = ctrl.operator.rollout(v.double()).float()
+        rel[name] = torch.linalg.norm((pred - a)[:, :steps].reshape(len(trajs), -1), dim=1) / label_norm.clamp(min=1e-9)
+    rows = {}
+    groups = [loop_group(t) for t in trajs[:-len(table)]] + list(table)
+    for g in dict.fromkeys(groups):
+        idx = torch.tensor([i for i, x in enumerate(groups) if x == g])
+        rows[g] = {"count": len(idx), "teacher_rmse": float(teacher_rmse[idx].mean()),
+                   "models": {m: {"rmse": float(rmse[m][idx].mean()), "relative_error": float(rel[m][idx].mean())}
+                              for m in models}}
+    return {"_settings": {"config": config, "teacher": teacher, "models": models, "training_loops": len(trajs) - len(table),
+                          "window_s": window_s, "wall_s": time.perf_counter() - t0}, "groups": rows}
+
+
+def _training_fit_markdown(res: dict) -> str:
+    s = res["_settings"]
+    models = s["models"]
+    lines = [f"Teacher {s['teacher']} on the {s['training_loops']} training loops beyond the rotor limit of "
+             f"{s['config']}'s draw, by group, and on Table II's infeasible loops; mean position RMSE [m] from hover, "
+             f"10 s, no cutoff; in brackets each model's relative a_Q error over the first {s['window_s']:g} s of the "
+             "teacher's own flight.", "",
+             "| group | loops | teacher | " + " | ".join(models) + " |", "|---|---|---|" + "---|" * len(models)]
+    for g, r in res["groups"].items():
+        lines.append(f"| {g} | {r['count']} | {r['teacher_rmse']:.2f} | "
+                     + " | ".join(f"{r['models'][m]['rmse']:.2f} ({r['models'][m]['relative_error']:.2f})" for m in models) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _write_results(out: Path, res: dict, markdown) -> int:
     """Write ``res`` as JSON to ``out`` and ``markdown(res)`` beside it (.md), print the markdown; exit code 0."""
     out.write_text(json.dumps(res, indent=2))
@@ -614,6 +707,12 @@ def main(argv=None) -> int:
     nf.add_argument("--iterations", type=int, default=400)
     nf.add_argument("--out", required=True)
     nf.add_argument("--save-dir", default=None, help="write the Q of every flown checkpoint here as it<N>.pt")
+    tf = sub.add_parser("training-fit", help="does a student carry its teacher's infeasible training loops (fit) "
+                                             "and Table II's (generalisation)?")
+    tf.add_argument("--config", default="models/ngtc_config.json", help="the distillation config whose draw to use")
+    tf.add_argument("--teacher", default="nmpc", help="a Q checkpoint, or nmpc (default)")
+    tf.add_argument("--models", default="models/ngtc.pt", help="Q checkpoints (or zero, mirror:PATH), comma-separated")
+    tf.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
@@ -669,6 +768,13 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, (_nmpc_labels_markdown if args.cmd == "nmpc-labels" else _nmpc_fit_markdown))
+    if args.cmd == "training-fit":
+        try:
+            res = training_fit(args.config, args.teacher, [m for m in args.models.split(",") if m])
+        except (ValueError, RENError, OSError) as exc:   # unusable checkpoint or config, no model
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return _write_results(out, res, _training_fit_markdown)
     if args.cmd == "feedforward-bound":
         res = feedforward_bound(iterations=args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True))
         return _write_results(out, res, _feedforward_markdown)

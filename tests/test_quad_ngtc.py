@@ -519,8 +519,38 @@ def test_q_sees_a_flight_only_through_the_surprise_the_reference_window_features
     assert len(err) == 8 and all(line.startswith("error:") for line in err) and not (tmp_path / "n.json").exists()
 
 
+def test_training_fit_scores_a_teacher_against_itself_as_exact_and_the_zero_q_as_missing_every_label(tmp_path, capsys):
+    # the two fixed points of the measure: a model that is the teacher carries its flights exactly (same RMSE,
+    # relative error 0), a_Q ≡ 0 misses all of each label (relative error 1) and flies as DFBC does
+    from quad.experiments import loop_group, main as experiments_main, training_fit
+    small = json.loads(Path("models/ngtc_config.json").read_text()) | {"references": 8, "infeasible_fraction": 0.5}
+    (tmp_path / "small.json").write_text(json.dumps(small))
+    res = training_fit(str(tmp_path / "small.json"), "models/ngtc.pt", ["models/ngtc.pt", "zero"])
+    groups = res["groups"]
+    assert res["_settings"]["training_loops"] == 4
+    assert sum(g["count"] for g in groups.values()) == 4 + 3
+    assert {"hor_loop_inf", "ver_loop_inf", "lemniscate_inf"} <= set(groups)
+    for name, g in groups.items():
+        same, zero = g["models"]["models/ngtc.pt"], g["models"]["zero"]
+        assert same["rmse"] == pytest.approx(g["teacher_rmse"], rel=1e-9, abs=1e-12), name
+        assert same["relative_error"] < 1e-4, name
+        assert zero["relative_error"] == pytest.approx(1.0, abs=1e-9), name
+    # rows not swapped: DFBC alone flies the horizontal infeasible loop worse than V (5.96 against 5.03 m)
+    assert groups["hor_loop_inf"]["models"]["zero"]["rmse"] > groups["hor_loop_inf"]["teacher_rmse"]
+    assert loop_group(TRAJECTORIES["lemniscate_inf"]) == "horizontal eight"
+    assert loop_group(TRAJECTORIES["ver_loop"]) == "vertical circle"
+    assert loop_group(TRAJECTORIES["circle_fig2"]) == "other"
+    # bad input: no model, an unusable teacher or model, a missing config
+    for extra in (["--models", ","], ["--teacher", str(tmp_path / "none.pt")], ["--models", str(tmp_path / "none.pt")],
+                  ["--config", str(tmp_path / "missing.json")]):
+        assert experiments_main(["training-fit", "--config", str(tmp_path / "small.json"), "--teacher", "models/ngtc.pt",
+                                 *extra, "--out", str(tmp_path / "f.json")]) == 2, extra
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 4 and all(line.startswith("error:") for line in err) and not (tmp_path / "f.json").exists()
+
+
 @pytest.mark.parametrize("cmd", ["inner-copy", "prior", "contraction", "feedforward-bound", "eights", "mirror", "nmpc-labels",
-                                 "nmpc-fit"])
+                                 "nmpc-fit", "training-fit"])
 def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work(tmp_path, capsys, cmd):
     from quad.experiments import main as experiments_main
     blocker = tmp_path / "file"
