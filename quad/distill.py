@@ -26,6 +26,8 @@ where C has ``"method": "distill"`` (see :class:`DistillConfig`).
 
 Options beyond the recipe (:class:`DistillConfig`): ``row_weighting`` / ``label_scale_floor`` (how each sequence's
 error counts, :func:`sequence_loss`), ``infeasible_weight`` (extra weight on the references beyond the rotor limit),
+``shortfall_weight`` (extra weight, on those references, on the part of the error that falls short of the label
+along its direction: a closed loop at the rotor limit forgives an a_Q too large, not one too small),
 ``apg_weight`` / ``apg`` / ``apg_references`` (``quad.train``'s closed-loop loss added on the same student: analytic
 policy gradient beside the regression), ``dagger_cutoff_m`` (a relabelled flight carries no labels from the first
 step its position error exceeds this: a lost student's labels only cancel DFBC's PD term), ``mirror`` (every training reference's mirror image y → −y added: the
@@ -137,6 +139,9 @@ class DistillConfig:
                                    # "label_scale_reference": every flight / (its reference's clean label energy + floor)
     label_scale_floor: float = 1.0  # the floor above [m²/s⁴]: large → close to "none", small → labels weigh alone
     infeasible_weight: float = 1.0  # extra factor on the sequences of references beyond the rotor limit (1: none)
+    shortfall_weight: float = 1.0   # on those sequences, the error's shortfall along the label counts × this (1: none;
+    #                                 sequence_loss). Why: NMPC's label on hor_loop_inf replayed × 1.5 flies 1.73 m,
+    #                                 × 0.7 4.47 m (DFBC 5.96): too much a_Q is forgiven there, too little is not
     apg_weight: float = 0.0        # > 0: add this × quad.train's closed-loop loss (analytic policy gradient)
     apg_references: str = "infeasible"  # the training references that term flies: "infeasible" or "all"
     apg: dict = field(default_factory=dict)  # that term's quad.train settings (APG_KEYS), e.g. horizon, lost_rule
@@ -167,6 +172,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
                        "checkpoint_every", "log_every", "threads") if not getattr(cfg, k) > 0]
     bad += [k for k in ("gamma", "output_scale", "label_scale_floor", "infeasible_weight") if not 0 < getattr(cfg, k) < math.inf]
+    if not 1 <= cfg.shortfall_weight < math.inf:
+        bad.append("shortfall_weight (≥ 1)")
     if not 0 < cfg.margin <= 1:
         bad.append("margin")
     if cfg.dagger_every < 0:
@@ -342,7 +349,8 @@ def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
 
 def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "none", floor: float = 1.0,
                   disturbed: torch.Tensor | None = None, reference_energy: torch.Tensor | None = None,
-                  row_weight: torch.Tensor | None = None) -> torch.Tensor:
+                  row_weight: torch.Tensor | None = None, shortfall_weight: float = 1.0,
+                  shortfall_rows: torch.Tensor | None = None) -> torch.Tensor:
     """Mean squared a_Q error [m²/s⁴] of (B, T, 3) predictions against labels.
 
     ``"label_scale"`` divides each sequence's error by its mean squared label + ``floor`` [m²/s⁴]; a larger floor
@@ -356,6 +364,9 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
     ``"label_scale_reference"`` divides by ``reference_energy`` (B,) + ``floor`` instead: the mean squared clean
     label of each row's reference, so a reference's disturbed flights weigh as its clean flight does.
     ``row_weight`` (B,), if given, multiplies each sequence's term after the weighting (the mean stays over B).
+    ``shortfall_weight`` k ≥ 1 on the rows flagged in ``shortfall_rows`` (B,): the error's component along the
+    label, where the prediction falls short of it (e·â < 0, â = label / ‖label‖), counts k times instead of once,
+    so a prediction δ short of a label costs k δ² and one δ beyond it δ² (a zero label has no direction: symmetric).
     A NaN label marks a step without a label (``dagger_cutoff_m``): it adds nothing, to the error or to the energy.
 
     >>> p, a = torch.ones(1, 2, 3), torch.zeros(1, 2, 3)
@@ -364,7 +375,16 @@ def sequence_loss(pred: torch.Tensor, label: torch.Tensor, weighting: str = "non
     """
     labelled = torch.isfinite(label).all(-1)                      # (B, T)
     label = torch.where(labelled[..., None], label, torch.zeros_like(label))
-    err = torch.where(labelled, ((pred - label) ** 2).sum(-1), torch.zeros_like(labelled, dtype=pred.dtype))
+    diff = pred - label
+    sq = (diff ** 2).sum(-1)
+    if shortfall_weight != 1.0:
+        if shortfall_rows is None:
+            raise ValueError("shortfall_weight needs the rows it applies to (shortfall_rows)")
+        norm = torch.linalg.norm(label, dim=-1)
+        along = (diff * label).sum(-1) / norm.clamp(min=1e-12)   # the error along the label [m/s²]
+        short = torch.where((norm > 0) & shortfall_rows.reshape(-1, 1), along.clamp(max=0.0), torch.zeros_like(along))
+        sq = sq + (shortfall_weight - 1.0) * short ** 2
+    err = torch.where(labelled, sq, torch.zeros_like(labelled, dtype=pred.dtype))
     if weighting == "label_scale_reference":
         if reference_energy is None:
             raise ValueError("label_scale_reference needs the clean label energy of each row's reference")
@@ -538,7 +558,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         v, a = data.v[idx], data.a[idx]
         regression = sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
                                    cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)],
-                                   row_weight[data.reference(idx)])
+                                   row_weight[data.reference(idx)], cfg.shortfall_weight, hard[data.reference(idx)])
         return regression if apg_loss is None else regression + cfg.apg_weight * apg_loss(iteration, g)
 
     def validate():

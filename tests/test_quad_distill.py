@@ -81,6 +81,8 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"label_scale_floor": float("inf")}, "label_scale_floor"),
                                           ({"infeasible_weight": 0.0}, "infeasible_weight"),
                                           ({"infeasible_weight": -2.0}, "infeasible_weight"),
+                                          ({"shortfall_weight": 0.5}, "shortfall_weight"),
+                                          ({"shortfall_weight": float("inf")}, "shortfall_weight"),
                                           ({"apg_weight": -1.0}, "apg_weight"),
                                           ({"apg_references": "some"}, "apg_references"),
                                           # the draw, bound and scale are the student's, not the APG term's
@@ -116,6 +118,25 @@ def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_certifies_an
     trainer, history = distill(cfg, P, progress=False, say=said.append)
     assert trainer.iteration == 3 and [h["iteration"] for h in history if "loss" in h] == [1, 2, 3]
     assert sum(s.startswith("DAgger at iteration 2") for s in said) == 1
+
+
+def test_the_shortfall_weight_reaches_the_loss_on_the_rows_of_references_beyond_the_rotor_limit(tmp_path, monkeypatch):
+    import quad.distill as qd
+    from quad.distill import DistillConfig, distill
+    seen_refs, calls = [], []
+    reference = qd._Data.reference
+    monkeypatch.setattr(qd._Data, "reference", lambda self, idx: seen_refs.append(reference(self, idx)) or seen_refs[-1])
+    loss = qd.sequence_loss
+    monkeypatch.setattr(qd, "sequence_loss", lambda *a, **kw: calls.append((a, seen_refs[-1])) or loss(*a, **kw))
+    # two references: a Lissajous (feasible, 0) and an infeasible loop (1), the draw's order
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5,
+                        iterations=2, batch=8, dagger_every=0, validate_every=2, checkpoint_every=2, log_every=1,
+                        gamma=1.0, shortfall_weight=4.0, checkpoint_dir=str(tmp_path / "run"))
+    distill(cfg, P, progress=False, say=lambda s: None)
+    assert len(calls) == 2
+    for args, refs in calls:
+        assert args[7] == 4.0 and torch.equal(args[8], refs == 1)
+    assert any(bool((refs == 1).any() and (refs == 0).any()) for _, refs in calls)   # both kinds were drawn
 
 
 def test_the_weighting_by_reference_energy_runs_in_a_distillation(tmp_path):
@@ -307,6 +328,40 @@ def test_a_row_weight_scales_each_sequences_term_after_any_weighting(batch, step
     assert torch.isclose(loss(rows, weights), want)
     assert torch.isclose(loss(rows, torch.ones(batch)), loss(rows))     # weight 1: no change
     assert torch.isclose(loss(rows, torch.full((batch,), w)), w * loss(rows))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.1, 30.0), st.floats(1e-3, 10.0), st.floats(1.0, 50.0), st.integers(0, 10_000))
+def test_a_shortfall_along_the_label_costs_k_times_an_overshoot_on_flagged_rows_only(size, delta, k, seed):
+    from quad.distill import sequence_loss
+    g = torch.Generator().manual_seed(seed)
+    label = torch.randn(1, 1, 3, generator=g, dtype=torch.float64)
+    unit = label / torch.linalg.norm(label)
+    label = size * unit
+    side = torch.linalg.cross(unit, torch.randn(1, 1, 3, generator=g, dtype=torch.float64))
+    side = side / torch.linalg.norm(side)   # perpendicular to the label
+    yes, no = torch.tensor([True]), torch.tensor([False])
+    short, over, across = label - delta * unit, label + delta * unit, label + delta * side
+    for weighting in ("none", "label_scale"):
+        scale = 1.0 if weighting == "none" else 1.0 / (size ** 2 + 1.0)
+        f = lambda p, rows: float(sequence_loss(p, label, weighting, 1.0, shortfall_weight=k, shortfall_rows=rows))
+        assert f(short, yes) == pytest.approx(k * delta ** 2 * scale, rel=1e-9)
+        assert f(over, yes) == pytest.approx(delta ** 2 * scale, rel=1e-9)
+        assert f(across, yes) == pytest.approx(delta ** 2 * scale, rel=1e-9)
+        assert f(short, no) == pytest.approx(delta ** 2 * scale, rel=1e-9)
+    # a batch: between the plain loss and k times it; k = 1 is the plain loss; a NaN label adds nothing
+    pg, pred, lab = _predictions_and_labels(4, 6, size, seed)
+    rows = torch.rand(4, generator=pg) < 0.5
+    plain = sequence_loss(pred, lab)
+    weighted = sequence_loss(pred, lab, shortfall_weight=k, shortfall_rows=rows)
+    assert plain * (1 - 1e-9) <= weighted <= k * plain * (1 + 1e-9)
+    assert torch.equal(sequence_loss(pred, lab, shortfall_weight=1.0, shortfall_rows=rows), plain)
+    holed = lab.clone()
+    holed[:, -1] = math.nan
+    assert torch.isclose(sequence_loss(pred, holed, shortfall_weight=k, shortfall_rows=rows) * 6 / 5,
+                         sequence_loss(pred[:, :-1], lab[:, :-1], shortfall_weight=k, shortfall_rows=rows))
+    with pytest.raises(ValueError, match="shortfall_rows"):
+        sequence_loss(pred, lab, shortfall_weight=k + 1.0)
 
 
 def _mirror_pair(name):
