@@ -37,7 +37,7 @@ __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feed
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
-LABEL_SCALES = (1.0, 0.8, 0.7, 0.5, 0.0)  # the NMPC label replayed × these (0: DFBC alone)
+LABEL_SCALES = (1.5, 1.2, 1.0, 0.8, 0.7, 0.5, 0.0)  # the NMPC label replayed × these (0: DFBC alone; > 1: too much)
 LABEL_BLENDS = (0.25, 0.5, 1.0)          # the label moved this far towards the student's a_Q on the same flight
 TWIN_BLENDS = (0.0, 0.5, 1.0)            # the same, for the gain to a feasible twin (0: the label, 1: the Q itself)
 SURPRISE_FEATURES = 17                   # Q's first features: the scaled surprise; the rest: the reference window
