@@ -109,6 +109,7 @@ class DistillConfig:
     infeasible_fraction: float = 0.25
     loop_fraction: float = 0.5
     eight_heading: str = "velocity"  # heading on the random figure-eights (quad.trajectories.random_loop)
+    infeasible_max_speed: float = 18.0  # m/s: top speed of the infeasible loops' draw (quad.train's, same name)
     max_ratio: float = 1.1
     infeasible_max_ratio: float = 1.3
     drag_scale_max: float = 1.5    # disturbed flights: drag × U(0, drag_scale_max), force and torque as in training
@@ -160,7 +161,8 @@ class DistillConfig:
         return NGTCTrainConfig(seed=self.seed, infeasible_fraction=self.infeasible_fraction,
                                loop_fraction=self.loop_fraction, max_ratio=self.max_ratio,
                                infeasible_max_ratio=self.infeasible_max_ratio, drag_scale_max=self.drag_scale_max,
-                               eight_heading=self.eight_heading, gamma=self.gamma, output_scale=self.output_scale,
+                               eight_heading=self.eight_heading,
+                               infeasible_max_speed=self.infeasible_max_speed, gamma=self.gamma, output_scale=self.output_scale,
                                dtype=self.dtype, **(self.apg if apg else {}))
 
 
@@ -190,6 +192,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("dtype")
     if cfg.eight_heading not in EIGHT_HEADINGS:
         bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
+    if not 3.0 < cfg.infeasible_max_speed < math.inf:
+        bad.append("infeasible_max_speed (m/s, above 3)")
     if not 0 <= cfg.apg_weight < math.inf:
         bad.append("apg_weight")
     if cfg.apg_references not in APG_REFERENCES:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -90,6 +91,7 @@ class NGTCTrainConfig:
     on_policy_refresh: int = 10   # iterations between re-flying the on-policy start pool
     on_policy_pool: int = 64      # references flown from hover per refresh
     eight_heading: str = "velocity"  # heading on the random figure-eights: "velocity" or "fixed" (random_loop)
+    infeasible_max_speed: float = 18.0  # m/s: top speed of the infeasible loops' draw (random_loop's max_speed)
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -111,7 +113,7 @@ def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offse
             + [random_loop(base + i, params, max_ratio=cfg.max_ratio, eight_heading=cfg.eight_heading)
                for i in range(loops)]
             + [random_loop(base + 1_000_000 + i, params, max_ratio=cfg.infeasible_max_ratio, min_ratio=INFEASIBLE_RATIO,
-                           eight_heading=cfg.eight_heading) for i in range(hard)])
+                           eight_heading=cfg.eight_heading, max_speed=cfg.infeasible_max_speed) for i in range(hard)])
 
 
 def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
@@ -549,6 +551,8 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
         bad.append("lost_error")
     if cfg.eight_heading not in EIGHT_HEADINGS:
         bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
+    if not 3.0 < cfg.infeasible_max_speed < math.inf:
+        bad.append("infeasible_max_speed (m/s, above 3)")
     if cfg.lost_rule not in LOST_RULES:
         bad.append(f"lost_rule (one of {', '.join(LOST_RULES)})")
     if cfg.init_from and not {"gamma", "output_scale"} & set(bad):

@@ -153,9 +153,9 @@ EIGHT_HEADINGS = ("velocity", "fixed")  # random_loop's eight_heading
 
 
 def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1.1, duration: float = 10.0,
-                min_ratio: float = 0.0, eight_heading: str = "velocity") -> Trajectory:
+                min_ratio: float = 0.0, eight_heading: str = "velocity", max_speed: float = 18.0) -> Trajectory:
     """A random closed loop — a circle or a Gerono figure-eight — in a random plane (horizontal,
-    vertical or tilted: ¼, ½, ¼), radius 2–8 m, speed 3–18 m/s, kept only if its peak required
+    vertical or tilted: ¼, ½, ¼), radius 2–8 m, speed 3–``max_speed`` m/s, kept only if its peak required
     rotor thrust is ≤ ``max_ratio``·u_max (and ≥ ``min_ratio``·u_max: with ``min_ratio`` > 1 the
     loop is infeasible, like the starred trajectories of Table II).
 
@@ -171,7 +171,14 @@ def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float =
     (``python -m quad.experiments eights``) — so an infeasible eight drawn along the velocity asks for
     yaw torque, which a_Q (a position-loop term) cannot help with, not for the thrust-limited lobes of
     ``lemniscate_inf``. The default keeps the draws every earlier run used.
+
+    ``max_speed`` [m/s] > 18 widens the speed range (same random stream, so 18 gives the earlier draws). Why:
+    a horizontal circle of radius R passes the rotor limit only above about 17.5 m/s at R = 5 m, so with
+    18 m/s at most the infeasible horizontal circles are small (radii 2.4 / 3.8 / 4.8 m at 10 / 50 / 90 %,
+    5.3 m at most, 79 of 400 draws) and Table II's ``hor_loop_inf`` (R 5 m) sits at the edge of the draw.
     """
+    if not 3.0 < max_speed < math.inf:
+        raise ValueError(f"max_speed must be a speed above 3 m/s, not {max_speed!r}")
     if eight_heading not in EIGHT_HEADINGS:
         raise ValueError(f"eight_heading must be 'velocity' or 'fixed', not {eight_heading!r}")
     g = np.random.default_rng(10_000_019 + seed)
@@ -181,7 +188,7 @@ def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float =
         n = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
         u = np.array([-math.sin(az), math.cos(az), 0.0])      # horizontal, in the plane
         w = np.cross(n, u) * (1 if g.uniform() < 0.5 else -1)  # direction of travel
-        radius, speed = g.uniform(2.0, 8.0), g.uniform(3.0, 18.0)
+        radius, speed = g.uniform(2.0, 8.0), g.uniform(3.0, max_speed)
         eight = g.uniform() < 0.5
         terms = []
         for i in range(3):

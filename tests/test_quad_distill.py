@@ -76,6 +76,8 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"nmpc_dagger": "no"}, "nmpc_dagger"),
                                           ({"infeasible_teacher": "zero"}, "is not among the teachers"),
                                           ({"eight_heading": "north"}, "eight_heading"),
+                                          ({"infeasible_max_speed": 3.0}, "infeasible_max_speed"),
+                                          ({"infeasible_max_speed": float("nan")}, "infeasible_max_speed"),
                                           ({"row_weighting": "max"}, "row_weighting"),
                                           ({"label_scale_floor": 0.0}, "label_scale_floor"),
                                           ({"label_scale_floor": float("inf")}, "label_scale_floor"),
@@ -200,6 +202,20 @@ def test_the_distillation_set_knows_each_rows_reference_and_whether_it_was_distu
         data.add(data.v[:n], data.a[:n], disturbed=True)    # two disturbed blocks in a row
     with pytest.raises(AssertionError, match="blocks"):
         data.add(data.v[:2], data.a[:2], disturbed=False)   # not every reference
+
+
+def test_infeasible_max_speed_changes_only_the_draw_of_references_beyond_the_rotor_limit():
+    """The distillation config hands ``infeasible_max_speed`` to quad.train's draw: the feasible references stay
+    those of the 18 m/s draw (so held-out feasible numbers compare like for like), the infeasible ones change."""
+    from quad.train import _draw_references
+    base = {"method": "distill", "teachers": ["models/ngtc_apg.pt", "zero"], "init_from": "models/ngtc_apg.pt",
+            "infeasible_fraction": 0.5, "loop_fraction": 0.5}
+    old = load_distill_config(base).train_config()
+    wide = load_distill_config({**base, "infeasible_max_speed": 22.0}).train_config()
+    assert old.infeasible_max_speed == 18.0 and wide.infeasible_max_speed == 22.0
+    a, b = (_draw_references(c, P, 8, offset=0) for c in (old, wide))
+    assert a[:4] == b[:4]                                   # Lissajous and feasible loops
+    assert sum(x != y for x, y in zip(a[4:], b[4:])) >= 3   # the loops beyond the limit: a new draw
 
 
 def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():

@@ -172,6 +172,29 @@ def test_yaw_not_thrust_makes_velocity_heading_eights_infeasible_and_fixed_headi
         random_loop(0, eight_heading="north")
 
 
+def test_a_wider_speed_range_draws_faster_loops_beyond_the_limit_and_18_m_s_keeps_the_old_draws():
+    """``max_speed`` widens the infeasible loops' speed range; the bound holds on every draw, 18 m/s gives the
+    earlier draws, and a wider range does draw loops faster than the old cap (what it is for: Table II's
+    5 m horizontal circle needs about 17.5 m/s)."""
+    from quad.trajectories import random_loop
+    t = np.linspace(0, 10, 1001)
+    faster = circles = 0
+    for seed in range(1_000_000, 1_000_010):
+        assert random_loop(seed, max_ratio=1.3, min_ratio=1.1, max_speed=18.0) == random_loop(seed, max_ratio=1.3, min_ratio=1.1)
+        tr = random_loop(seed, max_ratio=1.3, min_ratio=1.1, max_speed=22.0)
+        assert 1.1 <= feasibility_ratio(tr) <= 1.3
+        if "circle" not in tr.description:
+            continue   # an eight's speed varies along it (up to 1.18 × the drawn one at the lobes' tips)
+        circles += 1
+        speed = np.linalg.norm(tr.sample(t)["v"][len(t) // 2:], axis=1)   # after the start-up ramp: constant
+        assert speed.max() <= 22.0 * (1 + 1e-9) and np.ptp(speed) < 1e-6 * speed.max()
+        faster += speed.max() > 18.0
+    assert circles >= 4 and faster >= 1
+    for bad in (3.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="max_speed"):
+            random_loop(0, max_speed=bad)
+
+
 def test_grid_reference_table_equals_direct_sampling_on_and_off_the_grid():
     from quad.trajectories import GridReference
     traj = TRAJECTORIES["lemniscate_inf"]

@@ -82,7 +82,7 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
 
 
 @pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json",
-                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"infeasible_loss_scale": -1}', '{"gamma": 0}', '{"output_scale": -1}', '{"gamma": NaN}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}', '{"eight_heading": "north"}'])
+                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"infeasible_loss_scale": -1}', '{"gamma": 0}', '{"output_scale": -1}', '{"gamma": NaN}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}', '{"eight_heading": "north"}', '{"infeasible_max_speed": 2}', '{"infeasible_max_speed": Infinity}'])
 def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     from quad.train import main as train_main
     cfg = tmp_path / "cfg.json"
