@@ -2,7 +2,8 @@
 
 1. Single-sample step (the controller case): the compiled float64 stepper, and torch eager
    ``model.step`` with the explicit model cached; two instances in one batched kernel call (what
-   NGTC's symmetric wiring steps), with its cost relative to one instance measured in the same run.
+   NGTC's symmetric wiring steps), with its cost relative to one instance measured in the same run, and the
+   same pair with float32 weights (not deployed: its time and its departure from float64 over 200 steps).
 2. Training rollout, batch 256, 100 steps, forward + backward: compiled equilibrium with the
    implicit backward vs autograd through the unrolled sequential loop, measured in one run.
 
@@ -32,11 +33,27 @@ def bench_step(model):
     X, U = np.zeros((2, N)), np.random.default_rng(1).standard_normal((2, M))
     pair = time_calls(lambda: stepper.step_batch(X, U), repeat=5000)
     pair["relative_to_one_instance"] = pair["median_us"] / compiled["median_us"]
+    # float32 weights (not deployed): what a step reads halves (616 -> 308 KiB at this size); the time, and how
+    # far a 200-step rollout of two instances departs from the float64 stepper's
+    s32 = E64.stepper(weights="float32")
+    pair32 = time_calls(lambda: s32.step_batch(X, U), repeat=5000)
+    pair32["relative_to_float64_pair"] = pair32["median_us"] / pair["median_us"]
+    rng = np.random.default_rng(2)
+    xa = xb = np.zeros((2, N))
+    dev = size = 0.0
+    for _ in range(200):
+        uu = rng.standard_normal((2, M))
+        xa, ya = stepper.step_batch(xa, uu)
+        xb, yb = s32.step_batch(xb, uu)
+        dev, size = max(dev, float(np.abs(yb - ya).max())), max(size, float(np.abs(ya).max()))
+    pair32["rollout_max_output_deviation"] = dev
+    pair32["rollout_max_output"] = size
     model.reset()
     ut = torch.randn(M)
     with torch.no_grad():
         eager = time_calls(lambda: model.step(ut), repeat=2000)
-    return {"compiled_numpy_stepper": compiled, "compiled_numpy_stepper_two_instances": pair, "torch_eager_step": eager, "target_us": 50.0,
+    return {"compiled_numpy_stepper": compiled, "compiled_numpy_stepper_two_instances": pair,
+            "compiled_numpy_stepper_two_instances_float32_weights": pair32, "torch_eager_step": eager, "target_us": 50.0,
             "kernel": ren.kernel_available()}
 
 

@@ -66,8 +66,9 @@ def _declare(lib) -> None:
         getattr(lib, name).restype = None
     lib.ren_step_f64.argtypes = [i64, i64, i64, i64] + [vp] * 9 + [c_int]
     lib.ren_step_f64.restype = None
-    lib.ren_step_batch_f64.argtypes = [i64, i64, i64, i64, i64] + [vp] * 9 + [c_int]
-    lib.ren_step_batch_f64.restype = None
+    for name in ("ren_step_batch_f64", "ren_step_batch_f32"):
+        getattr(lib, name).argtypes = [i64, i64, i64, i64, i64] + [vp] * 9 + [c_int]
+        getattr(lib, name).restype = None
 
 
 def load_kernel():

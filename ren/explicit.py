@@ -91,9 +91,10 @@ class Explicit:
         """Simulate a sequence; returns ``(y_seq, x_final)``. See :func:`explicit_rollout`."""
         return explicit_rollout(self, x0, u_seq)
 
-    def stepper(self) -> "NumpyStepper":
-        """A fast single-instance float64 stepper for deployment (numpy in, numpy out)."""
-        return NumpyStepper(self)
+    def stepper(self, weights: str = "float64") -> "NumpyStepper":
+        """A fast single-instance stepper for deployment (numpy in, numpy out; ``weights`` see
+        :class:`NumpyStepper`)."""
+        return NumpyStepper(self, weights)
 
 
 def implicit_to_explicit(H, Y1, B2_imp, D12_imp, C2, D21, D22, bx, bv, by, alpha_bar, n, q, activation):
@@ -329,10 +330,20 @@ class NumpyStepper:
 
     Uses the compiled kernel (one call per step, no torch), or numpy if it is unavailable.
     The stepper also keeps a state: ``y = stepper(u)`` advances ``stepper.x``.
+
+    ``weights="float32"`` stores the matrices and computes the step in float32 (inputs and outputs stay
+    float64 arrays). What a step reads halves (616 → 308 KiB at NGTC's size, against a 512 KiB L2 on one
+    machine here), but the step took 0.90–0.96× the float64 time there (``benchmarks/bench_ren.py``): it is
+    bound by arithmetic and its sequential activations, not by memory. Its result is not the float64 REN's
+    (the certificate is about that one), so it is not the default.
     """
 
-    def __init__(self, explicit: Explicit):
-        M = explicit.numpy()
+    def __init__(self, explicit: Explicit, weights: str = "float64"):
+        if weights not in ("float64", "float32"):
+            raise ValueError(f"weights must be 'float64' or 'float32', not {weights!r}")
+        self.weights = weights
+        dt = np.float32 if weights == "float32" else np.float64
+        M = {k: v.astype(dt) for k, v in explicit.numpy().items()}
         self.n, self.q = M["A"].shape[0], M["D11"].shape[0]
         self.m, self.p = M["B2"].shape[1], M["C2"].shape[0]
         self.act_code = ACTIVATION_CODES[explicit.activation]
@@ -342,12 +353,14 @@ class NumpyStepper:
         self._D11 = np.ascontiguousarray(np.tril(M["D11"], -1))
         self._Cout = np.ascontiguousarray(np.block([[M["A"], M["B1"], M["B2"]], [M["C2"], M["D21"], M["D22"]]]))
         self._bout = np.ascontiguousarray(np.concatenate([M["bx"], M["by"]]))
-        self._work = np.zeros(2 * (self.n + self.m) + self.q)
-        self._work_batch = np.zeros((2, self._work.shape[0]))
-        self._out = np.zeros(self.n + self.p)
+        self._dtype = dt
+        self._work = np.zeros(2 * (self.n + self.m) + self.q, dtype=dt)
+        self._work_batch = np.zeros((2, self._work.shape[0]), dtype=dt)
+        self._out = np.zeros(self.n + self.p, dtype=dt)
         self._lib = load_kernel()
         if self._lib is not None:
             self._fn = self._lib.ren_step_f64
+            self._fn_batch = self._lib.ren_step_batch_f32 if weights == "float32" else self._lib.ren_step_batch_f64
             self._static = (self.n, self.q, self.m, self.p, self._Cin.ctypes.data, self._bv.ctypes.data,
                             self._D11.ctypes.data, self._Cout.ctypes.data, self._bout.ctypes.data)
         self.x = np.zeros(self.n)
@@ -360,6 +373,9 @@ class NumpyStepper:
             u = np.ascontiguousarray(u, dtype=np.float64)
         if x.shape != (self.n,) or u.shape != (self.m,):
             raise ValueError(f"expected x ({self.n},) and u ({self.m},), got {x.shape} and {u.shape}")
+        if self.weights == "float32":
+            xb, yb = self.step_batch(x[None], u[None])
+            return xb[0], yb[0]
         if self._lib is not None:
             self._fn(*self._static, x.ctypes.data, u.ctypes.data, self._out.ctypes.data,
                      self._work.ctypes.data, self.act_code)
@@ -371,8 +387,8 @@ class NumpyStepper:
     def step_batch(self, x: np.ndarray, u: np.ndarray):
         """``(x_next (B, n), y (B, p))`` for B instances at once, states ``x`` (B, n) and inputs ``u`` (B, m),
         float64 — one kernel call, each matrix row read once for all B (a symmetrised Q steps two)."""
-        x = np.ascontiguousarray(x, dtype=np.float64)
-        u = np.ascontiguousarray(u, dtype=np.float64)
+        x = np.ascontiguousarray(x, dtype=self._dtype)
+        u = np.ascontiguousarray(u, dtype=self._dtype)
         if x.ndim != 2 or u.ndim != 2 or x.shape[1] != self.n or u.shape[1] != self.m or x.shape[0] != u.shape[0]:
             raise ValueError(f"expected x (B, {self.n}) and u (B, {self.m}), got {x.shape} and {u.shape}")
         B = x.shape[0]
@@ -380,16 +396,17 @@ class NumpyStepper:
             out = np.stack([self._step_numpy(x[b], u[b]) for b in range(B)])
         else:
             if self._work_batch.shape[0] < B:
-                self._work_batch = np.zeros((B, self._work.shape[0]))
-            out = np.empty((B, self.n + self.p))
-            self._lib.ren_step_batch_f64(B, *self._static, x.ctypes.data, u.ctypes.data, out.ctypes.data,
-                                         self._work_batch.ctypes.data, self.act_code)
+                self._work_batch = np.zeros((B, self._work.shape[0]), dtype=self._dtype)
+            out = np.empty((B, self.n + self.p), dtype=self._dtype)
+            self._fn_batch(B, *self._static, x.ctypes.data, u.ctypes.data, out.ctypes.data,
+                           self._work_batch.ctypes.data, self.act_code)
+        out = out.astype(np.float64, copy=False)
         return out[:, :self.n], out[:, self.n:]
 
     def _step_numpy(self, x, u):
         n, q = self.n, self.q
         b = self._Cin @ np.concatenate([x, u]) + self._bv
-        w = np.zeros(q)
+        w = np.zeros(q, dtype=self._dtype)
         act = {"tanh": np.tanh, "relu": lambda v: np.maximum(v, 0.0), "identity": lambda v: v}[self.activation]
         for i in range(q):
             w[i] = act(b[i] + self._D11[i, :i] @ w[:i])

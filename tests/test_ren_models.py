@@ -93,6 +93,40 @@ def test_the_batched_numpy_step_is_the_single_step_of_every_instance(B, seed, co
         stepper.step_batch(X, np.hstack([U, U]))
 
 
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_float32_weights_stepper_computes_in_float32_and_stays_near_the_float64_ren(compiled):
+    """``weights="float32"``: a 100-step rollout at NGTC's sizes departs from the float64 stepper by float32
+    rounding — not zero (so the step really runs in float32), far below the output's size; the compiled kernel
+    and the numpy fallback agree to float32 rounding; an unknown precision is refused."""
+    model = ren.LipschitzREN(96, 32, 256, 3, gamma=3.0, seed=4, dtype=torch.float64)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    E = model.explicit(torch.float64).detach()
+    s64, s32 = E.stepper(), E.stepper(weights="float32")
+    if not compiled:
+        s32._lib = None
+    rng = np.random.default_rng(0)
+    X64 = X32 = np.zeros((2, 32))
+    dev, size = 0.0, 0.0
+    for _ in range(100):
+        U = 2 * rng.standard_normal((2, 96))
+        X64, Y64 = s64.step_batch(X64, U)
+        X32, Y32 = s32.step_batch(X32, U)
+        assert X32.dtype == np.float64 and Y32.dtype == np.float64
+        dev, size = max(dev, np.abs(Y32 - Y64).max()), max(size, np.abs(Y64).max())
+    assert 0 < dev < 1e-4 * size
+    x1, y1 = s32.step(X32[0], U[0])
+    xb, yb = s32.step_batch(X32[:1], U[:1])
+    assert np.allclose(y1, yb[0], rtol=0, atol=1e-5 * size)
+    if compiled:
+        fallback = E.stepper(weights="float32")
+        fallback._lib = None
+        assert np.allclose(fallback.step_batch(X32, U)[1], s32.step_batch(X32, U)[1], rtol=0, atol=1e-5 * size)
+    with pytest.raises(ValueError, match="weights"):
+        E.stepper(weights="float16")
+
+
 def test_explicit_cache_follows_optimiser_steps():
     model = ren.ContractingREN(2, 3, 4, 1, seed=0)
     opt = torch.optim.SGD(model.parameters(), lr=0.5)

@@ -264,4 +264,10 @@ void ren_step_batch_f64(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, c
                         const double* x, const double* u, double* out, double* work, int act) {
     ren_step_batch<double>(B, n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
 }
+// Weights, state and sums in float32: what a step reads halves (616 -> 308 KiB for NGTC's Q).
+void ren_step_batch_f32(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const float* Cin,
+                        const float* bv, const float* D11, const float* Cout, const float* bout,
+                        const float* x, const float* u, float* out, float* work, int act) {
+    ren_step_batch<float>(B, n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
+}
 }
