@@ -341,7 +341,6 @@ class NumpyStepper:
     def __init__(self, explicit: Explicit, weights: str = "float64"):
         if weights not in ("float64", "float32"):
             raise ValueError(f"weights must be 'float64' or 'float32', not {weights!r}")
-        self.weights = weights
         dt = np.float32 if weights == "float32" else np.float64
         M = {k: v.astype(dt) for k, v in explicit.numpy().items()}
         self.n, self.q = M["A"].shape[0], M["D11"].shape[0]
@@ -360,7 +359,7 @@ class NumpyStepper:
         self._lib = load_kernel()
         if self._lib is not None:
             self._fn = self._lib.ren_step_f64
-            self._fn_batch = self._lib.ren_step_batch_f32 if weights == "float32" else self._lib.ren_step_batch_f64
+            self._fn_batch = self._lib.ren_step_batch_f32 if dt is np.float32 else self._lib.ren_step_batch_f64
             self._static = (self.n, self.q, self.m, self.p, self._Cin.ctypes.data, self._bv.ctypes.data,
                             self._D11.ctypes.data, self._Cout.ctypes.data, self._bout.ctypes.data)
         self.x = np.zeros(self.n)
@@ -373,7 +372,7 @@ class NumpyStepper:
             u = np.ascontiguousarray(u, dtype=np.float64)
         if x.shape != (self.n,) or u.shape != (self.m,):
             raise ValueError(f"expected x ({self.n},) and u ({self.m},), got {x.shape} and {u.shape}")
-        if self.weights == "float32":
+        if self._dtype is np.float32:
             xb, yb = self.step_batch(x[None], u[None])
             return xb[0], yb[0]
         if self._lib is not None:
