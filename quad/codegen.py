@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["cache_dir", "compile_casadi", "FastFunction"]
+__all__ = ["cache_dir", "compile_casadi", "FastFunction", "compile_stage"]
 
 
 def cache_dir(kind: str) -> Path:
@@ -85,6 +85,18 @@ class FastFunction:
 
     def __call__(self, *args):
         for dst, src in zip(self._in, args):
-            dst[:] = np.ravel(src)
+            dst[:] = src   # (n,) or (1, n): assignment drops a leading unit axis
         self._trigger()
         return tuple(o.copy() for o in self._out)
+
+
+def compile_stage(fn, sizes: Sequence[int], name: str) -> FastFunction:
+    """``fn`` (array function of single-instance rows, written on :mod:`quad._xp` operations) traced with
+    :class:`quad._xp.Sym` inputs of ``sizes`` and compiled: the stage compiler of
+    :meth:`youla.YoulaController.deploy`. Returns a :class:`FastFunction` ``f(*rows) -> (output,)``."""
+    import casadi as ca
+
+    from ._xp import Sym
+    inputs = [ca.SX.sym(f"in{i}", int(n)) for i, n in enumerate(sizes)]
+    out = fn(*[Sym(v) for v in inputs])
+    return FastFunction(ca.Function(name, inputs, [Sym._raw(out)]), "stage")

@@ -153,6 +153,8 @@ class DFBC:
         nu = self.wrench(x, r, a)
         if xp.is_torch(nu):
             return self.allocator.solve_torch(nu)
+        if xp.is_sym(nu):   # traced for generated C (quad.codegen.compile_stage)
+            return xp.Sym(self.allocator.solve_symbolic(nu.sx))
         return np.stack([self.allocator.solve(n) for n in np.atleast_2d(nu)])
 
     def control(self, x: np.ndarray, r: np.ndarray, a=None) -> np.ndarray:
@@ -197,6 +199,7 @@ class FastDFBC:
         if x.ndim == 2:
             if x.shape[0] != 1:
                 raise ValueError("FastDFBC steps one instance; use DFBC for batches")
-            return self.control(x[0], r[0], None if a is None else np.asarray(a)[0])[None]
+            # (1, n) rows go into the generated function as they are (codegen.FastFunction)
+            return self._f(x, r[:, :REF_DIM], self._zero if a is None else a)[0][None]
         return self.control(x, r, a)
 

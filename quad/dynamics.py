@@ -21,6 +21,7 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
+from . import _xp as xp
 from .params import QuadParams
 
 __all__ = ["STATE_DIM", "rotation_components", "rigid_body_rhs", "QuadDynamics", "FastDynamics", "hover_state",
@@ -132,6 +133,11 @@ class QuadDynamics:
         """
         if isinstance(x, np.ndarray):
             xn = np.stack([self.step_numpy(xi, ui, f_ext, tau_ext) for xi, ui in zip(x, np.asarray(u_cmd))])
+            return xn if d is None else xn + d
+        if xp.is_sym(x):   # one instance traced for generated C (quad.codegen.compile_stage)
+            if f_ext is not None or tau_ext is not None:
+                raise ValueError("a traced step takes the parameters' external force and torque only")
+            xn = xp.Sym(self.step_symbolic(x.sx, xp.Sym._raw(u_cmd)))
             return xn if d is None else xn + d
         fe, te = self._externals(f_ext, tau_ext)
         fe = [fe[:, i] for i in range(3)] if isinstance(fe, torch.Tensor) else list(fe)

@@ -35,7 +35,7 @@ import youla
 
 from . import _xp as xp
 from .dfbc import DFBC, REF_DIM
-from .dynamics import QuadDynamics, mirror_state_matrix
+from .dynamics import STATE_DIM, QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
 __all__ = ["NGTCConfig", "make_ngtc", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController",
@@ -45,6 +45,7 @@ WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
 # per-component scale of the surprise (one 10 ms step): position, velocity, attitude, rates, rotor thrusts
 SURPRISE_SCALE = np.array([1e-2] * 3 + [0.05] * 3 + [1e-2] * 4 + [0.5] * 3 + [0.2] * 4)
+_INVERSE_SURPRISE_SCALE = 1.0 / SURPRISE_SCALE
 
 
 def make_q(seed: int = 0, gamma: float = 1.0, dtype=torch.float32) -> ren.LipschitzREN:
@@ -118,7 +119,7 @@ class NGTCController:
         base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
 
         def features(surprise, r):
-            return xp.cat([surprise * xp.const(1.0 / SURPRISE_SCALE, surprise), r[:, REF_DIM:]], axis=1)
+            return xp.cat([surprise * xp.const(_INVERSE_SURPRISE_SCALE, surprise), r[..., REF_DIM:]], axis=-1)
 
         self.youla = youla.YoulaController(base, self.nominal, self.operator, features=features)
 
@@ -127,14 +128,16 @@ class NGTCController:
         return self.operator.lipschitz_bound
 
     def deploy(self, compiled: bool = True):
-        """One instance, numpy in and out (:meth:`youla.YoulaController.deploy`). With ``compiled``
-        the DFBC and the nominal model run as generated C (:mod:`quad.codegen`) — same equations,
-        same wiring, about 50× faster than their numpy path — and Q runs in its compiled stepper."""
+        """One instance, numpy in and out (:meth:`youla.YoulaController.deploy`). With ``compiled`` the
+        deployment is staged (:class:`youla.StagedDeployedController`): Q's input (nominal model, surprise,
+        features, the mirror frames) and the command (the frames' average, DFBC and its allocation) are each
+        one function of generated C traced from the same code (:func:`quad.codegen.compile_stage`), and Q's
+        REN runs in its compiled stepper between them — three calls per step, none of the numpy path's
+        dozens of small operations."""
         if not compiled:
             return self.youla.deploy()
-        fast = youla.YoulaController(_SplitReference(self.dfbc.compiled(), self.youla.base.attenuation_g),
-                                     self.nominal.compiled(), self.operator, features=self.youla.features)
-        return fast.deploy()
+        from .codegen import compile_stage
+        return self.youla.deploy(stage_compiler=compile_stage, sizes=(STATE_DIM, REF_DIM + FEATURE_DIM - 17, 4))
 
 
 class _SplitReference:
@@ -150,9 +153,9 @@ class _SplitReference:
     def __call__(self, x, r, a=None):
         if a is not None and self.attenuation_g is not None:
             g = self.attenuation_g
-            thrust = xp.norm(r[:, 6:9] + xp.const([0.0, 0.0, g], r)) / g
-            a = a * xp.where(thrust < 1.0, thrust, thrust * 0 + 1.0)[:, None]
-        return self.dfbc(x, r[:, :REF_DIM], a)
+            thrust = xp.norm(r[..., 6:9] + xp.const([0.0, 0.0, g], r)) / g
+            a = a * xp.where(thrust < 1.0, thrust, thrust * 0 + 1.0)[..., None]
+        return self.dfbc(x, r[..., :REF_DIM], a)
 
 
 def ngtc_reference(traj, t: np.ndarray) -> np.ndarray:

@@ -64,11 +64,15 @@ def _declare(lib) -> None:
     for name in ("ren_eq_backward_f64", "ren_eq_backward_f32"):
         getattr(lib, name).argtypes = [i64, i64, vp, vp, vp, vp, c_int]
         getattr(lib, name).restype = None
-    lib.ren_step_f64.argtypes = [i64, i64, i64, i64] + [vp] * 9 + [c_int]
-    lib.ren_step_f64.restype = None
-    for name in ("ren_step_batch_f64", "ren_step_batch_f32"):
-        getattr(lib, name).argtypes = [i64, i64, i64, i64, i64] + [vp] * 9 + [c_int]
-        getattr(lib, name).restype = None
+    for suffix in ("f64", "f32"):
+        getattr(lib, "ren_step_batch_" + suffix).argtypes = [i64, i64, i64, i64, i64] + [vp] * 9 + [c_int]
+        getattr(lib, "ren_step_batch_" + suffix).restype = None
+        getattr(lib, "ren_packed_d11_size_" + suffix).argtypes = [i64]
+        getattr(lib, "ren_packed_d11_size_" + suffix).restype = i64
+        getattr(lib, "ren_pack_d11_" + suffix).argtypes = [i64, vp, vp]
+        getattr(lib, "ren_pack_d11_" + suffix).restype = None
+        getattr(lib, "ren_step_work_size_" + suffix).argtypes = [i64, i64, i64]
+        getattr(lib, "ren_step_work_size_" + suffix).restype = i64
 
 
 def load_kernel():
@@ -89,7 +93,7 @@ def load_kernel():
                 if not target.exists():
                     _build(target)
         lib = ctypes.CDLL(str(target))
-        if lib.ren_kernel_abi_version() != 3:
+        if lib.ren_kernel_abi_version() != 4:
             raise RuntimeError("stale kernel ABI")
         _declare(lib)
         _lib = lib

@@ -353,53 +353,57 @@ class NumpyStepper:
         self._Cout = np.ascontiguousarray(np.block([[M["A"], M["B1"], M["B2"]], [M["C2"], M["D21"], M["D22"]]]))
         self._bout = np.ascontiguousarray(np.concatenate([M["bx"], M["by"]]))
         self._dtype = dt
-        self._work = np.zeros(2 * (self.n + self.m) + self.q, dtype=dt)
-        self._work_batch = np.zeros((2, self._work.shape[0]), dtype=dt)
-        self._out = np.zeros(self.n + self.p, dtype=dt)
         self._lib = load_kernel()
+        self._buffers = {}
         if self._lib is not None:
-            self._fn = self._lib.ren_step_f64
-            self._fn_batch = self._lib.ren_step_batch_f32 if dt is np.float32 else self._lib.ren_step_batch_f64
+            suffix = "f32" if dt is np.float32 else "f64"
+            self._fn_batch = getattr(self._lib, "ren_step_batch_" + suffix)
+            # D11's strict lower triangle in the kernel's blocked layout (ren/csrc/equilibrium.cpp)
+            self._D11_packed = np.zeros(getattr(self._lib, "ren_packed_d11_size_" + suffix)(self.q), dtype=dt)
+            getattr(self._lib, "ren_pack_d11_" + suffix)(self.q, self._D11.ctypes.data, self._D11_packed.ctypes.data)
+            self._work_len = getattr(self._lib, "ren_step_work_size_" + suffix)(self.n, self.q, self.m)
             self._static = (self.n, self.q, self.m, self.p, self._Cin.ctypes.data, self._bv.ctypes.data,
-                            self._D11.ctypes.data, self._Cout.ctypes.data, self._bout.ctypes.data)
+                            self._D11_packed.ctypes.data, self._Cout.ctypes.data, self._bout.ctypes.data)
         self.x = np.zeros(self.n)
+
+    def _kernel_buffers(self, B):
+        """Input, output and work arrays for B instances with their addresses, made once per B: reading an
+        array's address (``.ctypes.data``) costs about a microsecond a time, a few per step."""
+        buf = self._buffers.get(B)
+        if buf is None:
+            x = np.zeros((B, self.n), dtype=self._dtype)
+            u = np.zeros((B, self.m), dtype=self._dtype)
+            out = np.zeros((B, self.n + self.p), dtype=self._dtype)
+            work = np.zeros((B, self._work_len), dtype=self._dtype)
+            buf = self._buffers[B] = (x, u, out, (B, *self._static, x.ctypes.data, u.ctypes.data,
+                                                   out.ctypes.data, work.ctypes.data, self.act_code), work)
+        return buf
 
     def step(self, x: np.ndarray, u: np.ndarray):
         """``(x_next, y)`` for state ``x`` (n,) and input ``u`` (m,), float64."""
-        if not (type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous):
-            x = np.ascontiguousarray(x, dtype=np.float64)
-        if not (type(u) is np.ndarray and u.dtype == np.float64 and u.flags.c_contiguous):
-            u = np.ascontiguousarray(u, dtype=np.float64)
+        x, u = np.asarray(x), np.asarray(u)
         if x.shape != (self.n,) or u.shape != (self.m,):
             raise ValueError(f"expected x ({self.n},) and u ({self.m},), got {x.shape} and {u.shape}")
-        if self._dtype is np.float32:
-            xb, yb = self.step_batch(x[None], u[None])
-            return xb[0], yb[0]
-        if self._lib is not None:
-            self._fn(*self._static, x.ctypes.data, u.ctypes.data, self._out.ctypes.data,
-                     self._work.ctypes.data, self.act_code)
-            out = self._out.copy()
-        else:
-            out = self._step_numpy(x, u)
-        return out[:self.n], out[self.n:]
+        xb, yb = self.step_batch(x[None], u[None])
+        return xb[0], yb[0]
 
     def step_batch(self, x: np.ndarray, u: np.ndarray):
         """``(x_next (B, n), y (B, p))`` for B instances at once, states ``x`` (B, n) and inputs ``u`` (B, m),
-        float64 — one kernel call, each matrix row read once for all B (a symmetrised Q steps two)."""
-        x = np.ascontiguousarray(x, dtype=self._dtype)
-        u = np.ascontiguousarray(u, dtype=self._dtype)
-        if x.ndim != 2 or u.ndim != 2 or x.shape[1] != self.n or u.shape[1] != self.m or x.shape[0] != u.shape[0]:
+        float64 — one kernel call, each matrix element read once for a pair of instances (a symmetrised Q
+        steps two)."""
+        x, u = np.asarray(x), np.asarray(u)
+        B = x.shape[0] if x.ndim else 0
+        if x.shape != (B, self.n) or u.shape != (B, self.m):
             raise ValueError(f"expected x (B, {self.n}) and u (B, {self.m}), got {x.shape} and {u.shape}")
-        B = x.shape[0]
         if self._lib is None:
-            out = np.stack([self._step_numpy(x[b], u[b]) for b in range(B)])
+            out = np.stack([self._step_numpy(x[b].astype(self._dtype), u[b].astype(self._dtype))
+                            for b in range(B)])
         else:
-            if self._work_batch.shape[0] < B:
-                self._work_batch = np.zeros((B, self._work.shape[0]), dtype=self._dtype)
-            out = np.empty((B, self.n + self.p), dtype=self._dtype)
-            self._fn_batch(B, *self._static, x.ctypes.data, u.ctypes.data, out.ctypes.data,
-                           self._work_batch.ctypes.data, self.act_code)
-        out = out.astype(np.float64, copy=False)
+            xb, ub, out, args, _ = self._kernel_buffers(B)
+            xb[...] = x     # copies (and casts) into the kernel's own arrays; inputs never alias outputs
+            ub[...] = u
+            self._fn_batch(*args)
+        out = out.astype(np.float64)   # a fresh array: the kernel's buffer is overwritten next step
         return out[:, :self.n], out[:, self.n:]
 
     def _step_numpy(self, x, u):

@@ -151,6 +151,28 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
         assert bool(meta["init_from"]) == bool(want["init_from"])
 
 
+@pytest.mark.parametrize("name", ["ver_loop_inf", "lemniscate"])
+def test_the_staged_deployment_of_the_shipped_model_flies_as_its_numpy_path(name):
+    # the shipped (symmetrised) Q: the staged deployment (compiled q_input and command around the REN core) and
+    # the plain numpy one, each in its own closed loop: the flights agree to rounding. (Fed one state sequence
+    # instead, two deployments part at about 2x per step: a command's rounding re-enters through the next
+    # surprise, which the plant's response would have cancelled — measured, so the comparison is closed-loop.)
+    q, meta = load_q(str(ROOT / "models" / "ngtc.pt"))
+    from quad.ngtc import checkpoint_wiring
+    ctrl = NGTCController(q.to(torch.float64), P, *checkpoint_wiring(meta))
+    assert ctrl.symmetric
+    slow, fast = ctrl.deploy(compiled=False), ctrl.deploy(compiled=True)
+    assert type(fast).__name__ == "StagedDeployedController"
+    traj, dyn = TRAJECTORIES[name], QuadDynamics(P)
+    xs = xf = traj.initial_state(P)
+    for k in range(300):
+        t = np.array(k * P.dt)
+        r = np.concatenate([traj.reference(t), reference_features(traj, t)])
+        xs, xf = dyn.step_numpy(xs, slow(xs, r)), dyn.step_numpy(xf, fast(xf, r))
+    assert np.abs(xs - xf).max() < 1e-9
+    assert np.linalg.norm(xf[:3] - traj.sample(np.array(300 * P.dt))["p"]) < 5.0   # it flew
+
+
 def test_compiled_deployment_matches_the_numpy_youla_path():
     q = _random_q(3)
     ctrl = NGTCController(q, P)

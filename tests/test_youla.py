@@ -347,3 +347,51 @@ def test_a_group_average_is_the_parallel_combination_of_its_frames_in_every_path
         youla.GroupAverageOperator(q, [])
     with pytest.raises(ValueError, match="orthogonal"):
         youla.GroupAverageOperator(q, [(np.eye(2), 2 * np.eye(1))])
+
+
+def _torch_stage_compiler(fn, sizes, name):
+    # the contract of a stage compiler (youla.YoulaController.deploy) without code generation: the function run
+    # on (1, n) torch rows; quad.codegen.compile_stage traces the same function to generated C instead
+    def run(*rows):
+        assert [np.size(r) for r in rows] == list(sizes), name
+        with torch.no_grad():
+            out = fn(*[torch.as_tensor(np.asarray(r, dtype=np.float64)).reshape(1, -1) for r in rows])
+        return (out[0].numpy(),)
+    return run
+
+
+@pytest.mark.parametrize("kind", ["ren", "framed", "group_average"])
+@pytest.mark.parametrize("sizes_given", [True, False])
+def test_a_staged_deployment_flies_the_closed_loop_of_the_plain_one(kind, sizes_given):
+    # staged: Q's core between two compiled stages, its linear maps folded into them (RENOperator.linear_core and
+    # the framed and group-averaged forms); against the plain single-instance deployment, each in its own loop
+    q = youla.RENOperator(_random_ren(6), output_scale=1.7)
+    flip = (np.diag([1.0, -1.0]), -np.eye(1))
+    q = {"ren": q, "framed": youla.FramedOperator(q, *flip),
+         "group_average": youla.GroupAverageOperator(q, [(np.eye(2), np.eye(1)), flip])}[kind]
+    plant, ctrl = _pendulum_loop(q, nominal=Pendulum(mass=1.2))
+    plain = ctrl.deploy()
+    staged = ctrl.deploy(stage_compiler=_torch_stage_compiler, sizes=(2, 1, 1) if sizes_given else None)
+    assert isinstance(staged, youla.StagedDeployedController) and not isinstance(plain, youla.StagedDeployedController)
+    r = np.array([0.4])
+    for _ in range(2):   # reset restarts both from the same memory
+        plain.reset()
+        staged.reset()
+        xp_, xs = np.array([0.3, -0.2]), np.array([0.3, -0.2])
+        for _ in range(40):
+            up, us = plain(xp_, r), staged(xs, r)
+            assert np.allclose(us, up, rtol=0, atol=1e-12)
+            xp_ = plant.step(torch.as_tensor(xp_)[None], torch.as_tensor(up)[None])[0].numpy()
+            xs = plant.step(torch.as_tensor(xs)[None], torch.as_tensor(us)[None])[0].numpy()
+        assert abs(xs[0] - 0.4) < abs(0.3 - 0.4) or abs(xs[0] - 0.4) < 0.05   # it tracked the target
+    with pytest.raises(ValueError, match="reference"):
+        staged(xs, None)
+
+
+def test_a_deployment_falls_back_to_the_plain_one_without_a_linear_core():
+    # a parallel combination has no linear core: the stage compiler is not used, the plain deployment runs
+    q = youla.ParallelOperator([youla.RENOperator(_random_ren(4)), youla.RENOperator(_random_ren(5))], [0.7, -0.4])
+    _, ctrl = _pendulum_loop(q)
+    calls = []
+    dep = ctrl.deploy(stage_compiler=lambda *a: calls.append(a), sizes=(2, 1, 1))
+    assert type(dep) is youla.DeployedController and calls == []

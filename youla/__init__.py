@@ -4,14 +4,14 @@ u_t = k(x_t, r_t) + Q(x_t − Ĝ(x_{t−1}, u_{t−1}), r_t), with Q a contracti
 See :mod:`youla.interfaces` for the plug-in contracts.
 """
 from . import plants
-from .controller import ControllerState, DeployedController, YoulaController
+from .controller import ControllerState, DeployedController, StagedDeployedController, YoulaController
 from .interfaces import BaseController, Operator, Plant
 from .operators import FramedOperator, GroupAverageOperator, ParallelOperator, RENOperator, ZeroOperator
 from .robustness import SmallGainReport, small_gain_check
 from .simulate import Rollout, closed_loop_rollout, constant_plus_noise, gaussian_disturbance
 from .train import TrainConfig, Trainer
 
-__all__ = ["YoulaController", "DeployedController", "ControllerState", "Plant", "BaseController", "Operator",
+__all__ = ["YoulaController", "DeployedController", "StagedDeployedController", "ControllerState", "Plant", "BaseController", "Operator",
            "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "closed_loop_rollout", "Rollout",
            "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "small_gain_check",
            "SmallGainReport", "plants"]

@@ -12,7 +12,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-__all__ = ["YoulaController", "ControllerState", "DeployedController"]
+__all__ = ["YoulaController", "ControllerState", "DeployedController", "StagedDeployedController"]
 
 
 @dataclass
@@ -58,6 +58,16 @@ class YoulaController:
             return torch.cat([surprise, r], dim=-1)
         return surprise
 
+    def q_input(self, x, x_prev, u_prev, r):
+        """Q's input v = features(x − Ĝ(x_prev, u_prev), r); the surprise is zero on the first step
+        (``x_prev`` None). Written on array operations only, so it also traces symbolically (:meth:`deploy`)."""
+        surprise = x * 0 if x_prev is None else x - self.nominal.step(x_prev, u_prev)
+        return self.features(surprise, r)
+
+    def command(self, x, r, a):
+        """The command u from the base controller and Q's output ``a`` (inside it or added to its command)."""
+        return self.base(x, r, a) if self.inside else self.base(x, r, None) + a
+
     def initial_state(self, batch: int, dtype=torch.float64, device=None) -> ControllerState:
         return ControllerState(None, None, self.operator.initial_state(batch, dtype, device))
 
@@ -74,26 +84,34 @@ class YoulaController:
         q_step = self.operator.numpy_stepper() if backend == "numpy" else self.operator.stepper(dtype)
 
         def step(state: ControllerState, x, r):
-            if state.x_prev is None:
-                surprise = x * 0
-            else:
-                surprise = x - self.nominal.step(state.x_prev, state.u_prev)
-            v = self.features(surprise, r)
+            v = self.q_input(x, state.x_prev, state.u_prev, r)
             q_state, a = q_step(state.q_state, v)
-            if self.inside:
-                u = self.base(x, r, a)
-            else:
-                u = self.base(x, r, None) + a
+            u = self.command(x, r, a)
             if with_io:
                 return ControllerState(x, u, q_state), u, (v, a)
             return ControllerState(x, u, q_state), u
 
         return step
 
-    def deploy(self) -> "DeployedController":
+    def deploy(self, stage_compiler: Optional[Callable] = None, sizes: Optional[tuple] = None):
         """Single-instance float64 controller for deployment (numpy in, numpy out). Runs in numpy
         when every plug-in supports it (``operator.numpy_stepper`` and ``supports_numpy`` on the base
-        controller and nominal model), else through torch with a batch of one."""
+        controller and nominal model), else through torch with a batch of one.
+
+        ``stage_compiler``: ``(fn, input_sizes, name) -> callable``, a compiler of array functions of
+        single-instance rows (e.g. :func:`quad.codegen.compile_stage`, which traces them to generated C). With
+        it, and an operator with ``linear_core()``, a step is three calls: the compiled
+        :meth:`q_input` followed by the core's input map, Q's core, the core's output map followed by the
+        compiled :meth:`command` (:class:`StagedDeployedController`) — the same code, without a numpy operation
+        per line (each costs about a microsecond, dozens per step). ``sizes``: (state, reference, command)
+        sizes, to compile here rather than on the first call (which takes the command size from
+        ``nominal.input_dim``).
+        """
+        if stage_compiler is not None and hasattr(self.operator, "linear_core"):
+            try:
+                return StagedDeployedController(self, stage_compiler, sizes)
+            except NotImplementedError:
+                pass
         return DeployedController(self)
 
 
@@ -126,6 +144,62 @@ class DeployedController:
         with torch.no_grad():
             self._state, u = self._step(self._state, xt, rt)
         return u[0].numpy().copy()
+
+
+class StagedDeployedController:
+    """:class:`DeployedController`'s contract (``u = ctrl(x, r)``, ``ctrl.reset()``) in three calls per step.
+
+    The operator is ``S_out · core(S_in · v)`` (``operator.linear_core()``); the stages, compiled by
+    ``stage_compiler`` from :meth:`YoulaController.q_input` and :meth:`YoulaController.command`, are
+    ``(x, x_prev, u_prev, r) -> S_in · v`` (and its first-step form ``(x, r) -> S_in · v``) and
+    ``(x, r, y) -> u`` with a = S_out · y. Same outputs as :class:`DeployedController` to rounding (tested).
+    """
+
+    def __init__(self, controller: YoulaController, stage_compiler: Callable, sizes: Optional[tuple] = None):
+        self.controller = c = controller
+        S_in, self._core, S_out = c.operator.linear_core()
+        self._core_shape = (S_in.shape[0] // c.operator.input_dim, c.operator.input_dim)
+        self._S_in_T, self._S_out_T = np.ascontiguousarray(S_in.T), np.ascontiguousarray(S_out.T)
+        self._compiler, self._stages = stage_compiler, None
+        if sizes is not None:
+            self._compile(*sizes)
+        self.reset()
+
+    def _compile(self, nx: int, nr: int, nu: int):
+        c, S_in_T, S_out_T, compile_ = self.controller, self._S_in_T, self._S_out_T, self._compiler
+        self._stages = (
+            compile_(lambda x, r: _times(c.q_input(x, None, None, r), S_in_T), (nx, nr), "youla_first_input"),
+            compile_(lambda x, xp, up, r: _times(c.q_input(x, xp, up, r), S_in_T), (nx, nx, nu, nr),
+                     "youla_q_input"),
+            compile_(lambda x, r, y: c.command(x, r, _times(y, S_out_T)), (nx, nr, S_out_T.shape[0]),
+                     "youla_command"))
+
+    def reset(self):
+        st = self.controller.initial_state(1, torch.float64)
+        self._q_state, self._x_prev, self._u_prev = st.q_state.numpy(), None, None
+
+    def __call__(self, x: np.ndarray, r: Optional[np.ndarray] = None) -> np.ndarray:
+        if r is None:
+            raise ValueError("a staged deployment needs the reference r")
+        x = np.array(x, dtype=np.float64)   # a copy: it is kept as the next step's x_prev
+        if self._stages is None:            # sizes not given: compiled on the first call
+            self._compile(x.size, np.size(r), self.controller.nominal.input_dim)
+        first, q_input, command = self._stages
+        if self._x_prev is None:
+            v = first(x, r)[0]
+        else:
+            v = q_input(x, self._x_prev, self._u_prev, r)[0]
+        self._q_state, y = self._core(self._q_state, v.reshape(self._core_shape))
+        self._u_prev = command(x, r, y.reshape(-1))[0]
+        self._x_prev = x
+        return self._u_prev.copy()
+
+
+def _times(v, M):
+    """``v @ M`` for rows ``v`` (numpy, torch, or a traced array that implements ``@`` with a numpy matrix)."""
+    if isinstance(v, torch.Tensor):
+        return v @ torch.as_tensor(M, dtype=v.dtype, device=v.device)
+    return v @ M
 
 
 def _to_numpy(state):

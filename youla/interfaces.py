@@ -23,7 +23,10 @@ Operator Q (``youla.Operator``)
     ``input_dim``, ``output_dim``; ``initial_state(batch, dtype, device)``; ``stepper(dtype)``
     returns ``f(state, v (B, input_dim)) -> (state_next, y (B, output_dim))`` — built once per
     rollout (for a REN: the explicit model). Must map zero state and zero input to zero output
-    for the "Q ≡ base controller when nothing is surprising" property.
+    for the "Q ≡ base controller when nothing is surprising" property. Optional: ``numpy_stepper()`` (the
+    same on numpy float64, for deployment) and ``linear_core()`` -> ``(S_in, core, S_out)``, Q as
+    S_out · core(S_in · v) with the compiled core on numpy (for a staged deployment,
+    :meth:`youla.YoulaController.deploy`).
 
 Features
     ``features(surprise (B, n), r (B, n_r) or None) -> v (B, input_dim)``; the default is the

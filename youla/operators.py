@@ -53,12 +53,20 @@ class RENOperator(nn.Module):
         s = self.output_scale
 
         def f(state, v):
-            if state.shape[0] == 1:
-                x_next, y = st.step(state[0], v[0])
-                return x_next[None], (s * y)[None]
             x_next, y = st.step_batch(state, v)
-            return x_next, s * y
+            if s != 1.0:
+                y *= s    # y is the stepper's fresh array
+            return x_next, y
         return f
+
+    def linear_core(self):
+        """``(S_in, core, S_out)``: this operator as y = S_out · [core's k outputs] with the core's k inputs
+        S_in · v, for a deployment that evaluates the linear maps elsewhere (compiled, with the base controller:
+        :meth:`youla.YoulaController.deploy`). Here k = 1, S_in = I and S_out = output_scale · I; ``core`` is
+        the compiled REN stepper ``(state (k, n), u (k, m)) -> (state, y (k, p))`` on numpy float64."""
+        with torch.no_grad():
+            st = self.ren.explicit(torch.float64).stepper()
+        return np.eye(self.input_dim), st.step_batch, self.output_scale * np.eye(self.output_dim)
 
     @property
     def lipschitz_bound(self):
@@ -179,6 +187,11 @@ class FramedOperator:
             return state, y @ self.output_map.T
         return step
 
+    def linear_core(self):
+        """The inner operator's :meth:`RENOperator.linear_core` with the frame's maps folded into S_in, S_out."""
+        S_in, core, S_out = self.operator.linear_core()
+        return S_in @ self.input_map, core, self.output_map @ S_out
+
 
 class GroupAverageOperator:
     """``y = (1/k) Σⱼ P_out,j · Q(P_in,j · v)``: Q averaged over k orthogonal changes of frame (e.g. a symmetry
@@ -238,6 +251,19 @@ class GroupAverageOperator:
 
         def step(state, v):             # v (B, m), state (k·B, n) frame-major; two small products per step
             B = v.shape[0]
+            if B == 1:                  # one instance (deployment): frame-major is the plain reshape
+                state, y = f(state, (v @ spread_T).reshape(k, m))
+                return state, y.reshape(1, k * p) @ gather_T
             state, y = f(state, (v @ spread_T).reshape(B, k, m).transpose(1, 0, 2).reshape(k * B, m))
             return state, y.reshape(k, B, p).transpose(1, 0, 2).reshape(B, k * p) @ gather_T
         return step
+
+    def linear_core(self):
+        """The inner operator's :meth:`RENOperator.linear_core` run on the k frames: S_in stacks the inner S_in
+        after each P_in,j, S_out averages each P_out,j after the inner S_out (the core steps k times the
+        inner's instances, frame-major, as :meth:`initial_state` lays out the states)."""
+        S_in, core, S_out = self.operator.linear_core()
+        if S_in.shape[0] != self.input_dim:   # a core of several instances: its state layout is not frame-major
+            raise NotImplementedError("a group average of an operator with a core of several instances")
+        return (np.concatenate([S_in @ P for P in self._P_in]), core,
+                np.concatenate([P @ S_out for P in self._P_out], axis=1) / self.k)

@@ -1,5 +1,5 @@
 // Acyclic equilibrium layer of a REN, forward and implicit backward, plus a whole
-// single-sample step for deployment.
+// step of one or two instances for deployment (ren_step_batch, blocked; below).
 //
 // The layer solves w = sigma(D11 w + b) with D11 strictly lower triangular, so
 // w_i = sigma(b_i + sum_{j<i} D11[i, j] w_j) is exact in q sequential steps.
@@ -32,42 +32,6 @@ template <typename T> inline T act_slope_from_output(T w, int act) {
     if (act == 0) return T(1) - w * w;
     if (act == 1) return w > T(0) ? T(1) : T(0);
     return T(1);
-}
-
-// Dot product in GCC vector extensions (any target), four independent vector accumulators: hides FMA
-// latency without -ffast-math (a single-accumulator loop was measured 5x slower for the step below).
-template <typename T>
-inline T dot(const T* __restrict a, const T* __restrict b, int64_t len) {
-    typedef T vec __attribute__((vector_size(32)));
-    constexpr int W = 32 / sizeof(T);
-    vec p0 = {}, p1 = {}, p2 = {}, p3 = {};
-    int64_t k = 0;
-    for (; k + 4 * W <= len; k += 4 * W) {
-        vec a0, a1, a2, a3, x0, x1, x2, x3;
-        std::memcpy(&a0, a + k, sizeof(vec));
-        std::memcpy(&a1, a + k + W, sizeof(vec));
-        std::memcpy(&a2, a + k + 2 * W, sizeof(vec));
-        std::memcpy(&a3, a + k + 3 * W, sizeof(vec));
-        std::memcpy(&x0, b + k, sizeof(vec));
-        std::memcpy(&x1, b + k + W, sizeof(vec));
-        std::memcpy(&x2, b + k + 2 * W, sizeof(vec));
-        std::memcpy(&x3, b + k + 3 * W, sizeof(vec));
-        p0 += a0 * x0;
-        p1 += a1 * x1;
-        p2 += a2 * x2;
-        p3 += a3 * x3;
-    }
-    for (; k + W <= len; k += W) {
-        vec a0, x0;
-        std::memcpy(&a0, a + k, sizeof(vec));
-        std::memcpy(&x0, b + k, sizeof(vec));
-        p0 += a0 * x0;
-    }
-    vec pv = (p0 + p1) + (p2 + p3);
-    T s = T(0);
-    for (int j = 0; j < W; ++j) s += pv[j];
-    for (; k < len; ++k) s += a[k] * b[k];
-    return s;
 }
 
 template <typename T> constexpr int tile_size() { return 64 / (int)sizeof(T) * 2; }  // 16 doubles, 32 floats
@@ -129,119 +93,163 @@ void eq_backward(int64_t B, int64_t q, const T* __restrict D11T, const T* __rest
     }
 }
 
-// One step of one REN instance. Packed row-major inputs:
-//   Cin  (q x (n+m)) = [C1 D12],  bv (q),  D11 (q x q),
+// Deployment step: NI instances of one REN (NI = 1 or 2; a symmetrised Q runs two), each matrix element loaded
+// once for all of them. Inputs, row-major:
+//   Cin  (q x (n+m)) = [C1 D12],  bv (q),  D11p = D11's strict lower triangle packed by pack_d11 (below),
 //   Cout ((n+p) x (n+q+m)) = [A B1 B2; C2 D21 D22],  bout (n+p) = [bx; by].
-// work must hold 2(n+m)+q values. Writes out (n+p) = [x_next; y].
-template <typename T>
-void ren_step(int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Cin,
-              const T* __restrict bv, const T* __restrict D11, const T* __restrict Cout,
-              const T* __restrict bout, const T* __restrict x, const T* __restrict u,
-              T* __restrict out, T* __restrict work, int act) {
-    T* __restrict z = work;  // z = [x; w; u]
-    for (int64_t k = 0; k < n; ++k) z[k] = x[k];
-    for (int64_t k = 0; k < m; ++k) z[n + q + k] = u[k];
-    const int64_t nin = n + m;
-    T* __restrict z_in = work + n + q + m;  // [x; u], contiguous for the input products
-    for (int64_t k = 0; k < n; ++k) z_in[k] = x[k];
-    for (int64_t k = 0; k < m; ++k) z_in[n + k] = u[k];
-    for (int64_t i = 0; i < q; ++i) {
-        const T* __restrict r = Cin + i * nin;
-        // Reordered sums: results differ from a sequential sum by rounding only.
-        const T v = bv[i] + dot(r, z_in, nin) + dot(D11 + i * q, z + n, i);
-        z[n + i] = act_apply(v, act);
+// work: NI x step_work_size(n, q, m) values. Writes out (NI x (n+p)) = [x_next; y].
+//
+// Why blocked and right-looking: a row-by-row dot w_i = sigma(v_i + D11[i, :i] w) puts a whole reduction and
+// an activation on the critical path of every neuron (256 in a row for NGTC's Q). Here the neurons go in
+// blocks of KB: inside a block the chain is KB short dots and activations; once a block is known, its
+// contribution D11[rest, block] w_block is added to every later neuron's accumulator, as vector work that no
+// activation waits on.
+constexpr int KB = 8;
+
+template <typename T> constexpr int vec_width() { return 32 / (int)sizeof(T); }
+inline int64_t round_up(int64_t v, int64_t w) { return (v + w - 1) / w * w; }
+
+// Packed D11: for each block of kb = min(KB, q - s) rows starting at s,
+//   tri (kb x kb): tri[r*kb + c] = D11[s+r, s+c] for c < r, else 0;
+//   panel, rest = q - s - kb rows below it padded to a multiple of the vector width W, chunk-major:
+//   panel[(j / W)*kb*W + c*W + j % W] = D11[s+kb+j, s+c] (0 where j >= rest): one contiguous stream.
+template <typename T> int64_t packed_d11_size(int64_t q) {
+    constexpr int W = vec_width<T>();
+    int64_t size = 0;
+    for (int64_t s = 0; s < q; s += KB) {
+        const int64_t kb = std::min<int64_t>(KB, q - s);
+        size += kb * kb + round_up(q - s - kb, W) * kb;
     }
-    const int64_t nz = n + q + m;
-    for (int64_t i = 0; i < n + p; ++i) {
-        const T* __restrict r = Cout + i * nz;
-        out[i] = bout[i] + dot(r, z, nz);
+    return size;
+}
+
+template <typename T> void pack_d11(int64_t q, const T* __restrict D11, T* __restrict out) {
+    constexpr int W = vec_width<T>();
+    for (int64_t s = 0; s < q; s += KB) {
+        const int64_t kb = std::min<int64_t>(KB, q - s), rest = q - s - kb, rest_pad = round_up(rest, W);
+        for (int64_t r = 0; r < kb; ++r)
+            for (int64_t c = 0; c < kb; ++c) *out++ = c < r ? D11[(s + r) * q + s + c] : T(0);
+        for (int64_t j0 = 0; j0 < rest_pad; j0 += W)
+            for (int64_t c = 0; c < kb; ++c)
+                for (int64_t l = 0; l < W; ++l) {
+                    const int64_t j = j0 + l;
+                    *out++ = j < rest ? D11[(s + kb + j) * q + s + c] : T(0);
+                }
     }
 }
 
-// Two dot products sharing one operand: a[k] is loaded once for both (the matrix rows are the
-// memory traffic of a step; the two instances' vectors stay in L1).
-template <typename T>
-inline void dot2(const T* __restrict a, const T* __restrict b0, const T* __restrict b1, int64_t len,
-                 T& s0, T& s1) {
-    // GCC vector extensions (any target): the auto-vectoriser leaves this two-output loop scalar.
+template <typename T> int64_t step_work_size(int64_t n, int64_t q, int64_t m) {
+    return (n + q + m) + (n + m) + round_up(q, vec_width<T>()) + vec_width<T>();  // z, z_in, accumulators
+}
+
+// NI dot products sharing one operand a (loaded once): s[k] = a . b[k].
+template <typename T, int NI>
+inline void dot_multi(const T* __restrict a, const T* const* b, int64_t len, T* s) {
     typedef T vec __attribute__((vector_size(32)));
-    constexpr int W = 32 / sizeof(T);
-    vec p0 = {}, p1 = {}, r0 = {}, r1 = {};
+    constexpr int W = vec_width<T>();
+    vec p0[NI] = {}, p1[NI] = {};
     int64_t k = 0;
     for (; k + 2 * W <= len; k += 2 * W) {
-        vec a0, a1, x0, x1, y0, y1;
+        vec a0, a1;
         std::memcpy(&a0, a + k, sizeof(vec));
         std::memcpy(&a1, a + k + W, sizeof(vec));
-        std::memcpy(&x0, b0 + k, sizeof(vec));
-        std::memcpy(&x1, b0 + k + W, sizeof(vec));
-        std::memcpy(&y0, b1 + k, sizeof(vec));
-        std::memcpy(&y1, b1 + k + W, sizeof(vec));
-        p0 += a0 * x0;
-        p1 += a1 * x1;
-        r0 += a0 * y0;
-        r1 += a1 * y1;
+        for (int i = 0; i < NI; ++i) {
+            vec x0, x1;
+            std::memcpy(&x0, b[i] + k, sizeof(vec));
+            std::memcpy(&x1, b[i] + k + W, sizeof(vec));
+            p0[i] += a0 * x0;
+            p1[i] += a1 * x1;
+        }
     }
-    vec pv = p0 + p1, rv = r0 + r1;
-    T u = T(0), v = T(0);
-    for (int j = 0; j < W; ++j) {
-        u += pv[j];
-        v += rv[j];
+    T tail[NI] = {};
+    for (; k < len; ++k)
+        for (int i = 0; i < NI; ++i) tail[i] += a[k] * b[i][k];
+    for (int i = 0; i < NI; ++i) {
+        vec pv = p0[i] + p1[i];
+        T u = tail[i];
+        for (int j = 0; j < W; ++j) u += pv[j];
+        s[i] = u;
     }
-    for (; k < len; ++k) {
-        u += a[k] * b0[k];
-        v += a[k] * b1[k];
-    }
-    s0 = u;
-    s1 = v;
 }
 
-// B instances of one REN in one call (x (B x n), u (B x m), out (B x (n+p)), work B x (2(n+m)+q)),
-// row by row across the instances, two at a time: each matrix row is read once for a pair (the
-// matrices, ~0.6 MB for NGTC's Q, do not fit in L1; a symmetrised Q runs 2). Measured for NGTC's Q, the
-// kernel call alone, old and new builds interleaved in one process: two instances 25.4 us with one dot per
-// instance, 18.6 us with dot2; one instance 13.2 us -> 11.7 us with the vector-extension dot.
+template <typename T, int NI>
+void ren_step_blocked(int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Cin,
+                      const T* __restrict bv, const T* __restrict D11p, const T* __restrict Cout,
+                      const T* __restrict bout, const T* __restrict x, const T* __restrict u,
+                      T* __restrict out, T* __restrict work, int act) {
+    typedef T vec __attribute__((vector_size(32)));
+    constexpr int W = vec_width<T>();
+    const int64_t nin = n + m, nz = n + q + m, nwork = step_work_size<T>(n, q, m);
+    T* z[NI];      // [x; w; u]
+    T* z_in[NI];   // [x; u], contiguous for the input products
+    T* acc[NI];    // v_i + the contributions of the blocks already known
+    for (int b = 0; b < NI; ++b) {
+        z[b] = work + b * nwork;
+        z_in[b] = z[b] + nz;
+        acc[b] = z_in[b] + nin;
+        for (int64_t k = 0; k < n; ++k) z[b][k] = z_in[b][k] = x[b * n + k];
+        for (int64_t k = 0; k < m; ++k) z[b][n + q + k] = z_in[b][n + k] = u[b * m + k];
+    }
+    for (int64_t i = 0; i < q; ++i) {
+        T s[NI];
+        dot_multi<T, NI>(Cin + i * nin, z_in, nin, s);
+        for (int b = 0; b < NI; ++b) acc[b][i] = bv[i] + s[b];
+    }
+    const T* __restrict blk = D11p;
+    for (int64_t s0 = 0; s0 < q; s0 += KB) {
+        const int64_t kb = std::min<int64_t>(KB, q - s0), rest_pad = round_up(q - s0 - kb, W);
+        const T* __restrict tri = blk;
+        const T* __restrict panel = blk + kb * kb;
+        for (int64_t r = 0; r < kb; ++r)
+            for (int b = 0; b < NI; ++b) {
+                const T* __restrict w = z[b] + n + s0;
+                T v = acc[b][s0 + r];
+                for (int64_t c = 0; c < r; ++c) v += tri[r * kb + c] * w[c];
+                z[b][n + s0 + r] = act_apply(v, act);
+            }
+        T wb[NI][KB];
+        for (int b = 0; b < NI; ++b)
+            for (int64_t c = 0; c < kb; ++c) wb[b][c] = z[b][n + s0 + c];
+        T* a0[NI];
+        for (int b = 0; b < NI; ++b) a0[b] = acc[b] + s0 + kb;
+        for (int64_t j0 = 0; j0 < rest_pad; j0 += W) {
+            const T* __restrict pc = panel + j0 * kb;
+            vec va[NI];
+            for (int b = 0; b < NI; ++b) std::memcpy(&va[b], a0[b] + j0, sizeof(vec));
+            for (int64_t c = 0; c < kb; ++c) {
+                vec pv;
+                std::memcpy(&pv, pc + c * W, sizeof(vec));
+                for (int b = 0; b < NI; ++b) va[b] += pv * wb[b][c];
+            }
+            for (int b = 0; b < NI; ++b) std::memcpy(a0[b] + j0, &va[b], sizeof(vec));
+        }
+        blk += kb * kb + rest_pad * kb;
+    }
+    for (int64_t i = 0; i < n + p; ++i) {
+        T s[NI];
+        dot_multi<T, NI>(Cout + i * nz, z, nz, s);
+        for (int b = 0; b < NI; ++b) out[b * (n + p) + i] = bout[i] + s[b];
+    }
+}
+
+// B instances: pairs (each matrix element read once for two), then an odd one on its own.
 template <typename T>
-void ren_step_batch(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const T* __restrict Cin,
-                    const T* __restrict bv, const T* __restrict D11, const T* __restrict Cout,
-                    const T* __restrict bout, const T* __restrict x, const T* __restrict u,
-                    T* __restrict out, T* __restrict work, int act) {
-    const int64_t nin = n + m, nz = n + q + m, nwork = 2 * (n + m) + q;
-    for (int64_t b = 0; b < B; ++b) {
-        T* __restrict z = work + b * nwork;       // [x; w; u]
-        T* __restrict z_in = z + nz;              // [x; u]
-        for (int64_t k = 0; k < n; ++k) z[k] = z_in[k] = x[b * n + k];
-        for (int64_t k = 0; k < m; ++k) z[n + q + k] = z_in[n + k] = u[b * m + k];
-    }
-    int64_t b0 = 0;
-    for (; b0 + 2 <= B; b0 += 2) {
-        T* __restrict za = work + b0 * nwork;
-        T* __restrict zb = za + nwork;
-        for (int64_t i = 0; i < q; ++i) {
-            T ia, ib, ta, tb;
-            dot2(Cin + i * nin, za + nz, zb + nz, nin, ia, ib);
-            dot2(D11 + i * q, za + n, zb + n, i, ta, tb);
-            za[n + i] = act_apply(bv[i] + ia + ta, act);
-            zb[n + i] = act_apply(bv[i] + ib + tb, act);
-        }
-        for (int64_t i = 0; i < n + p; ++i) {
-            T ya, yb;
-            dot2(Cout + i * nz, za, zb, nz, ya, yb);
-            out[b0 * (n + p) + i] = bout[i] + ya;
-            out[(b0 + 1) * (n + p) + i] = bout[i] + yb;
-        }
-    }
-    if (b0 < B) {  // an odd instance left over: the single-instance step on its own work row
-        T* __restrict z = work + b0 * nwork;
-        for (int64_t i = 0; i < q; ++i)
-            z[n + i] = act_apply(bv[i] + dot(Cin + i * nin, z + nz, nin) + dot(D11 + i * q, z + n, i), act);
-        for (int64_t i = 0; i < n + p; ++i) out[b0 * (n + p) + i] = bout[i] + dot(Cout + i * nz, z, nz);
-    }
+void ren_step_batch(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const T* Cin, const T* bv,
+                    const T* D11p, const T* Cout, const T* bout, const T* x, const T* u, T* out, T* work, int act) {
+    const int64_t nwork = step_work_size<T>(n, q, m);
+    int64_t b = 0;
+    for (; b + 2 <= B; b += 2)
+        ren_step_blocked<T, 2>(n, q, m, p, Cin, bv, D11p, Cout, bout, x + b * n, u + b * m, out + b * (n + p),
+                               work + b * nwork, act);
+    if (b < B)
+        ren_step_blocked<T, 1>(n, q, m, p, Cin, bv, D11p, Cout, bout, x + b * n, u + b * m, out + b * (n + p),
+                               work + b * nwork, act);
 }
 
 }  // namespace
 
 extern "C" {
-int ren_kernel_abi_version() { return 3; }
+int ren_kernel_abi_version() { return 4; }
 void ren_eq_forward_f64(int64_t B, int64_t q, const double* D11, const double* b, double* w, int act) {
     eq_forward<double>(B, q, D11, b, w, act);
 }
@@ -254,20 +262,21 @@ void ren_eq_backward_f64(int64_t B, int64_t q, const double* D11T, const double*
 void ren_eq_backward_f32(int64_t B, int64_t q, const float* D11T, const float* w, const float* g, float* y, int act) {
     eq_backward<float>(B, q, D11T, w, g, y, act);
 }
-void ren_step_f64(int64_t n, int64_t q, int64_t m, int64_t p, const double* Cin, const double* bv,
-                  const double* D11, const double* Cout, const double* bout, const double* x,
-                  const double* u, double* out, double* work, int act) {
-    ren_step<double>(n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
-}
+int64_t ren_packed_d11_size_f64(int64_t q) { return packed_d11_size<double>(q); }
+int64_t ren_packed_d11_size_f32(int64_t q) { return packed_d11_size<float>(q); }
+void ren_pack_d11_f64(int64_t q, const double* D11, double* out) { pack_d11<double>(q, D11, out); }
+void ren_pack_d11_f32(int64_t q, const float* D11, float* out) { pack_d11<float>(q, D11, out); }
+int64_t ren_step_work_size_f64(int64_t n, int64_t q, int64_t m) { return step_work_size<double>(n, q, m); }
+int64_t ren_step_work_size_f32(int64_t n, int64_t q, int64_t m) { return step_work_size<float>(n, q, m); }
 void ren_step_batch_f64(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const double* Cin,
-                        const double* bv, const double* D11, const double* Cout, const double* bout,
+                        const double* bv, const double* D11p, const double* Cout, const double* bout,
                         const double* x, const double* u, double* out, double* work, int act) {
-    ren_step_batch<double>(B, n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
+    ren_step_batch<double>(B, n, q, m, p, Cin, bv, D11p, Cout, bout, x, u, out, work, act);
 }
 // Weights, state and sums in float32: what a step reads halves (616 -> 308 KiB for NGTC's Q).
 void ren_step_batch_f32(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const float* Cin,
-                        const float* bv, const float* D11, const float* Cout, const float* bout,
+                        const float* bv, const float* D11p, const float* Cout, const float* bout,
                         const float* x, const float* u, float* out, float* work, int act) {
-    ren_step_batch<float>(B, n, q, m, p, Cin, bv, D11, Cout, bout, x, u, out, work, act);
+    ren_step_batch<float>(B, n, q, m, p, Cin, bv, D11p, Cout, bout, x, u, out, work, act);
 }
 }
