@@ -65,14 +65,14 @@ def _declare(lib) -> None:
         getattr(lib, name).argtypes = [i64, i64, vp, vp, vp, vp, c_int]
         getattr(lib, name).restype = None
     for suffix in ("f64", "f32"):
-        getattr(lib, "ren_step_batch_" + suffix).argtypes = [i64, i64, i64, i64, i64] + [vp] * 9 + [c_int]
-        getattr(lib, "ren_step_batch_" + suffix).restype = None
         getattr(lib, "ren_packed_d11_size_" + suffix).argtypes = [i64]
         getattr(lib, "ren_packed_d11_size_" + suffix).restype = i64
         getattr(lib, "ren_pack_d11_" + suffix).argtypes = [i64, vp, vp]
         getattr(lib, "ren_pack_d11_" + suffix).restype = None
         getattr(lib, "ren_step_work_size_" + suffix).argtypes = [i64, i64, i64]
         getattr(lib, "ren_step_work_size_" + suffix).restype = i64
+        getattr(lib, "ren_step_batch_packed_" + suffix).argtypes = [vp]
+        getattr(lib, "ren_step_batch_packed_" + suffix).restype = None
 
 
 def load_kernel():

@@ -11,6 +11,7 @@ D11 is strictly lower triangular, so the equilibrium is solved exactly in q sequ
 """
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass, fields
 from typing import Optional
 
@@ -357,7 +358,7 @@ class NumpyStepper:
         self._buffers = {}
         if self._lib is not None:
             suffix = "f32" if dt is np.float32 else "f64"
-            self._fn_batch = getattr(self._lib, "ren_step_batch_" + suffix)
+            self._fn_packed = getattr(self._lib, "ren_step_batch_packed_" + suffix)
             # D11's strict lower triangle in the kernel's blocked layout (ren/csrc/equilibrium.cpp)
             self._D11_packed = np.zeros(getattr(self._lib, "ren_packed_d11_size_" + suffix)(self.q), dtype=dt)
             getattr(self._lib, "ren_pack_d11_" + suffix)(self.q, self._D11.ctypes.data, self._D11_packed.ctypes.data)
@@ -367,16 +368,18 @@ class NumpyStepper:
         self.x = np.zeros(self.n)
 
     def _kernel_buffers(self, B):
-        """Input, output and work arrays for B instances with their addresses, made once per B: reading an
-        array's address (``.ctypes.data``) costs about a microsecond a time, a few per step."""
+        """Input, output and work arrays for B instances and the kernel call's arguments, made once per B:
+        reading an array's address (``.ctypes.data``) costs about a microsecond a time, and a ctypes call
+        converts each argument anew, so the 15 arguments go as one array behind one pointer."""
         buf = self._buffers.get(B)
         if buf is None:
             x = np.zeros((B, self.n), dtype=self._dtype)
             u = np.zeros((B, self.m), dtype=self._dtype)
             out = np.zeros((B, self.n + self.p), dtype=self._dtype)
             work = np.zeros((B, self._work_len), dtype=self._dtype)
-            buf = self._buffers[B] = (x, u, out, (B, *self._static, x.ctypes.data, u.ctypes.data,
-                                                   out.ctypes.data, work.ctypes.data, self.act_code), work)
+            args = np.array([B, *self._static, x.ctypes.data, u.ctypes.data, out.ctypes.data, work.ctypes.data,
+                             self.act_code], dtype=np.int64)
+            buf = self._buffers[B] = (x, u, out, ctypes.c_void_p(args.ctypes.data), (work, args))
         return buf
 
     def step(self, x: np.ndarray, u: np.ndarray):
@@ -402,7 +405,7 @@ class NumpyStepper:
             xb, ub, out, args, _ = self._kernel_buffers(B)
             xb[...] = x     # copies (and casts) into the kernel's own arrays; inputs never alias outputs
             ub[...] = u
-            self._fn_batch(*args)
+            self._fn_packed(args)
         out = out.astype(np.float64)   # a fresh array: the kernel's buffer is overwritten next step
         return out[:, :self.n], out[:, self.n:]
 

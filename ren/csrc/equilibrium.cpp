@@ -268,15 +268,17 @@ void ren_pack_d11_f64(int64_t q, const double* D11, double* out) { pack_d11<doub
 void ren_pack_d11_f32(int64_t q, const float* D11, float* out) { pack_d11<float>(q, D11, out); }
 int64_t ren_step_work_size_f64(int64_t n, int64_t q, int64_t m) { return step_work_size<double>(n, q, m); }
 int64_t ren_step_work_size_f32(int64_t n, int64_t q, int64_t m) { return step_work_size<float>(n, q, m); }
-void ren_step_batch_f64(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const double* Cin,
-                        const double* bv, const double* D11p, const double* Cout, const double* bout,
-                        const double* x, const double* u, double* out, double* work, int act) {
-    ren_step_batch<double>(B, n, q, m, p, Cin, bv, D11p, Cout, bout, x, u, out, work, act);
+// ren_step_batch with its 15 arguments in one int64 array (B, n, q, m, p, the nine addresses, act): a ctypes
+// call converts each argument anew (measured ~4 us for 15, against ~2 us for one pre-converted pointer).
+// float32: weights, state and sums in float32; what a step reads halves (616 -> 308 KiB for NGTC's Q).
+void ren_step_batch_packed_f64(const int64_t* a) {
+    ren_step_batch<double>(a[0], a[1], a[2], a[3], a[4], (const double*)a[5], (const double*)a[6],
+                           (const double*)a[7], (const double*)a[8], (const double*)a[9], (const double*)a[10],
+                           (const double*)a[11], (double*)a[12], (double*)a[13], (int)a[14]);
 }
-// Weights, state and sums in float32: what a step reads halves (616 -> 308 KiB for NGTC's Q).
-void ren_step_batch_f32(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const float* Cin,
-                        const float* bv, const float* D11p, const float* Cout, const float* bout,
-                        const float* x, const float* u, float* out, float* work, int act) {
-    ren_step_batch<float>(B, n, q, m, p, Cin, bv, D11p, Cout, bout, x, u, out, work, act);
+void ren_step_batch_packed_f32(const int64_t* a) {
+    ren_step_batch<float>(a[0], a[1], a[2], a[3], a[4], (const float*)a[5], (const float*)a[6],
+                          (const float*)a[7], (const float*)a[8], (const float*)a[9], (const float*)a[10],
+                          (const float*)a[11], (float*)a[12], (float*)a[13], (int)a[14]);
 }
 }
