@@ -333,10 +333,10 @@ class NumpyStepper:
     The stepper also keeps a state: ``y = stepper(u)`` advances ``stepper.x``.
 
     ``weights="float32"`` stores the matrices and computes the step in float32 (inputs and outputs stay
-    float64 arrays). What a step reads halves (616 → 308 KiB at NGTC's size, against a 512 KiB L2 on one
-    machine here), but the step took 0.90–0.96× the float64 time there (``benchmarks/bench_ren.py``): it is
-    bound by arithmetic and its sequential activations, not by memory. Its result is not the float64 REN's
-    (the certificate is about that one), so it is not the default.
+    float64 arrays): 0.52× the float64 pair's time at NGTC's size on one machine here
+    (``benchmarks/bench_ren.py``), from eight lanes per vector instead of four — float32 matrices with float64
+    arithmetic, half the bytes, were measured no faster. Its result is not the float64 REN's (the certificate
+    is about that one), so it is not the default.
     """
 
     def __init__(self, explicit: Explicit, weights: str = "float64"):
