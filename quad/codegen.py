@@ -89,6 +89,38 @@ class FastFunction:
         self._trigger()
         return tuple(o.copy() for o in self._out)
 
+    @property
+    def inputs(self):
+        """The arrays the function reads (one per input, float64, flat): write them, then :meth:`trigger`."""
+        return tuple(self._in)
+
+    @property
+    def outputs(self):
+        """The arrays the function writes (one per output), overwritten by every call."""
+        return tuple(self._out)
+
+    def trigger(self):
+        """Evaluate on :attr:`inputs` into :attr:`outputs`, no copies."""
+        self._trigger()
+
+    def bind_input(self, i: int, array: np.ndarray):
+        """Read input ``i`` from ``array`` (contiguous float64 of the input's size) from now on — e.g. another
+        function's output or an array several functions share."""
+        self._in[i] = self._bind(array, self.fun.nnz_in(i), f"input {i}")
+        self._buf.set_arg(i, memoryview(self._in[i]))
+
+    def bind_output(self, i: int, array: np.ndarray):
+        """Write output ``i`` into ``array`` (contiguous float64 of the output's size) from now on."""
+        self._out[i] = self._bind(array, self.fun.nnz_out(i), f"output {i}")
+        self._buf.set_res(i, memoryview(self._out[i]))
+
+    @staticmethod
+    def _bind(array, size, what):
+        if not (isinstance(array, np.ndarray) and array.dtype == np.float64 and array.flags.c_contiguous
+                and array.size == size):
+            raise ValueError(f"{what}: a contiguous float64 array of {size} values is needed")
+        return array.reshape(-1)   # a view: the caller's memory
+
 
 def compile_stage(fn, sizes: Sequence[int], name: str) -> FastFunction:
     """``fn`` (array function of single-instance rows, written on :mod:`quad._xp` operations) traced with

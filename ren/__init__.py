@@ -13,7 +13,7 @@ for every parameter value:
 from .contracting import ContractingREN
 from .direct import REN, Certificate
 from .errors import RENConstructionError, RENError, RENFileError
-from .explicit import (EXPLICIT_FIELDS, Explicit, NumpyStepper, equilibrium, equilibrium_unrolled,
+from .explicit import (EXPLICIT_FIELDS, BoundStep, Explicit, NumpyStepper, equilibrium, equilibrium_unrolled,
                        explicit_rollout, explicit_step)
 from .general import GeneralREN, PassiveREN
 from .io import export_explicit, load, save
@@ -22,7 +22,7 @@ from ._kernel import kernel_available
 
 __all__ = [
     "REN", "ContractingREN", "LipschitzREN", "GeneralREN", "PassiveREN", "Certificate", "Explicit",
-    "EXPLICIT_FIELDS", "NumpyStepper", "equilibrium", "equilibrium_unrolled", "explicit_rollout",
+    "EXPLICIT_FIELDS", "NumpyStepper", "BoundStep", "equilibrium", "equilibrium_unrolled", "explicit_rollout",
     "explicit_step", "save", "load", "export_explicit", "kernel_available",
     "RENError", "RENConstructionError", "RENFileError",
 ]

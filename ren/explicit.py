@@ -30,6 +30,7 @@ __all__ = [
     "explicit_step",
     "explicit_rollout",
     "NumpyStepper",
+    "BoundStep",
 ]
 
 EXPLICIT_FIELDS = ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22", "bx", "bv", "by")
@@ -368,19 +369,28 @@ class NumpyStepper:
         self.x = np.zeros(self.n)
 
     def _kernel_buffers(self, B):
-        """Input, output and work arrays for B instances and the kernel call's arguments, made once per B:
-        reading an array's address (``.ctypes.data``) costs about a microsecond a time, and a ctypes call
-        converts each argument anew, so the 15 arguments go as one array behind one pointer."""
+        """Input, output and work arrays for B instances and the kernel call's arguments, made once per B
+        (:meth:`_new_buffers`)."""
         buf = self._buffers.get(B)
         if buf is None:
-            x = np.zeros((B, self.n), dtype=self._dtype)
-            u = np.zeros((B, self.m), dtype=self._dtype)
-            out = np.zeros((B, self.n + self.p), dtype=self._dtype)
-            work = np.zeros((B, self._work_len), dtype=self._dtype)
-            args = np.array([B, *self._static, x.ctypes.data, u.ctypes.data, out.ctypes.data, work.ctypes.data,
-                             self.act_code], dtype=np.int64)
-            buf = self._buffers[B] = (x, u, out, ctypes.c_void_p(args.ctypes.data), (work, args))
+            buf = self._buffers[B] = self._new_buffers(B)
         return buf
+
+    def _new_buffers(self, B):
+        # reading an array's address (``.ctypes.data``) costs about a microsecond a time, and a ctypes call
+        # converts each argument anew, so the 15 arguments go as one array behind one pointer
+        x = np.zeros((B, self.n), dtype=self._dtype)
+        u = np.zeros((B, self.m), dtype=self._dtype)
+        out = np.zeros((B, self.n + self.p), dtype=self._dtype)
+        work = np.zeros((B, self._work_len), dtype=self._dtype)
+        args = np.array([B, *self._static, x.ctypes.data, u.ctypes.data, out.ctypes.data, work.ctypes.data,
+                         self.act_code], dtype=np.int64)
+        return x, u, out, ctypes.c_void_p(args.ctypes.data), (work, args)
+
+    def bound(self, B: int) -> "BoundStep":
+        """B instances' step on arrays of their own (:class:`BoundStep`): for a caller that writes the inputs
+        and reads the outputs in place, with no argument conversion or copy per step."""
+        return BoundStep(self, B)
 
     def step(self, x: np.ndarray, u: np.ndarray):
         """``(x_next, y)`` for state ``x`` (n,) and input ``u`` (m,), float64."""
@@ -424,3 +434,36 @@ class NumpyStepper:
     def __call__(self, u: np.ndarray) -> np.ndarray:
         self.x, y = self.step(self.x, u)
         return y
+
+
+class BoundStep:
+    """A stepper's step for B instances on fixed arrays (float64; float32 for ``weights="float32"``): write
+    ``x`` (B, n) and ``u`` (B, m), call, read
+    ``out`` (B, n + p) = [x_next, y] per instance. The arrays are this object's own (the kernel's, when it is
+    compiled) and are overwritten by every call; ``out``'s state part is not copied back into ``x``.
+
+    >>> import ren
+    >>> st = ren.LipschitzREN(2, 3, 4, 1, gamma=1.0).explicit().stepper()
+    >>> step = st.bound(2)
+    >>> step.u[:] = 1.0
+    >>> step()
+    >>> step.out.shape
+    (2, 4)
+    """
+
+    def __init__(self, stepper: NumpyStepper, B: int):
+        self._stepper = stepper
+        if stepper._lib is None:
+            self.x, self.u = np.zeros((B, stepper.n)), np.zeros((B, stepper.m))
+            self.out = np.zeros((B, stepper.n + stepper.p))
+            self._args = None
+        else:
+            self.x, self.u, self.out, self._args, self._keep = stepper._new_buffers(B)
+            self._fn = stepper._fn_packed
+
+    def __call__(self) -> None:
+        if self._args is not None:
+            self._fn(self._args)
+            return
+        for b in range(self.x.shape[0]):
+            self.out[b] = self._stepper._step_numpy(self.x[b], self.u[b])

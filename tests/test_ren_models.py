@@ -219,3 +219,27 @@ def test_rescaled_into_a_smaller_class_and_refusals():
     for gamma, factor in ((0.9, 0.5), (2.0, 0.0), (2.0, -1.0), (float("nan"), 1.0), (1.9, 1.0)):
         with pytest.raises(RENConstructionError):
             model.rescaled(gamma, factor)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("B", [1, 2, 3])
+def test_a_bound_step_computes_the_batched_step_in_its_own_arrays(compiled, B):
+    # ren.BoundStep: inputs written in place, [x_next, y] read in place, equal to step_batch; its arrays are its own
+    # (a step_batch call of the same stepper does not touch them)
+    model = ren.LipschitzREN(7, 5, 19, 3, gamma=2.0, seed=B, dtype=torch.float64)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    stepper = model.explicit(torch.float64).detach().stepper()
+    if not compiled:
+        stepper._lib = None
+    step = stepper.bound(B)
+    rng = np.random.default_rng(B)
+    X, U = rng.standard_normal((B, 5)), rng.standard_normal((B, 7))
+    step.x[...], step.u[...] = X, U
+    step()
+    Xn, Y = stepper.step_batch(X, U)
+    assert np.allclose(step.out, np.hstack([Xn, Y]), rtol=0, atol=1e-13)
+    before = step.out.copy()
+    stepper.step_batch(X + 1.0, U - 1.0)
+    assert np.array_equal(step.out, before) and np.array_equal(step.x, X)

@@ -360,18 +360,41 @@ def _torch_stage_compiler(fn, sizes, name):
     return run
 
 
+class _BindableStage:
+    # a stage that reads and writes arrays in place (the interface of quad.codegen.FastFunction), evaluated in torch
+    def __init__(self, fn, sizes, name):
+        self.fn, self.inputs, self.outputs = fn, [np.zeros(n) for n in sizes], [None]
+
+    def bind_input(self, i, array):
+        self.inputs[i] = array.reshape(-1)
+
+    def bind_output(self, i, array):
+        self.outputs[i] = array.reshape(-1)
+
+    def trigger(self):
+        with torch.no_grad():
+            out = self.fn(*[torch.as_tensor(a.copy()).reshape(1, -1) for a in self.inputs])
+        self.outputs[0][:] = out[0].numpy()
+
+    def __call__(self, *rows):
+        raise AssertionError("a wired deployment triggers its stages, it does not call them")
+
+
 @pytest.mark.parametrize("kind", ["ren", "framed", "group_average"])
 @pytest.mark.parametrize("sizes_given", [True, False])
-def test_a_staged_deployment_flies_the_closed_loop_of_the_plain_one(kind, sizes_given):
+@pytest.mark.parametrize("compiler", ["calls", "in_place"])
+def test_a_staged_deployment_flies_the_closed_loop_of_the_plain_one(kind, sizes_given, compiler):
     # staged: Q's core between two compiled stages, its linear maps folded into them (RENOperator.linear_core and
-    # the framed and group-averaged forms); against the plain single-instance deployment, each in its own loop
+    # the framed and group-averaged forms); against the plain single-instance deployment, each in its own loop.
+    # "in_place": stages that read and write shared arrays, wired to the core's own (ren.BoundStep)
     q = youla.RENOperator(_random_ren(6), output_scale=1.7)
     flip = (np.diag([1.0, -1.0]), -np.eye(1))
     q = {"ren": q, "framed": youla.FramedOperator(q, *flip),
          "group_average": youla.GroupAverageOperator(q, [(np.eye(2), np.eye(1)), flip])}[kind]
     plant, ctrl = _pendulum_loop(q, nominal=Pendulum(mass=1.2))
     plain = ctrl.deploy()
-    staged = ctrl.deploy(stage_compiler=_torch_stage_compiler, sizes=(2, 1, 1) if sizes_given else None)
+    stage_compiler = {"calls": _torch_stage_compiler, "in_place": _BindableStage}[compiler]
+    staged = ctrl.deploy(stage_compiler=stage_compiler, sizes=(2, 1, 1) if sizes_given else None)
     assert isinstance(staged, youla.StagedDeployedController) and not isinstance(plain, youla.StagedDeployedController)
     r = np.array([0.4])
     for _ in range(2):   # reset restarts both from the same memory

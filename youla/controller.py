@@ -152,15 +152,26 @@ class StagedDeployedController:
     The operator is ``S_out · core(S_in · v)`` (``operator.linear_core()``); the stages, compiled by
     ``stage_compiler`` from :meth:`YoulaController.q_input` and :meth:`YoulaController.command`, are
     ``(x, x_prev, u_prev, r) -> S_in · v`` (and its first-step form ``(x, r) -> S_in · v``) and
-    ``(x, r, y) -> u`` with a = S_out · y. Same outputs as :class:`DeployedController` to rounding (tested).
+    ``(x, r, out) -> u`` with a = S_out · y, where ``out`` holds the core's k rows [x_next, y]. Same outputs as
+    :class:`DeployedController` to rounding (tested).
+
+    When the compiled stages can read and write arrays in place (``bind_input``, ``bind_output``, ``trigger``:
+    :class:`quad.codegen.FastFunction`) and the core can step on arrays of its own (``core.bound(k)``:
+    :class:`ren.BoundStep`), the stages and the core are wired through shared arrays: a step copies x and r in,
+    the state back and u out, and makes three calls.
     """
 
     def __init__(self, controller: YoulaController, stage_compiler: Callable, sizes: Optional[tuple] = None):
         self.controller = c = controller
         S_in, self._core, S_out = c.operator.linear_core()
-        self._core_shape = (S_in.shape[0] // c.operator.input_dim, c.operator.input_dim)
-        self._S_in_T, self._S_out_T = np.ascontiguousarray(S_in.T), np.ascontiguousarray(S_out.T)
-        self._compiler, self._stages = stage_compiler, None
+        k, n, p = S_in.shape[0] // c.operator.input_dim, self._core.n, self._core.p
+        self._core_shape = (k, c.operator.input_dim)
+        # S_out after picking the y part of each of the core's rows [x_next, y]
+        pick = np.zeros((k * p, k * (n + p)))
+        for b in range(k):
+            pick[b * p:(b + 1) * p, b * (n + p) + n:(b + 1) * (n + p)] = np.eye(p)
+        self._S_in_T, self._S_out_T = np.ascontiguousarray(S_in.T), np.ascontiguousarray((S_out @ pick).T)
+        self._compiler, self._stages, self._wired = stage_compiler, None, None
         if sizes is not None:
             self._compile(*sizes)
         self.reset()
@@ -171,26 +182,59 @@ class StagedDeployedController:
             compile_(lambda x, r: _times(c.q_input(x, None, None, r), S_in_T), (nx, nr), "youla_first_input"),
             compile_(lambda x, xp, up, r: _times(c.q_input(x, xp, up, r), S_in_T), (nx, nx, nu, nr),
                      "youla_q_input"),
-            compile_(lambda x, r, y: c.command(x, r, _times(y, S_out_T)), (nx, nr, S_out_T.shape[0]),
+            compile_(lambda x, r, out: c.command(x, r, _times(out, S_out_T)), (nx, nr, S_out_T.shape[0]),
                      "youla_command"))
+        bindable = all(hasattr(f, "bind_input") and hasattr(f, "bind_output") for f in self._stages)
+        if bindable and hasattr(self._core, "bound"):
+            step = self._core.bound(self._core_shape[0])
+            if step.u.dtype == np.float64:
+                self._wire(step, nx, nr, nu)
+        self.reset()
+
+    def _wire(self, step, nx, nr, nu):
+        first, q_input, command = self._stages
+        x, r, x_prev, u = np.zeros(nx), np.zeros(nr), np.zeros(nx), np.zeros(nu)
+        for i, a in enumerate((x, r)):
+            first.bind_input(i, a)
+        for i, a in enumerate((x, x_prev, u, r)):
+            q_input.bind_input(i, a)
+        for i, a in enumerate((x, r, step.out)):
+            command.bind_input(i, a)
+        first.bind_output(0, step.u)
+        q_input.bind_output(0, step.u)
+        command.bind_output(0, u)     # the command is the next step's u_prev, in place
+        self._wired = (step, x, r, x_prev, u, step.out[:, :self._core.n])
 
     def reset(self):
         st = self.controller.initial_state(1, torch.float64)
         self._q_state, self._x_prev, self._u_prev = st.q_state.numpy(), None, None
+        if self._wired is not None:
+            self._wired[0].x[...] = self._q_state
 
     def __call__(self, x: np.ndarray, r: Optional[np.ndarray] = None) -> np.ndarray:
         if r is None:
             raise ValueError("a staged deployment needs the reference r")
-        x = np.array(x, dtype=np.float64)   # a copy: it is kept as the next step's x_prev
         if self._stages is None:            # sizes not given: compiled on the first call
-            self._compile(x.size, np.size(r), self.controller.nominal.input_dim)
+            self._compile(np.size(x), np.size(r), self.controller.nominal.input_dim)
         first, q_input, command = self._stages
+        if self._wired is not None:
+            step, x_in, r_in, x_prev, u, state = self._wired
+            x_in[:] = x
+            r_in[:] = r
+            (first if self._x_prev is None else q_input).trigger()
+            step()
+            step.x[...] = state
+            command.trigger()
+            x_prev[:] = x_in
+            self._x_prev = x_prev
+            return u.copy()
+        x = np.array(x, dtype=np.float64)   # a copy: it is kept as the next step's x_prev
         if self._x_prev is None:
             v = first(x, r)[0]
         else:
             v = q_input(x, self._x_prev, self._u_prev, r)[0]
-        self._q_state, y = self._core(self._q_state, v.reshape(self._core_shape))
-        self._u_prev = command(x, r, y.reshape(-1))[0]
+        self._q_state, y = self._core.step_batch(self._q_state, v.reshape(self._core_shape))
+        self._u_prev = command(x, r, np.concatenate([self._q_state, y], axis=1).reshape(-1))[0]
         self._x_prev = x
         return self._u_prev.copy()
 

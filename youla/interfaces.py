@@ -25,8 +25,9 @@ Operator Q (``youla.Operator``)
     rollout (for a REN: the explicit model). Must map zero state and zero input to zero output
     for the "Q ≡ base controller when nothing is surprising" property. Optional: ``numpy_stepper()`` (the
     same on numpy float64, for deployment) and ``linear_core()`` -> ``(S_in, core, S_out)``, Q as
-    S_out · core(S_in · v) with the compiled core on numpy (for a staged deployment,
-    :meth:`youla.YoulaController.deploy`).
+    S_out · core(S_in · v) with the compiled core on numpy — an object with ``step_batch(state (k, n), u (k, m))
+    -> (state, y (k, p))``, its sizes ``n`` and ``p``, and optionally ``bound(k)`` (:class:`ren.BoundStep`) — for
+    a staged deployment (:meth:`youla.YoulaController.deploy`).
 
 Features
     ``features(surprise (B, n), r (B, n_r) or None) -> v (B, input_dim)``; the default is the

@@ -63,10 +63,11 @@ class RENOperator(nn.Module):
         """``(S_in, core, S_out)``: this operator as y = S_out · [core's k outputs] with the core's k inputs
         S_in · v, for a deployment that evaluates the linear maps elsewhere (compiled, with the base controller:
         :meth:`youla.YoulaController.deploy`). Here k = 1, S_in = I and S_out = output_scale · I; ``core`` is
-        the compiled REN stepper ``(state (k, n), u (k, m)) -> (state, y (k, p))`` on numpy float64."""
+        the REN's compiled float64 stepper (:class:`ren.NumpyStepper`: ``core.step_batch(state (k, n), u (k, m))
+        -> (state, y (k, p))``, ``core.bound(k)``, sizes ``core.n``, ``core.p``)."""
         with torch.no_grad():
             st = self.ren.explicit(torch.float64).stepper()
-        return np.eye(self.input_dim), st.step_batch, self.output_scale * np.eye(self.output_dim)
+        return np.eye(self.input_dim), st, self.output_scale * np.eye(self.output_dim)
 
     @property
     def lipschitz_bound(self):
