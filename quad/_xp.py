@@ -157,8 +157,6 @@ def cross(a, b):
 
 def const(M, like):
     """A numpy constant as the backend of ``like``."""
-    if type(like) is np.ndarray:   # the single-instance deployment path first: it runs every control step
-        return M if type(M) is np.ndarray else np.asarray(M)
     if is_torch(like):
         return torch.as_tensor(np.asarray(M), dtype=like.dtype, device=like.device)
     if is_sym(like):
@@ -173,8 +171,6 @@ def sign_neg_at_zero(x):
 
 
 def cat(xs, axis=-1):
-    if all(type(x) is np.ndarray for x in xs):
-        return np.concatenate(xs, axis=axis)
     if is_torch(xs[0]):
         return torch.cat(xs, dim=axis)
     if any(is_sym(x) for x in xs):

@@ -89,18 +89,9 @@ class FastFunction:
         self._trigger()
         return tuple(o.copy() for o in self._out)
 
-    @property
-    def inputs(self):
-        """The arrays the function reads (one per input, float64, flat): write them, then :meth:`trigger`."""
-        return tuple(self._in)
-
-    @property
-    def outputs(self):
-        """The arrays the function writes (one per output), overwritten by every call."""
-        return tuple(self._out)
-
     def trigger(self):
-        """Evaluate on :attr:`inputs` into :attr:`outputs`, no copies."""
+        """Evaluate on the bound input arrays into the bound output arrays (:meth:`bind_input`,
+        :meth:`bind_output`), no copies."""
         self._trigger()
 
     def bind_input(self, i: int, array: np.ndarray):

@@ -137,7 +137,8 @@ class NGTCController:
         if not compiled:
             return self.youla.deploy()
         from .codegen import compile_stage
-        return self.youla.deploy(stage_compiler=compile_stage, sizes=(STATE_DIM, REF_DIM + FEATURE_DIM - 17, 4))
+        return self.youla.deploy(stage_compiler=compile_stage, sizes=(STATE_DIM, REF_DIM + FEATURE_DIM - STATE_DIM,
+                                                                       self.nominal.input_dim))
 
 
 class _SplitReference:

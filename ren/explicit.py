@@ -356,7 +356,7 @@ class NumpyStepper:
         self._bout = np.ascontiguousarray(np.concatenate([M["bx"], M["by"]]))
         self._dtype = dt
         self._lib = load_kernel()
-        self._buffers = {}
+        self._bound = {}
         if self._lib is not None:
             suffix = "f32" if dt is np.float32 else "f64"
             self._fn_packed = getattr(self._lib, "ren_step_batch_packed_" + suffix)
@@ -367,14 +367,6 @@ class NumpyStepper:
             self._static = (self.n, self.q, self.m, self.p, self._Cin.ctypes.data, self._bv.ctypes.data,
                             self._D11_packed.ctypes.data, self._Cout.ctypes.data, self._bout.ctypes.data)
         self.x = np.zeros(self.n)
-
-    def _kernel_buffers(self, B):
-        """Input, output and work arrays for B instances and the kernel call's arguments, made once per B
-        (:meth:`_new_buffers`)."""
-        buf = self._buffers.get(B)
-        if buf is None:
-            buf = self._buffers[B] = self._new_buffers(B)
-        return buf
 
     def _new_buffers(self, B):
         # reading an array's address (``.ctypes.data``) costs about a microsecond a time, and a ctypes call
@@ -408,15 +400,13 @@ class NumpyStepper:
         B = x.shape[0] if x.ndim else 0
         if x.shape != (B, self.n) or u.shape != (B, self.m):
             raise ValueError(f"expected x (B, {self.n}) and u (B, {self.m}), got {x.shape} and {u.shape}")
-        if self._lib is None:
-            out = np.stack([self._step_numpy(x[b].astype(self._dtype), u[b].astype(self._dtype))
-                            for b in range(B)])
-        else:
-            xb, ub, out, args, _ = self._kernel_buffers(B)
-            xb[...] = x     # copies (and casts) into the kernel's own arrays; inputs never alias outputs
-            ub[...] = u
-            self._fn_packed(args)
-        out = out.astype(np.float64)   # a fresh array: the kernel's buffer is overwritten next step
+        step = self._bound.get(B)
+        if step is None:
+            step = self._bound[B] = self.bound(B)   # once per batch size: the arrays and the call's arguments
+        step.x[...] = x     # copies (and casts) into the step's own arrays; inputs never alias outputs
+        step.u[...] = u
+        step()
+        out = step.out.astype(np.float64)   # a fresh array: the step's buffer is overwritten next call
         return out[:, :self.n], out[:, self.n:]
 
     def _step_numpy(self, x, u):
@@ -454,8 +444,9 @@ class BoundStep:
     def __init__(self, stepper: NumpyStepper, B: int):
         self._stepper = stepper
         if stepper._lib is None:
-            self.x, self.u = np.zeros((B, stepper.n)), np.zeros((B, stepper.m))
-            self.out = np.zeros((B, stepper.n + stepper.p))
+            self.x = np.zeros((B, stepper.n), dtype=stepper._dtype)
+            self.u = np.zeros((B, stepper.m), dtype=stepper._dtype)
+            self.out = np.zeros((B, stepper.n + stepper.p), dtype=stepper._dtype)
             self._args = None
         else:
             self.x, self.u, self.out, self._args, self._keep = stepper._new_buffers(B)

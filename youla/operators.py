@@ -252,9 +252,6 @@ class GroupAverageOperator:
 
         def step(state, v):             # v (B, m), state (k·B, n) frame-major; two small products per step
             B = v.shape[0]
-            if B == 1:                  # one instance (deployment): frame-major is the plain reshape
-                state, y = f(state, (v @ spread_T).reshape(k, m))
-                return state, y.reshape(1, k * p) @ gather_T
             state, y = f(state, (v @ spread_T).reshape(B, k, m).transpose(1, 0, 2).reshape(k * B, m))
             return state, y.reshape(k, B, p).transpose(1, 0, 2).reshape(B, k * p) @ gather_T
         return step
