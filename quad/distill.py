@@ -54,6 +54,16 @@ by 0.01–0.1 in the first 2 s on ``hor_loop_inf``, while the NMPC's labels alon
 (README, *what Q can see*). A Q teacher's relabelling has no such conflict: its labels are a function of the
 features.
 
+A teacher may be ``"copy"``: the feed-forward that turns DFBC into a tracker of the best shrunk copy of each
+reference (:func:`copy_teacher`; :func:`quad.trajectories.scaled_copy`, scales ``copy_scales``), plus teacher 0's
+response to the surprise. Why: on the training references beyond the rotor limit the trained Qs label few loops
+well (held-out infeasible circles 1.8–2.9 m), while DFBC flying a shrunk copy of ``hor_loop_inf`` / ``ver_loop_inf``
+scores 1.19 / 0.44 m (``python -m quad.experiments inner-copy``; DFBC 5.96 / 2.82). Its label is a function of Q's
+features: the copy's part a_ff(t) = K_x (p′ − p) + K_v (v′ − v) + (a′ − a) depends on the reference only (the state
+cancels in DFBC's position loop), the rest is teacher 0's a_Q on the same features minus teacher 0's a_Q along the
+copy's own clean flight, so the student is told to shrink the path and still reject what the surprise shows; it
+relabels any flight, the student's included. It may not be teacher 0.
+
 A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
 (``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
 mean RMSE and every trained Q worse (shipped 0.57, five of 24 above 1 m) — the failure of ``lemniscate_inf``
@@ -76,8 +86,8 @@ from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
 from .params import QuadParams
 from .trajectories import mirrored
 
-__all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "nmpc_labels", "choose_teachers", "sequence_loss",
-           "distill", "main"]
+__all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "fly_feedforward", "copy_feedforward",
+           "copy_teacher", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 NMPC_ROWS = ("best", "infeasible")
@@ -85,6 +95,7 @@ ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean", "label_scale_refer
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 MIRROR_PREFIX = "mirror:"         # "mirror:PATH": the mirror image of PATH's Q (quad.ngtc.mirror_operator)
 NMPC_TEACHER = "nmpc"             # the NMPC baseline as a teacher of clean flights (labels from its thrust)
+COPY_TEACHER = "copy"             # DFBC tracking the best shrunk copy of each reference, + teacher 0's surprise response
 # quad.train.NGTCTrainConfig fields the APG term may set; the draw, bound, scale, seed and dtype are the student's
 APG_KEYS = ("batch", "horizon", "loss_scale", "infeasible_loss_scale", "lost_rule", "lost_error",
             "feasible_target_ratio", "on_policy_fraction", "on_policy_refresh", "on_policy_pool",
@@ -98,7 +109,10 @@ class DistillConfig:
     """Plain data; every field can come from the JSON config (``"method": "distill"`` selects this class)."""
 
     method: str = "distill"
-    teachers: list = field(default_factory=list)   # checkpoint / ren.save paths, "zero", "mirror:PATH" or "nmpc"; teachers[0] is the default
+    teachers: list = field(default_factory=list)   # checkpoint / ren.save paths, "zero", "mirror:PATH", "nmpc" or
+    #                                                 "copy"; teachers[0] is the default
+    copy_scales: list = field(default_factory=lambda: [0.95, 0.9, 0.85, 0.8, 0.75, 0.7])  # the "copy" teacher's
+    #                                shrink factors, tried on every reference beyond the rotor limit (1: DFBC alone)
     init_from: str = ""            # the student's start ("" = teachers[1], or teachers[0] if alone)
     margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
     references: int = 192          # training references (quad.train's draw, seeds from 0)
@@ -216,22 +230,26 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append(f"infeasible_teacher ({cfg.infeasible_teacher!r} is not among the teachers)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
+    if (not isinstance(cfg.copy_scales, list) or not cfg.copy_scales
+            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and 0 < c <= 1 for c in cfg.copy_scales)):
+        bad.append("copy_scales (a non-empty list of shrink factors in (0, 1])")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
         bad.append("teachers (a non-empty list of checkpoint paths)")
     if bad:
         raise ValueError(f"config values out of range: {', '.join(bad)}")
     from ren.errors import RENFileError
-    if cfg.teachers[0] == NMPC_TEACHER or cfg.teachers.count(NMPC_TEACHER) > 1:
-        raise ValueError(f"{source}: unusable teachers: {NMPC_TEACHER!r} may appear once and not first (teacher 0 is "
-                         "the margin's reference and labels the disturbed flights)")
+    for special in (NMPC_TEACHER, COPY_TEACHER):
+        if cfg.teachers[0] == special or cfg.teachers.count(special) > 1:
+            raise ValueError(f"{source}: unusable teachers: {special!r} may appear once and not first (teacher 0 is "
+                             "the margin's reference and labels the disturbed flights)")
     for path in cfg.teachers:
-        if path in (ZERO_TEACHER, NMPC_TEACHER):
+        if path in (ZERO_TEACHER, NMPC_TEACHER, COPY_TEACHER):
             continue
         try:
             load_q(path.removeprefix(MIRROR_PREFIX))
         except (RENFileError, ValueError) as exc:
             raise ValueError(f"{source}: unusable teacher: {exc}") from None
-    if cfg.start in (ZERO_TEACHER, NMPC_TEACHER) or cfg.start.startswith(MIRROR_PREFIX):
+    if cfg.start in (ZERO_TEACHER, NMPC_TEACHER, COPY_TEACHER) or cfg.start.startswith(MIRROR_PREFIX):
         raise ValueError(f"{source}: unusable init_from: {cfg.start!r} is a teacher, not a checkpoint to start a "
                          "student from; name one in init_from")
     try:  # the student's start must load and fit the class gamma (RENConstructionError is a ValueError)
@@ -332,12 +350,83 @@ def fly_nmpc(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, c
             U[b, t], X[b, t + 1] = torch.from_numpy(u), torch.from_numpy(x)
     e = torch.linalg.norm(X[:, 1:, :3] - refs[:, 1:, :3].to(torch.float64), dim=2)
     rmse = torch.sqrt((e.clamp(max=RMSE_CAP_M) ** 2).mean(1))
+    return _features_along(ctrl, X, U, refs), nmpc_labels(X[:, :steps], refs, params, U=U), rmse
+
+
+def _features_along(ctrl: NGTCController, X: torch.Tensor, U: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
+    """Q's input features (B, T, 96), float32, that an NGTC of ``ctrl``'s wiring sees along plant states ``X``
+    (B, ≥ T, 17) under commands ``U`` (B, T, 4) it did not choose: its nominal model driven by the applied commands."""
+    B, steps = U.shape[:2]
     with torch.no_grad():
         surprise = torch.zeros_like(X[:, :steps])
         flat = ctrl.nominal.step(X[:, :steps - 1].reshape(-1, X.shape[2]), U[:, :steps - 1].reshape(-1, 4))
         surprise[:, 1:] = X[:, 1:steps] - flat.reshape(B, steps - 1, -1)
         v = ctrl.youla.features(surprise.reshape(B * steps, -1), refs[:, :steps].to(torch.float64).reshape(B * steps, -1))
-    return v.reshape(B, steps, -1).float(), nmpc_labels(X[:, :steps], refs, params, U=U), rmse
+    return v.reshape(B, steps, -1).float()
+
+
+def copy_feedforward(refs: torch.Tensor, copy_refs: torch.Tensor, params: QuadParams) -> torch.Tensor:
+    """The a_Q (…, 3) [m/s²] under which DFBC flying ``refs`` (…, ≥ 9) commands what it would flying ``copy_refs``:
+    a_PD(x, r′) − a_PD(x, r) = K_x (p′ − p) + K_v (v′ − v) + (a′ − a), the same for every state x (only the
+    position loop sees it: the rate feed-forward and the heading still follow ``refs``).
+
+    >>> r = torch.zeros(1, 9); r2 = r.clone(); r2[0, 6] = 1.0
+    >>> copy_feedforward(r, r2, QuadParams()).tolist()
+    [[1.0, 0.0, 0.0]]
+    """
+    from .dfbc import DFBC
+    k = DFBC(params).gains
+    d = copy_refs[..., :9].to(torch.float64) - refs[..., :9].to(torch.float64)
+    return torch.as_tensor(k.k_x) * d[..., 0:3] + torch.as_tensor(k.k_v) * d[..., 3:6] + d[..., 6:9]
+
+
+def fly_feedforward(ctrl: NGTCController, refs: torch.Tensor, a_ff: torch.Tensor, x0: torch.Tensor,
+                    plant: QuadDynamics):
+    """DFBC (``ctrl``'s base controller) with the a_Q signal ``a_ff`` (B, ≥ T, 3) [m/s²] from ``x0`` (B, 17) along
+    ``refs`` (B, T + 1, 93), float64, no gradient, no disturbance: what :func:`fly` returns — the features an NGTC of
+    ``ctrl``'s wiring sees on this closed loop, the signal as its a_Q (float32) and the capped position RMSE (B,)."""
+    B, steps = refs.shape[0], refs.shape[1] - 1
+    refs, a_ff = refs.to(torch.float64), a_ff.to(torch.float64)
+    X = torch.empty(B, steps + 1, x0.shape[1], dtype=torch.float64)
+    U = torch.empty(B, steps, ctrl.nominal.input_dim, dtype=torch.float64)
+    x = X[:, 0] = x0.to(torch.float64)
+    sq = torch.zeros(B, dtype=torch.float64)
+    with torch.no_grad():
+        for t in range(steps):
+            U[:, t] = ctrl.youla.base(x, refs[:, t], a_ff[:, t])
+            x_next = plant.step(x, U[:, t])
+            e = torch.linalg.norm(x_next[:, :3] - refs[:, t + 1, :3], dim=1)
+            sq += torch.nan_to_num(e, nan=RMSE_CAP_M).clamp(max=RMSE_CAP_M) ** 2
+            x = X[:, t + 1] = torch.where(torch.isfinite(x_next).all(1, keepdim=True), x_next, X[:, 0])
+    return _features_along(ctrl, X, U, refs), a_ff[:, :steps].float(), torch.sqrt(sq / steps)
+
+
+def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, ctrl: NGTCController,
+                 params: QuadParams, scales, rows: torch.Tensor):
+    """The ``"copy"`` teacher's clean flights: for each reference flagged in ``rows`` (N,) bool, DFBC with the
+    :func:`copy_feedforward` of its shrunk copy (:func:`quad.trajectories.scaled_copy`) at each of ``scales``,
+    keeping the scale with the lowest RMSE to the *original* (scale 1, DFBC alone, included); the other references
+    are flown at scale 1. Returns :func:`fly`'s features, labels (the feed-forward, float32) and RMSE, and the
+    chosen scale per reference (N,)."""
+    from .train import _reference_tensor
+    from .trajectories import scaled_copy
+    N, T = refs.shape[0], refs.shape[1] - 1
+    idx = torch.nonzero(rows).flatten().tolist()
+    scales = [float(s) for s in scales if float(s) != 1.0]
+    v, a, rmse = fly_feedforward(ctrl, refs, torch.zeros(N, T, 3, dtype=torch.float64), x0, plant)
+    chosen = torch.ones(N, dtype=torch.float64)
+    if idx and scales:
+        copies = [scaled_copy(trajs[i], s) for s in scales for i in idx]
+        base = refs[idx].repeat(len(scales), 1, 1)
+        ff = copy_feedforward(base, _reference_tensor(copies, params), params)
+        cv, ca, cr = fly_feedforward(ctrl, base, ff, x0[idx].repeat(len(scales), 1), plant)
+        cr = cr.reshape(len(scales), len(idx))
+        best = cr.argmin(0)
+        for j, i in enumerate(idx):
+            if cr[best[j], j] < rmse[i]:
+                k = int(best[j]) * len(idx) + j
+                v[i], a[i], rmse[i], chosen[i] = cv[k], ca[k], cr[best[j], j], scales[int(best[j])]
+    return v, a, rmse, chosen
 
 
 def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
@@ -449,8 +538,9 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in train_trajs]))
     vx0 = torch.as_tensor(np.stack([t.initial_state(params) for t in val_trajs]))
     clean = QuadDynamics(params, drag=True, motor_lag=True)
-    teachers = [None if p == NMPC_TEACHER else _controller(p, params) for p in cfg.teachers]
+    teachers = [None if p in (NMPC_TEACHER, COPY_TEACHER) else _controller(p, params) for p in cfg.teachers]
     nmpc_index = cfg.teachers.index(NMPC_TEACHER) if NMPC_TEACHER in cfg.teachers else None
+    copy_index = cfg.teachers.index(COPY_TEACHER) if COPY_TEACHER in cfg.teachers else None
     gen = torch.Generator().manual_seed(cfg.seed)
 
     def disturbed():   # the training plant and disturbances of quad.train, one draw per flight of the set
@@ -458,11 +548,23 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         f, tau = _disturbance(tcfg, gen, refs.shape[0], refs.shape[1] - 1, torch.float64)
         return plant, f, tau
 
-    flights = [fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params) if c is None else fly(c, refs, x0, clean)
-               for c in teachers]
+    hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
+    flights, copy_scale = [], None
+    for k, c in enumerate(teachers):
+        if k == copy_index:
+            *flight, copy_scale = copy_teacher(train_trajs, refs, x0, clean, teachers[0], params, cfg.copy_scales, hard)
+            flights.append(tuple(flight))
+        elif c is None:
+            flights.append(fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params))
+        else:
+            flights.append(fly(c, refs, x0, clean))
     rmse = torch.stack([fl[2] for fl in flights])
     choice = choose_teachers(rmse, cfg.margin)
-    hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
+    operators = [None if c is None else c.operator for c in teachers]
+    if copy_index is not None:   # the copy's part of its labels, and teacher 0's a_Q along the copy's clean flight
+        copy_ff = flights[copy_index][1]
+        with torch.no_grad():
+            copy_base = operators[0].rollout(flights[copy_index][0].double()).float()
     forced = cfg.infeasible_teacher or (NMPC_TEACHER if cfg.nmpc_rows == "infeasible" else "")
     forced_index = cfg.teachers.index(forced) if forced else None
     if forced:   # one consistent teacher beyond the rotor limit, instead of the per-reference choice
@@ -481,6 +583,9 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     plant, f, tau = disturbed()
     flown = {k: fly(c, refs, x0, plant, f, tau) for k, c in enumerate(teachers) if c is not None}
     flights = [flown.get(k, flown[0]) for k in range(len(teachers))]   # the NMPC's slot (never chosen): teacher 0's
+    if copy_index is not None:   # the copy labels teacher 0's disturbed flight: its feed-forward + the surprise response
+        v0, a0 = flown[0][:2]
+        flights[copy_index] = (v0, copy_ff + a0 - copy_base)
     data.add(torch.stack([fl[0] for fl in flights])[choice_disturbed, rows],
              torch.stack([fl[1] for fl in flights])[choice_disturbed, rows], disturbed=True)
     del flights, flown
@@ -488,6 +593,9 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                        "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
                        "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}
                       for k, p in enumerate(cfg.teachers)]
+    if copy_index is not None:
+        teacher_report[copy_index]["scales"] = {f"{s:g}": int(((copy_scale == s) & (choice == copy_index)).sum())
+                                                for s in sorted(set(copy_scale.tolist()))}
     row_weight = torch.where(hard, cfg.infeasible_weight, 1.0)   # (N,) per training reference
     best = rmse.gather(0, choice[None])[0]
     say(f"teachers flown and chosen in {time.perf_counter() - t0:.0f} s; labelled RMSE feasible "
@@ -495,7 +603,6 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
 
     student = warm_start(replace(cfg, init_from=cfg.start))   # same a_Q as its start, in the class gamma
     ctrl = NGTCController(student, params, cfg.output_scale, symmetric=cfg.symmetric)
-    operators = [None if c is None else c.operator for c in teachers]
     student_dtype = getattr(torch, cfg.dtype)
     seen = set()   # iterations this process has run (a resumed run has seen none)
 
@@ -506,7 +613,9 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                 m = teacher == k
                 if not m.any():
                     continue
-                if op is None:
+                if k == copy_index:   # v holds every training reference, in order (student_round)
+                    a[m] = copy_ff[m] + operators[0].rollout(v[m].double()).float() - copy_base[m]
+                elif op is None:
                     idx = torch.nonzero(m).flatten()
                     a[m] = nmpc_labels(X[m], refs[m], params, [train_trajs[i] for i in idx.tolist()])
                 else:
@@ -531,8 +640,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
             a = relabel(v, choice, X)
         else:   # the NMPC's rows: no label (relabel would query it); the Q teachers' rows as usual
             q_rows = choice != nmpc_index
-            a = torch.full(v.shape[:2] + (3,), math.nan)
-            a[q_rows] = relabel(v[q_rows], choice[q_rows])
+            a = relabel(v, torch.where(q_rows, choice, -1))   # -1: no teacher, the rows stay NaN
+            a[~q_rows] = math.nan
         data.add(v, cut(a, X), disturbed=False)
         plant, f, tau = disturbed()
         v, _, _, X = fly(s64, refs, x0, plant, f, tau, states=True)

@@ -71,6 +71,14 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"teachers": ["models/ngtc_apg.pt", "nmpc", "nmpc"],
                                             "init_from": "models/ngtc_apg.pt"}, "may appear once"),
                                           ({"teachers": ["models/ngtc_apg.pt", "nmpc"]}, "is a teacher, not"),
+                                          # the copy teacher borrows teacher 0's surprise response: never first
+                                          ({"teachers": ["copy", "models/ngtc_apg.pt"],
+                                            "init_from": "models/ngtc_apg.pt"}, "not first"),
+                                          ({"teachers": ["models/ngtc_apg.pt", "copy", "copy"],
+                                            "init_from": "models/ngtc_apg.pt"}, "may appear once"),
+                                          ({"teachers": ["models/ngtc_apg.pt", "copy"]}, "is a teacher, not"),
+                                          ({"copy_scales": []}, "copy_scales"), ({"copy_scales": [0.9, 1.5]}, "copy_scales"),
+                                          ({"copy_scales": [0.0]}, "copy_scales"), ({"copy_scales": [True]}, "copy_scales"),
                                           ({"nmpc_rows": "all"}, "nmpc_rows"),
                                           ({"nmpc_rows": "infeasible"}, "needs 'nmpc' among the teachers"),
                                           ({"nmpc_dagger": "no"}, "nmpc_dagger"),
@@ -236,6 +244,113 @@ def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
         x = plant.step_numpy(x, dfbc.control(x, traj.reference(np.array(k * P.dt))))
         sq += float(np.sum((x[:3] - traj.reference(np.array((k + 1) * P.dt))[:3]) ** 2))
     assert abs(float(rmse[0]) - (sq / 300) ** 0.5) < 1e-9 and float(rmse[0]) > 0.01
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(["hor_loop_inf", "ver_loop_inf", "lemniscate_inf", "hor_loop"]), st.floats(0.0, 9.9),
+       st.floats(0.3, 1.0), st.integers(0, 10_000))
+def test_the_copy_feed_forward_makes_dfbc_ask_for_the_copys_thrust_from_any_state(name, t, scale, seed):
+    """DFBC on the reference plus the copy's a_Q asks for the wrench it asks for on the copy (with the original's
+    jerk and heading, which the copy's a_Q does not reach), whatever the state: the state must cancel."""
+    from quad import DFBC
+    from quad.distill import copy_feedforward
+    from quad.trajectories import scaled_copy
+    traj = TRAJECTORIES[name]
+    r = torch.as_tensor(traj.reference(np.array([t])))
+    r_copy = torch.as_tensor(scaled_copy(traj, scale).reference(np.array([t])))
+    g = torch.Generator().manual_seed(seed)
+    x = torch.as_tensor(traj.initial_state(P))[None] + 0.5 * torch.randn(1, 17, generator=g, dtype=torch.float64)
+    x[:, 6:10] /= torch.linalg.norm(x[:, 6:10])
+    mixed = torch.cat([r_copy[:, :9], r[:, 9:]], 1)
+    dfbc = DFBC(P)
+    want, got = dfbc.wrench(x, mixed), dfbc.wrench(x, r, copy_feedforward(r, r_copy, P))
+    assert torch.allclose(got, want, rtol=1e-12, atol=1e-9)
+    if scale < 0.99 and name != "hor_loop":   # a real shrink moves the position loop's demand
+        assert float(torch.linalg.norm(copy_feedforward(r, r_copy, P))) > 1e-3
+
+
+def test_a_feed_forward_flight_of_zero_sees_the_features_and_flies_the_rmse_of_dfbc_alone():
+    """fly_feedforward rebuilds Q's features from the states and commands after the flight: with a_Q ≡ 0 they must
+    be those the zero teacher's NGTC computed online, and the RMSE its."""
+    from quad.distill import _controller, fly_feedforward
+    traj = TRAJECTORIES["ver_loop_inf"]
+    refs = _reference_tensor([traj], P)[:, :201].to(torch.float64)
+    x0 = torch.as_tensor(traj.initial_state(P))[None]
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    ctrl = _controller("zero", P)
+    v, a, rmse = fly(ctrl, refs, x0, plant)
+    v2, a2, rmse2 = fly_feedforward(ctrl, refs, torch.zeros(1, 200, 3, dtype=torch.float64), x0, plant)
+    assert torch.equal(a2, a) and abs(float(rmse2[0] - rmse[0])) < 1e-12
+    assert float((v2 - v).abs().max()) < 1e-5 and float(v.abs().max()) > 0.1   # float32 features
+
+
+def test_the_copy_teacher_shrinks_the_loops_beyond_the_rotor_limit_and_leaves_the_others_to_dfbc():
+    """On ``hor_loop_inf`` (DFBC 5.96 m) and ``ver_loop_inf`` (2.82) a shrunk copy flies far closer (the
+    inner-copy yardstick: 1.11 at ×0.85, 0.44 at ×0.95); a reference not flagged is DFBC alone, label 0."""
+    from quad.distill import _controller, copy_teacher
+    names = ["hor_loop_inf", "ver_loop_inf", "hor_loop"]
+    trajs = [TRAJECTORIES[n] for n in names]
+    refs = _reference_tensor(trajs, P).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([t.initial_state(P) for t in trajs]))
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    ctrl = _controller("zero", P)
+    v, a, rmse, scale = copy_teacher(trajs, refs, x0, plant, ctrl, P, [0.95, 0.85, 0.7], torch.tensor([True, True, False]))
+    dfbc = fly(ctrl, refs, x0, plant)[2]
+    assert scale.tolist() == [0.85, 0.95, 1.0]
+    assert float(rmse[0]) < 0.25 * float(dfbc[0]) and float(rmse[1]) < 0.25 * float(dfbc[1])
+    assert float(rmse[2]) == float(dfbc[2]) and torch.equal(a[2], torch.zeros_like(a[2]))
+    # the label is the feed-forward alone, and it flies the RMSE reported
+    from quad.distill import fly_feedforward
+    again = fly_feedforward(ctrl, refs[:1], a[:1].double(), x0[:1], plant)[2]
+    assert abs(float(again[0]) - float(rmse[0])) < 1e-4   # float32 labels
+
+
+def test_a_distillation_with_the_copy_teacher_labels_the_loops_it_shrinks_clean_disturbed_and_relabelled(tmp_path):
+    """The copy's label is its feed-forward plus teacher 0's a_Q on the features minus teacher 0's a_Q along the
+    copy's clean flight: on that flight itself exactly the feed-forward (checked on the first block of labels)."""
+    import quad.distill as distill_module
+    from quad.distill import DistillConfig, distill
+    seen = {}
+    real_add = distill_module._Data.add
+
+    def spy(self, v, a, disturbed):
+        seen.setdefault("blocks", []).append((v.clone(), a.clone(), disturbed))
+        return real_add(self, v, a, disturbed)
+
+    said = []
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt", "copy"], init_from="models/ngtc_apg.pt", references=4,
+                        validation=1, infeasible_fraction=1.0, margin=0.9, iterations=2, batch=2, dagger_every=1,
+                        validate_every=2, checkpoint_every=2, log_every=1, gamma=1.0, copy_scales=[0.9, 0.8],
+                        checkpoint_dir=str(tmp_path / "run"))
+    import unittest.mock
+    with unittest.mock.patch.object(distill_module._Data, "add", spy):
+        trainer, history = distill(cfg, P, progress=False, say=said.append)
+    apg, copy = trainer.metadata["teachers"]
+    assert copy["labels_infeasible"] >= 1 and sum(copy["scales"].values()) == copy["labels_infeasible"]
+    assert copy["rmse_infeasible"] < apg["rmse_infeasible"]
+    blocks = seen["blocks"]
+    assert [b[2] for b in blocks] == [False, True, False, True]   # teachers' two flights, one DAgger round
+    # rebuild the copy's flights and the choice, then read the labels the run stored
+    from quad.distill import _controller, choose_teachers, copy_teacher
+    from quad.train import _draw_references, beyond_rotor_limit
+    trajs = _draw_references(cfg.train_config(), P, 4, offset=0)
+    refs = _reference_tensor(trajs, P).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([t.initial_state(P) for t in trajs]))
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    teacher0 = _controller("models/ngtc_apg.pt", P)
+    hard = torch.tensor(beyond_rotor_limit(trajs, P))
+    v_c, ff, r_c, _ = copy_teacher(trajs, refs, x0, plant, teacher0, P, cfg.copy_scales, hard)
+    rows = choose_teachers(torch.stack([fly(teacher0, refs, x0, plant)[2], r_c]), cfg.margin) == 1
+    assert int(rows.sum()) == copy["labels_infeasible"]
+    clean, disturbed = blocks[0][1], blocks[1]
+    assert torch.allclose(clean[rows], ff[rows]) and torch.allclose(blocks[0][0][rows], v_c[rows])
+    op0 = teacher0.operator
+    with torch.no_grad():   # disturbed: feed-forward + teacher 0 on those features − teacher 0 on the copy's flight
+        want = ff[rows] + op0.rollout(disturbed[0][rows].double()).float() - op0.rollout(v_c[rows].double()).float()
+    assert torch.allclose(disturbed[1][rows], want, atol=1e-4)
+    assert float((disturbed[1][rows] - ff[rows]).abs().max()) > 1e-3   # the surprise response is there
+    assert all(np.isfinite(h["loss"]) for h in history if "loss" in h)
+    assert any(s.startswith("DAgger at iteration 1") and s.endswith("16 sequences") for s in said), said
 
 
 def _predictions_and_labels(batch, steps, scale, seed):
