@@ -56,9 +56,9 @@ features.
 
 A teacher may be ``"copy"``: the feed-forward that turns DFBC into a tracker of the best shrunk copy of each
 reference (:func:`copy_teacher`; :func:`quad.trajectories.scaled_copy`, scales ``copy_scales``), plus teacher 0's
-response to the surprise. Why: on the training references beyond the rotor limit the trained Qs label few loops
-well (held-out infeasible circles 1.8–2.9 m), while DFBC flying a shrunk copy of ``hor_loop_inf`` / ``ver_loop_inf``
-scores 1.19 / 0.44 m (``python -m quad.experiments inner-copy``; DFBC 5.96 / 2.82). Its label is a function of Q's
+response to the surprise. Why: on the 48 training references of V's draw beyond the rotor limit the eleven Q
+teachers fly 0.56–2.14 m mean RMSE, the copy 0.41 m (it labels 14 of them), and DFBC flying a shrunk copy of
+``hor_loop_inf`` / ``ver_loop_inf`` scores 1.11 / 0.44 m (×0.85 / ×0.95; DFBC 5.96 / 2.82). Its label is a function of Q's
 features: the copy's part a_ff(t) = K_x (p′ − p) + K_v (v′ − v) + (a′ − a) depends on the reference only (the state
 cancels in DFBC's position loop), the rest is teacher 0's a_Q on the same features minus teacher 0's a_Q along the
 copy's own clean flight, so the student is told to shrink the path and still reject what the surprise shows; it
