@@ -33,6 +33,9 @@ policy gradient beside the regression), ``dagger_cutoff_m`` (a relabelled flight
 step its position error exceeds this: a lost student's labels only cancel DFBC's PD term), ``mirror`` (every training reference's mirror image y → −y added: the
 vehicle and DFBC are symmetric under it, Q's world-frame features are not), and ``symmetric`` (the student flies
 as ½ (Q + its mirror image), :func:`quad.ngtc.symmetrised`, and its checkpoint says so: exactly symmetric).
+``teacher_cache`` (a folder): step 1–2's flights and labels are saved there under a key of everything they depend on
+and read back by a later run with the same key — a sweep over the student's settings flies the teachers once
+(8–13 min of a 19–42 min run here).
 
 A teacher may be ``"mirror:PATH"``: the mirror image of PATH's Q (:func:`quad.ngtc.mirror_operator`), which flies
 every reference as PATH flies its mirror image. Why: the learnt Qs are not symmetric — F flies ``hor_loop_inf``
@@ -162,6 +165,8 @@ class DistillConfig:
     apg: dict = field(default_factory=dict)  # that term's quad.train settings (APG_KEYS), e.g. horizon, lost_rule
     threads: int = 1
     checkpoint_dir: str = "runs/ngtc_distill"
+    teacher_cache: str = ""        # a folder: the teachers' flights and labels are kept there under a key of everything
+    #                                they depend on, and a later run with the same key reads them ("": fly every time)
 
     @property
     def start(self) -> str:
@@ -429,6 +434,53 @@ def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamic
     return v, a, rmse, chosen
 
 
+# DistillConfig fields the teachers' flights depend on (with the draw's NGTCTrainConfig, the teachers' files,
+# the vehicle parameters and the code); the student's fields (lr, weighting, iterations, ...) are not among them
+_FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher", "copy_scales")
+_CODE_DIRS = ("quad", "youla", "ren")
+
+
+def _teacher_cache_file(cfg: DistillConfig, params: QuadParams):
+    """``<teacher_cache>/teachers-<key>.pt``: the key is a SHA-256 of the draw and disturbance settings, the
+    teacher fields, the bytes of every teacher file, the vehicle parameters, the torch version and the source of
+    quad/, youla/ and ren/ — a change to any of them makes another file, never a stale hit."""
+    import hashlib
+    import json
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    digest = hashlib.sha256()
+    settings = {"train": asdict(cfg.train_config()), "distill": {k: getattr(cfg, k) for k in _FLIGHT_FIELDS},
+                "params": asdict(params), "torch": torch.__version__}
+    digest.update(json.dumps(settings, sort_keys=True, default=str).encode())
+    for path in cfg.teachers:
+        if path not in (ZERO_TEACHER, NMPC_TEACHER, COPY_TEACHER):
+            digest.update(hashlib.sha256(Path(path.removeprefix(MIRROR_PREFIX)).read_bytes()).digest())
+    for folder in _CODE_DIRS:
+        for src in sorted((root / folder).rglob("*")):
+            if src.suffix in (".py", ".cpp", ".h") and src.is_file():
+                digest.update(str(src.relative_to(root)).encode() + hashlib.sha256(src.read_bytes()).digest())
+    return Path(cfg.teacher_cache) / f"teachers-{digest.hexdigest()[:24]}.pt"
+
+
+_CACHE_KEYS = {"choice", "choice_disturbed", "rmse", "clean_v", "clean_a", "disturbed_v", "disturbed_a", "copy_ff",
+               "copy_base", "teacher_report", "generator"}
+
+
+def _read_teacher_cache(path, say):
+    """The cached flights in ``path``, or None when there are none or they are unreadable (tensors and plain data
+    only: ``torch.load(weights_only=True)`` runs no code from the file)."""
+    if not path.exists():
+        return None
+    try:
+        flown = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(flown, dict) or set(flown) != _CACHE_KEYS:
+            raise ValueError("not a teacher-flight cache")
+    except Exception as exc:   # a torn or foreign file: fly again and overwrite it
+        say(f"teacher cache {path} unusable ({type(exc).__name__}); flying the teachers")
+        return None
+    return flown
+
+
 def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
     """(N,) index of the teacher labelling each reference from the teachers' RMSE (K, N): the best one if it
     beats teacher 0 by ``margin`` (its RMSE < margin × teacher 0's), else teacher 0.
@@ -549,53 +601,75 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         return plant, f, tau
 
     hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
-    flights, copy_scale = [], None
-    for k, c in enumerate(teachers):
-        if k == copy_index:
-            *flight, copy_scale = copy_teacher(train_trajs, refs, x0, clean, teachers[0], params, cfg.copy_scales, hard)
-            flights.append(tuple(flight))
-        elif c is None:
-            flights.append(fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params))
-        else:
-            flights.append(fly(c, refs, x0, clean))
-    rmse = torch.stack([fl[2] for fl in flights])
-    choice = choose_teachers(rmse, cfg.margin)
     operators = [None if c is None else c.operator for c in teachers]
-    if copy_index is not None:   # the copy's part of its labels, and teacher 0's a_Q along the copy's clean flight
-        copy_ff = flights[copy_index][1]
-        with torch.no_grad():
-            copy_base = operators[0].rollout(flights[copy_index][0].double()).float()
-    forced = cfg.infeasible_teacher or (NMPC_TEACHER if cfg.nmpc_rows == "infeasible" else "")
-    forced_index = cfg.teachers.index(forced) if forced else None
-    if forced:   # one consistent teacher beyond the rotor limit, instead of the per-reference choice
-        choice = torch.where(hard, forced_index, choice)
-    # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
-    choice_disturbed = choice if nmpc_index is None else choose_teachers(
-        torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, rmse), cfg.margin)
-    if forced and forced_index != nmpc_index:   # a Q teacher forced there labels the disturbed flights too
-        choice_disturbed = torch.where(hard, forced_index, choice_disturbed)
-    rows = torch.arange(len(train_trajs))
+
+    def fly_teachers():   # the teachers' clean and disturbed flights, the choice, the labels of both
+        flights, copy_scale = [], None
+        for k, c in enumerate(teachers):
+            if k == copy_index:
+                *flight, copy_scale = copy_teacher(train_trajs, refs, x0, clean, teachers[0], params, cfg.copy_scales, hard)
+                flights.append(tuple(flight))
+            elif c is None:
+                flights.append(fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params))
+            else:
+                flights.append(fly(c, refs, x0, clean))
+        rmse = torch.stack([fl[2] for fl in flights])
+        choice = choose_teachers(rmse, cfg.margin)
+        copy_ff = copy_base = None
+        if copy_index is not None:   # the copy's part of its labels, and teacher 0's a_Q along the copy's clean flight
+            copy_ff = flights[copy_index][1]
+            with torch.no_grad():
+                copy_base = operators[0].rollout(flights[copy_index][0].double()).float()
+        forced = cfg.infeasible_teacher or (NMPC_TEACHER if cfg.nmpc_rows == "infeasible" else "")
+        forced_index = cfg.teachers.index(forced) if forced else None
+        if forced:   # one consistent teacher beyond the rotor limit, instead of the per-reference choice
+            choice = torch.where(hard, forced_index, choice)
+        # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
+        choice_disturbed = choice if nmpc_index is None else choose_teachers(
+            torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, rmse), cfg.margin)
+        if forced and forced_index != nmpc_index:   # a Q teacher forced there labels the disturbed flights too
+            choice_disturbed = torch.where(hard, forced_index, choice_disturbed)
+        rows = torch.arange(len(train_trajs))
+        clean_v = torch.stack([fl[0] for fl in flights])[choice, rows]
+        clean_a = torch.stack([fl[1] for fl in flights])[choice, rows]
+        del flights
+        plant, f, tau = disturbed()
+        flown = {k: fly(c, refs, x0, plant, f, tau) for k, c in enumerate(teachers) if c is not None}
+        flights = [flown.get(k, flown[0]) for k in range(len(teachers))]   # the NMPC's slot (never chosen): teacher 0's
+        if copy_index is not None:   # the copy labels teacher 0's disturbed flight: its feed-forward + the surprise response
+            v0, a0 = flown[0][:2]
+            flights[copy_index] = (v0, copy_ff + a0 - copy_base)
+        disturbed_v = torch.stack([fl[0] for fl in flights])[choice_disturbed, rows]
+        disturbed_a = torch.stack([fl[1] for fl in flights])[choice_disturbed, rows]
+        del flights, flown
+        teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
+                           "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
+                           "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}
+                          for k, p in enumerate(cfg.teachers)]
+        if copy_index is not None:
+            teacher_report[copy_index]["scales"] = {f"{s:g}": int(((copy_scale == s) & (choice == copy_index)).sum())
+                                                    for s in sorted(set(copy_scale.tolist()))}
+        return {"choice": choice, "choice_disturbed": choice_disturbed, "rmse": rmse, "clean_v": clean_v,
+                "clean_a": clean_a, "disturbed_v": disturbed_v, "disturbed_a": disturbed_a, "copy_ff": copy_ff,
+                "copy_base": copy_base, "teacher_report": teacher_report, "generator": gen.get_state()}
+
+    cache = _teacher_cache_file(cfg, params) if cfg.teacher_cache else None
+    flown = _read_teacher_cache(cache, say) if cache is not None else None
+    if flown is None:
+        flown = fly_teachers()
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(flown, cache)
+    else:
+        gen.set_state(flown["generator"])   # the DAgger rounds draw their disturbances as after a flight
+        say(f"teacher flights read from {cache}")
+    choice, choice_disturbed, rmse = flown["choice"], flown["choice_disturbed"], flown["rmse"]
+    copy_ff, copy_base, teacher_report = flown["copy_ff"], flown["copy_base"], flown["teacher_report"]
     data = _Data(len(train_trajs))
-    data.add(torch.stack([fl[0] for fl in flights])[choice, rows], torch.stack([fl[1] for fl in flights])[choice, rows],
-             disturbed=False)
-    clean_energy = (data.a ** 2).sum(-1).mean(-1)   # (N,) [m²/s⁴]: each reference's clean label energy
-    del flights
-    plant, f, tau = disturbed()
-    flown = {k: fly(c, refs, x0, plant, f, tau) for k, c in enumerate(teachers) if c is not None}
-    flights = [flown.get(k, flown[0]) for k in range(len(teachers))]   # the NMPC's slot (never chosen): teacher 0's
-    if copy_index is not None:   # the copy labels teacher 0's disturbed flight: its feed-forward + the surprise response
-        v0, a0 = flown[0][:2]
-        flights[copy_index] = (v0, copy_ff + a0 - copy_base)
-    data.add(torch.stack([fl[0] for fl in flights])[choice_disturbed, rows],
-             torch.stack([fl[1] for fl in flights])[choice_disturbed, rows], disturbed=True)
-    del flights, flown
-    teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
-                       "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
-                       "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}
-                      for k, p in enumerate(cfg.teachers)]
-    if copy_index is not None:
-        teacher_report[copy_index]["scales"] = {f"{s:g}": int(((copy_scale == s) & (choice == copy_index)).sum())
-                                                for s in sorted(set(copy_scale.tolist()))}
+    data.add(flown["clean_v"], flown["clean_a"], disturbed=False)
+    data.add(flown["disturbed_v"], flown["disturbed_a"], disturbed=True)
+    clean_energy = (flown["clean_a"] ** 2).sum(-1).mean(-1)   # (N,) [m²/s⁴]: each reference's clean label energy
+    del flown
     row_weight = torch.where(hard, cfg.infeasible_weight, 1.0)   # (N,) per training reference
     best = rmse.gather(0, choice[None])[0]
     say(f"teachers flown and chosen in {time.perf_counter() - t0:.0f} s; labelled RMSE feasible "

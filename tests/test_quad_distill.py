@@ -353,6 +353,35 @@ def test_a_distillation_with_the_copy_teacher_labels_the_loops_it_shrinks_clean_
     assert any(s.startswith("DAgger at iteration 1") and s.endswith("16 sequences") for s in said), said
 
 
+def test_a_teacher_cache_hit_gives_the_same_run_and_a_changed_teacher_setting_misses(tmp_path):
+    """The cache must give back what flying gives (the same losses, DAgger rounds included: the disturbance
+    generator resumes where the flights left it), and a setting the flights depend on must change the key."""
+    from dataclasses import replace
+    from quad.distill import DistillConfig, _teacher_cache_file, distill
+    cfg = DistillConfig(teachers=["models/ngtc_apg.pt", "zero"], init_from="models/ngtc_apg.pt", references=2,
+                        validation=1, infeasible_fraction=0.5,
+                        iterations=2, batch=2, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
+                        gamma=1.0, teacher_cache=str(tmp_path / "cache"), checkpoint_dir=str(tmp_path / "a"))
+    said_a, said_b = [], []
+    _, first = distill(cfg, P, progress=False, say=said_a.append)
+    assert _teacher_cache_file(cfg, P).exists() and not any("read from" in s for s in said_a)
+    _, second = distill(replace(cfg, checkpoint_dir=str(tmp_path / "b"), lr=cfg.lr), P, progress=False,
+                        say=said_b.append)
+    assert any("read from" in s for s in said_b), said_b
+    assert [h["loss"] for h in first if "loss" in h] == [h["loss"] for h in second if "loss" in h]
+    assert [h.get("validation") for h in first] == [h.get("validation") for h in second]
+    # the student's settings share the key, the teachers' do not
+    assert _teacher_cache_file(replace(cfg, lr=1e-4, iterations=9), P) == _teacher_cache_file(cfg, P)
+    for change in ({"margin": 0.5}, {"teachers": ["models/ngtc_apg.pt"]}, {"seed": 1}, {"drag_scale_max": 1.0},
+                   {"copy_scales": [0.9]}):
+        assert _teacher_cache_file(replace(cfg, **change), P) != _teacher_cache_file(cfg, P), change
+    # a torn file is flown again, not trusted
+    _teacher_cache_file(cfg, P).write_bytes(b"not a cache")
+    said_c = []
+    distill(replace(cfg, checkpoint_dir=str(tmp_path / "c")), P, progress=False, say=said_c.append)
+    assert any("unusable" in s for s in said_c) and not any("read from" in s for s in said_c)
+
+
 def _predictions_and_labels(batch, steps, scale, seed):
     """A seeded generator, (B, T, 3) standard-normal predictions and labels of size ``scale`` [m/s²]."""
     g = torch.Generator().manual_seed(seed)
