@@ -90,7 +90,7 @@ from .params import QuadParams
 from .trajectories import mirrored
 
 __all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "fly_feedforward", "copy_feedforward",
-           "copy_teacher", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main"]
+           "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 NMPC_ROWS = ("best", "infeasible")
@@ -380,9 +380,17 @@ def copy_feedforward(refs: torch.Tensor, copy_refs: torch.Tensor, params: QuadPa
     [[1.0, 0.0, 0.0]]
     """
     from .dfbc import DFBC
-    k = DFBC(params).gains
-    d = copy_refs[..., :9].to(torch.float64) - refs[..., :9].to(torch.float64)
-    return torch.as_tensor(k.k_x) * d[..., 0:3] + torch.as_tensor(k.k_v) * d[..., 3:6] + d[..., 6:9]
+    pd = DFBC(params).pd_acceleration   # affine in the state with the same slope for both: any state will do
+    refs, copy_refs = refs.to(torch.float64), copy_refs.to(torch.float64)
+    x = torch.zeros(refs.shape[:-1] + (6,), dtype=torch.float64)
+    return pd(x, copy_refs) - pd(x, refs)
+
+
+def copy_labels(a_ff: torch.Tensor, base: torch.Tensor, a_teacher0: torch.Tensor) -> torch.Tensor:
+    """The ``"copy"`` teacher's a_Q labels (…, T, 3) [m/s²] on some flight: the copy's feed-forward ``a_ff`` plus
+    teacher 0's a_Q on that flight's features ``a_teacher0`` minus teacher 0's a_Q along the copy's own clean flight
+    ``base`` — teacher 0's response to the surprise, without its own feed-forward. On the copy's clean flight: a_ff."""
+    return a_ff + a_teacher0 - base
 
 
 def fly_feedforward(ctrl: NGTCController, refs: torch.Tensor, a_ff: torch.Tensor, x0: torch.Tensor,
@@ -638,7 +646,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         flights = [flown.get(k, flown[0]) for k in range(len(teachers))]   # the NMPC's slot (never chosen): teacher 0's
         if copy_index is not None:   # the copy labels teacher 0's disturbed flight: its feed-forward + the surprise response
             v0, a0 = flown[0][:2]
-            flights[copy_index] = (v0, copy_ff + a0 - copy_base)
+            flights[copy_index] = (v0, copy_labels(copy_ff, copy_base, a0))
         disturbed_v = torch.stack([fl[0] for fl in flights])[choice_disturbed, rows]
         disturbed_a = torch.stack([fl[1] for fl in flights])[choice_disturbed, rows]
         del flights, flown
@@ -658,8 +666,12 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     if flown is None:
         flown = fly_teachers()
         if cache is not None:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            torch.save(flown, cache)
+            try:   # written aside and renamed, so an interrupted save never leaves a torn file under the key
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                torch.save(flown, cache.with_suffix(".tmp"))
+                cache.with_suffix(".tmp").replace(cache)
+            except OSError as exc:
+                say(f"teacher cache {cache} not written ({exc}); the run goes on without it")
     else:
         gen.set_state(flown["generator"])   # the DAgger rounds draw their disturbances as after a flight
         say(f"teacher flights read from {cache}")
@@ -688,7 +700,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                 if not m.any():
                     continue
                 if k == copy_index:   # v holds every training reference, in order (student_round)
-                    a[m] = copy_ff[m] + operators[0].rollout(v[m].double()).float() - copy_base[m]
+                    a[m] = copy_labels(copy_ff[m], copy_base[m], operators[0].rollout(v[m].double()).float())
                 elif op is None:
                     idx = torch.nonzero(m).flatten()
                     a[m] = nmpc_labels(X[m], refs[m], params, [train_trajs[i] for i in idx.tolist()])
@@ -714,7 +726,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
             a = relabel(v, choice, X)
         else:   # the NMPC's rows: no label (relabel would query it); the Q teachers' rows as usual
             q_rows = choice != nmpc_index
-            a = relabel(v, torch.where(q_rows, choice, -1))   # -1: no teacher, the rows stay NaN
+            a = relabel(v, torch.where(q_rows, choice, -1))   # -1: no teacher; those rows are set to NaN here
             a[~q_rows] = math.nan
         data.add(v, cut(a, X), disturbed=False)
         plant, f, tau = disturbed()

@@ -380,6 +380,13 @@ def test_a_teacher_cache_hit_gives_the_same_run_and_a_changed_teacher_setting_mi
     said_c = []
     distill(replace(cfg, checkpoint_dir=str(tmp_path / "c")), P, progress=False, say=said_c.append)
     assert any("unusable" in s for s in said_c) and not any("read from" in s for s in said_c)
+    # a cache that cannot be written is said once and the run goes on
+    (tmp_path / "a_file").write_text("")
+    said_d = []
+    _, fourth = distill(replace(cfg, teacher_cache=str(tmp_path / "a_file"), checkpoint_dir=str(tmp_path / "d")), P,
+                        progress=False, say=said_d.append)
+    assert sum("not written" in s for s in said_d) == 1
+    assert [h["loss"] for h in fourth if "loss" in h] == [h["loss"] for h in first if "loss" in h]
 
 
 def _predictions_and_labels(batch, steps, scale, seed):
