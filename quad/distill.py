@@ -65,7 +65,10 @@ teachers fly 0.56–2.14 m mean RMSE, the copy 0.41 m (it labels 14 of them), an
 features: the copy's part a_ff(t) = K_x (p′ − p) + K_v (v′ − v) + (a′ − a) depends on the reference only (the state
 cancels in DFBC's position loop), the rest is teacher 0's a_Q on the same features minus teacher 0's a_Q along the
 copy's own clean flight, so the student is told to shrink the path and still reject what the surprise shows; it
-relabels any flight, the student's included. It may not be teacher 0.
+relabels any flight, the student's included. It may not be teacher 0. With ``copy_refine`` > 0 the copy's
+feed-forward is searched further per reference (:func:`quad.feedforward.optimal_feedforward`, from the chosen copy
+and from the reference itself) and the searched signal labels where it flies closer (scale "0" in the run's teacher
+report). Why: no shrunk copy of ``lemniscate_inf`` flies below 0.54 m (target 0.43), the search reaches 0.36.
 
 A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrust-limited figure-eights
 (``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
@@ -116,6 +119,8 @@ class DistillConfig:
     #                                                 "copy"; teachers[0] is the default
     copy_scales: list = field(default_factory=lambda: [0.95, 0.9, 0.85, 0.8, 0.75, 0.7])  # the "copy" teacher's
     #                                shrink factors, tried on every reference beyond the rotor limit (1: DFBC alone)
+    copy_refine: int = 0           # Adam iterations of quad.feedforward's search refining the "copy" teacher's
+    #                                feed-forward on those references, from the chosen copy and from the reference
     init_from: str = ""            # the student's start ("" = teachers[1], or teachers[0] if alone)
     margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
     references: int = 192          # training references (quad.train's draw, seeds from 0)
@@ -238,6 +243,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     if (not isinstance(cfg.copy_scales, list) or not cfg.copy_scales
             or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and 0 < c <= 1 for c in cfg.copy_scales)):
         bad.append("copy_scales (a non-empty list of shrink factors in (0, 1])")
+    if not isinstance(cfg.copy_refine, int) or isinstance(cfg.copy_refine, bool) or cfg.copy_refine < 0:
+        bad.append("copy_refine (a whole number of search iterations, ≥ 0)")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
         bad.append("teachers (a non-empty list of checkpoint paths)")
     if bad:
@@ -415,12 +422,18 @@ def fly_feedforward(ctrl: NGTCController, refs: torch.Tensor, a_ff: torch.Tensor
 
 
 def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, ctrl: NGTCController,
-                 params: QuadParams, scales, rows: torch.Tensor):
+                 params: QuadParams, scales, rows: torch.Tensor, refine: int = 0, log=None):
     """The ``"copy"`` teacher's clean flights: for each reference flagged in ``rows`` (N,) bool, DFBC with the
     :func:`copy_feedforward` of its shrunk copy (:func:`quad.trajectories.scaled_copy`) at each of ``scales``,
     keeping the scale with the lowest RMSE to the *original* (scale 1, DFBC alone, included); the other references
     are flown at scale 1. Returns :func:`fly`'s features, labels (the feed-forward, float32) and RMSE, and the
-    chosen scale per reference (N,)."""
+    chosen scale per reference (N,).
+
+    ``refine`` > 0: each flagged reference's feed-forward is then searched further with
+    :func:`quad.feedforward.optimal_feedforward` (that many Adam iterations on the evaluation plant, which must be
+    ``plant``), from its chosen copy and from the reference itself (the search's best on ``lemniscate_inf`` came from
+    the latter); the search's best signal is re-flown here and replaces the copy's only where that flight is closer.
+    Its scale is then reported as 0 ("searched"). The label stays a state-independent signal of the reference."""
     from .train import _reference_tensor
     from .trajectories import scaled_copy
     N, T = refs.shape[0], refs.shape[1] - 1
@@ -439,12 +452,27 @@ def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamic
             if cr[best[j], j] < rmse[i]:
                 k = int(best[j]) * len(idx) + j
                 v[i], a[i], rmse[i], chosen[i] = cv[k], ca[k], cr[best[j], j], scales[int(best[j])]
+    if idx and refine > 0:
+        from .feedforward import optimal_feedforward
+        starts = [(i, float(chosen[i])) for i in idx] + [(i, 1.0) for i in idx if float(chosen[i]) != 1.0]
+        t0 = time.perf_counter()
+        found = optimal_feedforward([trajs[i] for i, _ in starts], [s for _, s in starts], iterations=refine,
+                                    params=params)
+        if log is not None:
+            log(f"copy teacher's search: {len(starts)} starts, mean RMSE {np.mean(found['history'][0]):.3f} → "
+                f"{np.mean(found['rmse']):.3f} m in {refine} iterations ({time.perf_counter() - t0:.0f} s)")
+        rows_of = [i for i, _ in starts]
+        sv, sa, sr = fly_feedforward(ctrl, refs[rows_of], torch.as_tensor(found["a"]), x0[rows_of], plant)
+        for k, i in enumerate(rows_of):   # the re-flight decides, not the search's own score
+            if sr[k] < rmse[i]:
+                v[i], a[i], rmse[i], chosen[i] = sv[k], sa[k], sr[k], 0.0
     return v, a, rmse, chosen
 
 
 # DistillConfig fields the teachers' flights depend on (with the draw's NGTCTrainConfig, the teachers' files,
 # the vehicle parameters and the code); the student's fields (lr, weighting, iterations, ...) are not among them
-_FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher", "copy_scales")
+_FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher", "copy_scales",
+                  "copy_refine")
 _CODE_DIRS = ("quad", "youla", "ren")
 
 
@@ -615,7 +643,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         flights, copy_scale = [], None
         for k, c in enumerate(teachers):
             if k == copy_index:
-                *flight, copy_scale = copy_teacher(train_trajs, refs, x0, clean, teachers[0], params, cfg.copy_scales, hard)
+                *flight, copy_scale = copy_teacher(train_trajs, refs, x0, clean, teachers[0], params, cfg.copy_scales, hard,
+                                                   refine=cfg.copy_refine, log=say if cfg.copy_refine else None)
                 flights.append(tuple(flight))
             elif c is None:
                 flights.append(fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params))

@@ -79,6 +79,8 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"teachers": ["models/ngtc_apg.pt", "copy"]}, "is a teacher, not"),
                                           ({"copy_scales": []}, "copy_scales"), ({"copy_scales": [0.9, 1.5]}, "copy_scales"),
                                           ({"copy_scales": [0.0]}, "copy_scales"), ({"copy_scales": [True]}, "copy_scales"),
+                                          ({"copy_refine": -1}, "copy_refine"), ({"copy_refine": 2.5}, "copy_refine"),
+                                          ({"copy_refine": True}, "copy_refine"),
                                           ({"nmpc_rows": "all"}, "nmpc_rows"),
                                           ({"nmpc_rows": "infeasible"}, "needs 'nmpc' among the teachers"),
                                           ({"nmpc_dagger": "no"}, "nmpc_dagger"),
@@ -305,6 +307,29 @@ def test_the_copy_teacher_shrinks_the_loops_beyond_the_rotor_limit_and_leaves_th
     assert abs(float(again[0]) - float(rmse[0])) < 1e-4   # float32 labels
 
 
+def test_the_copy_teachers_search_flies_closer_than_its_copy_and_its_label_flies_the_rmse_it_reports():
+    """``refine``: the feed-forward search from the chosen copy and from the reference. Its signal replaces the copy's
+    only where the re-flight is closer (2 s references, 2 iterations: both rows improve), and that signal, re-flown
+    as a label, gives the RMSE reported."""
+    from quad.distill import _controller, copy_teacher, fly_feedforward
+    from quad.trajectories import _circle
+    trajs = [_circle("short_ver", 4.0, 14.0, "xz", duration=2.0, ramp=0.5),
+             _circle("short_hor", 3.0, 12.0, "xy", duration=2.0, ramp=0.5)]
+    refs = _reference_tensor(trajs, P).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([t.initial_state(P) for t in trajs]))
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    ctrl = _controller("zero", P)
+    rows = torch.tensor([True, True])
+    _, _, plain, _ = copy_teacher(trajs, refs, x0, plant, ctrl, P, [0.95, 0.85], rows)
+    said = []
+    v, a, rmse, scale = copy_teacher(trajs, refs, x0, plant, ctrl, P, [0.95, 0.85], rows, refine=2, log=said.append)
+    assert (rmse < plain - 1e-3).all() and scale.tolist() == [0.0, 0.0]
+    assert len(said) == 1 and "search" in said[0]
+    again = fly_feedforward(ctrl, refs, a.double(), x0, plant)[2]
+    assert torch.allclose(again, rmse, atol=1e-4)   # float32 labels
+    assert float(a.abs().max()) > 0.1
+
+
 def test_a_distillation_with_the_copy_teacher_labels_the_loops_it_shrinks_clean_disturbed_and_relabelled(tmp_path):
     """The copy's label is its feed-forward plus teacher 0's a_Q on the features minus teacher 0's a_Q along the
     copy's clean flight: on that flight itself exactly the feed-forward (checked on the first block of labels)."""
@@ -373,7 +398,7 @@ def test_a_teacher_cache_hit_gives_the_same_run_and_a_changed_teacher_setting_mi
     # the student's settings share the key, the teachers' do not
     assert _teacher_cache_file(replace(cfg, lr=1e-4, iterations=9), P) == _teacher_cache_file(cfg, P)
     for change in ({"margin": 0.5}, {"teachers": ["models/ngtc_apg.pt"]}, {"seed": 1}, {"drag_scale_max": 1.0},
-                   {"copy_scales": [0.9]}):
+                   {"copy_scales": [0.9]}, {"copy_refine": 3}):
         assert _teacher_cache_file(replace(cfg, **change), P) != _teacher_cache_file(cfg, P), change
     # a torn file is flown again, not trusted
     _teacher_cache_file(cfg, P).write_bytes(b"not a cache")
