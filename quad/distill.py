@@ -121,6 +121,7 @@ class DistillConfig:
     #                                shrink factors, tried on every reference beyond the rotor limit (1: DFBC alone)
     copy_refine: int = 0           # Adam iterations of quad.feedforward's search refining the "copy" teacher's
     #                                feed-forward on those references, from the chosen copy and from the reference
+    copy_refine_knot_dt: float = 0.1  # s: the search's spline knot spacing (wider: a smoother signal to imitate)
     init_from: str = ""            # the student's start ("" = teachers[1], or teachers[0] if alone)
     margin: float = 0.8            # another teacher labels a reference only if its RMSE < margin × teacher 0's
     references: int = 192          # training references (quad.train's draw, seeds from 0)
@@ -245,6 +246,9 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("copy_scales (a non-empty list of shrink factors in (0, 1])")
     if not isinstance(cfg.copy_refine, int) or isinstance(cfg.copy_refine, bool) or cfg.copy_refine < 0:
         bad.append("copy_refine (a whole number of search iterations, ≥ 0)")
+    if not isinstance(cfg.copy_refine_knot_dt, (int, float)) or isinstance(cfg.copy_refine_knot_dt, bool) \
+            or not 0.01 <= cfg.copy_refine_knot_dt <= 2.0:
+        bad.append("copy_refine_knot_dt (the search's knot spacing, 0.01–2 s)")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
         bad.append("teachers (a non-empty list of checkpoint paths)")
     if bad:
@@ -422,7 +426,7 @@ def fly_feedforward(ctrl: NGTCController, refs: torch.Tensor, a_ff: torch.Tensor
 
 
 def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamics, ctrl: NGTCController,
-                 params: QuadParams, scales, rows: torch.Tensor, refine: int = 0, log=None):
+                 params: QuadParams, scales, rows: torch.Tensor, refine: int = 0, knot_dt: float = 0.1, log=None):
     """The ``"copy"`` teacher's clean flights: for each reference flagged in ``rows`` (N,) bool, DFBC with the
     :func:`copy_feedforward` of its shrunk copy (:func:`quad.trajectories.scaled_copy`) at each of ``scales``,
     keeping the scale with the lowest RMSE to the *original* (scale 1, DFBC alone, included); the other references
@@ -457,7 +461,7 @@ def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamic
         starts = [(i, float(chosen[i])) for i in idx] + [(i, 1.0) for i in idx if float(chosen[i]) != 1.0]
         t0 = time.perf_counter()
         found = optimal_feedforward([trajs[i] for i, _ in starts], [s for _, s in starts], iterations=refine,
-                                    params=params)
+                                    knot_dt=knot_dt, params=params)
         if log is not None:
             log(f"copy teacher's search: {len(starts)} starts, mean RMSE {np.mean(found['history'][0]):.3f} → "
                 f"{np.mean(found['rmse']):.3f} m in {refine} iterations ({time.perf_counter() - t0:.0f} s)")
@@ -472,7 +476,7 @@ def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamic
 # DistillConfig fields the teachers' flights depend on (with the draw's NGTCTrainConfig, the teachers' files,
 # the vehicle parameters and the code); the student's fields (lr, weighting, iterations, ...) are not among them
 _FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher", "copy_scales",
-                  "copy_refine")
+                  "copy_refine", "copy_refine_knot_dt")
 _CODE_DIRS = ("quad", "youla", "ren")
 
 
@@ -644,7 +648,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         for k, c in enumerate(teachers):
             if k == copy_index:
                 *flight, copy_scale = copy_teacher(train_trajs, refs, x0, clean, teachers[0], params, cfg.copy_scales, hard,
-                                                   refine=cfg.copy_refine, log=say if cfg.copy_refine else None)
+                                                   refine=cfg.copy_refine, knot_dt=cfg.copy_refine_knot_dt,
+                                                   log=say if cfg.copy_refine else None)
                 flights.append(tuple(flight))
             elif c is None:
                 flights.append(fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params))

@@ -81,6 +81,7 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"copy_scales": [0.0]}, "copy_scales"), ({"copy_scales": [True]}, "copy_scales"),
                                           ({"copy_refine": -1}, "copy_refine"), ({"copy_refine": 2.5}, "copy_refine"),
                                           ({"copy_refine": True}, "copy_refine"),
+                                          ({"copy_refine_knot_dt": 0.0}, "copy_refine_knot_dt"),
                                           ({"nmpc_rows": "all"}, "nmpc_rows"),
                                           ({"nmpc_rows": "infeasible"}, "needs 'nmpc' among the teachers"),
                                           ({"nmpc_dagger": "no"}, "nmpc_dagger"),
@@ -398,7 +399,8 @@ def test_a_teacher_cache_hit_gives_the_same_run_and_a_changed_teacher_setting_mi
     # the student's settings share the key, the teachers' do not
     assert _teacher_cache_file(replace(cfg, lr=1e-4, iterations=9), P) == _teacher_cache_file(cfg, P)
     for change in ({"margin": 0.5}, {"teachers": ["models/ngtc_apg.pt"]}, {"seed": 1}, {"drag_scale_max": 1.0},
-                   {"copy_scales": [0.9]}, {"copy_refine": 3}):
+                   {"copy_scales": [0.9]}, {"copy_refine": 3},
+                   {"copy_refine_knot_dt": 0.3}):
         assert _teacher_cache_file(replace(cfg, **change), P) != _teacher_cache_file(cfg, P), change
     # a torn file is flown again, not trusted
     _teacher_cache_file(cfg, P).write_bytes(b"not a cache")
