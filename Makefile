@@ -44,6 +44,7 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
+	$(PY) -m quad.experiments sensitivity --out results/sensitivity/sensitivity.json
 	$(PY) -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \

@@ -5,6 +5,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments prior --out results/prior/prior.json
     python -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
     python -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
+    python -m quad.experiments sensitivity --out results/sensitivity/sensitivity.json
     python -m quad.experiments eights --out results/eights/eights.json
     python -m quad.experiments mirror --out results/mirror/mirror.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
@@ -32,7 +33,8 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 
 from .evaluate import fly
 
-__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "thrust_limited_eights",
+__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
+           "smooth_signals", "thrust_limited_eights",
            "mirror_symmetry", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
@@ -42,6 +44,8 @@ LABEL_BLENDS = (0.25, 0.5, 1.0)          # the label moved this far towards the 
 TWIN_BLENDS = (0.0, 0.5, 1.0)            # the same, for the gain to a feasible twin (0: the label, 1: the Q itself)
 SURPRISE_FEATURES = 17                   # Q's first features: the scaled surprise; the rest: the reference window
 TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
+SENSITIVITY_SIZES = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)  # m/s²: RMS of the random a_Q signals DFBC flies with
+SENSITIVITY_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -266,6 +270,64 @@ def _feedforward_markdown(res: dict) -> str:
             continue
         b = min(v["runs"], key=lambda r: r["rmse"])
         lines.append(f"- {name}: {b['a_mean']:.1f} / {b['a_max']:.1f}, {b['max_rate']:.0f} rad/s")
+    return "\n".join(lines) + "\n"
+
+
+def smooth_signals(count: int, steps: int, dt: float, rms: float, seed: int = 0, frequencies=(0.2, 0.4, 0.6, 0.8, 1.0)):
+    """``count`` random smooth signals (count, steps, 3) [m/s²]: per axis a sum of sines at ``frequencies`` [Hz]
+    with Gaussian amplitudes and uniform phases, each signal scaled to RMS ``rms`` over its steps and axes."""
+    import torch
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(steps, dtype=torch.float64)[None, :, None] * dt
+    a = torch.zeros(count, steps, 3, dtype=torch.float64)
+    for f in frequencies:
+        amp = torch.randn(count, 1, 3, generator=g, dtype=torch.float64)
+        phase = 2 * math.pi * torch.rand(count, 1, 3, generator=g, dtype=torch.float64)
+        a += amp * torch.sin(2 * math.pi * f * t + phase)
+    return a * (rms / a.pow(2).mean((1, 2), keepdim=True).sqrt().clamp(min=1e-12))
+
+
+def feedforward_sensitivity(trajectories=SENSITIVITY_TRAJECTORIES, sizes=SENSITIVITY_SIZES, draws: int = 32,
+                            seed: int = 0) -> dict:
+    """How far a small a_Q moves DFBC's RMSE on each trajectory (names or :class:`Trajectory`): DFBC flies it with ``draws`` random smooth
+    signals (:func:`smooth_signals`, 0.2–1 Hz) of each RMS size [m/s²] in NGTC's channel, on the evaluation plant
+    (drag, motor lag, no cutoff: errors capped at 30 m per step), float64. Per size: the RMSE's median, 10th / 90th
+    percentile and maximum [m]. A trajectory whose RMSE spreads under signals far smaller than any a_Q a learnt Q
+    gets wrong is one where a single flight's RMSE says little about the Q. Size 0 is DFBC alone."""
+    import torch
+    from .distill import _controller, fly_feedforward
+    from .dynamics import QuadDynamics
+    from .params import QuadParams
+    from .train import _reference_tensor
+    from .trajectories import TRAJECTORIES
+    params = QuadParams()
+    plant, ctrl = QuadDynamics(params, drag=True, motor_lag=True), _controller("zero", params)
+    out = {}
+    for tr in trajectories:
+        tr, name = (TRAJECTORIES[tr], tr) if isinstance(tr, str) else (tr, tr.name)
+        refs = _reference_tensor([tr], params).to(torch.float64)
+        steps = refs.shape[1] - 1
+        signals = torch.cat([smooth_signals(draws, steps, params.dt, s, seed + k) for k, s in enumerate(sizes)])
+        rows = signals.shape[0]
+        x0 = torch.as_tensor(tr.initial_state(params))[None].repeat(rows, 1)
+        rmse = fly_feedforward(ctrl, refs.repeat(rows, 1, 1), signals, x0, plant)[2].reshape(len(sizes), draws).numpy()
+        out[name] = {"dfbc_rmse": float(rmse[0, 0]) if sizes[0] == 0 else None,
+                     "rows": [{"rms": float(s), "median": float(np.median(r)), "p10": float(np.percentile(r, 10)),
+                               "p90": float(np.percentile(r, 90)), "max": float(r.max())} for s, r in zip(sizes, rmse)]}
+    out["_settings"] = {"draws": draws, "seed": seed, "sizes": list(sizes), "frequencies_hz": [0.2, 0.4, 0.6, 0.8, 1.0]}
+    return out
+
+
+def _sensitivity_markdown(res: dict) -> str:
+    s = res["_settings"]
+    lines = [f"DFBC with {s['draws']} random smooth a_Q signals (0.2–1 Hz) per RMS size in NGTC's channel, evaluation "
+             "plant, no cutoff. Position RMSE [m]: median (10th–90th percentile, max).", "",
+             "| trajectory | " + " | ".join(f"{x:g} m/s²" for x in s["sizes"]) + " |",
+             "|---|" + "---|" * len(s["sizes"])]
+    for name, v in res.items():
+        if not name.startswith("_"):
+            lines.append(f"| {name} | " + " | ".join(f"{r['median']:.2f} ({r['p10']:.2f}–{r['p90']:.2f}, {r['max']:.2f})"
+                                                     for r in v["rows"]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -691,6 +753,9 @@ def main(argv=None) -> int:
     fb = sub.add_parser("feedforward-bound", help="the best feed-forward in NGTC's channel per infeasible trajectory")
     fb.add_argument("--iterations", type=int, default=40)
     fb.add_argument("--out", required=True)
+    se = sub.add_parser("sensitivity", help="how far small random a_Q signals move DFBC's RMSE per Table II trajectory")
+    se.add_argument("--draws", type=int, default=32)
+    se.add_argument("--out", required=True)
     ei = sub.add_parser("eights", help="yaw- vs thrust-limited figure-eights, and who flies the thrust-limited ones")
     ei.add_argument("--count", type=int, default=24)
     ei.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
@@ -722,6 +787,9 @@ def main(argv=None) -> int:
         return 2
     if args.cmd == "eights" and (not 1 <= args.count <= 1000 or not [c for c in args.controllers.split(",") if c]):
         print("error: --count must be in [1, 1000] and --controllers must name at least one controller", file=sys.stderr)
+        return 2
+    if args.cmd == "sensitivity" and not 1 <= args.draws <= 10_000:
+        print("error: --draws must be in [1, 10000]", file=sys.stderr)
         return 2
     if args.cmd in ("feedforward-bound", "nmpc-fit") and not 0 <= args.iterations <= 10_000:
         print("error: --iterations must be in [0, 10000]", file=sys.stderr)
@@ -775,6 +843,8 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, _training_fit_markdown)
+    if args.cmd == "sensitivity":
+        return _write_results(out, feedforward_sensitivity(draws=args.draws), _sensitivity_markdown)
     if args.cmd == "feedforward-bound":
         res = feedforward_bound(iterations=args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True))
         return _write_results(out, res, _feedforward_markdown)

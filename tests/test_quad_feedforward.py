@@ -62,3 +62,34 @@ def test_feedforward_bound_refuses_bad_iterations(tmp_path, capsys, argv):
         assert main(argv + ["--out", str(tmp_path / "f.json")]) == 2
     assert not (tmp_path / "f.json").exists()
 
+
+
+def test_smooth_signals_have_the_rms_asked_for_are_smooth_and_repeat_by_seed():
+    from quad.experiments import smooth_signals
+    a = smooth_signals(5, 1000, 0.01, 0.25, seed=3)
+    assert a.shape == (5, 1000, 3)
+    assert np.allclose(a.pow(2).mean((1, 2)).sqrt().numpy(), 0.25, rtol=1e-12)
+    # no component above 1 Hz: a step changes a signal by at most 2π·1 Hz·dt of its peak
+    step = (a[:, 1:] - a[:, :-1]).abs().amax((1, 2))
+    assert (step <= 2 * np.pi * 1.0 * 0.01 * a.abs().amax((1, 2)) * 1.5).all()
+    assert np.array_equal(a.numpy(), smooth_signals(5, 1000, 0.01, 0.25, seed=3).numpy())
+    assert not np.array_equal(a.numpy(), smooth_signals(5, 1000, 0.01, 0.25, seed=4).numpy())
+
+
+def test_sensitivity_size_zero_is_dfbc_as_the_numpy_flight_flies_it_and_signals_move_the_infeasible_one():
+    from quad.experiments import feedforward_sensitivity
+    traj = _short("lemniscate_inf", 6.0)
+    res = feedforward_sensitivity([traj], sizes=(0.0, 0.5), draws=4)
+    rows = res[traj.name]["rows"]
+    dfbc = fly_feedforward(traj, np.zeros((600, 3)), P)["rmse"]
+    assert rows[0]["median"] == pytest.approx(dfbc, rel=1e-9) and rows[0]["max"] == pytest.approx(dfbc, rel=1e-9)
+    assert res[traj.name]["dfbc_rmse"] == pytest.approx(dfbc, rel=1e-9)
+    assert rows[1]["max"] - rows[1]["p10"] > 1e-3   # different signals, different flights
+    assert rows[1]["p10"] <= rows[1]["median"] <= rows[1]["p90"] <= rows[1]["max"]
+
+
+@pytest.mark.parametrize("draws", ["0", "-3"])
+def test_sensitivity_refuses_bad_draws(tmp_path, draws):
+    from quad.experiments import main
+    assert main(["sensitivity", "--draws", draws, "--out", str(tmp_path / "s.json")]) == 2
+    assert not (tmp_path / "s.json").exists()
