@@ -45,6 +45,8 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
 	$(PY) -m quad.experiments sensitivity --out results/sensitivity/sensitivity.json
+	$(PY) -m quad.experiments neighbours --out results/neighbours/neighbours.json \
+		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_copy_F_it300.pt,ngtc:models/ngtc_distill_copy_A_it200.pt
 	$(PY) -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \

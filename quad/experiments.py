@@ -6,6 +6,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
     python -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json
     python -m quad.experiments sensitivity --out results/sensitivity/sensitivity.json
+    python -m quad.experiments neighbours --out results/neighbours/neighbours.json
     python -m quad.experiments eights --out results/eights/eights.json
     python -m quad.experiments mirror --out results/mirror/mirror.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
@@ -34,7 +35,7 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
-           "smooth_signals", "thrust_limited_eights",
+           "smooth_signals", "neighbours", "neighbour", "thrust_limited_eights",
            "mirror_symmetry", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
@@ -46,6 +47,8 @@ SURPRISE_FEATURES = 17                   # Q's first features: the scaled surpri
 TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
 SENSITIVITY_SIZES = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)  # m/s²: RMS of the random a_Q signals DFBC flies with
 SENSITIVITY_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
+NEIGHBOUR_RADII = (0.96, 0.98, 1.0, 1.02, 1.04)   # × the trajectory's size
+NEIGHBOUR_SPEEDS = (0.97, 0.985, 1.0, 1.015, 1.03)  # × its speed
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -328,6 +331,62 @@ def _sensitivity_markdown(res: dict) -> str:
         if not name.startswith("_"):
             lines.append(f"| {name} | " + " | ".join(f"{r['median']:.2f} ({r['p10']:.2f}–{r['p90']:.2f}, {r['max']:.2f})"
                                                      for r in v["rows"]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def neighbour(traj, radius_scale: float, speed_scale: float):
+    """``traj`` shrunk or grown about its centre by ``radius_scale`` and flown ``speed_scale`` × as fast (the
+    phase rate is scaled by speed / radius), named after both."""
+    from .trajectories import scaled_copy
+    from dataclasses import replace
+    return replace(scaled_copy(traj, radius_scale), omega=traj.omega * speed_scale / radius_scale,
+                   name=f"{traj.name}_r{radius_scale:g}_v{speed_scale:g}")
+
+
+def neighbours(controllers=("dfbc", "ngtc"), trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"),
+               radius_scales=NEIGHBOUR_RADII, speed_scales=NEIGHBOUR_SPEEDS) -> dict:
+    """Each trajectory's neighbours (:func:`neighbour`: a grid of sizes × speeds around it, the trajectory itself
+    in the middle) flown by each controller, RMSE as :func:`_capped_rmse` (no cutoff). Per controller: the
+    RMSE at the centre, the neighbours' median, 10th / 90th percentiles, and, paired with DFBC on the same
+    neighbour, the median ratio to DFBC and the fraction of neighbours at least ``TARGET_REDUCTION`` below DFBC.
+    Why: a result on one trajectory near the rotor limit may be a knife edge (``sensitivity``); its neighbours
+    say whether it holds for the family. DFBC is flown whether named or not."""
+    from .params import QuadParams
+    from .trajectories import TRAJECTORIES
+    params = QuadParams()
+    specs = ("dfbc",) + tuple(c for c in controllers if c != "dfbc")
+    ctrls = _controllers(specs, params)
+    out = {}
+    for name in trajectories:
+        tr = TRAJECTORIES[name] if isinstance(name, str) else name
+        grid = [neighbour(tr, r, v) for r in radius_scales for v in speed_scales]
+        centre = min(range(len(grid)), key=lambda i: abs(radius_scales[i // len(speed_scales)] - 1)
+                     + abs(speed_scales[i % len(speed_scales)] - 1))
+        rmse = {spec: np.array([_capped_rmse(c, g, params) for g in grid]) for spec, c in ctrls.items()}
+        base = rmse["dfbc"]
+        out[tr.name] = {spec: {"centre": float(r[centre]), "median": float(np.median(r)),
+                               "p10": float(np.percentile(r, 10)), "p90": float(np.percentile(r, 90)),
+                               "median_ratio_to_dfbc": float(np.median(r / base)),
+                               "fraction_target_met": float(np.mean(r <= (1 - TARGET_REDUCTION) * base)),
+                               "rmse": r.tolist()} for spec, r in rmse.items()}
+    out["_settings"] = {"radius_scales": list(radius_scales), "speed_scales": list(speed_scales),
+                        "controllers": list(specs)}
+    return out
+
+
+def _neighbours_markdown(res: dict) -> str:
+    s = res["_settings"]
+    lines = [f"Each infeasible trajectory's {len(s['radius_scales']) * len(s['speed_scales'])} neighbours (size × "
+             f"{s['radius_scales'][0]:g}–{s['radius_scales'][-1]:g}, speed × {s['speed_scales'][0]:g}–"
+             f"{s['speed_scales'][-1]:g}), position RMSE [m], no cutoff; ratios paired with DFBC on the same neighbour.",
+             "", "| trajectory | controller | centre | median (p10–p90) | median ratio to DFBC | ≥ 40 % below DFBC |",
+             "|---|---|---|---|---|---|"]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        for spec, r in v.items():
+            lines.append(f"| {name} | {spec} | {r['centre']:.2f} | {r['median']:.2f} ({r['p10']:.2f}–{r['p90']:.2f}) | "
+                         f"{r['median_ratio_to_dfbc']:.2f} | {r['fraction_target_met']:.0%} |")
     return "\n".join(lines) + "\n"
 
 
@@ -753,6 +812,9 @@ def main(argv=None) -> int:
     fb = sub.add_parser("feedforward-bound", help="the best feed-forward in NGTC's channel per infeasible trajectory")
     fb.add_argument("--iterations", type=int, default=40)
     fb.add_argument("--out", required=True)
+    nb = sub.add_parser("neighbours", help="the infeasible trajectories' neighbours (sizes × speeds) per controller")
+    nb.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
+    nb.add_argument("--out", required=True)
     se = sub.add_parser("sensitivity", help="how far small random a_Q signals move DFBC's RMSE per Table II trajectory")
     se.add_argument("--draws", type=int, default=32)
     se.add_argument("--out", required=True)
@@ -782,7 +844,7 @@ def main(argv=None) -> int:
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
         return 2
-    if args.cmd == "mirror" and not [c for c in args.controllers.split(",") if c]:
+    if args.cmd in ("mirror", "neighbours") and not [c for c in args.controllers.split(",") if c]:
         print("error: --controllers must name at least one controller", file=sys.stderr)
         return 2
     if args.cmd == "eights" and (not 1 <= args.count <= 1000 or not [c for c in args.controllers.split(",") if c]):
@@ -819,14 +881,17 @@ def main(argv=None) -> int:
     if args.cmd == "inner-copy":
         res = inner_copy()
         return _write_results(out, res, _inner_copy_markdown)
-    if args.cmd in ("mirror", "eights"):   # experiments over named controllers
+    if args.cmd in ("mirror", "eights", "neighbours"):   # experiments over named controllers
         specs = tuple(c for c in args.controllers.split(",") if c)
+        run, markdown = {"mirror": (lambda: mirror_symmetry(specs), _mirror_markdown),
+                         "eights": (lambda: thrust_limited_eights(args.count, specs), _eights_markdown),
+                         "neighbours": (lambda: neighbours(specs), _neighbours_markdown)}[args.cmd]
         try:
-            res = mirror_symmetry(specs) if args.cmd == "mirror" else thrust_limited_eights(args.count, specs)
+            res = run()
         except (ValueError, RENError) as exc:   # unknown controller, unusable checkpoint
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        return _write_results(out, res, (_mirror_markdown if args.cmd == "mirror" else _eights_markdown))
+        return _write_results(out, res, markdown)
     if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:
             res = (nmpc_label_margin(args.model) if args.cmd == "nmpc-labels" else

@@ -93,3 +93,40 @@ def test_sensitivity_refuses_bad_draws(tmp_path, draws):
     from quad.experiments import main
     assert main(["sensitivity", "--draws", draws, "--out", str(tmp_path / "s.json")]) == 2
     assert not (tmp_path / "s.json").exists()
+
+
+@pytest.mark.parametrize("radius, speed", [(0.96, 1.03), (1.04, 0.97), (1.0, 1.0)])
+def test_a_neighbour_is_the_path_scaled_about_its_centre_at_the_speed_scaled(radius, speed):
+    from quad.experiments import neighbour
+    traj = TRAJECTORIES["lemniscate_inf"]
+    nb = neighbour(traj, radius, speed)
+    t_nb = np.linspace(5.0, 5.0 + 2 * np.pi / nb.omega, 4001)   # one period, after the ramp
+    t = np.linspace(5.0, 5.0 + 2 * np.pi / traj.omega, 4001)
+    p_nb, p = nb.sample(t_nb)["p"], traj.sample(t)["p"]
+    centre = np.asarray(traj.center)
+    assert np.allclose(np.ptp(p_nb - centre, axis=0), radius * np.ptp(p - centre, axis=0), rtol=1e-3, atol=1e-6)
+    speed_nb, speed0 = np.linalg.norm(nb.sample(t_nb)["v"], axis=1), np.linalg.norm(traj.sample(t)["v"], axis=1)
+    assert speed_nb.max() == pytest.approx(speed * speed0.max(), rel=1e-3)
+
+
+def test_neighbours_pairs_every_controller_with_dfbc_on_the_same_grid():
+    from quad.controllers import make_controller
+    from quad.experiments import _capped_rmse, neighbours
+    traj = _short("ver_loop_inf", 3.0)
+    res = neighbours(("ngtc:models/ngtc_apg.pt", "dfbc"), [traj], radius_scales=(0.95, 1.0), speed_scales=(1.0, 1.05))
+    v = res[traj.name]
+    assert list(v) == ["dfbc", "ngtc:models/ngtc_apg.pt"] and len(v["dfbc"]["rmse"]) == 4   # DFBC once, first
+    assert v["dfbc"]["median_ratio_to_dfbc"] == 1.0 and v["dfbc"]["fraction_target_met"] == 0.0
+    assert v["dfbc"]["centre"] == pytest.approx(_capped_rmse(make_controller("dfbc", P), traj, P), rel=1e-12)
+    assert len(set(np.round(v["dfbc"]["rmse"], 6))) > 1   # the neighbours differ
+    q, d = np.array(v["ngtc:models/ngtc_apg.pt"]["rmse"]), np.array(v["dfbc"]["rmse"])
+    assert v["ngtc:models/ngtc_apg.pt"]["median_ratio_to_dfbc"] == pytest.approx(np.median(q / d))
+    assert v["ngtc:models/ngtc_apg.pt"]["fraction_target_met"] == pytest.approx(np.mean(q <= 0.6 * d))
+    assert not np.allclose(q, d)
+
+
+def test_neighbours_refuses_an_unknown_controller(tmp_path):
+    from quad.experiments import main
+    assert main(["neighbours", "--controllers", "dfbc,nope", "--out", str(tmp_path / "n.json")]) == 2
+    assert main(["neighbours", "--controllers", ",", "--out", str(tmp_path / "n.json")]) == 2
+    assert not (tmp_path / "n.json").exists()
