@@ -648,8 +648,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         for k, c in enumerate(teachers):
             if k == copy_index:
                 *flight, copy_scale = copy_teacher(train_trajs, refs, x0, clean, teachers[0], params, cfg.copy_scales, hard,
-                                                   refine=cfg.copy_refine, knot_dt=cfg.copy_refine_knot_dt,
-                                                   log=say if cfg.copy_refine else None)
+                                                   refine=cfg.copy_refine, knot_dt=cfg.copy_refine_knot_dt, log=say)
                 flights.append(tuple(flight))
             elif c is None:
                 flights.append(fly_nmpc(train_trajs, refs, x0, clean, teachers[0], params))

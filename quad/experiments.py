@@ -35,7 +35,7 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
-           "smooth_signals", "neighbours", "neighbour", "thrust_limited_eights",
+           "smooth_signals", "neighbours", "thrust_limited_eights",
            "mirror_symmetry", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
@@ -46,6 +46,7 @@ TWIN_BLENDS = (0.0, 0.5, 1.0)            # the same, for the gain to a feasible 
 SURPRISE_FEATURES = 17                   # Q's first features: the scaled surprise; the rest: the reference window
 TARGET_REDUCTION = 0.40                 # the NGTC target: ≥ 40 % below DFBC on each infeasible trajectory
 SENSITIVITY_SIZES = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0)  # m/s²: RMS of the random a_Q signals DFBC flies with
+SENSITIVITY_FREQUENCIES_HZ = (0.2, 0.4, 0.6, 0.8, 1.0)  # the random signals' sines
 SENSITIVITY_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
 NEIGHBOUR_RADII = (0.96, 0.98, 1.0, 1.02, 1.04)   # × the trajectory's size
 NEIGHBOUR_SPEEDS = (0.97, 0.985, 1.0, 1.015, 1.03)  # × its speed
@@ -276,7 +277,8 @@ def _feedforward_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def smooth_signals(count: int, steps: int, dt: float, rms: float, seed: int = 0, frequencies=(0.2, 0.4, 0.6, 0.8, 1.0)):
+def smooth_signals(count: int, steps: int, dt: float, rms: float, seed: int = 0,
+                   frequencies=SENSITIVITY_FREQUENCIES_HZ):
     """``count`` random smooth signals (count, steps, 3) [m/s²]: per axis a sum of sines at ``frequencies`` [Hz]
     with Gaussian amplitudes and uniform phases, each signal scaled to RMS ``rms`` over its steps and axes."""
     import torch
@@ -292,8 +294,9 @@ def smooth_signals(count: int, steps: int, dt: float, rms: float, seed: int = 0,
 
 def feedforward_sensitivity(trajectories=SENSITIVITY_TRAJECTORIES, sizes=SENSITIVITY_SIZES, draws: int = 32,
                             seed: int = 0) -> dict:
-    """How far a small a_Q moves DFBC's RMSE on each trajectory (names or :class:`Trajectory`): DFBC flies it with ``draws`` random smooth
-    signals (:func:`smooth_signals`, 0.2–1 Hz) of each RMS size [m/s²] in NGTC's channel, on the evaluation plant
+    """How far a small a_Q moves DFBC's RMSE on each trajectory (names or :class:`Trajectory`): DFBC flies it with
+    ``draws`` random smooth signals (:func:`smooth_signals`, 0.2–1 Hz) of each RMS size [m/s²] in NGTC's channel, on
+    the evaluation plant
     (drag, motor lag, no cutoff: errors capped at 30 m per step), float64. Per size: the RMSE's median, 10th / 90th
     percentile and maximum [m]. A trajectory whose RMSE spreads under signals far smaller than any a_Q a learnt Q
     gets wrong is one where a single flight's RMSE says little about the Q. Size 0 is DFBC alone."""
@@ -317,7 +320,7 @@ def feedforward_sensitivity(trajectories=SENSITIVITY_TRAJECTORIES, sizes=SENSITI
         out[name] = {"dfbc_rmse": float(rmse[0, 0]) if sizes[0] == 0 else None,
                      "rows": [{"rms": float(s), "median": float(np.median(r)), "p10": float(np.percentile(r, 10)),
                                "p90": float(np.percentile(r, 90)), "max": float(r.max())} for s, r in zip(sizes, rmse)]}
-    out["_settings"] = {"draws": draws, "seed": seed, "sizes": list(sizes), "frequencies_hz": [0.2, 0.4, 0.6, 0.8, 1.0]}
+    out["_settings"] = {"draws": draws, "seed": seed, "sizes": list(sizes), "frequencies_hz": list(SENSITIVITY_FREQUENCIES_HZ)}
     return out
 
 
@@ -334,34 +337,25 @@ def _sensitivity_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def neighbour(traj, radius_scale: float, speed_scale: float):
-    """``traj`` shrunk or grown about its centre by ``radius_scale`` and flown ``speed_scale`` × as fast (the
-    phase rate is scaled by speed / radius), named after both."""
-    from .trajectories import scaled_copy
-    from dataclasses import replace
-    return replace(scaled_copy(traj, radius_scale), omega=traj.omega * speed_scale / radius_scale,
-                   name=f"{traj.name}_r{radius_scale:g}_v{speed_scale:g}")
-
-
 def neighbours(controllers=("dfbc", "ngtc"), trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"),
                radius_scales=NEIGHBOUR_RADII, speed_scales=NEIGHBOUR_SPEEDS) -> dict:
-    """Each trajectory's neighbours (:func:`neighbour`: a grid of sizes × speeds around it, the trajectory itself
+    """Each trajectory's neighbours (:func:`quad.trajectories.neighbour`: a grid of sizes × speeds around it, the trajectory itself
     in the middle) flown by each controller, RMSE as :func:`_capped_rmse` (no cutoff). Per controller: the
     RMSE at the centre, the neighbours' median, 10th / 90th percentiles, and, paired with DFBC on the same
     neighbour, the median ratio to DFBC and the fraction of neighbours at least ``TARGET_REDUCTION`` below DFBC.
     Why: a result on one trajectory near the rotor limit may be a knife edge (``sensitivity``); its neighbours
     say whether it holds for the family. DFBC is flown whether named or not."""
     from .params import QuadParams
-    from .trajectories import TRAJECTORIES
+    from .trajectories import TRAJECTORIES, neighbour
     params = QuadParams()
     specs = ("dfbc",) + tuple(c for c in controllers if c != "dfbc")
     ctrls = _controllers(specs, params)
     out = {}
     for name in trajectories:
         tr = TRAJECTORIES[name] if isinstance(name, str) else name
-        grid = [neighbour(tr, r, v) for r in radius_scales for v in speed_scales]
-        centre = min(range(len(grid)), key=lambda i: abs(radius_scales[i // len(speed_scales)] - 1)
-                     + abs(speed_scales[i % len(speed_scales)] - 1))
+        pairs = [(r, v) for r in radius_scales for v in speed_scales]
+        grid = [neighbour(tr, r, v) for r, v in pairs]
+        centre = int(np.argmin([abs(r - 1) + abs(v - 1) for r, v in pairs]))   # the trajectory itself, if in the grid
         rmse = {spec: np.array([_capped_rmse(c, g, params) for g in grid]) for spec, c in ctrls.items()}
         base = rmse["dfbc"]
         out[tr.name] = {spec: {"centre": float(r[centre]), "median": float(np.median(r)),
@@ -850,8 +844,8 @@ def main(argv=None) -> int:
     if args.cmd == "eights" and (not 1 <= args.count <= 1000 or not [c for c in args.controllers.split(",") if c]):
         print("error: --count must be in [1, 1000] and --controllers must name at least one controller", file=sys.stderr)
         return 2
-    if args.cmd == "sensitivity" and not 1 <= args.draws <= 10_000:
-        print("error: --draws must be in [1, 10000]", file=sys.stderr)
+    if args.cmd == "sensitivity" and not 1 <= args.draws <= 1000:   # all draws fly in one float64 batch
+        print("error: --draws must be in [1, 1000]", file=sys.stderr)
         return 2
     if args.cmd in ("feedforward-bound", "nmpc-fit") and not 0 <= args.iterations <= 10_000:
         print("error: --iterations must be in [0, 10000]", file=sys.stderr)

@@ -18,7 +18,7 @@ from scipy.special import erf as _erf
 from .params import QuadParams
 
 __all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "random_loop", "feasibility_ratio",
-           "scaled_copy", "feasible_copy", "mirrored",
+           "scaled_copy", "neighbour", "feasible_copy", "mirrored",
            "required_thrusts", "GridReference"]
 
 
@@ -270,6 +270,13 @@ def scaled_copy(traj: Trajectory, scale: float) -> Trajectory:
     terms = tuple(tuple((c * scale, k, phi) for c, k, phi in axis) for axis in traj.terms)
     return replace(traj, terms=terms, name=f"{traj.name}_x{scale:.3f}",
                    description=f"{traj.description} scaled ×{scale:.3f}".strip())
+
+
+def neighbour(traj: Trajectory, radius_scale: float, speed_scale: float) -> Trajectory:
+    """``traj`` grown about its centre by ``radius_scale`` (:func:`scaled_copy`) and flown ``speed_scale`` × as fast
+    (its phase rate × speed / radius), named after both."""
+    return replace(scaled_copy(traj, radius_scale), omega=traj.omega * speed_scale / radius_scale,
+                   name=f"{traj.name}_r{radius_scale:g}_v{speed_scale:g}")
 
 
 def mirrored(traj: Trajectory) -> Trajectory:

@@ -97,7 +97,7 @@ def test_sensitivity_refuses_bad_draws(tmp_path, draws):
 
 @pytest.mark.parametrize("radius, speed", [(0.96, 1.03), (1.04, 0.97), (1.0, 1.0)])
 def test_a_neighbour_is_the_path_scaled_about_its_centre_at_the_speed_scaled(radius, speed):
-    from quad.experiments import neighbour
+    from quad.trajectories import neighbour
     traj = TRAJECTORIES["lemniscate_inf"]
     nb = neighbour(traj, radius, speed)
     t_nb = np.linspace(5.0, 5.0 + 2 * np.pi / nb.omega, 4001)   # one period, after the ramp
