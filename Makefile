@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml constraints.txt
 demo: $(STAMP)
 	$(PY) -m examples.demo
 
-# workers (pytest-xdist): a dozen single-threaded distillation tests of ~30 s each dominate the suite
+# workers (pytest-xdist): the single-threaded distillation and training tests (5–40 s each) dominate the suite
 test: $(STAMP)
 	$(PY) -m pytest -n auto --maxprocesses=4 --dist worksteal tests
 

@@ -14,7 +14,7 @@ Recipe (:func:`distill`):
    ``margin`` (a consistent labelling: similar references keep the same teacher).
 2. Record the chosen teacher's Q input features and a_Q along its clean flight and along a disturbed one
    (drag × U(0, 1.5), random force and torque, as in training).
-3. Minimise the mean squared a_Q error [m²/s⁴] of the student over whole 10 s sequences (Adam, clipping).
+3. Minimise the mean squared a_Q error [m²/s⁴] of the student over whole sequences (``duration``, 10 s by default; Adam, clipping).
 4. Every ``dagger_every`` iterations fly the student (clean and disturbed), label its features with the
    chosen teacher run open loop on them, and add them to the data.
 5. Keep the best student on held-out references (other seeds) by the geometric mean of their RMSE, so a
@@ -133,6 +133,7 @@ class DistillConfig:
     loop_fraction: float = 0.5
     eight_heading: str = "velocity"  # heading on the random figure-eights (quad.trajectories.random_loop)
     infeasible_max_speed: float = 18.0  # m/s: top speed of the infeasible loops' draw (quad.train's, same name)
+    duration: float = 10.0         # s: every reference's length, training and validation (quad.train's, same name)
     max_ratio: float = 1.1
     infeasible_max_ratio: float = 1.3
     drag_scale_max: float = 1.5    # disturbed flights: drag × U(0, drag_scale_max), force and torque as in training
@@ -187,13 +188,13 @@ class DistillConfig:
                                loop_fraction=self.loop_fraction, max_ratio=self.max_ratio,
                                infeasible_max_ratio=self.infeasible_max_ratio, drag_scale_max=self.drag_scale_max,
                                eight_heading=self.eight_heading,
-                               infeasible_max_speed=self.infeasible_max_speed, gamma=self.gamma, output_scale=self.output_scale,
+                               infeasible_max_speed=self.infeasible_max_speed, duration=self.duration, gamma=self.gamma, output_scale=self.output_scale,
                                dtype=self.dtype, **(self.apg if apg else {}))
 
 
 def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     """A checked :class:`DistillConfig` from a parsed JSON object; ValueError with one line otherwise."""
-    from .train import INFEASIBLE_RATIO, typed_config, warm_start
+    from .train import INFEASIBLE_RATIO, MAX_DURATION_S, MIN_DURATION_S, typed_config, warm_start
     from .trajectories import EIGHT_HEADINGS
     cfg = typed_config(raw, DistillConfig)
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
@@ -219,6 +220,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
     if not 3.0 < cfg.infeasible_max_speed < math.inf:
         bad.append("infeasible_max_speed (m/s, above 3)")
+    if not MIN_DURATION_S <= cfg.duration <= MAX_DURATION_S:
+        bad.append(f"duration (s, {MIN_DURATION_S:g}–{MAX_DURATION_S:g})")
     if not 0 <= cfg.apg_weight < math.inf:
         bad.append("apg_weight")
     if cfg.apg_references not in APG_REFERENCES:

@@ -47,6 +47,7 @@ LOST_ERROR_M = 2.0    # m: position error at which a training rollout counts as 
 LOST_RATE = 20.0      # rad/s: body-rate norm at which it counts as tumbling
 LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2 m of error; no gradient)
 LOST_RULES = ("drop", "truncate")
+MIN_DURATION_S, MAX_DURATION_S = 1.0, 60.0  # s: the references' length (config duration)
 INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
 
 
@@ -92,6 +93,8 @@ class NGTCTrainConfig:
     on_policy_pool: int = 64      # references flown from hover per refresh
     eight_heading: str = "velocity"  # heading on the random figure-eights: "velocity" or "fixed" (random_loop)
     infeasible_max_speed: float = 18.0  # m/s: top speed of the infeasible loops' draw (random_loop's max_speed)
+    duration: float = 10.0        # s: length of every drawn reference, training and validation (Table II/III fly 10 s;
+                                  # shorter: quick experiments and tests, the feasibility filter looks at that span)
 
 
 def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
@@ -109,11 +112,13 @@ def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offse
     hard = int(round(cfg.infeasible_fraction * count))
     loops = int(round(cfg.loop_fraction * (count - hard)))
     base = cfg.seed * 100_003 + offset
-    return ([lissajous(base + i, params, max_ratio=cfg.max_ratio) for i in range(count - hard - loops)]
-            + [random_loop(base + i, params, max_ratio=cfg.max_ratio, eight_heading=cfg.eight_heading)
+    span = cfg.duration
+    return ([lissajous(base + i, params, max_ratio=cfg.max_ratio, duration=span) for i in range(count - hard - loops)]
+            + [random_loop(base + i, params, max_ratio=cfg.max_ratio, eight_heading=cfg.eight_heading, duration=span)
                for i in range(loops)]
             + [random_loop(base + 1_000_000 + i, params, max_ratio=cfg.infeasible_max_ratio, min_ratio=INFEASIBLE_RATIO,
-                           eight_heading=cfg.eight_heading, max_speed=cfg.infeasible_max_speed) for i in range(hard)])
+                           eight_heading=cfg.eight_heading, max_speed=cfg.infeasible_max_speed, duration=span)
+               for i in range(hard)])
 
 
 def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
@@ -164,7 +169,7 @@ VALIDATION_CRASH_M = 5.0
 def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadParams):
     """A held-out score for model selection, or None when ``cfg.validation`` is 0.
 
-    Full-length (10 s) closed loops from hover on ``cfg.validation`` references drawn like the
+    Full-length closed loops (``cfg.duration``, 10 s by default) from hover on ``cfg.validation`` references drawn like the
     training set but with other seeds, in the evaluation's conditions (drag and motor lag in the
     plant, no external force). Score: the mean over references of the position RMSE [m], a run
     whose error exceeds 5 m (the harness's crash rule) counting as 5 m.
@@ -555,6 +560,8 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
         bad.append("infeasible_max_speed (m/s, above 3)")
     if cfg.lost_rule not in LOST_RULES:
         bad.append(f"lost_rule (one of {', '.join(LOST_RULES)})")
+    if not MIN_DURATION_S <= cfg.duration <= MAX_DURATION_S:
+        bad.append(f"duration (s, {MIN_DURATION_S:g}–{MAX_DURATION_S:g})")
     if cfg.init_from and not {"gamma", "output_scale"} & set(bad):
         from ren.errors import RENFileError
         try:  # the warm start itself: a file it cannot read, or a Q that does not fit this config's bound
@@ -565,8 +572,9 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
         bad.append("validation")
     if bad:
         raise ValueError(f"config values out of range: {', '.join(bad)}")
-    if cfg.horizon + 2 > int(round(10.0 / 0.01)):
-        raise ValueError("config horizon must be shorter than the 10 s references (≤ 998 steps)")
+    steps = int(round(cfg.duration / QuadParams().dt))
+    if cfg.horizon + 2 > steps:
+        raise ValueError(f"config horizon must be shorter than the {cfg.duration:g} s references (≤ {steps - 2} steps)")
     return cfg
 
 

@@ -14,6 +14,9 @@ from quad.ngtc import NGTCController, load_q, make_q
 from quad.train import _reference_tensor
 
 P = QuadParams()
+# The distillation runs below check properties that hold for references of any length; 2 s (200 steps, the
+# copy teacher's and the NMPC's too) keeps each run a few seconds where the 10 s of training took a minute.
+SHORT_S = 2.0
 
 
 @settings(max_examples=60, deadline=None)
@@ -95,6 +98,7 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"infeasible_weight": 0.0}, "infeasible_weight"),
                                           ({"infeasible_weight": -2.0}, "infeasible_weight"),
                                           ({"shortfall_weight": 0.5}, "shortfall_weight"),
+                                          ({"duration": 0.5}, "duration"), ({"duration": 600.0}, "duration"),
                                           ({"shortfall_weight": float("inf")}, "shortfall_weight"),
                                           ({"apg_weight": -1.0}, "apg_weight"),
                                           ({"apg_references": "some"}, "apg_references"),
@@ -117,7 +121,7 @@ def test_bad_distill_configs_get_one_line_and_exit_2(tmp_path, capsys, patch, wo
 def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_certifies_and_resumes(tmp_path, capsys):
     from quad.distill import DistillConfig, distill
     from verify.certify import main as certify_main
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
                         iterations=2, batch=2, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
                         gamma=1.0, checkpoint_dir=str(tmp_path / "run"))
     trainer, history = distill(cfg, P, progress=False, say=lambda s: None)
@@ -142,7 +146,7 @@ def test_the_shortfall_weight_reaches_the_loss_on_the_rows_of_references_beyond_
     loss = qd.sequence_loss
     monkeypatch.setattr(qd, "sequence_loss", lambda *a, **kw: calls.append((a, seen_refs[-1])) or loss(*a, **kw))
     # two references: a Lissajous (feasible, 0) and an infeasible loop (1), the draw's order
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5,
                         iterations=2, batch=8, dagger_every=0, validate_every=2, checkpoint_every=2, log_every=1,
                         gamma=1.0, shortfall_weight=4.0, checkpoint_dir=str(tmp_path / "run"))
     distill(cfg, P, progress=False, say=lambda s: None)
@@ -156,7 +160,7 @@ def test_the_weighting_by_reference_energy_runs_in_a_distillation(tmp_path):
     """The disturbed flags and reference energies come from the distillation set itself (rows in reference
     order, clean and disturbed flights alternating): a student at its only teacher still has nothing to learn."""
     from quad.distill import DistillConfig, distill
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
                         iterations=2, batch=4, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
                         gamma=1.0, row_weighting="label_scale_reference", checkpoint_dir=str(tmp_path / "run"))
     _, history = distill(cfg, P, progress=False, say=lambda s: None)
@@ -171,7 +175,7 @@ def test_the_apg_term_adds_its_weight_times_quad_trains_closed_loop_loss(tmp_pat
     from quad.distill import DistillConfig, distill
     first = {}
     for w in (1.0, 2.5):
-        cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
+        cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
                             iterations=1, batch=2, dagger_every=0, validate_every=1, checkpoint_every=1, log_every=1,
                             gamma=1.0, apg_weight=w, apg_references="all", apg={"batch": 2, "horizon": 20},
                             checkpoint_dir=str(tmp_path / f"run{w}"))
@@ -191,7 +195,7 @@ def test_the_apg_term_adds_its_weight_times_quad_trains_closed_loop_loss(tmp_pat
 def test_mirror_adds_every_training_references_mirror_image_to_the_distillation_set(tmp_path):
     from quad.distill import DistillConfig, distill
     said = []
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.0,
                         iterations=2, batch=2, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
                         gamma=1.0, mirror=True, checkpoint_dir=str(tmp_path / "run"))
     distill(cfg, P, progress=False, say=said.append)
@@ -227,6 +231,27 @@ def test_infeasible_max_speed_changes_only_the_draw_of_references_beyond_the_rot
     a, b = (_draw_references(c, P, 8, offset=0) for c in (old, wide))
     assert a[:4] == b[:4]                                   # Lissajous and feasible loops
     assert sum(x != y for x, y in zip(a[4:], b[4:])) >= 3   # the loops beyond the limit: a new draw
+
+
+def test_a_duration_sets_every_drawn_references_length_and_the_filter_looks_at_that_span():
+    """``duration`` reaches quad.train's draw: every training and validation reference is that long, the
+    tensors have one row per 10 ms step of it, and the thrust filter holds over the shortened span (a loop drawn as
+    beyond the rotor limit passes it within those seconds, a feasible one never does)."""
+    from quad.train import INFEASIBLE_RATIO, _draw_references, beyond_rotor_limit
+    from quad.trajectories import feasibility_ratio
+    cfg = load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt"], "infeasible_fraction": 0.5,
+                               "loop_fraction": 0.5, "max_ratio": 1.1, "infeasible_max_ratio": 1.3, "duration": 2.5})
+    tcfg = cfg.train_config()
+    assert tcfg.duration == 2.5
+    for offset in (0, 50_000):
+        trajs = _draw_references(tcfg, P, 8, offset=offset)
+        assert all(t.duration == 2.5 for t in trajs)
+        assert _reference_tensor(trajs, P).shape[:2] == (8, 251)
+        ratios = [feasibility_ratio(t, P) for t in trajs]
+        assert beyond_rotor_limit(trajs, P) == [False] * 4 + [True] * 4
+        assert all(r <= 1.1 for r in ratios[:4]) and all(INFEASIBLE_RATIO <= r <= 1.3 for r in ratios[4:])
+    # the default is the evaluation's 10 s
+    assert load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt"]}).train_config().duration == 10.0
 
 
 def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
@@ -344,7 +369,8 @@ def test_a_distillation_with_the_copy_teacher_labels_the_loops_it_shrinks_clean_
         return real_add(self, v, a, disturbed)
 
     said = []
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt", "copy"], init_from="models/ngtc_apg.pt", references=4,
+    # 3 s: within 2 s from hover no shrunk copy of these loops flies closer than the loop itself
+    cfg = DistillConfig(duration=3.0, teachers=["models/ngtc_apg.pt", "copy"], init_from="models/ngtc_apg.pt", references=4,
                         validation=1, infeasible_fraction=1.0, margin=0.9, iterations=2, batch=2, dagger_every=1,
                         validate_every=2, checkpoint_every=2, log_every=1, gamma=1.0, copy_scales=[0.9, 0.8],
                         checkpoint_dir=str(tmp_path / "run"))
@@ -384,7 +410,7 @@ def test_a_teacher_cache_hit_gives_the_same_run_and_a_changed_teacher_setting_mi
     generator resumes where the flights left it), and a setting the flights depend on must change the key."""
     from dataclasses import replace
     from quad.distill import DistillConfig, _teacher_cache_file, distill
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt", "zero"], init_from="models/ngtc_apg.pt", references=2,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt", "zero"], init_from="models/ngtc_apg.pt", references=2,
                         validation=1, infeasible_fraction=0.5,
                         iterations=2, batch=2, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
                         gamma=1.0, teacher_cache=str(tmp_path / "cache"), checkpoint_dir=str(tmp_path / "a"))
@@ -606,7 +632,7 @@ def test_a_symmetric_student_is_saved_as_such_and_loads_symmetric_deployed_as_tr
     from quad.distill import DistillConfig, distill
     from quad.ngtc import checkpoint_wiring, load_ngtc, ngtc_reference
     from verify.certify import main as certify_main
-    cfg = DistillConfig(teachers=["models/ngtc_distill_F_it1800.pt", "mirror:models/ngtc_distill_F_it1800.pt"],
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_distill_F_it1800.pt", "mirror:models/ngtc_distill_F_it1800.pt"],
                         references=2, validation=1, infeasible_fraction=0.0, iterations=1, batch=2, dagger_every=0,
                         validate_every=1, checkpoint_every=1, log_every=1, gamma=3.0, symmetric=True,
                         init_from="models/ngtc_distill_F_it1800.pt",
@@ -670,13 +696,13 @@ def test_nmpc_labels_make_dfbc_fly_the_nmpcs_own_path_and_relabelling_its_states
 def test_a_distillation_with_the_nmpc_teacher_labels_its_clean_flights_and_the_disturbed_ones_by_a_q(tmp_path):
     from quad.distill import DistillConfig, distill
     said = []
-    cfg = DistillConfig(teachers=["zero", "nmpc"], init_from="models/ngtc_apg.pt", references=4,
+    cfg = DistillConfig(duration=4.0, teachers=["zero", "nmpc"], init_from="models/ngtc_apg.pt", references=4,
                         validation=1, infeasible_fraction=1.0, margin=1.0, iterations=2, batch=2, dagger_every=1,
                         validate_every=2, checkpoint_every=2, log_every=1, gamma=1.0, checkpoint_dir=str(tmp_path / "run"))
     trainer, history = distill(cfg, P, progress=False, say=said.append)
     report = trainer.metadata["teachers"]
     assert [r["teacher"] for r in report] == ["zero", "nmpc"]
-    # four loops beyond the rotor limit: DFBC alone loses some (measured 2.43 m mean), the NMPC cuts inside (0.56)
+    # four loops beyond the rotor limit: in 4 s DFBC alone falls behind (measured 1.28 m mean), the NMPC cuts inside (0.47)
     assert report[1]["labels_infeasible"] >= 1 and report[1]["rmse_infeasible"] < 0.5 * report[0]["rmse_infeasible"]
     # 4 references, a clean and a disturbed flight each, then one DAgger round (the NMPC relabels its clean rows)
     assert any(s.startswith("DAgger at iteration 1") and s.endswith("16 sequences") for s in said), said
@@ -698,7 +724,7 @@ def test_without_nmpc_dagger_the_nmpc_never_relabels_and_with_nmpc_rows_infeasib
     monkeypatch.setattr(distill_module, "nmpc_labels", spy)
     said = []
     # two feasible references, two beyond the rotor limit; margin 0.5: the NMPC would have to halve DFBC's RMSE
-    cfg = DistillConfig(teachers=["zero", "nmpc"], init_from="models/ngtc_apg.pt", references=4, validation=1,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["zero", "nmpc"], init_from="models/ngtc_apg.pt", references=4, validation=1,
                         infeasible_fraction=0.5, margin=0.5, iterations=2, batch=4, dagger_every=1, validate_every=2,
                         checkpoint_every=2, log_every=1, gamma=1.0, nmpc_dagger=False, nmpc_rows="infeasible",
                         checkpoint_dir=str(tmp_path / "run"))
@@ -746,7 +772,7 @@ def test_a_dagger_cutoff_leaves_the_lost_part_of_a_relabelled_flight_without_lab
     from quad.distill import DistillConfig, distill
     said = []
     # 1 mm: every relabelled flight is cut within its first steps (the loss over what is left stays finite)
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt"], references=2, validation=1, infeasible_fraction=0.5,
                         iterations=2, batch=8, dagger_every=1, validate_every=2, checkpoint_every=2, log_every=1,
                         gamma=1.0, dagger_cutoff_m=1e-3, checkpoint_dir=str(tmp_path / "run"))
     _, history = distill(cfg, P, progress=False, say=said.append)
@@ -772,7 +798,7 @@ def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_cle
         return real_add(self, v, a, disturbed)
 
     monkeypatch.setattr(distill_module._Data, "add", spy)
-    cfg = DistillConfig(teachers=["models/ngtc_apg.pt", "zero"], init_from="models/ngtc_apg.pt", references=4,
+    cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt", "zero"], init_from="models/ngtc_apg.pt", references=4,
                         validation=1, infeasible_fraction=0.5, margin=0.01, iterations=1, batch=2, dagger_every=0,
                         validate_every=1, checkpoint_every=1, log_every=1, gamma=1.0, infeasible_teacher="zero",
                         checkpoint_dir=str(tmp_path / "run"))

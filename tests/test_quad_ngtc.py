@@ -82,7 +82,8 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
 
 
 @pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json",
-                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"infeasible_loss_scale": -1}', '{"gamma": 0}', '{"output_scale": -1}', '{"gamma": NaN}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}', '{"eight_heading": "north"}', '{"infeasible_max_speed": 2}', '{"infeasible_max_speed": Infinity}'])
+                                  '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"infeasible_loss_scale": -1}', '{"gamma": 0}', '{"output_scale": -1}', '{"gamma": NaN}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}', '{"eight_heading": "north"}', '{"infeasible_max_speed": 2}', '{"infeasible_max_speed": Infinity}',
+                                  '{"duration": 0.5}', '{"duration": NaN}', '{"duration": 1.0, "horizon": 150}'])
 def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     from quad.train import main as train_main
     cfg = tmp_path / "cfg.json"
@@ -191,7 +192,8 @@ def test_compiled_deployment_matches_the_numpy_youla_path():
 
 def test_training_keeps_the_best_validated_checkpoint_and_it_certifies(tmp_path):
     cfg = {"iterations": 4, "batch": 2, "horizon": 10, "dataset": 4, "checkpoint_dir": str(tmp_path / "run"),
-           "checkpoint_every": 2, "validation": 2, "validate_every": 2, "loop_fraction": 0.5, "log_every": 1}
+           "checkpoint_every": 2, "validation": 2, "validate_every": 2, "loop_fraction": 0.5, "log_every": 1,
+           "duration": 2.0}
     path = tmp_path / "cfg.json"
     path.write_text(json.dumps(cfg))
     env = dict(os.environ, PYTHONPATH=str(ROOT))
