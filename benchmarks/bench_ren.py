@@ -6,6 +6,9 @@
    same pair with float32 weights (not deployed: its time and its departure from float64 over 200 steps).
 2. Training rollout, batch 256, 100 steps, forward + backward: compiled equilibrium with the
    implicit backward vs autograd through the unrolled sequential loop, measured in one run.
+3. Batched equilibrium forward (the torch path's flights: a teacher flight of 192 references steps 384 rows with
+   the symmetric wiring), float64 and float32, B = 1, 64, 384: the two-neuron kernel and the former row-wise one,
+   interleaved in one run, with their ratio and their largest difference.
 
 Run: ``python benchmarks/bench_ren.py [--quick]``; writes benchmarks/results/bench_ren.json.
 """
@@ -83,6 +86,37 @@ def bench_training(model, batch, steps, repeats):
     return out
 
 
+def bench_equilibrium(repeat):
+    from ren._kernel import load_kernel
+    from ren.explicit import _eq_forward, _ptr
+    lib = load_kernel()
+    if lib is None:
+        return {"kernel": False}
+    out = {}
+    for dtype, suffix in ((torch.float64, "f64"), (torch.float32, "f32")):
+        rowwise_fn = getattr(lib, "ren_eq_forward_rowwise_" + suffix)
+        for batch in (1, 64, 384):
+            g = torch.Generator().manual_seed(batch)
+            D = (0.1 * torch.tril(torch.randn(Q, Q, generator=g, dtype=dtype), -1)).contiguous()
+            b = torch.randn(batch, Q, generator=g, dtype=dtype)
+            w_row = torch.empty_like(b)
+
+            def rowwise():
+                rowwise_fn(batch, Q, _ptr(D), _ptr(b), _ptr(w_row), 0)
+
+            def two_neuron():
+                return _eq_forward(b, D, "tanh")
+            t_two, t_row = [], []
+            for _ in range(5):   # interleaved, so both see the same load
+                t_two.append(time_calls(two_neuron, repeat=repeat)["median_us"])
+                t_row.append(time_calls(rowwise, repeat=repeat)["median_us"])
+            rowwise()
+            out[f"{suffix}_b{batch}"] = {"two_neuron_us": float(np.median(t_two)), "rowwise_us": float(np.median(t_row)),
+                                         "ratio": float(np.median(t_two) / np.median(t_row)),
+                                         "max_abs_difference": float((two_neuron() - w_row).abs().max())}
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats")
@@ -92,8 +126,9 @@ def main():
     model = ren.LipschitzREN(M, N, Q, P, gamma=1.0, seed=0)
     step = bench_step(model)
     train = bench_training(model, batch=256, steps=100, repeats=1 if args.quick else 3)
+    eq = bench_equilibrium(repeat=20 if args.quick else 100)
     write("bench_ren", {"sizes": {"input": M, "state": N, "hidden": Q, "output": P},
-                        "single_step": step, "training_rollout_b256_t100": train})
+                        "single_step": step, "training_rollout_b256_t100": train, "equilibrium_forward_q256": eq})
 
 
 if __name__ == "__main__":

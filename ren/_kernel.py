@@ -58,7 +58,7 @@ def _build(target: Path) -> None:
 
 def _declare(lib) -> None:
     i64, c_int, vp = ctypes.c_int64, ctypes.c_int, ctypes.c_void_p
-    for name in ("ren_eq_forward_f64", "ren_eq_forward_f32"):
+    for name in ("ren_eq_forward_f64", "ren_eq_forward_f32", "ren_eq_forward_rowwise_f64", "ren_eq_forward_rowwise_f32"):
         getattr(lib, name).argtypes = [i64, i64, vp, vp, vp, c_int]
         getattr(lib, name).restype = None
     for name in ("ren_eq_backward_f64", "ren_eq_backward_f32"):
@@ -93,7 +93,7 @@ def load_kernel():
                 if not target.exists():
                     _build(target)
         lib = ctypes.CDLL(str(target))
-        if lib.ren_kernel_abi_version() != 4:
+        if lib.ren_kernel_abi_version() != 5:
             raise RuntimeError("stale kernel ABI")
         _declare(lib)
         _lib = lib

@@ -66,6 +66,23 @@ def test_compiled_kernel_matches_pure_torch_fallback():
         assert torch.allclose(y_c, y_t, atol=100 * torch.finfo(dtype).eps, rtol=1e-4)
 
 
+@pytest.mark.skipif(not ren.kernel_available(), reason="compiled kernel unavailable")
+@given(st.integers(1, 40), st.integers(1, 80), st.sampled_from(["tanh", "relu", "identity"]),
+       st.sampled_from([torch.float32, torch.float64]), st.integers(0, 10 ** 6))
+def test_the_two_neuron_kernel_computes_what_the_rowwise_kernel_computes(B, q, act, dtype, seed):
+    """Odd and even q (the last row alone), partial sample tiles, every activation: the pairwise accumulation
+    keeps each neuron's sum in the row-wise order, so the two differ by rounding of multiply-adds at most."""
+    from ren._kernel import load_kernel
+    b, D = _problem(B, q, dtype, seed, scale=0.5 if act == "identity" else 2.0)
+    D = D.contiguous()
+    w_row = torch.empty_like(b)
+    suffix = "f64" if dtype == torch.float64 else "f32"
+    getattr(load_kernel(), "ren_eq_forward_rowwise_" + suffix)(B, q, ex._ptr(D), ex._ptr(b), ex._ptr(w_row),
+                                                               ex.ACTIVATION_CODES[act])
+    w = ex._eq_forward(b, D, act)
+    assert torch.allclose(w, w_row, atol=16 * q * torch.finfo(dtype).eps * (1 + w_row.abs().max().item()), rtol=0)
+
+
 def test_float32_and_float64_agree():
     b, D = _problem(20, 64, torch.float64, 5, scale=1.0)
     w64 = ren.equilibrium(b, D)

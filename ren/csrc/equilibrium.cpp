@@ -36,9 +36,10 @@ template <typename T> inline T act_slope_from_output(T w, int act) {
 
 template <typename T> constexpr int tile_size() { return 64 / (int)sizeof(T) * 2; }  // 16 doubles, 32 floats
 
+// The former forward, one neuron per pass: kept for benchmarks/bench_ren.py's ratio and the agreement test.
 template <typename T>
-void eq_forward(int64_t B, int64_t q, const T* __restrict D11, const T* __restrict b,
-                T* __restrict w, int act) {
+void eq_forward_rowwise(int64_t B, int64_t q, const T* __restrict D11, const T* __restrict b,
+                        T* __restrict w, int act) {
     constexpr int TS = tile_size<T>();
     std::vector<T> buf((size_t)q * TS);
     T* __restrict wt = buf.data();
@@ -59,6 +60,63 @@ void eq_forward(int64_t B, int64_t q, const T* __restrict D11, const T* __restri
         }
         for (int s = 0; s < ns; ++s)
             for (int64_t i = 0; i < q; ++i) w[(s0 + s) * q + i] = wt[i * TS + s];
+    }
+}
+
+// Two neurons per pass: rows i and i+1 accumulate their sums over j < i together, so each load of w_j feeds
+// two rows and eight independent vector chains (four in the row-wise loop, which is latency-bound: a tile of 16
+// doubles is four AVX2 vectors); row i+1 then adds D11[i+1, i] w_i once w_i is known. Each sum keeps the j
+// order, so the two agree to rounding (the compiler contracts multiply-adds differently: 10^-15 apart; bit for
+// bit with contraction off). Measured at NGTC's size, q = 256, float64: 0.37x the row-wise time at B = 384
+// (a teacher flight's batch with the symmetric wiring), 0.26x at B = 1; float32 0.77-0.98x.
+template <typename T>
+void eq_forward(int64_t B, int64_t q, const T* __restrict D11, const T* __restrict b,
+                T* __restrict w, int act) {
+    constexpr int TS = tile_size<T>();
+    typedef T vec __attribute__((vector_size(32)));
+    constexpr int W = 32 / (int)sizeof(T);
+    static_assert(TS == 4 * W, "a tile is four vectors");
+    std::vector<T> buf((size_t)q * TS);
+    T* __restrict wt = buf.data();
+    alignas(64) T pa[TS], pc[TS];
+    for (int64_t s0 = 0; s0 < B; s0 += TS) {
+        const int ns = (int)std::min<int64_t>(TS, B - s0);
+        for (int64_t i = 0; i < q; i += 2) {
+            const bool two = i + 1 < q;
+            for (int s = 0; s < TS; ++s) {
+                pa[s] = s < ns ? b[(s0 + s) * q + i] : T(0);
+                pc[s] = (two && s < ns) ? b[(s0 + s) * q + i + 1] : T(0);
+            }
+            vec a0, a1, a2, a3, c0, c1, c2, c3;
+            std::memcpy(&a0, pa, sizeof(vec)); std::memcpy(&a1, pa + W, sizeof(vec));
+            std::memcpy(&a2, pa + 2 * W, sizeof(vec)); std::memcpy(&a3, pa + 3 * W, sizeof(vec));
+            std::memcpy(&c0, pc, sizeof(vec)); std::memcpy(&c1, pc + W, sizeof(vec));
+            std::memcpy(&c2, pc + 2 * W, sizeof(vec)); std::memcpy(&c3, pc + 3 * W, sizeof(vec));
+            const T* __restrict ra = D11 + i * q;
+            const T* __restrict rc = D11 + (two ? i + 1 : i) * q;   // the last odd row: row i again, unused
+            for (int64_t j = 0; j < i; ++j) {
+                const T* __restrict wj = wt + j * TS;
+                vec x0, x1, x2, x3;
+                std::memcpy(&x0, wj, sizeof(vec)); std::memcpy(&x1, wj + W, sizeof(vec));
+                std::memcpy(&x2, wj + 2 * W, sizeof(vec)); std::memcpy(&x3, wj + 3 * W, sizeof(vec));
+                const T da = ra[j], dc = rc[j];
+                a0 += da * x0; a1 += da * x1; a2 += da * x2; a3 += da * x3;
+                c0 += dc * x0; c1 += dc * x1; c2 += dc * x2; c3 += dc * x3;
+            }
+            std::memcpy(pa, &a0, sizeof(vec)); std::memcpy(pa + W, &a1, sizeof(vec));
+            std::memcpy(pa + 2 * W, &a2, sizeof(vec)); std::memcpy(pa + 3 * W, &a3, sizeof(vec));
+            T* __restrict wi = wt + i * TS;
+            for (int s = 0; s < TS; ++s) wi[s] = act_apply(pa[s], act);
+            if (two) {
+                std::memcpy(pc, &c0, sizeof(vec)); std::memcpy(pc + W, &c1, sizeof(vec));
+                std::memcpy(pc + 2 * W, &c2, sizeof(vec)); std::memcpy(pc + 3 * W, &c3, sizeof(vec));
+                const T d = rc[i];
+                T* __restrict wn = wt + (i + 1) * TS;
+                for (int s = 0; s < TS; ++s) wn[s] = act_apply(pc[s] + d * wi[s], act);
+            }
+        }
+        for (int s = 0; s < ns; ++s)
+            for (int64_t k = 0; k < q; ++k) w[(s0 + s) * q + k] = wt[k * TS + s];
     }
 }
 
@@ -249,12 +307,18 @@ void ren_step_batch(int64_t B, int64_t n, int64_t q, int64_t m, int64_t p, const
 }  // namespace
 
 extern "C" {
-int ren_kernel_abi_version() { return 4; }
+int ren_kernel_abi_version() { return 5; }
 void ren_eq_forward_f64(int64_t B, int64_t q, const double* D11, const double* b, double* w, int act) {
     eq_forward<double>(B, q, D11, b, w, act);
 }
 void ren_eq_forward_f32(int64_t B, int64_t q, const float* D11, const float* b, float* w, int act) {
     eq_forward<float>(B, q, D11, b, w, act);
+}
+void ren_eq_forward_rowwise_f64(int64_t B, int64_t q, const double* D11, const double* b, double* w, int act) {
+    eq_forward_rowwise<double>(B, q, D11, b, w, act);
+}
+void ren_eq_forward_rowwise_f32(int64_t B, int64_t q, const float* D11, const float* b, float* w, int act) {
+    eq_forward_rowwise<float>(B, q, D11, b, w, act);
 }
 void ren_eq_backward_f64(int64_t B, int64_t q, const double* D11T, const double* w, const double* g, double* y, int act) {
     eq_backward<double>(B, q, D11T, w, g, y, act);
