@@ -95,7 +95,9 @@ class QuadDynamics:
     (``step_numpy``), both from :func:`rigid_body_rhs`.
 
     ``u_cmd`` are commanded rotor thrusts [N], clipped to [0, u_max]; ``f_ext`` (world, N) and
-    ``tau_ext`` (body, N·m) default to the parameters' constant external force and torque.
+    ``tau_ext`` (body, N·m) default to the parameters' constant external force and torque. A float64 CPU
+    batch that needs no gradient steps through generated C of :meth:`step_symbolic` (same answer, a fraction of
+    torch's per-operation overhead); ``use_generated_c = False`` keeps it in torch.
     """
 
     state_dim, input_dim = STATE_DIM, 4
@@ -140,6 +142,9 @@ class QuadDynamics:
             xn = xp.Sym(self.step_symbolic(x.sx, xp.Sym._raw(u_cmd)))
             return xn if d is None else xn + d
         fe, te = self._externals(f_ext, tau_ext)
+        if self._batched_c_applies(x, u_cmd, fe, te):
+            xn = self._step_batched_c(x, u_cmd, fe, te)
+            return xn if d is None else xn + d
         fe = [fe[:, i] for i in range(3)] if isinstance(fe, torch.Tensor) else list(fe)
         te = [te[:, i] for i in range(3)] if isinstance(te, torch.Tensor) else list(te)
         u = u_cmd.clamp(0.0, self.params.u_max)
@@ -159,6 +164,66 @@ class QuadDynamics:
         q = xn[:, 6:10]
         xn = torch.cat([xn[:, :6], q / torch.linalg.norm(q, dim=1, keepdim=True), xn[:, 10:]], dim=1)
         return xn if d is None else xn + d
+
+    # -- batched generated C, for flights without gradient ------------------------------------------
+    # A float64 CPU batch that needs no gradient (flights, validation, teacher labels) steps through generated C
+    # of step_symbolic — the same expression — mapped over chunks of BATCH_CHUNK rows: torch spends ~150 small
+    # operations per derivative evaluation, whose overhead, not arithmetic, was 60 % of a 2-row flight's time
+    # (benchmarks/bench_flight.py). ``use_generated_c = False`` keeps every step in torch.
+    BATCH_CHUNK, TAIL_CHUNK = 64, 8   # rows per generated-C call; the rest of a batch goes in chunks of 8
+    use_generated_c = True
+
+    def __getstate__(self):   # the compiled functions hold CasADi buffers: rebuilt (from the cache) after a copy
+        state = dict(self.__dict__)
+        state.pop("_batched", None)
+        return state
+
+    def _batched_c_applies(self, x, u_cmd, fe, te) -> bool:
+        if not (self.use_generated_c and x.dtype == torch.float64 and x.device.type == "cpu" and x.dim() == 2):
+            return False
+        if torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in (x, u_cmd, fe, te)):
+            return False
+        return self._batched_fn(self.BATCH_CHUNK) is not None and self._batched_fn(self.TAIL_CHUNK) is not None
+
+    def _batched_fn(self, chunk: int = 0):
+        """The generated-C step mapped over ``chunk`` rows (BATCH_CHUNK by default, or the tail chunk), or None."""
+        chunk = chunk or self.BATCH_CHUNK
+        built = self.__dict__.setdefault("_batched", {})
+        if chunk not in built:   # built once per model and chunk (None: no CasADi or no compiler)
+            built[chunk] = None
+            try:
+                import casadi as ca
+
+                from .codegen import FastFunction
+                x, u, fe, te = (ca.SX.sym(n, k) for n, k in (("x", STATE_DIM), ("u", 4), ("fe", 3), ("te", 3)))
+                one = ca.Function("quad_step_ext", [x, u, fe, te], [self.step_symbolic(x, u, fe, te)])
+                fn = FastFunction(one.map(chunk, "serial").expand(), "dynamics_batch")
+                built[chunk] = fn if fn.compiled else None
+            except Exception:   # noqa: BLE001 -- any failure to build leaves the torch step
+                built[chunk] = None
+        return built[chunk]
+
+    def _step_batched_c(self, x, u_cmd, fe, te) -> torch.Tensor:
+        n = x.shape[0]
+        cols = [x, u_cmd]
+        for e in (fe, te):
+            cols.append(e.to(torch.float64).expand(n, 3) if isinstance(e, torch.Tensor)
+                        else torch.as_tensor([float(a) for a in e], dtype=torch.float64).expand(n, 3))
+        rows = torch.cat([c.detach().to(torch.float64).reshape(n, -1) for c in cols], dim=1).numpy()  # (n, 27)
+        out = np.empty((n, STATE_DIM))
+        s0 = 0
+        while s0 < n:
+            C = self.BATCH_CHUNK if n - s0 >= self.BATCH_CHUNK else self.TAIL_CHUNK
+            fn = self._batched_fn(C)
+            part = rows[s0:s0 + C]
+            k = part.shape[0]
+            if k < C:   # pad a short chunk with its first row
+                part = np.concatenate([part, np.repeat(part[:1], C - k, axis=0)])
+            # CasADi matrices are column-major: a (C, m) C-ordered block is the (m × C) input, one column per row
+            res = fn(part[:, :17].ravel(), part[:, 17:21].ravel(), part[:, 21:24].ravel(), part[:, 24:27].ravel())[0]
+            out[s0:s0 + k] = res.reshape(C, STATE_DIM)[:k]
+            s0 += k
+        return torch.from_numpy(out)
 
     # -- single instance numpy --------------------------------------------------------------------
     def step_numpy(self, x: np.ndarray, u_cmd: np.ndarray, f_ext=None, tau_ext=None) -> np.ndarray:
@@ -184,12 +249,15 @@ class QuadDynamics:
         return xn
 
     # -- symbolic (CasADi), for generated C -------------------------------------------------------
-    def step_symbolic(self, x, u_cmd):
+    def step_symbolic(self, x, u_cmd, f_ext=None, tau_ext=None):
         """x (SX 17), u_cmd (SX 4) → x⁺ (SX 17): :meth:`step_numpy` as an expression, with the
-        parameters' constant external force and torque."""
+        parameters' constant external force and torque, or ``f_ext`` / ``tau_ext`` (SX 3) as inputs."""
         import casadi as ca
-        fe, te = self._externals(None, None)
-        fe, te = [float(a) for a in fe], [float(a) for a in te]
+        if f_ext is None and tau_ext is None:
+            fe, te = self._externals(None, None)
+            fe, te = [float(a) for a in fe], [float(a) for a in te]
+        else:
+            fe, te = [f_ext[i] for i in range(3)], [tau_ext[i] for i in range(3)]
         u = ca.fmin(ca.fmax(u_cmd, 0.0), self.params.u_max)
         if not self.motor_lag:
             x = ca.vertcat(x[:13], u)

@@ -225,6 +225,42 @@ def test_generated_c_dfbc_and_model_agree_with_the_numpy_path(seed, spread):
     assert np.allclose(fast_model.step(x, u_np), model.step_numpy(x, u_np), rtol=0, atol=1e-12)
 
 
+_MODELS = {}
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.integers(1, 140), st.booleans(), st.booleans(), st.floats(0.0, 3.0))
+def test_a_batch_without_gradient_steps_through_generated_c_as_the_torch_step_would(seed, batch, drag, lag, spread):
+    """Flights without gradient step a float64 batch through generated C of the same expression, in chunks of 64
+    and 8 rows (a batch of any size, padded): tumbling states, commands beyond the rotor limits, per-row or
+    constant external force and torque — the answer is torch's to rounding. With a gradient asked for, or
+    ``use_generated_c`` off, the step stays in torch; a pickled model rebuilds its functions."""
+    import pickle
+    model = _MODELS.setdefault((drag, lag), QuadDynamics(P, drag=drag, motor_lag=lag))   # builds its C once
+    g = torch.Generator().manual_seed(seed)
+    x = hover_state(P, batch=batch) + spread * torch.randn(batch, 17, generator=g, dtype=torch.float64)
+    x[:, 6:10] = x[:, 6:10] / torch.linalg.norm(x[:, 6:10], dim=1, keepdim=True)
+    u = 12 * torch.rand(batch, 4, generator=g, dtype=torch.float64) - 2
+    force = 10 * torch.randn(batch, 3, generator=g, dtype=torch.float64)
+    for f_ext, tau_ext in ((None, None), (force, (0.02, -0.01, 0.005))):
+        with torch.no_grad():
+            fast = model.step(x, u, f_ext=f_ext, tau_ext=tau_ext)
+        model.use_generated_c = False
+        with torch.no_grad():
+            slow = model.step(x, u, f_ext=f_ext, tau_ext=tau_ext)
+        model.use_generated_c = True
+        assert fast.shape == (batch, 17) and fast.dtype == torch.float64
+        assert torch.allclose(fast, slow, rtol=0, atol=1e-12), float((fast - slow).abs().max())
+    assert model._batched_c_applies(x, u, force, (0.0, 0.0, 0.0))   # the comparison above did use the C path
+    xg = x.clone().requires_grad_()
+    assert not model._batched_c_applies(xg, u, force, (0.0, 0.0, 0.0))
+    model.step(xg, u).sum().backward()
+    assert xg.grad is not None and torch.isfinite(xg.grad).all()
+    again = pickle.loads(pickle.dumps(model))
+    with torch.no_grad():
+        assert torch.equal(again.step(x, u), model.step(x, u))
+
+
 _FAST = {}
 
 

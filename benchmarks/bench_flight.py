@@ -1,0 +1,63 @@
+"""Batched closed-loop flights without gradient (``quad.distill.fly``: teacher flights, DAgger rounds, held-out
+scores), float64, one CPU thread: the shipped NGTC on B references for 100 steps, the plant stepped in torch or
+through generated C (``QuadDynamics.use_generated_c``), the two interleaved in one run, with their ratio.
+
+B = 2 (the test suite's distillations), 64, 192 (a distillation's training draw; the symmetric wiring's REN sees
+twice as many rows). The first call of each builds (or loads from the cache) the generated C and is not timed.
+
+Run: ``python benchmarks/bench_flight.py [--quick]``; writes benchmarks/results/bench_flight.json.
+"""
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks._common import write  # noqa: E402
+from quad.distill import _controller, fly  # noqa: E402
+from quad.dynamics import QuadDynamics  # noqa: E402
+from quad.params import QuadParams  # noqa: E402
+from quad.train import NGTCTrainConfig, _draw_references, _reference_tensor  # noqa: E402
+
+STEPS = 100
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one repeat instead of three")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    params = QuadParams()
+    ctrl = _controller("models/ngtc.pt", params)
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    cfg = NGTCTrainConfig(infeasible_fraction=0.25, loop_fraction=0.5, max_ratio=1.1, infeasible_max_ratio=1.3,
+                          duration=STEPS * params.dt)
+    out = {}
+    for batch in (2, 64, 192):
+        trajs = _draw_references(cfg, params, batch, offset=0)
+        refs = _reference_tensor(trajs, params).to(torch.float64)
+        x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in trajs]))
+        times = {True: [], False: []}
+        rmse = {}
+        for generated in (True, False):   # warm-up: builds or loads the generated C
+            plant.use_generated_c = generated
+            rmse[generated] = fly(ctrl, refs, x0, plant)[2]
+        for _ in range(1 if args.quick else 3):
+            for generated in (True, False):
+                plant.use_generated_c = generated
+                t0 = time.perf_counter()
+                fly(ctrl, refs, x0, plant)
+                times[generated].append(time.perf_counter() - t0)
+        c, t = statistics.median(times[True]), statistics.median(times[False])
+        out[f"b{batch}"] = {"generated_c_plant_ms_per_step": 1e3 * c / STEPS, "torch_plant_ms_per_step": 1e3 * t / STEPS,
+                            "ratio": c / t, "max_rmse_difference_m": float((rmse[True] - rmse[False]).abs().max())}
+    plant.use_generated_c = True
+    write("bench_flight", {"steps": STEPS, "model": "models/ngtc.pt", "flights": out})
+
+
+if __name__ == "__main__":
+    main()
