@@ -24,7 +24,9 @@ __all__ = ["load_kernel", "kernel_available", "ACTIVATION_CODES"]
 ACTIVATION_CODES = {"tanh": 0, "relu": 1, "identity": 2}
 
 _SOURCE = Path(__file__).parent / "csrc" / "equilibrium.cpp"
+_TANH_SOURCE = Path(__file__).parent / "csrc" / "vtanh.cpp"   # the activations' tanh loop, built on its own
 _FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno"]
+_TANH_FLAGS = ["-O3", "-march=native", "-std=c++17", "-fPIC", "-ffast-math", "-fopenmp-simd"]   # + libmvec
 _lib = None
 _tried = False
 
@@ -49,8 +51,17 @@ def _build(target: Path) -> None:
         raise RuntimeError("no C++ compiler found (set CXX or install g++)")
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-        out = Path(tmp) / target.name
-        proc = subprocess.run([cxx, *_FLAGS, str(_SOURCE), "-o", str(out)], capture_output=True, text=True)
+        out, tanh_obj = Path(tmp) / target.name, Path(tmp) / "vtanh.o"
+        # the tanh loop with libmvec's vector tanh where glibc has it (2.35+), else with the kernel's flags
+        vector = subprocess.run([cxx, *_TANH_FLAGS, "-c", str(_TANH_SOURCE), "-o", str(tanh_obj)],
+                                capture_output=True, text=True).returncode == 0
+        proc = None
+        if vector:
+            proc = subprocess.run([cxx, *_FLAGS, str(_SOURCE), str(tanh_obj), "-lmvec", "-o", str(out)],
+                                  capture_output=True, text=True)
+        if proc is None or proc.returncode != 0:
+            proc = subprocess.run([cxx, *_FLAGS, str(_SOURCE), str(_TANH_SOURCE), "-o", str(out)],
+                                  capture_output=True, text=True)
         if proc.returncode != 0:
             raise RuntimeError(f"kernel build failed: {proc.stderr.strip()[:500]}")
         os.replace(out, target)  # atomic: concurrent processes never see a half-written library
@@ -83,7 +94,8 @@ def load_kernel():
     _tried = True
     if os.environ.get("NGTC_NO_KERNEL"):
         return None
-    key = hashlib.sha256(_SOURCE.read_bytes() + " ".join(_FLAGS).encode() + _cpu_key().encode()).hexdigest()[:16]
+    key = hashlib.sha256(_SOURCE.read_bytes() + _TANH_SOURCE.read_bytes() + " ".join(_FLAGS + _TANH_FLAGS).encode()
+                         + _cpu_key().encode()).hexdigest()[:16]
     target = _cache_dir() / key / "libren_equilibrium.so"
     try:
         if not target.exists():

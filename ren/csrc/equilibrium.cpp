@@ -19,7 +19,22 @@
 #include <vector>
 #include <algorithm>
 
+extern "C" void ren_tanh_f64(const double* in, double* out, int n);   // csrc/vtanh.cpp
+extern "C" void ren_tanh_f32(const float* in, float* out, int n);
+
 namespace {
+
+inline void tanh_array(const double* in, double* out, int n) { ren_tanh_f64(in, out, n); }
+inline void tanh_array(const float* in, float* out, int n) { ren_tanh_f32(in, out, n); }
+
+// out = sigma(in) over a tile; tanh in vector calls (vtanh.cpp), the others inline
+template <typename T> inline void act_tile(const T* in, T* out, int n, int act) {
+    if (act == 0) {
+        tanh_array(in, out, n);
+        return;
+    }
+    for (int s = 0; s < n; ++s) out[s] = act == 1 ? (in[s] > T(0) ? in[s] : T(0)) : in[s];
+}
 
 template <typename T> inline T act_apply(T v, int act) {
     if (act == 0) return std::tanh(v);
@@ -106,13 +121,13 @@ void eq_forward(int64_t B, int64_t q, const T* __restrict D11, const T* __restri
             std::memcpy(pa, &a0, sizeof(vec)); std::memcpy(pa + W, &a1, sizeof(vec));
             std::memcpy(pa + 2 * W, &a2, sizeof(vec)); std::memcpy(pa + 3 * W, &a3, sizeof(vec));
             T* __restrict wi = wt + i * TS;
-            for (int s = 0; s < TS; ++s) wi[s] = act_apply(pa[s], act);
+            act_tile(pa, wi, TS, act);
             if (two) {
                 std::memcpy(pc, &c0, sizeof(vec)); std::memcpy(pc + W, &c1, sizeof(vec));
                 std::memcpy(pc + 2 * W, &c2, sizeof(vec)); std::memcpy(pc + 3 * W, &c3, sizeof(vec));
                 const T d = rc[i];
-                T* __restrict wn = wt + (i + 1) * TS;
-                for (int s = 0; s < TS; ++s) wn[s] = act_apply(pc[s] + d * wi[s], act);
+                for (int s = 0; s < TS; ++s) pc[s] += d * wi[s];
+                act_tile(pc, wt + (i + 1) * TS, TS, act);
             }
         }
         for (int s = 0; s < ns; ++s)
