@@ -1,8 +1,10 @@
 """Build and load the compiled equilibrium kernel (``csrc/equilibrium.cpp``).
 
 The kernel is plain C++ loaded with :mod:`ctypes`: it builds with g++ in about a second,
-needs no torch headers, and is cached outside the repository, keyed by the source, the
-compiler flags and the CPU, under ``$NGTC_CACHE_DIR`` (default ``~/.cache/ngtc``).
+needs no torch headers, and is cached outside the repository, keyed by the sources, the
+compiler flags and the CPU, under ``$NGTC_CACHE_DIR`` (default ``~/.cache/ngtc``). Its tanh
+(``csrc/vtanh.cpp``) is built apart, with glibc's vector tanh (libmvec) where the build finds it
+and with the kernel's own flags (scalar tanh) where it does not.
 If no compiler is available the package falls back to a pure-torch implementation of the
 same algorithm (correct, slower); ``NGTC_NO_KERNEL=1`` forces that fallback.
 """
