@@ -194,7 +194,7 @@ class DistillConfig:
 
 def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     """A checked :class:`DistillConfig` from a parsed JSON object; ValueError with one line otherwise."""
-    from .train import INFEASIBLE_RATIO, MAX_DURATION_S, MIN_DURATION_S, typed_config, warm_start
+    from .train import INFEASIBLE_RATIO, duration_problem, typed_config, warm_start
     from .trajectories import EIGHT_HEADINGS
     cfg = typed_config(raw, DistillConfig)
     bad = [k for k in ("references", "validation", "iterations", "batch", "lr", "grad_clip", "validate_every",
@@ -220,8 +220,7 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append(f"eight_heading (one of {', '.join(EIGHT_HEADINGS)})")
     if not 3.0 < cfg.infeasible_max_speed < math.inf:
         bad.append("infeasible_max_speed (m/s, above 3)")
-    if not MIN_DURATION_S <= cfg.duration <= MAX_DURATION_S:
-        bad.append(f"duration (s, {MIN_DURATION_S:g}–{MAX_DURATION_S:g})")
+    bad += duration_problem(cfg.duration)
     if not 0 <= cfg.apg_weight < math.inf:
         bad.append("apg_weight")
     if cfg.apg_references not in APG_REFERENCES:

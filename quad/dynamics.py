@@ -185,9 +185,8 @@ class QuadDynamics:
             return False
         return self._batched_fn(self.BATCH_CHUNK) is not None and self._batched_fn(self.TAIL_CHUNK) is not None
 
-    def _batched_fn(self, chunk: int = 0):
-        """The generated-C step mapped over ``chunk`` rows (BATCH_CHUNK by default, or the tail chunk), or None."""
-        chunk = chunk or self.BATCH_CHUNK
+    def _batched_fn(self, chunk: int):
+        """The generated-C step mapped over ``chunk`` rows, or None."""
         built = self.__dict__.setdefault("_batched", {})
         if chunk not in built:   # built once per model and chunk (None: no CasADi or no compiler)
             built[chunk] = None

@@ -51,6 +51,14 @@ MIN_DURATION_S, MAX_DURATION_S = 1.0, 60.0  # s: the references' length (config 
 INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
 
 
+def duration_problem(duration: float) -> list:
+    """``[]`` for a usable config ``duration`` [s], else the one entry a config's out-of-range list reports
+    (quad.train's and the distillation's configs share the field)."""
+    if MIN_DURATION_S <= duration <= MAX_DURATION_S:   # NaN fails both
+        return []
+    return [f"duration (s, {MIN_DURATION_S:g}–{MAX_DURATION_S:g})"]
+
+
 @dataclass
 class NGTCTrainConfig:
     iterations: int = 2000
@@ -560,8 +568,7 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
         bad.append("infeasible_max_speed (m/s, above 3)")
     if cfg.lost_rule not in LOST_RULES:
         bad.append(f"lost_rule (one of {', '.join(LOST_RULES)})")
-    if not MIN_DURATION_S <= cfg.duration <= MAX_DURATION_S:
-        bad.append(f"duration (s, {MIN_DURATION_S:g}–{MAX_DURATION_S:g})")
+    bad += duration_problem(cfg.duration)
     if cfg.init_from and not {"gamma", "output_scale"} & set(bad):
         from ren.errors import RENFileError
         try:  # the warm start itself: a file it cannot read, or a Q that does not fit this config's bound

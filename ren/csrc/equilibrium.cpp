@@ -27,19 +27,19 @@ namespace {
 inline void tanh_array(const double* in, double* out, int n) { ren_tanh_f64(in, out, n); }
 inline void tanh_array(const float* in, float* out, int n) { ren_tanh_f32(in, out, n); }
 
-// out = sigma(in) over a tile; tanh in vector calls (vtanh.cpp), the others inline
+template <typename T> inline T act_apply(T v, int act) {
+    if (act == 0) return std::tanh(v);
+    if (act == 1) return v > T(0) ? v : T(0);
+    return v;
+}
+
+// out = sigma(in) over a tile: tanh in vector calls (vtanh.cpp), the others as act_apply
 template <typename T> inline void act_tile(const T* in, T* out, int n, int act) {
     if (act == 0) {
         tanh_array(in, out, n);
         return;
     }
-    for (int s = 0; s < n; ++s) out[s] = act == 1 ? (in[s] > T(0) ? in[s] : T(0)) : in[s];
-}
-
-template <typename T> inline T act_apply(T v, int act) {
-    if (act == 0) return std::tanh(v);
-    if (act == 1) return v > T(0) ? v : T(0);
-    return v;
+    for (int s = 0; s < n; ++s) out[s] = act_apply(in[s], act);
 }
 
 // sigma'(v) written in terms of w = sigma(v), so the backward needs only the saved output.
@@ -82,8 +82,7 @@ void eq_forward_rowwise(int64_t B, int64_t q, const T* __restrict D11, const T* 
 // two rows and eight independent vector chains (four in the row-wise loop, which is latency-bound: a tile of 16
 // doubles is four AVX2 vectors); row i+1 then adds D11[i+1, i] w_i once w_i is known. Each sum keeps the j
 // order, so the two agree to rounding (the compiler contracts multiply-adds differently: 10^-15 apart; bit for
-// bit with contraction off). Measured at NGTC's size, q = 256, float64: 0.37x the row-wise time at B = 384
-// (a teacher flight's batch with the symmetric wiring), 0.26x at B = 1; float32 0.77-0.98x.
+// bit with contraction off). Its speed against the row-wise kernel: benchmarks/bench_ren.py, part 3.
 template <typename T>
 void eq_forward(int64_t B, int64_t q, const T* __restrict D11, const T* __restrict b,
                 T* __restrict w, int act) {
