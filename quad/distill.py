@@ -54,7 +54,7 @@ With ``nmpc_dagger: false`` the NMPC labels its own flights only. Why: along a s
 features differ from those on the NMPC's flight only in the surprise (the reference window is state-independent),
 by 0.01–0.1 in the first 2 s on ``hor_loop_inf``, while the NMPC's labels along the two flights differ by
 1.3–16 m/s²: telling them apart needs an a_Q gain of 130–220 per unit of feature, where a γ = 3 student has 30
-(README, *what Q can see*). A Q teacher's relabelling has no such conflict: its labels are a function of the
+(docs/ngtc_experiments.md, *what Q can see*). A Q teacher's relabelling has no such conflict: its labels are a function of the
 features.
 
 A teacher may be ``"copy"``: the feed-forward that turns DFBC into a tracker of the best shrunk copy of each
