@@ -85,6 +85,8 @@ def _safe_torch_load(path) -> object:
         raise RENFileError(f"{path}: no such file")
     if path.is_dir():
         raise RENFileError(f"{path}: is a directory, not a file")
+    if not _looks_like_torch_file(path):
+        raise RENFileError(f"{path}: not a torch file (neither a zip archive nor a pickle)")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch warns about pickle protocols on foreign files
@@ -102,6 +104,17 @@ def _safe_torch_load(path) -> object:
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError,
             TypeError, KeyError, IndexError, MemoryError, UnicodeDecodeError) as exc:
         raise RENFileError(f"{path}: not a readable torch file (truncated or corrupt?): {_short(exc)}") from None
+
+
+def _looks_like_torch_file(path: Path) -> bool:
+    """torch.save writes a zip archive (``PK``); its legacy format, a pickle (protocol ≥ 2 starts with 0x80).
+    Anything else would reach the unpickler's first opcode and fail with a bare key such as ``KeyError: 101``."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(2)
+    except OSError:
+        return True  # let torch.load report the I/O error in its own words
+    return head == b"" or head[:2] == b"PK" or head[:1] == b"\x80"
 
 
 def _short(exc) -> str:

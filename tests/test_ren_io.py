@@ -71,6 +71,9 @@ def test_truncated_missing_and_foreign_files_are_refused(tmp_path):
             ren.load(tmp_path / name)
     with pytest.raises(RENFileError):
         ren.load(tmp_path)
+    # a text file says what it is not, rather than the unpickler's bare first-opcode error ("KeyError: 101")
+    with pytest.raises(RENFileError, match="not a torch file"):
+        ren.load(tmp_path / "text.pt")
 
 
 @pytest.mark.parametrize("mutate, message", [
