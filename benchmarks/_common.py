@@ -38,6 +38,17 @@ def time_calls(fn, repeat: int, warmup: int = 5) -> dict:
             "p90_us": samples[(9 * len(samples)) // 10], "calls": repeat}
 
 
+def quick_run(doc: str) -> bool:
+    """The command line of a benchmark whose only option is ``--quick`` (one repeat instead of three); also sets
+    one torch thread, as every benchmark here measures."""
+    import argparse
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one repeat instead of three")
+    quick = ap.parse_args().quick
+    torch.set_num_threads(1)
+    return quick
+
+
 def write(name: str, data: dict) -> Path:
     RESULTS.mkdir(exist_ok=True)
     path = RESULTS / f"{name}.json"

@@ -7,7 +7,6 @@ twice as many rows). The first call of each builds (or loads from the cache) the
 
 Run: ``python benchmarks/bench_flight.py [--quick]``; writes benchmarks/results/bench_flight.json.
 """
-import argparse
 import statistics
 import sys
 import time
@@ -17,7 +16,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks._common import write  # noqa: E402
+from benchmarks._common import quick_run, write  # noqa: E402
 from quad.distill import _controller, fly  # noqa: E402
 from quad.dynamics import QuadDynamics  # noqa: E402
 from quad.params import QuadParams  # noqa: E402
@@ -27,10 +26,7 @@ STEPS = 100
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="one repeat instead of three")
-    args = ap.parse_args()
-    torch.set_num_threads(1)
+    quick = quick_run(__doc__)
     params = QuadParams()
     ctrl = _controller("models/ngtc.pt", params)
     plant = QuadDynamics(params, drag=True, motor_lag=True)
@@ -46,7 +42,7 @@ def main():
         for generated in (True, False):   # warm-up: builds or loads the generated C
             plant.use_generated_c = generated
             rmse[generated] = fly(ctrl, refs, x0, plant)[2]
-        for _ in range(1 if args.quick else 3):
+        for _ in range(1 if quick else 3):
             for generated in (True, False):
                 plant.use_generated_c = generated
                 t0 = time.perf_counter()

@@ -38,16 +38,17 @@ def rotation_components(qw, qx, qy, qz):
 
 
 def rigid_body_rhs(v, q, w, T, tau, par: QuadParams, drag: bool = True, f_ext=(0.0, 0.0, 0.0),
-                   tau_ext=(0.0, 0.0, 0.0)):
-    """Derivatives (ṗ, v̇, q̇, Ω̇) as component lists; inputs are component lists too."""
+                   tau_ext=(0.0, 0.0, 0.0), drag_coeffs=None):
+    """Derivatives (ṗ, v̇, q̇, Ω̇) as component lists; inputs are component lists too. ``drag_coeffs``
+    (k_x, k_y, k_z, k_h), when given, replace ``par.drag`` and ``par.drag_h`` (e.g. as symbolic inputs)."""
     qw, qx, qy, qz = q
     R = rotation_components(qw, qx, qy, qz)
     m, g = par.mass, par.gravity
     fb = [0.0, 0.0, T]
     if drag:
         vb = [R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)]  # Rᵀ v
-        kx, ky, kz = par.drag
-        fb = [-kx * vb[0], -ky * vb[1], -kz * vb[2] + par.drag_h * (vb[0] * vb[0] + vb[1] * vb[1]) + T]
+        kx, ky, kz, kh = (*par.drag, par.drag_h) if drag_coeffs is None else drag_coeffs
+        fb = [-kx * vb[0], -ky * vb[1], -kz * vb[2] + kh * (vb[0] * vb[0] + vb[1] * vb[1]) + T]
     acc = [(R[i][0] * fb[0] + R[i][1] * fb[1] + R[i][2] * fb[2] + f_ext[i]) / m for i in range(3)]
     acc[2] = acc[2] - g
     wx, wy, wz = w
@@ -109,13 +110,13 @@ class QuadDynamics:
         self.G = params.allocation
 
     # -- the derivative on component lists --------------------------------------------------------
-    def _deriv(self, comps: Sequence, u_cmd: Sequence, f_ext, tau_ext):
+    def _deriv(self, comps: Sequence, u_cmd: Sequence, f_ext, tau_ext, drag_coeffs=None):
         par = self.params
         v, q, w, ur = comps[3:6], comps[6:10], comps[10:13], comps[13:17]
         G = self.G
         T = ur[0] + ur[1] + ur[2] + ur[3]
         tau = [G[i + 1, 0] * ur[0] + G[i + 1, 1] * ur[1] + G[i + 1, 2] * ur[2] + G[i + 1, 3] * ur[3] for i in range(3)]
-        dp, dv, dq, dw = rigid_body_rhs(v, q, w, T, tau, par, self.drag, f_ext, tau_ext)
+        dp, dv, dq, dw = rigid_body_rhs(v, q, w, T, tau, par, self.drag, f_ext, tau_ext, drag_coeffs)
         if self.motor_lag:
             du = [(u_cmd[i] - ur[i]) / par.tau_mot for i in range(4)]
         else:
@@ -144,6 +145,11 @@ class QuadDynamics:
         fe, te = self._externals(f_ext, tau_ext)
         if self._batched_c_applies(x, u_cmd, fe, te):
             xn = self._step_batched_c(x, u_cmd, fe, te)
+            return xn if d is None else xn + d
+        if self._grad_c_applies(x, u_cmd, fe, te):
+            # the clip stays in torch so that its derivative is torch's (1 on the bounds, which a saturated
+            # allocation reaches exactly)
+            xn = _GeneratedStep.apply(x, u_cmd.clamp(0.0, self.params.u_max), fe, te, self)
             return xn if d is None else xn + d
         fe = [fe[:, i] for i in range(3)] if isinstance(fe, torch.Tensor) else list(fe)
         te = [te[:, i] for i in range(3)] if isinstance(te, torch.Tensor) else list(te)
@@ -176,6 +182,7 @@ class QuadDynamics:
     def __getstate__(self):   # the compiled functions hold CasADi buffers: rebuilt (from the cache) after a copy
         state = dict(self.__dict__)
         state.pop("_batched", None)
+        state.pop("_gradient_key", None)
         return state
 
     def _batched_c_applies(self, x, u_cmd, fe, te) -> bool:
@@ -224,6 +231,26 @@ class QuadDynamics:
             s0 += k
         return torch.from_numpy(out)
 
+    # -- batched generated C with a gradient, for training rollouts ---------------------------------
+    # A CPU batch (float32 or float64) whose state or command asks for a gradient steps through generated C of
+    # step_symbolic with its vector-Jacobian product (reverse mode of the same expression, also generated C),
+    # evaluated in float64: the torch step's ~600 small operations per RK4 step, and as many in its backward,
+    # were most of a training iteration (benchmarks/bench_train.py). The drag coefficients are inputs, so the
+    # training plant's drag randomisation (a new model each iteration) reuses one compiled pair.
+    def _grad_c_applies(self, x, u_cmd, fe, te) -> bool:
+        if not (self.use_generated_c and isinstance(u_cmd, torch.Tensor) and x.device.type == "cpu" and x.dim() == 2
+                and x.dtype in (torch.float32, torch.float64) and u_cmd.dtype == x.dtype):
+            return False
+        if not (torch.is_grad_enabled() and (x.requires_grad or u_cmd.requires_grad)):
+            return False
+        if any(isinstance(t, torch.Tensor) and t.requires_grad for t in (fe, te)):
+            return False
+        return _gradient_functions(self) is not None
+
+    def _drag_coefficients(self) -> np.ndarray:
+        p = self.params
+        return np.array([*p.drag, p.drag_h], dtype=np.float64) if self.drag else np.zeros(4)
+
     # -- single instance numpy --------------------------------------------------------------------
     def step_numpy(self, x: np.ndarray, u_cmd: np.ndarray, f_ext=None, tau_ext=None) -> np.ndarray:
         """x (17,), u_cmd (4,) → x⁺ (17,), float64 (same equations, scalar arithmetic)."""
@@ -248,23 +275,26 @@ class QuadDynamics:
         return xn
 
     # -- symbolic (CasADi), for generated C -------------------------------------------------------
-    def step_symbolic(self, x, u_cmd, f_ext=None, tau_ext=None):
+    def step_symbolic(self, x, u_cmd, f_ext=None, tau_ext=None, drag_coeffs=None, clamp: bool = True):
         """x (SX 17), u_cmd (SX 4) → x⁺ (SX 17): :meth:`step_numpy` as an expression, with the
-        parameters' constant external force and torque, or ``f_ext`` / ``tau_ext`` (SX 3) as inputs."""
+        parameters' constant external force and torque, or ``f_ext`` / ``tau_ext`` (SX 3) as inputs;
+        ``drag_coeffs`` (SX 4: k_x, k_y, k_z, k_h) in place of the parameters' drag; ``clamp=False`` for a
+        command already clipped to [0, u_max] (the gradient path clips in torch, with torch's derivative)."""
         import casadi as ca
         if f_ext is None and tau_ext is None:
             fe, te = self._externals(None, None)
             fe, te = [float(a) for a in fe], [float(a) for a in te]
         else:
             fe, te = [f_ext[i] for i in range(3)], [tau_ext[i] for i in range(3)]
-        u = ca.fmin(ca.fmax(u_cmd, 0.0), self.params.u_max)
+        dc = None if drag_coeffs is None else [drag_coeffs[i] for i in range(4)]
+        u = ca.fmin(ca.fmax(u_cmd, 0.0), self.params.u_max) if clamp else u_cmd
         if not self.motor_lag:
             x = ca.vertcat(x[:13], u)
         uc = [u[i] for i in range(4)]
         h = self.dt
 
         def f(z):
-            return ca.vertcat(*self._deriv([z[i] for i in range(STATE_DIM)], uc, fe, te))
+            return ca.vertcat(*self._deriv([z[i] for i in range(STATE_DIM)], uc, fe, te, dc))
 
         k1 = f(x)
         k2 = f(x + 0.5 * h * k1)
@@ -277,6 +307,79 @@ class QuadDynamics:
     def compiled(self) -> "FastDynamics":
         """This model's single-instance step as generated C (see :class:`FastDynamics`)."""
         return FastDynamics(self)
+
+
+GRAD_CHUNK = 16                 # rows per call of the generated forward and vector-Jacobian product
+_GRADIENT_FUNCTIONS: dict = {}   # (everything but the drag values, drag on, motor lag) → (forward, vjp) or None
+
+
+def _gradient_functions(model: QuadDynamics):
+    """The generated-C step and its vector-Jacobian product, mapped over GRAD_CHUNK rows, for models of
+    ``model``'s structure (any drag values), or None without CasADi or a compiler."""
+    cached = model.__dict__.get("_gradient_key")   # computed once per model: a rollout asks at every step
+    if cached is None or not (cached[0][0] is model.params and cached[0][1:] == (model.drag, model.motor_lag)):
+        from dataclasses import replace
+        cached = ((model.params, model.drag, model.motor_lag),
+                  (repr(replace(model.params, drag=(0.0, 0.0, 0.0), drag_h=0.0)), model.drag, model.motor_lag))
+        model.__dict__["_gradient_key"] = cached
+    key = cached[1]
+    if key not in _GRADIENT_FUNCTIONS:
+        _GRADIENT_FUNCTIONS[key] = None
+        try:
+            import casadi as ca
+
+            from .codegen import FastFunction
+            x, u, fe, te, dc, lam = (ca.SX.sym(n, k) for n, k in
+                                     (("x", STATE_DIM), ("u", 4), ("fe", 3), ("te", 3), ("dc", 4), ("lam", STATE_DIM)))
+            xn = model.step_symbolic(x, u, fe, te, dc, clamp=False)
+            fwd = ca.Function("quad_step_fwd", [x, u, fe, te, dc], [xn])
+            vjp = ca.Function("quad_step_vjp", [x, u, fe, te, dc, lam],
+                              [ca.jtimes(xn, x, lam, True), ca.jtimes(xn, u, lam, True)])
+            pair = tuple(FastFunction(f.map(GRAD_CHUNK, "serial"), "dynamics_grad") for f in (fwd, vjp))
+            _GRADIENT_FUNCTIONS[key] = pair if all(f.compiled for f in pair) else None
+        except Exception:   # noqa: BLE001 -- any failure to build leaves the torch step
+            _GRADIENT_FUNCTIONS[key] = None
+    return _GRADIENT_FUNCTIONS[key]
+
+
+def _rows_in_chunks(fn, columns, n: int, out_sizes):
+    """``fn`` (mapped over GRAD_CHUNK rows) on (n, k) float64 ``columns``, padded with the first row."""
+    outs = [np.empty((n, k)) for k in out_sizes]
+    for s0 in range(0, n, GRAD_CHUNK):
+        k = min(GRAD_CHUNK, n - s0)
+        args = []
+        for c in columns:
+            part = c[s0:s0 + k]
+            if k < GRAD_CHUNK:
+                part = np.concatenate([part, np.repeat(part[:1], GRAD_CHUNK - k, axis=0)])
+            args.append(part.ravel())   # column-major (m × C): one column per row
+        for o, r, size in zip(outs, fn(*args), out_sizes):
+            o[s0:s0 + k] = r.reshape(GRAD_CHUNK, size)[:k]
+    return outs
+
+
+class _GeneratedStep(torch.autograd.Function):
+    """x⁺ = step(x, u) through generated C, with its exact vector-Jacobian product as the backward."""
+
+    @staticmethod
+    def forward(ctx, x, u, fe, te, model):
+        n = x.shape[0]
+        cols = [x.detach().to(torch.float64).numpy(), u.detach().to(torch.float64).numpy()]
+        for e in (fe, te):
+            cols.append(e.detach().to(torch.float64).expand(n, 3).numpy() if isinstance(e, torch.Tensor)
+                        else np.tile(np.array([float(a) for a in e]), (n, 1)))
+        cols.append(np.tile(model._drag_coefficients(), (n, 1)))
+        ctx.columns, ctx.model, ctx.dtype = cols, model, x.dtype
+        fwd, _ = _gradient_functions(model)
+        return torch.from_numpy(_rows_in_chunks(fwd, cols, n, (STATE_DIM,))[0]).to(x.dtype)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        _, vjp = _gradient_functions(ctx.model)
+        lam = grad.to(torch.float64).contiguous().numpy()
+        adj_x, adj_u = _rows_in_chunks(vjp, ctx.columns + [lam], lam.shape[0], (STATE_DIM, 4))
+        return torch.from_numpy(adj_x).to(ctx.dtype), torch.from_numpy(adj_u).to(ctx.dtype), None, None, None
 
 
 class FastDynamics:

@@ -261,6 +261,48 @@ def test_a_batch_without_gradient_steps_through_generated_c_as_the_torch_step_wo
         assert torch.equal(again.step(x, u), model.step(x, u))
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.integers(1, 70), st.booleans(), st.booleans(), st.floats(0.0, 3.0),
+       st.sampled_from([torch.float64, torch.float32]), st.floats(0.0, 1.5))
+def test_a_batch_with_gradient_steps_and_back_propagates_through_generated_c_as_torch_would(
+        seed, batch, drag, lag, spread, dtype, drag_scale):
+    """Training rollouts step through generated C of the same expression and back-propagate through its
+    reverse-mode product: tumbling states, commands beyond the rotor limits and exactly on them (a saturated
+    allocation's output), per-row or constant externals, any drag values (one compiled pair serves them all,
+    as the training plant's drag randomisation needs). State, ∂/∂x and ∂/∂u must be torch's in float64 (to
+    rounding); a float32 batch is evaluated in float64 and rounded once, so it is torch's float64 answer to
+    float32 rounding."""
+    from dataclasses import replace
+
+    from quad.dynamics import _gradient_functions
+    params = replace(P, drag=tuple(drag_scale * d for d in P.drag), drag_h=drag_scale * P.drag_h)
+    model = QuadDynamics(params, drag=drag, motor_lag=lag)
+    assert _gradient_functions(model) is _gradient_functions(QuadDynamics(P, drag=drag, motor_lag=lag))
+    g = torch.Generator().manual_seed(seed)
+    x = hover_state(P, batch=batch) + spread * torch.randn(batch, 17, generator=g, dtype=torch.float64)
+    x[:, 6:10] = x[:, 6:10] / torch.linalg.norm(x[:, 6:10], dim=1, keepdim=True)
+    u = 12 * torch.rand(batch, 4, generator=g, dtype=torch.float64) - 2
+    u[0, 0], u[-1, -1] = P.u_max, 0.0   # on the clip's bounds, where torch's derivative is 1
+    force = 10 * torch.randn(batch, 3, generator=g, dtype=torch.float64)
+    weights = torch.randn(batch, 17, generator=g, dtype=torch.float64)
+    for f_ext, tau_ext in ((None, None), (force, (0.02, -0.01, 0.005))):
+        answers = []
+        for use_c, dt in ((True, dtype), (False, torch.float64)):
+            model.use_generated_c = use_c
+            xg, ug = x.to(dt).clone().requires_grad_(), u.to(dt).clone().requires_grad_()
+            fe = f_ext.to(dt) if f_ext is not None else None
+            assert model._grad_c_applies(xg, ug, *model._externals(fe, tau_ext)) == use_c
+            xn = model.step(xg, ug, f_ext=fe, tau_ext=tau_ext)
+            assert xn.dtype == dt and xn.shape == (batch, 17)
+            (xn * weights.to(dt)).sum().backward()
+            answers.append([t.detach().to(torch.float64) for t in (xn, xg.grad, ug.grad)])
+        model.use_generated_c = True
+        tol = 1e-12 if dtype == torch.float64 else 2e-6
+        for name, c, t in zip(("state", "d/dx", "d/du"), *answers):
+            scale = 1.0 + float(t.abs().max())
+            assert float((c - t).abs().max()) <= tol * scale, (name, float((c - t).abs().max()))
+
+
 _FAST = {}
 
 
