@@ -1,11 +1,12 @@
 """One analytic-policy-gradient training iteration of NGTC (``quad.train``'s loss and its backward, float32, one
-CPU thread): the plant stepped in torch or through generated C with its reverse-mode product
-(``QuadDynamics.use_generated_c``), the two interleaved in one run, with their ratio.
+CPU thread): the plant and DFBC in torch, or through generated C with their reverse-mode products
+(``QuadDynamics.use_generated_c``, ``DFBC.use_generated_c``; the plant alone in C as a third variant), interleaved
+in one run, with the ratios.
 
 Shapes: the APG model's recipe (``configs/ngtc.json``: batch 32, 1.5 s windows, drag randomised, truncate rule) and
-the same with batch 128. The same random windows, disturbances and plant for both (one seed per repeat), so the
-losses and gradients differ only by the plant's arithmetic: float64 in the generated C, rounded once, against
-float32 torch; their largest differences are reported. The first call builds (or loads from the cache) the C.
+the same with batch 128. The same random windows, disturbances and plant for every variant (one seed per repeat),
+so the losses and gradients differ only by arithmetic: float64 in the generated C, rounded once, against float32
+torch; their largest differences are reported. The first call builds (or loads from the cache) the C.
 
 Run: ``python benchmarks/bench_train.py [--quick]``; writes benchmarks/results/bench_train.json.
 """
@@ -18,7 +19,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks._common import quick_run, write  # noqa: E402
-from quad import dynamics  # noqa: E402
+from quad.dfbc import DFBC  # noqa: E402
+from quad.dynamics import QuadDynamics  # noqa: E402
 from quad.ngtc import NGTCController, make_q  # noqa: E402
 from quad.params import QuadParams  # noqa: E402
 from quad.train import NGTCTrainConfig, build_dataset, cost_targets, make_loss  # noqa: E402
@@ -43,22 +45,25 @@ def main():
         ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
         trajs, refs = build_dataset(cfg, params)
         loss_fn = make_loss(cfg, ctrl, trajs, refs, params, cost_targets(cfg, trajs, refs, params))
-        times = {True: [], False: []}
+        variants = {"generated_c": (True, True), "plant_c_only": (True, False), "torch": (False, False)}
+        times = {v: [] for v in variants}
         diff = {"loss": 0.0, "gradient_relative": 0.0}
         for rep in range(1 + (1 if quick else 3)):   # repeat 0 is the warm-up
             res = {}
-            for generated in (True, False):
-                dynamics.QuadDynamics.use_generated_c = generated
+            for name, (plant_c, dfbc_c) in variants.items():
+                QuadDynamics.use_generated_c, DFBC.use_generated_c = plant_c, dfbc_c
                 t0 = time.perf_counter()
-                res[generated] = _iteration(loss_fn, q, seed=rep)
+                res[name] = _iteration(loss_fn, q, seed=rep)
                 if rep:
-                    times[generated].append(time.perf_counter() - t0)
-            (lc, gc), (lt, gt) = res[True], res[False]
+                    times[name].append(time.perf_counter() - t0)
+            (lc, gc), (lt, gt) = res["generated_c"], res["torch"]
             diff["loss"] = max(diff["loss"], abs(lc - lt))
             diff["gradient_relative"] = max(diff["gradient_relative"], float((gc - gt).norm() / gt.norm()))
-        dynamics.QuadDynamics.use_generated_c = True
-        c, t = statistics.median(times[True]), statistics.median(times[False])
-        out[f"b{batch}_t{cfg.horizon}"] = {"generated_c_plant_s": c, "torch_plant_s": t, "ratio": c / t,
+        QuadDynamics.use_generated_c = DFBC.use_generated_c = True
+        med = {v: statistics.median(t) for v, t in times.items()}
+        out[f"b{batch}_t{cfg.horizon}"] = {**{f"{v}_s": t for v, t in med.items()},
+                                           "ratio": med["generated_c"] / med["torch"],
+                                           "ratio_plant_c_only": med["plant_c_only"] / med["torch"],
                                            "max_loss_difference": diff["loss"],
                                            "max_gradient_relative_difference": diff["gradient_relative"]}
     write("bench_train", {"iteration": "loss + backward, float32, quad.train.make_loss", "shapes": out})

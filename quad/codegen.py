@@ -19,8 +19,9 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import torch
 
-__all__ = ["cache_dir", "compile_casadi", "FastFunction", "compile_stage"]
+__all__ = ["cache_dir", "compile_casadi", "FastFunction", "compile_stage", "BatchedGradientFunction"]
 
 
 def cache_dir(kind: str) -> Path:
@@ -123,3 +124,83 @@ def compile_stage(fn, sizes: Sequence[int], name: str) -> FastFunction:
     inputs = [ca.SX.sym(f"in{i}", int(n)) for i, n in enumerate(sizes)]
     out = fn(*[Sym(v) for v in inputs])
     return FastFunction(ca.Function(name, inputs, [Sym._raw(out)]), "stage")
+
+
+class BatchedGradientFunction:
+    """A single-instance CasADi SX function y = f(in_1, …, in_k) evaluated on torch batches through generated C,
+    with its exact vector-Jacobian product (reverse mode of the same expression, also generated C) as the
+    backward: what a training rollout needs of the plant and the base controller, without torch's per-operation
+    overhead (hundreds of small operations per step, forward and backward; ``benchmarks/bench_train.py``).
+
+    ``wrt``: the inputs a gradient may flow to (the others are data: references, disturbances, parameters).
+    Both functions are mapped over ``chunk`` rows (a loop in the C; a batch of any size is padded with its first
+    row). Evaluation is in float64; a float32 batch is converted in and rounded once on the way out.
+    ``compiled`` is False without a C compiler; callers then keep their torch path.
+
+    >>> import casadi as ca
+    >>> x, k = ca.SX.sym("x", 2), ca.SX.sym("k", 1)
+    >>> f = BatchedGradientFunction(ca.Function("scaled_square", [x, k], [k * x * x]), wrt=(0,), kind="doctest")
+    >>> xb = torch.tensor([[1.0, 2.0], [3.0, 4.0]], requires_grad=True)
+    >>> y = f(xb, torch.tensor([[1.0], [0.5]])); y.sum().backward()
+    >>> y.detach().tolist(), xb.grad.tolist()
+    ([[1.0, 4.0], [4.5, 8.0]], [[2.0, 4.0], [3.0, 4.0]])
+    """
+
+    def __init__(self, fun, wrt: Sequence[int], kind: str, chunk: int = 16):
+        import casadi as ca
+        ins = fun.sx_in()
+        y = fun.call(ins)[0]
+        lam = ca.SX.sym("lam", y.numel())
+        fwd = ca.Function(f"{fun.name()}_fwd", ins, [y])
+        vjp = ca.Function(f"{fun.name()}_vjp", [*ins, lam], [ca.jtimes(y, ins[i], lam, True) for i in wrt])
+        self.wrt, self.chunk = tuple(wrt), chunk
+        self.in_sizes = [int(fun.nnz_in(i)) for i in range(fun.n_in())]
+        self.out_size = int(y.numel())
+        self.forward, self.vjp = (FastFunction(f.map(chunk, "serial"), kind) for f in (fwd, vjp))
+        self.compiled = self.forward.compiled and self.vjp.compiled
+
+    def rows(self, fn: FastFunction, columns: Sequence[np.ndarray], out_sizes: Sequence[int]) -> list:
+        """``fn`` on (n, size) float64 ``columns``, chunk by chunk: (n, size) outputs."""
+        n = columns[0].shape[0]
+        outs = [np.empty((n, k)) for k in out_sizes]
+        C = self.chunk
+        for s0 in range(0, n, C):
+            k = min(C, n - s0)
+            args = []
+            for c in columns:
+                part = c[s0:s0 + k]
+                if k < C:
+                    part = np.concatenate([part, np.repeat(part[:1], C - k, axis=0)])
+                args.append(part.ravel())   # CasADi is column-major: the (size × C) input, one column per row
+            for o, r, size in zip(outs, fn(*args), out_sizes):
+                o[s0:s0 + k] = r.reshape(C, size)[:k]
+        return outs
+
+    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """(B, size_i) tensors (one dtype; a (1, size) or (size,) tensor is shared by every row) → (B, out)."""
+        return _BatchedGradient.apply(self, *inputs)
+
+
+class _BatchedGradient(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, spec, *inputs):
+        n = max(t.shape[0] if t.dim() == 2 else 1 for t in inputs)
+        cols = [np.ascontiguousarray(np.broadcast_to(t.detach().to(torch.float64).reshape(-1, size).numpy(), (n, size)))
+                for t, size in zip(inputs, spec.in_sizes)]
+        ctx.spec, ctx.columns = spec, cols
+        ctx.dtypes, ctx.shapes = [t.dtype for t in inputs], [t.shape for t in inputs]
+        return torch.from_numpy(spec.rows(spec.forward, cols, (spec.out_size,))[0]).to(inputs[0].dtype)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        spec = ctx.spec
+        lam = grad.to(torch.float64).contiguous().numpy()
+        adjoints = spec.rows(spec.vjp, [*ctx.columns, lam], [spec.in_sizes[i] for i in spec.wrt])
+        grads = [None] * len(ctx.columns)
+        for i, adj in zip(spec.wrt, adjoints):
+            if ctx.needs_input_grad[1 + i]:   # a shared row's gradient is the sum over the rows it served
+                shape = ctx.shapes[i]
+                adj = adj if adj.shape[0] == (shape[0] if len(shape) == 2 else 1) else adj.sum(axis=0, keepdims=True)
+                grads[i] = torch.from_numpy(np.ascontiguousarray(adj)).reshape(shape).to(ctx.dtypes[i])
+        return (None, *grads)

@@ -149,7 +149,11 @@ class QuadDynamics:
         if self._grad_c_applies(x, u_cmd, fe, te):
             # the clip stays in torch so that its derivative is torch's (1 on the bounds, which a saturated
             # allocation reaches exactly)
-            xn = _GeneratedStep.apply(x, u_cmd.clamp(0.0, self.params.u_max), fe, te, self)
+            dt = x.dtype
+            fe, te = (e.to(dt) if isinstance(e, torch.Tensor) else torch.tensor([[float(a) for a in e]], dtype=dt)
+                      for e in (fe, te))
+            xn = _gradient_function(self)(x, u_cmd.clamp(0.0, self.params.u_max), fe, te,
+                                          torch.as_tensor(self._drag_coefficients(), dtype=dt)[None])
             return xn if d is None else xn + d
         fe = [fe[:, i] for i in range(3)] if isinstance(fe, torch.Tensor) else list(fe)
         te = [te[:, i] for i in range(3)] if isinstance(te, torch.Tensor) else list(te)
@@ -245,7 +249,7 @@ class QuadDynamics:
             return False
         if any(isinstance(t, torch.Tensor) and t.requires_grad for t in (fe, te)):
             return False
-        return _gradient_functions(self) is not None
+        return _gradient_function(self) is not None
 
     def _drag_coefficients(self) -> np.ndarray:
         p = self.params
@@ -309,13 +313,13 @@ class QuadDynamics:
         return FastDynamics(self)
 
 
-GRAD_CHUNK = 16                 # rows per call of the generated forward and vector-Jacobian product
-_GRADIENT_FUNCTIONS: dict = {}   # (everything but the drag values, drag on, motor lag) → (forward, vjp) or None
+_GRADIENT_FUNCTIONS: dict = {}   # (everything but the drag values, drag on, motor lag) → function or None
 
 
-def _gradient_functions(model: QuadDynamics):
-    """The generated-C step and its vector-Jacobian product, mapped over GRAD_CHUNK rows, for models of
-    ``model``'s structure (any drag values), or None without CasADi or a compiler."""
+def _gradient_function(model: QuadDynamics):
+    """The generated-C step with its vector-Jacobian product (:class:`quad.codegen.BatchedGradientFunction`;
+    inputs x, u, f_ext, tau_ext, drag coefficients; gradients to x and u) for models of ``model``'s structure
+    (any drag values), or None without CasADi or a compiler."""
     cached = model.__dict__.get("_gradient_key")   # computed once per model: a rollout asks at every step
     if cached is None or not (cached[0][0] is model.params and cached[0][1:] == (model.drag, model.motor_lag)):
         from dataclasses import replace
@@ -328,58 +332,14 @@ def _gradient_functions(model: QuadDynamics):
         try:
             import casadi as ca
 
-            from .codegen import FastFunction
-            x, u, fe, te, dc, lam = (ca.SX.sym(n, k) for n, k in
-                                     (("x", STATE_DIM), ("u", 4), ("fe", 3), ("te", 3), ("dc", 4), ("lam", STATE_DIM)))
-            xn = model.step_symbolic(x, u, fe, te, dc, clamp=False)
-            fwd = ca.Function("quad_step_fwd", [x, u, fe, te, dc], [xn])
-            vjp = ca.Function("quad_step_vjp", [x, u, fe, te, dc, lam],
-                              [ca.jtimes(xn, x, lam, True), ca.jtimes(xn, u, lam, True)])
-            pair = tuple(FastFunction(f.map(GRAD_CHUNK, "serial"), "dynamics_grad") for f in (fwd, vjp))
-            _GRADIENT_FUNCTIONS[key] = pair if all(f.compiled for f in pair) else None
+            from .codegen import BatchedGradientFunction
+            x, u, fe, te, dc = (ca.SX.sym(n, k) for n, k in (("x", STATE_DIM), ("u", 4), ("fe", 3), ("te", 3), ("dc", 4)))
+            step = ca.Function("quad_step", [x, u, fe, te, dc], [model.step_symbolic(x, u, fe, te, dc, clamp=False)])
+            fn = BatchedGradientFunction(step, wrt=(0, 1), kind="dynamics_grad")
+            _GRADIENT_FUNCTIONS[key] = fn if fn.compiled else None
         except Exception:   # noqa: BLE001 -- any failure to build leaves the torch step
             _GRADIENT_FUNCTIONS[key] = None
     return _GRADIENT_FUNCTIONS[key]
-
-
-def _rows_in_chunks(fn, columns, n: int, out_sizes):
-    """``fn`` (mapped over GRAD_CHUNK rows) on (n, k) float64 ``columns``, padded with the first row."""
-    outs = [np.empty((n, k)) for k in out_sizes]
-    for s0 in range(0, n, GRAD_CHUNK):
-        k = min(GRAD_CHUNK, n - s0)
-        args = []
-        for c in columns:
-            part = c[s0:s0 + k]
-            if k < GRAD_CHUNK:
-                part = np.concatenate([part, np.repeat(part[:1], GRAD_CHUNK - k, axis=0)])
-            args.append(part.ravel())   # column-major (m × C): one column per row
-        for o, r, size in zip(outs, fn(*args), out_sizes):
-            o[s0:s0 + k] = r.reshape(GRAD_CHUNK, size)[:k]
-    return outs
-
-
-class _GeneratedStep(torch.autograd.Function):
-    """x⁺ = step(x, u) through generated C, with its exact vector-Jacobian product as the backward."""
-
-    @staticmethod
-    def forward(ctx, x, u, fe, te, model):
-        n = x.shape[0]
-        cols = [x.detach().to(torch.float64).numpy(), u.detach().to(torch.float64).numpy()]
-        for e in (fe, te):
-            cols.append(e.detach().to(torch.float64).expand(n, 3).numpy() if isinstance(e, torch.Tensor)
-                        else np.tile(np.array([float(a) for a in e]), (n, 1)))
-        cols.append(np.tile(model._drag_coefficients(), (n, 1)))
-        ctx.columns, ctx.model, ctx.dtype = cols, model, x.dtype
-        fwd, _ = _gradient_functions(model)
-        return torch.from_numpy(_rows_in_chunks(fwd, cols, n, (STATE_DIM,))[0]).to(x.dtype)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad):
-        _, vjp = _gradient_functions(ctx.model)
-        lam = grad.to(torch.float64).contiguous().numpy()
-        adj_x, adj_u = _rows_in_chunks(vjp, ctx.columns + [lam], lam.shape[0], (STATE_DIM, 4))
-        return torch.from_numpy(adj_x).to(ctx.dtype), torch.from_numpy(adj_u).to(ctx.dtype), None, None, None
 
 
 class FastDynamics:

@@ -270,14 +270,14 @@ def test_a_batch_with_gradient_steps_and_back_propagates_through_generated_c_as_
     reverse-mode product: tumbling states, commands beyond the rotor limits and exactly on them (a saturated
     allocation's output), per-row or constant externals, any drag values (one compiled pair serves them all,
     as the training plant's drag randomisation needs). State, ∂/∂x and ∂/∂u must be torch's in float64 (to
-    rounding); a float32 batch is evaluated in float64 and rounded once, so it is torch's float64 answer to
-    float32 rounding."""
+    rounding); a float32 batch is evaluated in float64 and rounded once, so it is torch's float64 answer on the
+    same float32 inputs to float32 rounding."""
     from dataclasses import replace
 
-    from quad.dynamics import _gradient_functions
+    from quad.dynamics import _gradient_function
     params = replace(P, drag=tuple(drag_scale * d for d in P.drag), drag_h=drag_scale * P.drag_h)
     model = QuadDynamics(params, drag=drag, motor_lag=lag)
-    assert _gradient_functions(model) is _gradient_functions(QuadDynamics(P, drag=drag, motor_lag=lag))
+    assert _gradient_function(model) is _gradient_function(QuadDynamics(P, drag=drag, motor_lag=lag))
     g = torch.Generator().manual_seed(seed)
     x = hover_state(P, batch=batch) + spread * torch.randn(batch, 17, generator=g, dtype=torch.float64)
     x[:, 6:10] = x[:, 6:10] / torch.linalg.norm(x[:, 6:10], dim=1, keepdim=True)
@@ -289,8 +289,9 @@ def test_a_batch_with_gradient_steps_and_back_propagates_through_generated_c_as_
         answers = []
         for use_c, dt in ((True, dtype), (False, torch.float64)):
             model.use_generated_c = use_c
-            xg, ug = x.to(dt).clone().requires_grad_(), u.to(dt).clone().requires_grad_()
-            fe = f_ext.to(dt) if f_ext is not None else None
+            # torch's answer in float64 on the same (rounded) inputs: only the output's rounding may differ
+            xg, ug = (t.to(dtype).to(dt).clone().requires_grad_() for t in (x, u))
+            fe = f_ext.to(dtype).to(dt) if f_ext is not None else None
             assert model._grad_c_applies(xg, ug, *model._externals(fe, tau_ext)) == use_c
             xn = model.step(xg, ug, f_ext=fe, tau_ext=tau_ext)
             assert xn.dtype == dt and xn.shape == (batch, 17)
@@ -301,6 +302,47 @@ def test_a_batch_with_gradient_steps_and_back_propagates_through_generated_c_as_
         for name, c, t in zip(("state", "d/dx", "d/du"), *answers):
             scale = 1.0 + float(t.abs().max())
             assert float((c - t).abs().max()) <= tol * scale, (name, float((c - t).abs().max()))
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.integers(1, 40), st.floats(0.0, 2.0), st.floats(0.0, 20.0),
+       st.sampled_from([torch.float64, torch.float32]), st.booleans())
+def test_dfbc_with_gradient_runs_and_back_propagates_through_generated_c_as_torch_would(
+        seed, batch, spread, a_size, dtype, with_a):
+    """A batch whose state or a_Q asks for a gradient runs DFBC (wrench and the 81-set allocation) through
+    generated C and its reverse-mode product: states off the reference and tumbling, a_Q up to 20 m/s² (most
+    rows saturate rotors, so the allocation's active sets other than the free one carry the gradient), a_Q
+    absent. Command, ∂/∂x and ∂/∂a must be torch's (float64 to rounding; float32 to float32 rounding of torch's
+    float64 answer on the same float32 inputs). Without a gradient, or with ``use_generated_c`` off, DFBC stays in torch."""
+    dfbc = DFBC(P)
+    g = torch.Generator().manual_seed(seed)
+    traj = TRAJECTORIES[["hor_loop_inf", "ver_loop_inf", "lemniscate_inf", "hor_loop"][seed % 4]]
+    r = torch.as_tensor(traj.reference(10 * torch.rand(batch, generator=g, dtype=torch.float64).numpy()))
+    x = torch.as_tensor(np.stack([traj.initial_state(P)] * batch)) + spread * torch.randn(batch, 17, generator=g,
+                                                                                             dtype=torch.float64)
+    x[:, :3] = r[:, :3] + spread * torch.randn(batch, 3, generator=g, dtype=torch.float64)
+    x[:, 6:10] = x[:, 6:10] / torch.linalg.norm(x[:, 6:10], dim=1, keepdim=True)
+    a = a_size * torch.randn(batch, 3, generator=g, dtype=torch.float64)
+    weights = torch.randn(batch, 4, generator=g, dtype=torch.float64)
+    answers = []
+    for use_c, dt in ((True, dtype), (False, torch.float64)):
+        dfbc.use_generated_c = use_c
+        # torch's answer in float64 on the same (rounded) inputs: only the output's rounding may differ
+        xg, ag = (t.to(dtype).to(dt).clone().requires_grad_() for t in (x, a))
+        rg = r.to(dtype).to(dt)
+        assert dfbc._grad_c_applies(xg, rg, ag if with_a else None) == use_c
+        u = dfbc(xg, rg, ag if with_a else None)
+        assert u.dtype == dt and u.shape == (batch, 4)
+        (u * weights.to(dt)).sum().backward()
+        answers.append([t.detach().to(torch.float64) for t in (u, xg.grad, ag.grad if with_a else torch.zeros(1))])
+    with torch.no_grad():
+        assert not dfbc._grad_c_applies(x, r, a)
+    dfbc.use_generated_c = True
+    assert not dfbc._grad_c_applies(x, r, a)   # no gradient asked for: torch, bit for bit as before
+    tol = 1e-11 if dtype == torch.float64 else 2e-6
+    for name, c, t in zip(("command", "d/dx", "d/da"), *answers):
+        scale = 1.0 + float(t.abs().max())
+        assert float((c - t).abs().max()) <= tol * scale, (name, float((c - t).abs().max()))
 
 
 _FAST = {}
@@ -354,7 +396,7 @@ def test_the_mirror_image_reflects_the_reference_and_dfbc_flies_it_as_the_reflec
     # step by step: Q's features (the surprise — the state's reflection, mirror_state_matrix — and the window)
     # along the mirror image are the reflection of the original's; a wrong sign or rotor swap breaks this
     M = torch.as_tensor(mirror_feature_matrix(), dtype=torch.float32)
-    assert float(v[0].abs().max()) > 0.1
+    assert float(v[0].abs().max()) > 0.02   # features far above the tolerance below (a gentle Lissajous: 0.089)
     assert torch.allclose(v[1], v[0] @ M.T, atol=1e-4, rtol=1e-4)
 
 
