@@ -88,7 +88,7 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
     return out
 
 
-def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 100, seed: int = 0,
+def learning_with_prior(iterations: int = 600, batch: int = 32, horizon: int = 100, seed: int = 0,
                         dataset: int = 256) -> dict:
     """NGTC against an end-to-end policy (with and without a curriculum), trained here with one
     loss, one dataset and one disturbance sampler, so only the policy class differs.
@@ -96,8 +96,8 @@ def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 1
     Every learner: Lissajous references (NGTC's training set, seed ``seed``), rollouts of
     ``horizon`` steps of the nominal plant from the flat state, a random constant force < 20 N per
     rollout, the log cost of :mod:`quad.train` with no gradient from diverged rollouts. The
-    curriculum ramps horizon and force magnitude up over the first half. Logged: loss curve,
-    fraction of diverged rollouts (cost > 1) at the start and at the end, wall time.
+    curriculum ramps horizon and force magnitude up over the first half. Logged: loss curve, final loss (the
+    mean of the last ten logged), fraction of diverged rollouts (cost > 1) at the start and at the end, wall time.
     """
     import torch
     import youla
@@ -147,7 +147,10 @@ def learning_with_prior(iterations: int = 150, batch: int = 32, horizon: int = 1
         tr = youla.Trainer(module, loss, youla.TrainConfig(iterations=iterations, lr=2e-3, grad_clip=10.0, log_every=5,
                                                            checkpoint_every=0, progress=False, seed=seed))
         hist = tr.train()
-        out[name] = {"loss": [(h["iteration"], h["loss"]) for h in hist if "loss" in h],
+        logged = [(h["iteration"], h["loss"]) for h in hist if "loss" in h]
+        out[name] = {"loss": logged,
+                     # one batch's loss is noisy (random windows and forces): the last ten logged, averaged
+                     "final_loss": float(np.mean([v for _, v in logged[-10:]])) if logged else float("nan"),
                      "diverged_fraction_last20": float(np.mean(diverged[-20:])),
                      "diverged_fraction_first20": float(np.mean(diverged[:20])), "wall_s": hist[-1]["wall_s"]}
     return out
@@ -799,7 +802,7 @@ def main(argv=None) -> int:
     c.add_argument("--pairs", type=int, default=40)
     c.add_argument("--out", required=True)
     pr = sub.add_parser("prior", help="learning with a prior on stability: NGTC vs an end-to-end policy")
-    pr.add_argument("--iterations", type=int, default=150)
+    pr.add_argument("--iterations", type=int, default=600)
     pr.add_argument("--out", required=True)
     ic = sub.add_parser("inner-copy", help="DFBC on shrunk copies of the infeasible references (a feed-forward yardstick)")
     ic.add_argument("--out", required=True)
@@ -912,9 +915,8 @@ def main(argv=None) -> int:
         out.write_text(json.dumps(res, indent=2))
         _plot_prior(res, out.with_suffix(".png"))
         for k, v in res.items():
-            last = v["loss"][-1][1] if v["loss"] else float("nan")
             extra = f", diverged rollouts {v['diverged_fraction_first20']:.0%} → {v['diverged_fraction_last20']:.0%}" if "diverged_fraction_last20" in v else ""
-            print(f"{k}: final loss {last:.3f}{extra}")
+            print(f"{k}: final loss {v['final_loss']:.3f} (mean of the last ten logged){extra}")
         return 0
     try:
         res = closed_loop_contraction(tuple(a for a in args.controllers.split(",") if a), pairs=args.pairs)

@@ -217,6 +217,7 @@ def test_learning_with_prior_trains_all_three_learners_on_one_loss():
     for v in res.values():
         assert v["loss"] and all(np.isfinite(l) for _, l in v["loss"])
         assert 0.0 <= v["diverged_fraction_last20"] <= 1.0
+        assert v["final_loss"] == pytest.approx(np.mean([l for _, l in v["loss"][-10:]]))
 
 
 def test_thrust_aware_attenuation_scales_a_q_by_the_reference_thrust_only():
