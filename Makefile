@@ -31,7 +31,7 @@ comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
-# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~55 min on 2 cores.
+# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). ~35 min on 2 cores (AMD EPYC, 2026-12-18).
 reproduce: $(STAMP)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m verify.certify models/ngtc.pt --json results/ngtc_certificate.json > results/ngtc_certificate.txt,)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
@@ -62,7 +62,7 @@ reproduce: $(STAMP)
 # configs/ngtc_distill_J.json) fine-tuned as ½ (Q + its mirror image) on labels from eleven teachers, the six and
 # the mirror images of the five trained ones (configs/ngtc_distill_V.json; ships runs/ngtc_distill_V/best.pt),
 # ~25 min on one core here; resumable. train-apg regenerates the analytic-policy-gradient model
-# models/ngtc_apg.pt (~35 min from stage 1), train-stage1 that model's starting point from scratch (~65 min).
+# models/ngtc_apg.pt (~8 min from stage 1), train-stage1 that model's starting point from scratch (~14 min).
 train: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc_distill_V.json
 	cp runs/ngtc_distill_V/best.pt models/ngtc.pt

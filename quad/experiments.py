@@ -222,48 +222,59 @@ def _inner_copy_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+FEEDFORWARD_LRS = (2e-3, 5e-4)   # Adam step sizes, each from every start (one search per pair)
+
+
 def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), inits=FEEDFORWARD_INITS,
-                      iterations: int = 40, lr: float = 2e-3, knot_dt: float = 0.1, log=None) -> dict:
+                      iterations: int = 150, lrs=FEEDFORWARD_LRS, knot_dt: float = 0.1, log=None) -> dict:
     """The best feed-forward a(t) in NGTC's channel found per trajectory (:mod:`quad.feedforward`), from
-    each scaled-copy offset in ``inits``, every result re-flown in numpy (float64) by
-    :func:`quad.feedforward.fly_feedforward`. A witness that a target is reachable by some a_Q,
-    not a bound from below: the search is local, and it uses the whole reference with hindsight."""
+    each scaled-copy offset in ``inits`` at each Adam step size in ``lrs``, every result re-flown in numpy
+    (float64) by :func:`quad.feedforward.fly_feedforward`. A witness that a target is reachable by some a_Q,
+    not a bound from below: the search is local, and it uses the whole reference with hindsight.
+
+    Why two step sizes: the lemniscate's search is itself on a knife edge — from the reference (×1.00) at
+    2·10⁻³ one run reached 0.31 m in 120 iterations and another, differing only in rounding (the batch it ran
+    in), stayed at DFBC's 0.71 for 150; at 5·10⁻⁴ it reached 0.25. Each row keeps its best iterate, so more
+    searches can only lower the best."""
     from .feedforward import fly_feedforward, optimal_feedforward
     from .params import QuadParams
     from .trajectories import TRAJECTORIES
     params = QuadParams()
     rows = [(name, s) for name in trajectories for s in inits]
-    res = optimal_feedforward([TRAJECTORIES[n] for n, _ in rows], [s for _, s in rows], iterations, lr=lr,
-                              knot_dt=knot_dt, params=params, log=log)
+    searches = [(lr, optimal_feedforward([TRAJECTORIES[n] for n, _ in rows], [s for _, s in rows], iterations, lr=lr,
+                                         knot_dt=knot_dt, params=params, log=log)) for lr in lrs]
     out = {}
     for name in trajectories:
         dfbc = fly_feedforward(TRAJECTORIES[name], np.zeros((int(round(TRAJECTORIES[name].duration / params.dt)), 3)),
                                params)["rmse"]
         runs = []
-        for b, (n, s) in enumerate(rows):
-            if n != name:
-                continue
-            check = fly_feedforward(TRAJECTORIES[name], res["a"][b], params)
-            norms = np.linalg.norm(res["a"][b], axis=1)
-            runs.append({"init_scale": s, "rmse_search": res["rmse"][b], "rmse": check["rmse"],
-                         "start_rmse": res["history"][0][b], "max_error": check["max_error"],
-                         "max_rate": check["max_rate"], "a_mean": float(norms.mean()), "a_max": float(norms.max())})
+        for lr, res in searches:
+            for b, (n, s) in enumerate(rows):
+                if n != name:
+                    continue
+                check = fly_feedforward(TRAJECTORIES[name], res["a"][b], params)
+                norms = np.linalg.norm(res["a"][b], axis=1)
+                runs.append({"init_scale": s, "lr": lr, "rmse_search": res["rmse"][b], "rmse": check["rmse"],
+                             "start_rmse": res["history"][0][b], "max_error": check["max_error"],
+                             "max_rate": check["max_rate"], "a_mean": float(norms.mean()), "a_max": float(norms.max())})
         best = min(runs, key=lambda r: r["rmse"])
         out[name] = {"dfbc_rmse": dfbc, "target_rmse": (1 - TARGET_REDUCTION) * dfbc, "runs": runs,
-                     "best_rmse": best["rmse"], "best_init_scale": best["init_scale"],
+                     "best_rmse": best["rmse"], "best_init_scale": best["init_scale"], "best_lr": best["lr"],
                      "reachable": bool(best["rmse"] <= (1 - TARGET_REDUCTION) * dfbc)}
-    out["_settings"] = {"iterations": iterations, "inits": list(inits), "knot_dt_s": knot_dt, "lr": lr}
+    out["_settings"] = {"iterations": iterations, "inits": list(inits), "lrs": list(lrs), "knot_dt_s": knot_dt}
     return out
 
 
 def _feedforward_markdown(res: dict) -> str:
     s = res["_settings"]
+    lrs = s.get("lrs", [s.get("lr")])   # files written before the two step sizes name one ``lr``
+    heads = [f"×{x:.2f}, lr {lr:.0e}" for lr in lrs for x in s["inits"]]
     lines = [f"Best feed-forward a(t) in NGTC's channel (DFBC's position loop) found per trajectory: Adam on a "
              f"cubic-spline reference offset (knots {s['knot_dt_s']} s), {s['iterations']} iterations from each "
-             "scaled-copy start, back-propagating through the evaluation plant (drag, motor lag); every result "
-             "re-flown in numpy. Position RMSE [m], no cutoff.", "",
-             "| trajectory | DFBC | target (−40 %) | start ×" + " | start ×".join(f"{x:.2f}" for x in s["inits"])
-             + " | best | reached |", "|---|---|---|" + "---|" * len(s["inits"]) + "---|---|"]
+             "scaled-copy start at each step size, back-propagating through the evaluation plant (drag, motor lag); "
+             "every result re-flown in numpy. Position RMSE [m], no cutoff, start → best iterate.", "",
+             "| trajectory | DFBC | target (−40 %) | " + " | ".join(heads) + " | best | reached |",
+             "|---|---|---|" + "---|" * len(heads) + "---|---|"]
     for name, v in res.items():
         if name.startswith("_"):
             continue
@@ -807,7 +818,7 @@ def main(argv=None) -> int:
     ic = sub.add_parser("inner-copy", help="DFBC on shrunk copies of the infeasible references (a feed-forward yardstick)")
     ic.add_argument("--out", required=True)
     fb = sub.add_parser("feedforward-bound", help="the best feed-forward in NGTC's channel per infeasible trajectory")
-    fb.add_argument("--iterations", type=int, default=40)
+    fb.add_argument("--iterations", type=int, default=150)
     fb.add_argument("--out", required=True)
     nb = sub.add_parser("neighbours", help="the infeasible trajectories' neighbours (sizes × speeds) per controller")
     nb.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")

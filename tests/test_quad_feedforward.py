@@ -130,3 +130,16 @@ def test_neighbours_refuses_an_unknown_controller(tmp_path):
     assert main(["neighbours", "--controllers", "dfbc,nope", "--out", str(tmp_path / "n.json")]) == 2
     assert main(["neighbours", "--controllers", ",", "--out", str(tmp_path / "n.json")]) == 2
     assert not (tmp_path / "n.json").exists()
+
+
+def test_feedforward_bound_searches_every_start_at_every_step_size_and_keeps_the_best_reflown_row():
+    from quad.experiments import _feedforward_markdown, feedforward_bound
+    res = feedforward_bound(("ver_loop_inf",), inits=(1.0, 0.95), iterations=1, lrs=(2e-3, 5e-4))
+    v = res["ver_loop_inf"]
+    assert [(r["init_scale"], r["lr"]) for r in v["runs"]] == [(1.0, 2e-3), (0.95, 2e-3), (1.0, 5e-4), (0.95, 5e-4)]
+    assert v["best_rmse"] == min(r["rmse"] for r in v["runs"])
+    assert v["reachable"] == (v["best_rmse"] <= v["target_rmse"])
+    # the search's own RMSE is the float64 re-flight's (the same closed loop, numpy instead of torch)
+    assert all(abs(r["rmse"] - r["rmse_search"]) < 1e-6 * (1 + r["rmse"]) for r in v["runs"])
+    table = _feedforward_markdown(res).splitlines()
+    assert "×0.95, lr 5e-04" in table[2] and table[4].count("→") == 4
