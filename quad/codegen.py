@@ -177,15 +177,18 @@ class BatchedGradientFunction:
         return outs
 
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
-        """(B, size_i) tensors (one dtype; a (1, size) or (size,) tensor is shared by every row) → (B, out)."""
+        """(B, size_i) tensors (one dtype; the first sets B; a later (1, size) or (size,) tensor is shared by every
+        row) → (B, out)."""
         return _BatchedGradient.apply(self, *inputs)
 
 
 class _BatchedGradient(torch.autograd.Function):
     @staticmethod
     def forward(ctx, spec, *inputs):
-        n = max(t.shape[0] if t.dim() == 2 else 1 for t in inputs)
-        cols = [np.ascontiguousarray(np.broadcast_to(t.detach().to(torch.float64).reshape(-1, size).numpy(), (n, size)))
+        n = inputs[0].reshape(-1, spec.in_sizes[0]).shape[0]   # the first input sets the batch (0 rows allowed)
+        # copies, not views of the inputs' storage: the backward must see the values of this call even if a caller
+        # later writes into those tensors (torch's version counter does not guard numpy views)
+        cols = [np.array(np.broadcast_to(t.detach().to(torch.float64).reshape(-1, size).numpy(), (n, size)), copy=True)
                 for t, size in zip(inputs, spec.in_sizes)]
         ctx.spec, ctx.columns = spec, cols
         ctx.dtypes, ctx.shapes = [t.dtype for t in inputs], [t.shape for t in inputs]
