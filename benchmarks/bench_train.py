@@ -3,8 +3,9 @@ CPU thread): the plant and DFBC in torch, or through generated C with their reve
 (``QuadDynamics.use_generated_c``, ``DFBC.use_generated_c``; the plant alone in C as a third variant), interleaved
 in one run, with the ratios.
 
-Shapes: the APG model's recipe (``configs/ngtc.json``: batch 32, 1.5 s windows, drag randomised, truncate rule) and
-the same with batch 128. The same random windows, disturbances and plant for every variant (one seed per repeat),
+Shapes: the APG model's recipe (``configs/ngtc.json``: batch 32, 1.5 s windows, drag randomised, truncate rule), the
+same with batch 128, and a long-horizon iteration (``configs/ngtc_long_L1.json``'s shape: batch 8, the whole 10 s
+from hover, 998 steps; one timed repeat, as its torch variant takes half a minute). The same random windows, disturbances and plant for every variant (one seed per repeat),
 so the losses and gradients differ only by arithmetic: float64 in the generated C, rounded once, against float32
 torch; their largest differences are reported. The first call builds (or loads from the cache) the C.
 
@@ -38,8 +39,8 @@ def main():
     quick = quick_run(__doc__)
     params = QuadParams()
     out = {}
-    for batch in (32, 128):
-        cfg = NGTCTrainConfig(batch=batch, horizon=150, dataset=64, validation=0, loop_fraction=0.5,
+    for batch, horizon, repeats in ((32, 150, 1 if quick else 3), (128, 150, 1 if quick else 3), (8, 998, 1)):
+        cfg = NGTCTrainConfig(batch=batch, horizon=horizon, dataset=64, validation=0, loop_fraction=0.5,
                               drag_scale_max=1.5, lost_rule="truncate")
         q = make_q(0, 1.0, torch.float32)
         ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
@@ -48,7 +49,7 @@ def main():
         variants = {"generated_c": (True, True), "plant_c_only": (True, False), "torch": (False, False)}
         times = {v: [] for v in variants}
         diff = {"loss": 0.0, "gradient_relative": 0.0}
-        for rep in range(1 + (1 if quick else 3)):   # repeat 0 is the warm-up
+        for rep in range(1 + repeats):   # repeat 0 is the warm-up
             res = {}
             for name, (plant_c, dfbc_c) in variants.items():
                 QuadDynamics.use_generated_c, DFBC.use_generated_c = plant_c, dfbc_c
