@@ -21,7 +21,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-__all__ = ["cache_dir", "compile_casadi", "FastFunction", "compile_stage", "BatchedGradientFunction"]
+__all__ = ["cache_dir", "compile_casadi", "FastFunction", "compile_stage", "BatchedGradientFunction",
+           "cached_gradient_function"]
 
 
 def cache_dir(kind: str) -> Path:
@@ -180,6 +181,23 @@ class BatchedGradientFunction:
         """(B, size_i) tensors (one dtype; the first sets B; a later (1, size) or (size,) tensor is shared by every
         row) → (B, out)."""
         return _BatchedGradient.apply(self, *inputs)
+
+
+_GRADIENT_FUNCTIONS: dict = {}   # key → BatchedGradientFunction, or None where it cannot be built
+
+
+def cached_gradient_function(key, build, wrt: Sequence[int], kind: str):
+    """The :class:`BatchedGradientFunction` of ``build()`` (a casadi.Function), built once per hashable ``key``;
+    None — remembered, so a rollout does not retry at every step — without CasADi or a C compiler, or if building
+    fails: the caller then keeps its torch path."""
+    if key not in _GRADIENT_FUNCTIONS:
+        _GRADIENT_FUNCTIONS[key] = None
+        try:
+            fn = BatchedGradientFunction(build(), wrt=wrt, kind=kind)
+            _GRADIENT_FUNCTIONS[key] = fn if fn.compiled else None
+        except Exception:   # noqa: BLE001 -- any failure to build leaves the torch path
+            pass
+    return _GRADIENT_FUNCTIONS[key]
 
 
 class _BatchedGradient(torch.autograd.Function):

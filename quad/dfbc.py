@@ -92,7 +92,7 @@ class DFBC:
     :meth:`control` is the single-instance numpy entry point. A CPU torch batch whose ``x`` or ``a`` asks for a
     gradient (training rollouts) runs through generated C of the same traced expression and back-propagates
     through its reverse-mode product (:class:`quad.codegen.BatchedGradientFunction`); ``use_generated_c = False``
-    keeps it in torch. Batches without gradient stay in torch, so flights keep their numbers to the last bit.
+    keeps it in torch. Batches without gradient stay on the torch path (flights, validation, teacher labels).
     """
 
     accepts_augmentation = True
@@ -154,9 +154,9 @@ class DFBC:
         return xp.stack([T, tau[..., 0], tau[..., 1], tau[..., 2]])
 
     def __call__(self, x, r, a=None):
-        if isinstance(x, torch.Tensor) and self._grad_c_applies(x, r, a):
-            a = torch.zeros_like(x[:, :3]) if a is None else a
-            return _gradient_function(self)(x, r[:, :REF_DIM].to(x.dtype), a)
+        generated = self._generated_gradient(x, r, a) if isinstance(x, torch.Tensor) else None
+        if generated is not None:
+            return generated(x, r[:, :REF_DIM].to(x.dtype), torch.zeros_like(x[:, :3]) if a is None else a)
         nu = self.wrench(x, r, a)
         if xp.is_torch(nu):
             return self.allocator.solve_torch(nu)
@@ -164,15 +164,16 @@ class DFBC:
             return xp.Sym(self.allocator.solve_symbolic(nu.sx))
         return np.stack([self.allocator.solve(n) for n in np.atleast_2d(nu)])
 
-    def _grad_c_applies(self, x, r, a) -> bool:
+    def _generated_gradient(self, x, r, a):
+        """The generated-C command with its vector-Jacobian product where this batch can use it, else None."""
         if not (self.use_generated_c and x.device.type == "cpu" and x.dim() == 2
                 and x.dtype in (torch.float32, torch.float64)):
-            return False
+            return None
         if not (torch.is_grad_enabled() and (x.requires_grad or (isinstance(a, torch.Tensor) and a.requires_grad))):
-            return False
+            return None
         if not isinstance(r, torch.Tensor) or r.requires_grad or (isinstance(a, torch.Tensor) and a.dtype != x.dtype):
-            return False   # no derivative with respect to the reference is generated
-        return _gradient_function(self) is not None
+            return None   # no derivative with respect to the reference is generated
+        return _gradient_function(self)
 
     def control(self, x: np.ndarray, r: np.ndarray, a=None) -> np.ndarray:
         """Single instance: x (17,), r (14,) → u (4,)."""
@@ -184,26 +185,18 @@ class DFBC:
         return FastDFBC(self)
 
 
-_GRADIENT_FUNCTIONS: dict = {}   # (parameters, gains) → BatchedGradientFunction or None
-
-
 def _gradient_function(dfbc: DFBC):
     """u = DFBC(x, r, a) traced (wrench and the 81-set allocation, as :class:`FastDFBC`) with its vector-Jacobian
     product to x and a, as generated C over batches; None without CasADi or a compiler."""
-    key = (repr(dfbc.params), repr(dfbc.gains))
-    if key not in _GRADIENT_FUNCTIONS:
-        _GRADIENT_FUNCTIONS[key] = None
-        try:
-            import casadi as ca
+    from .codegen import cached_gradient_function
 
-            from .codegen import BatchedGradientFunction
-            x, r, a = ca.SX.sym("x", 17), ca.SX.sym("r", REF_DIM), ca.SX.sym("a", 3)
-            u = dfbc.allocator.solve_symbolic(dfbc.wrench(xp.Sym(x), xp.Sym(r), xp.Sym(a)).sx)
-            fn = BatchedGradientFunction(ca.Function("dfbc_command", [x, r, a], [u]), wrt=(0, 2), kind="dfbc_grad")
-            _GRADIENT_FUNCTIONS[key] = fn if fn.compiled else None
-        except Exception:   # noqa: BLE001 -- any failure to build leaves the torch path
-            _GRADIENT_FUNCTIONS[key] = None
-    return _GRADIENT_FUNCTIONS[key]
+    def build():
+        import casadi as ca
+        x, r, a = ca.SX.sym("x", 17), ca.SX.sym("r", REF_DIM), ca.SX.sym("a", 3)
+        u = dfbc.allocator.solve_symbolic(dfbc.wrench(xp.Sym(x), xp.Sym(r), xp.Sym(a)).sx)
+        return ca.Function("dfbc_command", [x, r, a], [u])
+
+    return cached_gradient_function(("dfbc", dfbc.params, dfbc.gains), build, wrt=(0, 2), kind="dfbc_grad")
 
 
 class FastDFBC:

@@ -16,6 +16,8 @@ backend.
 """
 from __future__ import annotations
 
+import functools
+from dataclasses import replace
 from typing import Optional, Sequence
 
 import numpy as np
@@ -146,14 +148,15 @@ class QuadDynamics:
         if self._batched_c_applies(x, u_cmd, fe, te):
             xn = self._step_batched_c(x, u_cmd, fe, te)
             return xn if d is None else xn + d
-        if self._grad_c_applies(x, u_cmd, fe, te):
+        generated = self._generated_gradient(x, u_cmd, fe, te)
+        if generated is not None:
             # the clip stays in torch so that its derivative is torch's (1 on the bounds, which a saturated
             # allocation reaches exactly)
             dt = x.dtype
             fe, te = (e.to(dt) if isinstance(e, torch.Tensor) else torch.tensor([[float(a) for a in e]], dtype=dt)
                       for e in (fe, te))
-            xn = _gradient_function(self)(x, u_cmd.clamp(0.0, self.params.u_max), fe, te,
-                                          torch.as_tensor(self._drag_coefficients(), dtype=dt)[None])
+            drag = (*self.params.drag, self.params.drag_h) if self.drag else (0.0,) * 4
+            xn = generated(x, u_cmd.clamp(0.0, self.params.u_max), fe, te, torch.tensor([drag], dtype=dt))
             return xn if d is None else xn + d
         fe = [fe[:, i] for i in range(3)] if isinstance(fe, torch.Tensor) else list(fe)
         te = [te[:, i] for i in range(3)] if isinstance(te, torch.Tensor) else list(te)
@@ -186,7 +189,6 @@ class QuadDynamics:
     def __getstate__(self):   # the compiled functions hold CasADi buffers: rebuilt (from the cache) after a copy
         state = dict(self.__dict__)
         state.pop("_batched", None)
-        state.pop("_gradient_key", None)
         return state
 
     def _batched_c_applies(self, x, u_cmd, fe, te) -> bool:
@@ -241,19 +243,16 @@ class QuadDynamics:
     # evaluated in float64: the torch step's ~600 small operations per RK4 step, and as many in its backward,
     # were most of a training iteration (benchmarks/bench_train.py). The drag coefficients are inputs, so the
     # training plant's drag randomisation (a new model each iteration) reuses one compiled pair.
-    def _grad_c_applies(self, x, u_cmd, fe, te) -> bool:
+    def _generated_gradient(self, x, u_cmd, fe, te):
+        """The generated-C step with its vector-Jacobian product where this batch can use it, else None."""
         if not (self.use_generated_c and isinstance(u_cmd, torch.Tensor) and x.device.type == "cpu" and x.dim() == 2
                 and x.dtype in (torch.float32, torch.float64) and u_cmd.dtype == x.dtype):
-            return False
+            return None
         if not (torch.is_grad_enabled() and (x.requires_grad or u_cmd.requires_grad)):
-            return False
+            return None
         if any(isinstance(t, torch.Tensor) and t.requires_grad for t in (fe, te)):
-            return False
-        return _gradient_function(self) is not None
-
-    def _drag_coefficients(self) -> np.ndarray:
-        p = self.params
-        return np.array([*p.drag, p.drag_h], dtype=np.float64) if self.drag else np.zeros(4)
+            return None
+        return _gradient_function(self)
 
     # -- single instance numpy --------------------------------------------------------------------
     def step_numpy(self, x: np.ndarray, u_cmd: np.ndarray, f_ext=None, tau_ext=None) -> np.ndarray:
@@ -313,33 +312,26 @@ class QuadDynamics:
         return FastDynamics(self)
 
 
-_GRADIENT_FUNCTIONS: dict = {}   # (everything but the drag values, drag on, motor lag) → function or None
+@functools.lru_cache(maxsize=64)
+def _structure(params: QuadParams, drag: bool, motor_lag: bool) -> tuple:
+    """What the generated step depends on: everything but the drag values, which are its inputs (a rollout asks at
+    every step, and the training plant draws new drag values every iteration)."""
+    return replace(params, drag=(0.0, 0.0, 0.0), drag_h=0.0), drag, motor_lag
 
 
 def _gradient_function(model: QuadDynamics):
     """The generated-C step with its vector-Jacobian product (:class:`quad.codegen.BatchedGradientFunction`;
     inputs x, u, f_ext, tau_ext, drag coefficients; gradients to x and u) for models of ``model``'s structure
     (any drag values), or None without CasADi or a compiler."""
-    cached = model.__dict__.get("_gradient_key")   # computed once per model: a rollout asks at every step
-    if cached is None or not (cached[0][0] is model.params and cached[0][1:] == (model.drag, model.motor_lag)):
-        from dataclasses import replace
-        cached = ((model.params, model.drag, model.motor_lag),
-                  (repr(replace(model.params, drag=(0.0, 0.0, 0.0), drag_h=0.0)), model.drag, model.motor_lag))
-        model.__dict__["_gradient_key"] = cached
-    key = cached[1]
-    if key not in _GRADIENT_FUNCTIONS:
-        _GRADIENT_FUNCTIONS[key] = None
-        try:
-            import casadi as ca
+    from .codegen import cached_gradient_function
 
-            from .codegen import BatchedGradientFunction
-            x, u, fe, te, dc = (ca.SX.sym(n, k) for n, k in (("x", STATE_DIM), ("u", 4), ("fe", 3), ("te", 3), ("dc", 4)))
-            step = ca.Function("quad_step", [x, u, fe, te, dc], [model.step_symbolic(x, u, fe, te, dc, clamp=False)])
-            fn = BatchedGradientFunction(step, wrt=(0, 1), kind="dynamics_grad")
-            _GRADIENT_FUNCTIONS[key] = fn if fn.compiled else None
-        except Exception:   # noqa: BLE001 -- any failure to build leaves the torch step
-            _GRADIENT_FUNCTIONS[key] = None
-    return _GRADIENT_FUNCTIONS[key]
+    def build():
+        import casadi as ca
+        x, u, fe, te, dc = (ca.SX.sym(n, k) for n, k in (("x", STATE_DIM), ("u", 4), ("fe", 3), ("te", 3), ("dc", 4)))
+        return ca.Function("quad_step", [x, u, fe, te, dc], [model.step_symbolic(x, u, fe, te, dc, clamp=False)])
+
+    return cached_gradient_function(("dynamics", *_structure(model.params, model.drag, model.motor_lag)), build,
+                                    wrt=(0, 1), kind="dynamics_grad")
 
 
 class FastDynamics:

@@ -292,7 +292,7 @@ def test_a_batch_with_gradient_steps_and_back_propagates_through_generated_c_as_
             # torch's answer in float64 on the same (rounded) inputs: only the output's rounding may differ
             xg, ug = (t.to(dtype).to(dt).clone().requires_grad_() for t in (x, u))
             fe = f_ext.to(dtype).to(dt) if f_ext is not None else None
-            assert model._grad_c_applies(xg, ug, *model._externals(fe, tau_ext)) == use_c
+            assert (model._generated_gradient(xg, ug, *model._externals(fe, tau_ext)) is not None) == use_c
             xn = model.step(xg, ug, f_ext=fe, tau_ext=tau_ext)
             assert xn.dtype == dt and xn.shape == (batch, 17)
             (xn * weights.to(dt)).sum().backward()
@@ -330,15 +330,15 @@ def test_dfbc_with_gradient_runs_and_back_propagates_through_generated_c_as_torc
         # torch's answer in float64 on the same (rounded) inputs: only the output's rounding may differ
         xg, ag = (t.to(dtype).to(dt).clone().requires_grad_() for t in (x, a))
         rg = r.to(dtype).to(dt)
-        assert dfbc._grad_c_applies(xg, rg, ag if with_a else None) == use_c
+        assert (dfbc._generated_gradient(xg, rg, ag if with_a else None) is not None) == use_c
         u = dfbc(xg, rg, ag if with_a else None)
         assert u.dtype == dt and u.shape == (batch, 4)
         (u * weights.to(dt)).sum().backward()
         answers.append([t.detach().to(torch.float64) for t in (u, xg.grad, ag.grad if with_a else torch.zeros(1))])
     with torch.no_grad():
-        assert not dfbc._grad_c_applies(x, r, a)
+        assert dfbc._generated_gradient(x, r, a) is None
     dfbc.use_generated_c = True
-    assert not dfbc._grad_c_applies(x, r, a)   # no gradient asked for: torch, bit for bit as before
+    assert dfbc._generated_gradient(x, r, a) is None   # no gradient asked for: the torch path, as before
     tol = 1e-11 if dtype == torch.float64 else 2e-6
     for name, c, t in zip(("command", "d/dx", "d/da"), *answers):
         scale = 1.0 + float(t.abs().max())
