@@ -88,7 +88,10 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
     return out
 
 
-def learning_with_prior(iterations: int = 600, batch: int = 32, horizon: int = 100, seed: int = 0,
+PRIOR_ITERATIONS = 600
+
+
+def learning_with_prior(iterations: int = PRIOR_ITERATIONS, batch: int = 32, horizon: int = 100, seed: int = 0,
                         dataset: int = 256) -> dict:
     """NGTC against an end-to-end policy (with and without a curriculum), trained here with one
     loss, one dataset and one disturbance sampler, so only the policy class differs.
@@ -223,10 +226,11 @@ def _inner_copy_markdown(res: dict) -> str:
 
 
 FEEDFORWARD_LRS = (2e-3, 5e-4)   # Adam step sizes, each from every start (one search per pair)
+FEEDFORWARD_ITERATIONS = 150
 
 
 def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_inf"), inits=FEEDFORWARD_INITS,
-                      iterations: int = 150, lrs=FEEDFORWARD_LRS, knot_dt: float = 0.1, log=None) -> dict:
+                      iterations: int = FEEDFORWARD_ITERATIONS, lrs=FEEDFORWARD_LRS, knot_dt: float = 0.1, log=None) -> dict:
     """The best feed-forward a(t) in NGTC's channel found per trajectory (:mod:`quad.feedforward`), from
     each scaled-copy offset in ``inits`` at each Adam step size in ``lrs``, every result re-flown in numpy
     (float64) by :func:`quad.feedforward.fly_feedforward`. A witness that a target is reachable by some a_Q,
@@ -267,8 +271,7 @@ def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_
 
 def _feedforward_markdown(res: dict) -> str:
     s = res["_settings"]
-    lrs = s.get("lrs", [s.get("lr")])   # files written before the two step sizes name one ``lr``
-    heads = [f"×{x:.2f}, lr {lr:.0e}" for lr in lrs for x in s["inits"]]
+    heads = [f"×{x:.2f}, lr {lr:.0e}" for lr in s["lrs"] for x in s["inits"]]
     lines = [f"Best feed-forward a(t) in NGTC's channel (DFBC's position loop) found per trajectory: Adam on a "
              f"cubic-spline reference offset (knots {s['knot_dt_s']} s), {s['iterations']} iterations from each "
              "scaled-copy start at each step size, back-propagating through the evaluation plant (drag, motor lag); "
@@ -813,12 +816,12 @@ def main(argv=None) -> int:
     c.add_argument("--pairs", type=int, default=40)
     c.add_argument("--out", required=True)
     pr = sub.add_parser("prior", help="learning with a prior on stability: NGTC vs an end-to-end policy")
-    pr.add_argument("--iterations", type=int, default=600)
+    pr.add_argument("--iterations", type=int, default=PRIOR_ITERATIONS)
     pr.add_argument("--out", required=True)
     ic = sub.add_parser("inner-copy", help="DFBC on shrunk copies of the infeasible references (a feed-forward yardstick)")
     ic.add_argument("--out", required=True)
     fb = sub.add_parser("feedforward-bound", help="the best feed-forward in NGTC's channel per infeasible trajectory")
-    fb.add_argument("--iterations", type=int, default=150)
+    fb.add_argument("--iterations", type=int, default=FEEDFORWARD_ITERATIONS)
     fb.add_argument("--out", required=True)
     nb = sub.add_parser("neighbours", help="the infeasible trajectories' neighbours (sizes × speeds) per controller")
     nb.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
