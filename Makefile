@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo test bench reproduce train train-apg train-stage1 clean
+.PHONY: demo test bench reproduce train train-chain train-apg train-stage1 clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -66,6 +66,11 @@ reproduce: $(STAMP)
 train: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc_distill_V.json
 	cp runs/ngtc_distill_V/best.pt models/ngtc.pt
+
+# The whole lineage from a fresh REN (stage 1 → APG → L1, W2 → F, H → J → R → V), reading none of the shipped
+# checkpoints: products under runs/chain/models, resumable (run it again after an interruption); quad/chain.py.
+train-chain: $(STAMP)
+	$(PY) -m quad.chain --out runs/chain --workers 2
 
 train-apg: $(STAMP)
 	$(PY) -m quad.train --config configs/ngtc.json

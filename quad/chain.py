@@ -1,0 +1,265 @@
+"""The shipped model's whole lineage, from a fresh REN, as one resumable command.
+
+    python -m quad.chain [--out runs/chain] [--workers 2] [--dry-run]
+
+``models/ngtc.pt`` is the last of nine ``python -m quad.train`` runs (:data:`STEPS`): the paper's two APG
+stages, two specialists trained from the APG model, and five distillations whose teachers and starting points
+are earlier products. Each step's config is the shipped one in ``configs/`` with every ``models/NAME`` it reads
+(``init_from``, ``teachers``, ``infeasible_teacher``, ``mirror:`` teachers included) rewritten to the chain's own
+product ``OUT/models/NAME`` — so the chain never reads a shipped checkpoint, and a config that names a file no
+earlier step makes is refused before anything runs. The order comes from those reads: a step starts when the
+files it reads exist, up to ``--workers`` steps at a time (the two specialists and the distillations F and H are
+independent of each other).
+
+Resuming: each step trains in ``OUT/runs/STEP`` and ``quad.train`` resumes there from ``latest.pt``; a step whose
+product ``OUT/models/NAME`` exists is done. Re-running the command after an interruption therefore continues where
+it stopped. ``OUT/chain.json`` records, per step, the wall time of each attempt and the iteration of the
+checkpoint taken; ``OUT/logs/STEP.log`` is the step's own output. The products keep the shipped file names (the
+configs name them), even where the chain's best iteration differs from the one in the name.
+
+Compare the result with the shipped model on the held-out draws, e.g. ``python -m quad.evaluate --controllers
+dfbc,ngtc,ngtc:OUT/models/ngtc.pt ...``; a chain from scratch is not expected to reproduce the shipped weights
+bit for bit (the steps are long chaotic closed-loop optimisations, and the shipped ones ran over several code
+versions), only the recipe.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+__all__ = ["Step", "STEPS", "chain_configs", "run_chain", "main"]
+
+
+@dataclass(frozen=True)
+class Step:
+    """One link of the chain.
+
+    Attributes
+    ----------
+    name : str
+        Short name; the step trains in ``OUT/runs/<name>`` and logs to ``OUT/logs/<name>.log``.
+    config : str
+        The shipped config (``configs/…``) it runs.
+    product : str
+        The file name under ``models/`` that later configs read and this step writes.
+    take : str
+        ``"best"`` (the held-out / validation best, ``best.pt``) or ``"latest"`` (the snapshot at ``iterations``).
+    iterations : int or None
+        ``--iterations`` for ``quad.train`` (a snapshot part-way through the config's budget), or None.
+    """
+
+    name: str
+    config: str
+    product: str
+    take: str = "best"
+    iterations: Optional[int] = None
+
+
+STEPS: Sequence[Step] = (
+    Step("stage1", "configs/ngtc_drag_lr1.json", "ngtc_stage1.pt"),
+    Step("apg", "configs/ngtc.json", "ngtc_apg.pt"),
+    # the two specialists are snapshots, not validation bests: their validation is on the trainer's feasible-heavy
+    # draw, and what they were kept for is the loops beyond the rotor limit (docs/ngtc_experiments.md)
+    Step("L1", "configs/ngtc_long_L1.json", "ngtc_long_L1_it80.pt", take="latest", iterations=80),
+    Step("W2", "configs/ngtc_gamma_W2.json", "ngtc_gamma_W2_it150.pt", take="latest", iterations=150),
+    Step("F", "configs/ngtc_distill_F.json", "ngtc_distill_F_it1800.pt"),
+    Step("H", "configs/ngtc_distill_H.json", "ngtc_distill_H_it1500.pt"),
+    Step("J", "configs/ngtc_distill_J.json", "ngtc_distill_J_it1400.pt"),
+    Step("R", "configs/ngtc_distill_R.json", "ngtc_distill_R_it500.pt"),
+    Step("V", "configs/ngtc_distill_V.json", "ngtc.pt"),
+)
+
+_PATH_KEYS = ("init_from", "teachers", "infeasible_teacher")
+_REPOSITORY = Path(__file__).resolve().parent.parent
+_MODELS = "models/"
+
+
+class ChainError(ValueError):
+    """The chain cannot run as configured (a config reads a file no earlier step makes, or a step failed)."""
+
+
+def _reads(raw: dict) -> List[str]:
+    """The ``models/…`` files a config reads (``mirror:`` stripped; ``zero`` / ``nmpc`` are not files)."""
+    out = []
+    for key in _PATH_KEYS:
+        value = raw.get(key)
+        for item in (value if isinstance(value, list) else [value]):
+            if isinstance(item, str) and item:
+                path = item.split(":", 1)[1] if item.startswith("mirror:") else item
+                if "/" in path or path.endswith(".pt"):
+                    out.append(path)
+    return out
+
+
+def _rewrite(item, products: Dict[str, Path]):
+    if isinstance(item, list):
+        return [_rewrite(x, products) for x in item]
+    if not isinstance(item, str):
+        return item
+    prefix, path = ("mirror:", item[len("mirror:"):]) if item.startswith("mirror:") else ("", item)
+    return prefix + str(products[path]) if path in products else item
+
+
+def chain_configs(out: Path, steps: Sequence[Step] = STEPS, root: Optional[Path] = None) -> Dict[str, dict]:
+    """Each step's config with its reads rewritten to the chain's products and its checkpoints under ``out``.
+
+    ``root``: the folder the steps' ``config`` paths are relative to (default: this repository).
+
+    Raises :class:`ChainError` when a config reads a file that no *earlier* step produces — the chain would
+    otherwise quietly start from a shipped checkpoint.
+
+    Examples
+    --------
+    >>> from pathlib import Path
+    >>> cfgs = chain_configs(Path("runs/chain"))
+    >>> cfgs["apg"]["init_from"]
+    'runs/chain/models/ngtc_stage1.pt'
+    >>> cfgs["V"]["teachers"][6]
+    'mirror:runs/chain/models/ngtc_apg.pt'
+    """
+    root = _REPOSITORY if root is None else Path(root)
+    products: Dict[str, Path] = {}
+    configs = {}
+    for step in steps:
+        raw = json.loads((root / step.config).read_text())
+        foreign = [p for p in _reads(raw) if p not in products]
+        if foreign:
+            raise ChainError(f"step {step.name} ({step.config}) reads {', '.join(foreign)}, which no earlier step "
+                             f"of the chain produces")
+        for key in _PATH_KEYS:
+            if key in raw:
+                raw[key] = _rewrite(raw[key], products)
+        raw["checkpoint_dir"] = str(out / "runs" / step.name)
+        raw.pop("teacher_cache", None)   # nothing from outside the chain, cached flights included
+        configs[step.name] = raw
+        products[_MODELS + step.product] = out / "models" / step.product
+    return configs
+
+
+def _record(out: Path) -> dict:
+    path = out / "chain.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {"steps": {}}
+
+
+def _save_record(out: Path, record: dict):
+    tmp = out / "chain.json.tmp"
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, out / "chain.json")
+
+
+def _checkpoint_iteration(path: Path) -> Optional[int]:
+    import torch
+    try:
+        return int(torch.load(path, map_location="cpu", weights_only=True).get("iteration"))
+    except Exception:   # the record is informative only; the product itself was written by quad.train
+        return None
+
+
+def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python: str = sys.executable,
+              say=print, root: Optional[Path] = None) -> dict:
+    """Run (or resume) the chain into ``out``; returns the record written to ``out/chain.json``.
+
+    Each step is ``python -u -m quad.train --config OUT/configs/STEP.json [--iterations N]`` in its own process
+    (one thread), at most ``workers`` at a time. Raises :class:`ChainError` when a step exits non-zero (the
+    other running steps are stopped; they and it resume on the next call)."""
+    configs = chain_configs(out, steps, root)
+    for sub in ("configs", "models", "runs", "logs"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    for step in steps:
+        (out / "configs" / f"{step.name}.json").write_text(json.dumps(configs[step.name], indent=1))
+    record = _record(out)
+    product = {s.name: out / "models" / s.product for s in steps}
+    needs = {s.name: list(dict.fromkeys(_reads(configs[s.name]))) for s in steps}
+    pending = [s for s in steps if not product[s.name].exists()]
+    for s in steps:
+        if product[s.name].exists():
+            say(f"{s.name}: done ({product[s.name]})")
+    running: Dict[str, tuple] = {}
+    while pending or running:
+        for s in list(pending):
+            if len(running) >= workers:
+                break
+            if all(Path(p).exists() for p in needs[s.name]):
+                cmd = [python, "-u", "-m", "quad.train", "--config", str(out / "configs" / f"{s.name}.json")]
+                if s.iterations is not None:
+                    cmd += ["--iterations", str(s.iterations)]
+                log = open(out / "logs" / f"{s.name}.log", "a")
+                env = dict(os.environ, OMP_NUM_THREADS="1")
+                running[s.name] = (s, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env),
+                                   time.time(), log)
+                pending.remove(s)
+                say(f"{s.name}: started ({s.config}{'' if s.iterations is None else f', to iteration {s.iterations}'})")
+        if not running:
+            raise ChainError("no step can start: " + ", ".join(s.name for s in pending))
+        time.sleep(2.0)
+        for name, (s, proc, t0, log) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            log.close()
+            del running[name]
+            wall = time.time() - t0
+            entry = record["steps"].setdefault(name, {"attempts_s": []})
+            entry["attempts_s"].append(round(wall, 1))
+            if proc.returncode != 0:
+                _save_record(out, record)
+                for _, other, _, olog in running.values():   # the rest resume on the next call
+                    other.terminate()
+                    other.wait()
+                    olog.close()
+                raise ChainError(f"step {name} failed (exit {proc.returncode}); see {out / 'logs' / (name + '.log')}")
+            source = Path(configs[name]["checkpoint_dir"]) / ("best.pt" if s.take == "best" else "latest.pt")
+            tmp = product[name].with_suffix(".tmp")
+            shutil.copyfile(source, tmp)
+            os.replace(tmp, product[name])
+            entry.update(product=str(product[name]), taken=str(source), iteration=_checkpoint_iteration(product[name]),
+                         wall_s=round(sum(entry["attempts_s"]), 1))
+            _save_record(out, record)
+            say(f"{name}: done in {wall / 60:.1f} min → {product[name]} (iteration {entry['iteration']})")
+    record["total_step_s"] = round(sum(e.get("wall_s", 0.0) for e in record["steps"].values()), 1)
+    _save_record(out, record)
+    return record
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m quad.chain", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/chain", help="folder for configs, runs, logs and products (default runs/chain)")
+    ap.add_argument("--workers", type=int, default=2, help="steps run at once, one core each (default 2)")
+    ap.add_argument("--dry-run", action="store_true", help="write and list the rewritten configs, run nothing")
+    args = ap.parse_args(argv)
+    if args.workers < 1:
+        print("error: --workers must be ≥ 1", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    try:
+        if args.dry_run:
+            configs = chain_configs(out)
+            for step in STEPS:
+                cfg = configs[step.name]
+                reads = ", ".join(dict.fromkeys(_reads(cfg))) or "a fresh REN"
+                snap = "" if step.iterations is None else f" at iteration {step.iterations}"
+                print(f"{step.name:7s} {step.config:34s} reads {reads}; takes {step.take}{snap} → "
+                      f"{out / 'models' / step.product}")
+            return 0
+        t0 = time.time()
+        record = run_chain(out, args.workers)
+    except (ChainError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"chain done: {out / 'models' / STEPS[-1].product}; step wall time {record['total_step_s'] / 3600:.2f} h "
+          f"in all, this call {(time.time() - t0) / 3600:.2f} h")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""quad.chain: the shipped model's lineage as one resumable command — self-contained, in dependency order,
+the recipes that made the shipped files, resumable after a failure. The steps themselves are stood in for by a
+fake interpreter (the real ones take hours); what is tested is the chain around them."""
+import dataclasses
+import json
+import os
+import stat
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from quad import chain
+from quad.chain import STEPS, ChainError, chain_configs, run_chain
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_the_chain_reads_no_shipped_checkpoint_only_earlier_products(tmp_path):
+    out = tmp_path / "c"
+    configs = chain_configs(out)
+    made = set()
+    for step in STEPS:
+        reads = chain._reads(configs[step.name])
+        assert all(Path(p).parent == out / "models" for p in reads), (step.name, reads)
+        assert {Path(p).name for p in reads} <= made, f"{step.name} reads a product of a later step"
+        assert configs[step.name]["checkpoint_dir"] == str(out / "runs" / step.name)
+        made.add(step.product)
+    assert STEPS[-1].product == "ngtc.pt"
+    # the last step is the shipped model's own recipe
+    shipped = json.loads((REPO / "models" / "ngtc_config.json").read_text())
+    assert shipped == json.loads((REPO / STEPS[-1].config).read_text())
+
+
+def test_a_config_that_reads_a_file_outside_the_chain_is_refused(tmp_path):
+    root = tmp_path / "repo"
+    (root / "configs").mkdir(parents=True)
+    for step in STEPS:
+        (root / step.config).write_text((REPO / step.config).read_text())
+    raw = json.loads((root / "configs" / "ngtc_distill_R.json").read_text())
+    raw["teachers"].append("mirror:models/ngtc_distill_copy_F_it300.pt")   # shipped, but made outside the chain
+    (root / "configs" / "ngtc_distill_R.json").write_text(json.dumps(raw))
+    with pytest.raises(ChainError, match="step R .*ngtc_distill_copy_F_it300.pt"):
+        chain_configs(tmp_path / "c", root=root)
+    raw = json.loads((REPO / "configs" / "ngtc_distill_J.json").read_text())
+    raw["init_from"] = "models/ngtc_distill_R_it500.pt"    # a product, but of a later step
+    (root / "configs" / "ngtc_distill_J.json").write_text(json.dumps(raw))
+    with pytest.raises(ChainError, match="step J"):
+        chain_configs(tmp_path / "c", root=root)
+
+
+def _filled(step):
+    """The step's config with every default filled in, as the trainer sees it."""
+    from quad.distill import load_distill_config
+    from quad.train import load_config
+    raw = json.loads((REPO / step.config).read_text())
+    typed = load_distill_config(raw) if raw.get("method") == "distill" else load_config(step.config, raw)
+    return dataclasses.asdict(typed)
+
+
+@pytest.mark.parametrize("step", STEPS, ids=[s.name for s in STEPS])
+def test_each_step_is_the_recipe_recorded_in_the_shipped_file_it_replaces(step):
+    # every setting the shipped checkpoint recorded, except where files lived, is what the step's config gives
+    # now (fields added since are absent from the older records); a changed config or default fails here
+    recorded = torch.load(REPO / "models" / step.product, map_location="cpu", weights_only=True)["metadata"]["config"]
+    now = _filled(step)
+    skip = {"checkpoint_dir", "init_from", "teachers"}
+    differ = {k: (v, now.get(k, "<absent>")) for k, v in recorded.items() if k not in skip and now.get(k, "<absent>") != v}
+    assert not differ, differ
+    assert len(recorded.get("teachers", [])) == len(now.get("teachers", []))
+    if step.take == "latest":
+        assert torch.load(REPO / "models" / step.product, map_location="cpu",
+                          weights_only=True)["iteration"] == step.iterations
+
+
+_FAKE = textwrap.dedent('''
+    import json, os, sys, time, torch
+    from pathlib import Path
+    args = sys.argv[1:]
+    assert args[:4] == ["-u", "-m", "quad.train", "--config"], args
+    cfg = json.loads(Path(args[4]).read_text())
+    iterations = int(args[6]) if len(args) > 6 and args[5] == "--iterations" else cfg["iterations"]
+    name = Path(args[4]).stem
+    reads = [t.split(":", 1)[-1] for t in [cfg.get("init_from", "")] + cfg.get("teachers", []) if t not in ("", "zero")]
+    missing = [p for p in reads if not Path(p).exists()]
+    with open(os.environ["CHAIN_ORDER"], "a") as f:
+        f.write(json.dumps({"step": name, "missing": missing}) + "\\n")
+    if name == os.environ.get("CHAIN_FAIL"):
+        sys.exit(3)
+    d = Path(cfg["checkpoint_dir"]); d.mkdir(parents=True, exist_ok=True)
+    torch.save({"iteration": iterations}, d / "latest.pt")
+    torch.save({"iteration": max(1, iterations // 2)}, d / "best.pt")
+''')
+
+
+def _fake_python(tmp_path):
+    script = tmp_path / "fake_train.py"
+    script.write_text(_FAKE)
+    exe = tmp_path / "fakepython"
+    exe.write_text(f"#!/bin/sh\nexec {sys.executable} {script} \"$@\"\n")
+    exe.chmod(exe.stat().st_mode | stat.S_IEXEC)
+    return str(exe)
+
+
+def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_checkpoints(tmp_path, monkeypatch):
+    out, order = tmp_path / "c", tmp_path / "order.jsonl"
+    monkeypatch.setenv("CHAIN_ORDER", str(order))
+    monkeypatch.setenv("CHAIN_FAIL", "J")
+    python = _fake_python(tmp_path)
+    with pytest.raises(ChainError, match="step J failed"):
+        run_chain(out, workers=2, python=python, say=lambda *_: None)
+    ran = [json.loads(line) for line in order.read_text().splitlines()]
+    assert all(not r["missing"] for r in ran), ran            # no step started before what it reads existed
+    assert {r["step"] for r in ran} == {"stage1", "apg", "L1", "W2", "F", "H", "J"}
+    assert not (out / "models" / "ngtc_distill_J_it1400.pt").exists()
+    record = json.loads((out / "chain.json").read_text())
+    assert len(record["steps"]["J"]["attempts_s"]) == 1 and "product" not in record["steps"]["J"]
+
+    monkeypatch.delenv("CHAIN_FAIL")
+    order.write_text("")
+    run_chain(out, workers=1, python=python, say=lambda *_: None)
+    again = [json.loads(line)["step"] for line in order.read_text().splitlines()]
+    assert again == ["J", "R", "V"]                             # the finished steps are not run again
+    record = json.loads((out / "chain.json").read_text())
+    assert len(record["steps"]["J"]["attempts_s"]) == 2
+    for step in STEPS:
+        entry = record["steps"][step.name]
+        expected = step.iterations if step.take == "latest" else None
+        if expected is not None:
+            assert entry["iteration"] == expected
+        else:   # best.pt of the fake is at half the budget
+            budget = json.loads((REPO / step.config).read_text())["iterations"]
+            assert entry["iteration"] == max(1, budget // 2)
+        assert (out / "models" / step.product).exists()
+    assert record["total_step_s"] >= sum(record["steps"][s.name]["wall_s"] for s in STEPS) - 1e-6
+
+
+def test_the_command_refuses_bad_arguments_with_one_line(capsys, tmp_path):
+    assert chain.main(["--workers", "0", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip().count("\n") == 0
+    assert chain.main(["--dry-run", "--out", str(tmp_path / "c")]) == 0
+    listing = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in listing] == [s.name for s in STEPS]
