@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -158,12 +159,19 @@ def _save_record(out: Path, record: dict):
     os.replace(tmp, out / "chain.json")
 
 
-def _checkpoint_iteration(path: Path) -> Optional[int]:
+def _checkpoint_summary(path: Path, take: str) -> dict:
+    """The product's iteration and, for a best checkpoint, its validation score [m] (for the record; a snapshot
+    carries the best score of its run so far, not its own, so it gets none)."""
     import torch
     try:
-        return int(torch.load(path, map_location="cpu", weights_only=True).get("iteration"))
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        out = {"iteration": int(ckpt["iteration"])}
+        score = ckpt.get("best_validation")
+        if take == "best" and score is not None and math.isfinite(float(score)):
+            out["validation"] = float(score)
+        return out
     except Exception:   # the record is informative only; the product itself was written by quad.train
-        return None
+        return {"iteration": None}
 
 
 def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python: str = sys.executable,
@@ -222,8 +230,8 @@ def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python
             tmp = product[name].with_suffix(".tmp")
             shutil.copyfile(source, tmp)
             os.replace(tmp, product[name])
-            entry.update(product=str(product[name]), taken=str(source), iteration=_checkpoint_iteration(product[name]),
-                         wall_s=round(sum(entry["attempts_s"]), 1))
+            entry.update(product=str(product[name]), taken=str(source), wall_s=round(sum(entry["attempts_s"]), 1),
+                         **_checkpoint_summary(product[name], s.take))
             _save_record(out, record)
             say(f"{name}: done in {wall / 60:.1f} min → {product[name]} (iteration {entry['iteration']})")
     record["total_step_s"] = round(sum(e.get("wall_s", 0.0) for e in record["steps"].values()), 1)

@@ -91,7 +91,7 @@ _FAKE = textwrap.dedent('''
         sys.exit(3)
     d = Path(cfg["checkpoint_dir"]); d.mkdir(parents=True, exist_ok=True)
     torch.save({"iteration": iterations}, d / "latest.pt")
-    torch.save({"iteration": max(1, iterations // 2)}, d / "best.pt")
+    torch.save({"iteration": max(1, iterations // 2), "best_validation": 0.5}, d / "best.pt")
 ''')
 
 
@@ -129,10 +129,10 @@ def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_che
         entry = record["steps"][step.name]
         expected = step.iterations if step.take == "latest" else None
         if expected is not None:
-            assert entry["iteration"] == expected
+            assert entry["iteration"] == expected and "validation" not in entry
         else:   # best.pt of the fake is at half the budget
             budget = json.loads((REPO / step.config).read_text())["iterations"]
-            assert entry["iteration"] == max(1, budget // 2)
+            assert entry["iteration"] == max(1, budget // 2) and entry["validation"] == 0.5
         assert (out / "models" / step.product).exists()
     assert record["total_step_s"] >= sum(record["steps"][s.name]["wall_s"] for s in STEPS) - 1e-6
 
