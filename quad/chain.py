@@ -87,26 +87,29 @@ class ChainError(ValueError):
     """The chain cannot run as configured (a config reads a file no earlier step makes, or a step failed)."""
 
 
+def _split(entry: str):
+    """(prefix, file) of a config entry that names a checkpoint, by quad.distill's teacher grammar, else None:
+    ``"mirror:PATH"`` → ("mirror:", PATH); the named teachers (``zero``, ``nmpc``, ``copy``) and "" are no files."""
+    from .distill import COPY_TEACHER, MIRROR_PREFIX, NMPC_TEACHER, ZERO_TEACHER
+    if not isinstance(entry, str) or entry in ("", ZERO_TEACHER, NMPC_TEACHER, COPY_TEACHER):
+        return None
+    prefix = MIRROR_PREFIX if entry.startswith(MIRROR_PREFIX) else ""
+    return prefix, entry[len(prefix):]
+
+
+def _entries(raw: dict, key: str) -> list:
+    value = raw.get(key)
+    return value if isinstance(value, list) else [value]
+
+
 def _reads(raw: dict) -> List[str]:
-    """The ``models/…`` files a config reads (``mirror:`` stripped; ``zero`` / ``nmpc`` are not files)."""
-    out = []
-    for key in _PATH_KEYS:
-        value = raw.get(key)
-        for item in (value if isinstance(value, list) else [value]):
-            if isinstance(item, str) and item:
-                path = item.split(":", 1)[1] if item.startswith("mirror:") else item
-                if "/" in path or path.endswith(".pt"):
-                    out.append(path)
-    return out
+    """The checkpoint files a config reads (``init_from``, ``teachers``, ``infeasible_teacher``)."""
+    return [split[1] for key in _PATH_KEYS for entry in _entries(raw, key) if (split := _split(entry))]
 
 
-def _rewrite(item, products: Dict[str, Path]):
-    if isinstance(item, list):
-        return [_rewrite(x, products) for x in item]
-    if not isinstance(item, str):
-        return item
-    prefix, path = ("mirror:", item[len("mirror:"):]) if item.startswith("mirror:") else ("", item)
-    return prefix + str(products[path]) if path in products else item
+def _rewrite(entry, products: Dict[str, Path]):
+    split = _split(entry)
+    return split[0] + str(products[split[1]]) if split and split[1] in products else entry
 
 
 def chain_configs(out: Path, steps: Sequence[Step] = STEPS, root: Optional[Path] = None) -> Dict[str, dict]:
@@ -136,7 +139,9 @@ def chain_configs(out: Path, steps: Sequence[Step] = STEPS, root: Optional[Path]
             raise ChainError(f"step {step.name} ({step.config}) reads {', '.join(foreign)}, which no earlier step "
                              f"of the chain produces")
         for key in _PATH_KEYS:
-            if key in raw:
+            if isinstance(raw.get(key), list):
+                raw[key] = [_rewrite(entry, products) for entry in raw[key]]
+            elif key in raw:
                 raw[key] = _rewrite(raw[key], products)
         raw["checkpoint_dir"] = str(out / "runs" / step.name)
         raw.pop("teacher_cache", None)   # nothing from outside the chain, cached flights included
