@@ -26,6 +26,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_quad.py
 	$(PY) benchmarks/bench_flight.py
 	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_draws.py
 
 comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N

@@ -8,6 +8,7 @@ reference velocity (fixed at 0 for the vertical loop, whose horizontal velocity 
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field, replace
 from typing import List, Tuple
@@ -49,24 +50,28 @@ class Trajectory:
         th4 = w * (4 * t / tau ** 4) * E * (2 * t ** 2 / tau ** 2 - 3)
         return [th0, th1, th2, th3, th4]
 
-    def sample(self, t) -> dict:
-        """Flat outputs at times ``t`` (array): p, v, a, j, s (…, 3), yaw, yaw_rate (…)."""
+    def sample(self, t, derivatives: int = 4) -> dict:
+        """Flat outputs at times ``t`` (array): p, v, a, j, s (…, 3), yaw, yaw_rate (…).
+
+        ``derivatives`` = 2 computes p, v and a only (no "j" and "s" keys), as :func:`required_thrusts` needs."""
         th = self._phase(t)
-        out = [np.zeros(np.shape(t) + (3,)) for _ in range(5)]
+        out = [np.zeros(np.shape(t) + (3,)) for _ in range(derivatives + 1)]
+        t1, t2, t3, t4 = th[1], th[2], th[3], th[4]
         for axis, terms in enumerate(self.terms):
             for c, k, phi in terms:
                 arg = k * th[0] + phi
-                g = [c * np.sin(arg), c * k * np.cos(arg), -c * k ** 2 * np.sin(arg),
-                     -c * k ** 3 * np.cos(arg), c * k ** 4 * np.sin(arg)]  # d^n/dθ^n
-                t1, t2, t3, t4 = th[1], th[2], th[3], th[4]
+                sin, cos = np.sin(arg), np.cos(arg)
+                g = [c * sin, c * k * cos, -c * k ** 2 * sin, -c * k ** 3 * cos, c * k ** 4 * sin]  # d^n/dθ^n
                 out[0][..., axis] += g[0]
                 out[1][..., axis] += g[1] * t1
                 out[2][..., axis] += g[2] * t1 ** 2 + g[1] * t2
-                out[3][..., axis] += g[3] * t1 ** 3 + 3 * g[2] * t1 * t2 + g[1] * t3
-                out[4][..., axis] += g[4] * t1 ** 4 + 6 * g[3] * t1 ** 2 * t2 + g[2] * (3 * t2 ** 2 + 4 * t1 * t3) + g[1] * t4
+                if derivatives > 2:
+                    out[3][..., axis] += g[3] * t1 ** 3 + 3 * g[2] * t1 * t2 + g[1] * t3
+                    out[4][..., axis] += g[4] * t1 ** 4 + 6 * g[3] * t1 ** 2 * t2 + g[2] * (3 * t2 ** 2 + 4 * t1 * t3) + g[1] * t4
         out[0] = out[0] + np.asarray(self.center)
         yaw, yaw_rate = self._heading(th)
-        return {"p": out[0], "v": out[1], "a": out[2], "j": out[3], "s": out[4], "yaw": yaw, "yaw_rate": yaw_rate}
+        flat = dict(zip(("p", "v", "a", "j", "s"), out))
+        return {**flat, "yaw": yaw, "yaw_rate": yaw_rate}
 
     def _heading(self, th):
         """ψ = atan2(y', x') with ' = d/dθ (θ̇ ≥ 0, so this is the velocity direction and it is
@@ -134,18 +139,22 @@ def lissajous(seed: int, params: QuadParams = QuadParams(), max_ratio: float = 1
     """A random Lissajous trajectory with the paper's ranges, kept only if its peak required
     rotor thrust is ≤ ``max_ratio``·u_max (drawing again otherwise)."""
     g = np.random.default_rng(seed)
-    for _ in range(1000):
-        Ax, Ay = g.uniform(0, 20, 2)
-        Az = g.uniform(0, 3)
-        wx, wy, wz = g.uniform(0, 5, 3)
-        px, py, pz = g.uniform(0, 2 * math.pi, 3)
-        terms = (((Ax, wx, px),), ((Ay, wy, py),), ((Az, wz, pz),))
-        # subtract the start so p(0) is (0, 0, 2)
-        p0 = (Ax * math.sin(px), Ay * math.sin(py), Az * math.sin(pz))
-        traj = Trajectory(f"lissajous_{seed}", terms, 1.0, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
-                          f"Lissajous A=({Ax:.1f},{Ay:.1f},{Az:.1f}) ω=({wx:.2f},{wy:.2f},{wz:.2f})")
-        if feasibility_ratio(traj, params) <= max_ratio:
-            return traj
+
+    def candidates():
+        for _ in range(1000):
+            Ax, Ay = g.uniform(0, 20, 2)
+            Az = g.uniform(0, 3)
+            wx, wy, wz = g.uniform(0, 5, 3)
+            px, py, pz = g.uniform(0, 2 * math.pi, 3)
+            terms = (((Ax, wx, px),), ((Ay, wy, py),), ((Az, wz, pz),))
+            # subtract the start so p(0) is (0, 0, 2)
+            p0 = (Ax * math.sin(px), Ay * math.sin(py), Az * math.sin(pz))
+            yield Trajectory(f"lissajous_{seed}", terms, 1.0, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
+                             f"Lissajous A=({Ax:.1f},{Ay:.1f},{Az:.1f}) ω=({wx:.2f},{wy:.2f},{wz:.2f})")
+
+    traj = _first_within(candidates(), params, -math.inf, max_ratio)
+    if traj is not None:
+        return traj
     raise RuntimeError("no feasible Lissajous trajectory found")  # pragma: no cover
 
 
@@ -182,28 +191,32 @@ def random_loop(seed: int, params: QuadParams = QuadParams(), max_ratio: float =
     if eight_heading not in EIGHT_HEADINGS:
         raise ValueError(f"eight_heading must be 'velocity' or 'fixed', not {eight_heading!r}")
     g = np.random.default_rng(10_000_019 + seed)
-    for _ in range(1000):
-        tilt = [0.0, math.pi / 2, math.pi / 2, g.uniform(0.0, math.pi / 2)][int(g.integers(4))]
-        az = g.uniform(0.0, 2 * math.pi)
-        n = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
-        u = np.array([-math.sin(az), math.cos(az), 0.0])      # horizontal, in the plane
-        w = np.cross(n, u) * (1 if g.uniform() < 0.5 else -1)  # direction of travel
-        radius, speed = g.uniform(2.0, 8.0), g.uniform(3.0, max_speed)
-        eight = g.uniform() < 0.5
-        terms = []
-        for i in range(3):
-            if eight:  # R cos θ along u, (R/2) sin 2θ along w
-                terms.append(((radius * u[i], 1.0, math.pi / 2), (radius / 2 * w[i], 2.0, 0.0)))
-            else:      # R (cos θ u + sin θ w)
-                terms.append(((radius * math.hypot(u[i], w[i]), 1.0, math.atan2(u[i], w[i])),))
-        p0 = [sum(c * math.sin(ph) for c, _, ph in tt) for tt in terms]
-        omega = speed / (1.2 * radius if eight else radius)
-        kind = "figure-eight" if eight else "circle"
-        traj = Trajectory(f"loop_{seed}", tuple(terms), omega, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
-                          f"{kind} R {radius:.1f} m, {speed:.1f} m/s, plane tilt {math.degrees(tilt):.0f}°",
-                          "velocity" if tilt < math.radians(25) and not (eight and eight_heading == "fixed") else "fixed")
-        if min_ratio <= feasibility_ratio(traj, params) <= max_ratio:
-            return traj
+
+    def candidates():
+        for _ in range(1000):
+            tilt = [0.0, math.pi / 2, math.pi / 2, g.uniform(0.0, math.pi / 2)][int(g.integers(4))]
+            az = g.uniform(0.0, 2 * math.pi)
+            n = np.array([math.sin(tilt) * math.cos(az), math.sin(tilt) * math.sin(az), math.cos(tilt)])
+            u = np.array([-math.sin(az), math.cos(az), 0.0])      # horizontal, in the plane
+            w = np.cross(n, u) * (1 if g.uniform() < 0.5 else -1)  # direction of travel
+            radius, speed = g.uniform(2.0, 8.0), g.uniform(3.0, max_speed)
+            eight = g.uniform() < 0.5
+            terms = []
+            for i in range(3):
+                if eight:  # R cos θ along u, (R/2) sin 2θ along w
+                    terms.append(((radius * u[i], 1.0, math.pi / 2), (radius / 2 * w[i], 2.0, 0.0)))
+                else:      # R (cos θ u + sin θ w)
+                    terms.append(((radius * math.hypot(u[i], w[i]), 1.0, math.atan2(u[i], w[i])),))
+            p0 = [sum(c * math.sin(ph) for c, _, ph in tt) for tt in terms]
+            omega = speed / (1.2 * radius if eight else radius)
+            kind = "figure-eight" if eight else "circle"
+            yield Trajectory(f"loop_{seed}", tuple(terms), omega, 1.0, duration, (-p0[0], -p0[1], 2.0 - p0[2]),
+                             f"{kind} R {radius:.1f} m, {speed:.1f} m/s, plane tilt {math.degrees(tilt):.0f}°",
+                             "velocity" if tilt < math.radians(25) and not (eight and eight_heading == "fixed") else "fixed")
+
+    traj = _first_within(candidates(), params, min_ratio, max_ratio)
+    if traj is not None:
+        return traj
     raise RuntimeError(f"no loop with a thrust ratio in [{min_ratio}, {max_ratio}] found")  # pragma: no cover
 
 
@@ -224,44 +237,125 @@ def make_trajectory(name: str, params: QuadParams = QuadParams()) -> Trajectory:
 def required_thrusts(traj: Trajectory, params: QuadParams = QuadParams(), dt: float = 0.005, drag: bool = True) -> np.ndarray:
     """Rotor thrusts (N, 4) the trajectory needs, by differential flatness with drag and the
     (unconstrained) allocation: thrust direction from a fixed point on m(a + g e_z) − R f_aero,
-    attitude from z_B and ψ_ref, body rates and angular accelerations by differentiating R."""
-    t = np.arange(0.0, traj.duration + dt / 2, dt)
-    s = traj.sample(t)
+    attitude from z_B and ψ_ref, body rates and angular accelerations by differentiating R.
+
+    Rows are the time grid ``0, dt, …, duration`` without its first and last three points, where
+    the central differences of R and of Ω would reach past the grid."""
+    n = len(_time_grid(traj, dt))
+    return _thrusts_at_rows([traj], params, dt, drag, np.arange(3, n - 3))[0]
+
+
+def _time_grid(traj: Trajectory, dt: float) -> np.ndarray:
+    return np.arange(0.0, traj.duration + dt / 2, dt)
+
+
+def _thrusts_at_rows(trajs, params: QuadParams, dt: float, drag: bool, rows: np.ndarray) -> np.ndarray:
+    """:func:`required_thrusts` of each of ``trajs`` (one duration) at grid rows ``rows`` (each in
+    3 … N − 4): (len(trajs), len(rows), 4).
+
+    A row needs the flat outputs at itself and at two grid points either side (Ω from a central
+    difference of R, Ω̇ from one of Ω), and only those points are evaluated, so a sparse set of rows
+    costs a fraction of the grid. Every step is row by row or one such difference, so the values do
+    not depend on which other rows or trajectories are evaluated with them (tested bit for bit)."""
+    rows = np.asarray(rows)
+    grid = _time_grid(trajs[0], dt)
+    evaluated = np.zeros(len(grid), dtype=bool)
+    evaluated[(rows[:, None] + np.arange(-2, 3)).ravel()] = True
+    used = np.flatnonzero(evaluated)
+    at = (np.arange(len(trajs))[:, None] * len(used) + np.searchsorted(used, rows)).ravel()
+    grid = grid[used]
+    samples = [tr.sample(grid, derivatives=2) for tr in trajs]
+    # vectors as triples of 1-D arrays, with np.cross's, np.linalg.norm's and np.einsum's formulas term
+    # by term in their order — so the values, and every draw made so far, are unchanged to the bit —
+    # at a third of their cost on (N, 3) arrays
+    acc, vel = (tuple(np.concatenate([sample[key][:, i] for sample in samples]) for i in range(3)) for key in ("a", "v"))
+    yaw = np.concatenate([sample["yaw"] for sample in samples])
     m, g = params.mass, params.gravity
-    F = m * (s["a"] + np.array([0.0, 0.0, g]))
-    z = F / np.linalg.norm(F, axis=1, keepdims=True)
-    R = None
-    y_c = np.stack([-np.sin(s["yaw"]), np.cos(s["yaw"]), np.zeros_like(s["yaw"])], 1)
+    F = (m * (acc[0] + 0.0), m * (acc[1] + 0.0), m * (acc[2] + g))
+    z = _unit(F)
+    y_c = (-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw))
     for _ in range(6 if drag else 1):
-        x = np.cross(y_c, z)
-        x /= np.linalg.norm(x, axis=1, keepdims=True)
-        y = np.cross(z, x)
-        R = np.stack([x, y, z], axis=2)  # columns
+        x = _unit(_cross(y_c, z))
+        y = _cross(z, x)
+        columns = (x, y, z)   # of R
         if not drag:
             break
-        vb = np.einsum("nji,nj->ni", R, s["v"])
+        vb = [_dot(c, vel) for c in columns]
         kx, ky, kz = params.drag
-        fb = np.stack([-kx * vb[:, 0], -ky * vb[:, 1], -kz * vb[:, 2] + params.drag_h * (vb[:, 0] ** 2 + vb[:, 1] ** 2)], 1)
-        Fw = F - np.einsum("nij,nj->ni", R, fb)
-        z = Fw / np.linalg.norm(Fw, axis=1, keepdims=True)
+        fb = (-kx * vb[0], -ky * vb[1], -kz * vb[2] + params.drag_h * (vb[0] ** 2 + vb[1] ** 2))
+        Fw = tuple(F[i] - _dot_einsum((x[i], y[i], z[i]), fb) for i in range(3))
+        z = _unit(Fw)
+    x, y, z = columns
     Fw = F if not drag else Fw
-    T = np.einsum("ni,ni->n", Fw, R[:, :, 2])
+    T = _dot(Fw, z)
     if drag:
-        T = T - fb[:, 2]  # the body-z drag component is carried by the thrust
-    dR = np.gradient(R, dt, axis=0)
-    W = np.einsum("nji,njk->nik", R, dR)  # Rᵀ Ṙ = [Ω]×
-    om = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], 1)
-    dom = np.gradient(om, dt, axis=0)
+        T = T - fb[2]  # the body-z drag component is carried by the thrust
+    # central differences (np.gradient's interior formula) over the evaluated points; next to a gap
+    # between stencils, or between trajectories, they are meaningless and never read
+    rate = [tuple(_central(c, dt) for c in col) for col in columns]
+    om = np.stack([_dot(z, rate[1]), _dot(x, rate[2]), _dot(y, rate[0])], 1)  # Rᵀ Ṙ = [Ω]×
+    dom = (om[at + 1] - om[at - 1]) / (2.0 * dt)
+    om = om[at]
     J = np.array(params.inertia)
     tau = J * dom + np.cross(om, J * om)
-    nu = np.concatenate([T[:, None], tau], 1)
-    # one-sided differences at the two ends are not derivatives: drop them
-    return (nu @ np.linalg.inv(params.allocation).T)[3:-3]
+    nu = np.concatenate([T[at, None], tau], 1)
+    return (nu @ np.linalg.inv(params.allocation).T).reshape(len(trajs), len(rows), 4)
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _dot_einsum(a, b):
+    """What np.einsum gives for a dot product over a contiguous axis of length 3: it adds the
+    terms in the order (0 + 2) + 1."""
+    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
+
+
+def _unit(a):
+    norm = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    return (a[0] / norm, a[1] / norm, a[2] / norm)
+
+
+def _central(f, dt):
+    out = np.zeros_like(f)
+    out[1:-1] = (f[2:] - f[:-2]) / (2.0 * dt)
+    return out
 
 
 def feasibility_ratio(traj: Trajectory, params: QuadParams = QuadParams()) -> float:
     """Peak required rotor thrust / u_max (feasible ≤ 0.85, infeasible ≥ 1.1)."""
     return float(required_thrusts(traj, params).max() / params.u_max)
+
+
+SCREEN_STRIDE = 40  # grid rows (0.2 s) between the rows on which candidate draws are screened
+SCREEN_BATCH = 16   # candidates screened together
+
+
+def _first_within(candidates, params: QuadParams, low: float, high: float):
+    """The first trajectory of the iterable ``candidates`` with ``low ≤ feasibility_ratio ≤ high``,
+    or None.
+
+    Why not test each in turn: the rejection samplers reject most draws by far (half of the paper's
+    Lissajous draws need more than 100·u_max). The peak over a subset of rows is a lower bound on the
+    peak over all of them, so the candidates are first screened, ``SCREEN_BATCH`` at a time, on every
+    ``SCREEN_STRIDE``-th row, and only one that passes is evaluated on the whole grid. The screen's
+    margin of 10⁻⁹ keeps every decision the whole grid's even if a row's last bits differed between the
+    two evaluations, so the same candidate is accepted as by testing each in turn (tested)."""
+    candidates = iter(candidates)
+    while True:
+        batch = list(itertools.islice(candidates, SCREEN_BATCH))
+        if not batch:
+            return None
+        n = len(_time_grid(batch[0], 0.005))
+        screen = _thrusts_at_rows(batch, params, 0.005, True, np.arange(3, n - 3, SCREEN_STRIDE))
+        for traj, peak in zip(batch, screen.max(axis=(1, 2)) / params.u_max):
+            if peak <= high * (1 + 1e-9) and low <= feasibility_ratio(traj, params) <= high:
+                return traj
 
 
 def scaled_copy(traj: Trajectory, scale: float) -> Trajectory:

@@ -112,6 +112,26 @@ def test_feasibility_ratios_separate_feasible_and_infeasible():
         assert feasibility_ratio(TRAJECTORIES[name + "_inf"]) >= 1.1, name
 
 
+# (peak / u_max, lowest rotor thrust [N]) of Table II's references as required_thrusts gave them when every model
+# in models/ was trained (np.gradient of R and Ω on the whole grid); the lowest thrust is set by the torques,
+# so it checks the body-rate and angular-acceleration terms as well as the thrust
+RECORDED_THRUSTS = {"hor_loop": (0.5988588088834179, 1.7535830767070635), "ver_loop": (0.48318865480425044, -0.12648387120462196),
+                    "lemniscate": (0.7354488889633948, -0.7147547469384291),
+                    "hor_loop_inf": (1.1773640368420448, 1.7419059005433264),
+                    "ver_loop_inf": (1.167108957307787, 1.766420907387596),
+                    "lemniscate_inf": (1.1712222931688014, -8.226703526606803)}
+
+
+@pytest.mark.parametrize("name", sorted(RECORDED_THRUSTS))
+def test_required_thrusts_are_the_recorded_ones(name):
+    from quad.trajectories import required_thrusts
+    thrusts = required_thrusts(TRAJECTORIES[name], P)
+    assert thrusts.shape == (2001 - 6, 4)
+    peak, lowest = RECORDED_THRUSTS[name]
+    assert feasibility_ratio(TRAJECTORIES[name], P) == pytest.approx(peak, rel=1e-12)
+    assert thrusts.min() == pytest.approx(lowest, rel=1e-12)
+
+
 @pytest.mark.parametrize("name", ["hor_loop_inf", "ver_loop_inf", "lemniscate_inf", "infeasible random loop"])
 def test_feasible_copy_is_the_largest_shrunk_copy_within_the_ratio_with_the_same_centre_and_phase(name):
     from quad.trajectories import feasible_copy, random_loop, scaled_copy
@@ -134,6 +154,67 @@ def test_feasible_copy_is_the_largest_shrunk_copy_within_the_ratio_with_the_same
 def test_lissajous_respects_the_filter_and_is_reproducible():
     a, b = lissajous(3), lissajous(3)
     assert a == b and feasibility_ratio(a) <= 1.1
+
+
+def _random_path(draw_unit, scale):
+    """A Lissajous-like path from numbers in [0, 1): amplitudes × ``scale`` spread the thrust ratios."""
+    from quad.trajectories import Trajectory
+    u = iter(draw_unit)
+    terms = tuple(((scale * 6 * next(u), 0.5 + 2 * next(u), 6.28 * next(u)),) for _ in range(3))
+    return Trajectory("path", terms, 1.0, 1.0, 10.0, (0.0, 0.0, 2.0), heading="velocity" if next(u) < 0.5 else "fixed")
+
+
+_unit = st.lists(st.floats(0.0, 0.999), min_size=10, max_size=10)
+
+
+@settings(max_examples=15, deadline=None)
+@given(paths=st.lists(st.tuples(_unit, st.floats(0.05, 3.0)), min_size=1, max_size=4),
+       rows=st.lists(st.integers(3, 1997), min_size=1, max_size=60, unique=True), drag=st.booleans())
+def test_required_thrusts_at_any_rows_of_any_batch_are_the_whole_grids_to_the_bit(paths, rows, drag):
+    """The screen of the rejection samplers evaluates a few rows of several candidates at once; each value must
+    be the one the whole grid of that trajectory alone gives (10 s at 5 ms: rows 3 … 1997)."""
+    from quad.trajectories import _thrusts_at_rows, required_thrusts
+    trajs = [_random_path(u, scale) for u, scale in paths]
+    rows = np.sort(rows)
+    some = _thrusts_at_rows(trajs, P, 0.005, drag, rows)
+    for traj, values in zip(trajs, some):
+        assert np.array_equal(values, required_thrusts(traj, P, drag=drag)[rows - 3])
+
+
+@settings(max_examples=12, deadline=None)
+@given(paths=st.lists(st.tuples(_unit, st.floats(0.05, 3.0)), min_size=1, max_size=40),
+       bounds=st.tuples(st.integers(-1, 39), st.integers(0, 39)), inside=st.booleans())
+def test_the_screened_sampler_accepts_the_first_candidate_a_plain_scan_accepts_even_at_the_exact_bounds(paths, bounds, inside):
+    """Bounds are set to candidates' own ratios (the cases a screen with a margin could get wrong), or just past
+    them; the screened scan must accept the same candidate as testing each in turn, or none when none passes."""
+    from quad.trajectories import _first_within
+    trajs = [_random_path(u, scale) for u, scale in paths]
+    ratios = [feasibility_ratio(t, P) for t in trajs]
+    lo_at, hi_at = bounds
+    low = -np.inf if lo_at < 0 else ratios[lo_at % len(trajs)]
+    high = ratios[hi_at % len(trajs)] * (1.0 if inside else 1 - 1e-12)
+    plain = next((t for t, r in zip(trajs, ratios) if low <= r <= high), None)
+    assert _first_within(iter(trajs), P, low, high) is plain
+
+
+def _draws_digest(trajs):
+    import hashlib
+    import json
+
+    def plain(x):
+        return [plain(v) for v in x] if isinstance(x, (tuple, list)) else x if isinstance(x, str) else float(x)
+    rows = [[t.name, plain(t.terms), float(t.omega), plain(t.center), t.heading, t.description] for t in trajs]
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()[:16]
+
+
+def test_the_samplers_draw_what_every_recorded_run_drew():
+    """Digests of the first eight draws of each family as the samplers drew them before the screen (2026-12-18):
+    every checkpoint in models/ was trained and validated on such draws, so a sampler change must not move them."""
+    from quad.trajectories import random_loop
+    assert _draws_digest([lissajous(i) for i in range(8)]) == "450d78fa18a7f4ea"
+    assert _draws_digest([random_loop(i, eight_heading="fixed") for i in range(8)]) == "199e10c233066ef1"
+    hard = [random_loop(1_000_000 + i, max_ratio=1.3, min_ratio=1.1, eight_heading="fixed") for i in range(8)]
+    assert _draws_digest(hard) == "8a7d40316efd01f9"
 
 
 def test_random_loops_respect_the_filter_start_at_hover_and_include_inverted_flight():
