@@ -91,8 +91,10 @@ class DFBC:
     Batched: ``x`` (B, 17) and ``r`` (B, 14) numpy or torch (differentiable in torch);
     :meth:`control` is the single-instance numpy entry point. A CPU torch batch whose ``x`` or ``a`` asks for a
     gradient (training rollouts) runs through generated C of the same traced expression and back-propagates
-    through its reverse-mode product (:class:`quad.codegen.BatchedGradientFunction`); ``use_generated_c = False``
-    keeps it in torch. Batches without gradient stay on the torch path (flights, validation, teacher labels).
+    through its reverse-mode product (:class:`quad.codegen.BatchedGradientFunction`), and so does a float64 batch
+    without gradient (flights, validation, teacher labels: the same command to rounding, 1.7× faster flights,
+    ``benchmarks/bench_flight.py``); a float32 batch without gradient keeps torch's float32 arithmetic.
+    ``use_generated_c = False`` keeps every batch in torch.
     """
 
     accepts_augmentation = True
@@ -154,7 +156,7 @@ class DFBC:
         return xp.stack([T, tau[..., 0], tau[..., 1], tau[..., 2]])
 
     def __call__(self, x, r, a=None):
-        generated = self._generated_gradient(x, r, a) if isinstance(x, torch.Tensor) else None
+        generated = self._generated(x, r, a) if isinstance(x, torch.Tensor) else None
         if generated is not None:
             return generated(x, r[:, :REF_DIM].to(x.dtype), torch.zeros_like(x[:, :3]) if a is None else a)
         nu = self.wrench(x, r, a)
@@ -164,13 +166,14 @@ class DFBC:
             return xp.Sym(self.allocator.solve_symbolic(nu.sx))
         return np.stack([self.allocator.solve(n) for n in np.atleast_2d(nu)])
 
-    def _generated_gradient(self, x, r, a):
-        """The generated-C command with its vector-Jacobian product where this batch can use it, else None."""
+    def _generated(self, x, r, a):
+        """The generated-C command (with its vector-Jacobian product) where this batch can use it, else None."""
         if not (self.use_generated_c and x.device.type == "cpu" and x.dim() == 2
                 and x.dtype in (torch.float32, torch.float64)):
             return None
-        if not (torch.is_grad_enabled() and (x.requires_grad or (isinstance(a, torch.Tensor) and a.requires_grad))):
-            return None
+        wants_gradient = torch.is_grad_enabled() and (x.requires_grad or (isinstance(a, torch.Tensor) and a.requires_grad))
+        if not wants_gradient and x.dtype != torch.float64:
+            return None   # the C computes in float64: a float32 flight keeps float32 torch, as it was trained
         if not isinstance(r, torch.Tensor) or r.requires_grad or (isinstance(a, torch.Tensor) and a.dtype != x.dtype):
             return None   # no derivative with respect to the reference is generated
         return _gradient_function(self)

@@ -256,7 +256,9 @@ def _thrusts_at_rows(trajs, params: QuadParams, dt: float, drag: bool, rows: np.
     A row needs the flat outputs at itself and at two grid points either side (Ω from a central
     difference of R, Ω̇ from one of Ω), and only those points are evaluated, so a sparse set of rows
     costs a fraction of the grid. Every step is row by row or one such difference, so the values do
-    not depend on which other rows or trajectories are evaluated with them (tested bit for bit)."""
+    not depend on which other rows or trajectories are evaluated with them, up to rounding: the last
+    product, by the inverse allocation, is a BLAS call whose kernel depends on the number of rows
+    (measured: a lone row differs from the whole grid's in its last bit, 10⁻¹⁶)."""
     rows = np.asarray(rows)
     grid = _time_grid(trajs[0], dt)
     evaluated = np.zeros(len(grid), dtype=bool)
@@ -344,8 +346,8 @@ def _first_within(candidates, params: QuadParams, low: float, high: float):
     Lissajous draws need more than 100·u_max). The peak over a subset of rows is a lower bound on the
     peak over all of them, so the candidates are first screened, ``SCREEN_BATCH`` at a time, on every
     ``SCREEN_STRIDE``-th row, and only one that passes is evaluated on the whole grid. The screen's
-    margin of 10⁻⁹ keeps every decision the whole grid's even if a row's last bits differed between the
-    two evaluations, so the same candidate is accepted as by testing each in turn (tested)."""
+    margin of 10⁻⁹ keeps every decision the whole grid's although a row's last bits may differ between
+    the two evaluations, so the same candidate is accepted as by testing each in turn (tested)."""
     candidates = iter(candidates)
     while True:
         batch = list(itertools.islice(candidates, SCREEN_BATCH))

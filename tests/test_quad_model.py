@@ -170,15 +170,17 @@ _unit = st.lists(st.floats(0.0, 0.999), min_size=10, max_size=10)
 @settings(max_examples=15, deadline=None)
 @given(paths=st.lists(st.tuples(_unit, st.floats(0.05, 3.0)), min_size=1, max_size=4),
        rows=st.lists(st.integers(3, 1997), min_size=1, max_size=60, unique=True), drag=st.booleans())
-def test_required_thrusts_at_any_rows_of_any_batch_are_the_whole_grids_to_the_bit(paths, rows, drag):
+def test_required_thrusts_at_any_rows_of_any_batch_are_the_whole_grids_to_rounding(paths, rows, drag):
     """The screen of the rejection samplers evaluates a few rows of several candidates at once; each value must
-    be the one the whole grid of that trajectory alone gives (10 s at 5 ms: rows 3 … 1997)."""
+    be the one the whole grid of that trajectory alone gives (10 s at 5 ms: rows 3 … 1997), to rounding (the
+    allocation's BLAS product may round a lone row differently; the screen's margin is 10⁻⁹)."""
     from quad.trajectories import _thrusts_at_rows, required_thrusts
     trajs = [_random_path(u, scale) for u, scale in paths]
     rows = np.sort(rows)
     some = _thrusts_at_rows(trajs, P, 0.005, drag, rows)
     for traj, values in zip(trajs, some):
-        assert np.array_equal(values, required_thrusts(traj, P, drag=drag)[rows - 3])
+        whole = required_thrusts(traj, P, drag=drag)
+        assert np.abs(values - whole[rows - 3]).max() <= 1e-13 * np.abs(whole).max()
 
 
 @settings(max_examples=12, deadline=None)
@@ -394,7 +396,8 @@ def test_dfbc_with_gradient_runs_and_back_propagates_through_generated_c_as_torc
     generated C and its reverse-mode product: states off the reference and tumbling, a_Q up to 20 m/s² (most
     rows saturate rotors, so the allocation's active sets other than the free one carry the gradient), a_Q
     absent. Command, ∂/∂x and ∂/∂a must be torch's (float64 to rounding; float32 to float32 rounding of torch's
-    float64 answer on the same float32 inputs). Without a gradient, or with ``use_generated_c`` off, DFBC stays in torch."""
+    float64 answer on the same float32 inputs). Without a gradient a float64 batch takes the C forward too (the same
+    command to rounding), a float32 one stays in torch; with ``use_generated_c`` off every batch stays in torch."""
     dfbc = DFBC(P)
     g = torch.Generator().manual_seed(seed)
     traj = TRAJECTORIES[["hor_loop_inf", "ver_loop_inf", "lemniscate_inf", "hor_loop"][seed % 4]]
@@ -411,19 +414,27 @@ def test_dfbc_with_gradient_runs_and_back_propagates_through_generated_c_as_torc
         # torch's answer in float64 on the same (rounded) inputs: only the output's rounding may differ
         xg, ag = (t.to(dtype).to(dt).clone().requires_grad_() for t in (x, a))
         rg = r.to(dtype).to(dt)
-        assert (dfbc._generated_gradient(xg, rg, ag if with_a else None) is not None) == use_c
+        assert (dfbc._generated(xg, rg, ag if with_a else None) is not None) == use_c
         u = dfbc(xg, rg, ag if with_a else None)
         assert u.dtype == dt and u.shape == (batch, 4)
         (u * weights.to(dt)).sum().backward()
         answers.append([t.detach().to(torch.float64) for t in (u, xg.grad, ag.grad if with_a else torch.zeros(1))])
-    with torch.no_grad():
-        assert dfbc._generated_gradient(x, r, a) is None
-    dfbc.use_generated_c = True
-    assert dfbc._generated_gradient(x, r, a) is None   # no gradient asked for: the torch path, as before
     tol = 1e-11 if dtype == torch.float64 else 2e-6
     for name, c, t in zip(("command", "d/dx", "d/da"), *answers):
         scale = 1.0 + float(t.abs().max())
         assert float((c - t).abs().max()) <= tol * scale, (name, float((c - t).abs().max()))
+    # without a gradient: float64 through the C forward (flights, teacher labels), the same command to rounding;
+    # float32 stays torch's float32 arithmetic; use_generated_c off keeps torch
+    dfbc.use_generated_c = True
+    with torch.no_grad():
+        assert dfbc._generated(x, r, a) is not None and dfbc._generated(x.float(), r.float(), a.float()) is None
+        flown = dfbc(x, r, a if with_a else None)
+        dfbc.use_generated_c = False
+        assert dfbc._generated(x, r, a) is None
+        reference = dfbc(x, r, a if with_a else None)
+    scale = 1.0 + float(reference.abs().max())
+    assert float((flown - reference).abs().max()) <= 1e-11 * scale
+    assert dfbc._generated(x, r, a) is None   # off stays off, gradient or not
 
 
 _FAST = {}
