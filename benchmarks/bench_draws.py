@@ -2,7 +2,7 @@
 their screen — candidates evaluated 16 at a time on every 40th grid row, the whole grid only for one that passes —
 against a plain scan that evaluates every candidate on the whole grid, interleaved in one run, with the ratio.
 
-Workload: the shipped model's draw (``configs/ngtc_distill_V.json``: 192 training references — 72 Lissajous, 72
+Workload: V's draw (``configs/ngtc_distill_V.json``, the shipped model's config when this was written: 192 training references — 72 Lissajous, 72
 feasible loops, 48 loops beyond the rotor limit — and 64 validation references), as each ``quad.train`` start draws
 it. Both variants must draw the same references (checked). Also: one ``required_thrusts`` call (the whole 10 s
 grid) and one screen of 16 candidates, in microseconds.

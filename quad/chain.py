@@ -2,14 +2,14 @@
 
     python -m quad.chain [--out runs/chain] [--workers 2] [--dry-run]
 
-``models/ngtc.pt`` is the last of nine ``python -m quad.train`` runs (:data:`STEPS`): the paper's two APG
-stages, two specialists trained from the APG model, and five distillations whose teachers and starting points
+``models/ngtc.pt`` is the last of thirteen ``python -m quad.train`` runs (:data:`STEPS`): the paper's two APG
+stages, two specialists trained from the APG model, and nine distillations whose teachers and starting points
 are earlier products. Each step's config is the shipped one in ``configs/`` with every ``models/NAME`` it reads
 (``init_from``, ``teachers``, ``infeasible_teacher``, ``mirror:`` teachers included) rewritten to the chain's own
 product ``OUT/models/NAME`` — so the chain never reads a shipped checkpoint, and a config that names a file no
 earlier step makes is refused before anything runs. The order comes from those reads: a step starts when the
 files it reads exist, up to ``--workers`` steps at a time (the two specialists and the distillations F and H are
-independent of each other).
+independent of each other; the rest is one line).
 
 Resuming: each step trains in ``OUT/runs/STEP`` and ``quad.train`` resumes there from ``latest.pt``; a step whose
 product ``OUT/models/NAME`` exists is done. Re-running the command after an interruption therefore continues where
@@ -75,7 +75,14 @@ STEPS: Sequence[Step] = (
     Step("H", "configs/ngtc_distill_H.json", "ngtc_distill_H_it1500.pt"),
     Step("J", "configs/ngtc_distill_J.json", "ngtc_distill_J_it1400.pt"),
     Step("R", "configs/ngtc_distill_R.json", "ngtc_distill_R_it500.pt"),
-    Step("V", "configs/ngtc_distill_V.json", "ngtc.pt"),
+    Step("V", "configs/ngtc_distill_V.json", "ngtc_distill_V_it200.pt"),
+    # the copy teacher's line (a shrunk copy of each loop beyond the rotor limit as teacher): A is the snapshot at
+    # 200 of 400, O the one at 100 (its budget); the shipped model starts from V and splits the references
+    # between V and O
+    Step("copy_A", "configs/ngtc_distill_copy_A.json", "ngtc_distill_copy_A_it200.pt", take="latest", iterations=200),
+    Step("copy_F", "configs/ngtc_distill_copy_F.json", "ngtc_distill_copy_F_it300.pt"),
+    Step("copy_O", "configs/ngtc_distill_copy_O.json", "ngtc_distill_copy_O_it100.pt", take="latest", iterations=100),
+    Step("split_OV2", "configs/ngtc_distill_split_OV2.json", "ngtc.pt"),
 )
 
 _PATH_KEYS = ("init_from", "teachers", "infeasible_teacher")

@@ -40,9 +40,9 @@ def test_a_config_that_reads_a_file_outside_the_chain_is_refused(tmp_path):
     for step in STEPS:
         (root / step.config).write_text((REPO / step.config).read_text())
     raw = json.loads((root / "configs" / "ngtc_distill_R.json").read_text())
-    raw["teachers"].append("mirror:models/ngtc_distill_copy_F_it300.pt")   # shipped, but made outside the chain
+    raw["teachers"].append("mirror:models/ngtc_distill_copy_B_it100.pt")   # a kept name no step makes
     (root / "configs" / "ngtc_distill_R.json").write_text(json.dumps(raw))
-    with pytest.raises(ChainError, match="step R .*ngtc_distill_copy_F_it300.pt"):
+    with pytest.raises(ChainError, match="step R .*ngtc_distill_copy_B_it100.pt"):
         chain_configs(tmp_path / "c", root=root)
     raw = json.loads((REPO / "configs" / "ngtc_distill_J.json").read_text())
     raw["init_from"] = "models/ngtc_distill_R_it500.pt"    # a product, but of a later step
@@ -122,7 +122,7 @@ def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_che
     order.write_text("")
     run_chain(out, workers=1, python=python, say=lambda *_: None)
     again = [json.loads(line)["step"] for line in order.read_text().splitlines()]
-    assert again == ["J", "R", "V"]                             # the finished steps are not run again
+    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2"]   # the finished steps are not run again
     record = json.loads((out / "chain.json").read_text())
     assert len(record["steps"]["J"]["attempts_s"]) == 2
     for step in STEPS:

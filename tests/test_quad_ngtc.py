@@ -124,22 +124,28 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
     # the shipped model (make train) distils teachers, among them the APG model (make train-apg), which
     # fine-tunes stage 1 (make train-stage1); each file's recorded config is its make target's config — fields
     # added after a run started take their defaults
-    # (V fine-tunes R, R fine-tunes J, which distils; R's and J's files have no config beside them: theirs are in
-    # configs/)
-    for model, config, own in (("ngtc.pt", "ngtc_distill_V.json", "models/ngtc_config.json"),
-                               ("ngtc_distill_R_it500.pt", "ngtc_distill_R.json", "configs/ngtc_distill_R.json"),
-                               ("ngtc_distill_J_it1400.pt", "ngtc_distill_J.json", "configs/ngtc_distill_J.json"),
-                               ("ngtc_apg.pt", "ngtc.json", "models/ngtc_apg_config.json"),
-                               ("ngtc_stage1.pt", "ngtc_drag_lr1.json", "models/ngtc_stage1_config.json")):
+    # (split_OV2 fine-tunes V, V fine-tunes R, R fine-tunes J, which distils; V's, R's and J's files have no config
+    # beside them: theirs are in configs/). The runs named the model shipped at the time by its name then,
+    # models/ngtc.pt: for split_OV2 V (its start and a teacher), for R its start J, for J the APG model (a teacher)
+    was_shipped = "models/ngtc.pt"
+    for model, config, own, then in (
+            ("ngtc.pt", "ngtc_distill_split_OV2.json", "models/ngtc_config.json",
+             {"teachers": "models/ngtc_distill_V_it200.pt", "init_from": "models/ngtc_distill_V_it200.pt"}),
+            ("ngtc_distill_V_it200.pt", "ngtc_distill_V.json", "configs/ngtc_distill_V.json", {}),
+            ("ngtc_distill_R_it500.pt", "ngtc_distill_R.json", "configs/ngtc_distill_R.json",
+             {"init_from": "models/ngtc_distill_J_it1400.pt"}),
+            ("ngtc_distill_J_it1400.pt", "ngtc_distill_J.json", "configs/ngtc_distill_J.json",
+             {"teachers": "models/ngtc_apg.pt"}),
+            ("ngtc_apg.pt", "ngtc.json", "models/ngtc_apg_config.json", {}),
+            ("ngtc_stage1.pt", "ngtc_drag_lr1.json", "models/ngtc_stage1_config.json", {})):
         shipped = json.loads((ROOT / own).read_text())
         assert shipped == json.loads((ROOT / "configs" / config).read_text())
         meta = torch.load(ROOT / "models" / model, weights_only=True)["metadata"]["config"]
         if shipped.get("method") == "distill":
-            # the runs named the model shipped at the time by its name then, models/ngtc.pt: for J the APG model
-            # (a teacher), for R its start J
-            meta = {**asdict(DistillConfig()), **meta,
-                    "teachers": [t.replace("models/ngtc.pt", "models/ngtc_apg.pt") for t in meta["teachers"]],
-                    "init_from": meta["init_from"].replace("models/ngtc.pt", "models/ngtc_distill_J_it1400.pt")}
+            def now(path, key):
+                return then.get(key, path) if path == was_shipped else path
+            meta = {**asdict(DistillConfig()), **meta, "teachers": [now(t, "teachers") for t in meta["teachers"]],
+                    "init_from": now(meta["init_from"], "init_from")}
             want = asdict(load_distill_config(shipped, own))
             assert {k: v for k, v in meta.items() if k != "checkpoint_dir"} == \
                 {k: v for k, v in want.items() if k != "checkpoint_dir"}
@@ -560,7 +566,7 @@ def test_training_fit_scores_a_teacher_against_itself_as_exact_and_the_zero_q_as
         assert same["rmse"] == pytest.approx(g["teacher_rmse"], rel=1e-9, abs=1e-12), name
         assert same["relative_error"] < 1e-4, name
         assert zero["relative_error"] == pytest.approx(1.0, abs=1e-9), name
-    # rows not swapped: DFBC alone flies the horizontal infeasible loop worse than V (5.96 against 5.03 m)
+    # rows not swapped: DFBC alone flies the horizontal infeasible loop worse than the shipped Q (5.96 against 4.16 m)
     assert groups["hor_loop_inf"]["models"]["zero"]["rmse"] > groups["hor_loop_inf"]["teacher_rmse"]
     assert loop_group(TRAJECTORIES["lemniscate_inf"]) == "horizontal eight"
     assert loop_group(TRAJECTORIES["ver_loop"]) == "vertical circle"
