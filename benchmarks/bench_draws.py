@@ -63,7 +63,7 @@ def main():
         "screened_s": med["screened"], "plain_scan_s": med["plain_scan"], "ratio": med["screened"] / med["plain_scan"],
         "repeats": len(times["screened"]), "same_references": same,
         "required_thrusts_10s": time_calls(lambda: trajectories.required_thrusts(lemniscate, params), 50),
-        "screen_16_candidates": time_calls(lambda: trajectories._thrusts_at_rows(batch, params, 0.005, True, rows), 50)})
+        "screen_16_candidates": time_calls(lambda: trajectories._thrusts_at_rows(batch, params, trajectories.RATIO_DT, True, rows), 50)})
     if not same:
         sys.exit("the two variants drew different references")
 

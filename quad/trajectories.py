@@ -234,7 +234,10 @@ def make_trajectory(name: str, params: QuadParams = QuadParams()) -> Trajectory:
     raise ValueError(f"unknown trajectory {name!r}; expected one of {', '.join(TRAJECTORIES)} or lissajous_<seed> or loop_<seed>")
 
 
-def required_thrusts(traj: Trajectory, params: QuadParams = QuadParams(), dt: float = 0.005, drag: bool = True) -> np.ndarray:
+RATIO_DT = 0.005  # s: the grid on which feasibility_ratio (and the samplers' screen) evaluates the thrusts
+
+
+def required_thrusts(traj: Trajectory, params: QuadParams = QuadParams(), dt: float = RATIO_DT, drag: bool = True) -> np.ndarray:
     """Rotor thrusts (N, 4) the trajectory needs, by differential flatness with drag and the
     (unconstrained) allocation: thrust direction from a fixed point on m(a + g e_z) − R f_aero,
     attitude from z_B and ψ_ref, body rates and angular accelerations by differentiating R.
@@ -353,8 +356,8 @@ def _first_within(candidates, params: QuadParams, low: float, high: float):
         batch = list(itertools.islice(candidates, SCREEN_BATCH))
         if not batch:
             return None
-        n = len(_time_grid(batch[0], 0.005))
-        screen = _thrusts_at_rows(batch, params, 0.005, True, np.arange(3, n - 3, SCREEN_STRIDE))
+        n = len(_time_grid(batch[0], RATIO_DT))   # the grid and drag of feasibility_ratio, fewer rows
+        screen = _thrusts_at_rows(batch, params, RATIO_DT, True, np.arange(3, n - 3, SCREEN_STRIDE))
         for traj, peak in zip(batch, screen.max(axis=(1, 2)) / params.u_max):
             if peak <= high * (1 + 1e-9) and low <= feasibility_ratio(traj, params) <= high:
                 return traj

@@ -164,27 +164,27 @@ def _random_path(draw_unit, scale):
     return Trajectory("path", terms, 1.0, 1.0, 10.0, (0.0, 0.0, 2.0), heading="velocity" if next(u) < 0.5 else "fixed")
 
 
-_unit = st.lists(st.floats(0.0, 0.999), min_size=10, max_size=10)
+_unit_numbers = st.lists(st.floats(0.0, 0.999), min_size=10, max_size=10)
 
 
 @settings(max_examples=15, deadline=None)
-@given(paths=st.lists(st.tuples(_unit, st.floats(0.05, 3.0)), min_size=1, max_size=4),
+@given(paths=st.lists(st.tuples(_unit_numbers, st.floats(0.05, 3.0)), min_size=1, max_size=4),
        rows=st.lists(st.integers(3, 1997), min_size=1, max_size=60, unique=True), drag=st.booleans())
 def test_required_thrusts_at_any_rows_of_any_batch_are_the_whole_grids_to_rounding(paths, rows, drag):
     """The screen of the rejection samplers evaluates a few rows of several candidates at once; each value must
     be the one the whole grid of that trajectory alone gives (10 s at 5 ms: rows 3 … 1997), to rounding (the
     allocation's BLAS product may round a lone row differently; the screen's margin is 10⁻⁹)."""
-    from quad.trajectories import _thrusts_at_rows, required_thrusts
+    from quad.trajectories import RATIO_DT, _thrusts_at_rows, required_thrusts
     trajs = [_random_path(u, scale) for u, scale in paths]
     rows = np.sort(rows)
-    some = _thrusts_at_rows(trajs, P, 0.005, drag, rows)
+    some = _thrusts_at_rows(trajs, P, RATIO_DT, drag, rows)
     for traj, values in zip(trajs, some):
         whole = required_thrusts(traj, P, drag=drag)
         assert np.abs(values - whole[rows - 3]).max() <= 1e-13 * np.abs(whole).max()
 
 
 @settings(max_examples=12, deadline=None)
-@given(paths=st.lists(st.tuples(_unit, st.floats(0.05, 3.0)), min_size=1, max_size=40),
+@given(paths=st.lists(st.tuples(_unit_numbers, st.floats(0.05, 3.0)), min_size=1, max_size=40),
        bounds=st.tuples(st.integers(-1, 39), st.integers(0, 39)), inside=st.booleans())
 def test_the_screened_sampler_accepts_the_first_candidate_a_plain_scan_accepts_even_at_the_exact_bounds(paths, bounds, inside):
     """Bounds are set to candidates' own ratios (the cases a screen with a margin could get wrong), or just past
