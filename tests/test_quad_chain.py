@@ -122,7 +122,7 @@ def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_che
     order.write_text("")
     run_chain(out, workers=1, python=python, say=lambda *_: None)
     again = [json.loads(line)["step"] for line in order.read_text().splitlines()]
-    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2"]   # the finished steps are not run again
+    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2", "split_OV7"]   # the finished steps are not run again
     record = json.loads((out / "chain.json").read_text())
     assert len(record["steps"]["J"]["attempts_s"]) == 2
     for step in STEPS:
