@@ -13,8 +13,10 @@ independent of each other; the rest is one line).
 
 Resuming: each step trains in ``OUT/runs/STEP`` and ``quad.train`` resumes there from ``latest.pt``; a step whose
 product ``OUT/models/NAME`` exists is done. Re-running the command after an interruption therefore continues where
-it stopped. ``OUT/chain.json`` records, per step, the wall time of each attempt and the iteration of the
-checkpoint taken; ``OUT/logs/STEP.log`` is the step's own output. The products keep the shipped file names (the
+it stopped. ``OUT/chain.json`` records, per step, the wall time of each attempt, the iteration of the checkpoint
+taken and a digest of the config that made it; ``OUT/logs/STEP.log`` is the step's own output. A product that the
+record says another step made, or whose step's config has changed since, is refused before anything runs
+(:func:`stale_products`), so a chain resumed after :data:`STEPS` changed never takes an old file as a new step's. The products keep the shipped file names (the
 configs name them), even where the chain's best iteration differs from the one in the name.
 
 Compare the result with the shipped model on the held-out draws, e.g. ``python -m quad.evaluate --controllers
@@ -25,6 +27,7 @@ versions), only the recipe.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -36,7 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-__all__ = ["Step", "STEPS", "chain_configs", "run_chain", "main"]
+__all__ = ["Step", "STEPS", "chain_configs", "stale_products", "run_chain", "main"]
 
 
 @dataclass(frozen=True)
@@ -189,6 +192,35 @@ def _checkpoint_summary(path: Path, take: str) -> dict:
         return {"iteration": None}
 
 
+def _config_digest(config: dict) -> str:
+    """SHA-256 of a step's rewritten config, without the checkpoint folder (which only says where ``--out`` is)."""
+    kept = {k: v for k, v in config.items() if k != "checkpoint_dir"}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()
+
+
+def stale_products(out: Path, steps: Sequence[Step], configs: Dict[str, dict], record: dict) -> List[str]:
+    """The existing products under ``out/models`` that the chain must not take as done, each with the reason.
+
+    A product is stale when the record says another step made it (a file name moved from one step to another
+    between versions of :data:`STEPS`: the old step's product would pass for the new step's), or when its step's
+    config is not the one that made it (recorded as a digest since 2026-12-18; older records are not checked).
+    """
+    made_by = {Path(e["product"]).name: name for name, e in record.get("steps", {}).items() if e.get("product")}
+    problems = []
+    for step in steps:
+        path = out / "models" / step.product
+        if not path.exists():
+            continue
+        maker = made_by.get(step.product)
+        if maker is not None and maker != step.name:
+            problems.append(f"{path} was made by step {maker}, and step {step.name} now names that file as its product")
+            continue
+        digest = record.get("steps", {}).get(step.name, {}).get("config_sha256")
+        if digest is not None and digest != _config_digest(configs[step.name]):
+            problems.append(f"step {step.name}'s config ({step.config}) changed since {path} was made")
+    return problems
+
+
 def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python: str = sys.executable,
               say=print, root: Optional[Path] = None) -> dict:
     """Run (or resume) the chain into ``out``; returns the record written to ``out/chain.json``.
@@ -202,6 +234,10 @@ def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python
     for step in steps:
         (out / "configs" / f"{step.name}.json").write_text(json.dumps(configs[step.name], indent=1))
     record = _record(out)
+    stale = stale_products(out, steps, configs, record)
+    if stale:
+        raise ChainError("; ".join(stale) + " — move those products aside (and the steps' runs/ folders) to re-run "
+                         "them, or use another --out")
     product = {s.name: out / "models" / s.product for s in steps}
     needs = {s.name: list(dict.fromkeys(_reads(configs[s.name]))) for s in steps}
     pending = [s for s in steps if not product[s.name].exists()]
@@ -246,6 +282,7 @@ def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python
             shutil.copyfile(source, tmp)
             os.replace(tmp, product[name])
             entry.update(product=str(product[name]), taken=str(source), wall_s=round(sum(entry["attempts_s"]), 1),
+                         config_sha256=_config_digest(configs[name]),
                          **_checkpoint_summary(product[name], s.take))
             _save_record(out, record)
             say(f"{name}: done in {wall / 60:.1f} min → {product[name]} (iteration {entry['iteration']})")

@@ -143,3 +143,38 @@ def test_the_command_refuses_bad_arguments_with_one_line(capsys, tmp_path):
     assert chain.main(["--dry-run", "--out", str(tmp_path / "c")]) == 0
     listing = capsys.readouterr().out.splitlines()
     assert [line.split()[0] for line in listing] == [s.name for s in STEPS]
+
+
+def test_a_product_made_by_another_step_or_by_another_config_is_refused_on_resume(tmp_path, monkeypatch):
+    # resuming after STEPS changed must not take an old file as a new step's product: here a later version gives
+    # the last product's file name to a new step (as split_OV7 took ngtc.pt over from split_OV2), then a config
+    # changes after its product was made
+    out, order = tmp_path / "c", tmp_path / "order.jsonl"
+    monkeypatch.setenv("CHAIN_ORDER", str(order))
+    python = _fake_python(tmp_path)
+    root = tmp_path / "repo"
+    (root / "configs").mkdir(parents=True)
+    for step in STEPS:
+        (root / step.config).write_text((REPO / step.config).read_text())
+    quiet = dict(python=python, say=lambda *_: None, root=root)
+    run_chain(out, workers=2, **quiet)
+    last = STEPS[-1]
+    later = list(STEPS[:-1]) + [dataclasses.replace(last, product="moved.pt"), chain.Step("next", last.config, last.product)]
+    order.write_text("")
+    with pytest.raises(ChainError, match=f"made by step {last.name}, and step next now names"):
+        run_chain(out, workers=1, steps=later, **quiet)
+    assert order.read_text() == ""                              # refused before any step ran
+
+    raw = json.loads((root / last.config).read_text())
+    raw["lr"] = raw["lr"] * 2
+    (root / last.config).write_text(json.dumps(raw))
+    with pytest.raises(ChainError, match=f"step {last.name}'s config .* changed"):
+        run_chain(out, workers=1, **quiet)
+    assert order.read_text() == ""
+    assert chain.main(["--out", str(tmp_path / "elsewhere"), "--dry-run"]) == 0   # a fresh folder is not affected
+
+    (out / "models" / last.product).unlink()                    # moved aside: that step alone runs again
+    run_chain(out, workers=1, **quiet)
+    assert [json.loads(line)["step"] for line in order.read_text().splitlines()] == [last.name]
+    run_chain(out, workers=1, **quiet)                          # and its new product is accepted as done
+    assert len(order.read_text().splitlines()) == 1
