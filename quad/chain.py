@@ -88,7 +88,7 @@ STEPS: Sequence[Step] = (
     # the shipped model repeats the split from split_OV2, split_OV2 itself the teacher within the limit, with a
     # lighter weight beyond it and half the step size
     Step("split_OV2", "configs/ngtc_distill_split_OV2.json", "ngtc_distill_split_OV2_it200.pt"),
-    Step("split_OV7", "configs/ngtc_distill_split_OV7.json", "ngtc.pt"),
+    Step("split_OV10", "configs/ngtc_distill_split_OV10.json", "ngtc.pt"),
 )
 
 _PATH_KEYS = ("init_from", "teachers", "infeasible_teacher")

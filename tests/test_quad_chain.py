@@ -122,7 +122,7 @@ def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_che
     order.write_text("")
     run_chain(out, workers=1, python=python, say=lambda *_: None)
     again = [json.loads(line)["step"] for line in order.read_text().splitlines()]
-    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2", "split_OV7"]   # the finished steps are not run again
+    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2", "split_OV10"]   # the finished steps are not run again
     record = json.loads((out / "chain.json").read_text())
     assert len(record["steps"]["J"]["attempts_s"]) == 2
     for step in STEPS:
@@ -147,8 +147,8 @@ def test_the_command_refuses_bad_arguments_with_one_line(capsys, tmp_path):
 
 def test_a_product_made_by_another_step_or_by_another_config_is_refused_on_resume(tmp_path, monkeypatch):
     # resuming after STEPS changed must not take an old file as a new step's product: here a later version gives
-    # the last product's file name to a new step (as split_OV7 took ngtc.pt over from split_OV2), then a config
-    # changes after its product was made
+    # the last product's file name to a new step (as ngtc.pt went from split_OV2 to split_OV7, then to
+    # split_OV10), then a config changes after its product was made
     out, order = tmp_path / "c", tmp_path / "order.jsonl"
     monkeypatch.setenv("CHAIN_ORDER", str(order))
     python = _fake_python(tmp_path)
