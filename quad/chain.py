@@ -16,8 +16,10 @@ product ``OUT/models/NAME`` exists is done. Re-running the command after an inte
 it stopped. ``OUT/chain.json`` records, per step, the wall time of each attempt, the iteration of the checkpoint
 taken and a digest of the config that made it; ``OUT/logs/STEP.log`` is the step's own output. A product that the
 record says another step made, or whose step's config has changed since, is refused before anything runs
-(:func:`stale_products`), so a chain resumed after :data:`STEPS` changed never takes an old file as a new step's. The products keep the shipped file names (the
-configs name them), even where the chain's best iteration differs from the one in the name.
+(:func:`stale_products`), so a chain resumed after :data:`STEPS` changed never takes an old file as a new step's.
+(A step still in progress resumes from its ``latest.pt`` as ``quad.train`` does, config unchecked.) The products
+keep the shipped file names (the configs name them), even where the chain's best iteration differs from the one
+in the name.
 
 Compare the result with the shipped model on the held-out draws, e.g. ``python -m quad.evaluate --controllers
 dfbc,ngtc,ngtc:OUT/models/ngtc.pt ...``; a chain from scratch is not expected to reproduce the shipped weights
@@ -213,7 +215,8 @@ def stale_products(out: Path, steps: Sequence[Step], configs: Dict[str, dict], r
             continue
         maker = made_by.get(step.product)
         if maker is not None and maker != step.name:
-            problems.append(f"{path} was made by step {maker}, and step {step.name} now names that file as its product")
+            problems.append(f"{path} was made by step {maker}, and step {step.name} now names that file as its "
+                            "product")
             continue
         digest = record.get("steps", {}).get(step.name, {}).get("config_sha256")
         if digest is not None and digest != _config_digest(configs[step.name]):

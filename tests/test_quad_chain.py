@@ -122,7 +122,8 @@ def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_che
     order.write_text("")
     run_chain(out, workers=1, python=python, say=lambda *_: None)
     again = [json.loads(line)["step"] for line in order.read_text().splitlines()]
-    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2", "split_OV10"]   # the finished steps are not run again
+    # the finished steps are not run again
+    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2", "split_OV10"]
     record = json.loads((out / "chain.json").read_text())
     assert len(record["steps"]["J"]["attempts_s"]) == 2
     for step in STEPS:
@@ -159,7 +160,8 @@ def test_a_product_made_by_another_step_or_by_another_config_is_refused_on_resum
     quiet = dict(python=python, say=lambda *_: None, root=root)
     run_chain(out, workers=2, **quiet)
     last = STEPS[-1]
-    later = list(STEPS[:-1]) + [dataclasses.replace(last, product="moved.pt"), chain.Step("next", last.config, last.product)]
+    later = list(STEPS[:-1]) + [dataclasses.replace(last, product="moved.pt"),
+                                chain.Step("next", last.config, last.product)]
     order.write_text("")
     with pytest.raises(ChainError, match=f"made by step {last.name}, and step next now names"):
         run_chain(out, workers=1, steps=later, **quiet)
@@ -171,7 +173,9 @@ def test_a_product_made_by_another_step_or_by_another_config_is_refused_on_resum
     with pytest.raises(ChainError, match=f"step {last.name}'s config .* changed"):
         run_chain(out, workers=1, **quiet)
     assert order.read_text() == ""
-    assert chain.main(["--out", str(tmp_path / "elsewhere"), "--dry-run"]) == 0   # a fresh folder is not affected
+    run_chain(tmp_path / "elsewhere", workers=2, **quiet)       # a fresh folder runs every step with the new config
+    assert len(order.read_text().splitlines()) == len(STEPS)
+    order.write_text("")
 
     (out / "models" / last.product).unlink()                    # moved aside: that step alone runs again
     run_chain(out, workers=1, **quiet)
