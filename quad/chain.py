@@ -17,7 +17,8 @@ it stopped. ``OUT/chain.json`` records, per step, the wall time of each attempt,
 taken and a digest of the config that made it; ``OUT/logs/STEP.log`` is the step's own output. A product that the
 record says another step made, or whose step's config has changed since, is refused before anything runs
 (:func:`stale_products`), so a chain resumed after :data:`STEPS` changed never takes an old file as a new step's.
-(A step still in progress resumes from its ``latest.pt`` as ``quad.train`` does, config unchecked.) The products
+(A step still in progress resumes from its ``latest.pt`` as ``quad.train`` does, which refuses a checkpoint made
+with another config: :func:`youla.check_resume`.) The products
 keep the shipped file names (the configs name them), even where the chain's best iteration differs from the one
 in the name.
 

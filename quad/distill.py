@@ -81,6 +81,7 @@ import math
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -622,6 +623,13 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     from .train import (_disturbance, _draw_references, _reference_tensor, _training_plant, beyond_rotor_limit,
                         cost_targets, make_loss, warm_start)
     torch.set_num_threads(cfg.threads)
+    trainer_config = youla.TrainConfig(
+        iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
+        checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed, progress=progress,
+        lr_decay=cfg.lr_decay, validate_every=cfg.validate_every)
+    # before the teachers fly (minutes): a checkpoint of another config is refused, not continued
+    youla.check_resume(Path(cfg.checkpoint_dir) / "latest.pt", asdict(trainer_config), asdict(cfg),
+                       asdict(DistillConfig()))
     tcfg = cfg.train_config()
     t0 = time.perf_counter()
     train_trajs = _draw_references(tcfg, params, cfg.references, offset=0)
@@ -799,12 +807,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         r = fly(student64(), vrefs, vx0, clean)[2]
         return float(torch.exp(torch.log(r.clamp(min=1e-6)).mean()))
 
-    trainer = youla.Trainer(ctrl.q_operator, loss, youla.TrainConfig(
-        iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
-        checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed, progress=progress,
-        lr_decay=cfg.lr_decay, validate_every=cfg.validate_every),
-        metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "teachers": teacher_report},
-        validate=validate)
+    trainer = youla.Trainer(ctrl.q_operator, loss, trainer_config,
+                            metadata={"config": asdict(cfg), "output_scale": cfg.output_scale,
+                                      "teachers": teacher_report},
+                            validate=validate, config_defaults=asdict(DistillConfig()))
     history = trainer.train()
     return trainer, history
 
@@ -819,7 +825,11 @@ def main(raw: dict, source: str, iterations=None) -> int:
     if iterations is not None:
         cfg.iterations = iterations
     t0 = time.perf_counter()
-    trainer, _ = distill(cfg, say=lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        trainer, _ = distill(cfg, say=lambda s: print(s, file=sys.stderr, flush=True))
+    except youla.ResumeMismatch as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(f"distilled to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; best validation "
           f"(geometric mean RMSE) {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "
           f"({cfg.checkpoint_dir}/best.pt)")

@@ -492,17 +492,19 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     params = QuadParams()
     q = warm_start(cfg) if cfg.init_from else make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
     ctrl = NGTCController(q, params, cfg.output_scale, cfg.attenuate)
-    t0 = time.perf_counter()
-    trajs, refs = build_dataset(cfg, params)
-    data_s = time.perf_counter() - t0
     tcfg = youla.TrainConfig(iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
                              checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed,
                              progress=progress, lr_decay=cfg.lr_decay,
                              validate_every=cfg.validate_every if cfg.validation > 0 else 0)
+    # before the dataset is drawn: a checkpoint of another config is refused, not continued
+    youla.check_resume(Path(cfg.checkpoint_dir) / "latest.pt", asdict(tcfg), asdict(cfg), asdict(NGTCTrainConfig()))
+    t0 = time.perf_counter()
+    trajs, refs = build_dataset(cfg, params)
+    data_s = time.perf_counter() - t0
     targets = cost_targets(cfg, trajs, refs, params)
     trainer = youla.Trainer(ctrl.q_operator, make_loss(cfg, ctrl, trajs, refs, params, targets), tcfg,
                             metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s},
-                            validate=make_validation(cfg, ctrl, params))
+                            validate=make_validation(cfg, ctrl, params), config_defaults=asdict(NGTCTrainConfig()))
     history = trainer.train()
     return trainer, history
 
@@ -608,7 +610,11 @@ def main(argv=None) -> int:
     if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     t0 = time.perf_counter()
-    trainer, history = train(cfg, progress=True)
+    try:
+        trainer, history = train(cfg, progress=True)
+    except youla.ResumeMismatch as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if trainer.rank == 0:
         last = [h["loss"] for h in history if "loss" in h]
         best = (f"; best validation {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "

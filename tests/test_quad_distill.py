@@ -1,6 +1,7 @@
 """quad.distill: teacher choice, the relabelling identity DAgger relies on, config errors, a run that certifies."""
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import youla
 from quad import QuadDynamics, QuadParams, TRAJECTORIES
 from quad.distill import choose_teachers, fly, load_distill_config
 from quad.ngtc import NGTCController, load_q, make_q
@@ -131,10 +133,16 @@ def test_a_student_started_at_its_only_teacher_has_nothing_to_learn_certifies_an
     assert certify_main([str(tmp_path / "run" / "best.pt")]) == 0
     # resume: the aggregate is not in the checkpoint, so the resumed run relabels a flight of the resumed student
     said = []
-    cfg.iterations, cfg.dagger_every = 3, 50
+    cfg.iterations = 3
     trainer, history = distill(cfg, P, progress=False, say=said.append)
     assert trainer.iteration == 3 and [h["iteration"] for h in history if "loss" in h] == [1, 2, 3]
     assert sum(s.startswith("DAgger at iteration 2") for s in said) == 1
+    # another recipe in the same folder is refused before a teacher flies, and the checkpoint is left as it was
+    latest = (tmp_path / "run" / "latest.pt").read_bytes()
+    said.clear()
+    with pytest.raises(youla.ResumeMismatch, match=r"\(lr 0\.001 → 0\.0005; dagger_every 1 → 50\)"):
+        distill(replace(cfg, iterations=4, dagger_every=50, lr=5e-4), P, progress=False, say=said.append)
+    assert said == [] and (tmp_path / "run" / "latest.pt").read_bytes() == latest
 
 
 def test_the_shortfall_weight_reaches_the_loss_on_the_rows_of_references_beyond_the_rotor_limit(tmp_path, monkeypatch):

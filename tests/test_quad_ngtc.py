@@ -199,7 +199,8 @@ def test_compiled_deployment_matches_the_numpy_youla_path():
     assert np.linalg.norm(x[:3] - traj.sample(np.array(120 * P.dt))["p"]) < 1.0  # it flew
 
 
-def test_training_keeps_the_best_validated_checkpoint_and_it_certifies(tmp_path):
+def test_training_keeps_the_best_validated_checkpoint_and_it_certifies_and_resumes_only_its_own_config(
+        tmp_path, capsys):
     cfg = {"iterations": 4, "batch": 2, "horizon": 10, "dataset": 4, "checkpoint_dir": str(tmp_path / "run"),
            "checkpoint_every": 2, "validation": 2, "validate_every": 2, "loop_fraction": 0.5, "log_every": 1,
            "duration": 2.0}
@@ -217,6 +218,18 @@ def test_training_keeps_the_best_validated_checkpoint_and_it_certifies(tmp_path)
     rc = subprocess.run([sys.executable, "-m", "verify.certify", str(tmp_path / "run" / "best.pt"), "--quiet"],
                         env=env, cwd=ROOT, capture_output=True, text=True).returncode
     assert rc == 0
+    # the same folder under another recipe: one line, exit 2, the checkpoint untouched; a longer budget resumes
+    from quad.train import main as train_main
+    latest = (tmp_path / "run" / "latest.pt").read_bytes()
+    path.write_text(json.dumps(dict(cfg, iterations=6, dataset=6)))
+    capsys.readouterr()
+    assert train_main(["--config", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "(dataset 4 → 6)" in err[0], err
+    assert (tmp_path / "run" / "latest.pt").read_bytes() == latest
+    path.write_text(json.dumps(cfg))
+    assert train_main(["--config", str(path), "--iterations", "6"]) == 0
+    assert torch.load(tmp_path / "run" / "latest.pt", weights_only=True)["iteration"] == 6
 
 
 def test_learning_with_prior_trains_all_three_learners_on_one_loss():

@@ -1,5 +1,6 @@
 """Youla / Q-augmentation: exact properties, linear-theory cross-checks, contraction, training."""
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -226,6 +227,42 @@ def test_trainer_resume_is_exact_and_checkpoint_certifies(tmp_path, capsys):
         assert torch.allclose(a, b, atol=1e-12)
     assert certify_main([str(tmp_path / "latest.pt"), "--quiet"]) == 0
     assert "certified" in capsys.readouterr().out
+
+
+def test_trainer_refuses_to_resume_a_checkpoint_of_another_config_and_accepts_run_control_changes(tmp_path):
+    """A resumed run continues one optimisation: another step size, seed or caller config field must be refused
+    before anything loads (the weights stay those of the checkpoint), a field added since (absent from the record)
+    only where it leaves its default, and the run-control fields (iterations, progress, ...) may change."""
+    torch.manual_seed(0)
+    op = youla.RENOperator(ren.LipschitzREN(2, 3, 4, 1, gamma=1.0, seed=0, dtype=torch.float64))
+
+    def loss(it, gen):
+        return sum(((p - 1) ** 2).sum() for p in op.parameters())
+
+    cfg = youla.TrainConfig(iterations=2, lr=1e-2, checkpoint_every=1, checkpoint_dir=str(tmp_path), progress=False)
+    youla.Trainer(op, loss, cfg, metadata={"config": {"dataset": 8, "teachers": ["a", "b"]}}).train()
+    saved = {k: v.clone() for k, v in op.state_dict().items()}
+    defaults = {"dataset": 256, "teachers": [], "added": 0.5}
+
+    def resume(tcfg, config):
+        return youla.Trainer(op, loss, tcfg, metadata={"config": config}, config_defaults=defaults).resume()
+
+    for tcfg, config, field in ((replace(cfg, lr=2e-2), {"dataset": 8, "teachers": ["a", "b"]}, "lr"),
+                                (replace(cfg, seed=1), {"dataset": 8, "teachers": ["a", "b"]}, "seed"),
+                                (cfg, {"dataset": 9, "teachers": ["a", "b"]}, "dataset"),
+                                (cfg, {"dataset": 8, "teachers": ["a"]}, "teachers"),
+                                (cfg, {"dataset": 8, "teachers": ["a", "b"], "added": 0.7}, "added")):
+        with torch.no_grad():
+            for p in op.parameters():
+                p.zero_()
+        with pytest.raises(youla.ResumeMismatch, match=rf"\({field} ") as err:
+            resume(tcfg, config)
+        assert "\n" not in str(err.value)
+        assert all(not p.any() for p in op.parameters())   # nothing was loaded
+    # run control, a tuple where the record has a list, and a field added since left at its default: resumed
+    assert resume(replace(cfg, iterations=5, progress=True, log_every=3, checkpoint_every=4),
+                  {"dataset": 8, "teachers": ("a", "b"), "added": 0.5})
+    assert all(torch.equal(op.state_dict()[k], v) for k, v in saved.items())
 
 
 def test_trained_pendulum_example_beats_base_and_stays_certified(tmp_path, capsys):

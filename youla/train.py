@@ -13,7 +13,74 @@ from typing import Callable, Optional
 import torch
 from torch import nn
 
-__all__ = ["TrainConfig", "Trainer"]
+__all__ = ["TrainConfig", "Trainer", "ResumeMismatch", "RUN_CONTROL_FIELDS", "config_changes", "check_resume"]
+
+# Config fields a resumed run may change: they say how long, how verbosely, where and on how many threads it runs,
+# not what it trains.
+RUN_CONTROL_FIELDS = frozenset({"iterations", "progress", "checkpoint_dir", "checkpoint_every", "log_every",
+                                "threads", "teacher_cache"})
+
+
+class ResumeMismatch(ValueError):
+    """A checkpoint was made with another config than the run that would resume it (one line, the fields)."""
+
+
+def _plain(value):
+    # tuples and lists, ints and floats as JSON sees them: a config read back from a checkpoint is equal to itself
+    return json.loads(json.dumps(value, default=str))
+
+
+def config_changes(recorded: dict, current: dict, defaults: Optional[dict] = None,
+                   ignore=RUN_CONTROL_FIELDS) -> list:
+    """``"field recorded → current"`` for every field outside ``ignore`` whose value differs.
+
+    A field the record lacks (added to the config class after the checkpoint was written) counts only where its
+    current value differs from its entry in ``defaults`` (the class default: what the older code did), or, with no
+    ``defaults``, always. A field only the record has (since removed) is not compared: nothing runs it now.
+
+    Examples
+    --------
+    >>> config_changes({"lr": 1e-3, "iterations": 10}, {"lr": 5e-4, "iterations": 20, "new": 0}, {"new": 0})
+    ['lr 0.001 → 0.0005']
+    """
+    changes = []
+    for name in sorted(set(current) - set(ignore)):
+        now = _plain(current[name])
+        if name in recorded:
+            was = _plain(recorded[name])
+        elif defaults is not None and name in defaults:
+            was = _plain(defaults[name])
+            if was == now:
+                continue
+            was = f"(absent; default {was})"
+        else:
+            was = "(absent)"
+        if was != now:
+            changes.append(f"{name} {was} → {now}")
+    return changes
+
+
+def check_resume(checkpoint: Path, train_config: dict, metadata_config: Optional[dict] = None,
+                 metadata_defaults: Optional[dict] = None) -> bool:
+    """Whether ``checkpoint`` exists to be resumed; :class:`ResumeMismatch` if it was made with another config.
+
+    ``train_config`` is the :class:`TrainConfig` as a dict, ``metadata_config`` the caller's own config (the
+    ``"config"`` entry of the trainer's metadata, e.g. a quad.train or quad.distill config) with its class defaults.
+    Only :data:`RUN_CONTROL_FIELDS` may differ: a run resumed under another step size, dataset or teacher would
+    continue one optimisation with another's state and be reported as the new config's result.
+    """
+    checkpoint = Path(checkpoint)
+    if not checkpoint.exists():
+        return False
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    changes = config_changes(ck.get("config", {}), train_config, asdict(TrainConfig()))
+    if metadata_config is not None:
+        changes += config_changes(ck.get("metadata", {}).get("config", {}), metadata_config, metadata_defaults)
+    changes = list(dict.fromkeys(changes))   # a field both configs carry (lr, seed) is named once
+    if changes:
+        raise ResumeMismatch(f"{checkpoint} was made with another config ({'; '.join(changes)}); resume it with its "
+                             "own config or train into a fresh checkpoint_dir")
+    return True
 
 
 @dataclass
@@ -45,12 +112,16 @@ class Trainer:
     and at the end, scores the module on held-out data; the score goes into the log and the
     best-scoring module is kept as ``<dir>/best.pt`` (same format as ``latest.pt``), so the
     model can be chosen on data the gradient never saw rather than on the last iterate.
+
+    A checkpoint made with another config is not resumed (:class:`ResumeMismatch`); only the fields of
+    :data:`RUN_CONTROL_FIELDS` (``iterations``, ``progress``, ...) may change between the runs.
     """
 
     def __init__(self, module: nn.Module, loss_fn: Callable, config: TrainConfig, metadata: Optional[dict] = None,
-                 validate: Optional[Callable[[], float]] = None):
+                 validate: Optional[Callable[[], float]] = None, config_defaults: Optional[dict] = None):
         self.module, self.loss_fn, self.cfg = module, loss_fn, config
         self.metadata = metadata or {}
+        self.config_defaults = config_defaults   # the class defaults of metadata["config"] (check_resume)
         self.validate = validate
         self.best_validation = math.inf
         self.best_iteration = None
@@ -97,8 +168,11 @@ class Trainer:
         return path
 
     def resume(self) -> bool:
+        """Load ``latest.pt`` if there is one (:func:`check_resume` first: :class:`ResumeMismatch` if it was made
+        with another config than this trainer's, outside :data:`RUN_CONTROL_FIELDS`)."""
         path = self._path()
-        if path is None or not path.exists():
+        if path is None or not check_resume(path, asdict(self.cfg), self.metadata.get("config"),
+                                            self.config_defaults):
             return False
         ck = torch.load(path, map_location="cpu", weights_only=True)
         self.module.load_state_dict(ck["model"])
