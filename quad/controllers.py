@@ -10,7 +10,7 @@ import numpy as np
 from .dfbc import DFBC
 from .params import QuadParams
 
-__all__ = ["CONTROLLERS", "register", "make_controller"]
+__all__ = ["CONTROLLERS", "register", "make_controller", "parse_spec"]
 
 CONTROLLERS: Dict[str, Callable] = {}
 
@@ -56,9 +56,26 @@ def _ngtc(params: QuadParams, model: str = None, compiled: bool = True, **_):
     return load_ngtc(model or os.environ.get("NGTC_MODEL", "models/ngtc.pt"), params, compiled)
 
 
+def parse_spec(spec: str):
+    """``(name, options)`` for a controller spec: a registered name, or ``"ngtc:PATH"`` (NGTC with the Q of the
+    checkpoint PATH, so several models fly side by side in one harness run); ValueError (one line) otherwise.
+
+    Examples
+    --------
+    >>> parse_spec("ngtc:runs/x/best.pt")
+    ('ngtc', {'model': 'runs/x/best.pt'})
+    >>> parse_spec("dfbc")
+    ('dfbc', {})
+    """
+    name, sep, model = spec.partition(":")
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {spec!r}; expected one of {', '.join(sorted(CONTROLLERS))} or ngtc:PATH")
+    if sep and (name != "ngtc" or not model):
+        raise ValueError(f"controller {spec!r}: only ngtc takes a checkpoint, as ngtc:PATH")
+    return name, ({"model": model} if sep else {})
+
+
 def make_controller(name: str, params: QuadParams, **options):
-    try:
-        factory = CONTROLLERS[name]
-    except KeyError:
-        raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(sorted(CONTROLLERS))}") from None
-    return factory(params, **options)
+    """The controller of spec ``name`` (:func:`parse_spec`) for the vehicle ``params``."""
+    base, spec_options = parse_spec(name)
+    return CONTROLLERS[base](params, **{**spec_options, **options})

@@ -214,11 +214,11 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    from .controllers import CONTROLLERS
+    from .controllers import parse_spec
     from .params import MISMATCHES
     from .trajectories import TRAJECTORIES
     ap = argparse.ArgumentParser(prog="python -m quad.evaluate", description=__doc__.splitlines()[0])
-    ap.add_argument("--controllers", default="dfbc,nmpc")
+    ap.add_argument("--controllers", default="dfbc,nmpc", help="names, or ngtc:<checkpoint>, comma-separated")
     ap.add_argument("--trajectories", default="hor_loop,ver_loop,lemniscate,hor_loop_inf,ver_loop_inf,lemniscate_inf")
     ap.add_argument("--mismatch", default="none")
     ap.add_argument("--lissajous-count", type=int, default=30, help="trajectories drawn for 'lissajous'")
@@ -240,9 +240,7 @@ def _main(argv=None) -> int:
                 trajs.append(t)
             else:
                 raise ValueError(f"unknown trajectory {t!r}; expected one of {', '.join(TRAJECTORIES)}, lissajous")
-        for c in ctrls:
-            if c not in CONTROLLERS:
-                raise ValueError(f"unknown controller {c!r}; expected one of {', '.join(sorted(CONTROLLERS))}")
+        models = [parse_spec(c)[1].get("model") for c in ctrls]   # ngtc:PATH flies the Q of PATH
         for m in mism:
             if m not in MISMATCHES:
                 raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
@@ -256,7 +254,11 @@ def _main(argv=None) -> int:
             model = os.environ.get("NGTC_MODEL", "models/ngtc.pt")
             if not Path(model).is_file():
                 raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
-            from .ngtc import load_q
+            models.append(model)
+        from .ngtc import load_q
+        for model in filter(None, models):
+            if not Path(model).is_file():
+                raise ValueError(f"{model}: no such NGTC checkpoint")
             load_q(model)  # an unusable or wrong-size file fails here, in one line, not inside a worker
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)

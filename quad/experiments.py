@@ -405,11 +405,7 @@ def _controllers(specs, params):
     """{spec: controller} for names of :func:`quad.controllers.make_controller` or ``ngtc:<checkpoint>``; an
     unknown name or an unusable checkpoint fails here, before any flight."""
     from .controllers import make_controller
-    ctrls = {}
-    for spec in specs:
-        name, _, model = spec.partition(":")
-        ctrls[spec] = make_controller(name, params, **({"model": model} if model else {}))
-    return ctrls
+    return {spec: make_controller(spec, params) for spec in specs}
 
 
 def _capped_rmse(ctrl, tr, params) -> float:

@@ -84,8 +84,23 @@ def test_parallel_workers_finish_when_the_parent_has_started_torch_threads(tmp_p
     assert len(json.loads(out.read_text())["runs"]) == 4
 
 
+def test_ngtc_with_a_path_flies_that_checkpoint_beside_the_shipped_one(tmp_path):
+    """``ngtc:PATH`` must fly PATH's Q, not the shipped one: its run equals ``--ngtc-model PATH``'s to the bit and
+    differs from the shipped model's on a trajectory where the two Qs differ."""
+    other = "models/ngtc_distill_split_OV7_it100.pt"
+    out = tmp_path / "a.json"
+    assert evaluate_main(["--controllers", f"ngtc,ngtc:{other}", "--trajectories", "ver_loop_inf", "--out", str(out),
+                          "--workers", "1", "--quiet", "--no-plots"]) == 0
+    rmse = {r["controller"]: r["rmse"] for r in json.loads(out.read_text())["runs"]}
+    assert evaluate_main(["--controllers", "ngtc", "--ngtc-model", other, "--trajectories", "ver_loop_inf",
+                          "--out", str(out), "--workers", "1", "--quiet", "--no-plots"]) == 0
+    assert rmse[f"ngtc:{other}"] == json.loads(out.read_text())["runs"][0]["rmse"] != rmse["ngtc"]
+
+
 @pytest.mark.parametrize("args", [["--controllers", "pid"], ["--trajectories", "spiral"], ["--mismatch", "wind"],
-                                  ["--workers", "0"]])
+                                  ["--workers", "0"], ["--controllers", "dfbc:models/ngtc.pt"],
+                                  ["--controllers", "ngtc:"], ["--controllers", "ngtc:no/such.pt"],
+                                  ["--controllers", "ngtc:README.md"]])
 def test_evaluate_rejects_bad_names_with_one_line(tmp_path, capsys, args):
     code = evaluate_main(args + ["--out", str(tmp_path / "x.json")])
     err = capsys.readouterr().err.strip().splitlines()
