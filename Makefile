@@ -57,6 +57,10 @@ reproduce: $(STAMP)
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_gamma_W2_it150.pt,ngtc:models/ngtc_distill_F_it1800.pt
+	$(PY) -m quad.selection models/ngtc_distill_split_OV7_it100.pt models/ngtc_distill_split_OV2_it200.pt \
+		models/ngtc_distill_V_it200.pt models/ngtc_distill_copy_O_it100.pt models/ngtc_distill_copy_F_it300.pt \
+		models/ngtc_distill_copy_A_it200.pt models/ngtc_distill_R_it500.pt models/ngtc_distill_J_it1400.pt \
+		models/ngtc_apg.pt --out results/selection/selection.json
 	$(PY) benchmarks/bench_quad.py
 
 # The shipped NGTC model: student split_OV10 — split_OV2 (models/ngtc_distill_split_OV2_it200.pt,

@@ -22,8 +22,9 @@ with another config: :func:`youla.check_resume`.) The products
 keep the shipped file names (the configs name them), even where the chain's best iteration differs from the one
 in the name.
 
-Compare the result with the shipped model on the held-out draws, e.g. ``python -m quad.evaluate --controllers
-dfbc,ngtc,ngtc:OUT/models/ngtc.pt ...``; a chain from scratch is not expected to reproduce the shipped weights
+Compare the result with the shipped model on the held-out draws with ``python -m quad.selection
+OUT/models/ngtc.pt`` (the selection rule, the shipped model as incumbent) and on Table II with ``python -m
+quad.evaluate --controllers dfbc,ngtc,ngtc:OUT/models/ngtc.pt ...``; a chain from scratch is not expected to reproduce the shipped weights
 bit for bit (the steps are long chaotic closed-loop optimisations, and the shipped ones ran over several code
 versions), only the recipe.
 """
