@@ -126,9 +126,17 @@ def select(candidates, incumbent: str = "models/ngtc.pt", margin: float = 0.01, 
     ``checks=False`` skips step 3 (certificate and Table III) and says so: the choice is then only the held-out
     one, marked ``"checked": false``.
     """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)   # as every recorded score was flown: reductions may differ in the last bits by threads
+    try:
+        return _select(candidates, incumbent, margin, z, workers, checks, progress, say)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _select(candidates, incumbent, margin, z, workers, checks, progress, say) -> dict:
     from .params import QuadParams
     params = QuadParams()
-    torch.set_num_threads(1)
     t0 = time.perf_counter()
     draws = _draws(params)
     models = {}
