@@ -827,7 +827,7 @@ def main(raw: dict, source: str, iterations=None) -> int:
     t0 = time.perf_counter()
     try:
         trainer, _ = distill(cfg, say=lambda s: print(s, file=sys.stderr, flush=True))
-    except youla.ResumeMismatch as exc:
+    except youla.CheckpointError as exc:   # another config's, or not a checkpoint
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"distilled to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; best validation "

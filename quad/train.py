@@ -612,7 +612,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     try:
         trainer, history = train(cfg, progress=True)
-    except youla.ResumeMismatch as exc:
+    except youla.CheckpointError as exc:   # another config's, or not a checkpoint
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if trainer.rank == 0:

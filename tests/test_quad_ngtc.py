@@ -228,6 +228,11 @@ def test_training_keeps_the_best_validated_checkpoint_and_it_certifies_and_resum
     assert len(err) == 1 and err[0].startswith("error:") and "(dataset 4 → 6)" in err[0], err
     assert (tmp_path / "run" / "latest.pt").read_bytes() == latest
     path.write_text(json.dumps(cfg))
+    (tmp_path / "run" / "latest.pt").write_bytes(latest[: len(latest) // 3])   # damaged: one line, exit 2 too
+    assert train_main(["--config", str(path), "--iterations", "6"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "latest.pt" in err[0], err
+    (tmp_path / "run" / "latest.pt").write_bytes(latest)
     assert train_main(["--config", str(path), "--iterations", "6"]) == 0
     assert torch.load(tmp_path / "run" / "latest.pt", weights_only=True)["iteration"] == 6
 

@@ -265,6 +265,44 @@ def test_trainer_refuses_to_resume_a_checkpoint_of_another_config_and_accepts_ru
     assert all(torch.equal(op.state_dict()[k], v) for k, v in saved.items())
 
 
+def test_trainer_refuses_an_unreadable_checkpoint_in_one_line_without_loading_anything(tmp_path):
+    """A truncated latest.pt, a file of other bytes, a REN file (plain data, not a trainer checkpoint) and a pickle
+    that references code must each stop the resume with UnreadableCheckpoint (a CheckpointError, which quad.train
+    reports in one line), the code never run and the weights untouched."""
+    import pickle
+    torch.manual_seed(0)
+    op = youla.RENOperator(ren.LipschitzREN(2, 3, 4, 1, gamma=1.0, seed=0, dtype=torch.float64))
+
+    def loss(it, gen):
+        return sum(((p - 1) ** 2).sum() for p in op.parameters())
+
+    cfg = youla.TrainConfig(iterations=1, lr=1e-2, checkpoint_every=1, checkpoint_dir=str(tmp_path), progress=False)
+    youla.Trainer(op, loss, cfg).train()
+    good = (tmp_path / "latest.pt").read_bytes()
+    ren.save(op.ren, tmp_path / "ren.pt")
+    marker = tmp_path / "ran"
+
+    class Exploit:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    files = {"truncated": good[: len(good) // 2], "other bytes": b"not a checkpoint at all",
+             "a REN file": (tmp_path / "ren.pt").read_bytes(), "code": pickle.dumps({"model": Exploit()})}
+    for what, content in files.items():
+        (tmp_path / "latest.pt").write_bytes(content)
+        with torch.no_grad():
+            for p in op.parameters():
+                p.zero_()
+        with pytest.raises(youla.UnreadableCheckpoint) as err:
+            youla.Trainer(op, loss, cfg).resume()
+        assert isinstance(err.value, youla.CheckpointError) and "\n" not in str(err.value), what
+        assert "latest.pt" in str(err.value), what
+        assert all(not p.any() for p in op.parameters()), what
+    assert not marker.exists()
+    (tmp_path / "latest.pt").write_bytes(good)   # the same folder resumes once the file is a checkpoint again
+    assert youla.Trainer(op, loss, cfg).resume() and any(p.any() for p in op.parameters())
+
+
 def test_trained_pendulum_example_beats_base_and_stays_certified(tmp_path, capsys):
     from examples.youla_pendulum import evaluate, train
     from verify.certify import main as certify_main

@@ -9,10 +9,12 @@ from .interfaces import BaseController, Operator, Plant
 from .operators import FramedOperator, GroupAverageOperator, ParallelOperator, RENOperator, ZeroOperator
 from .robustness import SmallGainReport, small_gain_check
 from .simulate import Rollout, closed_loop_rollout, constant_plus_noise, gaussian_disturbance
-from .train import RUN_CONTROL_FIELDS, ResumeMismatch, TrainConfig, Trainer, check_resume, config_changes
+from .train import (RUN_CONTROL_FIELDS, CheckpointError, ResumeMismatch, TrainConfig, Trainer, UnreadableCheckpoint,
+                    check_resume, config_changes)
 
 __all__ = ["YoulaController", "DeployedController", "StagedDeployedController", "ControllerState", "Plant", "BaseController", "Operator",
            "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "closed_loop_rollout", "Rollout",
-           "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "ResumeMismatch", "RUN_CONTROL_FIELDS",
+           "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch", "UnreadableCheckpoint",
+           "RUN_CONTROL_FIELDS",
            "config_changes", "check_resume", "small_gain_check",
            "SmallGainReport", "plants"]

@@ -13,7 +13,8 @@ from typing import Callable, Optional
 import torch
 from torch import nn
 
-__all__ = ["TrainConfig", "Trainer", "ResumeMismatch", "RUN_CONTROL_FIELDS", "config_changes", "check_resume"]
+__all__ = ["TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch", "UnreadableCheckpoint", "RUN_CONTROL_FIELDS",
+           "config_changes", "check_resume"]
 
 # Config fields a resumed run may change: they say how long, how verbosely, where and on how many threads it runs,
 # not what it trains.
@@ -21,8 +22,35 @@ RUN_CONTROL_FIELDS = frozenset({"iterations", "progress", "checkpoint_dir", "che
                                 "threads", "teacher_cache"})
 
 
-class ResumeMismatch(ValueError):
+class CheckpointError(ValueError):
+    """The checkpoint a run would resume cannot be resumed (one line: why)."""
+
+
+class ResumeMismatch(CheckpointError):
     """A checkpoint was made with another config than the run that would resume it (one line, the fields)."""
+
+
+class UnreadableCheckpoint(CheckpointError):
+    """The file a run would resume is not a trainer checkpoint: truncated, corrupt, foreign, or refused because its
+    pickle references code (nothing from it is executed)."""
+
+
+_CHECKPOINT_KEYS = ("model", "optimizer", "scheduler", "history", "iteration", "rng")
+
+
+def _read_checkpoint(path: Path) -> dict:
+    # ren.io's reader: weights_only, and one line for every way a file can fail to be plain data
+    from ren.errors import RENFileError
+    from ren.io import load_payload
+    try:
+        ck = load_payload(path)
+    except RENFileError as exc:
+        raise UnreadableCheckpoint(f"{exc}; delete it or train into a fresh checkpoint_dir") from None
+    missing = [k for k in _CHECKPOINT_KEYS if k not in ck]
+    if missing:
+        raise UnreadableCheckpoint(f"{path}: not a trainer checkpoint (no {', '.join(missing)}); delete it or train "
+                                   "into a fresh checkpoint_dir")
+    return ck
 
 
 def _plain(value):
@@ -62,7 +90,8 @@ def config_changes(recorded: dict, current: dict, defaults: Optional[dict] = Non
 
 def check_resume(checkpoint: Path, train_config: dict, metadata_config: Optional[dict] = None,
                  metadata_defaults: Optional[dict] = None) -> bool:
-    """Whether ``checkpoint`` exists to be resumed; :class:`ResumeMismatch` if it was made with another config.
+    """Whether ``checkpoint`` exists to be resumed; :class:`ResumeMismatch` if it was made with another config,
+    :class:`UnreadableCheckpoint` if it is not a trainer checkpoint.
 
     ``train_config`` is the :class:`TrainConfig` as a dict, ``metadata_config`` the caller's own config (the
     ``"config"`` entry of the trainer's metadata, e.g. a quad.train or quad.distill config) with its class defaults.
@@ -72,7 +101,7 @@ def check_resume(checkpoint: Path, train_config: dict, metadata_config: Optional
     checkpoint = Path(checkpoint)
     if not checkpoint.exists():
         return False
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    ck = _read_checkpoint(checkpoint)
     changes = config_changes(ck.get("config", {}), train_config, asdict(TrainConfig()))
     if metadata_config is not None:
         changes += config_changes(ck.get("metadata", {}).get("config", {}), metadata_config, metadata_defaults)
@@ -174,7 +203,7 @@ class Trainer:
         if path is None or not check_resume(path, asdict(self.cfg), self.metadata.get("config"),
                                             self.config_defaults):
             return False
-        ck = torch.load(path, map_location="cpu", weights_only=True)
+        ck = _read_checkpoint(path)
         self.module.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
