@@ -63,8 +63,8 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
     steps = int(round(seconds / P.dt))
     g = np.random.default_rng(seed)
     out = {}
-    for name in controllers:
-        ctl = make_controller(name, P)
+    built = {name: make_controller(name, P) for name in controllers}   # an unusable one fails before any flight
+    for name, ctl in built.items():
         dists = []
         gg = np.random.default_rng(seed)
         for _ in range(pairs):
@@ -930,7 +930,7 @@ def main(argv=None) -> int:
         return 0
     try:
         res = closed_loop_contraction(tuple(a for a in args.controllers.split(",") if a), pairs=args.pairs)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, RENError) as exc:   # unknown controller, unusable checkpoint
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out.write_text(json.dumps(res, indent=2))

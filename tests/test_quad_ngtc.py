@@ -614,6 +614,18 @@ def test_experiments_refuse_an_unwritable_out_path_with_one_line_before_any_work
     assert len(err) == 3 and all(line.startswith("error: cannot write --out") for line in err)
 
 
+@pytest.mark.parametrize("cmd", ["contraction", "eights", "mirror", "neighbours"])
+def test_experiments_over_controllers_refuse_a_missing_or_damaged_checkpoint_with_one_line(tmp_path, capsys, cmd):
+    from quad.experiments import main as experiments_main
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes((ROOT / "models" / "ngtc.pt").read_bytes()[:2000])
+    for spec in (f"dfbc,ngtc:{tmp_path / 'none.pt'}", f"dfbc,ngtc:{damaged}"):
+        assert experiments_main([cmd, "--controllers", spec, "--out", str(tmp_path / "x.json")]) == 2, spec
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error:") for line in err), err
+    assert not (tmp_path / "x.json").exists()
+
+
 def test_a_q_saved_by_nmpc_fit_loads_with_its_wiring_starts_a_distillation_where_it_was_and_certifies(tmp_path):
     # the saved file is the curriculum's hand-over: a config's init_from must get back the same a_Q, not the
     # plain wiring of a symmetric Q or another output scale
