@@ -168,11 +168,22 @@ def chain_configs(out: Path, steps: Sequence[Step] = STEPS, root: Optional[Path]
 
 
 def _record(out: Path) -> dict:
+    """The chain's record, or an empty one where there is none yet. A record that exists but cannot be read is
+    refused (:class:`ChainError`): without it the stale-product check could not tell whose products are there."""
     path = out / "chain.json"
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
+    if not path.exists():
         return {"steps": {}}
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ChainError(f"{path}: unreadable record ({type(exc).__name__}); restore it, or move {out} aside to start "
+                         "the chain afresh") from None
+    if not (isinstance(record, dict) and isinstance(record.get("steps", {}), dict)
+            and all(isinstance(e, dict) for e in record.get("steps", {}).values())):
+        raise ChainError(f"{path}: not a chain record (expected {{\"steps\": {{STEP: {{...}}}}}}); restore it, or "
+                         f"move {out} aside to start the chain afresh")
+    record.setdefault("steps", {})
+    return record
 
 
 def _save_record(out: Path, record: dict):
