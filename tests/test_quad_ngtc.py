@@ -68,8 +68,9 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
     cfg.write_text(json.dumps({"iterations": 2, "batch": 2, "horizon": 5, "dataset": 2,
                                "checkpoint_dir": str(tmp_path / "ck"), "checkpoint_every": 1}))
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
-                           "29533", "-m", "quad.train", "--config", str(cfg)], capture_output=True, text=True, env=env,
+    # --standalone: a free rendezvous port, so two suites on one machine (CI beside a local run) do not collide
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "quad.train", "--config", str(cfg)], capture_output=True, text=True, env=env,
                           cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     ck = tmp_path / "ck" / "latest.pt"
