@@ -188,21 +188,21 @@ def test_a_damaged_record_is_refused_before_any_step_runs_not_taken_as_empty(tmp
     # an unreadable chain.json taken as "no record" would skip the stale-product check for every product there
     out, order = tmp_path / "c", tmp_path / "order.jsonl"
     monkeypatch.setenv("CHAIN_ORDER", str(order))
-    python = _fake_python(tmp_path)
-    quiet = dict(python=python, say=lambda *_: None)
+    first = STEPS[:2]                                           # the record check does not depend on the length
+    quiet = dict(python=_fake_python(tmp_path), say=lambda *_: None, steps=first)
     run_chain(out, workers=2, **quiet)
     good = (out / "chain.json").read_text()
-    (out / "models" / STEPS[-1].product).unlink()               # one step left to run on resume
-    for damaged in (good[: len(good) // 2], "[1, 2]", '{"steps": []}', '{"steps": {"J": 3}}'):
+    (out / "models" / first[-1].product).unlink()               # one step left to run on resume
+    for damaged in (good[: len(good) // 2], "[1, 2]", '{"steps": []}', '{"steps": {"%s": 3}}' % first[0].name):
         (out / "chain.json").write_text(damaged)
         order.write_text("")
         with pytest.raises(ChainError, match="chain.json: (unreadable record|not a chain record)"):
             run_chain(out, workers=1, **quiet)
         assert order.read_text() == "", damaged                 # refused before any step ran
-    assert chain.main(["--out", str(out)]) == 2
+    assert chain.main(["--out", str(out)]) == 2                 # the command: one line, before any step
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and "chain.json" in err[0], err
     (out / "chain.json").write_text(good)                       # restored: the missing step alone runs
     order.write_text("")
     run_chain(out, workers=1, **quiet)
-    assert [json.loads(line)["step"] for line in order.read_text().splitlines()] == [STEPS[-1].name]
+    assert [json.loads(line)["step"] for line in order.read_text().splitlines()] == [first[-1].name]
