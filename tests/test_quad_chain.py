@@ -155,12 +155,13 @@ def test_a_product_made_by_another_step_or_by_another_config_is_refused_on_resum
     python = _fake_python(tmp_path)
     root = tmp_path / "repo"
     (root / "configs").mkdir(parents=True)
-    for step in STEPS:
+    steps = STEPS[:3]   # stage1 → apg → L1: what the checks need (a product handed on, a config read), 4× faster
+    for step in steps:
         (root / step.config).write_text((REPO / step.config).read_text())
     quiet = dict(python=python, say=lambda *_: None, root=root)
-    run_chain(out, workers=2, **quiet)
-    last = STEPS[-1]
-    later = list(STEPS[:-1]) + [dataclasses.replace(last, product="moved.pt"),
+    run_chain(out, workers=2, steps=steps, **quiet)
+    last = steps[-1]
+    later = list(steps[:-1]) + [dataclasses.replace(last, product="moved.pt"),
                                 chain.Step("next", last.config, last.product)]
     order.write_text("")
     with pytest.raises(ChainError, match=f"made by step {last.name}, and step next now names"):
@@ -171,16 +172,16 @@ def test_a_product_made_by_another_step_or_by_another_config_is_refused_on_resum
     raw["lr"] = raw["lr"] * 2
     (root / last.config).write_text(json.dumps(raw))
     with pytest.raises(ChainError, match=f"step {last.name}'s config .* changed"):
-        run_chain(out, workers=1, **quiet)
+        run_chain(out, workers=1, steps=steps, **quiet)
     assert order.read_text() == ""
-    run_chain(tmp_path / "elsewhere", workers=2, **quiet)       # a fresh folder runs every step with the new config
-    assert len(order.read_text().splitlines()) == len(STEPS)
+    run_chain(tmp_path / "elsewhere", workers=2, steps=steps, **quiet)   # a fresh folder runs every step anew
+    assert len(order.read_text().splitlines()) == len(steps)
     order.write_text("")
 
     (out / "models" / last.product).unlink()                    # moved aside: that step alone runs again
-    run_chain(out, workers=1, **quiet)
+    run_chain(out, workers=1, steps=steps, **quiet)
     assert [json.loads(line)["step"] for line in order.read_text().splitlines()] == [last.name]
-    run_chain(out, workers=1, **quiet)                          # and its new product is accepted as done
+    run_chain(out, workers=1, steps=steps, **quiet)             # and its new product is accepted as done
     assert len(order.read_text().splitlines()) == 1
 
 
