@@ -319,6 +319,7 @@ def test_a_batch_without_gradient_steps_through_generated_c_as_the_torch_step_wo
     constant external force and torque — the answer is torch's to rounding. With a gradient asked for, or
     ``use_generated_c`` off, the step stays in torch; a pickled model rebuilds its functions."""
     import pickle
+    first = (drag, lag) not in _MODELS
     model = _MODELS.setdefault((drag, lag), QuadDynamics(P, drag=drag, motor_lag=lag))   # builds its C once
     g = torch.Generator().manual_seed(seed)
     x = hover_state(P, batch=batch) + spread * torch.randn(batch, 17, generator=g, dtype=torch.float64)
@@ -339,9 +340,10 @@ def test_a_batch_without_gradient_steps_through_generated_c_as_the_torch_step_wo
     assert not model._batched_c_applies(xg, u, force, (0.0, 0.0, 0.0))
     model.step(xg, u).sum().backward()
     assert xg.grad is not None and torch.isfinite(xg.grad).all()
-    again = pickle.loads(pickle.dumps(model))
-    with torch.no_grad():
-        assert torch.equal(again.step(x, u), model.step(x, u))
+    if first:   # a copy rebuilds its C from the cache (~1 s): once per model kind, not per example
+        again = pickle.loads(pickle.dumps(model))
+        with torch.no_grad():
+            assert torch.equal(again.step(x, u), model.step(x, u))
 
 
 @settings(max_examples=25, deadline=None)
