@@ -263,8 +263,12 @@ def _main(argv=None) -> int:
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    from ._paths import check_writable
+    try:   # before the flights: a long run must not end in an unwritable path
+        out = check_writable(args.out)
+    except OSError as exc:
+        print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     if "nmpc" in ctrls:  # build (and cache) the compiled NMPC once, before workers start
         from .nmpc import NMPC
         NMPC()

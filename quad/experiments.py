@@ -32,6 +32,7 @@ import numpy as np
 from ren.errors import RENError
 from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_envelope, pareto_front, scenario_epsilon
 
+from ._paths import check_writable
 from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
@@ -629,13 +630,13 @@ def nmpc_fit(model: str = "models/ngtc.pt", config: str = "models/ngtc_config.js
     from .dynamics import QuadDynamics
     from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
     from .params import QuadParams
-    from .train import _draw_references, _reference_tensor, beyond_rotor_limit, warm_start
+    from .train import _draw_references, _reference_tensor, beyond_rotor_limit, read_config, warm_start
     from .trajectories import TRAJECTORIES
     from dataclasses import replace
     params = QuadParams()
     torch.manual_seed(seed)
     q0, meta = load_q(model)   # before the config, whose check loads every teacher
-    cfg = load_distill_config(json.loads(Path(config).read_text()), config)
+    cfg = load_distill_config(read_config(config), config)
     scale, _, symmetric = checkpoint_wiring(meta)
     cfg = replace(cfg, init_from=model, gamma=float(q0.gamma), output_scale=scale, symmetric=symmetric)
     trajs = _draw_references(cfg.train_config(), params, cfg.references, offset=0)
@@ -740,13 +741,13 @@ def training_fit(config: str, teacher: str, models, window_s: float = FIT_WINDOW
     from .distill import NMPC_TEACHER, _controller, fly as fly_batch, fly_nmpc, load_distill_config
     from .dynamics import QuadDynamics
     from .params import QuadParams
-    from .train import _draw_references, _reference_tensor, beyond_rotor_limit
+    from .train import _draw_references, _reference_tensor, beyond_rotor_limit, read_config
     from .trajectories import TRAJECTORIES
     models = list(models)
     if not models:
         raise ValueError("training-fit needs at least one model")
     params = QuadParams()
-    cfg = load_distill_config(json.loads(Path(config).read_text()), config)
+    cfg = load_distill_config(read_config(config), config)
     drawn = _draw_references(cfg.train_config(), params, cfg.references, offset=0)
     trajs = [t for t, h in zip(drawn, beyond_rotor_limit(drawn, params)) if h]
     if not trajs:
@@ -863,16 +864,8 @@ def main(argv=None) -> int:
     if args.cmd in ("feedforward-bound", "nmpc-fit") and not 0 <= args.iterations <= 10_000:
         print("error: --iterations must be in [0, 10000]", file=sys.stderr)
         return 2
-    out = Path(args.out)
     try:  # before the work: a long run must not end in an unwritable path
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if out.is_dir():
-            raise OSError("not a writable file path")
-        existed = out.exists()
-        with out.open("a"):  # a real probe: os.access says yes to root on read-only or virtual file systems
-            pass
-        if not existed:
-            out.unlink()
+        out = check_writable(args.out)
     except OSError as exc:
         print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -226,11 +226,15 @@ def main(argv=None) -> int:
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    from ._paths import check_writable
+    try:   # before the flights
+        out = check_writable(args.out)
+    except OSError as exc:
+        print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     report = select(args.candidates, args.incumbent, args.margin, args.z, args.workers, not args.no_checks,
                     progress=not args.quiet, say=say)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1))
     md = markdown(report)
     out.with_suffix(".md").write_text(md)

@@ -528,7 +528,7 @@ def read_config(path: str) -> dict:
     """The JSON object in ``path``; ValueError with one line for a file that is missing, not JSON or not an object."""
     try:
         raw = json.loads(Path(path).read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError) as exc:   # missing, not JSON, not text (UnicodeDecodeError)
         raise ValueError(f"cannot read config {path}: {exc}") from None
     if not isinstance(raw, dict):
         raise ValueError(f"config {path} must be a JSON object")

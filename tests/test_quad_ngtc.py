@@ -84,14 +84,17 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
 
 @pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json",
                                   '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"infeasible_loss_scale": -1}', '{"gamma": 0}', '{"output_scale": -1}', '{"gamma": NaN}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}', '{"eight_heading": "north"}', '{"infeasible_max_speed": 2}', '{"infeasible_max_speed": Infinity}',
-                                  '{"duration": 0.5}', '{"duration": NaN}', '{"duration": 1.0, "horizon": 150}'])
+                                  '{"duration": 0.5}', '{"duration": NaN}', '{"duration": 1.0, "horizon": 150}',
+                                  "binary"])
 def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     from quad.train import main as train_main
     cfg = tmp_path / "cfg.json"
-    cfg.write_text(text)
+    cfg.write_text(text) if text != "binary" else cfg.write_bytes(b"PK\x03\x04\x80\xff\xfe binary")
     assert train_main(["--config", str(cfg)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:")
+    if text in ("binary", "not json"):   # a file that is not a JSON text: the line names it
+        assert str(cfg) in err[0], err
 
 
 def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_path, monkeypatch):

@@ -97,6 +97,19 @@ def test_ngtc_with_a_path_flies_that_checkpoint_beside_the_shipped_one(tmp_path)
     assert rmse[f"ngtc:{other}"] == json.loads(out.read_text())["runs"][0]["rmse"] != rmse["ngtc"]
 
 
+def test_evaluate_refuses_an_unwritable_out_path_with_one_line_before_any_flight(tmp_path, capsys, monkeypatch):
+    import quad.evaluate as ev
+    flown = []
+    monkeypatch.setattr(ev, "evaluate", lambda *a, **k: flown.append(a) or [])
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    for out in (blocker / "sub" / "x.json", tmp_path, "/proc/ngtc-evaluate.json"):
+        assert evaluate_main(["--controllers", "dfbc", "--trajectories", "hor_loop", "--out", str(out)]) == 2, out
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: cannot write --out") for line in err), err
+    assert not flown
+
+
 @pytest.mark.parametrize("args", [["--controllers", "pid"], ["--trajectories", "spiral"], ["--mismatch", "wind"],
                                   ["--workers", "0"], ["--controllers", "dfbc:models/ngtc.pt"],
                                   ["--controllers", "ngtc:"], ["--controllers", "ngtc:no/such.pt"],

@@ -110,6 +110,18 @@ def test_bad_input_gets_one_line_and_exit_2(args, capsys, tmp_path):
     assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "x.json").exists()
 
 
+def test_an_unwritable_out_path_is_refused_with_one_line_before_any_flight(capsys, tmp_path, monkeypatch):
+    flown = []
+    monkeypatch.setattr(sel, "held_out", lambda *a, **k: flown.append(a) or {})
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    for out in (blocker / "sub" / "x.json", tmp_path, "/proc/ngtc-selection.json"):
+        assert sel.main([SHIPPED, "--out", str(out)]) == 2, out
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: cannot write --out") for line in err), err
+    assert not flown
+
+
 def test_the_selection_draw_is_the_distillation_recipes_and_table3_is_the_makefiles():
     from quad.distill import load_distill_config
     cfg = load_distill_config(json.loads((ROOT / "configs/ngtc_distill_V.json").read_text()), "V").train_config()
