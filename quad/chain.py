@@ -311,7 +311,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m quad.chain", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/chain", help="folder for configs, runs, logs and products (default runs/chain)")
     ap.add_argument("--workers", type=int, default=2, help="steps run at once, one core each (default 2)")
-    ap.add_argument("--dry-run", action="store_true", help="write and list the rewritten configs, run nothing")
+    ap.add_argument("--dry-run", action="store_true",
+                    help="list each step's rewritten reads and product; run and write nothing")
     args = ap.parse_args(argv)
     if args.workers < 1:
         print("error: --workers must be ≥ 1", file=sys.stderr)
