@@ -26,6 +26,8 @@ import numpy as np
 
 from ren.errors import RENFileError
 
+from ._paths import check_writable
+
 __all__ = ["run_one", "fly", "evaluate", "main", "CRASH_ERROR_M"]
 
 CRASH_ERROR_M = 5.0
@@ -263,11 +265,10 @@ def _main(argv=None) -> int:
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from ._paths import check_writable
     try:   # before the flights: a long run must not end in an unwritable path
         out = check_writable(args.out)
     except OSError as exc:
-        print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     if "nmpc" in ctrls:  # build (and cache) the compiled NMPC once, before workers start
         from .nmpc import NMPC

@@ -62,7 +62,6 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
     P = QuadParams()
     traj = TRAJECTORIES["hor_loop"]
     steps = int(round(seconds / P.dt))
-    g = np.random.default_rng(seed)
     out = {}
     built = {name: make_controller(name, P) for name in controllers}   # an unusable one fails before any flight
     for name, ctl in built.items():
@@ -867,7 +866,7 @@ def main(argv=None) -> int:
     try:  # before the work: a long run must not end in an unwritable path
         out = check_writable(args.out)
     except OSError as exc:
-        print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     if getattr(args, "save_dir", None) is not None:
         try:

@@ -44,6 +44,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ._paths import check_writable
+
 __all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "held_out", "paired_gain",
            "select", "main"]
 
@@ -226,11 +228,10 @@ def main(argv=None) -> int:
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from ._paths import check_writable
     try:   # before the flights
         out = check_writable(args.out)
     except OSError as exc:
-        print(f"error: cannot write --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     report = select(args.candidates, args.incumbent, args.margin, args.z, args.workers, not args.no_checks,

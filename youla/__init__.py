@@ -14,7 +14,6 @@ from .train import (RUN_CONTROL_FIELDS, CheckpointError, ResumeMismatch, TrainCo
 
 __all__ = ["YoulaController", "DeployedController", "StagedDeployedController", "ControllerState", "Plant", "BaseController", "Operator",
            "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "closed_loop_rollout", "Rollout",
-           "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch", "UnreadableCheckpoint",
-           "RUN_CONTROL_FIELDS",
-           "config_changes", "check_resume", "small_gain_check",
+           "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch",
+           "UnreadableCheckpoint", "RUN_CONTROL_FIELDS", "config_changes", "check_resume", "small_gain_check",
            "SmallGainReport", "plants"]

@@ -98,9 +98,14 @@ def check_resume(checkpoint: Path, train_config: dict, metadata_config: Optional
     Only :data:`RUN_CONTROL_FIELDS` may differ: a run resumed under another step size, dataset or teacher would
     continue one optimisation with another's state and be reported as the new config's result.
     """
+    return _checked_checkpoint(checkpoint, train_config, metadata_config, metadata_defaults) is not None
+
+
+def _checked_checkpoint(checkpoint, train_config, metadata_config=None, metadata_defaults=None) -> Optional[dict]:
+    # check_resume's work, returning what it read: the trainer loads the checkpoint it checked, once
     checkpoint = Path(checkpoint)
     if not checkpoint.exists():
-        return False
+        return None
     ck = _read_checkpoint(checkpoint)
     changes = config_changes(ck.get("config", {}), train_config, asdict(TrainConfig()))
     if metadata_config is not None:
@@ -109,7 +114,7 @@ def check_resume(checkpoint: Path, train_config: dict, metadata_config: Optional
     if changes:
         raise ResumeMismatch(f"{checkpoint} was made with another config ({'; '.join(changes)}); resume it with its "
                              "own config or train into a fresh checkpoint_dir")
-    return True
+    return ck
 
 
 @dataclass
@@ -197,13 +202,14 @@ class Trainer:
         return path
 
     def resume(self) -> bool:
-        """Load ``latest.pt`` if there is one (:func:`check_resume` first: :class:`ResumeMismatch` if it was made
-        with another config than this trainer's, outside :data:`RUN_CONTROL_FIELDS`)."""
+        """Load ``latest.pt`` if there is one, checked as :func:`check_resume` checks it (:class:`ResumeMismatch` if
+        it was made with another config than this trainer's, outside :data:`RUN_CONTROL_FIELDS`;
+        :class:`UnreadableCheckpoint` if it is not a trainer checkpoint) and read once."""
         path = self._path()
-        if path is None or not check_resume(path, asdict(self.cfg), self.metadata.get("config"),
-                                            self.config_defaults):
+        ck = None if path is None else _checked_checkpoint(path, asdict(self.cfg), self.metadata.get("config"),
+                                                           self.config_defaults)
+        if ck is None:
             return False
-        ck = _read_checkpoint(path)
         self.module.load_state_dict(ck["model"])
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
