@@ -29,7 +29,7 @@ import numpy as np
 from .psd import PDResult, gamma_k, verify_pd
 
 __all__ = ["LMI", "ExplicitMatrices", "as_matrices", "well_posedness_lmi", "contraction_lmi",
-           "qsr_lmi", "lipschitz_lmi", "check_certificate", "CertificateCheck"]
+           "qsr_lmi", "lipschitz_lmi", "check_certificate", "CertificateCheck", "RateCheck", "sharpest_rate"]
 
 _NAMES = ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22")
 
@@ -228,3 +228,92 @@ def check_certificate(model, P, lam, alpha_bar: float = 1.0, gamma=None, Q=None,
     elif Q is not None:
         sup = qsr_lmi(M, P, lam, Q, S, R, alpha_bar).verify()
     return CertificateCheck(Pres, lam_ok, wp, con, sup)
+
+
+@dataclass
+class RateCheck:
+    """The sharpest contraction rate one fixed certificate (P, Λ) proves, and its verified LMI.
+
+    ``alpha_bar`` ≤ ``prescribed``; ``check`` is the contraction LMI at ``alpha_bar``, verified with the
+    same rounding bound as every other check, so ``alpha_bar`` is a proven rate, not a float estimate.
+    """
+
+    alpha_bar: float
+    prescribed: float
+    check: PDResult
+
+    @property
+    def sharpened(self) -> bool:
+        return self.alpha_bar < self.prescribed
+
+
+def sharpest_rate(model, P, lam, alpha_bar: float = 1.0, *, decimals: int = 4,
+                  min_relative_margin: float = 0.0) -> RateCheck:
+    """Lower the rate ᾱ of a verified contraction certificate (P, Λ) as far as that certificate allows.
+
+    With P and Λ fixed the contraction LMI depends on ᾱ only through its top-left block:
+    H(a) = H(ᾱ) − (ᾱ² − a²)·blkdiag(P, 0). So H(a) ≻ 0 exactly when ᾱ² − a² < ρ, with ρ the smallest
+    eigenvalue of the pencil (S, P) and S the Schur complement of H(ᾱ) onto the state block. A REN built
+    with ᾱ = 1 (non-expansive in name) is therefore contracting with a rate below 1 whenever its LMI holds
+    strictly — which is what its certificate proves and what a user needs for a decay bound
+    |Δx_t| ≤ √cond(P)·aᵗ·|Δx_0|. The candidate a (ρ backed off by 0.01 %, rounded up to ``decimals``) is
+    re-verified rigorously; if that fails, ρ is backed off further (0.1 %, 1 %, 10 %, 50 %), and at worst
+    ᾱ itself is returned with its own check.
+
+    Parameters
+    ----------
+    model : ren.Explicit, mapping of arrays or ExplicitMatrices
+    P : (n, n) array, lam : (q,) array
+        The certificate (metric and multiplier), e.g. from ``ren_model.certificate()``.
+    alpha_bar : float
+        The rate at which (P, Λ) is known to verify.
+    decimals : int
+        The returned rate is rounded up to this many decimals (a rate is reported, not a float's last bits).
+    min_relative_margin : float
+        Accept a sharper rate only where its LMI keeps this relative margin λ_min/‖H‖ (``verify.certify
+        --margin``); the default 0 accepts any verified margin.
+
+    Returns
+    -------
+    RateCheck
+
+    Examples
+    --------
+    >>> import ren
+    >>> from contraction.lmi import as_matrices, sharpest_rate
+    >>> model = ren.ContractingREN(2, 4, 8, 1, seed=0)          # built with ᾱ = 1
+    >>> cert = model.certificate()
+    >>> r = sharpest_rate(as_matrices(model.explicit()), cert.P, cert.multiplier, cert.alpha_bar)
+    >>> r.check.verified and r.alpha_bar < 1.0
+    True
+    """
+    M = as_matrices(model)
+    P = np.asarray(P, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    prescribed = float(alpha_bar)
+    at_prescribed = contraction_lmi(M, P, lam, prescribed)
+    base = at_prescribed.verify()
+    n = M.n
+    if n == 0 or not base.verified:
+        return RateCheck(prescribed, prescribed, base)
+    import scipy.linalg as sla
+    H = at_prescribed.matrix
+    try:
+        H22 = sla.cho_factor(H[n:, n:]) if H.shape[0] > n else None
+        S = H[:n, :n] - (H[:n, n:] @ sla.cho_solve(H22, H[n:, :n]) if H22 is not None else 0.0)
+        rho = float(sla.eigh(_sym(S), _sym(P), eigvals_only=True)[0])
+    except (np.linalg.LinAlgError, ValueError):
+        return RateCheck(prescribed, prescribed, base)
+    if not np.isfinite(rho) or rho <= 0:
+        return RateCheck(prescribed, prescribed, base)
+    scale = 10.0 ** decimals
+    # back off from the exact limit only as far as rounding (and the required margin) demands
+    for backoff in (1e-4, 1e-3, 1e-2, 0.1, 0.5):
+        candidate = float(np.sqrt(max(prescribed ** 2 - (1.0 - backoff) * rho, 0.0)))
+        a = min(prescribed, float(np.ceil(candidate * scale) / scale))
+        if a >= prescribed:
+            break
+        chk = contraction_lmi(M, P, lam, a).verify()
+        if chk.verified and chk.margin >= min_relative_margin:
+            return RateCheck(a, prescribed, chk)
+    return RateCheck(prescribed, prescribed, base)

@@ -43,7 +43,14 @@ def test_each_ren_type_is_certified(tmp_path, capsys, make):
     assert code == 0, err
     rep = json.loads((tmp_path / "r.json").read_text())
     assert rep["verdict"] == "certified" and rep["contracting"] is True
-    assert rep["contraction_rate"] == model.alpha_bar
+    # the rate is the sharpest the file's own (P, Λ) proves: at most the prescribed ᾱ, with β from that P
+    closed = rep["checks"][0]["sharpest_rate"]
+    assert closed["prescribed"] == model.alpha_bar and rep["contraction_rate"] == closed["alpha_bar"] <= model.alpha_bar
+    assert closed["contraction"]["verified"] and closed["contraction"]["lambda_min"] > closed["contraction"]["tau"]
+    P = model.certificate().P
+    ev = np.linalg.eigvalsh(P)
+    assert rep["certified_bound"]["beta"] == pytest.approx(np.sqrt(ev[-1] / ev[0]), rel=1e-12)
+    assert rep["certified_bound"]["alpha"] == rep["contraction_rate"]
     assert rep["lipschitz_bound"] == (2.0 if model.kind == "lipschitz" else None)
     assert rep["margin"]["contraction_lambda_min"] > rep["margin"]["rounding_bound"] > 0
     assert rep["sizes"] == {"input_dim": model.input_dim, "state_dim": model.state_dim,
@@ -62,6 +69,13 @@ def test_sdp_and_empirical_sections(tmp_path, capsys):
     emp = rep["empirical"]
     assert set(emp) >= {"alpha", "beta", "pairs", "confidence"} and emp["pairs"] == 200
     assert emp["alpha"] <= rep["contraction_rate"] + 1e-9 and emp["contradictions"] == []
+    # the reported bound is one certificate's (α, β) — the one with the lowest rate —, never a rate
+    # from one certificate with the β of another (the empirical contradiction test uses this pair)
+    rates = [c["sharpest_rate"] for c in rep["checks"] if "sharpest_rate" in c]
+    assert len(rates) == 2 and rates[1]["alpha_bar"] < rates[0]["alpha_bar"] < 1.0  # SDP beats the closed form here
+    best = min(rates, key=lambda r: r["alpha_bar"])
+    assert rep["certified_bound"]["alpha"] == best["alpha_bar"] == rep["contraction_rate"]
+    assert rep["certified_bound"]["beta"] == best["beta"] == emp["beta"] != rates[0]["beta"]
     assert rep["lipschitz_bound"] <= 2.0  # the SDP may only tighten the prescribed γ
     assert any(c["check"].startswith("SDP") for c in rep["checks"])
 

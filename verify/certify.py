@@ -41,7 +41,7 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
             solver: Optional[str] = None, pairs: int = 1000, horizon: int = 100, seed: int = 0,
             best_rate: bool = True) -> dict:
     """Run the checks and return the report dictionary (see the module docstring for the verdict)."""
-    from contraction.lmi import as_matrices, check_certificate
+    from contraction.lmi import as_matrices, check_certificate, sharpest_rate
     from .loading import load_model, sha256_of
     t_start = time.perf_counter()
     timings = {}
@@ -58,7 +58,16 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
     acyclic = bool(np.all(np.triu(D11) == 0))
     report["acyclic_equilibrium"] = acyclic
     cert_alpha, cert_gamma, contraction_ok = None, None, False
-    margin_info, solver_used, closed_P = None, "closed form (no solver)", None
+    margin_info, solver_used = None, "closed form (no solver)"
+    # the certificate behind the reported rate: its P and ᾱ together make the decay bound
+    # |Δx_t| ≤ √cond(P)·ᾱᵗ·|Δx_0|, so they must never come from two different certificates
+    bound_P = None
+
+    def sharpen(P, lam, alpha):
+        t0 = time.perf_counter()
+        r = sharpest_rate(M, P, lam, alpha, min_relative_margin=margin)
+        timings["sharpest_rate_s"] = timings.get("sharpest_rate_s", 0.0) + time.perf_counter() - t0
+        return r
 
     # 1. the model's own certificate, rebuilt in closed form
     if loaded.ren_model is not None:
@@ -82,10 +91,12 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
             entry["qsr"] = _pd(chk.supply)
         report["checks"].append(entry)
         if chk.contraction.verified and chk.P_positive.verified and chk.multiplier_positive and rel_ok:
-            contraction_ok, cert_alpha = True, cert.alpha_bar
+            rate = sharpen(cert.P, cert.multiplier, cert.alpha_bar)
+            entry["sharpest_rate"] = _rate_entry(rate, cert.P)
+            contraction_ok, cert_alpha = True, rate.alpha_bar
             margin_info = {"contraction_lambda_min": chk.contraction.lambda_min,
                            "contraction_relative": chk.contraction.margin, "rounding_bound": chk.contraction.tau}
-            closed_P = cert.P
+            bound_P = cert.P
             if cert.gamma is not None and chk.supply.verified:
                 cert_gamma = cert.gamma
                 margin_info["lipschitz_lambda_min"] = chk.supply.lambda_min
@@ -110,13 +121,14 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         entry["verified"] = bool(ok)
         report["checks"].append(entry)
         if ok:
-            if not contraction_ok or res.alpha_bar < (cert_alpha or 2.0):
+            rate = sharpen(res.P, res.multiplier, res.alpha_bar)
+            entry["sharpest_rate"] = _rate_entry(rate, res.P)
+            if not contraction_ok or rate.alpha_bar < cert_alpha:
                 solver_used = res.solver
                 margin_info = {"contraction_lambda_min": res.check.contraction.lambda_min,
                                "contraction_relative": res.check.contraction.margin,
                                "rounding_bound": res.check.contraction.tau}
-                cert_alpha = res.alpha_bar if cert_alpha is None else min(cert_alpha, res.alpha_bar)
-                closed_P = res.P if closed_P is None else closed_P
+                cert_alpha, bound_P = rate.alpha_bar, res.P
             contraction_ok = True
         t0 = time.perf_counter()
         try:
@@ -129,7 +141,9 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         if lres.verified and lres.gamma is not None:
             cert_gamma = lres.gamma if cert_gamma is None else min(cert_gamma, lres.gamma)
             if not contraction_ok and lres.check.contraction.verified:
-                contraction_ok, cert_alpha = True, 1.0
+                rate = sharpen(lres.P, lres.multiplier, 1.0)
+                report["checks"][-1]["sharpest_rate"] = _rate_entry(rate, lres.P)
+                contraction_ok, cert_alpha, bound_P = True, rate.alpha_bar, lres.P
 
     # 3. empirical twin trajectories
     if empirical:
@@ -139,15 +153,12 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
             from contraction.empirical import empirical_contraction
             t0 = time.perf_counter()
             _, step = _explicit_step(loaded.matrices, loaded.activation)
-            beta = None
-            if closed_P is not None:
-                ev = np.linalg.eigvalsh(closed_P) if closed_P.size else np.ones(1)
-                beta = float(math.sqrt(ev[-1] / ev[0])) if closed_P.size else 1.0
+            beta = _sqrt_cond(bound_P) if contraction_ok and bound_P is not None else None
             if M.n == 0:
                 report["notes"].append("empirical test skipped: the model has no state")
             else:
                 er = empirical_contraction(step, M.n, M.m, pairs=pairs, horizon=horizon, seed=seed, beta=beta,
-                                           certificate_P=closed_P if contraction_ok else None,
+                                           certificate_P=bound_P if contraction_ok else None,
                                            certified_alpha=cert_alpha if contraction_ok else None)
                 timings["empirical_s"] = time.perf_counter() - t0
                 report["empirical"] = {"alpha": er.alpha, "beta": er.beta, "pairs": er.pairs, "horizon": er.horizon,
@@ -164,6 +175,10 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         "verdict": "certified" if contraction_ok else "not certified",
         "contracting": bool(contraction_ok),
         "contraction_rate": cert_alpha if contraction_ok else None,
+        "certified_bound": ({"beta": _sqrt_cond(bound_P), "alpha": cert_alpha,
+                             "statement": "|Δx_t| ≤ β·αᵗ·|Δx_0| for any two state trajectories driven by the same "
+                                          "input (β = √cond(P) of the certificate that proves α)"}
+                            if contraction_ok and bound_P is not None else None),
         "lipschitz_bound": cert_gamma if contraction_ok else None,
         "margin": margin_info,
         "solver": solver_used if contraction_ok else (report["checks"][-1].get("solver") if report["checks"] else None),
@@ -181,6 +196,19 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
 
 class _Unusable(Exception):
     pass
+
+
+def _rate_entry(rate, P) -> dict:
+    """The sharpened rate of one certificate, with the β = √cond(P) that goes with it."""
+    return {"alpha_bar": rate.alpha_bar, "prescribed": rate.prescribed, "beta": _sqrt_cond(P),
+            "contraction": _pd(rate.check)}
+
+
+def _sqrt_cond(P) -> float:
+    if P is None or P.size == 0:
+        return 1.0
+    ev = np.linalg.eigvalsh(0.5 * (P + P.T))
+    return float(math.sqrt(ev[-1] / ev[0]))
 
 
 def _fmt(x, spec=".4g"):
@@ -213,6 +241,10 @@ def render(report: dict) -> str:
                          + (f", γ = {_fmt(c['gamma'])}" if c.get("gamma") is not None else ""))
         elif "alpha_bar" in c:
             lines.append(f"        prescribed ᾱ = {c['alpha_bar']}" + (f", γ = {c['gamma']}" if "gamma" in c else ""))
+        sr = c.get("sharpest_rate")
+        if sr and sr["alpha_bar"] < sr["prescribed"]:
+            lines.append(f"        same (P, Λ) at ᾱ = {_fmt(sr['alpha_bar'], '.6g')} (from {_fmt(sr['prescribed'], '.6g')}): λ_min = {_fmt(sr['contraction']['lambda_min'])}, "
+                         f"τ = {_fmt(sr['contraction']['tau'])}, verified (the sharpest rate this certificate proves)")
     if "empirical" in report:
         e = report["empirical"]
         lines += ["", "  empirical (twin trajectories, same inputs)",
@@ -227,6 +259,10 @@ def render(report: dict) -> str:
               f"    contracting: {'yes' if report['contracting'] else 'not shown'}"
               f"; certified rate ᾱ = {_fmt(report['contraction_rate'])}"
               f"; Lipschitz bound γ = {_fmt(report['lipschitz_bound'])}"]
+    b = report.get("certified_bound")
+    if b:
+        lines.append(f"    decay bound: |Δx_t| ≤ {_fmt(b['beta'])}·{_fmt(b['alpha'])}ᵗ·|Δx_0| "
+                     f"for any two state trajectories under the same input")
     if m:
         lines.append(f"    margin: λ_min = {_fmt(m.get('contraction_lambda_min'))} "
                      f"(relative {_fmt(m.get('contraction_relative'))}), rounding bound {_fmt(m.get('rounding_bound'))}; "
