@@ -3,6 +3,8 @@
 1. Closed-form certificate check (rebuild P = Eᵀ𝒫⁻¹E, Λ; rigorous explicit LMIs).
 2. SDP contraction search (implicit form, solver chosen automatically).
 3. SDP minimum-γ search.
+4. The sharpest rate the closed-form certificate proves (``contraction.sharpest_rate``).
+5. The whole command a user runs, ``verify.certify`` on a saved file (load, hash, checks, rate).
 Peak memory is the process's max RSS after each part (ru_maxrss is monotone, so parts run in
 separate processes). Run: ``python benchmarks/bench_certify.py [--parts closed,sdp,gamma]``.
 """
@@ -21,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 def _part(name: str) -> dict:
     import torch
     import ren
-    from contraction.lmi import check_certificate
+    from contraction.lmi import check_certificate, sharpest_rate
     from contraction.sdp import search_contraction, search_lipschitz
     torch.set_num_threads(1)
     model = ren.LipschitzREN(96, 32, 256, 3, gamma=1.0, seed=0)
@@ -33,6 +35,21 @@ def _part(name: str) -> dict:
                                 gamma=cert.gamma)
         out = {"verified": chk.verified, "contraction_lambda_min": chk.contraction.lambda_min,
                "lipschitz_lambda_min": chk.supply.lambda_min, "target_s": 2.0}
+    elif name == "rate":
+        cert = model.certificate()
+        r = sharpest_rate(E, cert.P, cert.multiplier, cert.alpha_bar)
+        out = {"verified": r.check.verified, "alpha_bar": r.alpha_bar, "prescribed": r.prescribed,
+               "lambda_min": r.check.lambda_min, "tau": r.check.tau}
+    elif name == "command":
+        import tempfile
+        from verify.certify import certify
+        with tempfile.TemporaryDirectory() as d:
+            ren.save(model, Path(d) / "m.pt")
+            t0 = time.perf_counter()
+            rep = certify(str(Path(d) / "m.pt"))
+        out = {"verdict": rep["verdict"], "contraction_rate": rep["contraction_rate"],
+               "certified_bound": {k: rep["certified_bound"][k] for k in ("alpha", "beta")},
+               "timings": rep["timings"], "target_s": 5.0}
     elif name == "sdp":
         res = search_contraction(E, 1.0)
         out = {**res.summary(), "target_s": 60.0, "target_peak_gb": 4.0}
@@ -46,7 +63,7 @@ def _part(name: str) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--parts", default="closed,sdp,gamma")
+    ap.add_argument("--parts", default="closed,rate,command,sdp,gamma")
     ap.add_argument("--part", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.part:
