@@ -1,10 +1,12 @@
 """Main job (``make demo``): certify the shipped NGTC checkpoint and compare it with DFBC on an
 infeasible loop (when ``models/ngtc.pt`` exists); then build a paper-size REN, save it, certify it.
 
-Until the quadrotor controller lands, the demo exercises the path a user takes with a trained
-model: a Lipschitz REN of the NGTC operator's size (input 96, state 32, hidden 256, output 3,
-γ = 1) is saved with :func:`ren.save` and handed to ``python -m verify.certify`` in a fresh
-process, with the empirical twin-trajectory test; the report is printed and kept as JSON.
+Both certificates run ``python -m verify.certify`` in a fresh process, as a user would: the shipped Q's
+report (verdict, sharpest certified rate, decay bound, Lipschitz γ, margins) is kept as
+``results/demo/ngtc_certificate.json``; the fresh REN (Q's size: input 96, state 32, hidden 256, output 3,
+γ = 1), saved with :func:`ren.save`, is certified with the empirical twin-trajectory test as well, its
+report in ``results/demo/certificate.json``. The comparison flies DFBC and NGTC once each on
+``ver_loop_inf`` and plots both (``results/demo/``).
 """
 import subprocess
 import sys
