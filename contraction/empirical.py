@@ -191,28 +191,46 @@ def empirical_contraction(step: Callable, state_dim: int, input_dim: int, *, pai
     return res
 
 
-def adversarial_growth(step: Callable, x0, dx0, inputs, *, iters: int = 100, lr: float = 0.05) -> float:
-    """Gradient ascent on max_t log(|Δx_t| / |Δx_0|) over initial pairs (torch-differentiable ``step``).
+def adversarial_growth(step: Callable, x0, dx0, inputs, *, iters: int = 100, lr: float = 0.05,
+                       alpha: float = 1.0, optimise_inputs: bool = False, rounding_floor: float = 1e-13) -> float:
+    """Gradient ascent on max_t [log(|Δx_t| / |Δx_0|) − t·log α] over initial pairs (torch-differentiable ``step``).
 
-    Returns the largest log growth found (a lower bound on the true worst case).
+    With ``alpha`` a certified rate and β = √cond(P) of its certificate, a result above log β breaks the bound
+    |Δx_t| ≤ β·αᵗ·|Δx_0|; with the default α = 1 it is the largest log growth. ``optimise_inputs`` lets the
+    search move the (shared) input sequence too. As in :func:`twin_distances`, a pair stops counting once
+    it reaches rounding level (|Δx_t| ≤ rounding_floor·(1 + |x_t|)): below it |Δx_t| is rounding noise, and
+    against a fast rate αᵗ that noise would read as growth. Returns the largest value found (a lower bound
+    on the true worst case).
     """
     xa = _to_torch(x0).double().clone().requires_grad_()
     d = _to_torch(dx0).double().clone().requires_grad_()
-    U = _to_torch(inputs).double()
-    opt = torch.optim.Adam([xa, d], lr=lr)
+    U = _to_torch(inputs).double().clone().requires_grad_(optimise_inputs)
+    opt = torch.optim.Adam([xa, d] + ([U] if optimise_inputs else []), lr=lr)
+    log_alpha = math.log(alpha)
     best = -math.inf
     for _ in range(iters):
         x1, x2 = xa, xa + d
         d0 = torch.linalg.norm(d, dim=1)
         worst = torch.full_like(d0, -math.inf)
+        alive = torch.ones_like(d0, dtype=torch.bool)
         for t in range(U.shape[1]):
             r1, r2 = step(x1, U[:, t]), step(x2, U[:, t])
             x1 = r1[0] if isinstance(r1, tuple) else r1
             x2 = r2[0] if isinstance(r2, tuple) else r2
-            worst = torch.maximum(worst, torch.log(torch.linalg.norm(x1 - x2, dim=1) / d0))
+            dt = torch.linalg.norm(x1 - x2, dim=1)
+            with torch.no_grad():
+                scale = 1.0 + torch.maximum(torch.linalg.norm(x1, dim=1), torch.linalg.norm(x2, dim=1))
+                alive = alive & (dt > rounding_floor * scale)
+            if not bool(alive.any()):
+                break
+            term = torch.log(torch.where(alive, dt, d0) / d0) - (t + 1) * log_alpha
+            worst = torch.where(alive, torch.maximum(worst, term), worst)
         best = max(best, float(worst.detach().max()))
+        counted = torch.isfinite(worst)
+        if not bool(counted.any()):
+            break
         opt.zero_grad()
-        (-worst.sum()).backward()
+        (-worst[counted].sum()).backward()
         opt.step()
     return best
 

@@ -10,6 +10,7 @@ import ren
 from contraction.empirical import (adversarial_growth, alpha_for_beta, beta_for_alpha, certificate_contradictions,
                                    empirical_contraction, log_growth_envelope, pareto_front, scenario_epsilon,
                                    twin_distances)
+from contraction.lmi import sharpest_rate
 from contraction.sdp import search_contraction
 from conftest import build, ren_specs
 
@@ -59,26 +60,36 @@ def _random_nonlinear(n, m, q, seed, scale):
     return M
 
 
-@settings(max_examples=12)
+
+def _explicit(M):
+    """The torch explicit model of a random system from :func:`_random_nonlinear` (biases zero)."""
+    n, q, p = M["A"].shape[0], M["D11"].shape[0], M["C2"].shape[0]
+    z = lambda k: torch.zeros(k, dtype=torch.float64)  # noqa: E731
+    return ren.Explicit(**{k: torch.as_tensor(v) for k, v in M.items()}, bx=z(n), bv=z(q), by=z(p))
+
+
+@settings(max_examples=12, deadline=None)
 @given(st.integers(1, 4), st.integers(1, 3), st.integers(0, 4), st.integers(0, 10 ** 6), st.floats(0.3, 1.5))
-def test_contracting_verdict_is_never_contradicted_by_simulation(n, m, q, seed, scale):
+def test_contracting_verdict_and_its_sharpest_rate_are_never_contradicted(n, m, q, seed, scale):
+    # the rate verify.certify reports is the sharpest one the certificate proves, with the β of the same P;
+    # random twins, then gradient ascent over initial pairs AND the shared inputs, try to exceed β·aᵗ
     M = _random_nonlinear(n, m, q, seed, scale)
     res = search_contraction(M, 1.0)
     if not res.verified:
         return
-    E = ren.Explicit(**{k: torch.as_tensor(v) for k, v in M.items()},
-                     bx=torch.zeros(n, dtype=torch.float64), bv=torch.zeros(q, dtype=torch.float64),
-                     by=torch.zeros(1, dtype=torch.float64))
+    rate = sharpest_rate(M, res.P, res.multiplier, 1.0)
+    assert rate.check.verified and rate.alpha_bar <= 1.0
+    E = _explicit(M)
     step = lambda x, u: E.step(x, u)  # noqa: E731
     g = np.random.default_rng(seed)
     x0 = g.standard_normal((300, n)) * 3
     x1 = x0 + g.standard_normal((300, n)) * 10.0 ** g.integers(-4, 1, (300, 1))
     U = g.standard_normal((300, 60, m)) * 3
     dist = twin_distances(step, x0, x1, U)
-    assert certificate_contradictions(dist, res.P, 1.0) == []
-    # falsification: gradient ascent on the growth ratio stays below √cond(P)
+    assert certificate_contradictions(dist, res.P, rate.alpha_bar) == []
     ev = np.linalg.eigvalsh(res.P)
-    worst = adversarial_growth(step, x0[:16], (x1 - x0)[:16], U[:16, :20], iters=20)
+    worst = adversarial_growth(step, x0[:16], (x1 - x0)[:16], U[:16, :20], iters=25, alpha=rate.alpha_bar,
+                               optimise_inputs=True)
     assert worst <= 0.5 * math.log(ev[-1] / ev[0]) + 1e-6
 
 
@@ -88,3 +99,20 @@ def test_expanding_system_is_detected():
     assert res.alpha == pytest.approx(1.1, rel=1e-9)
     dist = np.vstack([1.1 ** np.arange(5)])
     assert certificate_contradictions(dist, np.eye(1), 1.0)  # would be a loud contradiction
+
+
+def test_adversarial_search_breaks_an_overclaimed_rate_on_a_tight_system():
+    # x⁺ = 0.9·R(θ)x: every pair shrinks by exactly 0.9 per step in the metric P = I, so the sharpest rate of
+    # that certificate is 0.9 and a claim of 0.88 must fail — the search above is able to find a violation
+    c, s = math.cos(0.7), math.sin(0.7)
+    A = 0.9 * np.array([[c, -s], [s, c]])
+    M = dict(A=A, B1=np.zeros((2, 0)), B2=np.ones((2, 1)), C1=np.zeros((0, 2)), D11=np.zeros((0, 0)),
+             D12=np.zeros((0, 1)), C2=np.ones((1, 2)), D21=np.zeros((1, 0)), D22=np.zeros((1, 1)))
+    rate = sharpest_rate(M, np.eye(2), np.zeros(0), 1.0)
+    assert 0.9 < rate.alpha_bar <= 0.9002
+    At = torch.as_tensor(A)
+    step = lambda x, u: x @ At.T + u  # noqa: E731
+    g = np.random.default_rng(0)
+    x0, dx0, U = g.standard_normal((4, 2)), g.standard_normal((4, 2)), g.standard_normal((4, 20, 1))
+    assert adversarial_growth(step, x0, dx0, U, iters=3, alpha=rate.alpha_bar) <= 1e-9
+    assert adversarial_growth(step, x0, dx0, U, iters=3, alpha=0.88) > 0.1
