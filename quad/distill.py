@@ -154,6 +154,8 @@ class DistillConfig:
     nmpc_dagger: bool = True       # false: the NMPC does not relabel the student's clean flights (those rows carry no
     #                                label); its labels depend on the state, Q sees only features (module docstring)
     validate_every: int = 100
+    weight_average: float = 0.0    # youla.TrainConfig's: EMA decay of the student's parameters (0: off); the average
+    weight_average_start: int = 0  # is what is validated and kept, from this iteration on
     checkpoint_every: int = 100
     log_every: int = 10
     gamma: float = 3.0
@@ -254,6 +256,12 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("copy_refine_knot_dt (the search's knot spacing, 0.01–2 s)")
     if not cfg.teachers or not all(isinstance(t, str) for t in cfg.teachers):
         bad.append("teachers (a non-empty list of checkpoint paths)")
+    if not isinstance(cfg.weight_average, (int, float)) or isinstance(cfg.weight_average, bool) \
+            or not 0 <= cfg.weight_average < 1:
+        bad.append("weight_average (an EMA decay in [0, 1); 0: off)")
+    if not isinstance(cfg.weight_average_start, int) or isinstance(cfg.weight_average_start, bool) \
+            or cfg.weight_average_start < 0:
+        bad.append("weight_average_start (an iteration, ≥ 0)")
     if bad:
         raise ValueError(f"config values out of range: {', '.join(bad)}")
     from ren.errors import RENFileError
@@ -626,7 +634,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     trainer_config = youla.TrainConfig(
         iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
         checkpoint_every=cfg.checkpoint_every, checkpoint_dir=cfg.checkpoint_dir, seed=cfg.seed, progress=progress,
-        lr_decay=cfg.lr_decay, validate_every=cfg.validate_every)
+        lr_decay=cfg.lr_decay, validate_every=cfg.validate_every, weight_average=cfg.weight_average,
+        weight_average_start=cfg.weight_average_start)
     # before the teachers fly (minutes): a checkpoint of another config is refused, not continued
     youla.check_resume(Path(cfg.checkpoint_dir) / "latest.pt", asdict(trainer_config), asdict(cfg),
                        asdict(DistillConfig()))

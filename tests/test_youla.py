@@ -344,6 +344,82 @@ def test_trainer_keeps_the_best_validated_module_across_resume(tmp_path):
     assert [h.get("validation") for h in trainer.history if "validation" in h] == [3.0, 1.0, 2.0, 5.0]
 
 
+
+def test_trainer_weight_average_is_the_ema_of_the_iterates_everywhere_it_is_used(tmp_path, capsys):
+    """With weight_average d from iteration s: the raw iterates are those of the run without it (the average never
+    steers the optimisation), and what is validated, kept as best.pt, written as the model and its ren payload, and
+    left in the module is w̄ = EMA of those iterates, computed here by hand; a resume continues both exactly."""
+    from ren.io import from_payload, load_payload
+    from verify.certify import main as certify_main
+    d, start = 0.7, 3
+
+    def run(iterations, weight_average, directory, validate_log=None):
+        torch.manual_seed(0)
+        op = youla.RENOperator(ren.LipschitzREN(2, 3, 4, 1, gamma=1.0, seed=0, dtype=torch.float64))
+        iterates = []
+
+        def loss(it, gen):   # noisy, so the iterates wander and the average differs from them
+            iterates.append([q.detach().clone() for q in op.parameters()])
+            target = torch.randn(1, generator=gen, dtype=torch.float64)
+            return sum(((q - target) ** 2).sum() for q in op.parameters())
+
+        def validate():
+            score = float(sum(q.sum() for q in op.parameters()))
+            if validate_log is not None:
+                validate_log.append(([q.detach().clone() for q in op.parameters()], score))
+            return score
+
+        cfg = youla.TrainConfig(iterations=iterations, lr=5e-2, checkpoint_every=2, checkpoint_dir=str(directory),
+                                progress=False, validate_every=2, weight_average=weight_average,
+                                weight_average_start=start)
+        trainer = youla.Trainer(op, loss, cfg, validate=validate)
+        trainer.train()
+        return op, trainer, iterates
+
+    plain_op, plain, plain_iterates = run(8, 0.0, tmp_path / "plain")
+    raw_final = [q.detach().clone() for q in plain_op.parameters()]
+    log = []
+    op, trainer, iterates = run(8, d, tmp_path / "avg", log)
+    for a, b in zip(plain_iterates, iterates):   # the same optimisation
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+    # by hand: iterate k is the parameters after k steps (iterates[k] for k < 8, raw_final for k = 8)
+    walk = iterates + [raw_final]
+    avg = [x.clone() for x in walk[start]]
+    by_iteration = {start: [x.clone() for x in avg]}
+    for k in range(start + 1, 9):
+        avg = [d * a + (1 - d) * w for a, w in zip(avg, walk[k])]
+        by_iteration[k] = [x.clone() for x in avg]
+    assert not all(torch.allclose(a, w) for a, w in zip(avg, raw_final))   # the average is not the last iterate
+    for q, a in zip(op.parameters(), avg):   # left in the module
+        assert torch.allclose(q, a, atol=1e-12)
+    # validated: at iterations 2 (no average yet: the raw iterate), 4, 6, 8 (the average)
+    for (params, score), k in zip(log, (2, 4, 6, 8)):
+        want = walk[k] if k < start else by_iteration[k]
+        assert all(torch.allclose(x, y, atol=1e-12) for x, y in zip(params, want)), k
+    latest = torch.load(tmp_path / "avg" / "latest.pt", weights_only=True)
+    names = [n for n, _ in op.named_parameters()]
+    for n, a, w in zip(names, avg, raw_final):
+        assert torch.allclose(latest["model"][n], a, atol=1e-12) and torch.equal(latest["raw_model"][n], w)
+    best = torch.load(tmp_path / "avg" / "best.pt", weights_only=True)
+    for n, a in zip(names, by_iteration[best["iteration"]] if best["iteration"] >= start else walk[best["iteration"]]):
+        assert torch.allclose(best["model"][n], a, atol=1e-12)
+    # the ren payload is the average too, and it certifies
+    rebuilt = from_payload(load_payload(tmp_path / "avg" / "latest.pt")["ren"]["ren"])
+    mine = dict(op.named_parameters())
+    assert len(list(rebuilt.parameters())) == len(mine)
+    for n, q in rebuilt.named_parameters():
+        assert torch.allclose(q.double(), mine["ren." + n], atol=1e-12), n
+    assert certify_main([str(tmp_path / "avg" / "best.pt"), "--quiet"]) == 0
+    capsys.readouterr()
+    # resume: 4 iterations, then on to 8, equals the uninterrupted run (raw and average)
+    run(4, d, tmp_path / "resumed")
+    op2, _, _ = run(8, d, tmp_path / "resumed")
+    for q, a in zip(op2.parameters(), avg):
+        assert torch.allclose(q, a, atol=1e-12)
+    again = torch.load(tmp_path / "resumed" / "latest.pt", weights_only=True)
+    for n, w in zip(names, raw_final):
+        assert torch.allclose(again["raw_model"][n], w, atol=1e-12)
+
 def _orthogonal(rng, d):
     q, r = np.linalg.qr(rng.normal(size=(d, d)))
     return q * np.sign(np.diag(r))

@@ -131,6 +131,10 @@ class TrainConfig:
     progress: bool = True
     lr_decay: float = 1.0  # multiplicative per iteration (1.0: constant)
     validate_every: int = 0  # 0: never; else run ``validate`` every that many iterations
+    # exponential moving average of the parameters (0: off; e.g. 0.98 averages over ~50 iterations): when on, the
+    # average is what is validated, kept as best.pt and saved as the model; the optimiser steps the raw iterate
+    weight_average: float = 0.0
+    weight_average_start: int = 0  # the iteration (of this config's count) at which the average starts
 
 
 class Trainer:
@@ -149,6 +153,13 @@ class Trainer:
 
     A checkpoint made with another config is not resumed (:class:`ResumeMismatch`); only the fields of
     :data:`RUN_CONTROL_FIELDS` (``iterations``, ``progress``, ...) may change between the runs.
+
+    With ``config.weight_average`` = d > 0, the trainer keeps w̄ ← d·w̄ + (1 − d)·w over the parameters from
+    iteration ``weight_average_start`` on (w̄ = w there), and the module is the average whenever it is validated or
+    written: ``best.pt`` and the final model are averages (their ``ren`` payloads too, so ``verify.certify`` checks
+    the average; a REN's direct parameters are free, so any average of them is certified by construction), while
+    ``latest.pt`` also carries the raw iterate (``"raw_model"``) so that a resumed run continues the same
+    optimisation. After :meth:`train` the module holds the average.
     """
 
     def __init__(self, module: nn.Module, loss_fn: Callable, config: TrainConfig, metadata: Optional[dict] = None,
@@ -164,6 +175,9 @@ class Trainer:
         self.history: list = []
         self.iteration = 0
         self.gen = torch.Generator().manual_seed(config.seed + 7919 * self.rank)
+        if not 0.0 <= config.weight_average < 1.0:
+            raise ValueError(f"weight_average must lie in [0, 1), got {config.weight_average}")
+        self.average: Optional[dict] = None   # name → averaged float parameter, once the average has started
 
     @property
     def rank(self) -> int:
@@ -181,13 +195,55 @@ class Trainer:
     def state(self) -> dict:
         from ren import REN
         from ren.io import payload
-        rens = {name or "root": payload(m) for name, m in self.module.named_modules() if isinstance(m, REN)}
-        return {"kind": "ngtc-training-checkpoint", "iteration": self.iteration,
-                "model": {k: v.detach().cpu() for k, v in self.module.state_dict().items()},
-                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
-                "history": self.history, "rng": self.gen.get_state(), "config": asdict(self.cfg),
-                "metadata": self.metadata, "ren": rens,
-                "best_validation": self.best_validation, "best_iteration": self.best_iteration}
+        raw = {k: v.detach().cpu().clone() for k, v in self.module.state_dict().items()}
+        with self._averaged():
+            rens = {name or "root": payload(m) for name, m in self.module.named_modules() if isinstance(m, REN)}
+            model = {k: v.detach().cpu().clone() for k, v in self.module.state_dict().items()}
+        out = {"kind": "ngtc-training-checkpoint", "iteration": self.iteration, "model": model,
+               "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+               "history": self.history, "rng": self.gen.get_state(), "config": asdict(self.cfg),
+               "metadata": self.metadata, "ren": rens,
+               "best_validation": self.best_validation, "best_iteration": self.best_iteration}
+        if self.average is not None:
+            out["raw_model"] = raw
+            out["weight_average"] = {k: v.detach().cpu().clone() for k, v in self.average.items()}
+        return out
+
+    def _update_average(self):
+        if not self.cfg.weight_average or self.iteration < self.cfg.weight_average_start:
+            return
+        with torch.no_grad():
+            if self.average is None:
+                self.average = {n: p.detach().clone() for n, p in self.module.named_parameters()}
+                return
+            d = self.cfg.weight_average
+            for n, p in self.module.named_parameters():
+                self.average[n].mul_(d).add_(p.detach(), alpha=1.0 - d)
+
+    class _Swap:
+        def __init__(self, trainer):
+            self.t, self.saved = trainer, None
+
+        def __enter__(self):
+            if self.t.average is None:
+                return
+            params = dict(self.t.module.named_parameters())
+            with torch.no_grad():
+                self.saved = {n: p.detach().clone() for n, p in params.items()}
+                for n, p in params.items():
+                    p.copy_(self.t.average[n])
+
+        def __exit__(self, *exc):
+            if self.saved is None:
+                return False
+            with torch.no_grad():
+                for n, p in self.t.module.named_parameters():
+                    p.copy_(self.saved[n])
+            return False
+
+    def _averaged(self):
+        """Context in which the module holds the weight average (a no-op while there is none)."""
+        return Trainer._Swap(self)
 
     def save(self, path: Optional[Path] = None, write_history: bool = True) -> Optional[Path]:
         path = path or self._path()
@@ -210,7 +266,8 @@ class Trainer:
                                                            self.config_defaults)
         if ck is None:
             return False
-        self.module.load_state_dict(ck["model"])
+        self.module.load_state_dict(ck.get("raw_model", ck["model"]))
+        self.average = ({k: v.clone() for k, v in ck["weight_average"].items()} if "weight_average" in ck else None)
         self.opt.load_state_dict(ck["optimizer"])
         self.sched.load_state_dict(ck["scheduler"])
         self.history = list(ck["history"])
@@ -224,7 +281,7 @@ class Trainer:
         """Score the module; log it; keep ``best.pt`` when it improves (rank 0 writes)."""
         was_training = self.module.training
         self.module.eval()
-        with torch.no_grad():
+        with torch.no_grad(), self._averaged():
             score = float(self.validate())
         self.module.train(was_training)
         if self.history and self.history[-1]["iteration"] == self.iteration:
@@ -269,6 +326,7 @@ class Trainer:
             self.opt.step()
             self.sched.step()
             self.iteration += 1
+            self._update_average()
             validating = (self.validate is not None and self.cfg.validate_every
                           and self.iteration % self.cfg.validate_every == 0)
             if self.iteration % self.cfg.log_every == 0 or self.iteration == self.cfg.iterations or validating:
@@ -289,4 +347,8 @@ class Trainer:
                                                  for h in self.history):
             self._run_validation()
         self.save()
+        if self.average is not None:   # the trained module a caller goes on with is the average, as saved
+            with torch.no_grad():
+                for n, prm in self.module.named_parameters():
+                    prm.copy_(self.average[n])
         return self.history
