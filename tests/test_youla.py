@@ -345,13 +345,14 @@ def test_trainer_keeps_the_best_validated_module_across_resume(tmp_path):
 
 
 
-def test_trainer_weight_average_is_the_ema_of_the_iterates_everywhere_it_is_used(tmp_path, capsys):
+@pytest.mark.parametrize("start", [0, 3])
+def test_trainer_weight_average_is_the_ema_of_the_iterates_everywhere_it_is_used(tmp_path, capsys, start):
     """With weight_average d from iteration s: the raw iterates are those of the run without it (the average never
     steers the optimisation), and what is validated, kept as best.pt, written as the model and its ren payload, and
     left in the module is w̄ = EMA of those iterates, computed here by hand; a resume continues both exactly."""
     from ren.io import from_payload, load_payload
     from verify.certify import main as certify_main
-    d, start = 0.7, 3
+    d = 0.7
 
     def run(iterations, weight_average, directory, validate_log=None):
         torch.manual_seed(0)

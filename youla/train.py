@@ -6,6 +6,7 @@ import json
 import math
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
@@ -220,30 +221,23 @@ class Trainer:
             for n, p in self.module.named_parameters():
                 self.average[n].mul_(d).add_(p.detach(), alpha=1.0 - d)
 
-    class _Swap:
-        def __init__(self, trainer):
-            self.t, self.saved = trainer, None
-
-        def __enter__(self):
-            if self.t.average is None:
-                return
-            params = dict(self.t.module.named_parameters())
-            with torch.no_grad():
-                self.saved = {n: p.detach().clone() for n, p in params.items()}
-                for n, p in params.items():
-                    p.copy_(self.t.average[n])
-
-        def __exit__(self, *exc):
-            if self.saved is None:
-                return False
-            with torch.no_grad():
-                for n, p in self.t.module.named_parameters():
-                    p.copy_(self.saved[n])
-            return False
-
+    @contextmanager
     def _averaged(self):
         """Context in which the module holds the weight average (a no-op while there is none)."""
-        return Trainer._Swap(self)
+        if self.average is None:
+            yield
+            return
+        params = dict(self.module.named_parameters())
+        with torch.no_grad():
+            saved = {n: p.detach().clone() for n, p in params.items()}
+            for n, p in params.items():
+                p.copy_(self.average[n])
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for n, p in params.items():
+                    p.copy_(saved[n])
 
     def save(self, path: Optional[Path] = None, write_history: bool = True) -> Optional[Path]:
         path = path or self._path()
@@ -306,6 +300,8 @@ class Trainer:
     def train(self) -> list:
         """Run until ``config.iterations``; returns the log (one dict per logged iteration)."""
         self.resume()
+        if self.average is None:   # a start at the current iteration (0 for a fresh run) averages from here
+            self._update_average()
         bar = None
         if self.cfg.progress and self.rank == 0:
             try:
