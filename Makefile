@@ -57,25 +57,25 @@ reproduce: $(STAMP)
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_gamma_W2_it150.pt,ngtc:models/ngtc_distill_F_it1800.pt
-	$(PY) -m quad.selection models/ngtc_distill_split_OV7_it100.pt models/ngtc_distill_split_OV2_it200.pt \
+	$(PY) -m quad.selection models/ngtc_distill_split_OV10_it100.pt models/ngtc_distill_split_OV7_it100.pt \
+		models/ngtc_distill_split_OV2_it200.pt \
 		models/ngtc_distill_V_it200.pt models/ngtc_distill_copy_O_it100.pt models/ngtc_distill_copy_F_it300.pt \
 		models/ngtc_distill_copy_A_it200.pt models/ngtc_distill_R_it500.pt models/ngtc_distill_J_it1400.pt \
 		models/ngtc_apg.pt --out results/selection/selection.json
 	$(PY) benchmarks/bench_quad.py
 
-# The shipped NGTC model: student split_OV10 — split_OV2 (models/ngtc_distill_split_OV2_it200.pt,
-# configs/ngtc_distill_split_OV2.json: student V, models/ngtc_distill_V_it200.pt, fine-tuned on two split teachers,
-# V within the rotor limit and copy_O, models/ngtc_distill_copy_O_it100.pt, beyond it) fine-tuned once more on the
-# same split with split_OV2 itself as the teacher within the limit, a lighter weight beyond it and half the step
-# size (configs/ngtc_distill_split_OV10.json; ships runs/ngtc_distill_split_OV10/best.pt), ~5 min on one core here;
-# resumable. train-apg regenerates the analytic-policy-gradient model models/ngtc_apg.pt (~8 min from stage 1),
-# train-stage1 that model's starting point from scratch (~14 min).
+# The shipped NGTC model: student split_OV18 — split_OV10 (models/ngtc_distill_split_OV10_it100.pt,
+# configs/ngtc_distill_split_OV10.json: split_OV2 fine-tuned on the split teachers split_OV2 / copy_O) fine-tuned on
+# the same split with split_OV10 itself as the teacher within the rotor limit, on 768 training references, seed 1
+# (configs/ngtc_distill_split_OV18.json; ships runs/ngtc_distill_split_OV18/best.pt), ~11 min on one core here
+# (teachers 4.6 min); resumable. train-apg regenerates the analytic-policy-gradient model models/ngtc_apg.pt (~8 min
+# from stage 1), train-stage1 that model's starting point from scratch (~14 min).
 train: $(STAMP)
-	$(PY) -m quad.train --config configs/ngtc_distill_split_OV10.json
-	cp runs/ngtc_distill_split_OV10/best.pt models/ngtc.pt
+	$(PY) -m quad.train --config configs/ngtc_distill_split_OV18.json
+	cp runs/ngtc_distill_split_OV18/best.pt models/ngtc.pt
 
 # The whole lineage from a fresh REN (stage 1 → APG → L1, W2 → F, H → J → R → V → copy_A → copy_F → copy_O →
-# split_OV2 → split_OV10), reading none of the shipped
+# split_OV2 → split_OV10 → split_OV18), reading none of the shipped
 # checkpoints: products under runs/chain/models, resumable (run it again after an interruption); quad/chain.py.
 train-chain: $(STAMP)
 	$(PY) -m quad.chain --out runs/chain --workers 2

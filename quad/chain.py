@@ -2,8 +2,8 @@
 
     python -m quad.chain [--out runs/chain] [--workers 2] [--dry-run]
 
-``models/ngtc.pt`` is the last of fourteen ``python -m quad.train`` runs (:data:`STEPS`): the paper's two APG
-stages, two specialists trained from the APG model, and ten distillations whose teachers and starting points
+``models/ngtc.pt`` is the last of fifteen ``python -m quad.train`` runs (:data:`STEPS`): the paper's two APG
+stages, two specialists trained from the APG model, and eleven distillations whose teachers and starting points
 are earlier products. Each step's config is the shipped one in ``configs/`` with every ``models/NAME`` it reads
 (``init_from``, ``teachers``, ``infeasible_teacher``, ``mirror:`` teachers included) rewritten to the chain's own
 product ``OUT/models/NAME`` — so the chain never reads a shipped checkpoint, and a config that names a file no
@@ -89,10 +89,11 @@ STEPS: Sequence[Step] = (
     Step("copy_A", "configs/ngtc_distill_copy_A.json", "ngtc_distill_copy_A_it200.pt", take="latest", iterations=200),
     Step("copy_F", "configs/ngtc_distill_copy_F.json", "ngtc_distill_copy_F_it300.pt"),
     Step("copy_O", "configs/ngtc_distill_copy_O.json", "ngtc_distill_copy_O_it100.pt", take="latest", iterations=100),
-    # the shipped model repeats the split from split_OV2, split_OV2 itself the teacher within the limit, with a
-    # lighter weight beyond it and half the step size
+    # split_OV10 repeats the split from split_OV2, split_OV2 itself the teacher within the limit, with a lighter
+    # weight beyond it and half the step size; the shipped model repeats it from split_OV10 on 768 references
     Step("split_OV2", "configs/ngtc_distill_split_OV2.json", "ngtc_distill_split_OV2_it200.pt"),
-    Step("split_OV10", "configs/ngtc_distill_split_OV10.json", "ngtc.pt"),
+    Step("split_OV10", "configs/ngtc_distill_split_OV10.json", "ngtc_distill_split_OV10_it100.pt"),
+    Step("split_OV18", "configs/ngtc_distill_split_OV18.json", "ngtc.pt"),
 )
 
 _PATH_KEYS = ("init_from", "teachers", "infeasible_teacher")

@@ -123,7 +123,7 @@ def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_che
     run_chain(out, workers=1, python=python, say=lambda *_: None)
     again = [json.loads(line)["step"] for line in order.read_text().splitlines()]
     # the finished steps are not run again
-    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2", "split_OV10"]
+    assert again == ["J", "R", "V", "copy_A", "copy_F", "copy_O", "split_OV2", "split_OV10", "split_OV18"]
     record = json.loads((out / "chain.json").read_text())
     assert len(record["steps"]["J"]["attempts_s"]) == 2
     for step in STEPS:

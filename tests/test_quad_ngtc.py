@@ -128,13 +128,16 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
     # the shipped model (make train) distils teachers, among them the APG model (make train-apg), which
     # fine-tunes stage 1 (make train-stage1); each file's recorded config is its make target's config — fields
     # added after a run started take their defaults
-    # (split_OV10 fine-tunes split_OV2, split_OV2 fine-tunes V, V fine-tunes R, R fine-tunes J, which distils;
+    # (split_OV18 fine-tunes split_OV10, split_OV10 fine-tunes split_OV2, split_OV2 fine-tunes V, V fine-tunes R, R fine-tunes J, which distils;
     # split_OV2's, V's, R's and J's files have no config beside them: theirs are in configs/). The runs named the
-    # model shipped at the time by its name then, models/ngtc.pt: for split_OV2 V (its start and a teacher), for R
+    # model shipped at the time by its name then, models/ngtc.pt: for split_OV18 split_OV10, for split_OV2 V (its start and a teacher), for R
     # its start J, for J the APG model (a teacher)
     was_shipped = "models/ngtc.pt"
     for model, config, own, then in (
-            ("ngtc.pt", "ngtc_distill_split_OV10.json", "models/ngtc_config.json", {}),
+            ("ngtc.pt", "ngtc_distill_split_OV18.json", "models/ngtc_config.json",
+             {"teachers": "models/ngtc_distill_split_OV10_it100.pt", "init_from": "models/ngtc_distill_split_OV10_it100.pt"}),
+            ("ngtc_distill_split_OV10_it100.pt", "ngtc_distill_split_OV10.json", "configs/ngtc_distill_split_OV10.json",
+             {}),
             ("ngtc_distill_split_OV7_it100.pt", "ngtc_distill_split_OV7.json", "configs/ngtc_distill_split_OV7.json", {}),
             ("ngtc_distill_split_OV2_it200.pt", "ngtc_distill_split_OV2.json", "configs/ngtc_distill_split_OV2.json",
              {"teachers": "models/ngtc_distill_V_it200.pt", "init_from": "models/ngtc_distill_V_it200.pt"}),
