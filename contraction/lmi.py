@@ -257,8 +257,8 @@ def sharpest_rate(model, P, lam, alpha_bar: float = 1.0, *, decimals: int = 4,
     with ᾱ = 1 (non-expansive in name) is therefore contracting with a rate below 1 whenever its LMI holds
     strictly — which is what its certificate proves and what a user needs for a decay bound
     |Δx_t| ≤ √cond(P)·aᵗ·|Δx_0|. The candidate a (ρ backed off by 0.01 %, rounded up to ``decimals``) is
-    re-verified rigorously; if that fails, ρ is backed off further (0.1 %, 1 %, 10 %, 50 %), and at worst
-    ᾱ itself is returned with its own check.
+    re-verified rigorously; if that fails (or lacks the required margin), a is bisected between the exact limit
+    and ᾱ under the same check, and at worst ᾱ itself is returned with its own check.
 
     Parameters
     ----------
@@ -307,13 +307,30 @@ def sharpest_rate(model, P, lam, alpha_bar: float = 1.0, *, decimals: int = 4,
     if not np.isfinite(rho) or rho <= 0:
         return RateCheck(prescribed, prescribed, base)
     scale = 10.0 ** decimals
-    # back off from the exact limit only as far as rounding (and the required margin) demands
-    for backoff in (1e-4, 1e-3, 1e-2, 0.1, 0.5):
-        candidate = float(np.sqrt(max(prescribed ** 2 - (1.0 - backoff) * rho, 0.0)))
-        a = min(prescribed, float(np.ceil(candidate * scale) / scale))
-        if a >= prescribed:
-            break
+
+    def up(x):   # a rate is reported rounded up, never down
+        return min(prescribed, float(np.ceil(x * scale) / scale))
+
+    def accepted(a):
         chk = contraction_lmi(M, P, lam, a).verify()
-        if chk.verified and chk.margin >= min_relative_margin:
-            return RateCheck(a, prescribed, chk)
+        return chk if chk.verified and chk.margin >= min_relative_margin else None
+
+    exact = float(np.sqrt(max(prescribed ** 2 - rho, 0.0)))
+    # first the exact limit backed off by 0.01 % (enough for rounding when no margin is asked), then bisection
+    # between the limit and ᾱ for the lowest rate that verifies with the required margin
+    a = up(np.sqrt(max(prescribed ** 2 - (1.0 - 1e-4) * rho, 0.0)))
+    if a < prescribed and (chk := accepted(a)) is not None:
+        return RateCheck(a, prescribed, chk)
+    lo, hi, best = exact, prescribed, None
+    for _ in range(16):
+        mid = up(0.5 * (lo + hi))
+        if mid >= hi:
+            break
+        chk = accepted(mid)
+        if chk is not None:
+            hi, best = mid, RateCheck(mid, prescribed, chk)
+        else:
+            lo = mid
+    if best is not None:
+        return best
     return RateCheck(prescribed, prescribed, base)

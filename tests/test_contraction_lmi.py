@@ -102,3 +102,6 @@ def test_sharpest_rate_respects_a_required_margin():
     strict = sharpest_rate(E, cert.P, cert.multiplier, 1.0, min_relative_margin=0.5 * base)
     assert loose.alpha_bar < strict.alpha_bar < 1.0
     assert strict.check.margin >= 0.5 * base and loose.check.margin < 0.5 * base
+    # and it is the lowest such rate: 0.002 below it the margin is short of the requirement
+    below = contraction_lmi(E, cert.P, cert.multiplier, strict.alpha_bar - 2e-3).verify()
+    assert below.margin < 0.5 * base
