@@ -31,7 +31,7 @@ _SUBMODULES = {
             "choose_solver", "clarabel_memory_estimate", "SDPError"),
     "empirical": ("twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
                   "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
-                  "adversarial_gain", "certificate_contradictions", "ContractionContradiction"),
+                  "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta"),
 }
 _WHERE = {name: mod for mod, names in _SUBMODULES.items() for name in names}
 

@@ -20,7 +20,7 @@ import torch
 
 __all__ = ["twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
            "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
-           "adversarial_gain", "certificate_contradictions", "ContractionContradiction"]
+           "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta"]
 
 
 class ContractionContradiction(AssertionError):
@@ -29,6 +29,22 @@ class ContractionContradiction(AssertionError):
 
 def _to_torch(a):
     return a if isinstance(a, torch.Tensor) else torch.as_tensor(np.asarray(a, dtype=np.float64))
+
+
+def _above_rounding(xa: torch.Tensor, xb: torch.Tensor, d: torch.Tensor, rounding_floor: float) -> torch.Tensor:
+    """Pairs whose distance ``d`` is above rounding level, |Δx| > rounding_floor·(1 + |x|): below it |Δx| is noise."""
+    with torch.no_grad():
+        scale = 1.0 + torch.maximum(torch.linalg.norm(xa, dim=1), torch.linalg.norm(xb, dim=1))
+        return d.detach() > rounding_floor * scale
+
+
+def metric_beta(P: np.ndarray) -> float:
+    """β = √cond(P): the factor a contraction certificate in the metric P puts on |Δx_0| (1 for an empty P)."""
+    P = np.asarray(P, dtype=np.float64)
+    if P.size == 0:
+        return 1.0
+    ev = np.linalg.eigvalsh(0.5 * (P + P.T))
+    return math.sqrt(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
 
 
 def twin_distances(step: Callable, x0_a, x0_b, inputs, rounding_floor: float = 1e-13) -> np.ndarray:
@@ -41,10 +57,9 @@ def twin_distances(step: Callable, x0_a, x0_b, inputs, rounding_floor: float = 1
     alive = np.ones(N, dtype=bool)
     with torch.no_grad():
         for t in range(T + 1):
-            d = torch.linalg.norm(xa - xb, dim=1).numpy()
-            scale = 1.0 + torch.maximum(torch.linalg.norm(xa, dim=1), torch.linalg.norm(xb, dim=1)).numpy()
-            alive &= d > rounding_floor * scale
-            out[alive, t] = d[alive]
+            d = torch.linalg.norm(xa - xb, dim=1)
+            alive &= _above_rounding(xa, xb, d, rounding_floor).numpy()
+            out[alive, t] = d.numpy()[alive]
             if t == T or not alive.any():
                 break
             ra, rb = step(xa, U[:, t]), step(xb, U[:, t])
@@ -149,10 +164,10 @@ class EmpiricalResult:
 
 def certificate_contradictions(dist: np.ndarray, P: np.ndarray, alpha_bar: float, rtol: float = 1e-6) -> list:
     """Pairs and times where |Δx_t|/|Δx_0| > √cond(P)·ᾱᵗ — impossible for a valid certificate."""
-    ev = np.linalg.eigvalsh(0.5 * (P + P.T))
-    if ev[0] <= 0:
+    beta = metric_beta(P)
+    if not math.isfinite(beta):
         return []
-    bound = math.sqrt(ev[-1] / ev[0]) * alpha_bar ** np.arange(dist.shape[1])
+    bound = beta * alpha_bar ** np.arange(dist.shape[1])
     with np.errstate(invalid="ignore", divide="ignore"):
         ratio = dist / dist[:, :1]
     bad = np.argwhere(ratio > bound * (1 + rtol) + 1e-12)
@@ -218,9 +233,7 @@ def adversarial_growth(step: Callable, x0, dx0, inputs, *, iters: int = 100, lr:
             x1 = r1[0] if isinstance(r1, tuple) else r1
             x2 = r2[0] if isinstance(r2, tuple) else r2
             dt = torch.linalg.norm(x1 - x2, dim=1)
-            with torch.no_grad():
-                scale = 1.0 + torch.maximum(torch.linalg.norm(x1, dim=1), torch.linalg.norm(x2, dim=1))
-                alive = alive & (dt > rounding_floor * scale)
+            alive = alive & _above_rounding(x1, x2, dt, rounding_floor)
             if not bool(alive.any()):
                 break
             term = torch.log(torch.where(alive, dt, d0) / d0) - (t + 1) * log_alpha

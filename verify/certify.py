@@ -205,10 +205,8 @@ def _rate_entry(rate, P) -> dict:
 
 
 def _sqrt_cond(P) -> float:
-    if P is None or P.size == 0:
-        return 1.0
-    ev = np.linalg.eigvalsh(0.5 * (P + P.T))
-    return float(math.sqrt(ev[-1] / ev[0]))
+    from contraction.empirical import metric_beta
+    return 1.0 if P is None else metric_beta(P)
 
 
 def _fmt(x, spec=".4g"):

@@ -196,10 +196,13 @@ class Trainer:
     def state(self) -> dict:
         from ren import REN
         from ren.io import payload
-        raw = {k: v.detach().cpu().clone() for k, v in self.module.state_dict().items()}
+        def weights():
+            return {k: v.detach().cpu().clone() for k, v in self.module.state_dict().items()}
+
+        raw = weights() if self.average is not None else None   # the iterate the optimiser continues from
         with self._averaged():
             rens = {name or "root": payload(m) for name, m in self.module.named_modules() if isinstance(m, REN)}
-            model = {k: v.detach().cpu().clone() for k, v in self.module.state_dict().items()}
+            model = weights()
         out = {"kind": "ngtc-training-checkpoint", "iteration": self.iteration, "model": model,
                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
                "history": self.history, "rng": self.gen.get_state(), "config": asdict(self.cfg),
@@ -221,23 +224,23 @@ class Trainer:
             for n, p in self.module.named_parameters():
                 self.average[n].mul_(d).add_(p.detach(), alpha=1.0 - d)
 
+    def _load_parameters(self, values: dict):
+        with torch.no_grad():
+            for n, p in self.module.named_parameters():
+                p.copy_(values[n])
+
     @contextmanager
     def _averaged(self):
         """Context in which the module holds the weight average (a no-op while there is none)."""
         if self.average is None:
             yield
             return
-        params = dict(self.module.named_parameters())
-        with torch.no_grad():
-            saved = {n: p.detach().clone() for n, p in params.items()}
-            for n, p in params.items():
-                p.copy_(self.average[n])
+        saved = {n: p.detach().clone() for n, p in self.module.named_parameters()}
+        self._load_parameters(self.average)
         try:
             yield
         finally:
-            with torch.no_grad():
-                for n, p in params.items():
-                    p.copy_(saved[n])
+            self._load_parameters(saved)
 
     def save(self, path: Optional[Path] = None, write_history: bool = True) -> Optional[Path]:
         path = path or self._path()
@@ -344,7 +347,5 @@ class Trainer:
             self._run_validation()
         self.save()
         if self.average is not None:   # the trained module a caller goes on with is the average, as saved
-            with torch.no_grad():
-                for n, prm in self.module.named_parameters():
-                    prm.copy_(self.average[n])
+            self._load_parameters(self.average)
         return self.history
