@@ -6,7 +6,7 @@
 4. The sharpest rate the closed-form certificate proves (``contraction.sharpest_rate``).
 5. The whole command a user runs, ``verify.certify`` on a saved file (load, hash, checks, rate).
 Peak memory is the process's max RSS after each part (ru_maxrss is monotone, so parts run in
-separate processes). Run: ``python benchmarks/bench_certify.py [--parts closed,sdp,gamma]``.
+separate processes). Run: ``python benchmarks/bench_certify.py [--parts closed,rate,command,sdp,gamma]``.
 """
 import argparse
 import json
@@ -18,6 +18,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+PARTS = ("closed", "rate", "command", "sdp", "gamma")
 
 
 def _part(name: str) -> dict:
@@ -63,9 +66,12 @@ def _part(name: str) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--parts", default="closed,rate,command,sdp,gamma")
+    ap.add_argument("--parts", default=",".join(PARTS))
     ap.add_argument("--part", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    unknown = [x for x in args.parts.split(",") + ([args.part] if args.part else []) if x not in PARTS]
+    if unknown:
+        ap.exit(2, f"error: unknown part(s) {', '.join(unknown)}; choose from {','.join(PARTS)}\n")
     if args.part:
         print(json.dumps(_part(args.part)))
         return
