@@ -50,6 +50,7 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments sensitivity --out results/sensitivity/sensitivity.json
 	$(PY) -m quad.experiments neighbours --out results/neighbours/neighbours.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_split_OV10_it100.pt,ngtc:models/ngtc_distill_split_OV2_it200.pt,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_copy_F_it300.pt,ngtc:models/ngtc_distill_copy_A_it200.pt
+	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments channels --out results/channels/channels.json,)
 	$(PY) -m quad.experiments nmpc-labels --model models/ngtc_distill_V_it200.pt --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments nmpc-fit --model models/ngtc_distill_V_it200.pt --config configs/ngtc_distill_V.json \
 		--out results/nmpc_fit/nmpc_fit.json

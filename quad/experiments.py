@@ -9,6 +9,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments neighbours --out results/neighbours/neighbours.json
     python -m quad.experiments eights --out results/eights/eights.json
     python -m quad.experiments mirror --out results/mirror/mirror.json
+    python -m quad.experiments channels --out results/channels/channels.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
     python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
     python -m quad.experiments training-fit --config C --teacher T --models A,B --out results/training_fit/training_fit.json
@@ -37,7 +38,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -51,6 +52,10 @@ SENSITIVITY_FREQUENCIES_HZ = (0.2, 0.4, 0.6, 0.8, 1.0)  # the random signals' si
 SENSITIVITY_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
 NEIGHBOUR_RADII = (0.96, 0.98, 1.0, 1.02, 1.04)   # × the trajectory's size
 NEIGHBOUR_SPEEDS = (0.97, 0.985, 1.0, 1.015, 1.03)  # × its speed
+CHANNEL_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "ver_loop_inf", "lemniscate_inf",
+                        "circle_fig2")
+CHANNEL_ROWS = (("DFBC", None), ("NGTC", "all"), ("Q on the reference alone", "reference"),
+                ("Q on the surprise alone", "surprise"))   # (row, quad.ngtc.NGTCController's q_inputs)
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -447,6 +452,74 @@ def _mirror_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES, held_out: bool = True) -> dict:
+    """What each of Q's two inputs contributes. Q (``model``, its own wiring) is flown as NGTC, shown the reference
+    window alone (the surprise zeroed: a feed-forward of the reference) and shown the surprise alone (the window
+    zeroed: a feedback of the plant's departure from the controller's model), beside DFBC alone
+    (:data:`CHANNEL_ROWS`; ``q_inputs`` of :class:`quad.ngtc.NGTCController` — each row keeps Q's certificate).
+
+    Flights (batched float64, :func:`quad.distill.fly`, each step's error capped at ``RMSE_CAP_M``, no cutoff, 10 s
+    from hover): each of ``trajectories`` in the evaluation plant (drag, motor lag) and in a drag-free one — the
+    controller's own model, where the surprise is zero, so NGTC and the reference-only row fly alike (the JSON keeps
+    both as a check) and the plant's drag is what the surprise rows answer. With ``held_out``, also the selection
+    draws (:func:`quad.selection.selection_draws`, 192 references) in the evaluation plant: the geometric-mean RMSE
+    over all, within and beyond the rotor limit. Returns ``{"trajectories": {name: {row: {plant: RMSE}}},
+    "held_out": {row: {...}}, "_settings": ...}``."""
+    import torch
+    from .distill import ZERO_TEACHER, _controller, fly
+    from .dynamics import QuadDynamics
+    from .ngtc import NGTCController, checkpoint_wiring, load_q
+    from .params import QuadParams
+    from .selection import _geo, selection_draws
+    from .train import _reference_tensor
+    from .trajectories import TRAJECTORIES
+    params = QuadParams()
+    q, meta = load_q(model)   # before any flight: an unusable file fails here
+    q = q.to(torch.float64)
+    wiring = checkpoint_wiring(meta)
+    ctrls = {row: (_controller(ZERO_TEACHER, params) if inputs is None else
+                   NGTCController(q, params, *wiring, q_inputs=inputs)) for row, inputs in CHANNEL_ROWS}
+    plants = {"drag": QuadDynamics(params, drag=True, motor_lag=True),
+              "no drag": QuadDynamics(params, drag=False, motor_lag=True)}
+    trajs = [TRAJECTORIES[n] for n in trajectories]
+    refs = _reference_tensor(trajs, params).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in trajs]))
+    flown = {row: {plant: fly(c, refs, x0, p)[2].tolist() for plant, p in plants.items()} for row, c in ctrls.items()}
+    out = {"trajectories": {t.name: {row: {plant: flown[row][plant][i] for plant in plants} for row in ctrls}
+                            for i, t in enumerate(trajs)}}
+    if held_out:
+        draws = selection_draws(params)
+        out["held_out"] = {}
+        for row, c in ctrls.items():
+            r = torch.cat([fly(c, d_refs, d_x0, plants["drag"])[2] for _, d_refs, d_x0, _ in draws])
+            hard = torch.cat([h for *_, h in draws])
+            out["held_out"][row] = {"all": _geo(r), "feasible": _geo(r[~hard]), "beyond_rotor_limit": _geo(r[hard]),
+                                    "references": int(r.numel()), "beyond": int(hard.sum())}
+    out["_settings"] = {"model": model, "rows": [r for r, _ in CHANNEL_ROWS], "plants": list(plants),
+                        "output_scale": wiring[0], "symmetric": wiring[2]}
+    return out
+
+
+def _channels_markdown(res: dict) -> str:
+    rows = res["_settings"]["rows"]
+    lines = [f"What Q's two inputs contribute ({res['_settings']['model']}): NGTC, Q shown the reference window alone "
+             "(surprise zeroed: a feed-forward) and Q shown the surprise alone (window zeroed: a feedback), beside DFBC. "
+             "Position RMSE [m], 10 s from hover, no cutoff; in brackets the same in a drag-free plant (the "
+             "controller's own model: the surprise is zero there, so NGTC flies as the reference-only row).", "",
+             "| trajectory | " + " | ".join(rows) + " |", "|---|" + "---|" * len(rows)]
+    for name, v in res["trajectories"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{v[r]['drag']:.3f} ({v[r]['no drag']:.3f})" for r in rows) + " |")
+    if "held_out" in res:
+        h = res["held_out"]
+        first = h[rows[0]]
+        lines += ["", f"Held out (the selection draws, {first['references']} references, {first['beyond']} beyond the "
+                  "rotor limit; evaluation plant): geometric-mean RMSE [m].", "",
+                  "| | " + " | ".join(rows) + " |", "|---|" + "---|" * len(rows)]
+        for key, label in (("all", "all"), ("feasible", "within the limit"), ("beyond_rotor_limit", "beyond the limit")):
+            lines.append(f"| {label} | " + " | ".join(f"{h[r][key]:.4f}" for r in rows) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: int = 3_000_000) -> dict:
     """Which figure-eights beyond the rotor limit are limited by thrust, and who flies those.
 
@@ -832,6 +905,9 @@ def main(argv=None) -> int:
     mi = sub.add_parser("mirror", help="Table II trajectories and their mirror images: is a controller symmetric")
     mi.add_argument("--controllers", default="dfbc,ngtc", help="names, or ngtc:<checkpoint>, comma-separated")
     mi.add_argument("--out", required=True)
+    ch = sub.add_parser("channels", help="what Q's two inputs (reference window, surprise) each contribute")
+    ch.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
+    ch.add_argument("--out", required=True)
     nl = sub.add_parser("nmpc-labels", help="the NMPC's label as a feed-forward, and how close a Q is to it")
     nl.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     nl.add_argument("--out", required=True)
@@ -891,6 +967,13 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, markdown)
+    if args.cmd == "channels":
+        try:
+            res = q_channels(args.model)
+        except (ValueError, RENError) as exc:   # unusable checkpoint
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return _write_results(out, res, _channels_markdown)
     if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:
             res = (nmpc_label_margin(args.model) if args.cmd == "nmpc-labels" else

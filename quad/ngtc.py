@@ -22,6 +22,10 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
   the thrust four times more than at hover (measured: the torque saturates and the vehicle
   tumbles). The factor depends on the reference only and is ≤ 1: Q's certificate and the
   Lipschitz bound s_out · γ (per fixed reference) are unchanged.
+- Ablation of Q's inputs (``q_inputs``, :data:`Q_INPUTS`): ``"reference"`` zeroes the surprise (Q becomes a
+  feed-forward of the reference window alone), ``"surprise"`` zeroes the window (Q a feedback of the surprise
+  alone). A coordinate projection has norm ≤ 1, so Q's certificate and the bound s_out · γ hold for either; it is
+  a measurement (``python -m quad.experiments channels``), not a controller anyone trained.
 """
 from __future__ import annotations
 
@@ -38,7 +42,7 @@ from .dfbc import DFBC, REF_DIM
 from .dynamics import STATE_DIM, QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
-__all__ = ["NGTCConfig", "make_ngtc", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController",
+__all__ = ["NGTCConfig", "make_ngtc", "Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController",
            "mirror_feature_matrix", "mirror_operator", "symmetrised"]
 
 WINDOW, WINDOW_DT = 13, 0.1
@@ -46,6 +50,8 @@ FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
 # per-component scale of the surprise (one 10 ms step): position, velocity, attitude, rates, rotor thrusts
 SURPRISE_SCALE = np.array([1e-2] * 3 + [0.05] * 3 + [1e-2] * 4 + [0.5] * 3 + [0.2] * 4)
 _INVERSE_SURPRISE_SCALE = 1.0 / SURPRISE_SCALE
+# which of Q's two inputs it sees: both, the reference window alone (surprise zeroed), the surprise alone (window zeroed)
+Q_INPUTS = ("all", "reference", "surprise")
 
 
 def make_q(seed: int = 0, gamma: float = 1.0, dtype=torch.float32) -> ren.LipschitzREN:
@@ -104,12 +110,15 @@ class NGTCController:
     The reference handed to the controller is r = [DFBC reference (14), window features (79)].
     ``symmetric``: a_Q = ½ (Q + its mirror image) (:func:`symmetrised`); ``mirror``: the operator replaced by
     its mirror image (:func:`mirror_operator`). ``q_operator`` is Q itself (what training updates),
-    ``operator`` what the loop runs.
+    ``operator`` what the loop runs. ``q_inputs`` (:data:`Q_INPUTS`): what Q is shown, for ablations (module
+    docstring); ``"all"`` is NGTC.
     """
 
     def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0,
-                 attenuate: bool = False, symmetric: bool = False, *, mirror: bool = False):
-        self.params, self.attenuate, self.symmetric = params, attenuate, symmetric
+                 attenuate: bool = False, symmetric: bool = False, *, mirror: bool = False, q_inputs: str = "all"):
+        if q_inputs not in Q_INPUTS:
+            raise ValueError(f"q_inputs must be one of {', '.join(Q_INPUTS)}, got {q_inputs!r}")
+        self.params, self.attenuate, self.symmetric, self.q_inputs = params, attenuate, symmetric, q_inputs
         self.dfbc = DFBC(params)
         self.nominal = QuadDynamics(params, drag=False, motor_lag=True)
         self.q_operator = youla.RENOperator(q_model, output_scale=output_scale)   # the trained module
@@ -118,8 +127,15 @@ class NGTCController:
             self.operator = mirror_operator(self.operator)
         base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
 
+        surprise_gain = 0.0 if q_inputs == "reference" else 1.0
+        window_gain = 0.0 if q_inputs == "surprise" else 1.0
+
         def features(surprise, r):
-            return xp.cat([surprise * xp.const(_INVERSE_SURPRISE_SCALE, surprise), r[..., REF_DIM:]], axis=-1)
+            scaled = surprise * xp.const(_INVERSE_SURPRISE_SCALE, surprise)
+            window = r[..., REF_DIM:]
+            if q_inputs != "all":
+                scaled, window = scaled * surprise_gain, window * window_gain
+            return xp.cat([scaled, window], axis=-1)
 
         self.youla = youla.YoulaController(base, self.nominal, self.operator, features=features)
 

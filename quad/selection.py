@@ -46,7 +46,7 @@ import torch
 
 from ._paths import check_writable
 
-__all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "held_out", "paired_gain",
+__all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "selection_draws", "held_out", "paired_gain",
            "select", "main"]
 
 # The reference distribution of the selection draws: the distillation recipe's (configs/ngtc_distill_V.json), i.e.
@@ -59,7 +59,9 @@ TABLE3_MISMATCHES = ("none", "drag_x1.5", "tau_x1.3", "mass_x0.7", "mass_x1.3", 
 TABLE3_LISSAJOUS = 30
 
 
-def _draws(params):
+def selection_draws(params):
+    """The selection draws (:data:`SELECTION_DRAWS`) as [(name, references (B, T + 1, 93) float64, starts (B, 17),
+    beyond the rotor limit (B,) bool)], what :func:`held_out` flies."""
     from .distill import VALIDATION_SEED_OFFSET
     from .train import NGTCTrainConfig, _draw_references, _reference_tensor, beyond_rotor_limit
     assert SELECTION_DRAWS[0][2] == VALIDATION_SEED_OFFSET   # the first draw is the runs' validation draw
@@ -140,7 +142,7 @@ def _select(candidates, incumbent, margin, z, workers, checks, progress, say) ->
     from .params import QuadParams
     params = QuadParams()
     t0 = time.perf_counter()
-    draws = _draws(params)
+    draws = selection_draws(params)
     models = {}
     for path in [incumbent, *candidates]:
         if path not in models:

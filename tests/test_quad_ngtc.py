@@ -660,3 +660,53 @@ def test_a_q_saved_by_nmpc_fit_loads_with_its_wiring_starts_a_distillation_where
     with pytest.raises(ValueError, match="symmetric"):   # a plain-wired run refuses it, as it refuses V
         warm_start(DistillConfig(teachers=["zero"], init_from=str(path), gamma=float(q.gamma), output_scale=scale))
     assert certify_main([str(path)]) == 0
+
+
+def test_q_shown_the_reference_alone_answers_the_reference_only_and_shown_the_surprise_alone_answers_the_plant_only():
+    """The ablation rows of ``python -m quad.experiments channels``. Reference alone: Q's output along the closed
+    loop is the same step for step in two plants of different drag (the flights themselves differ). Surprise alone:
+    in the drag-free plant, the controller's own model, the surprise is zero and so is a_Q, although the reference
+    window is not; with drag a_Q is not zero. A mask on the wrong coordinates fails one of the two."""
+    from dataclasses import replace
+
+    from quad.distill import fly
+    from quad.train import _reference_tensor
+    tr = TRAJECTORIES["hor_loop"]
+    refs = _reference_tensor([tr], P).to(torch.float64)[:, :121]   # 1.2 s
+    x0 = torch.as_tensor(tr.initial_state(P))[None]
+    drag = QuadDynamics(P, drag=True, motor_lag=True)
+    more_drag = QuadDynamics(replace(P, drag=tuple(2 * d for d in P.drag), drag_h=2 * P.drag_h), drag=True, motor_lag=True)
+    no_drag = QuadDynamics(P, drag=False, motor_lag=True)
+    q = _random_q(3)
+    reference_only = NGTCController(q, P, q_inputs="reference")
+    _, a1, r1 = fly(reference_only, refs, x0, drag)
+    _, a2, r2 = fly(reference_only, refs, x0, more_drag)
+    assert abs(float(r1) - float(r2)) > 1e-4 and a1.abs().max() > 1e-3
+    assert torch.equal(a1, a2)
+    _, a_full1, _ = fly(NGTCController(q, P), refs, x0, drag)
+    _, a_full2, _ = fly(NGTCController(q, P), refs, x0, more_drag)
+    assert (a_full1 - a_full2).abs().max() > 1e-4        # NGTC itself does answer the plant
+    surprise_only = NGTCController(q, P, q_inputs="surprise")
+    assert torch.equal(fly(surprise_only, refs, x0, no_drag)[1], torch.zeros_like(a1))
+    assert fly(surprise_only, refs, x0, drag)[1].abs().max() > 1e-4
+    assert torch.equal(fly(NGTCController(q, P, q_inputs="all"), refs, x0, drag)[1], a_full1)
+    assert NGTCController(q, P, q_inputs="surprise").lipschitz_bound == NGTCController(q, P).lipschitz_bound
+    with pytest.raises(ValueError, match="q_inputs"):
+        NGTCController(q, P, q_inputs="window")
+
+
+def test_channels_experiment_flies_dfbc_as_the_harness_does_and_refuses_an_unusable_model(tmp_path, capsys):
+    """``channels`` on the shipped Q, one trajectory, no held-out draw: its DFBC row is the numpy harness's RMSE
+    (two implementations of one flight), and in the drag-free plant NGTC and the reference-only row coincide
+    exactly (the surprise is zero there). An unusable model is one line, exit 2, no output written."""
+    from quad.controllers import make_controller
+    from quad.experiments import _capped_rmse, main as experiments_main, q_channels
+    res = q_channels("models/ngtc.pt", ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
+    assert res["DFBC"]["drag"] == pytest.approx(_capped_rmse(make_controller("dfbc", P), TRAJECTORIES["ver_loop_inf"], P),
+                                                rel=1e-6)
+    assert res["NGTC"]["no drag"] == res["Q on the reference alone"]["no drag"]
+    assert res["NGTC"]["drag"] < 0.6 * res["DFBC"]["drag"]   # the shipped model meets this loop's target (README)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert experiments_main(["channels", "--model", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "c.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "c.json").exists()

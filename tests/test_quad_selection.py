@@ -33,7 +33,7 @@ def test_paired_gain_is_the_ratio_of_geometric_means_and_reverses_under_a_swap(i
 def _fake(monkeypatch, rmse: dict, certified=(), crashes=()):
     """select() on given per-reference RMSEs (no flights); records the order of the expensive checks."""
     checked = []
-    monkeypatch.setattr(sel, "_draws", lambda params: [])
+    monkeypatch.setattr(sel, "selection_draws", lambda params: [])
 
     def held_out(path, draws, params):
         r = torch.tensor(rmse[path], dtype=torch.float64)
