@@ -40,6 +40,8 @@ reproduce: $(STAMP)
 		--crash-error 30 --out results/table2_no_cutoff/table2_no_cutoff.json
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories lissajous --lissajous-count 30 \
 		--mismatch $(MISMATCHES) --out results/table3/table3.json --no-plots
+	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories lissajous --lissajous-count 30 \
+		--mismatch drag_x0.5,drag_x0 --out results/table3_drag/table3_drag.json --no-plots
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories circle_fig2 --out results/fig2/fig2.json
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories circle_fig3 --mismatch force_15N_window \
 		--crash-error 30 --out results/fig3/fig3.json

@@ -62,6 +62,9 @@ def _scaled(p: QuadParams, **kw) -> QuadParams:
 MISMATCHES = {
     "none": lambda p: p,
     "drag_x1.5": lambda p: _scaled(p, drag=tuple(1.5 * k for k in p.drag), drag_h=1.5 * p.drag_h),
+    # beyond the paper's rows: less drag than the controller's training saw (a learnt Q may carry a drag model)
+    "drag_x0.5": lambda p: _scaled(p, drag=tuple(0.5 * k for k in p.drag), drag_h=0.5 * p.drag_h),
+    "drag_x0": lambda p: _scaled(p, drag=(0.0, 0.0, 0.0), drag_h=0.0),
     "tau_x1.3": lambda p: _scaled(p, tau_mot=1.3 * p.tau_mot),
     "mass_x0.7": lambda p: _scaled(p, mass=0.7 * p.mass),
     "mass_x1.3": lambda p: _scaled(p, mass=1.3 * p.mass),

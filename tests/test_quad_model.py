@@ -512,3 +512,35 @@ def test_the_vehicle_is_symmetric_under_the_mirror_state_matrix(seed, with_force
     b = plant.step_numpy(S @ x, u[[1, 0, 3, 2]], f_ext=flip * f, tau_ext=-flip * tau)
     assert np.allclose(b, S @ a, atol=1e-10 * (1 + np.abs(a).max()))
     assert not np.allclose(S @ a, a)   # the reflection is not the identity on this state
+
+
+def test_mismatches_change_only_what_they_name_and_zero_drag_is_the_drag_free_plant():
+    """Every named mismatch differs from the nominal parameters in the fields its name says, and only there; the
+    drag rows scale all drag coefficients; ``drag_x0`` flies exactly as the drag-free model (the comparison the
+    channels experiment makes in a drag-free plant)."""
+    from dataclasses import asdict
+
+    from quad import MISMATCHES, apply_mismatch
+    nominal = asdict(P)
+    expected = {"none": set(), "drag_x1.5": {"drag", "drag_h"}, "drag_x0.5": {"drag", "drag_h"},
+                "drag_x0": {"drag", "drag_h"}, "tau_x1.3": {"tau_mot"}, "mass_x0.7": {"mass"}, "mass_x1.3": {"mass"},
+                "force_10N": {"external_force"}, "force_15N": {"external_force"},
+                "force_15N_window": {"external_force", "external_force_window"}}
+    assert set(MISMATCHES) == set(expected)
+    for name, fields in expected.items():
+        changed = {k for k, v in asdict(apply_mismatch(P, name)).items() if v != nominal[k]}
+        assert changed == fields, name
+    for name, k in (("drag_x1.5", 1.5), ("drag_x0.5", 0.5), ("drag_x0", 0.0)):
+        m = apply_mismatch(P, name)
+        assert m.drag == pytest.approx(tuple(k * d for d in P.drag)) and m.drag_h == pytest.approx(k * P.drag_h)
+    rng = np.random.default_rng(0)
+    zero, free = QuadDynamics(apply_mismatch(P, "drag_x0"), drag=True), QuadDynamics(P, drag=False)
+    with_drag = QuadDynamics(P, drag=True)
+    for _ in range(5):
+        x = hover_state(P)
+        x[3:6] = rng.uniform(-15, 15, 3)   # fast, where drag matters
+        u = rng.uniform(0, P.u_max, 4)
+        assert np.allclose(zero.step_numpy(x, u), free.step_numpy(x, u), rtol=0, atol=1e-12)
+        assert not np.allclose(with_drag.step_numpy(x, u), free.step_numpy(x, u), rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="unknown mismatch"):
+        apply_mismatch(P, "drag_x2")
