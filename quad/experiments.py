@@ -470,7 +470,7 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
     from .dynamics import QuadDynamics
     from .ngtc import NGTCController, checkpoint_wiring, load_q
     from .params import QuadParams
-    from .selection import _geo, selection_draws
+    from .selection import _geo, selection_draws, selection_trajectories
     from .train import _reference_tensor
     from .trajectories import TRAJECTORIES
     params = QuadParams()
@@ -488,16 +488,36 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
     out = {"trajectories": {t.name: {row: {plant: flown[row][plant][i] for plant in plants} for row in ctrls}
                             for i, t in enumerate(trajs)}}
     if held_out:
-        draws = selection_draws(params)
-        out["held_out"] = {}
-        for row, c in ctrls.items():
-            r = torch.cat([fly(c, d_refs, d_x0, plants["drag"])[2] for _, d_refs, d_x0, _ in draws])
-            hard = torch.cat([h for *_, h in draws])
-            out["held_out"][row] = {"all": _geo(r), "feasible": _geo(r[~hard]), "beyond_rotor_limit": _geo(r[hard]),
-                                    "references": int(r.numel()), "beyond": int(hard.sum())}
+        drawn = selection_trajectories(params)
+        draws = selection_draws(params, drawn)
+        kinds = np.array([_reference_kind(t) for _, trajs in drawn for t in trajs])
+        hard = torch.cat([h for *_, h in draws]).numpy()
+        flown = {row: torch.cat([fly(c, d_refs, d_x0, plants["drag"])[2] for _, d_refs, d_x0, _ in draws])
+                 for row, c in ctrls.items()}
+        out["held_out"] = {row: {"all": _geo(r), "feasible": _geo(r[~hard]), "beyond_rotor_limit": _geo(r[hard]),
+                                 "references": int(r.numel()), "beyond": int(hard.sum())} for row, r in flown.items()}
+        groups = {}
+        for kind in ("Lissajous", "circle", "figure-eight"):
+            for beyond, label in ((False, "within"), (True, "beyond")):
+                mask = (kinds == kind) & (hard == beyond)
+                if mask.any():
+                    m = torch.from_numpy(mask)
+                    groups[f"{kind}, {label}"] = {
+                        "count": int(mask.sum()),
+                        "geo": {row: _geo(r[m]) for row, r in flown.items()},
+                        "above_dfbc": {row: int((r[m] > flown["DFBC"][m]).sum()) for row, r in flown.items()}}
+        out["held_out_groups"] = groups
     out["_settings"] = {"model": model, "rows": [r for r, _ in CHANNEL_ROWS], "plants": list(plants),
                         "output_scale": wiring[0], "symmetric": wiring[2]}
     return out
+
+
+def _reference_kind(traj) -> str:
+    """"Lissajous", "circle" or "figure-eight": the family a training-style reference was drawn from."""
+    for kind in ("Lissajous", "circle", "figure-eight"):
+        if traj.description.startswith(kind):
+            return kind
+    return "other"
 
 
 def _channels_markdown(res: dict) -> str:
@@ -517,6 +537,12 @@ def _channels_markdown(res: dict) -> str:
                   "| | " + " | ".join(rows) + " |", "|---|" + "---|" * len(rows)]
         for key, label in (("all", "all"), ("feasible", "within the limit"), ("beyond_rotor_limit", "beyond the limit")):
             lines.append(f"| {label} | " + " | ".join(f"{h[r][key]:.4f}" for r in rows) + " |")
+        lines += ["", "By family (references drawn as circles, figure-eights or Lissajous; within / beyond the rotor "
+                  "limit): geometric-mean RMSE [m], in brackets the references flown above DFBC's RMSE.", "",
+                  "| family | count | " + " | ".join(rows) + " |", "|---|---|" + "---|" * len(rows)]
+        for g, v in res.get("held_out_groups", {}).items():
+            lines.append(f"| {g} | {v['count']} | " + " | ".join(
+                f"{v['geo'][r]:.4f}" + ("" if r == rows[0] else f" ({v['above_dfbc'][r]})") for r in rows) + " |")
     return "\n".join(lines) + "\n"
 
 

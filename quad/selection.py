@@ -46,7 +46,7 @@ import torch
 
 from ._paths import check_writable
 
-__all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "selection_draws", "held_out", "paired_gain",
+__all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "selection_trajectories", "selection_draws", "held_out", "paired_gain",
            "select", "main"]
 
 # The reference distribution of the selection draws: the distillation recipe's (configs/ngtc_distill_V.json), i.e.
@@ -59,16 +59,22 @@ TABLE3_MISMATCHES = ("none", "drag_x1.5", "tau_x1.3", "mass_x0.7", "mass_x1.3", 
 TABLE3_LISSAJOUS = 30
 
 
-def selection_draws(params):
-    """The selection draws (:data:`SELECTION_DRAWS`) as [(name, references (B, T + 1, 93) float64, starts (B, 17),
-    beyond the rotor limit (B,) bool)], what :func:`held_out` flies."""
+def selection_trajectories(params):
+    """The selection draws' references as :class:`quad.trajectories.Trajectory` lists: [(name, trajectories)]."""
     from .distill import VALIDATION_SEED_OFFSET
-    from .train import NGTCTrainConfig, _draw_references, _reference_tensor, beyond_rotor_limit
+    from .train import NGTCTrainConfig, _draw_references
     assert SELECTION_DRAWS[0][2] == VALIDATION_SEED_OFFSET   # the first draw is the runs' validation draw
     cfg = NGTCTrainConfig(**SELECTION_DRAW)
+    return [(name, _draw_references(cfg, params, count, offset=offset)) for name, count, offset in SELECTION_DRAWS]
+
+
+def selection_draws(params, trajectories=None):
+    """The selection draws (:data:`SELECTION_DRAWS`) as [(name, references (B, T + 1, 93) float64, starts (B, 17),
+    beyond the rotor limit (B,) bool)], what :func:`held_out` flies; ``trajectories``: those of
+    :func:`selection_trajectories`, if already drawn."""
+    from .train import _reference_tensor, beyond_rotor_limit
     out = []
-    for name, count, offset in SELECTION_DRAWS:
-        trajs = _draw_references(cfg, params, count, offset=offset)
+    for name, trajs in (trajectories or selection_trajectories(params)):
         out.append((name, _reference_tensor(trajs, params).to(torch.float64),
                     torch.as_tensor(np.stack([t.initial_state(params) for t in trajs])),
                     torch.tensor(beyond_rotor_limit(trajs, params), dtype=torch.bool)))

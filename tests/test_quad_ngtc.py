@@ -710,3 +710,13 @@ def test_channels_experiment_flies_dfbc_as_the_harness_does_and_refuses_an_unusa
     assert experiments_main(["channels", "--model", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "c.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "c.json").exists()
+
+
+def test_every_training_style_reference_falls_in_one_of_the_three_families_the_channels_table_groups_by():
+    from quad.experiments import _reference_kind
+    from quad.trajectories import lissajous, random_loop
+    kinds = [_reference_kind(lissajous(i)) for i in range(3)] + [_reference_kind(random_loop(i, eight_heading="fixed"))
+                                                                   for i in range(12)]
+    assert kinds[:3] == ["Lissajous"] * 3
+    assert set(kinds[3:]) == {"circle", "figure-eight"}      # both kinds are drawn in 12 loops
+    assert _reference_kind(TRAJECTORIES["hor_loop"]) == "other"
