@@ -151,6 +151,9 @@ class DistillConfig:
     infeasible_teacher: str = ""   # one of ``teachers`` that labels every training reference beyond the rotor limit,
     #                                clean and disturbed flights, whatever the choice ("": the choice decides); for
     #                                "nmpc" it is ``nmpc_rows: "infeasible"`` (the NMPC labels clean flights only)
+    infeasible_fallback: str = ""  # one of ``teachers`` (e.g. "zero": DFBC alone) that labels a reference beyond the
+    #                                rotor limit instead of ``infeasible_teacher`` where its clean RMSE is below
+    #                                margin × that teacher's; it labels no other reference ("": none)
     nmpc_dagger: bool = True       # false: the NMPC does not relabel the student's clean flights (those rows carry no
     #                                label); its labels depend on the state, Q sees only features (module docstring)
     validate_every: int = 100
@@ -244,6 +247,10 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append(f"nmpc_rows ({cfg.nmpc_rows!r} needs {NMPC_TEACHER!r} among the teachers)")
     if cfg.infeasible_teacher and cfg.infeasible_teacher not in cfg.teachers:
         bad.append(f"infeasible_teacher ({cfg.infeasible_teacher!r} is not among the teachers)")
+    if cfg.infeasible_fallback and (not cfg.infeasible_teacher or cfg.infeasible_fallback not in cfg.teachers
+                                    or cfg.infeasible_fallback in (cfg.infeasible_teacher, NMPC_TEACHER, COPY_TEACHER)):
+        bad.append("infeasible_fallback (a Q teacher or 'zero' among the teachers, other than infeasible_teacher, "
+                   "which it needs)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if (not isinstance(cfg.copy_scales, list) or not cfg.copy_scales
@@ -486,8 +493,8 @@ def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamic
 
 # DistillConfig fields the teachers' flights depend on (with the draw's NGTCTrainConfig, the teachers' files,
 # the vehicle parameters and the code); the student's fields (lr, weighting, iterations, ...) are not among them
-_FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher", "copy_scales",
-                  "copy_refine", "copy_refine_knot_dt")
+_FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher", "infeasible_fallback",
+                  "copy_scales", "copy_refine", "copy_refine_knot_dt")
 _CODE_DIRS = ("quad", "youla", "ren")
 
 
@@ -652,6 +659,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     teachers = [None if p in (NMPC_TEACHER, COPY_TEACHER) else _controller(p, params) for p in cfg.teachers]
     nmpc_index = cfg.teachers.index(NMPC_TEACHER) if NMPC_TEACHER in cfg.teachers else None
     copy_index = cfg.teachers.index(COPY_TEACHER) if COPY_TEACHER in cfg.teachers else None
+    fallback_index = cfg.teachers.index(cfg.infeasible_fallback) if cfg.infeasible_fallback else None
     gen = torch.Generator().manual_seed(cfg.seed)
 
     def disturbed():   # the training plant and disturbances of quad.train, one draw per flight of the set
@@ -674,7 +682,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
             else:
                 flights.append(fly(c, refs, x0, clean))
         rmse = torch.stack([fl[2] for fl in flights])
-        choice = choose_teachers(rmse, cfg.margin)
+        # the fallback takes part only beyond the rotor limit, against the forced teacher (below)
+        choosable = rmse if fallback_index is None else torch.where(
+            torch.arange(len(teachers))[:, None] == fallback_index, math.inf, rmse)
+        choice = choose_teachers(choosable, cfg.margin)
         copy_ff = copy_base = None
         if copy_index is not None:   # the copy's part of its labels, and teacher 0's a_Q along the copy's clean flight
             copy_ff = flights[copy_index][1]
@@ -686,9 +697,13 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
             choice = torch.where(hard, forced_index, choice)
         # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
         choice_disturbed = choice if nmpc_index is None else choose_teachers(
-            torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, rmse), cfg.margin)
+            torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, choosable), cfg.margin)
         if forced and forced_index != nmpc_index:   # a Q teacher forced there labels the disturbed flights too
             choice_disturbed = torch.where(hard, forced_index, choice_disturbed)
+        if fallback_index is not None:   # beyond the limit, where the fallback beats the forced teacher by the margin
+            fallback = hard & (rmse[fallback_index] < cfg.margin * rmse[forced_index])
+            choice = torch.where(fallback, fallback_index, choice)
+            choice_disturbed = torch.where(fallback, fallback_index, choice_disturbed)
         rows = torch.arange(len(train_trajs))
         clean_v = torch.stack([fl[0] for fl in flights])[choice, rows]
         clean_a = torch.stack([fl[1] for fl in flights])[choice, rows]

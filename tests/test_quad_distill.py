@@ -96,6 +96,7 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"nmpc_rows": "infeasible"}, "needs 'nmpc' among the teachers"),
                                           ({"nmpc_dagger": "no"}, "nmpc_dagger"),
                                           ({"infeasible_teacher": "zero"}, "is not among the teachers"),
+                                          ({"infeasible_fallback": "zero"}, "infeasible_fallback"),
                                           ({"eight_heading": "north"}, "eight_heading"),
                                           ({"infeasible_max_speed": 3.0}, "infeasible_max_speed"),
                                           ({"infeasible_max_speed": float("nan")}, "infeasible_max_speed"),
@@ -824,3 +825,48 @@ def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_cle
     for a, _ in added:   # clean, then disturbed: zero labels exactly on the loops beyond the limit
         per_row = a.abs().amax(dim=(1, 2))
         assert torch.all(per_row[hard] == 0) and torch.all(per_row[~hard] > 0), per_row
+
+
+@pytest.mark.parametrize("margin", [0.3, 0.01])
+def test_an_infeasible_fallback_labels_exactly_the_references_beyond_the_limit_where_it_beats_the_forced_teacher(
+        tmp_path, monkeypatch, margin):
+    """``infeasible_fallback`` beside a forced ``infeasible_teacher``: beyond the rotor limit the fallback labels (clean
+    and disturbed flights) exactly the references whose clean RMSE — flown here independently — is below margin × the
+    forced teacher's; the forced teacher keeps the others; within the limit the fallback labels nothing. Here DFBC
+    alone ("zero", a_Q = 0) is teacher 0 and forced, the APG Q the fallback, so a label's rows are zero exactly
+    where the fallback did not take them (the shipped recipe's case is the other way round, the same code)."""
+    import quad.distill as distill_module
+    from quad.distill import DistillConfig, _controller, distill, fly
+    from quad.train import _draw_references, _reference_tensor, beyond_rotor_limit
+    added = []
+    real_add = distill_module._Data.add
+
+    def spy(self, v, a, disturbed):
+        added.append((a.clone(), disturbed))
+        return real_add(self, v, a, disturbed)
+
+    monkeypatch.setattr(distill_module._Data, "add", spy)
+    cfg = DistillConfig(duration=SHORT_S, teachers=["zero", "models/ngtc_apg.pt"], init_from="models/ngtc_apg.pt",
+                        references=8, validation=1, infeasible_fraction=0.5, margin=margin, iterations=1, batch=2,
+                        dagger_every=0, validate_every=1, checkpoint_every=1, log_every=1, gamma=1.0,
+                        infeasible_teacher="zero", infeasible_fallback="models/ngtc_apg.pt",
+                        checkpoint_dir=str(tmp_path / "run"))
+    trajs = _draw_references(cfg.train_config(), P, 8, offset=0)
+    hard = torch.tensor(beyond_rotor_limit(trajs, P))
+    refs = _reference_tensor(trajs, P).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([t.initial_state(P) for t in trajs]))
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    r_zero, r_apg = (fly(_controller(t, P), refs, x0, plant)[2] for t in cfg.teachers)
+    expected = hard & (r_apg < margin * r_zero)
+    if margin == 0.3:
+        assert expected.any() and (hard & ~expected).any(), (r_apg / r_zero, hard)   # both cases occur in this draw
+    else:
+        assert not expected.any()
+    trainer, _ = distill(cfg, P, progress=False, say=lambda s: None)
+    zero, apg = trainer.metadata["teachers"]
+    assert (apg["labels_infeasible"], apg["labels_feasible"]) == (int(expected.sum()), 0)
+    assert zero["labels_infeasible"] == int((hard & ~expected).sum()) and zero["labels_feasible"] == int((~hard).sum())
+    assert [d for _, d in added] == [False, True]
+    for a, _ in added:   # clean, then disturbed: exactly the fallback's rows carry a non-zero a_Q
+        per_row = a.abs().amax(dim=(1, 2))
+        assert torch.equal(per_row > 0, expected), per_row
