@@ -726,6 +726,7 @@ def test_a_distillation_with_the_nmpc_teacher_labels_its_clean_flights_and_the_d
 def test_without_nmpc_dagger_the_nmpc_never_relabels_and_with_nmpc_rows_infeasible_it_labels_every_loop_beyond_the_limit(
         tmp_path, monkeypatch):
     import re
+
     import quad.distill as distill_module
     from quad.distill import DistillConfig, distill
     queried = []
@@ -797,13 +798,9 @@ def test_a_dagger_cutoff_leaves_the_lost_part_of_a_relabelled_flight_without_lab
         load_distill_config({"method": "distill", "teachers": ["models/ngtc_apg.pt"], "dagger_cutoff_m": -1.0})
 
 
-def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_clean_and_disturbed(tmp_path, monkeypatch):
-    # teacher 0 wins every reference by the choice (margin 0.01: another would have to fly 100× better); the
-    # forced teacher (zero: its labels are exactly 0) takes every loop beyond the limit, on both flights, and
-    # no feasible one
+def _spy_on_labels(monkeypatch) -> list:
+    """The (labels, disturbed) of every batch of rows a distillation adds to its data, in order."""
     import quad.distill as distill_module
-    from quad.distill import DistillConfig, distill
-    from quad.train import _draw_references, beyond_rotor_limit
     added = []
     real_add = distill_module._Data.add
 
@@ -812,6 +809,16 @@ def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_cle
         return real_add(self, v, a, disturbed)
 
     monkeypatch.setattr(distill_module._Data, "add", spy)
+    return added
+
+
+def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_clean_and_disturbed(tmp_path, monkeypatch):
+    # teacher 0 wins every reference by the choice (margin 0.01: another would have to fly 100× better); the
+    # forced teacher (zero: its labels are exactly 0) takes every loop beyond the limit, on both flights, and
+    # no feasible one
+    from quad.distill import DistillConfig, distill
+    from quad.train import _draw_references, beyond_rotor_limit
+    added = _spy_on_labels(monkeypatch)
     cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_apg.pt", "zero"], init_from="models/ngtc_apg.pt", references=4,
                         validation=1, infeasible_fraction=0.5, margin=0.01, iterations=1, batch=2, dagger_every=0,
                         validate_every=1, checkpoint_every=1, log_every=1, gamma=1.0, infeasible_teacher="zero",
@@ -835,17 +842,9 @@ def test_an_infeasible_fallback_labels_exactly_the_references_beyond_the_limit_w
     forced teacher's; the forced teacher keeps the others; within the limit the fallback labels nothing. Here DFBC
     alone ("zero", a_Q = 0) is teacher 0 and forced, the APG Q the fallback, so a label's rows are zero exactly
     where the fallback did not take them (the shipped recipe's case is the other way round, the same code)."""
-    import quad.distill as distill_module
     from quad.distill import DistillConfig, _controller, distill, fly
     from quad.train import _draw_references, _reference_tensor, beyond_rotor_limit
-    added = []
-    real_add = distill_module._Data.add
-
-    def spy(self, v, a, disturbed):
-        added.append((a.clone(), disturbed))
-        return real_add(self, v, a, disturbed)
-
-    monkeypatch.setattr(distill_module._Data, "add", spy)
+    added = _spy_on_labels(monkeypatch)
     cfg = DistillConfig(duration=SHORT_S, teachers=["zero", "models/ngtc_apg.pt"], init_from="models/ngtc_apg.pt",
                         references=8, validation=1, infeasible_fraction=0.5, margin=margin, iterations=1, batch=2,
                         dagger_every=0, validate_every=1, checkpoint_every=1, log_every=1, gamma=1.0,
