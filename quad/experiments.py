@@ -463,8 +463,9 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
     controller's own model, where the surprise is zero, so NGTC and the reference-only row fly alike (the JSON keeps
     both as a check) and the plant's drag is what the surprise rows answer. With ``held_out``, also the selection
     draws (:func:`quad.selection.selection_draws`, 192 references) in the evaluation plant: the geometric-mean RMSE
-    over all, within and beyond the rotor limit. Returns ``{"trajectories": {name: {row: {plant: RMSE}}},
-    "held_out": {row: {...}}, "_settings": ...}``."""
+    over all, within and beyond the rotor limit, and by family (:func:`_reference_kind` × within / beyond). Returns
+    ``{"trajectories": {name: {row: {plant: RMSE}}}, "held_out": {row: {...}}, "held_out_groups": {group: {...}},
+    "_settings": ...}``."""
     import torch
     from .distill import ZERO_TEACHER, _controller, fly
     from .dynamics import QuadDynamics
@@ -484,28 +485,27 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
     trajs = [TRAJECTORIES[n] for n in trajectories]
     refs = _reference_tensor(trajs, params).to(torch.float64)
     x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in trajs]))
-    flown = {row: {plant: fly(c, refs, x0, p)[2].tolist() for plant, p in plants.items()} for row, c in ctrls.items()}
-    out = {"trajectories": {t.name: {row: {plant: flown[row][plant][i] for plant in plants} for row in ctrls}
+    rmse = {row: {plant: fly(c, refs, x0, p)[2].tolist() for plant, p in plants.items()} for row, c in ctrls.items()}
+    out = {"trajectories": {t.name: {row: {plant: rmse[row][plant][i] for plant in plants} for row in ctrls}
                             for i, t in enumerate(trajs)}}
     if held_out:
         drawn = selection_trajectories(params)
         draws = selection_draws(params, drawn)
-        kinds = np.array([_reference_kind(t) for _, trajs in drawn for t in trajs])
-        hard = torch.cat([h for *_, h in draws]).numpy()
-        flown = {row: torch.cat([fly(c, d_refs, d_x0, plants["drag"])[2] for _, d_refs, d_x0, _ in draws])
-                 for row, c in ctrls.items()}
+        kinds = np.array([_reference_kind(t) for _, drawn_trajs in drawn for t in drawn_trajs])
+        hard = torch.cat([h for *_, h in draws])
+        held = {row: torch.cat([fly(c, d_refs, d_x0, plants["drag"])[2] for _, d_refs, d_x0, _ in draws])
+                for row, c in ctrls.items()}
         out["held_out"] = {row: {"all": _geo(r), "feasible": _geo(r[~hard]), "beyond_rotor_limit": _geo(r[hard]),
-                                 "references": int(r.numel()), "beyond": int(hard.sum())} for row, r in flown.items()}
+                                 "references": int(r.numel()), "beyond": int(hard.sum())} for row, r in held.items()}
         groups = {}
         for kind in ("Lissajous", "circle", "figure-eight"):
             for beyond, label in ((False, "within"), (True, "beyond")):
-                mask = (kinds == kind) & (hard == beyond)
-                if mask.any():
-                    m = torch.from_numpy(mask)
+                m = torch.from_numpy(kinds == kind) & (hard == beyond)
+                if m.any():
                     groups[f"{kind}, {label}"] = {
-                        "count": int(mask.sum()),
-                        "geo": {row: _geo(r[m]) for row, r in flown.items()},
-                        "above_dfbc": {row: int((r[m] > flown["DFBC"][m]).sum()) for row, r in flown.items()}}
+                        "count": int(m.sum()),
+                        "geo": {row: _geo(r[m]) for row, r in held.items()},
+                        "above_dfbc": {row: int((r[m] > held["DFBC"][m]).sum()) for row, r in held.items()}}
         out["held_out_groups"] = groups
     out["_settings"] = {"model": model, "rows": [r for r, _ in CHANNEL_ROWS], "plants": list(plants),
                         "output_scale": wiring[0], "symmetric": wiring[2]}
