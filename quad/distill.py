@@ -493,8 +493,8 @@ def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamic
 
 # DistillConfig fields the teachers' flights depend on (with the draw's NGTCTrainConfig, the teachers' files,
 # the vehicle parameters and the code); the student's fields (lr, weighting, iterations, ...) are not among them
-_FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher", "infeasible_fallback",
-                  "copy_scales", "copy_refine", "copy_refine_knot_dt")
+_FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher",
+                  "infeasible_fallback", "copy_scales", "copy_refine", "copy_refine_knot_dt")
 _CODE_DIRS = ("quad", "youla", "ren")
 
 

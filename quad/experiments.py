@@ -513,17 +513,19 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
 
 
 def _reference_kind(traj) -> str:
-    """"Lissajous", "circle" or "figure-eight": the family a training-style reference was drawn from."""
-    for kind in ("Lissajous", "circle", "figure-eight"):
-        if traj.description.startswith(kind):
-            return kind
-    return "other"
+    """"Lissajous", "circle" or "figure-eight": the family a reference belongs to (loops by :func:`loop_group`,
+    whatever their plane); "other" for anything else."""
+    group = loop_group(traj)
+    if group != "other":
+        return "figure-eight" if group.endswith("eight") else "circle"
+    return "Lissajous" if traj.description.startswith("Lissajous") else "other"
 
 
 def _channels_markdown(res: dict) -> str:
     rows = res["_settings"]["rows"]
     lines = [f"What Q's two inputs contribute ({res['_settings']['model']}): NGTC, Q shown the reference window alone "
-             "(surprise zeroed: a feed-forward) and Q shown the surprise alone (window zeroed: a feedback), beside DFBC. "
+             "(surprise zeroed: a feed-forward) and Q shown the surprise alone (window zeroed: a feedback), beside "
+             "DFBC. "
              "Position RMSE [m], 10 s from hover, no cutoff; in brackets the same in a drag-free plant (the "
              "controller's own model: the surprise is zero there, so NGTC flies as the reference-only row).", "",
              "| trajectory | " + " | ".join(rows) + " |", "|---|" + "---|" * len(rows)]
@@ -535,7 +537,8 @@ def _channels_markdown(res: dict) -> str:
         lines += ["", f"Held out (the selection draws, {first['references']} references, {first['beyond']} beyond the "
                   "rotor limit; evaluation plant): geometric-mean RMSE [m].", "",
                   "| | " + " | ".join(rows) + " |", "|---|" + "---|" * len(rows)]
-        for key, label in (("all", "all"), ("feasible", "within the limit"), ("beyond_rotor_limit", "beyond the limit")):
+        for key, label in (("all", "all"), ("feasible", "within the limit"),
+                           ("beyond_rotor_limit", "beyond the limit")):
             lines.append(f"| {label} | " + " | ".join(f"{h[r][key]:.4f}" for r in rows) + " |")
         lines += ["", "By family (references drawn as circles, figure-eights or Lissajous; within / beyond the rotor "
                   "limit): geometric-mean RMSE [m], in brackets the references flown above DFBC's RMSE.", "",

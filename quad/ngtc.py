@@ -42,15 +42,16 @@ from .dfbc import DFBC, REF_DIM
 from .dynamics import STATE_DIM, QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
-__all__ = ["NGTCConfig", "make_ngtc", "Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController",
-           "mirror_feature_matrix", "mirror_operator", "symmetrised"]
+__all__ = ["NGTCConfig", "make_ngtc", "Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT",
+           "NGTCController", "mirror_feature_matrix", "mirror_operator", "symmetrised"]
 
 WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
 # per-component scale of the surprise (one 10 ms step): position, velocity, attitude, rates, rotor thrusts
 SURPRISE_SCALE = np.array([1e-2] * 3 + [0.05] * 3 + [1e-2] * 4 + [0.5] * 3 + [0.2] * 4)
 _INVERSE_SURPRISE_SCALE = 1.0 / SURPRISE_SCALE
-# which of Q's two inputs it sees: both, the reference window alone (surprise zeroed), the surprise alone (window zeroed)
+# which of Q's two inputs it sees: both, the reference window alone (surprise zeroed), the surprise alone
+# (window zeroed)
 Q_INPUTS = ("all", "reference", "surprise")
 
 
@@ -127,15 +128,12 @@ class NGTCController:
             self.operator = mirror_operator(self.operator)
         base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
 
-        surprise_gain = 0.0 if q_inputs == "reference" else 1.0
-        window_gain = 0.0 if q_inputs == "surprise" else 1.0
+        show_surprise, show_window = q_inputs != "reference", q_inputs != "surprise"
 
         def features(surprise, r):
             scaled = surprise * xp.const(_INVERSE_SURPRISE_SCALE, surprise)
             window = r[..., REF_DIM:]
-            if q_inputs != "all":
-                scaled, window = scaled * surprise_gain, window * window_gain
-            return xp.cat([scaled, window], axis=-1)
+            return xp.cat([scaled if show_surprise else scaled * 0.0, window if show_window else window * 0.0], axis=-1)
 
         self.youla = youla.YoulaController(base, self.nominal, self.operator, features=features)
 

@@ -838,8 +838,8 @@ def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_cle
 def test_an_infeasible_fallback_labels_exactly_the_references_beyond_the_limit_where_it_beats_the_forced_teacher(
         tmp_path, monkeypatch, margin):
     """``infeasible_fallback`` beside a forced ``infeasible_teacher``: beyond the rotor limit the fallback labels (clean
-    and disturbed flights) exactly the references whose clean RMSE — flown here independently — is below margin × the
-    forced teacher's; the forced teacher keeps the others; within the limit the fallback labels nothing. Here DFBC
+    and disturbed flights) exactly the references whose clean RMSE (flown here independently) is below margin ×
+    the forced teacher's; the forced teacher keeps the others; within the limit the fallback labels nothing. Here DFBC
     alone ("zero", a_Q = 0) is teacher 0 and forced, the APG Q the fallback, so a label's rows are zero exactly
     where the fallback did not take them (the shipped recipe's case is the other way round, the same code)."""
     from quad.distill import DistillConfig, _controller, distill, fly

@@ -675,7 +675,8 @@ def test_q_shown_the_reference_alone_answers_the_reference_only_and_shown_the_su
     refs = _reference_tensor([tr], P).to(torch.float64)[:, :121]   # 1.2 s
     x0 = torch.as_tensor(tr.initial_state(P))[None]
     drag = QuadDynamics(P, drag=True, motor_lag=True)
-    more_drag = QuadDynamics(replace(P, drag=tuple(2 * d for d in P.drag), drag_h=2 * P.drag_h), drag=True, motor_lag=True)
+    more_drag = QuadDynamics(replace(P, drag=tuple(2 * d for d in P.drag), drag_h=2 * P.drag_h), drag=True,
+                             motor_lag=True)
     no_drag = QuadDynamics(P, drag=False, motor_lag=True)
     q = _random_q(3)
     reference_only = NGTCController(q, P, q_inputs="reference")
@@ -702,8 +703,8 @@ def test_channels_experiment_flies_dfbc_as_the_harness_does_and_refuses_an_unusa
     from quad.controllers import make_controller
     from quad.experiments import _capped_rmse, main as experiments_main, q_channels
     res = q_channels("models/ngtc.pt", ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
-    assert res["DFBC"]["drag"] == pytest.approx(_capped_rmse(make_controller("dfbc", P), TRAJECTORIES["ver_loop_inf"], P),
-                                                rel=1e-6)
+    harness = _capped_rmse(make_controller("dfbc", P), TRAJECTORIES["ver_loop_inf"], P)
+    assert res["DFBC"]["drag"] == pytest.approx(harness, rel=1e-6)
     assert res["NGTC"]["no drag"] == res["Q on the reference alone"]["no drag"]
     assert res["NGTC"]["drag"] < 0.6 * res["DFBC"]["drag"]   # the shipped model meets this loop's target (README)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
@@ -719,4 +720,5 @@ def test_every_training_style_reference_falls_in_one_of_the_three_families_the_c
                                                                    for i in range(12)]
     assert kinds[:3] == ["Lissajous"] * 3
     assert set(kinds[3:]) == {"circle", "figure-eight"}      # both kinds are drawn in 12 loops
-    assert _reference_kind(TRAJECTORIES["hor_loop"]) == "other"
+    assert [_reference_kind(TRAJECTORIES[n]) for n in ("hor_loop", "ver_loop_inf", "lemniscate_inf")] == \
+        ["circle", "circle", "figure-eight"]
