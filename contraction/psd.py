@@ -9,7 +9,6 @@ factorisation of M − τI succeeds, the exact symmetric matrix the caller means
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 import scipy.linalg

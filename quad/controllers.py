@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from typing import Callable, Dict
 
-import numpy as np
-
 from .dfbc import DFBC
 from .params import QuadParams
 

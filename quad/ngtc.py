@@ -29,8 +29,6 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
 """
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
 import torch
 
@@ -42,7 +40,7 @@ from .dfbc import DFBC, REF_DIM
 from .dynamics import STATE_DIM, QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
-__all__ = ["NGTCConfig", "make_ngtc", "Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT",
+__all__ = ["Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT",
            "NGTCController", "mirror_feature_matrix", "mirror_operator", "symmetrised"]
 
 WINDOW, WINDOW_DT = 13, 0.1

@@ -15,9 +15,6 @@ the system compiler once, cached outside the repository (``$NGTC_CACHE_DIR``, de
 """
 from __future__ import annotations
 
-import math
-from typing import Optional
-
 import casadi as ca
 import numpy as np
 
@@ -64,7 +61,7 @@ class NMPC:
     def _f(self, x, u):
         par = self.params
         G = par.allocation
-        p, q, v, w = [x[i] for i in range(3)], [x[3 + i] for i in range(4)], [x[7 + i] for i in range(3)], [x[10 + i] for i in range(3)]
+        q, v, w = [x[3 + i] for i in range(4)], [x[7 + i] for i in range(3)], [x[10 + i] for i in range(3)]
         T = u[0] + u[1] + u[2] + u[3]
         tau = [sum(G[i + 1, j] * u[j] for j in range(4)) for i in range(3)]
         dp, dv, dq, dw = rigid_body_rhs(v, q, w, T, tau, par, drag=False)

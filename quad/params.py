@@ -5,7 +5,7 @@ Units: SI (kg, m, s, N, N·m). Frames: world z up; body x forward, y left, z alo
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field, replace
-from typing import List, Tuple
+from dataclasses import dataclass, replace
+from typing import Tuple
 
 import numpy as np
 from scipy.special import erf as _erf

@@ -12,7 +12,7 @@ D11 is strictly lower triangular, so the equilibrium is solved exactly in q sequ
 from __future__ import annotations
 
 import ctypes
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -410,7 +410,7 @@ class NumpyStepper:
         return out[:, :self.n], out[:, self.n:]
 
     def _step_numpy(self, x, u):
-        n, q = self.n, self.q
+        q = self.q
         b = self._Cin @ np.concatenate([x, u]) + self._bv
         w = np.zeros(q, dtype=self._dtype)
         act = {"tanh": np.tanh, "relu": lambda v: np.maximum(v, 0.0), "identity": lambda v: v}[self.activation]

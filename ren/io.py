@@ -10,7 +10,6 @@ references code; the config is validated and the model rebuilt from its type nam
 """
 from __future__ import annotations
 
-import io
 import os
 import pickle
 import re

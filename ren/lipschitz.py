@@ -11,7 +11,6 @@ import math
 import numpy as np
 import torch
 
-from .direct import Certificate
 from .errors import RENConstructionError
 from .general import GeneralREN
 

@@ -1,6 +1,5 @@
 """Explicit-form LMIs against closed-form answers on linear systems."""
 import numpy as np
-import pytest
 import torch
 
 import ren

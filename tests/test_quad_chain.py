@@ -3,7 +3,6 @@ the recipes that made the shipped files, resumable after a failure. The steps th
 fake interpreter (the real ones take hours); what is tested is the chain around them."""
 import dataclasses
 import json
-import os
 import stat
 import sys
 import textwrap

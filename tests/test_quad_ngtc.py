@@ -311,7 +311,7 @@ def test_fine_tuning_starts_from_the_given_checkpoint(tmp_path):
 def test_warm_start_in_a_wider_lipschitz_class_keeps_a_q(gamma, output_scale):
     """Fine-tuning with another γ or output scale starts from the checkpoint's own a_Q (re-parameterised,
     not re-interpreted: loading the γ = 1 direct parameters into a γ = 3 REN would change a_Q)."""
-    from quad.train import NGTCTrainConfig, load_config, warm_start
+    from quad.train import NGTCTrainConfig, warm_start
     from quad.ngtc import load_q
     shipped, meta = load_q(str(ROOT / "models" / "ngtc_apg.pt"))
     cfg = NGTCTrainConfig(gamma=gamma, output_scale=output_scale, init_from=str(ROOT / "models" / "ngtc_apg.pt"))

@@ -1,5 +1,4 @@
 """The acyclic equilibrium layer: exactness, compiled backward vs finite differences and autograd."""
-import numpy as np
 import pytest
 import torch
 from hypothesis import given, strategies as st

@@ -1,8 +1,6 @@
 """A linear plant, discretised with python-control, and its LQR base controller."""
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
 import torch
 
