@@ -309,6 +309,8 @@ def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python
 
 
 def main(argv=None) -> int:
+    """The command ``python -m quad.chain``; returns its exit status (0 done; 2 unusable input, a refused product
+    or a failed step)."""
     ap = argparse.ArgumentParser(prog="python -m quad.chain", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/chain", help="folder for configs, runs, logs and products (default runs/chain)")
     ap.add_argument("--workers", type=int, default=2, help="steps run at once, one core each (default 2)")

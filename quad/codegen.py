@@ -26,6 +26,8 @@ __all__ = ["cache_dir", "compile_casadi", "FastFunction", "compile_stage", "Batc
 
 
 def cache_dir(kind: str) -> Path:
+    """Where compiled code of ``kind`` (e.g. ``"dfbc"``) is cached: ``$NGTC_CACHE_DIR/kind``, default
+    ``~/.cache/ngtc/kind`` — outside the repository, so a clean clone builds once per machine."""
     root = os.environ.get("NGTC_CACHE_DIR") or os.path.join(os.path.expanduser("~"), ".cache", "ngtc")
     return Path(root) / kind
 

@@ -14,6 +14,8 @@ CONTROLLERS: Dict[str, Callable] = {}
 
 
 def register(name: str):
+    """Decorator: register ``factory(params) -> controller`` under ``name`` for :func:`make_controller` and the
+    evaluation harness (``--controllers name``)."""
     def deco(factory):
         CONTROLLERS[name] = factory
         return factory

@@ -48,6 +48,8 @@ class DFBCGains:
 
 
 def quat_mul(a, b):
+    """Hamilton product a ⊗ b of quaternions (…, 4), [w, x, y, z] (numpy, torch or symbolic, through
+    ``quad._xp``)."""
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return xp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
@@ -55,6 +57,7 @@ def quat_mul(a, b):
 
 
 def quat_conj(q):
+    """Conjugate of unit quaternions ``q`` (…, 4), [w, x, y, z]: the inverse rotation."""
     return xp.stack([q[..., 0], -q[..., 1], -q[..., 2], -q[..., 3]])
 
 

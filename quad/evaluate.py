@@ -102,6 +102,22 @@ def _one_thread():
 
 def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[str], workers: int = 1,
              progress: bool = True, keep_traces: bool = False, crash_error: float = CRASH_ERROR_M) -> list:
+    """Fly every controller on every trajectory under every mismatch (:func:`run_one` each, ``workers`` processes).
+
+    Parameters
+    ----------
+    controllers, trajectories, mismatches : list of str
+        Names as ``python -m quad.evaluate`` takes them (``ngtc:PATH`` for a checkpoint; ``lissajous`` expanded by
+        the caller into its numbered references).
+    crash_error : float
+        Position error [m] at which a run counts as a crash and stops (5 m, the paper's rule).
+
+    Returns
+    -------
+    list of dict
+        One record per run, in job order (mismatch, trajectory, controller): ``rmse`` [m], ``crashed``, ``steps``,
+        compute times [µs] and, with ``keep_traces``, the trajectory.
+    """
     jobs = [(c, tr, m, keep_traces, crash_error) for m in mismatches for tr in trajectories for c in controllers]
     results = []
     bar = None
@@ -203,6 +219,7 @@ def _split(s: str) -> list:
 
 
 def main(argv=None) -> int:
+    """The command ``python -m quad.evaluate``; returns its exit status (0 done, 2 unusable input)."""
     # --ngtc-model reaches the workers through NGTC_MODEL; put the caller's value back afterwards
     previous = os.environ.get("NGTC_MODEL")
     try:

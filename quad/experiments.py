@@ -61,6 +61,12 @@ FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error 
 
 def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, seconds: float = 5.0, seed: int = 0,
                             delta: float = 1e-2) -> dict:
+    """Twin-trajectory contraction of the whole closed loop: each controller flies ``hor_loop`` from two initial
+    states (±0.5 m, ±0.5 m/s apart) under the same reference and the same 5 N force (20 % noise per step), ``pairs``
+    times for ``seconds``; (β, α) fitted to the pairs' distances |Δx_t| ≤ β αᵗ |Δx_0| (α per 10 ms step),
+    with a scenario-approach confidence (ε at ``delta``; a probabilistic statement, not a bound).
+    Returns ``{controller: {"alpha_per_step", "beta", "alpha_per_second", "final_ratio_max", "pareto_front",
+    "confidence", ...}}``."""
     from .controllers import make_controller
     from .params import QuadParams
     from .trajectories import TRAJECTORIES
@@ -907,6 +913,7 @@ def _write_results(out: Path, res: dict, markdown) -> int:
 
 
 def main(argv=None) -> int:
+    """The command ``python -m quad.experiments SUBCOMMAND``; returns its exit status (0 done, 2 unusable input)."""
     ap = argparse.ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("contraction", help="closed-loop twin-trajectory contraction, DFBC vs NGTC")

@@ -27,6 +27,8 @@ NX, NU = 13, 4
 
 
 class NMPCWeights:
+    """The NMPC's stage weights (the paper's Table I) and its body-rate bounds [rad/s]: position, attitude (error
+    quaternion vector part), velocity, body rate, rotor thrust."""
     Q_p = (200.0, 200.0, 500.0)
     Q_q = (5.0, 5.0, 200.0)
     Q_v = (1.0, 1.0, 1.0)

@@ -214,6 +214,7 @@ def markdown(report: dict) -> str:
 
 
 def main(argv=None) -> int:
+    """The command ``python -m quad.selection``; returns its exit status (0 done, 2 unusable input)."""
     ap = argparse.ArgumentParser(prog="python -m quad.selection", description=__doc__.splitlines()[0])
     ap.add_argument("candidates", nargs="+", help="NGTC checkpoints (e.g. runs/X/best.pt)")
     ap.add_argument("--incumbent", default="models/ngtc.pt", help="the model in service (default models/ngtc.pt)")

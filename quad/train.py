@@ -433,6 +433,10 @@ def loss_scales(cfg: NGTCTrainConfig, trajs, params: QuadParams) -> torch.Tensor
 
 
 def make_loss(cfg: NGTCTrainConfig, ctrl: NGTCController, trajs, refs, params, targets=None):
+    """The training loss ``loss(iteration, generator) -> scalar`` for :class:`youla.Trainer`: a batch of ``cfg.batch``
+    closed-loop rollouts of ``ctrl`` (windows of the references ``refs``, some started on-policy), random forces and
+    torques, the NMPC's stage cost against ``targets`` (default the references), log(1 + c/0.05) per rollout, rows
+    scaled per reference and rollouts that lose control handled by ``cfg.lost_rule``."""
     dtype = getattr(torch, cfg.dtype)
     targets = refs[..., :TARGET_DIM] if targets is None else targets
     sample_windows = window_sampler(cfg, refs, params)
@@ -488,6 +492,8 @@ def warm_start(cfg) -> ren.LipschitzREN:
 
 
 def train(cfg: NGTCTrainConfig, progress: bool = True):
+    """Train NGTC's Q by analytic policy gradient under ``cfg`` (resuming ``cfg.checkpoint_dir`` if it holds a
+    checkpoint of the same config; :class:`youla.ResumeMismatch` otherwise). Returns ``(trainer, history)``."""
     torch.set_num_threads(cfg.threads)
     params = QuadParams()
     q = warm_start(cfg) if cfg.init_from else make_q(cfg.seed, cfg.gamma, getattr(torch, cfg.dtype))
@@ -588,6 +594,8 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
 
 
 def main(argv=None) -> int:
+    """The command ``python -m quad.train --config CONFIG``; returns its exit status (0 done, 2 unusable input or a
+    refused resume)."""
     ap = argparse.ArgumentParser(prog="python -m quad.train", description="Train NGTC's Youla REN")
     ap.add_argument("--config", required=True, help="JSON file with NGTCTrainConfig fields, or quad.distill.DistillConfig fields with \"method\": \"distill\"")
     ap.add_argument("--iterations", type=int, help="override the config's iteration budget")

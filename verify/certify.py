@@ -289,6 +289,7 @@ def _parser():
 
 
 def main(argv=None) -> int:
+    """The command ``python -m verify.certify``; returns 0 certified, 1 not certified, 2 unusable input."""
     args = _parser().parse_args(argv)
     from .loading import InputError
     if not (math.isfinite(args.margin) and 0 <= args.margin < 1) or args.pairs < 2 or args.horizon < 1:

@@ -42,6 +42,7 @@ class LoadedModel:
 
 
 def sha256_of(path: Path) -> str:
+    """Hex SHA-256 of the file at ``path``, read in 1 MiB chunks (the report names the exact bytes certified)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
