@@ -1,4 +1,5 @@
-"""Every docstring example in the packages runs and shows what it says (the examples are documentation users copy)."""
+"""Every docstring example in the packages runs and shows what it says (the examples are documentation users copy),
+the README's python examples run, and its results tables state what `results/` holds."""
 import doctest
 import importlib
 import pkgutil
@@ -40,3 +41,73 @@ def test_the_readme_python_examples_run_and_what_they_save_certifies(tmp_path, m
     assert saved
     for path in saved:
         assert certify(str(path))["verdict"] == "certified", path
+
+
+README_MISMATCH_ROWS = {"none": "none", "+50 % drag": "drag_x1.5", "+30 % τ_mot": "tau_x1.3", "−30 % mass": "mass_x0.7",
+                        "+30 % mass": "mass_x1.3", "10 N force": "force_10N", "15 N force": "force_15N",
+                        "half the drag": "drag_x0.5", "no drag": "drag_x0"}
+
+
+def _readme_tables(heading):
+    """The markdown tables under the README heading ``heading`` (up to the next heading of its level), as lists of
+    rows of stripped cells, bold marks removed."""
+    import re
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    level = heading.split(" ")[0]
+    start = text.index(heading + "\n")
+    end = text.find("\n" + level + " ", start + len(heading))
+    tables, rows = [], []
+    for line in text[start:end if end > 0 else None].splitlines():
+        if re.match(r"^\|[-| ]+\|$", line):   # the header's separator
+            continue
+        if line.startswith("|"):
+            rows.append([c.strip().replace("**", "") for c in line.strip("|").split("|")])
+        elif rows:
+            tables.append(rows)
+            rows = []
+    return tables + ([rows] if rows else [])
+
+
+def _runs(path):
+    import json
+    from pathlib import Path
+    return json.loads((Path(__file__).resolve().parents[1] / path).read_text())["runs"]
+
+
+def test_the_readme_results_tables_are_the_committed_results():
+    """The README's Table II and Table III (NGTC section) state what ``results/`` holds, to the digits shown: a stale
+    README after results were regenerated (a new model, a new plant) fails here. A cell "crash (x)" must be a
+    crashed run whose no-cutoff RMSE is x; "m ± s (c %)" the mean and population std of the runs that did not crash
+    and the crash rate."""
+    import numpy as np
+    table2, table3 = _readme_tables("### Results")[:2]
+    controllers = [c.lower() for c in table2[0][1:4]]
+    cut = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2/table2.json") if r["mismatch"] == "none"}
+    whole = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2_no_cutoff/table2_no_cutoff.json")}
+    checked = 0
+    for row in table2[1:]:
+        for ctrl, cell in zip(controllers, row[1:4]):
+            rec = cut[(ctrl, row[0])]
+            if cell.startswith("crash"):
+                assert rec["crashed"], (row[0], ctrl)
+                shown = cell[cell.index("(") + 1:cell.index(")")]
+                assert f"{whole[(ctrl, row[0])]['rmse']:.{len(shown.split('.')[1])}f}" == shown, (row[0], ctrl, cell)
+            else:
+                assert not rec["crashed"] and f"{rec['rmse']:.{len(cell.split('.')[1])}f}" == cell, (row[0], ctrl, cell)
+            checked += 1
+    assert checked == 18
+    runs3 = _runs("results/table3/table3.json") + _runs("results/table3_drag/table3_drag.json")
+    assert [c.lower() for c in table3[0][1:4]] == controllers
+    for row in table3[1:]:
+        mismatch = README_MISMATCH_ROWS[row[0]]
+        for ctrl, cell in zip(controllers, row[1:4]):
+            rs = [r for r in runs3 if r["controller"] == ctrl and r["mismatch"] == mismatch]
+            assert len(rs) == 30, (mismatch, ctrl)
+            ok = [r["rmse"] for r in rs if not r["crashed"]]
+            mean_s, rest = cell.split(" ± ")
+            std_s, rate_s = rest.split(" (")
+            digits = len(mean_s.split(".")[1])
+            assert f"{np.mean(ok):.{digits}f}" == mean_s and f"{np.std(ok):.{digits}f}" == std_s, (mismatch, ctrl, cell)
+            assert f"{100 * (len(rs) - len(ok)) / len(rs):.0f} %)" == rate_s, (mismatch, ctrl, cell)
+    assert {README_MISMATCH_ROWS[row[0]] for row in table3[1:]} == set(README_MISMATCH_ROWS.values())
