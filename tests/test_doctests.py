@@ -43,8 +43,8 @@ def test_the_readme_python_examples_run_and_what_they_save_certifies(tmp_path, m
         assert certify(str(path))["verdict"] == "certified", path
 
 
-README_MISMATCH_ROWS = {"none": "none", "+50 % drag": "drag_x1.5", "+30 % τ_mot": "tau_x1.3", "−30 % mass": "mass_x0.7",
-                        "+30 % mass": "mass_x1.3", "10 N force": "force_10N", "15 N force": "force_15N",
+README_MISMATCH_ROWS = {"none": "none", "+50 % drag": "drag_x1.5", "+30 % τ_mot": "tau_x1.3",
+                        "−30 % mass": "mass_x0.7", "+30 % mass": "mass_x1.3", "10 N force": "force_10N", "15 N force": "force_15N",
                         "half the drag": "drag_x0.5", "no drag": "drag_x0"}
 
 
@@ -83,7 +83,8 @@ def test_the_readme_results_tables_are_the_committed_results():
     import numpy as np
     table2, table3 = _readme_tables("### Results")[:2]
     controllers = [c.lower() for c in table2[0][1:4]]
-    cut = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2/table2.json") if r["mismatch"] == "none"}
+    cut = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2/table2.json")
+           if r["mismatch"] == "none"}
     whole = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2_no_cutoff/table2_no_cutoff.json")}
     checked = 0
     for row in table2[1:]:
@@ -111,3 +112,46 @@ def test_the_readme_results_tables_are_the_committed_results():
             assert f"{np.mean(ok):.{digits}f}" == mean_s and f"{np.std(ok):.{digits}f}" == std_s, (mismatch, ctrl, cell)
             assert f"{100 * (len(rs) - len(ok)) / len(rs):.0f} %)" == rate_s, (mismatch, ctrl, cell)
     assert {README_MISMATCH_ROWS[row[0]] for row in table3[1:]} == set(README_MISMATCH_ROWS.values())
+
+
+def _matches(value, shown):
+    """``value`` rounded to as many decimals as ``shown`` has is ``shown``."""
+    decimals = len(shown.split(".")[1]) if "." in shown else 0
+    return f"{value:.{decimals}f}" == shown
+
+
+def test_the_readme_channels_table_and_certificate_are_the_committed_results():
+    """The README's channels table (NGTC section, *Results*) and its certificate paragraph state what
+    ``results/channels/channels.json`` and ``results/ngtc_certificate.json`` hold, to the digits shown."""
+    import json
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    channels = json.loads((root / "results/channels/channels.json").read_text())
+    table = next(t for t in _readme_tables("### Results") if t[0][1:] == ["DFBC", "NGTC", "reference alone",
+                                                                         "surprise alone"])
+    rows = ["DFBC", "NGTC", "Q on the reference alone", "Q on the surprise alone"]
+    held = {"within": "feasible", "beyond": "beyond_rotor_limit"}
+    checked = 0
+    for line in table[1:]:
+        for row, cell in zip(rows, line[1:]):
+            if line[0].startswith("held out"):
+                part = held[line[0].split(", ")[1].split(" ")[0]]
+                assert _matches(channels["held_out"][row][part], cell), (line[0], row, cell)
+            else:
+                drag, no_drag = re.fullmatch(r"(\S+) \((\S+)\)", cell).groups()
+                flown = channels["trajectories"][line[0]][row]
+                assert _matches(flown["drag"], drag) and _matches(flown["no drag"], no_drag), (line[0], row, cell)
+            checked += 1
+    assert checked == 4 * 7
+    cert = json.loads((root / "results/ngtc_certificate.json").read_text())
+    text = (root / "README.md").read_text()
+    section = text[text.index("### Certificate\n"):text.index("### Results\n")]
+    lam, rel = re.search(r"contraction λ_min = ([\d.]+) \(relative ([\d.]+)", section).groups()
+    beta, rate = re.search(r"\|Δx_t\| ≤ ([\d.]+)·([\d.]+)ᵗ", section).groups()
+    gamma = re.search(r"Lipschitz γ = ([\d.]+) verified", section).group(1)
+    assert cert["verdict"] == "certified" and "**certified**" in section
+    assert _matches(cert["margin"]["contraction_lambda_min"], lam)
+    assert _matches(cert["margin"]["contraction_relative"], rel)
+    assert _matches(cert["certified_bound"]["beta"], beta) and _matches(cert["contraction_rate"], rate)
+    assert _matches(cert["lipschitz_bound"], gamma)
