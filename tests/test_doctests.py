@@ -44,8 +44,8 @@ def test_the_readme_python_examples_run_and_what_they_save_certifies(tmp_path, m
 
 
 README_MISMATCH_ROWS = {"none": "none", "+50 % drag": "drag_x1.5", "+30 % τ_mot": "tau_x1.3",
-                        "−30 % mass": "mass_x0.7", "+30 % mass": "mass_x1.3", "10 N force": "force_10N", "15 N force": "force_15N",
-                        "half the drag": "drag_x0.5", "no drag": "drag_x0"}
+                        "−30 % mass": "mass_x0.7", "+30 % mass": "mass_x1.3", "10 N force": "force_10N",
+                        "15 N force": "force_15N", "half the drag": "drag_x0.5", "no drag": "drag_x0"}
 
 
 def _readme_tables(heading):
