@@ -155,3 +155,26 @@ def test_the_readme_channels_table_and_certificate_are_the_committed_results():
     assert _matches(cert["margin"]["contraction_relative"], rel)
     assert _matches(cert["certified_bound"]["beta"], beta) and _matches(cert["contraction_rate"], rate)
     assert _matches(cert["lipschitz_bound"], gamma)
+
+
+def test_the_readme_figure_and_contraction_numbers_are_the_committed_results():
+    """The README's Fig. 2 / Fig. 3 RMSEs and the closed-loop contraction fit (NGTC section, *Results*) are those of
+    ``results/fig2``, ``results/fig3`` and ``results/contraction``, to the digits shown."""
+    import json
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "README.md").read_text()
+    results = text[text.index("### Results\n"):text.index("### Targets")]
+    results = " ".join(results.split())   # the paragraphs' line breaks do not matter
+    for fig, pattern in (("fig2", r"\*\*Fig\. 2\*\*[^:]*: DFBC ([\d.]+), NMPC ([\d.]+), NGTC ([\d.]+) m"),
+                         ("fig3", r"\*\*Fig\. 3\*\*.*?\(DFBC ([\d.]+), NMPC ([\d.]+), NGTC ([\d.]+) m\)")):
+        shown = re.search(pattern, results).groups()
+        rmse = {r["controller"]: r["rmse"] for r in _runs(f"results/{fig}/{fig}.json")}
+        for ctrl, value in zip(("dfbc", "nmpc", "ngtc"), shown):
+            assert _matches(rmse[ctrl], value), (fig, ctrl, value)
+    fit = json.loads((root / "results/contraction/contraction.json").read_text())
+    ngtc_a, ngtc_b, dfbc_a, dfbc_b = re.search(r"fitted α per 10 ms step \*\*([\d.]+)\*\* \(NGTC, β = ([\d.]+)\) and "
+                                               r"([\d.]+) \(DFBC, β = ([\d.]+)\)", results).groups()
+    assert _matches(fit["ngtc"]["alpha_per_step"], ngtc_a) and _matches(fit["ngtc"]["beta"], ngtc_b)
+    assert _matches(fit["dfbc"]["alpha_per_step"], dfbc_a) and _matches(fit["dfbc"]["beta"], dfbc_b)
