@@ -75,49 +75,65 @@ def _runs(path):
     return json.loads((Path(__file__).resolve().parents[1] / path).read_text())["runs"]
 
 
-def test_the_readme_results_tables_are_the_committed_results():
-    """The README's Table II and Table III (NGTC section) state what ``results/`` holds, to the digits shown: a stale
-    README after results were regenerated (a new model, a new plant) fails here. A cell "crash (x)" must be a
-    crashed run whose no-cutoff RMSE is x; "m ± s (c %)" the mean and population std of the runs that did not crash
-    and the crash rate."""
-    import numpy as np
-    table2, table3 = _readme_tables("### Results")[:2]
-    controllers = [c.lower() for c in table2[0][1:4]]
-    cut = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2/table2.json")
-           if r["mismatch"] == "none"}
-    whole = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2_no_cutoff/table2_no_cutoff.json")}
-    checked = 0
-    for row in table2[1:]:
-        for ctrl, cell in zip(controllers, row[1:4]):
-            rec = cut[(ctrl, row[0])]
-            if cell.startswith("crash"):
-                assert rec["crashed"], (row[0], ctrl)
-                shown = cell[cell.index("(") + 1:cell.index(")")]
-                assert f"{whole[(ctrl, row[0])]['rmse']:.{len(shown.split('.')[1])}f}" == shown, (row[0], ctrl, cell)
-            else:
-                assert not rec["crashed"] and f"{rec['rmse']:.{len(cell.split('.')[1])}f}" == cell, (row[0], ctrl, cell)
-            checked += 1
-    assert checked == 18
-    runs3 = _runs("results/table3/table3.json") + _runs("results/table3_drag/table3_drag.json")
-    assert [c.lower() for c in table3[0][1:4]] == controllers
-    for row in table3[1:]:
-        mismatch = README_MISMATCH_ROWS[row[0]]
-        for ctrl, cell in zip(controllers, row[1:4]):
-            rs = [r for r in runs3 if r["controller"] == ctrl and r["mismatch"] == mismatch]
-            assert len(rs) == 30, (mismatch, ctrl)
-            ok = [r["rmse"] for r in rs if not r["crashed"]]
-            mean_s, rest = cell.split(" ± ")
-            std_s, rate_s = rest.split(" (")
-            digits = len(mean_s.split(".")[1])
-            assert f"{np.mean(ok):.{digits}f}" == mean_s and f"{np.std(ok):.{digits}f}" == std_s, (mismatch, ctrl, cell)
-            assert f"{100 * (len(rs) - len(ok)) / len(rs):.0f} %)" == rate_s, (mismatch, ctrl, cell)
-    assert {README_MISMATCH_ROWS[row[0]] for row in table3[1:]} == set(README_MISMATCH_ROWS.values())
-
-
 def _matches(value, shown):
     """``value`` rounded to as many decimals as ``shown`` has is ``shown``."""
     decimals = len(shown.split(".")[1]) if "." in shown else 0
     return f"{value:.{decimals}f}" == shown
+
+
+def _assert_table2(table, bracket):
+    """Table II rows against ``results/table2`` (the 5 m cutoff). ``bracket``: what "(x)" after a cell is —
+    "no cutoff" (the run's RMSE over the whole 10 s, ``results/table2_no_cutoff``; only after "crash") or "paper"
+    (not ours: not checked). Returns the number of cells checked."""
+    controllers = [c.lower() for c in table[0][1:] if c.lower() in ("dfbc", "nmpc", "ngtc")]
+    cut = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2/table2.json")
+           if r["mismatch"] == "none"}
+    whole = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2_no_cutoff/table2_no_cutoff.json")}
+    checked = 0
+    for row in table[1:]:
+        for ctrl, cell in zip(controllers, row[1:]):
+            rec = cut[(ctrl, row[0])]
+            ours, _, inside = cell.partition(" (")
+            if ours == "crash":
+                assert rec["crashed"], (row[0], ctrl)
+                if bracket == "no cutoff":
+                    assert _matches(whole[(ctrl, row[0])]["rmse"], inside.rstrip(")")), (row[0], ctrl, cell)
+            else:
+                assert not rec["crashed"] and _matches(rec["rmse"], ours), (row[0], ctrl, cell)
+            checked += 1
+    return checked
+
+
+def _assert_table3(table):
+    """Table III rows ("m ± s (c %)": mean and population std of the runs that did not crash, crash rate) against
+    ``results/table3`` and ``results/table3_drag``, for the table's controller columns. Returns the mismatches."""
+    import numpy as np
+    runs = _runs("results/table3/table3.json") + _runs("results/table3_drag/table3_drag.json")
+    controllers = [c.lower() for c in table[0][1:] if c.lower() in ("dfbc", "nmpc", "ngtc")]
+    for row in table[1:]:
+        mismatch = README_MISMATCH_ROWS[row[0]]
+        for ctrl, cell in zip(controllers, row[1:]):
+            rs = [r for r in runs if r["controller"] == ctrl and r["mismatch"] == mismatch]
+            assert len(rs) == 30, (mismatch, ctrl)
+            ok = [r["rmse"] for r in rs if not r["crashed"]]
+            mean_s, rest = cell.split(" ± ")
+            std_s, rate_s = rest.split(" (")
+            assert _matches(np.mean(ok), mean_s) and _matches(np.std(ok), std_s), (mismatch, ctrl, cell)
+            assert f"{100 * (len(rs) - len(ok)) / len(rs):.0f} %)" == rate_s, (mismatch, ctrl, cell)
+    return {README_MISMATCH_ROWS[row[0]] for row in table[1:]}
+
+
+def test_the_readme_results_tables_are_the_committed_results():
+    """The README's Table II and Table III — NGTC's (*Results*) and the baselines' (*Quadrotor*, beside the paper's
+    numbers) — state what ``results/`` holds, to the digits shown: a README left stale after the results were
+    regenerated (a new model, a new plant) fails here."""
+    table2, table3 = _readme_tables("### Results")[:2]
+    assert [c.lower() for c in table2[0][1:4]] == [c.lower() for c in table3[0][1:4]] == ["dfbc", "nmpc", "ngtc"]
+    assert _assert_table2(table2, "no cutoff") == 18
+    assert _assert_table3(table3) == set(README_MISMATCH_ROWS.values())
+    baselines2, baselines3 = _readme_tables("## Quadrotor (`quad/`)")[1:3]
+    assert _assert_table2(baselines2, "paper") == 12
+    assert _assert_table3(baselines3) == set(README_MISMATCH_ROWS.values()) - {"drag_x0.5", "drag_x0"}
 
 
 def test_the_readme_channels_table_and_certificate_are_the_committed_results():
