@@ -2,9 +2,16 @@
 the README's python examples run, and its results tables state what `results/` holds."""
 import doctest
 import importlib
+import json
 import pkgutil
+import re
+from pathlib import Path
 
+import numpy as np
 import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CONTROLLERS = ("dfbc", "nmpc", "ngtc")   # the README tables' controller columns, as results/ names them
 
 PACKAGES = ("ren", "contraction", "youla", "quad", "verify")
 
@@ -27,11 +34,8 @@ def test_the_docstring_examples_of_the_module_hold(module):
 def test_the_readme_python_examples_run_and_what_they_save_certifies(tmp_path, monkeypatch):
     """Each ```python block of the README runs as written (in a scratch folder, for the files it saves), and a REN
     file it writes is certified by ``verify.certify``, as the README says of such files."""
-    import re
-    from pathlib import Path
-
     from verify.certify import certify
-    blocks = re.findall(r"^```python\n(.*?)^```", (Path(__file__).resolve().parents[1] / "README.md").read_text(),
+    blocks = re.findall(r"^```python\n(.*?)^```", _readme(),
                         re.S | re.M)
     assert blocks, "the README has no python example"
     monkeypatch.chdir(tmp_path)
@@ -51,9 +55,7 @@ README_MISMATCH_ROWS = {"none": "none", "+50 % drag": "drag_x1.5", "+30 % τ_mot
 def _readme_tables(heading):
     """The markdown tables under the README heading ``heading`` (up to the next heading of its level), as lists of
     rows of stripped cells, bold marks removed."""
-    import re
-    from pathlib import Path
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    text = _readme()
     level = heading.split(" ")[0]
     start = text.index(heading + "\n")
     end = text.find("\n" + level + " ", start + len(heading))
@@ -69,10 +71,16 @@ def _readme_tables(heading):
     return tables + ([rows] if rows else [])
 
 
+def _readme() -> str:
+    return (ROOT / "README.md").read_text()
+
+
+def _result(path):
+    return json.loads((ROOT / path).read_text())
+
+
 def _runs(path):
-    import json
-    from pathlib import Path
-    return json.loads((Path(__file__).resolve().parents[1] / path).read_text())["runs"]
+    return _result(path)["runs"]
 
 
 def _matches(value, shown):
@@ -85,7 +93,7 @@ def _assert_table2(table, bracket):
     """Table II rows against ``results/table2`` (the 5 m cutoff). ``bracket``: what "(x)" after a cell is —
     "no cutoff" (the run's RMSE over the whole 10 s, ``results/table2_no_cutoff``; only after "crash") or "paper"
     (not ours: not checked). Returns the number of cells checked."""
-    controllers = [c.lower() for c in table[0][1:] if c.lower() in ("dfbc", "nmpc", "ngtc")]
+    controllers = [c.lower() for c in table[0][1:] if c.lower() in CONTROLLERS]
     cut = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2/table2.json")
            if r["mismatch"] == "none"}
     whole = {(r["controller"], r["trajectory"]): r for r in _runs("results/table2_no_cutoff/table2_no_cutoff.json")}
@@ -107,9 +115,8 @@ def _assert_table2(table, bracket):
 def _assert_table3(table):
     """Table III rows ("m ± s (c %)": mean and population std of the runs that did not crash, crash rate) against
     ``results/table3`` and ``results/table3_drag``, for the table's controller columns. Returns the mismatches."""
-    import numpy as np
     runs = _runs("results/table3/table3.json") + _runs("results/table3_drag/table3_drag.json")
-    controllers = [c.lower() for c in table[0][1:] if c.lower() in ("dfbc", "nmpc", "ngtc")]
+    controllers = [c.lower() for c in table[0][1:] if c.lower() in CONTROLLERS]
     for row in table[1:]:
         mismatch = README_MISMATCH_ROWS[row[0]]
         for ctrl, cell in zip(controllers, row[1:]):
@@ -128,7 +135,7 @@ def test_the_readme_results_tables_are_the_committed_results():
     numbers) — state what ``results/`` holds, to the digits shown: a README left stale after the results were
     regenerated (a new model, a new plant) fails here."""
     table2, table3 = _readme_tables("### Results")[:2]
-    assert [c.lower() for c in table2[0][1:4]] == [c.lower() for c in table3[0][1:4]] == ["dfbc", "nmpc", "ngtc"]
+    assert [c.lower() for c in table2[0][1:4]] == [c.lower() for c in table3[0][1:4]] == list(CONTROLLERS)
     assert _assert_table2(table2, "no cutoff") == 18
     assert _assert_table3(table3) == set(README_MISMATCH_ROWS.values())
     baselines2, baselines3 = _readme_tables("## Quadrotor (`quad/`)")[1:3]
@@ -139,11 +146,7 @@ def test_the_readme_results_tables_are_the_committed_results():
 def test_the_readme_channels_table_and_certificate_are_the_committed_results():
     """The README's channels table (NGTC section, *Results*) and its certificate paragraph state what
     ``results/channels/channels.json`` and ``results/ngtc_certificate.json`` hold, to the digits shown."""
-    import json
-    import re
-    from pathlib import Path
-    root = Path(__file__).resolve().parents[1]
-    channels = json.loads((root / "results/channels/channels.json").read_text())
+    channels = _result("results/channels/channels.json")
     table = next(t for t in _readme_tables("### Results") if t[0][1:] == ["DFBC", "NGTC", "reference alone",
                                                                          "surprise alone"])
     rows = ["DFBC", "NGTC", "Q on the reference alone", "Q on the surprise alone"]
@@ -160,8 +163,8 @@ def test_the_readme_channels_table_and_certificate_are_the_committed_results():
                 assert _matches(flown["drag"], drag) and _matches(flown["no drag"], no_drag), (line[0], row, cell)
             checked += 1
     assert checked == 4 * 7
-    cert = json.loads((root / "results/ngtc_certificate.json").read_text())
-    text = (root / "README.md").read_text()
+    cert = _result("results/ngtc_certificate.json")
+    text = _readme()
     section = text[text.index("### Certificate\n"):text.index("### Results\n")]
     lam, rel = re.search(r"contraction λ_min = ([\d.]+) \(relative ([\d.]+)", section).groups()
     beta, rate = re.search(r"\|Δx_t\| ≤ ([\d.]+)·([\d.]+)ᵗ", section).groups()
@@ -176,20 +179,16 @@ def test_the_readme_channels_table_and_certificate_are_the_committed_results():
 def test_the_readme_figure_and_contraction_numbers_are_the_committed_results():
     """The README's Fig. 2 / Fig. 3 RMSEs and the closed-loop contraction fit (NGTC section, *Results*) are those of
     ``results/fig2``, ``results/fig3`` and ``results/contraction``, to the digits shown."""
-    import json
-    import re
-    from pathlib import Path
-    root = Path(__file__).resolve().parents[1]
-    text = (root / "README.md").read_text()
+    text = _readme()
     results = text[text.index("### Results\n"):text.index("### Targets")]
     results = " ".join(results.split())   # the paragraphs' line breaks do not matter
     for fig, pattern in (("fig2", r"\*\*Fig\. 2\*\*[^:]*: DFBC ([\d.]+), NMPC ([\d.]+), NGTC ([\d.]+) m"),
                          ("fig3", r"\*\*Fig\. 3\*\*.*?\(DFBC ([\d.]+), NMPC ([\d.]+), NGTC ([\d.]+) m\)")):
         shown = re.search(pattern, results).groups()
         rmse = {r["controller"]: r["rmse"] for r in _runs(f"results/{fig}/{fig}.json")}
-        for ctrl, value in zip(("dfbc", "nmpc", "ngtc"), shown):
+        for ctrl, value in zip(CONTROLLERS, shown):
             assert _matches(rmse[ctrl], value), (fig, ctrl, value)
-    fit = json.loads((root / "results/contraction/contraction.json").read_text())
+    fit = _result("results/contraction/contraction.json")
     ngtc_a, ngtc_b, dfbc_a, dfbc_b = re.search(r"fitted α per 10 ms step \*\*([\d.]+)\*\* \(NGTC, β = ([\d.]+)\) and "
                                                r"([\d.]+) \(DFBC, β = ([\d.]+)\)", results).groups()
     assert _matches(fit["ngtc"]["alpha_per_step"], ngtc_a) and _matches(fit["ngtc"]["beta"], ngtc_b)
