@@ -39,11 +39,10 @@ def test_every_name_a_module_exports_exists(name):
 
 def test_every_package_exports_its_names_in_a_fresh_interpreter():
     script = ("import importlib, sys\n"
-              "for name in sys.argv[1:]:\n"
-              "    module = importlib.import_module(name)\n"
-              "    assert module.__all__, name + ' states no __all__'\n"
-              "    for n in module.__all__:\n"
-              "        getattr(module, n)\n")
+              "module = importlib.import_module(sys.argv[1])\n"
+              "assert module.__all__, sys.argv[1] + ' states no __all__'\n"
+              "for n in module.__all__:\n"
+              "    getattr(module, n)\n")
     for package in PACKAGES:   # one interpreter each: nothing imported before the package itself
         done = subprocess.run([sys.executable, "-c", script, package], cwd=ROOT, capture_output=True, text=True,
                               timeout=300)
