@@ -74,6 +74,13 @@ A teacher may be ``"zero"``: a_Q ≡ 0, the base controller alone. Why: on thrus
 (``eight_heading="fixed"``, ratio 1.1–1.3; ``python -m quad.experiments eights``: 24 draws) DFBC flies 0.27 m
 mean RMSE and every trained Q worse (shipped 0.57, five of 24 above 1 m) — the failure of ``lemniscate_inf``
 (DFBC 0.71, shipped 2.23) — so "leave DFBC alone" is a label worth teaching where no trained Q beats it.
+
+Under ``torchrun`` (``python -m torch.distributed.run --nproc_per_node W -m quad.train --config C``) each of the W
+processes takes every W-th training and validation reference: it flies the teachers and the DAgger rounds on its
+shard only (with the disturbances the one-process run draws for those references, so the shards together hold the
+one-process data), trains on batches of ``batch`` sequences drawn from its shard, and the gradients are averaged;
+the validation score and the teacher report are taken over all shards, and process 0 alone writes. The teacher
+flights, most of a run's time, are split W ways; each step then sees W × ``batch`` sequences.
 """
 from __future__ import annotations
 
@@ -94,7 +101,8 @@ from .params import QuadParams
 from .trajectories import mirrored
 
 __all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "fly_feedforward", "copy_feedforward",
-           "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main"]
+           "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main",
+           "DrawTooSmall"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 NMPC_ROWS = ("best", "infeasible")
@@ -109,6 +117,11 @@ APG_KEYS = ("batch", "horizon", "loss_scale", "infeasible_loss_scale", "lost_rul
             "low_thrust_fraction", "low_thrust_level", "force_max", "torque_max", "variation")
 APG_REFERENCES = ("infeasible", "all")
 RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
+
+
+class DrawTooSmall(ValueError):
+    """The config's draw cannot serve the run: fewer training or validation references than processes, or (with the
+    APG term on the references beyond the rotor limit) a process whose shard holds none of them."""
 
 
 @dataclass
@@ -498,17 +511,18 @@ _FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "in
 _CODE_DIRS = ("quad", "youla", "ren")
 
 
-def _teacher_cache_file(cfg: DistillConfig, params: QuadParams):
+def _teacher_cache_file(cfg: DistillConfig, params: QuadParams, shard=(0, 1)):
     """``<teacher_cache>/teachers-<key>.pt``: the key is a SHA-256 of the draw and disturbance settings, the
-    teacher fields, the bytes of every teacher file, the vehicle parameters, the torch version and the source of
-    quad/, youla/ and ren/ — a change to any of them makes another file, never a stale hit."""
+    teacher fields, the bytes of every teacher file, the vehicle parameters, the torch version, the source of
+    quad/, youla/ and ren/ and the process's ``shard`` (rank, world size) — a change to any of them makes another
+    file, never a stale hit."""
     import hashlib
     import json
     from pathlib import Path
     root = Path(__file__).resolve().parent.parent
     digest = hashlib.sha256()
     settings = {"train": asdict(cfg.train_config()), "distill": {k: getattr(cfg, k) for k in _FLIGHT_FIELDS},
-                "params": asdict(params), "torch": torch.__version__}
+                "params": asdict(params), "torch": torch.__version__, "shard": list(shard)}
     digest.update(json.dumps(settings, sort_keys=True, default=str).encode())
     for path in cfg.teachers:
         if path not in (ZERO_TEACHER, NMPC_TEACHER, COPY_TEACHER):
@@ -521,7 +535,7 @@ def _teacher_cache_file(cfg: DistillConfig, params: QuadParams):
 
 
 _CACHE_KEYS = {"choice", "choice_disturbed", "rmse", "clean_v", "clean_a", "disturbed_v", "disturbed_a", "copy_ff",
-               "copy_base", "teacher_report", "generator"}
+               "copy_base", "copy_scale", "generator"}
 
 
 def _read_teacher_cache(path, say):
@@ -537,6 +551,38 @@ def _read_teacher_cache(path, say):
         say(f"teacher cache {path} unusable ({type(exc).__name__}); flying the teachers")
         return None
     return flown
+
+
+def _means_over_processes(values: torch.Tensor, *masks: torch.Tensor) -> list:
+    """The mean of ``values`` (N,) over each mask's rows (N,) bool, taken over the shards of every process (NaN for
+    a mask that holds no row anywhere)."""
+    sums = torch.stack([torch.stack([torch.where(m, values, 0.0).sum(), m.sum().to(values.dtype)]) for m in masks])
+    sums = youla.sum_over_processes(sums.to(torch.float64))
+    return [float(s / n) if n > 0 else math.nan for s, n in sums]
+
+
+def _teacher_report(teachers: list, rmse: torch.Tensor, choice: torch.Tensor, hard: torch.Tensor, copy_index=None,
+                    copy_scale=None, copy_scales=()) -> list:
+    """Per teacher, its mean clean RMSE within and beyond the rotor limit and how many references it labels there,
+    over every process's shard (``rmse`` (K, N); ``choice``, ``hard`` (N,)). For the copy teacher also, per shrink
+    factor the flights chose (``copy_scale`` (N,) among ``copy_scales``, 1 = the reference, 0 = searched), how many
+    of its labels came from it."""
+    K = len(teachers)
+    picked = choice[None] == torch.arange(K)[:, None]   # (K, N)
+    stats = torch.stack([torch.where(m, rmse, 0.0).sum(1) for m in (~hard, hard)]
+                        + [(picked & m).sum(1).to(rmse.dtype) for m in (~hard, hard)], 1).double()
+    counts = youla.sum_over_processes(torch.stack([(~hard).sum(), hard.sum()]).double())
+    stats = youla.sum_over_processes(stats)
+    report = [{"teacher": p, "rmse_feasible": float(stats[k, 0] / counts[0]) if counts[0] > 0 else None,
+               "rmse_infeasible": float(stats[k, 1] / counts[1]) if counts[1] > 0 else None,
+               "labels_feasible": int(stats[k, 2]), "labels_infeasible": int(stats[k, 3])} for k, p in enumerate(teachers)]
+    if copy_index is not None:
+        scales = sorted({0.0, 1.0} | {float(c) for c in copy_scales})
+        taken = youla.sum_over_processes(torch.tensor(
+            [[float((copy_scale == c).sum()), float(((copy_scale == c) & picked[copy_index]).sum())] for c in scales],
+            dtype=torch.float64))
+        report[copy_index]["scales"] = {f"{c:g}": int(n) for c, (seen, n) in zip(scales, taken) if seen > 0}
+    return report
 
 
 def choose_teachers(rmse: torch.Tensor, margin: float) -> torch.Tensor:
@@ -648,10 +694,24 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                        asdict(DistillConfig()))
     tcfg = cfg.train_config()
     t0 = time.perf_counter()
-    train_trajs = _draw_references(tcfg, params, cfg.references, offset=0)
+    rank, world = youla.process_rank_world()
+    train_all = _draw_references(tcfg, params, cfg.references, offset=0)
     if cfg.mirror:   # the vehicle and DFBC are symmetric under y → −y, the teachers' world-frame features are not
-        train_trajs = train_trajs + [mirrored(t) for t in train_trajs]
-    val_trajs = _draw_references(tcfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET)
+        train_all = train_all + [mirrored(t) for t in train_all]
+    val_all = _draw_references(tcfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET)
+    if min(len(train_all), len(val_all)) < world:
+        raise DrawTooSmall(f"{world} processes need at least {world} training and {world} validation references "
+                           f"(this config draws {len(train_all)} and {len(val_all)})")
+    hard_all = torch.tensor(beyond_rotor_limit(train_all, params), dtype=torch.bool)
+    if cfg.apg_weight > 0 and cfg.apg_references == "infeasible":
+        if any(not hard_all[r::world].any() for r in range(world)):
+            raise DrawTooSmall("apg_references 'infeasible', but the draw has no reference beyond the rotor limit"
+                               + (f" for each of the {world} processes" if world > 1 else ""))
+    # under torchrun each process flies, labels and trains on every world-th reference (its shard); the draws of
+    # the disturbed flights are made for the whole set and sliced, so the shards together hold the one-process data
+    mine = torch.arange(rank, len(train_all), world)
+    train_trajs = [train_all[i] for i in mine.tolist()]
+    val_trajs = val_all[rank::world]
     refs, vrefs = (_reference_tensor(t, params).to(torch.float64) for t in (train_trajs, val_trajs))
     x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in train_trajs]))
     vx0 = torch.as_tensor(np.stack([t.initial_state(params) for t in val_trajs]))
@@ -662,12 +722,12 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     fallback_index = cfg.teachers.index(cfg.infeasible_fallback) if cfg.infeasible_fallback else None
     gen = torch.Generator().manual_seed(cfg.seed)
 
-    def disturbed():   # the training plant and disturbances of quad.train, one draw per flight of the set
+    def disturbed():   # the training plant and disturbances of quad.train, one draw per flight of the whole set
         plant = _training_plant(tcfg, gen, params)
-        f, tau = _disturbance(tcfg, gen, refs.shape[0], refs.shape[1] - 1, torch.float64)
-        return plant, f, tau
+        f, tau = _disturbance(tcfg, gen, len(train_all), refs.shape[1] - 1, torch.float64)
+        return plant, f[mine], tau[mine]
 
-    hard = torch.tensor(beyond_rotor_limit(train_trajs, params), dtype=torch.bool)
+    hard = hard_all[mine]
     operators = [None if c is None else c.operator for c in teachers]
 
     def fly_teachers():   # the teachers' clean and disturbed flights, the choice, the labels of both
@@ -717,18 +777,11 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         disturbed_v = torch.stack([fl[0] for fl in flights])[choice_disturbed, rows]
         disturbed_a = torch.stack([fl[1] for fl in flights])[choice_disturbed, rows]
         del flights, flown
-        teacher_report = [{"teacher": p, "rmse_feasible": float(rmse[k][~hard].mean()) if (~hard).any() else None,
-                           "rmse_infeasible": float(rmse[k][hard].mean()) if hard.any() else None,
-                           "labels_feasible": int((choice[~hard] == k).sum()), "labels_infeasible": int((choice[hard] == k).sum())}
-                          for k, p in enumerate(cfg.teachers)]
-        if copy_index is not None:
-            teacher_report[copy_index]["scales"] = {f"{s:g}": int(((copy_scale == s) & (choice == copy_index)).sum())
-                                                    for s in sorted(set(copy_scale.tolist()))}
         return {"choice": choice, "choice_disturbed": choice_disturbed, "rmse": rmse, "clean_v": clean_v,
                 "clean_a": clean_a, "disturbed_v": disturbed_v, "disturbed_a": disturbed_a, "copy_ff": copy_ff,
-                "copy_base": copy_base, "teacher_report": teacher_report, "generator": gen.get_state()}
+                "copy_base": copy_base, "copy_scale": copy_scale, "generator": gen.get_state()}
 
-    cache = _teacher_cache_file(cfg, params) if cfg.teacher_cache else None
+    cache = _teacher_cache_file(cfg, params, (rank, world)) if cfg.teacher_cache else None
     flown = _read_teacher_cache(cache, say) if cache is not None else None
     if flown is None:
         flown = fly_teachers()
@@ -743,16 +796,17 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         gen.set_state(flown["generator"])   # the DAgger rounds draw their disturbances as after a flight
         say(f"teacher flights read from {cache}")
     choice, choice_disturbed, rmse = flown["choice"], flown["choice_disturbed"], flown["rmse"]
-    copy_ff, copy_base, teacher_report = flown["copy_ff"], flown["copy_base"], flown["teacher_report"]
+    copy_ff, copy_base = flown["copy_ff"], flown["copy_base"]
+    teacher_report = _teacher_report(cfg.teachers, rmse, choice, hard, copy_index, flown["copy_scale"], cfg.copy_scales)
     data = _Data(len(train_trajs))
     data.add(flown["clean_v"], flown["clean_a"], disturbed=False)
     data.add(flown["disturbed_v"], flown["disturbed_a"], disturbed=True)
     clean_energy = (flown["clean_a"] ** 2).sum(-1).mean(-1)   # (N,) [m²/s⁴]: each reference's clean label energy
     del flown
     row_weight = torch.where(hard, cfg.infeasible_weight, 1.0)   # (N,) per training reference
-    best = rmse.gather(0, choice[None])[0]
+    best_feasible, best_infeasible = _means_over_processes(rmse.gather(0, choice[None])[0], ~hard, hard)
     say(f"teachers flown and chosen in {time.perf_counter() - t0:.0f} s; labelled RMSE feasible "
-        f"{float(best[~hard].mean()):.3f} m, infeasible {float(best[hard].mean()):.3f} m")
+        f"{best_feasible:.3f} m, infeasible {best_infeasible:.3f} m")
 
     student = warm_start(replace(cfg, init_from=cfg.start))   # same a_Q as its start, in the class gamma
     ctrl = NGTCController(student, params, cfg.output_scale, symmetric=cfg.symmetric)
@@ -799,15 +853,15 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         plant, f, tau = disturbed()
         v, _, _, X = fly(s64, refs, x0, plant, f, tau, states=True)
         data.add(v, cut(relabel(v, choice_disturbed), X), disturbed=True)
-        kept = float(torch.isfinite(data.a[-2 * len(train_trajs):]).all(-1).float().mean())
-        return r, kept
+        labelled = torch.isfinite(data.a[-2 * len(train_trajs):]).all(-1)
+        kept, steps, sequences = youla.sum_over_processes(
+            torch.tensor([float(labelled.sum()), float(labelled.numel()), float(len(data))], dtype=torch.float64))
+        return r, float(kept / steps), int(sequences)
 
     apg_loss = None
     if cfg.apg_weight > 0:   # quad.train's loss on the same references, through the same student
         acfg = cfg.train_config(apg=True)
         rows_apg = torch.nonzero(hard).flatten() if cfg.apg_references == "infeasible" else torch.arange(len(hard))
-        if len(rows_apg) == 0:
-            raise ValueError("apg_references 'infeasible', but the draw has no reference beyond the rotor limit")
         apg_trajs = [train_trajs[i] for i in rows_apg.tolist()]
         apg_refs = refs[rows_apg]
         apg_loss = make_loss(acfg, ctrl, apg_trajs, apg_refs, params, cost_targets(acfg, apg_trajs, apg_refs, params))
@@ -815,9 +869,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     def loss(iteration, g):
         resumed = iteration > 0 and not seen   # the aggregate is not in the checkpoint: rebuild it from the student
         if cfg.dagger_every and iteration > 0 and iteration not in seen and (iteration % cfg.dagger_every == 0 or resumed):
-            r, kept = student_round()
-            say(f"DAgger at iteration {iteration}: student RMSE feasible {float(r[~hard].mean()):.3f} m, "
-                f"infeasible {float(r[hard].mean()):.3f} m; {len(data)} sequences"
+            r, kept, sequences = student_round()
+            r_feasible, r_infeasible = _means_over_processes(r, ~hard, hard)
+            say(f"DAgger at iteration {iteration}: student RMSE feasible {r_feasible:.3f} m, "
+                f"infeasible {r_infeasible:.3f} m; {sequences} sequences"
                 + (f" ({100 * kept:.0f} % of the new steps labelled)" if cfg.dagger_cutoff_m > 0 or not cfg.nmpc_dagger else ""))
         seen.add(iteration)
         idx = torch.randint(len(data), (cfg.batch,), generator=g)
@@ -827,9 +882,11 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                                    row_weight[data.reference(idx)], cfg.shortfall_weight, hard[data.reference(idx)])
         return regression if apg_loss is None else regression + cfg.apg_weight * apg_loss(iteration, g)
 
-    def validate():
+    def validate():   # the geometric mean over every process's shard of the validation references
         r = fly(student64(), vrefs, vx0, clean)[2]
-        return float(torch.exp(torch.log(r.clamp(min=1e-6)).mean()))
+        total, count = youla.sum_over_processes(
+            torch.stack([torch.log(r.clamp(min=1e-6)).sum(), torch.tensor(float(len(r)), dtype=r.dtype)]))
+        return float(torch.exp(total / count))
 
     trainer = youla.Trainer(ctrl.q_operator, loss, trainer_config,
                             metadata={"config": asdict(cfg), "output_scale": cfg.output_scale,
@@ -849,12 +906,14 @@ def main(raw: dict, source: str, iterations=None) -> int:
     if iterations is not None:
         cfg.iterations = iterations
     t0 = time.perf_counter()
+    first = youla.process_rank_world()[0] == 0   # under torchrun one process speaks for all
     try:
-        trainer, _ = distill(cfg, say=lambda s: print(s, file=sys.stderr, flush=True))
-    except youla.CheckpointError as exc:   # another config's, or not a checkpoint
+        trainer, _ = distill(cfg, progress=first, say=lambda s: first and print(s, file=sys.stderr, flush=True))
+    except (youla.CheckpointError, DrawTooSmall) as exc:   # another config's checkpoint; a draw too small to split
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"distilled to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; best validation "
-          f"(geometric mean RMSE) {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "
-          f"({cfg.checkpoint_dir}/best.pt)")
+    if first:
+        print(f"distilled to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; best validation "
+              f"(geometric mean RMSE) {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "
+              f"({cfg.checkpoint_dir}/best.pt)")
     return 0

@@ -6,8 +6,9 @@ feasibility filter — plus a ``loop_fraction`` of random loops — with a rando
 external force (|f| < 20 N) and torque (|μ| < 0.1 N·m) per rollout, varied by 20 % Gaussian noise
 per step. Loss: the NMPC stage cost on position, velocity, body rates and rotor thrusts (weights of
 :class:`quad.nmpc.NMPCWeights`, divided by 1000). Checkpoints, resume and the loss log come from
-:class:`youla.Trainer`; under ``torchrun`` (gloo on CPU, nccl on GPU) gradients are averaged over
-processes. The checkpoint holds the REN payload, so ``python -m verify.certify`` certifies it.
+:class:`youla.Trainer`; under ``torchrun`` (gloo: the rollouts and gradients are CPU tensors, on a GPU
+machine too) gradients are averaged over processes, each drawing its own batch. The checkpoint holds the REN
+payload, so ``python -m verify.certify`` certifies it.
 With ``validation`` > 0 the module is scored on held-out references every ``validate_every``
 iterations and the best is kept as ``best.pt`` (:func:`make_validation`); ``init_from`` fine-tunes
 a given checkpoint; ``low_thrust_fraction`` oversamples near-free-fall windows (:func:`window_sampler`);
@@ -605,18 +606,33 @@ def main(argv=None) -> int:
         return 2
     try:
         raw = read_config(args.config)
-        if raw.get("method") == "distill":  # quad.distill: one command for every recipe
-            from .distill import main as distill_main
-            return distill_main(raw, args.config, args.iterations)
-        cfg = load_config(args.config, raw)
+        if raw.get("method") != "distill":  # "distill": quad.distill's recipe, one command for every recipe
+            cfg = load_config(args.config, raw)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.iterations is not None:
-        cfg.iterations = args.iterations
     dist = torch.distributed
     if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        # gloo, on a GPU machine too: the rollouts are CPU code (generated C) and so are the gradients averaged
+        # across processes, which nccl cannot reduce
+        dist.init_process_group("gloo")
+    try:
+        if raw.get("method") == "distill":
+            from .distill import main as distill_main
+            status = distill_main(raw, args.config, args.iterations)
+        else:
+            status = _train_main(cfg, args)
+        if dist.is_initialized():   # no process tears the group down while another is still in a collective
+            dist.barrier()
+        return status
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train_main(cfg: NGTCTrainConfig, args) -> int:
+    if args.iterations is not None:
+        cfg.iterations = args.iterations
     t0 = time.perf_counter()
     try:
         trainer, history = train(cfg, progress=True)
@@ -629,8 +645,6 @@ def main(argv=None) -> int:
                 f"({cfg.checkpoint_dir}/best.pt)" if trainer.best_iteration is not None else "")
         print(f"trained to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; "
               f"last loss {last[-1] if last else float('nan'):.4g}; checkpoint {cfg.checkpoint_dir}/latest.pt{best}")
-    if dist.is_initialized():
-        dist.destroy_process_group()
     return 0
 
 

@@ -869,3 +869,73 @@ def test_an_infeasible_fallback_labels_exactly_the_references_beyond_the_limit_w
     for a, _ in added:   # clean, then disturbed: exactly the fallback's rows carry a non-zero a_Q
         per_row = a.abs().amax(dim=(1, 2))
         assert torch.equal(per_row > 0, expected), per_row
+
+
+def test_under_torchrun_each_process_distils_its_shard_and_together_they_hold_the_one_process_data(tmp_path):
+    """Two processes split the references: each flies every second one, with the disturbances the one-process run
+    draws for it, and the validation score and the teacher report are over both shards (a step of 10⁻¹² leaves
+    the student where it started, so one process must score it the same)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from quad.distill import DistillConfig, _teacher_cache_file, distill
+    root = Path(__file__).resolve().parent.parent
+    cache = tmp_path / "cache"
+    raw = {"method": "distill", "duration": SHORT_S, "teachers": ["models/ngtc_apg.pt", "zero"],
+           "init_from": "models/ngtc_apg.pt", "references": 4, "validation": 3, "infeasible_fraction": 0.5,
+           "iterations": 1, "batch": 2, "dagger_every": 0, "validate_every": 1, "checkpoint_every": 1, "log_every": 1,
+           "gamma": 1.0, "lr": 1e-12, "teacher_cache": str(cache), "checkpoint_dir": str(tmp_path / "two")}
+    (tmp_path / "d.json").write_text(json.dumps(raw))
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "quad.train", "--config", str(tmp_path / "d.json")], capture_output=True, text=True,
+                          env=env, cwd=root, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.count("distilled to iteration 1") == 1 and proc.stderr.count("teachers flown") == 1
+    cfg = DistillConfig(**{**{k: v for k, v in raw.items() if k != "method"}, "checkpoint_dir": str(tmp_path / "one")})
+    shards = [_teacher_cache_file(cfg, P, (r, 2)) for r in range(2)]
+    assert sorted(cache.glob("*.pt")) == sorted(shards)
+    one, _ = distill(cfg, P, progress=False, say=lambda s: None)
+    flown = torch.load(_teacher_cache_file(cfg, P), weights_only=True)
+    for r, part in enumerate(torch.load(p, weights_only=True) for p in shards):
+        assert part["clean_v"].shape[0] == 2
+        assert torch.equal(part["choice"], flown["choice"][r::2])
+        for key in ("rmse", "clean_a", "disturbed_v", "disturbed_a"):   # flown apart, so equal to rounding
+            rows = flown[key][:, r::2] if key == "rmse" else flown[key][r::2]
+            assert torch.allclose(part[key], rows, rtol=1e-6, atol=1e-9), key
+    ck_two = torch.load(tmp_path / "two" / "latest.pt", weights_only=True)
+    ck_one = torch.load(tmp_path / "one" / "latest.pt", weights_only=True)
+    val_two = ck_two["history"][-1]["validation"]
+    assert val_two == pytest.approx(one.best_validation, rel=1e-9)
+    report_two, report_one = ck_two["metadata"]["teachers"], ck_one["metadata"]["teachers"]
+    assert [(t["labels_feasible"], t["labels_infeasible"]) for t in report_two] == \
+        [(t["labels_feasible"], t["labels_infeasible"]) for t in report_one]
+    assert sum(t["labels_feasible"] + t["labels_infeasible"] for t in report_two) == 4
+    for a, b in zip(report_two, report_one):
+        assert a["rmse_feasible"] == pytest.approx(b["rmse_feasible"], rel=1e-9)
+        assert a["rmse_infeasible"] == pytest.approx(b["rmse_infeasible"], rel=1e-9)
+
+
+def test_a_draw_smaller_than_the_process_count_is_refused_in_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    raw = {"method": "distill", "duration": SHORT_S, "teachers": ["models/ngtc_apg.pt"], "init_from": "models/ngtc_apg.pt",
+           "references": 1, "validation": 2, "infeasible_fraction": 0.0, "iterations": 1, "batch": 2, "gamma": 1.0,
+           "checkpoint_dir": str(tmp_path / "ck")}
+    (tmp_path / "d.json").write_text(json.dumps(raw))
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "quad.train", "--config", str(tmp_path / "d.json")], capture_output=True, text=True,
+                          env=env, cwd=root, timeout=300)
+    assert proc.returncode != 0
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 2 and all("2 processes need at least 2 training and 2 validation references (this config "
+                                    "draws 1 and 2)" in e for e in errors)
+    # each process exits 2 with its line; the one traceback is torchrun's own report of the failed processes
+    assert proc.stderr.count("Traceback") == 1 and "ChildFailedError" in proc.stderr and "exitcode  : 2" in proc.stderr
+    assert not (tmp_path / "ck").exists()

@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 __all__ = ["TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch", "UnreadableCheckpoint", "RUN_CONTROL_FIELDS",
-           "config_changes", "check_resume"]
+           "config_changes", "check_resume", "process_rank_world", "sum_over_processes"]
 
 # Config fields a resumed run may change: they say how long, how verbosely, where and on how many threads it runs,
 # not what it trains.
@@ -138,6 +138,35 @@ class TrainConfig:
     weight_average_start: int = 0  # the iteration (of this config's count) at which the average starts
 
 
+def process_rank_world() -> tuple:
+    """``(rank, world size)`` of this process in the torch.distributed group (``torchrun``); ``(0, 1)`` outside one.
+
+    Examples
+    --------
+    >>> process_rank_world()   # a plain process
+    (0, 1)
+    """
+    d = torch.distributed
+    if d.is_available() and d.is_initialized():
+        return d.get_rank(), d.get_world_size()
+    return 0, 1
+
+
+def sum_over_processes(t: torch.Tensor) -> torch.Tensor:
+    """``t`` summed element-wise over the processes of the torch.distributed group (a new tensor; a copy of ``t``
+    outside a group). Every process of the group must call it, with tensors of one shape and dtype.
+
+    Examples
+    --------
+    >>> sum_over_processes(torch.tensor([1.0, 2.0]))   # one process: the tensor itself
+    tensor([1., 2.])
+    """
+    out = t.clone()
+    if process_rank_world()[1] > 1:
+        torch.distributed.all_reduce(out, op=torch.distributed.ReduceOp.SUM)
+    return out
+
+
 class Trainer:
     """Minimise ``loss_fn(iteration, generator) -> scalar`` over ``module``'s parameters.
 
@@ -182,13 +211,11 @@ class Trainer:
 
     @property
     def rank(self) -> int:
-        d = torch.distributed
-        return d.get_rank() if d.is_available() and d.is_initialized() else 0
+        return process_rank_world()[0]
 
     @property
     def world(self) -> int:
-        d = torch.distributed
-        return d.get_world_size() if d.is_available() and d.is_initialized() else 1
+        return process_rank_world()[1]
 
     def _path(self) -> Optional[Path]:
         return Path(self.cfg.checkpoint_dir) / "latest.pt" if self.cfg.checkpoint_dir else None
