@@ -98,11 +98,11 @@ import youla
 from .dynamics import QuadDynamics
 from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
 from .params import QuadParams
+from .train import DrawTooSmall
 from .trajectories import mirrored
 
 __all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "fly_feedforward", "copy_feedforward",
-           "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main",
-           "DrawTooSmall"]
+           "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 NMPC_ROWS = ("best", "infeasible")
@@ -117,11 +117,6 @@ APG_KEYS = ("batch", "horizon", "loss_scale", "infeasible_loss_scale", "lost_rul
             "low_thrust_fraction", "low_thrust_level", "force_max", "torque_max", "variation")
 APG_REFERENCES = ("infeasible", "all")
 RMSE_CAP_M = 30.0                 # per-step error cap in the RMSE (Table II's "no cutoff" runs use the same)
-
-
-class DrawTooSmall(ValueError):
-    """The config's draw cannot serve the run: fewer training or validation references than processes, or (with the
-    APG term on the references beyond the rotor limit) a process whose shard holds none of them."""
 
 
 @dataclass
@@ -698,10 +693,9 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     train_all = _draw_references(tcfg, params, cfg.references, offset=0)
     if cfg.mirror:   # the vehicle and DFBC are symmetric under y → −y, the teachers' world-frame features are not
         train_all = train_all + [mirrored(t) for t in train_all]
-    val_all = _draw_references(tcfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET)
-    if min(len(train_all), len(val_all)) < world:
+    if min(len(train_all), cfg.validation) < world:
         raise DrawTooSmall(f"{world} processes need at least {world} training and {world} validation references "
-                           f"(this config draws {len(train_all)} and {len(val_all)})")
+                           f"(this config draws {len(train_all)} and {cfg.validation})")
     hard_all = torch.tensor(beyond_rotor_limit(train_all, params), dtype=torch.bool)
     if cfg.apg_weight > 0 and cfg.apg_references == "infeasible":
         if any(not hard_all[r::world].any() for r in range(world)):
@@ -711,7 +705,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     # the disturbed flights are made for the whole set and sliced, so the shards together hold the one-process data
     mine = torch.arange(rank, len(train_all), world)
     train_trajs = [train_all[i] for i in mine.tolist()]
-    val_trajs = val_all[rank::world]
+    val_trajs = _draw_references(tcfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET, shard=(rank, world))
     refs, vrefs = (_reference_tensor(t, params).to(torch.float64) for t in (train_trajs, val_trajs))
     x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in train_trajs]))
     vx0 = torch.as_tensor(np.stack([t.initial_state(params) for t in val_trajs]))

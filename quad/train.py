@@ -38,7 +38,7 @@ from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import EIGHT_HEADINGS, flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
+__all__ = ["NGTCTrainConfig", "DrawTooSmall", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
            "cost_targets", "TARGET_DIM",
            "make_loss", "make_validation", "train", "main"]
 
@@ -50,6 +50,11 @@ LOST_COST = 1.0       # stage cost charged per step after control is lost (≈ 2
 LOST_RULES = ("drop", "truncate")
 MIN_DURATION_S, MAX_DURATION_S = 1.0, 60.0  # s: the references' length (config duration)
 INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible training loops (Table II's stars ≥ 1.1)
+
+
+class DrawTooSmall(ValueError):
+    """The config's draw cannot serve the run: fewer training or validation references than processes, or (with the
+    distillation's APG term on the references beyond the rotor limit) a process whose shard holds none of them."""
 
 
 def duration_problem(duration: float) -> list:
@@ -106,28 +111,43 @@ class NGTCTrainConfig:
                                   # shorter: quick experiments and tests, the feasibility filter looks at that span)
 
 
-def build_dataset(cfg: NGTCTrainConfig, params: QuadParams):
+def build_dataset(cfg: NGTCTrainConfig, params: QuadParams, shard=None):
     """Reference tensors (N, T_total, 14 + 79) on the 100 Hz grid of each trajectory and the
-    trajectories themselves (for initial states)."""
-    trajs = _draw_references(cfg, params, cfg.dataset, offset=0)
+    trajectories themselves (for initial states). ``shard`` = (rank, world): only every world-th reference of the
+    draw, from the rank-th on; default this process's under ``torchrun`` (the whole draw in one process), so that
+    W processes hold and draw the dataset once between them — the paper's 100 000 references of 10 s are 75 GB of
+    float64 in all. :class:`DrawTooSmall` if the draw has fewer references than processes."""
+    rank, world = youla.process_rank_world() if shard is None else shard
+    if cfg.dataset < world:
+        raise DrawTooSmall(f"{world} processes need at least {world} training references (the config asks for "
+                           f"{cfg.dataset})")
+    trajs = _draw_references(cfg, params, cfg.dataset, offset=0, shard=(rank, world))
     return trajs, _reference_tensor(trajs, params)
 
 
-def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offset: int):
+def _draw_references(cfg: NGTCTrainConfig, params: QuadParams, count: int, offset: int, shard=(0, 1)):
     """``count`` references: round(infeasible_fraction·count) infeasible loops (thrust ratio in
     [INFEASIBLE_RATIO, infeasible_max_ratio]) last, before them round(loop_fraction·rest) feasible
     loops, Lissajous first; ``offset`` shifts the seeds (the validation set uses seeds the training
-    set never draws)."""
+    set never draws). ``shard`` = (rank, world): only the references at positions rank, rank + world, ...
+    of that list are drawn (each is a function of its seed alone)."""
     hard = int(round(cfg.infeasible_fraction * count))
     loops = int(round(cfg.loop_fraction * (count - hard)))
     base = cfg.seed * 100_003 + offset
     span = cfg.duration
-    return ([lissajous(base + i, params, max_ratio=cfg.max_ratio, duration=span) for i in range(count - hard - loops)]
-            + [random_loop(base + i, params, max_ratio=cfg.max_ratio, eight_heading=cfg.eight_heading, duration=span)
-               for i in range(loops)]
-            + [random_loop(base + 1_000_000 + i, params, max_ratio=cfg.infeasible_max_ratio, min_ratio=INFEASIBLE_RATIO,
+
+    def reference(k: int):
+        if k < count - hard - loops:
+            return lissajous(base + k, params, max_ratio=cfg.max_ratio, duration=span)
+        if k < count - hard:
+            i = k - (count - hard - loops)
+            return random_loop(base + i, params, max_ratio=cfg.max_ratio, eight_heading=cfg.eight_heading, duration=span)
+        i = k - (count - hard)
+        return random_loop(base + 1_000_000 + i, params, max_ratio=cfg.infeasible_max_ratio, min_ratio=INFEASIBLE_RATIO,
                            eight_heading=cfg.eight_heading, max_speed=cfg.infeasible_max_speed, duration=span)
-               for i in range(hard)])
+
+    rank, world = shard
+    return [reference(k) for k in range(rank, count, world)]
 
 
 def _reference_tensor(trajs, params: QuadParams) -> torch.Tensor:
@@ -181,12 +201,18 @@ def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadPara
     Full-length closed loops (``cfg.duration``, 10 s by default) from hover on ``cfg.validation`` references drawn like the
     training set but with other seeds, in the evaluation's conditions (drag and motor lag in the
     plant, no external force). Score: the mean over references of the position RMSE [m], a run
-    whose error exceeds 5 m (the harness's crash rule) counting as 5 m.
+    whose error exceeds 5 m (the harness's crash rule) counting as 5 m. Under ``torchrun`` each process flies
+    every world-th reference and the mean is taken over all of them (:class:`DrawTooSmall` if there are fewer
+    references than processes).
     """
     if cfg.validation <= 0:
         return None
     from .dynamics import QuadDynamics
-    trajs = _draw_references(cfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET)
+    rank, world = youla.process_rank_world()
+    if cfg.validation < world:
+        raise DrawTooSmall(f"{world} processes need at least {world} validation references (the config asks for "
+                           f"{cfg.validation})")
+    trajs = _draw_references(cfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET, shard=(rank, world))
     refs = _reference_tensor(trajs, params).to(torch.float64)
     x0 = torch.as_tensor(np.stack([tr.initial_state(params) for tr in trajs]))
     plant = QuadDynamics(params, drag=True, motor_lag=True)
@@ -206,7 +232,10 @@ def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadPara
             # keep crashed rows finite (rows do not interact; this only avoids NaN warnings)
             x = torch.where(crashed[:, None], x0, x)
         rmse = torch.sqrt(sq / (refs.shape[1] - 1))
-        return float(torch.where(crashed, torch.full_like(rmse, VALIDATION_CRASH_M), rmse).mean())
+        scores = torch.where(crashed, torch.full_like(rmse, VALIDATION_CRASH_M), rmse)
+        total, count = youla.sum_over_processes(torch.stack([scores.sum(), torch.tensor(float(len(scores)),
+                                                                                        dtype=scores.dtype)]))
+        return float(total / count)
 
     return validate
 
@@ -636,7 +665,7 @@ def _train_main(cfg: NGTCTrainConfig, args) -> int:
     t0 = time.perf_counter()
     try:
         trainer, history = train(cfg, progress=True)
-    except youla.CheckpointError as exc:   # another config's, or not a checkpoint
+    except (youla.CheckpointError, DrawTooSmall) as exc:   # another config's checkpoint; a draw too small to split
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if trainer.rank == 0:

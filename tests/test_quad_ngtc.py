@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from quad import DFBC, TRAJECTORIES, QuadDynamics, QuadParams
 from quad.ngtc import FEATURE_DIM, DeployedNGTC, NGTCController, load_q, make_q, reference_features
@@ -64,8 +66,10 @@ def test_zero_output_operator_reduces_ngtc_to_dfbc_exactly(compiled):
 
 
 def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_certifies(tmp_path):
+    from quad.train import load_config, make_validation
     cfg = tmp_path / "cfg.json"
-    cfg.write_text(json.dumps({"iterations": 2, "batch": 2, "horizon": 5, "dataset": 2,
+    cfg.write_text(json.dumps({"iterations": 2, "batch": 2, "horizon": 5, "dataset": 2, "duration": 2.0,
+                               "validation": 3, "validate_every": 1,
                                "checkpoint_dir": str(tmp_path / "ck"), "checkpoint_every": 1}))
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     # --standalone: a free rendezvous port, so two suites on one machine (CI beside a local run) do not collide
@@ -77,6 +81,11 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
     assert ck.exists()
     history = json.loads((tmp_path / "ck" / "history.json").read_text())
     assert history[-1]["iteration"] == 2
+    # each process validated its shard of the three references; the score logged is the mean over all three
+    train_cfg = load_config(str(cfg), json.loads(cfg.read_text()))
+    alone = make_validation(train_cfg, NGTCController(load_q(str(ck))[0], P, train_cfg.output_scale), P)
+    with torch.no_grad():
+        assert history[-1]["validation"] == pytest.approx(alone(), rel=1e-9)
     cert = subprocess.run([sys.executable, "-m", "verify.certify", str(ck), "--quiet"], capture_output=True,
                           text=True, env=env, cwd=ROOT)
     assert cert.returncode == 0 and cert.stdout.startswith("certified")
@@ -402,6 +411,31 @@ def test_infeasible_training_loops_really_exceed_the_rotor_limit():
     assert [t.name.split("_")[0] for t in trajs] == ["lissajous"] * 2 + ["loop"] * 6
     held_out = _draw_references(cfg, P, 8, offset=50_000)
     assert not {t.description for t in trajs} & {t.description for t in held_out}
+
+
+@settings(max_examples=6, deadline=None)
+@given(world=st.integers(1, 4), count=st.integers(4, 9))
+def test_the_shards_of_a_draw_are_the_whole_draw_dealt_out_in_turn(world, count):
+    """Under torchrun each process draws every world-th reference: together the shards are the one-process draw,
+    reference for reference (the same seeds, kinds and samples), and the dataset tensors are its rows."""
+    from quad.train import NGTCTrainConfig, _draw_references, build_dataset
+    cfg = NGTCTrainConfig(dataset=count, duration=2.0, loop_fraction=0.5, infeasible_fraction=0.25,
+                          infeasible_max_ratio=1.3, eight_heading="fixed")
+    whole = _draw_references(cfg, P, count, offset=0)
+    _, refs = build_dataset(cfg, P, shard=(0, 1))
+    t = np.linspace(0.0, 2.0, 7)
+    for rank in range(world):
+        trajs, part = build_dataset(cfg, P, shard=(rank, world))
+        assert [tr.description for tr in trajs] == [tr.description for tr in whole[rank::world]]
+        assert all(np.array_equal(a.reference(t), b.reference(t)) for a, b in zip(trajs, whole[rank::world]))
+        assert torch.equal(part, refs[rank::world])
+
+
+def test_a_draw_smaller_than_the_process_count_is_refused():
+    from quad.train import DrawTooSmall, NGTCTrainConfig, build_dataset
+    with pytest.raises(DrawTooSmall, match="3 processes need at least 3 training references"):
+        build_dataset(NGTCTrainConfig(dataset=2, duration=2.0), P, shard=(0, 3))
+    assert len(build_dataset(NGTCTrainConfig(dataset=3, duration=2.0), P, shard=(2, 3))[0]) == 1
 
 
 def test_shipped_ngtc_holds_attitude_through_the_near_free_fall_phase_that_used_to_tumble_it():
