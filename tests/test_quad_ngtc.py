@@ -72,15 +72,22 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
                                "validation": 3, "validate_every": 1,
                                "checkpoint_dir": str(tmp_path / "ck"), "checkpoint_every": 1}))
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    # --standalone: a free rendezvous port, so two suites on one machine (CI beside a local run) do not collide
-    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           "-m", "quad.train", "--config", str(cfg)], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+
+    def two_processes(*extra):
+        # --standalone: a free rendezvous port, so two suites on one machine (CI beside a local run) do not collide
+        proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                               "-m", "quad.train", "--config", str(cfg), *extra], capture_output=True, text=True,
+                              env=env, cwd=ROOT, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return torch.load(tmp_path / "ck" / "latest.pt", weights_only=True)
+
+    first = two_processes("--iterations", "1")
+    # resumed, each process continues its own batch stream (restoring rank 0's everywhere would make them equal)
+    states = two_processes()["rng_per_process"]
+    assert len(first["rng_per_process"]) == 2 and len(states) == 2 and not torch.equal(states[0], states[1])
     ck = tmp_path / "ck" / "latest.pt"
-    assert ck.exists()
     history = json.loads((tmp_path / "ck" / "history.json").read_text())
-    assert history[-1]["iteration"] == 2
+    assert [h["iteration"] for h in history if "loss" in h] == [1, 2]
     # each process validated its shard of the three references; the score logged is the mean over all three
     train_cfg = load_config(str(cfg), json.loads(cfg.read_text()))
     alone = make_validation(train_cfg, NGTCController(load_q(str(ck))[0], P, train_cfg.output_scale), P)

@@ -174,7 +174,8 @@ class Trainer:
     the RNG state and, for every REN inside ``module``, its ``ren.save`` payload under ``ren``, so
     ``python -m verify.certify <dir>/latest.pt`` certifies the operator being trained. If a
     checkpoint exists, training resumes from it. Under torch.distributed (``torchrun``), gradients
-    are averaged across processes and only rank 0 logs and writes.
+    are averaged across processes and only rank 0 logs and writes; ``latest.pt`` keeps every process's batch
+    generator, so that a run resumed on as many processes gives each its own stream back.
 
     ``validate() -> float`` (lower is better), called every ``config.validate_every`` iterations
     and at the end, scores the module on held-out data; the score goes into the log and the
@@ -220,7 +221,18 @@ class Trainer:
     def _path(self) -> Optional[Path]:
         return Path(self.cfg.checkpoint_dir) / "latest.pt" if self.cfg.checkpoint_dir else None
 
-    def state(self) -> dict:
+    def _generator_states(self) -> list:
+        """Every process's batch generator state, in rank order (a collective under torchrun: all processes call it)."""
+        mine = self.gen.get_state()
+        if self.world == 1:
+            return [mine]
+        states = [torch.empty_like(mine) for _ in range(self.world)]
+        torch.distributed.all_gather(states, mine)
+        return states
+
+    def state(self, generators: Optional[list] = None) -> dict:
+        """The checkpoint's content; ``generators``: every process's generator state (:meth:`_generator_states`),
+        kept so that a resumed run under torchrun gives each process its own stream back."""
         from ren import REN
         from ren.io import payload
         def weights():
@@ -238,6 +250,8 @@ class Trainer:
         if self.average is not None:
             out["raw_model"] = raw
             out["weight_average"] = {k: v.detach().cpu().clone() for k, v in self.average.items()}
+        if generators is not None and len(generators) > 1:
+            out["rng_per_process"] = generators
         return out
 
     def _update_average(self):
@@ -269,13 +283,14 @@ class Trainer:
         finally:
             self._load_parameters(saved)
 
-    def save(self, path: Optional[Path] = None, write_history: bool = True) -> Optional[Path]:
+    def save(self, path: Optional[Path] = None, write_history: bool = True,
+             generators: Optional[list] = None) -> Optional[Path]:
         path = path or self._path()
         if path is None or self.rank != 0:
             return None
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
-        torch.save(self.state(), tmp)
+        torch.save(self.state(generators), tmp)
         os.replace(tmp, path)  # never leave a half-written checkpoint
         if write_history:
             (path.parent / "history.json").write_text(json.dumps(self.history))
@@ -296,7 +311,13 @@ class Trainer:
         self.sched.load_state_dict(ck["scheduler"])
         self.history = list(ck["history"])
         self.iteration = int(ck["iteration"])
-        self.gen.set_state(ck["rng"])
+        per_process = ck.get("rng_per_process")
+        if per_process is not None and len(per_process) == self.world:
+            self.gen.set_state(per_process[self.rank])
+        elif self.rank == 0:
+            self.gen.set_state(ck["rng"])
+        else:   # a checkpoint of another process count: a stream of this process's own, never rank 0's again
+            self.gen.manual_seed(self.cfg.seed + 7919 * self.rank + 1_000_003 * self.iteration)
         self.best_validation = float(ck.get("best_validation", math.inf))
         self.best_iteration = ck.get("best_iteration")
         return True
@@ -366,13 +387,13 @@ class Trainer:
                 if bar is not None:
                     bar.set_postfix(loss=f"{loss_value:.4g}", val=f"{score:.4g}")
             if self.cfg.checkpoint_every and self.iteration % self.cfg.checkpoint_every == 0:
-                self.save()
+                self.save(generators=self._generator_states())
         if bar is not None:
             bar.close()
         if self.validate is not None and not any(h["iteration"] == self.iteration and "validation" in h
                                                  for h in self.history):
             self._run_validation()
-        self.save()
+        self.save(generators=self._generator_states())
         if self.average is not None:   # the trained module a caller goes on with is the average, as saved
             self._load_parameters(self.average)
         return self.history
