@@ -570,3 +570,37 @@ def test_a_deployment_falls_back_to_the_plain_one_without_a_linear_core():
     calls = []
     dep = ctrl.deploy(stage_compiler=lambda *a: calls.append(a), sizes=(2, 1, 1))
     assert type(dep) is youla.DeployedController and calls == []
+
+
+def _trainer_in_a_two_process_group(rank, init_file, out_dir):
+    """One process of :func:`test_trainer_under_torch_distributed_averages_gradients_and_logs_the_mean_loss`."""
+    torch.distributed.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=2)
+    try:
+        w = torch.nn.Linear(1, 1, bias=False)
+        with torch.no_grad():
+            w.weight.zero_()
+        target, weight = (1.0, 1.0) if rank == 0 else (-1.0, 3.0)   # gradients −2 and +6 at w = 0: the mean is +2
+
+        def loss_fn(iteration, gen):
+            return weight * ((w.weight - target) ** 2).sum()
+
+        cfg = youla.TrainConfig(iterations=1, lr=0.1, grad_clip=1e9, log_every=1, checkpoint_every=1,
+                                checkpoint_dir=out_dir, progress=False)
+        history = youla.Trainer(w, loss_fn, cfg).train()
+        torch.save({"weight": w.weight.detach().clone(), "history": history}, f"{out_dir}/rank{rank}.pt")
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_trainer_under_torch_distributed_averages_gradients_and_logs_the_mean_loss(tmp_path):
+    """Two processes whose losses pull one weight opposite ways: the averaged gradient moves both the same way
+    (Adam's first step is lr against its sign; unaveraged, each would step towards its own target), the log holds the
+    mean of the two losses, and latest.pt keeps both processes' generators."""
+    import torch.multiprocessing as mp
+    mp.spawn(_trainer_in_a_two_process_group, args=(str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
+    for r in ranks:
+        assert float(r["weight"]) == pytest.approx(-0.1, rel=1e-5)
+    assert ranks[0]["history"][-1]["loss"] == pytest.approx(2.0)   # (1 + 3) / 2
+    ck = torch.load(tmp_path / "latest.pt", weights_only=True)
+    assert len(ck["rng_per_process"]) == 2 and not torch.equal(*ck["rng_per_process"])

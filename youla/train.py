@@ -367,7 +367,8 @@ class Trainer:
             loss.backward()
             self._average_gradients()
             gnorm = float(nn.utils.clip_grad_norm_(self.module.parameters(), self.cfg.grad_clip))
-            loss_value = float(loss.detach())
+            # the mean over the processes' batches: the log is the whole step's, and a non-finite loss stops all
+            loss_value = float(sum_over_processes(loss.detach().double().reshape(1))[0]) / self.world
             if not math.isfinite(loss_value) or not math.isfinite(gnorm):
                 raise FloatingPointError(f"non-finite loss or gradient at iteration {self.iteration}")
             self.opt.step()
