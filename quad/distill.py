@@ -78,9 +78,10 @@ mean RMSE and every trained Q worse (shipped 0.57, five of 24 above 1 m) — the
 Under ``torchrun`` (``python -m torch.distributed.run --nproc_per_node W -m quad.train --config C``) each of the W
 processes takes every W-th training and validation reference: it flies the teachers and the DAgger rounds on its
 shard only (with the disturbances the one-process run draws for those references, so the shards together hold the
-one-process data), trains on batches of ``batch`` sequences drawn from its shard, and the gradients are averaged;
-the validation score and the teacher report are taken over all shards, and process 0 alone writes. The teacher
-flights, most of a run's time, are split W ways; each step then sees W × ``batch`` sequences.
+one-process data), trains on its part of each batch of ``batch`` sequences (drawn from its shard; the parts weighted
+so that the averaged gradient is the whole batch's), and the gradients are averaged; the validation score and the
+teacher report are taken over all shards, and process 0 alone writes. The teacher flights, DAgger rounds and
+batches are all split W ways.
 """
 from __future__ import annotations
 
@@ -676,8 +677,8 @@ class _Data:
 def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: bool = True, say=print):
     """Run the recipe of the module docstring; returns the :class:`youla.Trainer` (best student in
     ``<checkpoint_dir>/best.pt``) and its history."""
-    from .train import (_disturbance, _draw_references, _reference_tensor, _training_plant, beyond_rotor_limit,
-                        cost_targets, make_loss, warm_start)
+    from .train import (_disturbance, _draw_references, _reference_tensor, _training_plant, batch_share,
+                        beyond_rotor_limit, cost_targets, make_loss, warm_start, weighted)
     torch.set_num_threads(cfg.threads)
     trainer_config = youla.TrainConfig(
         iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
@@ -858,7 +859,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         rows_apg = torch.nonzero(hard).flatten() if cfg.apg_references == "infeasible" else torch.arange(len(hard))
         apg_trajs = [train_trajs[i] for i in rows_apg.tolist()]
         apg_refs = refs[rows_apg]
-        apg_loss = make_loss(acfg, ctrl, apg_trajs, apg_refs, params, cost_targets(acfg, apg_trajs, apg_refs, params))
+        apg_share, apg_part = batch_share(acfg.batch)
+        apg_loss = weighted(make_loss(replace(acfg, batch=apg_share), ctrl, apg_trajs, apg_refs, params,
+                                      cost_targets(acfg, apg_trajs, apg_refs, params)), apg_part)
+    share, part = batch_share(cfg.batch)   # under torchrun each process draws its part of the batch
 
     def loss(iteration, g):
         resumed = iteration > 0 and not seen   # the aggregate is not in the checkpoint: rebuild it from the student
@@ -869,11 +873,12 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                 f"infeasible {r_infeasible:.3f} m; {sequences} sequences"
                 + (f" ({100 * kept:.0f} % of the new steps labelled)" if cfg.dagger_cutoff_m > 0 or not cfg.nmpc_dagger else ""))
         seen.add(iteration)
-        idx = torch.randint(len(data), (cfg.batch,), generator=g)
+        idx = torch.randint(len(data), (share,), generator=g)
         v, a = data.v[idx], data.a[idx]
         regression = sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
                                    cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)],
                                    row_weight[data.reference(idx)], cfg.shortfall_weight, hard[data.reference(idx)])
+        regression = regression if part == 1.0 else part * regression
         return regression if apg_loss is None else regression + cfg.apg_weight * apg_loss(iteration, g)
 
     def validate():   # the geometric mean over every process's shard of the validation references

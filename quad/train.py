@@ -7,7 +7,8 @@ external force (|f| < 20 N) and torque (|μ| < 0.1 N·m) per rollout, varied by 
 per step. Loss: the NMPC stage cost on position, velocity, body rates and rotor thrusts (weights of
 :class:`quad.nmpc.NMPCWeights`, divided by 1000). Checkpoints, resume and the loss log come from
 :class:`youla.Trainer`; under ``torchrun`` (gloo: the rollouts and gradients are CPU tensors, on a GPU
-machine too) gradients are averaged over processes, each drawing its own batch. The checkpoint holds the REN
+machine too) each process draws and holds every W-th reference, flies its part of each batch of ``batch``
+rollouts (:func:`batch_share`), and the gradients are averaged. The checkpoint holds the REN
 payload, so ``python -m verify.certify`` certifies it.
 With ``validation`` > 0 the module is scored on held-out references every ``validate_every``
 iterations and the best is kept as ``best.pt`` (:func:`make_validation`); ``init_from`` fine-tunes
@@ -24,7 +25,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Optional
 
@@ -38,7 +39,7 @@ from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import EIGHT_HEADINGS, flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "DrawTooSmall", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
+__all__ = ["NGTCTrainConfig", "DrawTooSmall", "batch_share", "weighted", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
            "cost_targets", "TARGET_DIM",
            "make_loss", "make_validation", "train", "main"]
 
@@ -55,6 +56,20 @@ INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible trai
 class DrawTooSmall(ValueError):
     """The config's draw cannot serve the run: fewer training or validation references than processes, or (with the
     distillation's APG term on the references beyond the rotor limit) a process whose shard holds none of them."""
+
+
+def batch_share(batch: int) -> tuple:
+    """:func:`youla.batch_share` of a config's ``batch`` (this process's part of the batch, the weight of its mean
+    loss); :class:`DrawTooSmall` if the batch has fewer samples than there are processes."""
+    try:
+        return youla.batch_share(batch)
+    except ValueError as exc:
+        raise DrawTooSmall(str(exc)) from None
+
+
+def weighted(loss_fn, weight: float):
+    """``loss_fn`` times ``weight`` (``loss_fn`` itself for a weight of 1: one process's loss is left bit for bit)."""
+    return loss_fn if weight == 1.0 else (lambda iteration, gen: weight * loss_fn(iteration, gen))
 
 
 def duration_problem(duration: float) -> list:
@@ -371,8 +386,6 @@ def _disturbance(cfg: NGTCTrainConfig, gen, batch: int, steps: int, dtype):
 
 def _training_plant(cfg: NGTCTrainConfig, gen, params: QuadParams):
     """The training simulator: nominal, motor lag, drag × U(0, drag_scale_max) when that is > 0."""
-    from dataclasses import replace
-
     from .dynamics import QuadDynamics
     if cfg.drag_scale_max > 0:  # domain randomisation of the drag the controller does not model
         k = float(torch.rand((), generator=gen)) * cfg.drag_scale_max
@@ -538,7 +551,9 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     trajs, refs = build_dataset(cfg, params)
     data_s = time.perf_counter() - t0
     targets = cost_targets(cfg, trajs, refs, params)
-    trainer = youla.Trainer(ctrl.q_operator, make_loss(cfg, ctrl, trajs, refs, params, targets), tcfg,
+    share, weight = batch_share(cfg.batch)   # under torchrun each process flies its part of the batch
+    loss = weighted(make_loss(replace(cfg, batch=share), ctrl, trajs, refs, params, targets), weight)
+    trainer = youla.Trainer(ctrl.q_operator, loss, tcfg,
                             metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s},
                             validate=make_validation(cfg, ctrl, params), config_defaults=asdict(NGTCTrainConfig()))
     history = trainer.train()

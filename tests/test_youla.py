@@ -604,3 +604,27 @@ def test_trainer_under_torch_distributed_averages_gradients_and_logs_the_mean_lo
     assert ranks[0]["history"][-1]["loss"] == pytest.approx(2.0)   # (1 + 3) / 2
     ck = torch.load(tmp_path / "latest.pt", weights_only=True)
     assert len(ck["rng_per_process"]) == 2 and not torch.equal(*ck["rng_per_process"])
+
+
+@settings(max_examples=40, deadline=None)
+@given(batch=st.integers(1, 70), world=st.integers(1, 9), seed=st.integers(0, 2 ** 31 - 1))
+def test_the_batch_shares_of_the_processes_add_up_and_their_weighted_means_average_to_the_whole_batch_mean(
+        batch, world, seed):
+    import youla.train as yt
+    with pytest.MonkeyPatch.context() as patch:
+        if batch < world:
+            patch.setattr(yt, "process_rank_world", lambda: (0, world))
+            with pytest.raises(ValueError, match=f"a batch of {batch} cannot be split over {world} processes"):
+                yt.batch_share(batch)
+            return
+        shares = []
+        for rank in range(world):
+            patch.setattr(yt, "process_rank_world", lambda rank=rank: (rank, world))
+            shares.append(yt.batch_share(batch))
+    sizes = [size for size, _ in shares]
+    assert sum(sizes) == batch and max(sizes) - min(sizes) <= 1 and min(sizes) >= 1
+    x = np.random.default_rng(seed).normal(size=batch)
+    parts = np.split(x, np.cumsum(sizes)[:-1])
+    # what the trainer's gradient average sees: the mean over processes of each weighted process mean
+    averaged = np.mean([weight * part.mean() for (_, weight), part in zip(shares, parts)])
+    assert averaged == pytest.approx(x.mean(), rel=1e-9, abs=1e-12)

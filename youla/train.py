@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 __all__ = ["TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch", "UnreadableCheckpoint", "RUN_CONTROL_FIELDS",
-           "config_changes", "check_resume", "process_rank_world", "sum_over_processes"]
+           "config_changes", "check_resume", "process_rank_world", "sum_over_processes", "batch_share"]
 
 # Config fields a resumed run may change: they say how long, how verbosely, where and on how many threads it runs,
 # not what it trains.
@@ -165,6 +165,24 @@ def sum_over_processes(t: torch.Tensor) -> torch.Tensor:
     if process_rank_world()[1] > 1:
         torch.distributed.all_reduce(out, op=torch.distributed.ReduceOp.SUM)
     return out
+
+
+def batch_share(batch: int) -> tuple:
+    """``(size, weight)``: this process's part of a batch of ``batch`` samples split over the torch.distributed group
+    (sizes differing by one at most), and the factor that its mean loss is multiplied by so that the gradient the
+    :class:`Trainer` averages over the processes is the gradient of the mean over the whole batch. ``(batch, 1.0)``
+    in one process; ValueError if there are fewer samples than processes.
+
+    Examples
+    --------
+    >>> batch_share(32)   # a plain process
+    (32, 1.0)
+    """
+    rank, world = process_rank_world()
+    if batch < world:
+        raise ValueError(f"a batch of {batch} cannot be split over {world} processes")
+    size = batch // world + (1 if rank < batch % world else 0)
+    return size, world * size / batch
 
 
 class Trainer:
