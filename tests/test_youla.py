@@ -572,21 +572,28 @@ def test_a_deployment_falls_back_to_the_plain_one_without_a_linear_core():
     assert type(dep) is youla.DeployedController and calls == []
 
 
-def _trainer_in_a_two_process_group(rank, init_file, out_dir):
+def _opposed_trainer(rank, out_dir, iterations):
+    """A one-weight trainer whose loss pulls w towards +1 (rank 0) or, three times as hard, towards −1 (rank 1)."""
+    w = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        w.weight.zero_()
+    target, weight = (1.0, 1.0) if rank == 0 else (-1.0, 3.0)   # gradients −2 and +6 at w = 0: the mean is +2
+
+    def loss_fn(iteration, gen):
+        torch.rand(3, generator=gen)   # the stream moves on as a batch draw would
+        return weight * ((w.weight - target) ** 2).sum()
+
+    cfg = youla.TrainConfig(iterations=iterations, lr=0.1, grad_clip=1e9, log_every=1, checkpoint_every=1,
+                            checkpoint_dir=out_dir, progress=False)
+    return w, youla.Trainer(w, loss_fn, cfg)
+
+
+def _trainer_in_a_two_process_group(rank, init_file, out_dir, iterations):
     """One process of :func:`test_trainer_under_torch_distributed_averages_gradients_and_logs_the_mean_loss`."""
     torch.distributed.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=2)
     try:
-        w = torch.nn.Linear(1, 1, bias=False)
-        with torch.no_grad():
-            w.weight.zero_()
-        target, weight = (1.0, 1.0) if rank == 0 else (-1.0, 3.0)   # gradients −2 and +6 at w = 0: the mean is +2
-
-        def loss_fn(iteration, gen):
-            return weight * ((w.weight - target) ** 2).sum()
-
-        cfg = youla.TrainConfig(iterations=1, lr=0.1, grad_clip=1e9, log_every=1, checkpoint_every=1,
-                                checkpoint_dir=out_dir, progress=False)
-        history = youla.Trainer(w, loss_fn, cfg).train()
+        w, trainer = _opposed_trainer(rank, out_dir, iterations)
+        history = trainer.train()
         torch.save({"weight": w.weight.detach().clone(), "history": history}, f"{out_dir}/rank{rank}.pt")
     finally:
         torch.distributed.destroy_process_group()
@@ -597,13 +604,19 @@ def test_trainer_under_torch_distributed_averages_gradients_and_logs_the_mean_lo
     (Adam's first step is lr against its sign; unaveraged, each would step towards its own target), the log holds the
     mean of the two losses, and latest.pt keeps both processes' generators."""
     import torch.multiprocessing as mp
-    mp.spawn(_trainer_in_a_two_process_group, args=(str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_trainer_in_a_two_process_group, args=(str(tmp_path / "init"), str(tmp_path), 1), nprocs=2, join=True)
     ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
     for r in ranks:
         assert float(r["weight"]) == pytest.approx(-0.1, rel=1e-5)
     assert ranks[0]["history"][-1]["loss"] == pytest.approx(2.0)   # (1 + 3) / 2
     ck = torch.load(tmp_path / "latest.pt", weights_only=True)
     assert len(ck["rng_per_process"]) == 2 and not torch.equal(*ck["rng_per_process"])
+    # a one-process checkpoint resumed on two processes: rank 1 gets a stream of its own, not rank 0's
+    single = tmp_path / "single"
+    _opposed_trainer(0, str(single), 1)[1].train()
+    mp.spawn(_trainer_in_a_two_process_group, args=(str(tmp_path / "init2"), str(single), 2), nprocs=2, join=True)
+    ck = torch.load(single / "latest.pt", weights_only=True)
+    assert ck["iteration"] == 2 and not torch.equal(*ck["rng_per_process"])
 
 
 @settings(max_examples=40, deadline=None)
