@@ -933,9 +933,12 @@ def test_a_draw_smaller_than_the_process_count_is_refused_in_one_line(tmp_path):
                            "-m", "quad.train", "--config", str(tmp_path / "d.json")], capture_output=True, text=True,
                           env=env, cwd=root, timeout=300)
     assert proc.returncode != 0
+    # each process that gets there before torchrun stops the others on the first exit says its line and exits 2
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 2 and all("2 processes need at least 2 training and 2 validation references (this config "
-                                    "draws 1 and 2)" in e for e in errors)
-    # each process exits 2 with its line; the one traceback is torchrun's own report of the failed processes
-    assert proc.stderr.count("Traceback") == 1 and "ChildFailedError" in proc.stderr and "exitcode  : 2" in proc.stderr
+    assert 1 <= len(errors) <= 2 and all("2 processes need at least 2 training and 2 validation references (this "
+                                         "config draws 1 and 2)" in e for e in errors)
+    assert "exitcode  : 2" in proc.stderr and "ChildFailedError" in proc.stderr   # torchrun's own report of the exit
+    ours = [line for line in proc.stderr.splitlines() if line.strip().startswith("File ")
+            and any(f"{os.sep}{package}{os.sep}" in line for package in ("quad", "youla", "ren"))]
+    assert ours == [], ours   # no traceback from the package: the only one is torchrun's
     assert not (tmp_path / "ck").exists()
