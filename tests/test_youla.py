@@ -595,6 +595,7 @@ def _trainer_in_a_two_process_group(rank, init_file, out_dir, iterations):
         w, trainer = _opposed_trainer(rank, out_dir, iterations)
         history = trainer.train()
         torch.save({"weight": w.weight.detach().clone(), "history": history}, f"{out_dir}/rank{rank}.pt")
+        torch.distributed.barrier()   # neither process closes the group while the other still talks to it
     finally:
         torch.distributed.destroy_process_group()
 
