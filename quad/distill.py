@@ -677,8 +677,8 @@ class _Data:
 def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: bool = True, say=print):
     """Run the recipe of the module docstring; returns the :class:`youla.Trainer` (best student in
     ``<checkpoint_dir>/best.pt``) and its history."""
-    from .train import (_disturbance, _draw_references, _reference_tensor, _training_plant, batch_share,
-                        beyond_rotor_limit, cost_targets, make_loss, warm_start, weighted)
+    from .train import (_disturbance, _draw_references, _reference_tensor, _training_plant, beyond_rotor_limit,
+                        cost_targets, make_loss, processes_sharing, warm_start)
     torch.set_num_threads(cfg.threads)
     trainer_config = youla.TrainConfig(
         iterations=cfg.iterations, lr=cfg.lr, grad_clip=cfg.grad_clip, log_every=cfg.log_every,
@@ -694,9 +694,11 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     train_all = _draw_references(tcfg, params, cfg.references, offset=0)
     if cfg.mirror:   # the vehicle and DFBC are symmetric under y → −y, the teachers' world-frame features are not
         train_all = train_all + [mirrored(t) for t in train_all]
-    if min(len(train_all), cfg.validation) < world:
-        raise DrawTooSmall(f"{world} processes need at least {world} training and {world} validation references "
-                           f"(this config draws {len(train_all)} and {cfg.validation})")
+    processes_sharing(len(train_all), "training references")
+    processes_sharing(cfg.validation, "validation references")
+    processes_sharing(cfg.batch, "sequences in a batch")
+    if cfg.apg_weight > 0:
+        processes_sharing(cfg.train_config(apg=True).batch, "sequences in the APG term's batch")
     hard_all = torch.tensor(beyond_rotor_limit(train_all, params), dtype=torch.bool)
     if cfg.apg_weight > 0 and cfg.apg_references == "infeasible":
         if any(not hard_all[r::world].any() for r in range(world)):
@@ -859,10 +861,10 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         rows_apg = torch.nonzero(hard).flatten() if cfg.apg_references == "infeasible" else torch.arange(len(hard))
         apg_trajs = [train_trajs[i] for i in rows_apg.tolist()]
         apg_refs = refs[rows_apg]
-        apg_share, apg_part = batch_share(acfg.batch)
-        apg_loss = weighted(make_loss(replace(acfg, batch=apg_share), ctrl, apg_trajs, apg_refs, params,
-                                      cost_targets(acfg, apg_trajs, apg_refs, params)), apg_part)
-    share, part = batch_share(cfg.batch)   # under torchrun each process draws its part of the batch
+        apg_share, apg_part = youla.batch_share(acfg.batch)
+        apg_loss = make_loss(replace(acfg, batch=apg_share), ctrl, apg_trajs, apg_refs, params,
+                             cost_targets(acfg, apg_trajs, apg_refs, params))
+    share, part = youla.batch_share(cfg.batch)   # under torchrun each process draws its part of the batch
 
     def loss(iteration, g):
         resumed = iteration > 0 and not seen   # the aggregate is not in the checkpoint: rebuild it from the student
@@ -878,8 +880,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         regression = sequence_loss(ctrl.operator.rollout(v.to(student_dtype)), a.to(student_dtype), cfg.row_weighting,
                                    cfg.label_scale_floor, data.disturbed(idx), clean_energy[data.reference(idx)],
                                    row_weight[data.reference(idx)], cfg.shortfall_weight, hard[data.reference(idx)])
-        regression = regression if part == 1.0 else part * regression
-        return regression if apg_loss is None else regression + cfg.apg_weight * apg_loss(iteration, g)
+        regression = part * regression   # × 1 in one process: the same bits
+        return regression if apg_loss is None else regression + cfg.apg_weight * apg_part * apg_loss(iteration, g)
 
     def validate():   # the geometric mean over every process's shard of the validation references
         r = fly(student64(), vrefs, vx0, clean)[2]

@@ -8,7 +8,7 @@ per step. Loss: the NMPC stage cost on position, velocity, body rates and rotor 
 :class:`quad.nmpc.NMPCWeights`, divided by 1000). Checkpoints, resume and the loss log come from
 :class:`youla.Trainer`; under ``torchrun`` (gloo: the rollouts and gradients are CPU tensors, on a GPU
 machine too) each process draws and holds every W-th reference, flies its part of each batch of ``batch``
-rollouts (:func:`batch_share`), and the gradients are averaged. The checkpoint holds the REN
+rollouts (:func:`youla.batch_share`), and the gradients are averaged. The checkpoint holds the REN
 payload, so ``python -m verify.certify`` certifies it.
 With ``validation`` > 0 the module is scored on held-out references every ``validate_every``
 iterations and the best is kept as ``best.pt`` (:func:`make_validation`); ``init_from`` fine-tunes
@@ -39,7 +39,7 @@ from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import EIGHT_HEADINGS, flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "DrawTooSmall", "batch_share", "weighted", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
+__all__ = ["NGTCTrainConfig", "DrawTooSmall", "processes_sharing", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
            "cost_targets", "TARGET_DIM",
            "make_loss", "make_validation", "train", "main"]
 
@@ -54,22 +54,19 @@ INFEASIBLE_RATIO = 1.1  # lower bound of the thrust ratio of the infeasible trai
 
 
 class DrawTooSmall(ValueError):
-    """The config's draw cannot serve the run: fewer training or validation references than processes, or (with the
-    distillation's APG term on the references beyond the rotor limit) a process whose shard holds none of them."""
+    """The config's draw cannot serve the run: fewer training or validation references, or sequences in a batch,
+    than processes, or (with the distillation's APG term on the references beyond the rotor limit) a process whose
+    shard holds none of them."""
 
 
-def batch_share(batch: int) -> tuple:
-    """:func:`youla.batch_share` of a config's ``batch`` (this process's part of the batch, the weight of its mean
-    loss); :class:`DrawTooSmall` if the batch has fewer samples than there are processes."""
-    try:
-        return youla.batch_share(batch)
-    except ValueError as exc:
-        raise DrawTooSmall(str(exc)) from None
-
-
-def weighted(loss_fn, weight: float):
-    """``loss_fn`` times ``weight`` (``loss_fn`` itself for a weight of 1: one process's loss is left bit for bit)."""
-    return loss_fn if weight == 1.0 else (lambda iteration, gen: weight * loss_fn(iteration, gen))
+def processes_sharing(count: int, what: str, shard=None) -> tuple:
+    """``(rank, world)`` of this process (``(0, 1)`` outside ``torchrun``; ``shard`` if given) for ``count`` items of
+    ``what`` (e.g. ``"training references"``) to be dealt out among the processes; :class:`DrawTooSmall` if some
+    process would get none."""
+    rank, world = youla.process_rank_world() if shard is None else shard
+    if count < world:
+        raise DrawTooSmall(f"{world} processes need at least {world} {what} (the config gives {count})")
+    return rank, world
 
 
 def duration_problem(duration: float) -> list:
@@ -132,10 +129,7 @@ def build_dataset(cfg: NGTCTrainConfig, params: QuadParams, shard=None):
     draw, from the rank-th on; default this process's under ``torchrun`` (the whole draw in one process), so that
     W processes hold and draw the dataset once between them — the paper's 100 000 references of 10 s are 75 GB of
     float64 in all. :class:`DrawTooSmall` if the draw has fewer references than processes."""
-    rank, world = youla.process_rank_world() if shard is None else shard
-    if cfg.dataset < world:
-        raise DrawTooSmall(f"{world} processes need at least {world} training references (the config asks for "
-                           f"{cfg.dataset})")
+    rank, world = processes_sharing(cfg.dataset, "training references", shard)
     trajs = _draw_references(cfg, params, cfg.dataset, offset=0, shard=(rank, world))
     return trajs, _reference_tensor(trajs, params)
 
@@ -223,10 +217,7 @@ def make_validation(cfg: NGTCTrainConfig, ctrl: NGTCController, params: QuadPara
     if cfg.validation <= 0:
         return None
     from .dynamics import QuadDynamics
-    rank, world = youla.process_rank_world()
-    if cfg.validation < world:
-        raise DrawTooSmall(f"{world} processes need at least {world} validation references (the config asks for "
-                           f"{cfg.validation})")
+    rank, world = processes_sharing(cfg.validation, "validation references")
     trajs = _draw_references(cfg, params, cfg.validation, offset=VALIDATION_SEED_OFFSET, shard=(rank, world))
     refs = _reference_tensor(trajs, params).to(torch.float64)
     x0 = torch.as_tensor(np.stack([tr.initial_state(params) for tr in trajs]))
@@ -551,9 +542,10 @@ def train(cfg: NGTCTrainConfig, progress: bool = True):
     trajs, refs = build_dataset(cfg, params)
     data_s = time.perf_counter() - t0
     targets = cost_targets(cfg, trajs, refs, params)
-    share, weight = batch_share(cfg.batch)   # under torchrun each process flies its part of the batch
-    loss = weighted(make_loss(replace(cfg, batch=share), ctrl, trajs, refs, params, targets), weight)
-    trainer = youla.Trainer(ctrl.q_operator, loss, tcfg,
+    processes_sharing(cfg.batch, "sequences in a batch")
+    share, weight = youla.batch_share(cfg.batch)   # under torchrun each process flies its part of the batch
+    batch_loss = make_loss(replace(cfg, batch=share), ctrl, trajs, refs, params, targets)
+    trainer = youla.Trainer(ctrl.q_operator, lambda it, gen: weight * batch_loss(it, gen), tcfg,
                             metadata={"config": asdict(cfg), "output_scale": cfg.output_scale, "dataset_s": data_s},
                             validate=make_validation(cfg, ctrl, params), config_defaults=asdict(NGTCTrainConfig()))
     history = trainer.train()

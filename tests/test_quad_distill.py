@@ -935,8 +935,8 @@ def test_a_draw_smaller_than_the_process_count_is_refused_in_one_line(tmp_path):
     assert proc.returncode != 0
     # each process that gets there before torchrun stops the others on the first exit says its line and exits 2
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert 1 <= len(errors) <= 2 and all("2 processes need at least 2 training and 2 validation references (this "
-                                         "config draws 1 and 2)" in e for e in errors)
+    assert 1 <= len(errors) <= 2 and all("2 processes need at least 2 training references (the config gives 1)" in e
+                                         for e in errors)
     assert "exitcode  : 2" in proc.stderr and "ChildFailedError" in proc.stderr   # torchrun's own report of the exit
     ours = [line for line in proc.stderr.splitlines() if line.strip().startswith("File ")
             and any(f"{os.sep}{package}{os.sep}" in line for package in ("quad", "youla", "ren"))]

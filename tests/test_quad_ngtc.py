@@ -443,6 +443,10 @@ def test_a_draw_smaller_than_the_process_count_is_refused():
     with pytest.raises(DrawTooSmall, match="3 processes need at least 3 training references"):
         build_dataset(NGTCTrainConfig(dataset=2, duration=2.0), P, shard=(0, 3))
     assert len(build_dataset(NGTCTrainConfig(dataset=3, duration=2.0), P, shard=(2, 3))[0]) == 1
+    from quad.train import processes_sharing
+    with pytest.raises(DrawTooSmall, match=r"2 processes need at least 2 sequences in a batch \(the config gives 1\)"):
+        processes_sharing(1, "sequences in a batch", (1, 2))
+    assert processes_sharing(2, "sequences in a batch", (1, 2)) == (1, 2)
 
 
 def test_shipped_ngtc_holds_attitude_through_the_near_free_fall_phase_that_used_to_tumble_it():
