@@ -138,6 +138,8 @@ class DistillConfig:
     mirror: bool = False           # also every training reference's mirror image (quad.trajectories.mirrored)
     symmetric: bool = False        # the student flies as ½ (Q + its mirror image) (quad.ngtc.symmetrised); in its
                                    # checkpoint, so every loader wires it so (quad.ngtc.checkpoint_wiring)
+    surprise_time_constant: float = 0.0   # s; > 0: the student sees the surprise through a low-pass of this time
+                                          # constant (quad.ngtc.NGTCController); in its checkpoint, as symmetric
     validation: int = 64           # held-out references (seeds from VALIDATION_SEED_OFFSET)
     infeasible_fraction: float = 0.25
     loop_fraction: float = 0.5
@@ -223,6 +225,8 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("dagger_every")
     if not 0 <= cfg.dagger_cutoff_m < math.inf:
         bad.append("dagger_cutoff_m")
+    if not 0 <= cfg.surprise_time_constant <= 10.0:
+        bad.append("surprise_time_constant (s, 0–10; 0: no filter)")
     if not 0 <= cfg.infeasible_fraction <= 1 or not 0 <= cfg.loop_fraction <= 1 or cfg.max_ratio <= 0:
         bad.append("infeasible_fraction/loop_fraction/max_ratio")
     if cfg.infeasible_fraction > 0 and cfg.infeasible_max_ratio < INFEASIBLE_RATIO + 0.05:
@@ -806,7 +810,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         f"{best_feasible:.3f} m, infeasible {best_infeasible:.3f} m")
 
     student = warm_start(replace(cfg, init_from=cfg.start))   # same a_Q as its start, in the class gamma
-    ctrl = NGTCController(student, params, cfg.output_scale, symmetric=cfg.symmetric)
+    ctrl = NGTCController(student, params, cfg.output_scale, symmetric=cfg.symmetric,
+                          surprise_time_constant=cfg.surprise_time_constant)
     student_dtype = getattr(torch, cfg.dtype)
     seen = set()   # iterations this process has run (a resumed run has seen none)
 
@@ -829,7 +834,8 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     def student64():   # the current student for float64 flights
         q = make_q(cfg.seed, cfg.gamma, torch.float64)
         q.load_state_dict({k: v.double() for k, v in student.state_dict().items()})
-        return NGTCController(q, params, cfg.output_scale, symmetric=cfg.symmetric)
+        return NGTCController(q, params, cfg.output_scale, symmetric=cfg.symmetric,
+                              surprise_time_constant=cfg.surprise_time_constant)
 
     def cut(a, X):   # no labels from the first step the student is dagger_cutoff_m off on
         if cfg.dagger_cutoff_m > 0:

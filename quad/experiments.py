@@ -744,7 +744,7 @@ def nmpc_fit(model: str = "models/ngtc.pt", config: str = "models/ngtc_config.js
     torch.manual_seed(seed)
     q0, meta = load_q(model)   # before the config, whose check loads every teacher
     cfg = load_distill_config(read_config(config), config)
-    scale, _, symmetric = checkpoint_wiring(meta)
+    scale, _, symmetric, _ = checkpoint_wiring(meta)
     cfg = replace(cfg, init_from=model, gamma=float(q0.gamma), output_scale=scale, symmetric=symmetric)
     trajs = _draw_references(cfg.train_config(), params, cfg.references, offset=0)
     trajs = [t for t, h in zip(trajs, beyond_rotor_limit(trajs, params)) if h]

@@ -22,6 +22,11 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
   the thrust four times more than at hover (measured: the torque saturates and the vehicle
   tumbles). The factor depends on the reference only and is ≤ 1: Q's certificate and the
   Lipschitz bound s_out · γ (per fixed reference) are unchanged.
+- Optional low-pass on the surprise (``surprise_time_constant`` τ [s], recorded in the checkpoint; 0: none): Q sees
+  the 17 scaled surprise components through f_t = ρ f_{t−1} + (1 − ρ) s_t, ρ = τ / (τ + dt)
+  (:class:`youla.LowPassInputOperator`), the reference window unfiltered. The filter contracts and passes every
+  signal with gain ≤ 1, so the cascade contracts and the bound s_out · γ holds. Why: beyond the rotor limit the
+  surprise's fast content is what Q answers with its largest pushes (``docs/ngtc_experiments.md``).
 - Ablation of Q's inputs (``q_inputs``, :data:`Q_INPUTS`): ``"reference"`` zeroes the surprise (Q becomes a
   feed-forward of the reference window alone), ``"surprise"`` zeroes the window (Q a feedback of the surprise
   alone). A coordinate projection has norm ≤ 1, so Q's certificate and the bound s_out · γ hold for either; it is
@@ -114,7 +119,8 @@ class NGTCController:
     """
 
     def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0,
-                 attenuate: bool = False, symmetric: bool = False, *, mirror: bool = False, q_inputs: str = "all"):
+                 attenuate: bool = False, symmetric: bool = False, surprise_time_constant: float = 0.0, *,
+                 mirror: bool = False, q_inputs: str = "all"):
         if q_inputs not in Q_INPUTS:
             raise ValueError(f"q_inputs must be one of {', '.join(Q_INPUTS)}, got {q_inputs!r}")
         self.params, self.attenuate, self.symmetric, self.q_inputs = params, attenuate, symmetric, q_inputs
@@ -124,6 +130,12 @@ class NGTCController:
         self.operator = symmetrised(self.q_operator) if symmetric else self.q_operator
         if mirror:   # Q's mirror image (mirror_operator)
             self.operator = mirror_operator(self.operator)
+        if surprise_time_constant < 0 or not np.isfinite(surprise_time_constant):
+            raise ValueError(f"surprise_time_constant must be ≥ 0 s, got {surprise_time_constant}")
+        self.surprise_time_constant = float(surprise_time_constant)
+        if surprise_time_constant > 0:   # outside the mirror frames: one pole on all 17 commutes with their maps
+            self.operator = youla.LowPassInputOperator(
+                self.operator, STATE_DIM, surprise_time_constant / (surprise_time_constant + params.dt))
         base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
 
         show_surprise, show_window = q_inputs != "reference", q_inputs != "surprise"
@@ -184,9 +196,9 @@ class DeployedNGTC:
     """
 
     def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0, compiled: bool = True,
-                 attenuate: bool = False, symmetric: bool = False):
+                 attenuate: bool = False, symmetric: bool = False, surprise_time_constant: float = 0.0):
         from .trajectories import GridReference
-        self.ctrl = NGTCController(q_model, params, output_scale, attenuate, symmetric)
+        self.ctrl = NGTCController(q_model, params, output_scale, attenuate, symmetric, surprise_time_constant)
         self.params = params
         self._deployed = self.ctrl.deploy(compiled)
         self._reference = GridReference(ngtc_reference, params.dt)
@@ -215,12 +227,14 @@ def load_q(path: str):
 def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True) -> DeployedNGTC:
     """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
     q, meta = load_q(path)
-    scale, attenuate, symmetric = checkpoint_wiring(meta)
-    return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate, symmetric)
+    scale, attenuate, symmetric, tau = checkpoint_wiring(meta)
+    return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate, symmetric, tau)
 
 
 def checkpoint_wiring(meta: dict):
-    """(output_scale [m/s² per unit of Q's output], attenuate, symmetric) a checkpoint's Q was trained with, from
-    its metadata (:func:`load_q`); a bare ``ren.save`` file (no metadata) gets the defaults (10, False, False)."""
+    """(output_scale [m/s² per unit of Q's output], attenuate, symmetric, surprise_time_constant [s]) a checkpoint's Q
+    was trained with, from its metadata (:func:`load_q`) — :class:`NGTCController`'s arguments after ``params``; a
+    bare ``ren.save`` file (no metadata) gets the defaults (10, False, False, 0)."""
     config = meta.get("config", {})
-    return float(meta.get("output_scale", 10.0)), bool(config.get("attenuate", False)), bool(config.get("symmetric", False))
+    return (float(meta.get("output_scale", 10.0)), bool(config.get("attenuate", False)),
+            bool(config.get("symmetric", False)), float(config.get("surprise_time_constant", 0.0)))

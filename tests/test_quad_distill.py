@@ -87,6 +87,9 @@ def test_a_teacher_relabelling_its_own_flight_gives_back_its_own_a_q():
                                           ({"copy_refine": -1}, "copy_refine"), ({"copy_refine": 2.5}, "copy_refine"),
                                           ({"copy_refine": True}, "copy_refine"),
                                           ({"copy_refine_knot_dt": 0.0}, "copy_refine_knot_dt"),
+                                          ({"surprise_time_constant": -0.01}, "surprise_time_constant"),
+                                          ({"surprise_time_constant": float("nan")}, "surprise_time_constant"),
+                                          ({"surprise_time_constant": "0.05"}, "surprise_time_constant"),
                                           ({"weight_average": 1.0}, "weight_average"),
                                           ({"weight_average": -0.1}, "weight_average"),
                                           ({"weight_average": True}, "weight_average"),
@@ -626,13 +629,15 @@ def test_a_mirrored_teacher_flies_the_mirror_image_as_the_teacher_flies_the_orig
     assert float((a[1] - a[0] * flip).abs().max()) > 0.1
 
 
-@pytest.mark.parametrize("name", ["hor_loop_inf", "lemniscate"])
-def test_a_symmetrised_q_flies_a_reference_and_its_mirror_image_as_reflections_of_each_other(name):
+@pytest.mark.parametrize("name, tau", [("hor_loop_inf", 0.0), ("lemniscate", 0.0), ("lemniscate_inf", 0.05)])
+def test_a_symmetrised_q_flies_a_reference_and_its_mirror_image_as_reflections_of_each_other(name, tau):
     # ½ (Q + mirror(Q)) is mirror-equivariant by construction, for any Q: here the asymmetric trained F (whose plain
-    # wiring is not, test_a_mirrored_teacher_…), 2 s with drag, step by step; its bound is Q's
+    # wiring is not, test_a_mirrored_teacher_…), 2 s with drag, step by step; its bound is Q's. With a low-pass on
+    # the surprise (one pole on all 17 components, which commutes with the reflection) it stays so
     refs, x0, M, flip = _mirror_pair(name)
     q, meta = load_q("models/ngtc_distill_F_it1800.pt")
-    ctrl = NGTCController(q.to(torch.float64), P, float(meta["output_scale"]), symmetric=True)
+    ctrl = NGTCController(q.to(torch.float64), P, float(meta["output_scale"]), symmetric=True,
+                          surprise_time_constant=tau)
     assert ctrl.lipschitz_bound == pytest.approx(NGTCController(q, P, float(meta["output_scale"])).lipschitz_bound)
     v, a, r = fly(ctrl, refs, x0, QuadDynamics(P, drag=True, motor_lag=True))
     assert abs(float(r[0] - r[1])) < 1e-9
@@ -640,23 +645,26 @@ def test_a_symmetrised_q_flies_a_reference_and_its_mirror_image_as_reflections_o
     assert float(a.abs().max()) > 0.1   # Q acts
 
 
-def test_a_symmetric_student_is_saved_as_such_and_loads_symmetric_deployed_as_trained(tmp_path, capsys):
-    # the wiring is in the checkpoint: quad.ngtc.load_ngtc (the harness's loader) builds the symmetrised Q, whose
-    # single-instance compiled controller gives the batched torch controller's commands; the file certifies
+@pytest.mark.parametrize("tau", [0.0, 0.05])
+def test_a_symmetric_student_is_saved_as_such_and_loads_symmetric_deployed_as_trained(tmp_path, capsys, tau):
+    # the wiring is in the checkpoint: quad.ngtc.load_ngtc (the harness's loader) builds the symmetrised Q (behind
+    # the surprise's low-pass when trained with one), whose single-instance compiled controller gives the batched
+    # torch controller's commands; the file certifies
     from quad.distill import DistillConfig, distill
     from quad.ngtc import checkpoint_wiring, load_ngtc, ngtc_reference
     from verify.certify import main as certify_main
     cfg = DistillConfig(duration=SHORT_S, teachers=["models/ngtc_distill_F_it1800.pt", "mirror:models/ngtc_distill_F_it1800.pt"],
                         references=2, validation=1, infeasible_fraction=0.0, iterations=1, batch=2, dagger_every=0,
                         validate_every=1, checkpoint_every=1, log_every=1, gamma=3.0, symmetric=True,
-                        init_from="models/ngtc_distill_F_it1800.pt",
+                        surprise_time_constant=tau, init_from="models/ngtc_distill_F_it1800.pt",
                         checkpoint_dir=str(tmp_path / "run"))
     distill(cfg, P, progress=False, say=lambda s: None)
     path = str(tmp_path / "run" / "best.pt")
     q, meta = load_q(path)
-    assert checkpoint_wiring(meta)[2] is True
+    assert checkpoint_wiring(meta)[2:] == (True, tau)
     deployed = load_ngtc(path, P)
-    assert deployed.ctrl.symmetric
+    assert deployed.ctrl.symmetric and deployed.ctrl.surprise_time_constant == tau
+    assert isinstance(deployed.ctrl.operator, youla.LowPassInputOperator) == (tau > 0)
     traj = TRAJECTORIES["hor_loop_inf"]
     batched = NGTCController(q.to(torch.float64), P, *checkpoint_wiring(meta))
     step, st = batched.youla.step_fn(torch.float64), batched.youla.initial_state(1, torch.float64)

@@ -688,8 +688,8 @@ def test_a_q_saved_by_nmpc_fit_loads_with_its_wiring_starts_a_distillation_where
     from quad.train import warm_start
     from verify.certify import main as certify_main
     q, meta = load_q("models/ngtc.pt")
-    scale, _, symmetric = checkpoint_wiring(meta)
-    assert symmetric and scale == 10.0
+    scale, _, symmetric, tau = checkpoint_wiring(meta)
+    assert symmetric and tau == 0.0 and scale == 10.0
     moved = copy.deepcopy(q)
     with torch.no_grad():   # not the shipped Q: a file that saved the original would pass as well
         next(moved.parameters()).add_(0.01)
@@ -697,7 +697,7 @@ def test_a_q_saved_by_nmpc_fit_loads_with_its_wiring_starts_a_distillation_where
                         symmetric=True)
     path = save_q_checkpoint(NGTCController(moved, P, scale, symmetric=True), cfg, tmp_path / "it7.pt", 7, "test")
     back, back_meta = load_q(str(path))
-    assert checkpoint_wiring(back_meta) == (scale, False, True)
+    assert checkpoint_wiring(back_meta) == (scale, False, True, 0.0)
     assert all(torch.equal(back.state_dict()[k], w) for k, w in moved.state_dict().items())
     started = warm_start(DistillConfig(teachers=["zero"], init_from=str(path), gamma=float(q.gamma),
                                        output_scale=scale, symmetric=True))

@@ -426,6 +426,19 @@ def _orthogonal(rng, d):
     return q * np.sign(np.diag(r))
 
 
+def _steppers_give_the_rollout(op, v, y_rollout, numpy_state):
+    """The torch stepper over the batch and the numpy stepper on its first row give ``op.rollout(v)``."""
+    f, state, ys = op.stepper(torch.float64), op.initial_state(v.shape[0], torch.float64), []
+    for t in range(v.shape[1]):
+        state, y = f(state, v[:, t])
+        ys.append(y)
+    assert torch.allclose(torch.stack(ys, 1), y_rollout, atol=1e-10)
+    g, s = op.numpy_stepper(), numpy_state
+    for t in range(v.shape[1]):
+        s, y = g(s, v[0, t].numpy()[None])
+    assert np.allclose(y[0], y_rollout[0, -1].numpy(), atol=1e-9)
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 10 ** 6))
 def test_a_framed_operator_keeps_the_lipschitz_bound_and_its_steppers_agree(seed):
@@ -442,15 +455,7 @@ def test_a_framed_operator_keeps_the_lipschitz_bound_and_its_steppers_agree(seed
         y0, y1 = op.rollout(v), op.rollout(v + dv)
         gain = torch.linalg.norm((y1 - y0).flatten(1), dim=1) / torch.linalg.norm(dv.flatten(1), dim=1)
         assert float(gain.max()) <= 3.0 * (1 + 1e-9)
-        f, state, ys = op.stepper(torch.float64), op.initial_state(8, torch.float64), []
-        for t in range(40):
-            state, y = f(state, v[:, t])
-            ys.append(y)
-        assert torch.allclose(torch.stack(ys, 1), y0, atol=1e-10)
-        g, s = op.numpy_stepper(), np.zeros((1, 4))
-        for t in range(40):
-            s, y = g(s, v[0, t].numpy()[None])
-        assert np.allclose(y[0], y0[0, -1].numpy(), atol=1e-9)
+        _steppers_give_the_rollout(op, v, y0, np.zeros((1, 4)))
 
 
 def test_a_framed_operator_refuses_maps_that_are_not_orthogonal():
@@ -561,6 +566,56 @@ def test_a_staged_deployment_flies_the_closed_loop_of_the_plain_one(kind, sizes_
         assert abs(xs[0] - 0.4) < abs(0.3 - 0.4) or abs(xs[0] - 0.4) < 0.05   # it tracked the target
     with pytest.raises(ValueError, match="reference"):
         staged(xs, None)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10 ** 6), st.floats(0.0, 0.95))
+def test_a_low_pass_on_some_inputs_passes_every_signal_with_gain_at_most_one_and_keeps_the_lipschitz_bound(seed, pole):
+    # the filter alone: over whole sequences from the zero state the incremental gain is ≤ 1 for random pairs, and
+    # reaches 1 for a constant difference (so the bound is the filter's actual gain: a filter without the (1 − ρ),
+    # with gain 1/(1 − ρ) there, fails); the unfiltered channels pass unchanged. Then Q (γ 2 × scale 1.5) behind
+    # it: nearby pairs stay within Q's bound 3, and the torch stepper, the rollout and the numpy stepper agree
+    rng = np.random.default_rng(seed)
+    op = youla.LowPassInputOperator(youla.RENOperator(_random_ren(seed, gamma=2.0), output_scale=1.5), 1, pole)
+    assert op.lipschitz_bound == pytest.approx(3.0)
+    v = torch.as_tensor(rng.normal(size=(8, 60, 2)))
+    dv = torch.as_tensor(rng.normal(size=(8, 60, 2)) * 10.0 ** rng.uniform(-4, 0, size=(8, 1, 1)))
+    step = torch.zeros(1, 2000, 2, dtype=torch.float64)
+    step[..., 0] = 1.0
+    with torch.no_grad():
+        w, w1 = op.filter_sequence(v), op.filter_sequence(v + dv)
+        assert torch.equal(w[..., 1:], v[..., 1:])
+        gain = torch.linalg.norm((w1 - w)[..., 0], dim=1) / torch.linalg.norm(dv[..., 0], dim=1)
+        assert float(gain.max()) <= 1 + 1e-12
+        f = op.filter_sequence(step)[0, :, 0]
+        assert torch.allclose(f, 1 - pole ** torch.arange(1, 2001, dtype=torch.float64), atol=1e-12)   # step response
+        assert 0.97 < float(torch.linalg.norm(f) / torch.linalg.norm(step[0, :, 0])) <= 1 + 1e-12
+        y0, y1 = op.rollout(v), op.rollout(v + dv)
+        gain = torch.linalg.norm((y1 - y0).flatten(1), dim=1) / torch.linalg.norm(dv.flatten(1), dim=1)
+        assert float(gain.max()) <= 3.0 * (1 + 1e-9)
+        _steppers_give_the_rollout(op, v, y0, [np.zeros((1, 4)), np.zeros((1, 1))])
+
+
+def test_a_low_pass_cascade_forgets_its_initial_state_and_refuses_a_pole_outside_the_unit_interval():
+    # two copies of Q behind the filter, started from different Q and filter states, fed one input: their
+    # outputs meet (contraction of the cascade), and the filter's own state difference decays as ρᵗ exactly
+    op = youla.LowPassInputOperator(youla.RENOperator(_random_ren(3, gamma=2.0)), 2, 0.9)
+    g = op.stepper(torch.float64)
+    v = torch.randn(1, 300, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    a = op.initial_state(1, torch.float64)
+    b = (torch.full((1, 4), 2.0, dtype=torch.float64), torch.full((1, 2), -3.0, dtype=torch.float64))
+    with torch.no_grad():
+        for t in range(300):
+            (a, ya), (b, yb) = g(a, v[:, t]), g(b, v[:, t])
+            if t == 0:
+                first = float((ya - yb).abs().max())
+            if t == 49:   # 50 steps: the filter states differ by −3 · 0.9⁵⁰
+                assert torch.allclose(b[1] - a[1], torch.full((1, 2), -3.0 * 0.9 ** 50, dtype=torch.float64),
+                                      rtol=1e-9, atol=0)
+    assert float((ya - yb).abs().max()) < 1e-6 * first
+    for pole, channels in ((1.0, 1), (-0.1, 1), (0.5, 0), (0.5, 3)):
+        with pytest.raises(ValueError, match="pole|channels"):
+            youla.LowPassInputOperator(youla.RENOperator(_random_ren(3)), channels, pole)
 
 
 def test_a_deployment_falls_back_to_the_plain_one_without_a_linear_core():

@@ -6,7 +6,8 @@ See :mod:`youla.interfaces` for the plug-in contracts.
 from . import plants
 from .controller import ControllerState, DeployedController, StagedDeployedController, YoulaController
 from .interfaces import BaseController, Operator, Plant
-from .operators import FramedOperator, GroupAverageOperator, ParallelOperator, RENOperator, ZeroOperator
+from .operators import (FramedOperator, GroupAverageOperator, LowPassInputOperator, ParallelOperator, RENOperator,
+                        ZeroOperator)
 from .robustness import SmallGainReport, small_gain_check
 from .simulate import Rollout, closed_loop_rollout, constant_plus_noise, gaussian_disturbance
 from .train import (RUN_CONTROL_FIELDS, CheckpointError, ResumeMismatch, TrainConfig, Trainer, UnreadableCheckpoint,

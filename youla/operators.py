@@ -1,4 +1,5 @@
-"""Q operators: a REN adapter, Q ≡ 0, a parallel (affine) combination, a change of frame, a group average."""
+"""Q operators: a REN adapter, Q ≡ 0, a parallel (affine) combination, a change of frame, a group average, a
+low-pass filter on some of Q's inputs."""
 from __future__ import annotations
 
 from typing import Sequence
@@ -10,7 +11,8 @@ from torch import nn
 from ren import REN
 from ren.explicit import explicit_rollout, explicit_step
 
-__all__ = ["RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator"]
+__all__ = ["RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator",
+           "LowPassInputOperator"]
 
 
 class RENOperator(nn.Module):
@@ -265,3 +267,67 @@ class GroupAverageOperator:
             raise NotImplementedError("a group average of an operator with a core of several instances")
         return (np.concatenate([S_in @ P for P in self._P_in]), core,
                 np.concatenate([P @ S_out for P in self._P_out], axis=1) / self.k)
+
+
+class LowPassInputOperator:
+    """``y_t = Q(w_t)`` with the first ``channels`` inputs low-pass filtered: w_t = [f_t, v_t[channels:]],
+    f_t = ρ f_{t−1} + (1 − ρ) v_t[:channels], f_{−1} = 0, pole ρ ∈ [0, 1).
+
+    The filter is linear, time-invariant and has no parameters. Its guarantees, which carry Q's: it contracts at the
+    rate ρ, and its incremental ℓ2 gain is its H∞ norm, (1 − ρ)/(1 − ρ) = 1 (at zero frequency; every input is
+    passed with gain ≤ 1). So the cascade contracts (a contracting system driven by a contracting one; the
+    filter's state does not depend on Q's), and ``|y − y'|ℓ2 ≤ γ |w − w'|ℓ2 ≤ γ |v − v'|ℓ2``: the Lipschitz
+    bound is Q's. ``verify.certify`` certifies Q; these two facts are what extend it to the cascade (tested:
+    the gain on random signals, the step response, agreement of every path).
+    Why: in a Youla loop the surprise channel is a feedback; beyond an actuator limit its high-frequency content
+    is what a learnt Q answers with its largest pushes (``docs/ngtc_experiments.md``, *A low-pass on the
+    surprise*). ``pole = τ / (τ + dt)`` is the backward-Euler image of 1 / (τ s + 1).
+
+    >>> op = LowPassInputOperator(ZeroOperator(3, 1), channels=2, pole=0.5)
+    >>> op.lipschitz_bound, op.channels, op.pole
+    (0.0, 2, 0.5)
+    """
+
+    def __init__(self, operator, channels: int, pole: float):
+        self.operator = operator
+        self.input_dim, self.output_dim = operator.input_dim, operator.output_dim
+        if not 0 < int(channels) <= self.input_dim:
+            raise ValueError(f"channels must be in 1..{self.input_dim}, got {channels}")
+        if not 0.0 <= float(pole) < 1.0:
+            raise ValueError(f"the filter's pole must be in [0, 1), got {pole}")
+        self.channels, self.pole = int(channels), float(pole)
+        self.lipschitz_bound = getattr(operator, "lipschitz_bound", None)
+
+    def initial_state(self, batch, dtype, device=None):
+        return (self.operator.initial_state(batch, dtype, device),
+                torch.zeros(batch, self.channels, dtype=dtype, device=device))
+
+    def _step(self, g, cat):
+        """One step of the cascade around the inner operator's step ``g`` (torch or numpy alike, by ``cat``)."""
+        d, rho = self.channels, self.pole
+
+        def step(state, v):
+            q_state, f_prev = state
+            f = rho * f_prev + (1.0 - rho) * v[:, :d]
+            q_state, y = g(q_state, cat([f, v[:, d:]]))
+            return (q_state, f), y
+        return step
+
+    def stepper(self, dtype):
+        return self._step(self.operator.stepper(dtype), lambda parts: torch.cat(parts, dim=1))
+
+    def filter_sequence(self, v_seq: torch.Tensor) -> torch.Tensor:
+        """(B, T, m) → (B, T, m): what Q is shown along the input sequence ``v_seq``, from a zero filter state."""
+        d, rho = self.channels, self.pole
+        out, f = [], torch.zeros_like(v_seq[:, 0, :d])
+        for t in range(v_seq.shape[1]):
+            f = rho * f + (1.0 - rho) * v_seq[:, t, :d]
+            out.append(f)
+        return torch.cat([torch.stack(out, 1), v_seq[:, :, d:]], dim=2)
+
+    def rollout(self, v_seq: torch.Tensor, dtype=None) -> torch.Tensor:
+        """The output sequence (B, T, p) from zero states (needs ``operator.rollout``)."""
+        return self.operator.rollout(self.filter_sequence(v_seq.to(dtype or v_seq.dtype)), dtype)
+
+    def numpy_stepper(self):
+        return self._step(self.operator.numpy_stepper(), lambda parts: np.concatenate(parts, axis=1))
