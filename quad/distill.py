@@ -86,7 +86,9 @@ batches are all split W ways.
 from __future__ import annotations
 
 import math
+import os
 import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -553,6 +555,23 @@ def _read_teacher_cache(path, say):
     return flown
 
 
+def _write_teacher_cache(cache: Path, flown: dict, say):
+    """Write ``flown`` under ``cache``: saved aside and renamed, so an interrupted save never leaves a torn file
+    under the key, and aside under a name of this process's own, so that two runs writing one key at once (the
+    chain runs steps side by side; two configs may differ in the student only) do not rename each other's file."""
+    tmp = None
+    try:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=cache.parent, prefix=cache.stem + ".", suffix=".tmp")
+        os.close(fd)
+        torch.save(flown, tmp)
+        os.replace(tmp, cache)
+    except OSError as exc:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        say(f"teacher cache {cache} not written ({exc}); the run goes on without it")
+
+
 def _means_over_processes(values: torch.Tensor, *masks: torch.Tensor) -> list:
     """The mean of ``values`` (N,) over each mask's rows (N,) bool, taken over the shards of every process (NaN for
     a mask that holds no row anywhere)."""
@@ -787,12 +806,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
     if flown is None:
         flown = fly_teachers()
         if cache is not None:
-            try:   # written aside and renamed, so an interrupted save never leaves a torn file under the key
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                torch.save(flown, cache.with_suffix(".tmp"))
-                cache.with_suffix(".tmp").replace(cache)
-            except OSError as exc:
-                say(f"teacher cache {cache} not written ({exc}); the run goes on without it")
+            _write_teacher_cache(cache, flown, say)
     else:
         gen.set_state(flown["generator"])   # the DAgger rounds draw their disturbances as after a flight
         say(f"teacher flights read from {cache}")

@@ -440,7 +440,8 @@ def test_a_teacher_cache_hit_gives_the_same_run_and_a_changed_teacher_setting_mi
     assert [h["loss"] for h in first if "loss" in h] == [h["loss"] for h in second if "loss" in h]
     assert [h.get("validation") for h in first] == [h.get("validation") for h in second]
     # the student's settings share the key, the teachers' do not
-    assert _teacher_cache_file(replace(cfg, lr=1e-4, iterations=9), P) == _teacher_cache_file(cfg, P)
+    assert _teacher_cache_file(replace(cfg, lr=1e-4, iterations=9, surprise_time_constant=0.05), P) == \
+        _teacher_cache_file(cfg, P)
     for change in ({"margin": 0.5}, {"teachers": ["models/ngtc_apg.pt"]}, {"seed": 1}, {"drag_scale_max": 1.0},
                    {"copy_scales": [0.9]}, {"copy_refine": 3},
                    {"copy_refine_knot_dt": 0.3}):
@@ -457,6 +458,27 @@ def test_a_teacher_cache_hit_gives_the_same_run_and_a_changed_teacher_setting_mi
                         progress=False, say=said_d.append)
     assert sum("not written" in s for s in said_d) == 1
     assert [h["loss"] for h in fourth if "loss" in h] == [h["loss"] for h in first if "loss" in h]
+
+
+def test_two_runs_writing_one_teacher_cache_key_at_once_both_write_it_and_leave_nothing_aside(tmp_path, monkeypatch):
+    # the chain runs steps side by side, and configs that differ in the student only share a key: while one run
+    # saves its file aside, the other writes the key whole. With one name aside for both, the first run's rename
+    # then found its file gone and the run went on uncached (seen on two runs side by side, 2026-12-19)
+    import quad.distill as distill_module
+    cache, said, nested = tmp_path / "cache" / "teachers-x.pt", [], []
+    real_save = torch.save
+
+    def save_while_another_run_writes(obj, path):
+        real_save(obj, path)
+        if not nested:
+            nested.append(path)
+            distill_module._write_teacher_cache(cache, {"run": "B"}, said.append)
+
+    monkeypatch.setattr(torch, "save", save_while_another_run_writes)
+    distill_module._write_teacher_cache(cache, {"run": "A"}, said.append)
+    assert said == [] and nested
+    assert torch.load(cache) == {"run": "A"}   # the later rename wins; either is a whole file
+    assert [p.name for p in cache.parent.iterdir()] == ["teachers-x.pt"]
 
 
 def _predictions_and_labels(batch, steps, scale, seed):
