@@ -184,15 +184,16 @@ def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_
         assert bool(meta["init_from"]) == bool(want["init_from"])
 
 
-@pytest.mark.parametrize("name", ["ver_loop_inf", "lemniscate"])
-def test_the_staged_deployment_of_the_shipped_model_flies_as_its_numpy_path(name):
+@pytest.mark.parametrize("name, tau", [("ver_loop_inf", 0.0), ("lemniscate", 0.0), ("lemniscate_inf", 0.05)])
+def test_the_staged_deployment_of_the_shipped_model_flies_as_its_numpy_path(name, tau):
     # the shipped (symmetrised) Q: the staged deployment (compiled q_input and command around the REN core) and
     # the plain numpy one, each in its own closed loop: the flights agree to rounding. (Fed one state sequence
     # instead, two deployments part at about 2x per step: a command's rounding re-enters through the next
     # surprise, which the plant's response would have cancelled — measured, so the comparison is closed-loop.)
+    # With a low-pass on the surprise (tau [s]) the filter runs inside the staged core
     q, meta = load_q(str(ROOT / "models" / "ngtc.pt"))
     from quad.ngtc import checkpoint_wiring
-    ctrl = NGTCController(q.to(torch.float64), P, *checkpoint_wiring(meta))
+    ctrl = NGTCController(q.to(torch.float64), P, *checkpoint_wiring(meta)[:3], surprise_time_constant=tau)
     assert ctrl.symmetric
     slow, fast = ctrl.deploy(compiled=False), ctrl.deploy(compiled=True)
     assert type(fast).__name__ == "StagedDeployedController"

@@ -537,17 +537,20 @@ class _BindableStage:
         raise AssertionError("a wired deployment triggers its stages, it does not call them")
 
 
-@pytest.mark.parametrize("kind", ["ren", "framed", "group_average"])
+@pytest.mark.parametrize("kind", ["ren", "framed", "group_average", "low_pass", "low_pass_group_average"])
 @pytest.mark.parametrize("sizes_given", [True, False])
 @pytest.mark.parametrize("compiler", ["calls", "in_place"])
 def test_a_staged_deployment_flies_the_closed_loop_of_the_plain_one(kind, sizes_given, compiler):
     # staged: Q's core between two compiled stages, its linear maps folded into them (RENOperator.linear_core and
-    # the framed and group-averaged forms); against the plain single-instance deployment, each in its own loop.
+    # the framed and group-averaged forms; a low-pass input filter moved into the core); against the plain
+    # single-instance deployment, each in its own loop.
     # "in_place": stages that read and write shared arrays, wired to the core's own (ren.BoundStep)
     q = youla.RENOperator(_random_ren(6), output_scale=1.7)
     flip = (np.diag([1.0, -1.0]), -np.eye(1))
-    q = {"ren": q, "framed": youla.FramedOperator(q, *flip),
-         "group_average": youla.GroupAverageOperator(q, [(np.eye(2), np.eye(1)), flip])}[kind]
+    average = youla.GroupAverageOperator(q, [(np.eye(2), np.eye(1)), flip])
+    q = {"ren": q, "framed": youla.FramedOperator(q, *flip), "group_average": average,
+         "low_pass": youla.LowPassInputOperator(q, 1, 0.8),
+         "low_pass_group_average": youla.LowPassInputOperator(average, 1, 0.8)}[kind]
     plant, ctrl = _pendulum_loop(q, nominal=Pendulum(mass=1.2))
     plain = ctrl.deploy()
     stage_compiler = {"calls": _torch_stage_compiler, "in_place": _BindableStage}[compiler]
@@ -618,9 +621,16 @@ def test_a_low_pass_cascade_forgets_its_initial_state_and_refuses_a_pole_outside
             youla.LowPassInputOperator(youla.RENOperator(_random_ren(3)), channels, pole)
 
 
-def test_a_deployment_falls_back_to_the_plain_one_without_a_linear_core():
-    # a parallel combination has no linear core: the stage compiler is not used, the plain deployment runs
-    q = youla.ParallelOperator([youla.RENOperator(_random_ren(4)), youla.RENOperator(_random_ren(5))], [0.7, -0.4])
+@pytest.mark.parametrize("kind", ["parallel", "low_pass_behind_a_rotation"])
+def test_a_deployment_falls_back_to_the_plain_one_without_a_linear_core(kind):
+    # a parallel combination has no linear core, and a low-pass on input 0 behind a rotation that mixes inputs 0
+    # and 1 cannot move into the core: the stage compiler is not used, the plain deployment runs
+    if kind == "parallel":
+        q = youla.ParallelOperator([youla.RENOperator(_random_ren(4)), youla.RENOperator(_random_ren(5))], [0.7, -0.4])
+    else:
+        c, s_ = math.cos(0.3), math.sin(0.3)
+        q = youla.LowPassInputOperator(youla.FramedOperator(youla.RENOperator(_random_ren(4)),
+                                                            np.array([[c, -s_], [s_, c]]), np.eye(1)), 1, 0.5)
     _, ctrl = _pendulum_loop(q)
     calls = []
     dep = ctrl.deploy(stage_compiler=lambda *a: calls.append(a), sizes=(2, 1, 1))

@@ -171,6 +171,8 @@ class StagedDeployedController:
         for b in range(k):
             pick[b * p:(b + 1) * p, b * (n + p) + n:(b + 1) * (n + p)] = np.eye(p)
         self._S_in_T, self._S_out_T = np.ascontiguousarray(S_in.T), np.ascontiguousarray((S_out @ pick).T)
+        if not _all_zero(c.initial_state(1, torch.float64).q_state):   # the core starts from zeros of its own layout
+            raise NotImplementedError("a staged deployment of an operator that does not start from the zero state")
         self._compiler, self._stages, self._wired = stage_compiler, None, None
         if sizes is not None:
             self._compile(*sizes)
@@ -206,8 +208,7 @@ class StagedDeployedController:
         self._wired = (step, x, r, x_prev, u, step.out[:, :self._core.n])
 
     def reset(self):
-        st = self.controller.initial_state(1, torch.float64)
-        self._q_state, self._x_prev, self._u_prev = st.q_state.numpy(), None, None
+        self._q_state, self._x_prev, self._u_prev = np.zeros(self._core_shape[:1] + (self._core.n,)), None, None
         if self._wired is not None:
             self._wired[0].x[...] = self._q_state
 
@@ -244,6 +245,14 @@ def _times(v, M):
     if isinstance(v, torch.Tensor):
         return v @ torch.as_tensor(M, dtype=v.dtype, device=v.device)
     return v @ M
+
+
+def _all_zero(state) -> bool:
+    if state is None:
+        return True
+    if isinstance(state, (list, tuple)):
+        return all(_all_zero(s) for s in state)
+    return not bool(torch.as_tensor(state).any())
 
 
 def _to_numpy(state):
