@@ -10,6 +10,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments eights --out results/eights/eights.json
     python -m quad.experiments mirror --out results/mirror/mirror.json
     python -m quad.experiments channels --out results/channels/channels.json
+    python -m quad.experiments surprise-filter --out results/surprise_filter/surprise_filter.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
     python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
     python -m quad.experiments training-fit --config C --teacher T --models A,B --out results/training_fit/training_fit.json
@@ -38,7 +39,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "surprise_filter", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -56,6 +57,7 @@ CHANNEL_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "v
                         "circle_fig2")
 CHANNEL_ROWS = (("DFBC", None), ("NGTC", "all"), ("Q on the reference alone", "reference"),
                 ("Q on the surprise alone", "surprise"))   # (row, quad.ngtc.NGTCController's q_inputs)
+SURPRISE_FILTER_TIME_CONSTANTS = (0.0, 0.01, 0.02, 0.05, 0.1)   # s: the surprise's low-pass (0: none, as trained)
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -477,7 +479,6 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
     from .dynamics import QuadDynamics
     from .ngtc import NGTCController, checkpoint_wiring, load_q
     from .params import QuadParams
-    from .selection import _geo, selection_draws, selection_trajectories
     from .train import _reference_tensor
     from .trajectories import TRAJECTORIES
     params = QuadParams()
@@ -495,26 +496,74 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
     out = {"trajectories": {t.name: {row: {plant: rmse[row][plant][i] for plant in plants} for row in ctrls}
                             for i, t in enumerate(trajs)}}
     if held_out:
-        drawn = selection_trajectories(params)
-        draws = selection_draws(params, drawn)
-        kinds = np.array([_reference_kind(t) for _, drawn_trajs in drawn for t in drawn_trajs])
-        hard = torch.cat([h for *_, h in draws])
-        held = {row: torch.cat([fly(c, d_refs, d_x0, plants["drag"])[2] for _, d_refs, d_x0, _ in draws])
-                for row, c in ctrls.items()}
-        out["held_out"] = {row: {"all": _geo(r), "feasible": _geo(r[~hard]), "beyond_rotor_limit": _geo(r[hard]),
-                                 "references": int(r.numel()), "beyond": int(hard.sum())} for row, r in held.items()}
-        groups = {}
-        for kind in ("Lissajous", "circle", "figure-eight"):
-            for beyond, label in ((False, "within"), (True, "beyond")):
-                m = torch.from_numpy(kinds == kind) & (hard == beyond)
-                if m.any():
-                    groups[f"{kind}, {label}"] = {
-                        "count": int(m.sum()),
-                        "geo": {row: _geo(r[m]) for row, r in held.items()},
-                        "above_dfbc": {row: int((r[m] > held["DFBC"][m]).sum()) for row, r in held.items()}}
-        out["held_out_groups"] = groups
+        out["held_out"], out["held_out_groups"] = _held_out_by_family(ctrls, plants["drag"])
     out["_settings"] = {"model": model, "rows": [r for r, _ in CHANNEL_ROWS], "plants": list(plants),
                         "output_scale": wiring[0], "symmetric": wiring[2]}
+    return out
+
+
+def _held_out_by_family(ctrls: dict, plant):
+    """``ctrls`` ({row: :class:`quad.ngtc.NGTCController`}, one row named "DFBC") on the selection draws
+    (:func:`quad.selection.selection_draws`, 192 references) in ``plant``: ({row: geometric-mean RMSE over all,
+    within and beyond the rotor limit}, {family × within / beyond: count, each row's geometric mean and the
+    references it flies above DFBC's RMSE})."""
+    import torch
+    from .distill import fly
+    from .params import QuadParams
+    from .selection import _geo, selection_draws, selection_trajectories
+    params = QuadParams()
+    drawn = selection_trajectories(params)
+    draws = selection_draws(params, drawn)
+    kinds = np.array([_reference_kind(t) for _, drawn_trajs in drawn for t in drawn_trajs])
+    hard = torch.cat([h for *_, h in draws])
+    held = {row: torch.cat([fly(c, d_refs, d_x0, plant)[2] for _, d_refs, d_x0, _ in draws]) for row, c in ctrls.items()}
+    summary = {row: {"all": _geo(r), "feasible": _geo(r[~hard]), "beyond_rotor_limit": _geo(r[hard]),
+                     "references": int(r.numel()), "beyond": int(hard.sum())} for row, r in held.items()}
+    groups = {}
+    for kind in ("Lissajous", "circle", "figure-eight"):
+        for beyond, label in ((False, "within"), (True, "beyond")):
+            m = torch.from_numpy(kinds == kind) & (hard == beyond)
+            if m.any():
+                groups[f"{kind}, {label}"] = {
+                    "count": int(m.sum()),
+                    "geo": {row: _geo(r[m]) for row, r in held.items()},
+                    "above_dfbc": {row: int((r[m] > held["DFBC"][m]).sum()) for row, r in held.items()}}
+    return summary, groups
+
+
+def surprise_filter(model: str = "models/ngtc.pt", time_constants=SURPRISE_FILTER_TIME_CONSTANTS,
+                    trajectories=CHANNEL_TRAJECTORIES, held_out: bool = True) -> dict:
+    """Q (``model``, its own wiring, not retrained) flown with its surprise input low-passed at each of
+    ``time_constants`` [s] (``surprise_time_constant`` of :class:`quad.ngtc.NGTCController`; 0: as trained), beside
+    DFBC alone: the cascade keeps Q's certificate and bound, so each row is a certified controller. Flights as
+    :func:`q_channels` (batched float64, evaluation plant, no cutoff, 10 s from hover): ``trajectories`` and, with
+    ``held_out``, the selection draws by family. Why: beyond the rotor limit the surprise is what the learnt Q
+    answers with its largest pushes (``docs/ngtc_experiments.md``, *A low-pass on the surprise*). Returns
+    ``{"trajectories": {name: {row: RMSE}}, "held_out": …, "held_out_groups": …, "_settings": …}``."""
+    import torch
+    from .distill import ZERO_TEACHER, _controller, fly
+    from .dynamics import QuadDynamics
+    from .ngtc import NGTCController, checkpoint_wiring, load_q
+    from .params import QuadParams
+    from .train import _reference_tensor
+    from .trajectories import TRAJECTORIES
+    params = QuadParams()
+    q, meta = load_q(model)   # before any flight: an unusable file fails here
+    q = q.to(torch.float64)
+    wiring = checkpoint_wiring(meta)[:3]
+    ctrls = {"DFBC": _controller(ZERO_TEACHER, params)}
+    for tau in time_constants:
+        ctrls[f"τ = {tau:g} s"] = NGTCController(q, params, *wiring, surprise_time_constant=tau)
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    trajs = [TRAJECTORIES[n] for n in trajectories]
+    refs = _reference_tensor(trajs, params).to(torch.float64)
+    x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in trajs]))
+    rmse = {row: fly(c, refs, x0, plant)[2].tolist() for row, c in ctrls.items()}
+    out = {"trajectories": {t.name: {row: rmse[row][i] for row in ctrls} for i, t in enumerate(trajs)}}
+    if held_out:
+        out["held_out"], out["held_out_groups"] = _held_out_by_family(ctrls, plant)
+    out["_settings"] = {"model": model, "rows": list(ctrls), "time_constants_s": list(time_constants),
+                        "poles": [tau / (tau + params.dt) for tau in time_constants]}
     return out
 
 
@@ -528,15 +577,32 @@ def _reference_kind(traj) -> str:
 
 
 def _channels_markdown(res: dict) -> str:
+    return _rows_markdown(res, f"What Q's two inputs contribute ({res['_settings']['model']}): NGTC, Q shown the "
+                          "reference window alone (surprise zeroed: a feed-forward) and Q shown the surprise alone "
+                          "(window zeroed: a feedback), beside DFBC. Position RMSE [m], 10 s from hover, no cutoff; in "
+                          "brackets the same in a drag-free plant (the controller's own model: the surprise is zero "
+                          "there, so NGTC flies as the reference-only row).",
+                          lambda v: f"{v['drag']:.3f} ({v['no drag']:.3f})")
+
+
+def _surprise_filter_markdown(res: dict) -> str:
+    return _rows_markdown(res, f"Q ({res['_settings']['model']}, not retrained) with its surprise input low-passed at "
+                          "time constant τ (τ = 0: as trained), beside DFBC; each row certified as Q is. Position RMSE "
+                          "[m], 10 s from hover, no cutoff, evaluation plant.", lambda v: f"{v:.3f}")
+
+
+def _rows_markdown(res: dict, caption: str, cell) -> str:
+    """A table of ``res["trajectories"]`` (one column per row of ``res["_settings"]["rows"]``, each entry by
+    ``cell``) after ``caption``, then the held-out tables."""
     rows = res["_settings"]["rows"]
-    lines = [f"What Q's two inputs contribute ({res['_settings']['model']}): NGTC, Q shown the reference window alone "
-             "(surprise zeroed: a feed-forward) and Q shown the surprise alone (window zeroed: a feedback), beside "
-             "DFBC. "
-             "Position RMSE [m], 10 s from hover, no cutoff; in brackets the same in a drag-free plant (the "
-             "controller's own model: the surprise is zero there, so NGTC flies as the reference-only row).", "",
-             "| trajectory | " + " | ".join(rows) + " |", "|---|" + "---|" * len(rows)]
+    lines = [caption, "", "| trajectory | " + " | ".join(rows) + " |", "|---|" + "---|" * len(rows)]
     for name, v in res["trajectories"].items():
-        lines.append(f"| {name} | " + " | ".join(f"{v[r]['drag']:.3f} ({v[r]['no drag']:.3f})" for r in rows) + " |")
+        lines.append(f"| {name} | " + " | ".join(cell(v[r]) for r in rows) + " |")
+    return "\n".join(lines + _held_out_markdown(res, rows)) + "\n"
+
+
+def _held_out_markdown(res: dict, rows) -> list:
+    lines = []
     if "held_out" in res:
         h = res["held_out"]
         first = h[rows[0]]
@@ -552,7 +618,7 @@ def _channels_markdown(res: dict) -> str:
         for g, v in res.get("held_out_groups", {}).items():
             lines.append(f"| {g} | {v['count']} | " + " | ".join(
                 f"{v['geo'][r]:.4f}" + ("" if r == rows[0] else f" ({v['above_dfbc'][r]})") for r in rows) + " |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def thrust_limited_eights(count: int = 24, controllers=("dfbc", "ngtc"), seed: int = 3_000_000) -> dict:
@@ -944,6 +1010,9 @@ def main(argv=None) -> int:
     ch = sub.add_parser("channels", help="what Q's two inputs (reference window, surprise) each contribute")
     ch.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     ch.add_argument("--out", required=True)
+    sf = sub.add_parser("surprise-filter", help="Q flown with its surprise input low-passed (certified as Q is)")
+    sf.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
+    sf.add_argument("--out", required=True)
     nl = sub.add_parser("nmpc-labels", help="the NMPC's label as a feed-forward, and how close a Q is to it")
     nl.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     nl.add_argument("--out", required=True)
@@ -1003,13 +1072,15 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, markdown)
-    if args.cmd == "channels":
+    if args.cmd in ("channels", "surprise-filter"):
+        run, markdown = {"channels": (q_channels, _channels_markdown),
+                         "surprise-filter": (surprise_filter, _surprise_filter_markdown)}[args.cmd]
         try:
-            res = q_channels(args.model)
+            res = run(args.model)
         except (ValueError, RENError) as exc:   # unusable checkpoint
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        return _write_results(out, res, _channels_markdown)
+        return _write_results(out, res, markdown)
     if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:
             res = (nmpc_label_margin(args.model) if args.cmd == "nmpc-labels" else

@@ -759,6 +759,33 @@ def test_channels_experiment_flies_dfbc_as_the_harness_does_and_refuses_an_unusa
     assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "c.json").exists()
 
 
+def test_surprise_filter_experiment_at_zero_is_the_shipped_controller_and_a_filter_changes_only_the_feedback(tmp_path,
+                                                                                                         capsys):
+    """``surprise-filter`` on the shipped Q, one trajectory, no held-out draw: τ = 0 flies as ``channels``' NGTC row
+    (the same controller), a filter changes the flight, and in the drag-free plant — where the surprise is zero, so
+    its filter has nothing to act on — every τ flies as τ = 0. An unusable model is one line, exit 2."""
+    from quad.experiments import main as experiments_main, q_channels, surprise_filter
+    res = surprise_filter("models/ngtc.pt", (0.0, 0.05), ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
+    channels = q_channels("models/ngtc.pt", ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
+    assert res["τ = 0 s"] == channels["NGTC"]["drag"] and res["DFBC"] == channels["DFBC"]["drag"]
+    assert abs(res["τ = 0.05 s"] - res["τ = 0 s"]) > 1e-4
+    from quad.distill import fly
+    from quad.ngtc import checkpoint_wiring
+    from quad.train import _reference_tensor
+    q, meta = load_q("models/ngtc.pt")
+    traj = TRAJECTORIES["ver_loop_inf"]
+    refs = _reference_tensor([traj], P).to(torch.float64)
+    x0 = torch.as_tensor(traj.initial_state(P))[None]
+    no_drag = QuadDynamics(P, drag=False, motor_lag=True)
+    flown = [fly(NGTCController(q.to(torch.float64), P, *checkpoint_wiring(meta)[:3], surprise_time_constant=tau),
+                 refs, x0, no_drag)[2] for tau in (0.0, 0.05)]
+    assert torch.equal(flown[0], flown[1])
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert experiments_main(["surprise-filter", "--model", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "s.json").exists()
+
+
 def test_every_training_style_reference_falls_in_one_of_the_three_families_the_channels_table_groups_by():
     from quad.experiments import _reference_kind
     from quad.trajectories import lissajous, random_loop
