@@ -14,7 +14,7 @@ from .contracting import ContractingREN
 from .direct import REN, Certificate
 from .errors import RENConstructionError, RENError, RENFileError
 from .explicit import (EXPLICIT_FIELDS, BoundStep, Explicit, NumpyStepper, equilibrium, equilibrium_unrolled,
-                       explicit_rollout, explicit_step)
+                       explicit_rollout, explicit_step, with_input_low_pass)
 from .general import GeneralREN, PassiveREN
 from .io import export_explicit, load, save
 from .lipschitz import LipschitzREN
@@ -23,7 +23,7 @@ from ._kernel import kernel_available
 __all__ = [
     "REN", "ContractingREN", "LipschitzREN", "GeneralREN", "PassiveREN", "Certificate", "Explicit",
     "EXPLICIT_FIELDS", "NumpyStepper", "BoundStep", "equilibrium", "equilibrium_unrolled", "explicit_rollout",
-    "explicit_step", "save", "load", "export_explicit", "kernel_available",
+    "explicit_step", "with_input_low_pass", "save", "load", "export_explicit", "kernel_available",
     "RENError", "RENConstructionError", "RENFileError",
 ]
 __version__ = "0.1.0"

@@ -31,6 +31,7 @@ __all__ = [
     "explicit_rollout",
     "NumpyStepper",
     "BoundStep",
+    "with_input_low_pass",
 ]
 
 EXPLICIT_FIELDS = ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22", "bx", "bv", "by")
@@ -327,6 +328,46 @@ def explicit_rollout(E: Explicit, x0: Optional[torch.Tensor], u_seq: torch.Tenso
     return y_seq, x
 
 
+def with_input_low_pass(E: Explicit, channels: int, pole: float) -> Explicit:
+    """E behind a first-order low-pass on its first ``channels`` (= d) inputs, as one explicit model of the same
+    form: state [x; f] (n + d), f the filter's last output, the input u; E is fed
+    [ρ f + (1 − ρ) u[:d], u[d:]] and the filter's state becomes that first part. So the cascade steps in the same
+    kernel as E (no extra operation per step), and any certificate search for explicit models applies to it as a
+    whole. With ρ the pole and κ = 1 − ρ::
+
+        A' = [[A, ρ B2_d], [0, ρ I]]      B1' = [[B1], [0]]      B2' = [[κ B2_d, B2_r], [κ I, 0]]
+        C1' = [C1, ρ D12_d]               D12' = [κ D12_d, D12_r]
+        C2' = [C2, ρ D22_d]               D22' = [κ D22_d, D22_r]     (D11, D21, bv, by as E's; bx' = [bx; 0])
+
+    (``_d``: the first d columns, ``_r``: the rest).
+
+    >>> import ren
+    >>> E = ren.LipschitzREN(3, 4, 5, 2, gamma=1.0).explicit()
+    >>> with_input_low_pass(E, 2, 0.5).sizes
+    {'input_dim': 3, 'state_dim': 6, 'hidden_dim': 5, 'output_dim': 2}
+    """
+    d, m = int(channels), E.B2.shape[1]
+    if not 0 < d <= m or not 0.0 <= float(pole) < 1.0:
+        raise ValueError(f"a low-pass needs 1 ≤ channels ≤ {m} and a pole in [0, 1), got {channels}, {pole}")
+    rho, kappa = float(pole), 1.0 - float(pole)
+    like = dict(dtype=E.A.dtype, device=E.A.device)
+    n, q = E.A.shape[0], E.D11.shape[0]
+    eye, zeros = torch.eye(d, **like), lambda *shape: torch.zeros(*shape, **like)
+
+    def split(M):   # the input matrix M with its filtered columns × κ, and its ρ-weighted part for the state f
+        return torch.cat([kappa * M[:, :d], M[:, d:]], dim=1), rho * M[:, :d]
+
+    B2, B2_f = split(E.B2)
+    D12, D12_f = split(E.D12)
+    D22, D22_f = split(E.D22)
+    return Explicit(A=torch.cat([torch.cat([E.A, B2_f], 1), torch.cat([zeros(d, n), rho * eye], 1)]),
+                    B1=torch.cat([E.B1, zeros(d, q)]),
+                    B2=torch.cat([B2, torch.cat([kappa * eye, zeros(d, m - d)], 1)]),
+                    C1=torch.cat([E.C1, D12_f], 1), D11=E.D11, D12=D12,
+                    C2=torch.cat([E.C2, D22_f], 1), D21=E.D21, D22=D22,
+                    bx=torch.cat([E.bx, zeros(d)]), bv=E.bv, by=E.by, activation=E.activation)
+
+
 class NumpyStepper:
     """Single-instance float64 REN for deployment: ``x_next, y = stepper.step(x, u)``.
 
@@ -344,6 +385,7 @@ class NumpyStepper:
         if weights not in ("float64", "float32"):
             raise ValueError(f"weights must be 'float64' or 'float32', not {weights!r}")
         dt = np.float32 if weights == "float32" else np.float64
+        self.explicit, self.weights = explicit, weights   # what it steps, e.g. to build a cascade's stepper
         M = {k: v.astype(dt) for k, v in explicit.numpy().items()}
         self.n, self.q = M["A"].shape[0], M["D11"].shape[0]
         self.m, self.p = M["B2"].shape[1], M["C2"].shape[0]

@@ -243,3 +243,33 @@ def test_a_bound_step_computes_the_batched_step_in_its_own_arrays(compiled, B):
     before = step.out.copy()
     stepper.step_batch(X + 1.0, U - 1.0)
     assert np.array_equal(step.out, before) and np.array_equal(step.x, X)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10 ** 6), st.floats(0.0, 0.95), st.integers(1, 3))
+def test_a_ren_behind_an_input_low_pass_is_one_explicit_model_that_flies_the_cascade(seed, pole, channels):
+    # ren.with_input_low_pass(E): its rollout from the zero state is the filter (written out here) followed by E,
+    # and its compiled stepper steps the same sequence
+    model = ren.LipschitzREN(3, 4, 6, 2, gamma=2.0, seed=seed % 1000, dtype=torch.float64)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=g, dtype=p.dtype))
+        E = model.explicit(torch.float64)
+        C = ren.with_input_low_pass(E, channels, pole)
+        u = torch.randn(2, 30, 3, generator=g, dtype=torch.float64)
+        f, filtered = torch.zeros(2, channels, dtype=torch.float64), u.clone()
+        for t in range(30):
+            f = pole * f + (1 - pole) * u[:, t, :channels]
+            filtered[:, t, :channels] = f
+        y_cascade = E.rollout(None, filtered)[0]
+        y = C.rollout(None, u)[0]
+    assert C.sizes["state_dim"] == 4 + channels
+    assert torch.allclose(y, y_cascade, atol=1e-12)
+    st_, x = C.stepper(), np.zeros(4 + channels)
+    for t in range(30):
+        x, yt = st_.step(x, u[0, t].numpy())
+    assert np.allclose(yt, y[0, -1].numpy(), atol=1e-10)
+    assert np.allclose(x[4:], f[0].numpy(), atol=1e-12)   # the filter's state is the last part of the state
+    with pytest.raises(ValueError, match="pole"):
+        ren.with_input_low_pass(E, channels, 1.0)

@@ -109,6 +109,20 @@ def test_perturbed_ren_npz_is_not_certified(tmp_path, capsys):
     assert _run(capsys, tmp_path / "bad.npz")[0] == 1
 
 
+def test_a_ren_behind_an_input_low_pass_is_certified_as_one_explicit_model(tmp_path, capsys):
+    # the cascade filter → REN (ren.with_input_low_pass), written as explicit matrices from any tool: the SDP
+    # search certifies its contraction as a whole — and with the filter's pole moved outside the unit disk the
+    # same structure is refused
+    model = ren.ContractingREN(3, 4, 8, 2, alpha_bar=0.95, seed=0)
+    with torch.no_grad():
+        C = ren.with_input_low_pass(model.explicit(torch.float64), 2, 0.9).numpy()
+    np.savez(tmp_path / "c.npz", **C)
+    assert _run(capsys, tmp_path / "c.npz")[0] == 0
+    C["A"][4:, 4:] = 1.05 * np.eye(2)
+    np.savez(tmp_path / "bad.npz", **C)
+    assert _run(capsys, tmp_path / "bad.npz")[0] == 1
+
+
 class _Evil:
     def __reduce__(self):
         return (os.system, ("touch " + os.environ["NGTC_EVIL_MARKER"],))

@@ -333,63 +333,19 @@ class LowPassInputOperator:
         return self._step(self.operator.numpy_stepper(), lambda parts: np.concatenate(parts, axis=1))
 
     def linear_core(self):
-        """The inner operator's :meth:`RENOperator.linear_core` with the filter moved into the core: each of the
-        core's k instances low-passes the first ``channels`` of its own input, the filter's state appended to the
-        instance's state (core state (k, n + channels)). That is this operator whenever S_in maps v's first
-        ``channels`` entries to each instance's first ``channels`` and the rest to the rest (one pole on every
-        filtered channel commutes with any such map: the frames of :func:`quad.ngtc.symmetrised` are of this
-        kind). NotImplementedError otherwise — a deployment then runs the plain path."""
+        """The inner operator's :meth:`RENOperator.linear_core` with the filter moved into the core's REN: each of
+        the core's k instances is :func:`ren.with_input_low_pass` of the inner REN — one explicit model of state
+        n + ``channels`` stepped by the same compiled kernel, so the filter costs no operation of its own per step.
+        That is this operator whenever S_in maps v's first ``channels`` entries to each instance's first
+        ``channels`` and the rest to the rest (one pole on every filtered channel commutes with any such map: the
+        frames of :func:`quad.ngtc.symmetrised` are of this kind). NotImplementedError otherwise, or for a core
+        that is not a REN stepper — a deployment then runs the plain path."""
+        from ren.explicit import NumpyStepper, with_input_low_pass
         S_in, core, S_out = self.operator.linear_core()
         m, d = self.input_dim, self.channels
         blocks = S_in.reshape(-1, m, m)
         if np.any(blocks[:, :d, d:]) or np.any(blocks[:, d:, :d]):
             raise NotImplementedError("a low-pass behind maps that mix filtered and unfiltered inputs")
-        return S_in, _LowPassCore(core, d, self.pole), S_out
-
-
-class _LowPassCore:
-    """A core (``step_batch``, ``bound``, ``n``, ``p``: :meth:`RENOperator.linear_core`) whose instances low-pass the
-    first ``channels`` of their input before the inner core: state [inner state (n), filter state (channels)]."""
-
-    def __init__(self, core, channels: int, pole: float):
-        self.core, self.channels, self.pole = core, channels, pole
-        self.n, self.m, self.p = core.n + channels, core.m, core.p
-        self._bound = {}
-
-    def bound(self, B: int) -> "_LowPassStep":
-        return _LowPassStep(self, B)
-
-    def step_batch(self, x: np.ndarray, u: np.ndarray):
-        """``(x_next (B, n), y (B, p))``, as :meth:`ren.NumpyStepper.step_batch`."""
-        step = self._bound.get(x.shape[0])
-        if step is None:
-            step = self._bound[x.shape[0]] = self.bound(x.shape[0])
-        step.x[...] = x
-        step.u[...] = u
-        step()
-        out = step.out.copy()
-        return out[:, :self.n], out[:, self.n:]
-
-
-class _LowPassStep:
-    """:class:`ren.BoundStep`'s contract (write ``x``, ``u``; call; read ``out`` = [x_next, y]) around the inner
-    core's own bound step, the filter's state the last ``channels`` of ``x``."""
-
-    def __init__(self, lp: _LowPassCore, B: int):
-        self._lp, self._inner = lp, lp.core.bound(B)
-        dtype = self._inner.u.dtype
-        self.x = np.zeros((B, lp.n), dtype=dtype)
-        self.u = np.zeros((B, lp.m), dtype=dtype)
-        self.out = np.zeros((B, lp.n + lp.p), dtype=dtype)
-
-    def __call__(self) -> None:
-        lp, inner = self._lp, self._inner
-        n, d = lp.core.n, lp.channels
-        f = lp.pole * self.x[:, n:] + (1.0 - lp.pole) * self.u[:, :d]
-        inner.x[...] = self.x[:, :n]
-        inner.u[:, :d] = f
-        inner.u[:, d:] = self.u[:, d:]
-        inner()
-        self.out[:, :n] = inner.out[:, :n]
-        self.out[:, n:n + d] = f
-        self.out[:, n + d:] = inner.out[:, n:]
+        if not isinstance(core, NumpyStepper):
+            raise NotImplementedError("a low-pass in front of a core that is not a REN stepper")
+        return S_in, NumpyStepper(with_input_low_pass(core.explicit, d, self.pole), core.weights), S_out
