@@ -2,7 +2,8 @@
 horizontal loop for 300 closed-loop steps, plus the plant step for reference.
 
 DFBC and NGTC are timed twice in the same run: their numpy path and the deployed path (DFBC and
-nominal model as generated C, reference tabulated per trajectory); ``speedup`` is the ratio. Each
+nominal model as generated C, reference tabulated per trajectory); ``speedup`` is the ratio. NGTC is also timed
+with a low-pass on its surprise input (``surprise_time_constant`` 0.05 s; ``ratio_to_ngtc``). Each
 controller flies five loops (``loop_medians_us``: their medians, the run-to-run spread).
 The time is that of ``control(x, t, trajectory)``: reference lookup and controller together.
 
@@ -69,6 +70,13 @@ def main():
         res["ngtc"] = closed_loop(ngtc.control)
         res["ngtc"]["target_median_us"] = 100.0
         res["ngtc"]["speedup_vs_numpy"] = res["ngtc_numpy"]["median_us"] / res["ngtc"]["median_us"]
+        # the same Q behind a low-pass on its surprise input (surprise_time_constant): the filter runs in the core
+        from quad.ngtc import DeployedNGTC, checkpoint_wiring, load_q
+        q, meta = load_q(str(model))
+        scale, attenuate, symmetric, _ = checkpoint_wiring(meta)
+        filtered = DeployedNGTC(q.to(torch.float64), P, scale, True, attenuate, symmetric, surprise_time_constant=0.05)
+        res["ngtc_surprise_low_pass"] = closed_loop(filtered.control)
+        res["ngtc_surprise_low_pass"]["ratio_to_ngtc"] = res["ngtc_surprise_low_pass"]["median_us"] / res["ngtc"]["median_us"]
     dyn = QuadDynamics(P)
     x, u = TRAJECTORIES["hor_loop"].initial_state(P), np.full(4, 2.0)
     t0 = time.perf_counter()
