@@ -509,14 +509,20 @@ def warm_start(cfg) -> ren.LipschitzREN:
     ``output_scale``, ``seed``, ``dtype``: :class:`NGTCTrainConfig`, :class:`quad.distill.DistillConfig`) (γ = ``cfg.gamma``, a_Q scaled by ``cfg.output_scale``),
     computing the same a_Q as the checkpoint: re-parameterised exactly by
     :meth:`ren.LipschitzREN.rescaled` with factor s_old/s_new when the bound or scale differ.
-    Raises :class:`ren.RENFileError` / ValueError for an unusable file or a symmetric-wiring checkpoint
-    (:func:`quad.ngtc.symmetrised`) started by a plain-wired config, :class:`ren.RENConstructionError`
+    Raises :class:`ren.RENFileError` / ValueError for an unusable file, a symmetric-wiring checkpoint
+    (:func:`quad.ngtc.symmetrised`) started by a plain-wired config or a checkpoint trained behind a low-pass on its
+    surprise started by a config without one, :class:`ren.RENConstructionError`
     (a ValueError) when s_old·γ_old > s_new·γ_new (it would not fit)."""
     start, meta = load_q(cfg.init_from)
     if meta.get("config", {}).get("symmetric", False) and not getattr(cfg, "symmetric", False):
         # the plain wiring of a symmetric Q's weights flies differently (a_Q = Q(v), not ½ (Q + its mirror image))
         raise ValueError(f"{cfg.init_from} is a symmetric-wiring Q; a plain-wired run would not start from its "
                          "a_Q — continue it with method 'distill' and symmetric: true")
+    if meta.get("config", {}).get("surprise_time_constant", 0.0) > 0 and not getattr(cfg, "surprise_time_constant", 0.0):
+        # without its low-pass the same weights answer the raw surprise: another a_Q (a new τ is a choice, as is
+        # adding symmetry; dropping the filter silently is not)
+        raise ValueError(f"{cfg.init_from} is a Q trained behind a low-pass on its surprise; a run without one would "
+                         "not start from its a_Q — continue it with method 'distill' and surprise_time_constant > 0")
     old_scale = float(meta.get("output_scale", 10.0))
     if start.gamma != cfg.gamma or old_scale != cfg.output_scale:
         start = start.rescaled(cfg.gamma, old_scale / cfg.output_scale)

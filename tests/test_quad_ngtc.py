@@ -322,6 +322,18 @@ def test_fine_tuning_starts_from_the_given_checkpoint(tmp_path):
     with pytest.raises(ValueError, match="symmetric-wiring"):
         load_distill_config(raw)
     assert load_distill_config({**raw, "symmetric": True}).symmetric
+    # so is a run that would drop a low-pass its start was trained behind (one with a filter, of any τ, is valid)
+    from quad.distill import DistillConfig
+    from quad.experiments import save_q_checkpoint
+    q, _ = load_q(str(ROOT / "models" / "ngtc.pt"))
+    cfg = DistillConfig(teachers=["zero"], init_from="models/ngtc.pt", gamma=float(q.gamma), symmetric=True,
+                        surprise_time_constant=0.05)
+    filtered = save_q_checkpoint(NGTCController(q, P, 10.0, symmetric=True, surprise_time_constant=0.05), cfg,
+                                 tmp_path / "filtered.pt", 1, "test")
+    raw = {**raw, "init_from": str(filtered), "symmetric": True}
+    with pytest.raises(ValueError, match="low-pass"):
+        load_distill_config(raw)
+    assert load_distill_config({**raw, "surprise_time_constant": 0.02}).surprise_time_constant == 0.02
 
 
 @pytest.mark.parametrize("gamma, output_scale", [(3.0, 10.0), (2.0, 20.0)])
