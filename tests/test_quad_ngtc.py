@@ -53,15 +53,19 @@ def test_surprise_is_exactly_zero_when_the_plant_is_the_nominal_model():
 
 @pytest.mark.parametrize("compiled", [False, True])
 def test_zero_output_operator_reduces_ngtc_to_dfbc_exactly(compiled):
+    # against the harness's DFBC, which reads its reference rows from the same table as NGTC. A reference sampled at
+    # a 0-d time differs from the table in the last bit on some hosts (numpy raises a scalar to a power, t1 ** 3, by
+    # another routine than an array; seen on 2026-12-23), which is not NGTC's doing
+    from quad.controllers import make_controller
     ngtc = DeployedNGTC(make_q(0, dtype=torch.float64), P, compiled=compiled)
     ngtc.reset()
-    dfbc = DFBC(P).compiled() if compiled else DFBC(P)
+    dfbc = make_controller("dfbc", P, compiled=compiled)
     traj = TRAJECTORIES["lemniscate"]
     dyn = QuadDynamics(P)
     x = traj.initial_state(P)
-    for k in range(50):
+    for k in range(300):
         u = ngtc.control(x, k * P.dt, traj)
-        assert np.array_equal(u, dfbc.control(x, traj.reference(np.array(k * P.dt))))
+        assert np.array_equal(u, dfbc.control(x, k * P.dt, traj))
         x = dyn.step_numpy(x, u)
 
 
