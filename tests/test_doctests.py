@@ -89,6 +89,16 @@ def _matches(value, shown):
     return f"{value:.{decimals}f}" == shown
 
 
+def _matches_or_within(value, shown):
+    """:func:`_matches`, or, where ``shown`` is a range "a–b" (a number that moves with the host's rounding, e.g. a
+    flight that never recovers), ``value`` rounded to its digits lies in it."""
+    if "–" not in shown:
+        return _matches(value, shown)
+    low, high = shown.split("–")
+    decimals = len(high.split(".")[1]) if "." in high else 0
+    return float(low) <= round(value, decimals) <= float(high)
+
+
 def _assert_table2(table, bracket):
     """Table II rows against ``results/table2`` (the 5 m cutoff). ``bracket``: what "(x)" after a cell is —
     "no cutoff" (the run's RMSE over the whole 10 s, ``results/table2_no_cutoff``; only after "crash") or "paper"
@@ -178,16 +188,17 @@ def test_the_readme_channels_table_and_certificate_are_the_committed_results():
 
 def test_the_readme_figure_and_contraction_numbers_are_the_committed_results():
     """The README's Fig. 2 / Fig. 3 RMSEs and the closed-loop contraction fit (NGTC section, *Results*) are those of
-    ``results/fig2``, ``results/fig3`` and ``results/contraction``, to the digits shown."""
+    ``results/fig2``, ``results/fig3`` and ``results/contraction``, to the digits shown (Fig. 3's NMPC RMSE as a range:
+    that flight never recovers and moves with the host's rounding, and the committed result must lie in it)."""
     text = _readme()
     results = text[text.index("### Results\n"):text.index("### Targets")]
     results = " ".join(results.split())   # the paragraphs' line breaks do not matter
     for fig, pattern in (("fig2", r"\*\*Fig\. 2\*\*[^:]*: DFBC ([\d.]+), NMPC ([\d.]+), NGTC ([\d.]+) m"),
-                         ("fig3", r"\*\*Fig\. 3\*\*.*?\(DFBC ([\d.]+), NMPC ([\d.]+), NGTC ([\d.]+) m\)")):
+                         ("fig3", r"\*\*Fig\. 3\*\*.*?\(DFBC ([\d.]+), NMPC ([\d.]+(?:–[\d.]+)?), NGTC ([\d.]+) m\)")):
         shown = re.search(pattern, results).groups()
         rmse = {r["controller"]: r["rmse"] for r in _runs(f"results/{fig}/{fig}.json")}
         for ctrl, value in zip(CONTROLLERS, shown):
-            assert _matches(rmse[ctrl], value), (fig, ctrl, value)
+            assert _matches_or_within(rmse[ctrl], value), (fig, ctrl, value)
     fit = _result("results/contraction/contraction.json")
     ngtc_a, ngtc_b, dfbc_a, dfbc_b = re.search(r"fitted α per 10 ms step \*\*([\d.]+)\*\* \(NGTC, β = ([\d.]+)\) and "
                                                r"([\d.]+) \(DFBC, β = ([\d.]+)\)", results).groups()
