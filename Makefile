@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo test bench reproduce train train-chain train-apg train-stage1 clean
+.PHONY: demo test bench reproduce compare train train-chain train-apg train-stage1 clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -67,6 +67,11 @@ reproduce: $(STAMP)
 		models/ngtc_distill_copy_A_it200.pt models/ngtc_distill_R_it500.pt models/ngtc_distill_J_it1400.pt \
 		models/ngtc_apg.pt --out results/selection/selection.json
 	$(PY) benchmarks/bench_quad.py
+
+# After `make reproduce`: every regenerated number against the committed one (git HEAD), times left out; exit 1
+# where one moved beyond 1e-6 relative (quad/compare_results.py)
+compare: $(STAMP)
+	$(PY) -m quad.compare_results
 
 # The shipped NGTC model: student split_OV18 — split_OV10 (models/ngtc_distill_split_OV10_it100.pt,
 # configs/ngtc_distill_split_OV10.json: split_OV2 fine-tuned on the split teachers split_OV2 / copy_O) fine-tuned on
