@@ -262,7 +262,9 @@ def _main(argv=None) -> int:
         for m in mism:
             if m not in MISMATCHES:
                 raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
-        if not (ctrls and trajs and mism) or args.workers < 1 or args.lissajous_count < 0 or not args.crash_error > 0:
+        if args.lissajous_count < 0:
+            raise ValueError(f"--lissajous-count must be ≥ 0, got {args.lissajous_count}")
+        if not (ctrls and trajs and mism) or args.workers < 1 or not args.crash_error > 0:
             raise ValueError("need at least one controller, trajectory and mismatch, --workers ≥ 1, --crash-error > 0")
         if args.ngtc_model:
             if not Path(args.ngtc_model).is_file():

@@ -113,7 +113,8 @@ def test_evaluate_refuses_an_unwritable_out_path_with_one_line_before_any_flight
 @pytest.mark.parametrize("args", [["--controllers", "pid"], ["--trajectories", "spiral"], ["--mismatch", "wind"],
                                   ["--workers", "0"], ["--controllers", "dfbc:models/ngtc.pt"],
                                   ["--controllers", "ngtc:"], ["--controllers", "ngtc:no/such.pt"],
-                                  ["--controllers", "ngtc:README.md"]])
+                                  ["--controllers", "ngtc:README.md"],
+                                  ["--trajectories", "lissajous", "--lissajous-count", "-3"]])
 def test_evaluate_rejects_bad_names_with_one_line(tmp_path, capsys, args):
     code = evaluate_main(args + ["--out", str(tmp_path / "x.json")])
     err = capsys.readouterr().err.strip().splitlines()
