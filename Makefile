@@ -67,6 +67,8 @@ reproduce: $(STAMP)
 		models/ngtc_distill_copy_A_it200.pt models/ngtc_distill_R_it500.pt models/ngtc_distill_J_it1400.pt \
 		models/ngtc_apg.pt --out results/selection/selection.json
 	$(PY) benchmarks/bench_quad.py
+	@echo "--- what moved against the committed results (make compare; informational, does not fail the run):"
+	-$(PY) -m quad.compare_results
 
 # After `make reproduce`: every regenerated number against the committed one (git HEAD), times left out; exit 1
 # where one moved beyond 1e-6 relative (quad/compare_results.py)

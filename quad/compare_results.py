@@ -5,7 +5,8 @@ file under ``--new`` (default ``results/``) and the same file at git revision ``
 committed) or under ``--old DIR``, walks both trees, and compares each leaf: numbers by their relative difference
 |a − b| / max(|a|, |b|), everything else by equality. Measurements of the machine are left out: keys ending in
 ``_us``, ``_ms`` or ``_s`` (times; except the settings :data:`SETTINGS_IN_SECONDS`) and the library versions
-:data:`ENVIRONMENT_KEYS`. Markdown and plots are derived from the JSON and are not read.
+:data:`ENVIRONMENT_KEYS`. Markdown and plots are derived from the JSON and are not read; against git, files the
+repository ignores (``results/demo/``, ``results/tmp/``: scratch output) are not either.
 
 Prints one line per file (numbers compared, how many differ, the largest relative difference) and the leaves
 beyond ``--tolerance``, each named by its path with the run it belongs to (controller, trajectory, mismatch).
@@ -143,10 +144,19 @@ def _old_from_git(revision: str, repo: Path, relative: str):
     return _read_json(proc.stdout.decode("utf-8", "replace"), f"{revision}:{relative}")
 
 
+def _git_ignored(repo: Path, paths: list) -> set:
+    """The ``paths`` (relative to ``repo``) that the repository's ignore rules exclude."""
+    if not paths:
+        return set()
+    proc = subprocess.run(["git", "-C", str(repo), "check-ignore", "--stdin"], input="\n".join(paths) + "\n",
+                          capture_output=True, text=True)
+    return set(proc.stdout.split("\n")) - {""} if proc.returncode in (0, 1) else set()
+
+
 def compare_directories(new_dir, old_dir=None, revision: str = "HEAD") -> dict:
     """``{file: FileReport}`` for every ``*.json`` under ``new_dir``, against the same file under ``old_dir`` or,
-    without it, at git ``revision`` of the repository holding ``new_dir``. A file on one side only is one
-    difference of relative size inf."""
+    without it, at git ``revision`` of the repository holding ``new_dir`` (files git ignores, such as
+    ``results/demo/``, left out). A file on one side only is one difference of relative size inf."""
     new_dir = Path(new_dir)
     if not new_dir.is_dir():
         raise ComparisonInputError(f"{new_dir}: no such directory")
@@ -168,6 +178,9 @@ def compare_directories(new_dir, old_dir=None, revision: str = "HEAD") -> dict:
         prefix = new_dir.resolve().relative_to(repo.resolve())
     reports = {}
     new_files = sorted(p.relative_to(new_dir) for p in new_dir.rglob("*.json"))
+    if old_dir is None:   # what git ignores (results/demo/, results/tmp/) is scratch output, never committed
+        ignored = _git_ignored(repo, [(prefix / rel).as_posix() for rel in new_files])
+        new_files = [rel for rel in new_files if (prefix / rel).as_posix() not in ignored]
     for rel in new_files:
         new = _read_json((new_dir / rel).read_text(encoding="utf-8", errors="replace"), str(new_dir / rel))
         if old_dir is not None:

@@ -172,9 +172,17 @@ def test_against_a_git_revision_reads_the_committed_file(tmp_path, capsys):
     repo.mkdir()
     _git(repo, "init", "-q")
     _write(repo, "results/t2/t2.json", {"runs": [RUN]})
+    _write(repo, "results/pend/certificate.json", {"margin": 0.04})     # tracked, though the pattern matches it
+    (repo / ".gitignore").write_text("results/demo/\ncertificate.json\n")
     _git(repo, "add", "-A")
+    _git(repo, "add", "-f", "results/pend/certificate.json")
     _git(repo, "commit", "-qm", "results")
+    _write(repo, "results/demo/certificate.json", {"margin": 1.0})     # `make demo`'s scratch output: ignored
     assert main(["--new", str(repo / "results")]) == 0
+    assert "2 files against git HEAD" in capsys.readouterr().out
+    _write(repo, "results/pend/certificate.json", {"margin": 0.05})
+    assert main(["--new", str(repo / "results")]) == 1 and "margin: 0.05, was 0.04" in capsys.readouterr().out
+    _write(repo, "results/pend/certificate.json", {"margin": 0.04})
     _write(repo, "results/t2/t2.json", {"runs": [{**RUN, "rmse": 1.0}]})
     _write(repo, "results/new/n.json", {"x": 1.0})     # not committed: a file on one side only
     assert main(["--new", str(repo / "results")]) == 1
