@@ -136,71 +136,72 @@ def _read_json(text: str, where: str):
         raise ComparisonInputError(f"{where}: not JSON ({exc.__class__.__name__})") from None
 
 
-def _old_from_git(revision: str, repo: Path, relative: str):
-    """The file ``relative`` (to the repository root) at ``revision``, or None where it did not exist there."""
-    proc = subprocess.run(["git", "-C", str(repo), "show", f"{revision}:{relative}"], capture_output=True)
-    if proc.returncode != 0:
-        return None
-    return _read_json(proc.stdout.decode("utf-8", "replace"), f"{revision}:{relative}")
+def _git(repo, *args, **kw):
+    return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, **kw)
 
 
-def _git_ignored(repo: Path, paths: list) -> set:
-    """The ``paths`` (relative to ``repo``) that the repository's ignore rules exclude."""
-    if not paths:
-        return set()
-    proc = subprocess.run(["git", "-C", str(repo), "check-ignore", "--stdin"], input="\n".join(paths) + "\n",
-                          capture_output=True, text=True)
-    return set(proc.stdout.split("\n")) - {""} if proc.returncode in (0, 1) else set()
+def _committed_results(new_dir: Path, revision: str):
+    """``(names, read)`` for the JSON files at git ``revision`` under the folder ``new_dir`` is in the repository:
+    names relative to ``new_dir`` (files the repository's ignore rules exclude left out, as the new side's are)."""
+    top = _git(new_dir, "rev-parse", "--show-toplevel")
+    if top.returncode != 0:
+        raise ComparisonInputError(f"{new_dir}: not inside a git repository (give --old DIR)")
+    repo = Path(top.stdout.strip())
+    if _git(repo, "rev-parse", "--verify", "--quiet", f"{revision}^{{commit}}").returncode != 0:
+        raise ComparisonInputError(f"{revision}: no such git revision in {repo}")
+    try:
+        prefix = new_dir.resolve().relative_to(repo.resolve()).as_posix()
+    except ValueError:
+        raise ComparisonInputError(f"{new_dir}: not inside the repository {repo}") from None
+    listing = _git(repo, "ls-tree", "-r", "--name-only", revision, "--", "." if prefix == "." else prefix)
+    names = {Path(n).relative_to(prefix).as_posix() if prefix != "." else n
+             for n in listing.stdout.splitlines() if n.endswith(".json")}
+
+    def read(name):
+        shown = _git(repo, "show", f"{revision}:{Path(prefix, name).as_posix()}")
+        return _read_json(shown.stdout, f"{revision}:{Path(prefix, name).as_posix()}")
+
+    def ignored(new_names):   # scratch output (results/demo/, results/tmp/) is never committed
+        paths = [Path(prefix, n).as_posix() for n in new_names]
+        proc = _git(repo, "check-ignore", "--stdin", input="\n".join(paths) + "\n") if paths else None
+        hits = set(proc.stdout.splitlines()) if proc is not None and proc.returncode in (0, 1) else set()
+        return {n for n, p in zip(new_names, paths) if p in hits}
+
+    return names, read, ignored
+
+
+def _directory_results(old_dir: Path):
+    """``(names, read, ignored)`` for the JSON files under ``old_dir``, as :func:`_committed_results`."""
+    if not old_dir.is_dir():
+        raise ComparisonInputError(f"{old_dir}: no such directory")
+    names = {p.relative_to(old_dir).as_posix() for p in old_dir.rglob("*.json")}
+    return names, (lambda name: _read_file(old_dir / name)), (lambda new_names: set())
+
+
+def _read_file(path: Path):
+    return _read_json(path.read_text(encoding="utf-8", errors="replace"), str(path))
 
 
 def compare_directories(new_dir, old_dir=None, revision: str = "HEAD") -> dict:
-    """``{file: FileReport}`` for every ``*.json`` under ``new_dir``, against the same file under ``old_dir`` or,
-    without it, at git ``revision`` of the repository holding ``new_dir`` (files git ignores, such as
-    ``results/demo/``, left out). A file on one side only is one difference of relative size inf."""
+    """``{file: FileReport}`` for every ``*.json`` under ``new_dir`` or on the other side: the same file under
+    ``old_dir`` or, without it, at git ``revision`` of the repository holding ``new_dir`` (files git ignores, such
+    as ``results/demo/``, left out). A file on one side only is one difference of relative size inf."""
     new_dir = Path(new_dir)
     if not new_dir.is_dir():
         raise ComparisonInputError(f"{new_dir}: no such directory")
-    if old_dir is not None:
-        old_dir = Path(old_dir)
-        if not old_dir.is_dir():
-            raise ComparisonInputError(f"{old_dir}: no such directory")
-        repo = prefix = None
-    else:
-        top = subprocess.run(["git", "-C", str(new_dir), "rev-parse", "--show-toplevel"], capture_output=True,
-                             text=True)
-        if top.returncode != 0:
-            raise ComparisonInputError(f"{new_dir}: not inside a git repository (give --old DIR)")
-        repo = Path(top.stdout.strip())
-        check = subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", "--quiet", f"{revision}^{{commit}}"],
-                               capture_output=True)
-        if check.returncode != 0:
-            raise ComparisonInputError(f"{revision}: no such git revision in {repo}")
-        prefix = new_dir.resolve().relative_to(repo.resolve())
+    old_names, read_old, ignored = (_directory_results(Path(old_dir)) if old_dir is not None
+                                    else _committed_results(new_dir, revision))
+    new_names = {p.relative_to(new_dir).as_posix() for p in new_dir.rglob("*.json")}
+    new_names -= ignored(sorted(new_names))
     reports = {}
-    new_files = sorted(p.relative_to(new_dir) for p in new_dir.rglob("*.json"))
-    if old_dir is None:   # what git ignores (results/demo/, results/tmp/) is scratch output, never committed
-        ignored = _git_ignored(repo, [(prefix / rel).as_posix() for rel in new_files])
-        new_files = [rel for rel in new_files if (prefix / rel).as_posix() not in ignored]
-    for rel in new_files:
-        new = _read_json((new_dir / rel).read_text(encoding="utf-8", errors="replace"), str(new_dir / rel))
-        if old_dir is not None:
-            old_path = old_dir / rel
-            old = _read_json(old_path.read_text(encoding="utf-8", errors="replace"), str(old_path)) \
-                if old_path.is_file() else None
-        else:
-            old = _old_from_git(revision, repo, (prefix / rel).as_posix())
+    for name in sorted(old_names | new_names):
         report = FileReport()
-        if old is None:
-            report.differences.append(Difference("(file)", "(absent)", "(present)", _ONLY_ON_ONE_SIDE))
+        if name not in old_names or name not in new_names:
+            sides = ("(absent)", "(present)") if name in new_names else ("(present)", "(absent)")
+            report.differences.append(Difference("(file)", *sides, _ONLY_ON_ONE_SIDE))
         else:
-            compare_trees(old, new, report)
-        reports[str(new_dir / rel)] = report
-    if old_dir is not None:
-        for rel in sorted(p.relative_to(old_dir) for p in old_dir.rglob("*.json")):
-            if rel not in new_files:
-                r = FileReport()
-                r.differences.append(Difference("(file)", "(present)", "(absent)", _ONLY_ON_ONE_SIDE))
-                reports[str(new_dir / rel)] = r
+            compare_trees(read_old(name), _read_file(new_dir / name), report)
+        reports[str(new_dir / name)] = report
     return reports
 
 

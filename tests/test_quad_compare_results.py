@@ -189,6 +189,9 @@ def test_against_a_git_revision_reads_the_committed_file(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "rmse: 1, was 3.7448" in out and "new/n.json: 0 numbers, 1 differ" in out
     assert main(["--new", str(repo / "results"), "--against", "no-such-rev"]) == 2
+    (repo / "results" / "pend" / "certificate.json").unlink()   # committed, not regenerated: one side only too
+    reports = compare_directories(repo / "results")
+    assert [d.path for d in reports[str(repo / "results" / "pend/certificate.json")].differences] == ["(file)"]
     assert compare_directories(repo / "results")[str(repo / "results" / "t2/t2.json")].largest > 0.7
     outside = tmp_path / "outside"
     _write(outside, "a.json", {"x": 1.0})
