@@ -51,9 +51,16 @@ class Trajectory:
         return [th0, th1, th2, th3, th4]
 
     def sample(self, t, derivatives: int = 4) -> dict:
-        """Flat outputs at times ``t`` (array): p, v, a, j, s (…, 3), yaw, yaw_rate (…).
+        """Flat outputs at times ``t`` [s] (scalar or array of any shape (…)): p, v, a, j, s (…, 3), yaw,
+        yaw_rate (…).
 
-        ``derivatives`` = 2 computes p, v and a only (no "j" and "s" keys), as :func:`required_thrusts` needs."""
+        ``derivatives`` = 2 computes p, v and a only (no "j" and "s" keys), as :func:`required_thrusts` needs.
+        The value at a time does not depend on the shape it is asked in, to the last bit: a 0-d time is
+        evaluated as a one-element array, because numpy's scalar and vector (SIMD) routines for sin, cos and
+        powers round differently, and a step-by-step loop must see the references a batched one sees."""
+        t = np.asarray(t, dtype=np.float64)
+        if t.ndim == 0:
+            return {key: value[0] for key, value in self.sample(t[None], derivatives).items()}
         th = self._phase(t)
         out = [np.zeros(np.shape(t) + (3,)) for _ in range(derivatives + 1)]
         t1, t2, t3, t4 = th[1], th[2], th[3], th[4]

@@ -278,6 +278,27 @@ def test_a_wider_speed_range_draws_faster_loops_beyond_the_limit_and_18_m_s_keep
             random_loop(0, max_speed=bad)
 
 
+@settings(max_examples=40, deadline=None)
+@given(path=st.one_of(st.sampled_from(sorted(TRAJECTORIES)), st.tuples(_unit_numbers, st.floats(0.05, 3.0))),
+       times=st.lists(st.floats(0.0, 12.0), min_size=2, max_size=64), pick=st.integers(0, 63))
+def test_a_sample_at_one_time_is_bit_identical_whatever_shape_the_time_is_asked_in(path, times, pick):
+    """A scalar time, a one-element array, a strided view and a 2-d batch must all give the bits of the same time
+    inside a flat array (a step-by-step loop and a batched rollout must fly the same reference; numpy's scalar and
+    SIMD routines differ in the last bit on about one time in eight)."""
+    traj = TRAJECTORIES[path] if isinstance(path, str) else _random_path(*path)
+    t = np.array(times)
+    i = pick % len(t)
+    whole = traj.sample(t)
+    for asked, index in ((t[i], ()), (np.float64(t[i]), ()), (t[i:i + 1], (0,)), (t[::-1], (len(t) - 1 - i,)),
+                         (np.repeat(t[None, :], 3, axis=0), (1, i))):
+        part = traj.sample(asked)
+        assert set(part) == set(whole)
+        for key in whole:
+            assert np.shape(part[key][index]) == np.shape(whole[key][i])
+            assert np.array_equal(part[key][index], whole[key][i]), (key, asked)
+    assert np.array_equal(traj.initial_state(P), hover_state(P, tuple(traj.sample(np.zeros(5))["p"][2])))
+
+
 def test_grid_reference_table_equals_direct_sampling_on_and_off_the_grid():
     from quad.trajectories import GridReference
     traj = TRAJECTORIES["lemniscate_inf"]
