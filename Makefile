@@ -54,6 +54,7 @@ reproduce: $(STAMP)
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_split_OV10_it100.pt,ngtc:models/ngtc_distill_split_OV2_it200.pt,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_copy_F_it300.pt,ngtc:models/ngtc_distill_copy_A_it200.pt
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments channels --out results/channels/channels.json,)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments surprise-filter --out results/surprise_filter/surprise_filter.json,)
+	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments output-bound --out results/output_bound/output_bound.json,)
 	$(PY) -m quad.experiments nmpc-labels --model models/ngtc_distill_V_it200.pt --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments nmpc-fit --model models/ngtc_distill_V_it200.pt --config configs/ngtc_distill_V.json \
 		--out results/nmpc_fit/nmpc_fit.json

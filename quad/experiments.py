@@ -11,6 +11,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments mirror --out results/mirror/mirror.json
     python -m quad.experiments channels --out results/channels/channels.json
     python -m quad.experiments surprise-filter --out results/surprise_filter/surprise_filter.json
+    python -m quad.experiments output-bound --out results/output_bound/output_bound.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
     python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
     python -m quad.experiments training-fit --config C --teacher T --models A,B --out results/training_fit/training_fit.json
@@ -39,7 +40,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "surprise_filter", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -58,6 +59,7 @@ CHANNEL_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "v
 CHANNEL_ROWS = (("DFBC", None), ("NGTC", "all"), ("Q on the reference alone", "reference"),
                 ("Q on the surprise alone", "surprise"))   # (row, quad.ngtc.NGTCController's q_inputs)
 SURPRISE_FILTER_TIME_CONSTANTS = (0.0, 0.01, 0.02, 0.05, 0.1)   # s: the surprise's low-pass (0: none, as trained)
+OUTPUT_BOUND_RADII = (None, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0)   # m/s²: the ball a_Q is projected on (None: none)
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -479,8 +481,6 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
     from .dynamics import QuadDynamics
     from .ngtc import NGTCController, checkpoint_wiring, load_q
     from .params import QuadParams
-    from .train import _reference_tensor
-    from .trajectories import TRAJECTORIES
     params = QuadParams()
     q, meta = load_q(model)   # before any flight: an unusable file fails here
     q = q.to(torch.float64)
@@ -489,12 +489,10 @@ def q_channels(model: str = "models/ngtc.pt", trajectories=CHANNEL_TRAJECTORIES,
                    NGTCController(q, params, *wiring, q_inputs=inputs)) for row, inputs in CHANNEL_ROWS}
     plants = {"drag": QuadDynamics(params, drag=True, motor_lag=True),
               "no drag": QuadDynamics(params, drag=False, motor_lag=True)}
-    trajs = [TRAJECTORIES[n] for n in trajectories]
-    refs = _reference_tensor(trajs, params).to(torch.float64)
-    x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in trajs]))
+    refs, x0 = _table_references(trajectories, params)
     rmse = {row: {plant: fly(c, refs, x0, p)[2].tolist() for plant, p in plants.items()} for row, c in ctrls.items()}
-    out = {"trajectories": {t.name: {row: {plant: rmse[row][plant][i] for plant in plants} for row in ctrls}
-                            for i, t in enumerate(trajs)}}
+    out = {"trajectories": {name: {row: {plant: rmse[row][plant][i] for plant in plants} for row in ctrls}
+                            for i, name in enumerate(trajectories)}}
     if held_out:
         out["held_out"], out["held_out_groups"] = _held_out_by_family(ctrls, plants["drag"])
     out["_settings"] = {"model": model, "rows": [r for r, _ in CHANNEL_ROWS], "plants": list(plants),
@@ -540,30 +538,77 @@ def surprise_filter(model: str = "models/ngtc.pt", time_constants=SURPRISE_FILTE
     ``held_out``, the selection draws by family. Why: beyond the rotor limit the surprise is what the learnt Q
     answers with its largest pushes (``docs/ngtc_experiments.md``, *A low-pass on the surprise*). Returns
     ``{"trajectories": {name: {row: RMSE}}, "held_out": …, "held_out_groups": …, "_settings": …}``."""
+    from .params import QuadParams
+    params = QuadParams()
+    rows = {f"τ = {tau:g} s": {"surprise_time_constant": tau} for tau in time_constants}
+    out = _fly_wired_rows(model, rows, trajectories, held_out)
+    out["_settings"].update({"time_constants_s": list(time_constants),
+                             "poles": [tau / (tau + params.dt) for tau in time_constants]})
+    return out
+
+
+def output_bound(model: str = "models/ngtc.pt", radii=OUTPUT_BOUND_RADII, trajectories=CHANNEL_TRAJECTORIES,
+                 held_out: bool = True) -> dict:
+    """Q (``model``, its own wiring, not retrained) flown with a_Q projected onto the ball ‖a_Q‖ ≤ r for each of
+    ``radii`` [m/s²] (``a_q_radius`` of :class:`quad.ngtc.NGTCController`; ``None``: no bound, as trained), beside
+    DFBC alone; the projection keeps Q's certificate and bound, so each row is a certified controller. Flights as
+    :func:`surprise_filter`, and for each trajectory also the mean and largest ‖a_Q‖ of the unbounded row. Why: does
+    the learnt Q lose ``lemniscate_inf`` by pushing too hard, so that a bound (a guarantee in itself: the command
+    stays within r of DFBC's) would keep it where DFBC is? Returns as :func:`surprise_filter`, plus
+    ``"a_q_size"``: {name: {"mean": …, "max": …}} [m/s²]."""
+    import torch
+    from .distill import fly
+    from .dynamics import QuadDynamics
+    from .ngtc import NGTCController, checkpoint_wiring, load_q
+    from .params import QuadParams
+    rows = {("no bound" if r is None else f"r = {r:g} m/s²"): {"a_q_radius": r} for r in radii}
+    out = _fly_wired_rows(model, rows, trajectories, held_out)
+    params = QuadParams()
+    q, meta = load_q(model)
+    refs, x0 = _table_references(trajectories, params)
+    a_q = fly(NGTCController(q.to(torch.float64), params, *checkpoint_wiring(meta)[:3]), refs, x0,
+              QuadDynamics(params, drag=True, motor_lag=True))[1]
+    size = torch.linalg.norm(a_q.double(), dim=-1)   # (B, steps) [m/s²]
+    out["a_q_size"] = {name: {"mean": float(size[i].mean()), "max": float(size[i].max())}
+                       for i, name in enumerate(trajectories)}
+    out["_settings"]["radii_m_s2"] = list(radii)
+    return out
+
+
+def _table_references(trajectories, params):
+    """NGTC's reference rows (steps + 1, B, 93) and start states (B, 17) of the named trajectories, float64."""
+    import torch
+    from .train import _reference_tensor
+    from .trajectories import TRAJECTORIES
+    trajs = [TRAJECTORIES[n] for n in trajectories]
+    return (_reference_tensor(trajs, params).to(torch.float64),
+            torch.as_tensor(np.stack([t.initial_state(params) for t in trajs])))
+
+
+def _fly_wired_rows(model: str, rows: dict, trajectories, held_out: bool) -> dict:
+    """DFBC alone and Q (``model``, its checkpoint's wiring) as NGTC with each row's extra options of
+    :class:`quad.ngtc.NGTCController` (``rows``: {label: options}), flown on ``trajectories`` (batched float64,
+    evaluation plant, no cutoff, 10 s from hover) and, with ``held_out``, on the selection draws by family.
+    Returns ``{"trajectories": {name: {row: RMSE}}, "held_out"…, "_settings": {"model", "rows"}}``."""
     import torch
     from .distill import ZERO_TEACHER, _controller, fly
     from .dynamics import QuadDynamics
     from .ngtc import NGTCController, checkpoint_wiring, load_q
     from .params import QuadParams
-    from .train import _reference_tensor
-    from .trajectories import TRAJECTORIES
     params = QuadParams()
     q, meta = load_q(model)   # before any flight: an unusable file fails here
     q = q.to(torch.float64)
     wiring = checkpoint_wiring(meta)[:3]
     ctrls = {"DFBC": _controller(ZERO_TEACHER, params)}
-    for tau in time_constants:
-        ctrls[f"τ = {tau:g} s"] = NGTCController(q, params, *wiring, surprise_time_constant=tau)
+    for label, options in rows.items():
+        ctrls[label] = NGTCController(q, params, *wiring, **options)
     plant = QuadDynamics(params, drag=True, motor_lag=True)
-    trajs = [TRAJECTORIES[n] for n in trajectories]
-    refs = _reference_tensor(trajs, params).to(torch.float64)
-    x0 = torch.as_tensor(np.stack([t.initial_state(params) for t in trajs]))
+    refs, x0 = _table_references(trajectories, params)
     rmse = {row: fly(c, refs, x0, plant)[2].tolist() for row, c in ctrls.items()}
-    out = {"trajectories": {t.name: {row: rmse[row][i] for row in ctrls} for i, t in enumerate(trajs)}}
+    out = {"trajectories": {name: {row: rmse[row][i] for row in ctrls} for i, name in enumerate(trajectories)}}
     if held_out:
         out["held_out"], out["held_out_groups"] = _held_out_by_family(ctrls, plant)
-    out["_settings"] = {"model": model, "rows": list(ctrls), "time_constants_s": list(time_constants),
-                        "poles": [tau / (tau + params.dt) for tau in time_constants]}
+    out["_settings"] = {"model": model, "rows": list(ctrls)}
     return out
 
 
@@ -589,6 +634,15 @@ def _surprise_filter_markdown(res: dict) -> str:
     return _rows_markdown(res, f"Q ({res['_settings']['model']}, not retrained) with its surprise input low-passed at "
                           "time constant τ (τ = 0: as trained), beside DFBC; each row certified as Q is. Position RMSE "
                           "[m], 10 s from hover, no cutoff, evaluation plant.", lambda v: f"{v:.3f}")
+
+
+def _output_bound_markdown(res: dict) -> str:
+    sizes = res["a_q_size"]
+    return _rows_markdown(res, f"Q ({res['_settings']['model']}, not retrained) with a_Q projected onto ‖a_Q‖ ≤ r, "
+                          "beside DFBC; each row certified as Q is, and its command within r of DFBC's. Position RMSE "
+                          "[m], 10 s from hover, no cutoff, evaluation plant. Unbounded ‖a_Q‖ mean / max [m/s²]: "
+                          + "; ".join(f"{name} {v['mean']:.1f} / {v['max']:.1f}" for name, v in sizes.items()) + ".",
+                          lambda v: f"{v:.3f}")
 
 
 def _rows_markdown(res: dict, caption: str, cell) -> str:
@@ -1013,6 +1067,9 @@ def main(argv=None) -> int:
     sf = sub.add_parser("surprise-filter", help="Q flown with its surprise input low-passed (certified as Q is)")
     sf.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     sf.add_argument("--out", required=True)
+    ob = sub.add_parser("output-bound", help="Q flown with a_Q projected onto a ball of radius r (certified as Q is)")
+    ob.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
+    ob.add_argument("--out", required=True)
     nl = sub.add_parser("nmpc-labels", help="the NMPC's label as a feed-forward, and how close a Q is to it")
     nl.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     nl.add_argument("--out", required=True)
@@ -1072,9 +1129,10 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, markdown)
-    if args.cmd in ("channels", "surprise-filter"):
+    if args.cmd in ("channels", "surprise-filter", "output-bound"):
         run, markdown = {"channels": (q_channels, _channels_markdown),
-                         "surprise-filter": (surprise_filter, _surprise_filter_markdown)}[args.cmd]
+                         "surprise-filter": (surprise_filter, _surprise_filter_markdown),
+                         "output-bound": (output_bound, _output_bound_markdown)}[args.cmd]
         try:
             res = run(args.model)
         except (ValueError, RENError) as exc:   # unusable checkpoint

@@ -27,6 +27,11 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
   (:class:`youla.LowPassInputOperator`), the reference window unfiltered. The filter contracts and passes every
   signal with gain ≤ 1, so the cascade contracts and the bound s_out · γ holds. Why: beyond the rotor limit the
   surprise's fast content is what Q answers with its largest pushes (``docs/ngtc_experiments.md``).
+- Optional bound on the augmentation (``a_q_radius`` r [m/s²]; None: none): a_Q enters DFBC projected onto the ball
+  ‖a_Q‖ ≤ r, a_Q · min(1, r/‖a_Q‖). The projection is a static map with gain ≤ 1 and is nonexpansive, so Q's
+  certificate and the bound s_out · γ hold, and for any weights the command is at most r away from what DFBC
+  would ask with the same state (the base loop's own margin has to cover r, not Q). A deployment option, not
+  recorded in checkpoints; ``python -m quad.experiments output-bound`` measures it on the shipped Q.
 - Ablation of Q's inputs (``q_inputs``, :data:`Q_INPUTS`): ``"reference"`` zeroes the surprise (Q becomes a
   feed-forward of the reference window alone), ``"surprise"`` zeroes the window (Q a feedback of the surprise
   alone). A coordinate projection has norm ≤ 1, so Q's certificate and the bound s_out · γ hold for either; it is
@@ -120,9 +125,12 @@ class NGTCController:
 
     def __init__(self, q_model: ren.LipschitzREN, params: QuadParams = QuadParams(), output_scale: float = 10.0,
                  attenuate: bool = False, symmetric: bool = False, surprise_time_constant: float = 0.0, *,
-                 mirror: bool = False, q_inputs: str = "all"):
+                 mirror: bool = False, q_inputs: str = "all", a_q_radius: float = None):
         if q_inputs not in Q_INPUTS:
             raise ValueError(f"q_inputs must be one of {', '.join(Q_INPUTS)}, got {q_inputs!r}")
+        if a_q_radius is not None and not (np.isfinite(a_q_radius) and a_q_radius > 0):
+            raise ValueError(f"a_q_radius must be a finite radius > 0 m/s² (or None), got {a_q_radius}")
+        self.a_q_radius = None if a_q_radius is None else float(a_q_radius)
         self.params, self.attenuate, self.symmetric, self.q_inputs = params, attenuate, symmetric, q_inputs
         self.dfbc = DFBC(params)
         self.nominal = QuadDynamics(params, drag=False, motor_lag=True)
@@ -136,7 +144,7 @@ class NGTCController:
         if surprise_time_constant > 0:   # outside the mirror frames: one pole on all 17 commutes with their maps
             self.operator = youla.LowPassInputOperator(
                 self.operator, STATE_DIM, surprise_time_constant / (surprise_time_constant + params.dt))
-        base = _SplitReference(self.dfbc, params.gravity if attenuate else None)
+        base = _SplitReference(self.dfbc, params.gravity if attenuate else None, self.a_q_radius)
 
         show_surprise, show_window = q_inputs != "reference", q_inputs != "surprise"
 
@@ -167,19 +175,27 @@ class NGTCController:
 
 class _SplitReference:
     """DFBC fed with the first 14 entries of the extended reference; with ``attenuation_g`` set,
-    a_Q is scaled by min(1, ‖a_ref + g e_z‖/g) (see the module docstring)."""
+    a_Q is scaled by min(1, ‖a_ref + g e_z‖/g), with ``a_q_radius`` r then projected onto ‖a_Q‖ ≤ r (see the
+    module docstring)."""
 
     accepts_augmentation = True
     supports_numpy = True
 
-    def __init__(self, dfbc, attenuation_g=None):
-        self.dfbc, self.attenuation_g = dfbc, attenuation_g
+    def __init__(self, dfbc, attenuation_g=None, a_q_radius=None):
+        self.dfbc, self.attenuation_g, self.a_q_radius = dfbc, attenuation_g, a_q_radius
 
     def __call__(self, x, r, a=None):
         if a is not None and self.attenuation_g is not None:
             g = self.attenuation_g
             thrust = xp.norm(r[..., 6:9] + xp.const([0.0, 0.0, g], r)) / g
             a = a * xp.where(thrust < 1.0, thrust, thrust * 0 + 1.0)[..., None]
+        if a is not None and self.a_q_radius is not None:
+            square = xp.dot(a, a)
+            one = square * 0 + 1.0
+            outside = square > self.a_q_radius ** 2
+            # no square root of ‖a‖² where the projection does not act: at a = 0 its derivative is infinite, and
+            # a Q initialised to output zero would train on NaN gradients
+            a = a * xp.where(outside, self.a_q_radius / xp.sqrt(xp.where(outside, square, one)), one)[..., None]
         return self.dfbc(x, r[..., :REF_DIM], a)
 
 
@@ -196,9 +212,11 @@ class DeployedNGTC:
     """
 
     def __init__(self, q_model, params: QuadParams = QuadParams(), output_scale: float = 10.0, compiled: bool = True,
-                 attenuate: bool = False, symmetric: bool = False, surprise_time_constant: float = 0.0):
+                 attenuate: bool = False, symmetric: bool = False, surprise_time_constant: float = 0.0,
+                 a_q_radius: float = None):
         from .trajectories import GridReference
-        self.ctrl = NGTCController(q_model, params, output_scale, attenuate, symmetric, surprise_time_constant)
+        self.ctrl = NGTCController(q_model, params, output_scale, attenuate, symmetric, surprise_time_constant,
+                                   a_q_radius=a_q_radius)
         self.params = params
         self._deployed = self.ctrl.deploy(compiled)
         self._reference = GridReference(ngtc_reference, params.dt)
@@ -224,11 +242,13 @@ def load_q(path: str):
     return q, (obj.get("metadata", {}) if is_checkpoint else {})
 
 
-def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True) -> DeployedNGTC:
-    """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file)."""
+def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True,
+              a_q_radius: float = None) -> DeployedNGTC:
+    """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file); ``a_q_radius`` [m/s²] bounds
+    the augmentation (:class:`NGTCController`)."""
     q, meta = load_q(path)
     scale, attenuate, symmetric, tau = checkpoint_wiring(meta)
-    return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate, symmetric, tau)
+    return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate, symmetric, tau, a_q_radius)
 
 
 def checkpoint_wiring(meta: dict):

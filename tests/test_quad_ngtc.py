@@ -290,6 +290,49 @@ def test_thrust_aware_attenuation_scales_a_q_by_the_reference_thrust_only():
     assert np.allclose(fast(x[1:2], r[1:2], a[1:2]), u[1:2], atol=1e-9)
 
 
+@settings(max_examples=30, deadline=None)
+@given(radius=st.floats(0.05, 30.0), sizes=st.lists(st.floats(0.0, 60.0), min_size=1, max_size=6),
+       seed=st.integers(0, 2 ** 31 - 1), attenuate=st.booleans())
+def test_the_output_bound_hands_dfbc_a_q_projected_onto_the_ball_and_leaves_it_alone_inside(radius, sizes, seed,
+                                                                                            attenuate):
+    """What enters DFBC is a_Q · min(1, r/‖a_Q‖) (after the attenuation, when on), written out by hand here; rows
+    at ‖a_Q‖ = 0, just inside and just outside r included. numpy, torch (with a finite gradient at a_Q = 0, where
+    1/‖a_Q‖ is not) and generated C agree."""
+    from quad.ngtc import _SplitReference
+    rng = np.random.default_rng(seed)
+    dfbc = DFBC(P)
+    g = P.gravity if attenuate else None
+    sizes = sizes + [0.0, radius * (1 - 1e-9), radius * (1 + 1e-9)]
+    direction = rng.normal(size=(len(sizes), 3))
+    a = direction / np.linalg.norm(direction, axis=1, keepdims=True) * np.array(sizes)[:, None]
+    x = np.tile(TRAJECTORIES["ver_loop"].initial_state(P), (len(sizes), 1))
+    r = np.zeros((len(sizes), 93))
+    r[:, 6:9] = rng.normal(scale=4.0, size=(len(sizes), 3))
+    factor = np.minimum(1.0, np.linalg.norm(r[:, 6:9] + [0, 0, P.gravity], axis=1) / P.gravity) if attenuate else 1.0
+    a_in = a * np.atleast_1d(factor)[:, None]
+    size_in = np.linalg.norm(a_in, axis=1)
+    want = a_in * np.where(size_in > radius, radius / np.where(size_in > 0, size_in, 1.0), 1.0)[:, None]
+    assert np.all(np.linalg.norm(want, axis=1) <= radius * (1 + 1e-12))
+    bounded = _SplitReference(dfbc, g, radius)
+    u = bounded(x, r, a)
+    assert np.allclose(u, dfbc(x, r[:, :14], want), rtol=0, atol=1e-12)
+    inside = size_in <= radius
+    assert np.array_equal(u[inside], _SplitReference(dfbc, g)(x, r, a)[inside])   # no bound acts inside the ball
+    a_t = torch.tensor(a, requires_grad=True)
+    u_t = bounded(torch.tensor(x), torch.tensor(r), a_t)
+    assert np.allclose(u_t.detach().numpy(), u, rtol=0, atol=1e-9)
+    u_t.sum().backward()
+    assert torch.isfinite(a_t.grad).all()
+    fast = _SplitReference(dfbc.compiled(), g, radius)
+    assert np.allclose(fast(x[:1], r[:1], a[:1]), u[:1], atol=1e-9)
+
+
+@pytest.mark.parametrize("radius", [0.0, -1.0, float("nan"), float("inf")])
+def test_an_output_bound_that_is_not_a_finite_positive_radius_is_refused(radius):
+    with pytest.raises(ValueError, match="a_q_radius"):
+        NGTCController(_random_q(), P, a_q_radius=radius)
+
+
 def test_low_thrust_windows_are_sampled_where_the_reference_nears_free_fall():
     from quad.train import NGTCTrainConfig, build_dataset, window_sampler
     cfg = NGTCTrainConfig(batch=16, horizon=50, dataset=8, loop_fraction=0.5, max_ratio=1.1, low_thrust_fraction=0.5)
@@ -800,6 +843,27 @@ def test_surprise_filter_experiment_at_zero_is_the_shipped_controller_and_a_filt
     assert experiments_main(["surprise-filter", "--model", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "s.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "s.json").exists()
+
+
+def test_output_bound_experiment_without_a_bound_is_the_shipped_controller_and_a_small_ball_changes_the_flight(
+        tmp_path, capsys):
+    """``output-bound`` on the shipped Q, one trajectory, no held-out draw: the unbounded row flies as
+    ``surprise-filter``'s τ = 0 row (the same controller), a ball wider than any a_Q of the flight flies the same bits,
+    one smaller than the flight's largest a_Q changes it, and the recorded sizes are the unbounded flight's.
+    An unusable model is one line, exit 2."""
+    from quad.experiments import main as experiments_main, output_bound, surprise_filter
+    res = output_bound("models/ngtc.pt", (None, 1e6, 1.0), ("ver_loop_inf",), held_out=False)
+    rows = res["trajectories"]["ver_loop_inf"]
+    plain = surprise_filter("models/ngtc.pt", (0.0,), ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
+    assert rows["no bound"] == plain["τ = 0 s"] and rows["DFBC"] == plain["DFBC"]
+    size = res["a_q_size"]["ver_loop_inf"]
+    assert 1.0 < size["max"] < 1e6 and 0 < size["mean"] <= size["max"]
+    assert rows["r = 1e+06 m/s²"] == rows["no bound"]
+    assert abs(rows["r = 1 m/s²"] - rows["no bound"]) > 1e-3
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert experiments_main(["output-bound", "--model", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "o.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "o.json").exists()
 
 
 def test_every_training_style_reference_falls_in_one_of_the_three_families_the_channels_table_groups_by():
