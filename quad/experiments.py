@@ -553,8 +553,8 @@ def output_bound(model: str = "models/ngtc.pt", radii=OUTPUT_BOUND_RADII, trajec
     ``radii`` [m/s²] (``a_q_radius`` of :class:`quad.ngtc.NGTCController`; ``None``: no bound, as trained), beside
     DFBC alone; the projection keeps Q's certificate and bound, so each row is a certified controller. Flights as
     :func:`surprise_filter`, and for each trajectory also the mean and largest ‖a_Q‖ of the unbounded row. Why: does
-    the learnt Q lose ``lemniscate_inf`` by pushing too hard, so that a bound (a guarantee in itself: the command
-    stays within r of DFBC's) would keep it where DFBC is? Returns as :func:`surprise_filter`, plus
+    the learnt Q lose ``lemniscate_inf`` by pushing too hard, so that a bound (a guarantee in itself: the acceleration
+    DFBC is asked for stays within r of its own) would keep it where DFBC is? Returns as :func:`surprise_filter`, plus
     ``"a_q_size"``: {name: {"mean": …, "max": …}} [m/s²]."""
     import torch
     from .distill import fly
@@ -639,7 +639,7 @@ def _surprise_filter_markdown(res: dict) -> str:
 def _output_bound_markdown(res: dict) -> str:
     sizes = res["a_q_size"]
     return _rows_markdown(res, f"Q ({res['_settings']['model']}, not retrained) with a_Q projected onto ‖a_Q‖ ≤ r, "
-                          "beside DFBC; each row certified as Q is, and its command within r of DFBC's. Position RMSE "
+                          "beside DFBC; each row certified as Q is, the acceleration DFBC is asked for within r of its own. Position RMSE "
                           "[m], 10 s from hover, no cutoff, evaluation plant. Unbounded ‖a_Q‖ mean / max [m/s²]: "
                           + "; ".join(f"{name} {v['mean']:.1f} / {v['max']:.1f}" for name, v in sizes.items()) + ".",
                           lambda v: f"{v:.3f}")

@@ -29,8 +29,8 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
   surprise's fast content is what Q answers with its largest pushes (``docs/ngtc_experiments.md``).
 - Optional bound on the augmentation (``a_q_radius`` r [m/s²]; None: none): a_Q enters DFBC projected onto the ball
   ‖a_Q‖ ≤ r, a_Q · min(1, r/‖a_Q‖). The projection is a static map with gain ≤ 1 and is nonexpansive, so Q's
-  certificate and the bound s_out · γ hold, and for any weights the command is at most r away from what DFBC
-  would ask with the same state (the base loop's own margin has to cover r, not Q). A deployment option, not
+  certificate and the bound s_out · γ hold, and for any weights the acceleration DFBC is asked for is at most r
+  m/s² from its own, a_ref + a_PD, in the same state (the base loop's own margin has to cover r, not Q). A deployment option, not
   recorded in checkpoints; ``python -m quad.experiments output-bound`` measures it on the shipped Q.
 - Ablation of Q's inputs (``q_inputs``, :data:`Q_INPUTS`): ``"reference"`` zeroes the surprise (Q becomes a
   feed-forward of the reference window alone), ``"surprise"`` zeroes the window (Q a feedback of the surprise
