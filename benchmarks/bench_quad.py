@@ -3,7 +3,8 @@ horizontal loop for 300 closed-loop steps, plus the plant step for reference.
 
 DFBC and NGTC are timed twice in the same run: their numpy path and the deployed path (DFBC and
 nominal model as generated C, reference tabulated per trajectory); ``speedup`` is the ratio. NGTC is also timed
-with a low-pass on its surprise input (``surprise_time_constant`` 0.05 s; ``ratio_to_ngtc``). Each
+with a low-pass on its surprise input (``surprise_time_constant`` 0.05 s) and with a bound on its output
+(``a_q_radius`` 5 m/s²), each with its ``ratio_to_ngtc``. Each
 controller flies five loops (``loop_medians_us``: their medians, the run-to-run spread).
 The time is that of ``control(x, t, trajectory)``: reference lookup and controller together.
 
@@ -77,6 +78,11 @@ def main():
         filtered = DeployedNGTC(q.to(torch.float64), P, scale, True, attenuate, symmetric, surprise_time_constant=0.05)
         res["ngtc_surprise_low_pass"] = closed_loop(filtered.control)
         res["ngtc_surprise_low_pass"]["ratio_to_ngtc"] = res["ngtc_surprise_low_pass"]["median_us"] / res["ngtc"]["median_us"]
+        # the same Q with a bound on the augmentation (a_q_radius): the projection runs in the generated-C command
+        bounded = load_ngtc(str(model), P, a_q_radius=5.0)
+        bounded.reset()
+        res["ngtc_output_bound"] = closed_loop(bounded.control)
+        res["ngtc_output_bound"]["ratio_to_ngtc"] = res["ngtc_output_bound"]["median_us"] / res["ngtc"]["median_us"]
     dyn = QuadDynamics(P)
     x, u = TRAJECTORIES["hor_loop"].initial_state(P), np.full(4, 2.0)
     t0 = time.perf_counter()
