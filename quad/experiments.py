@@ -59,7 +59,7 @@ CHANNEL_TRAJECTORIES = ("hor_loop", "ver_loop", "lemniscate", "hor_loop_inf", "v
 CHANNEL_ROWS = (("DFBC", None), ("NGTC", "all"), ("Q on the reference alone", "reference"),
                 ("Q on the surprise alone", "surprise"))   # (row, quad.ngtc.NGTCController's q_inputs)
 SURPRISE_FILTER_TIME_CONSTANTS = (0.0, 0.01, 0.02, 0.05, 0.1)   # s: the surprise's low-pass (0: none, as trained)
-OUTPUT_BOUND_RADII = (None, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0)   # m/s²: the ball a_Q is projected on (None: none)
+OUTPUT_BOUND_RADII = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0)   # m/s²: the balls a_Q is projected on (beside no bound)
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -541,7 +541,7 @@ def surprise_filter(model: str = "models/ngtc.pt", time_constants=SURPRISE_FILTE
     from .params import QuadParams
     params = QuadParams()
     rows = {f"τ = {tau:g} s": {"surprise_time_constant": tau} for tau in time_constants}
-    out = _fly_wired_rows(model, rows, trajectories, held_out)
+    out, _ = _fly_wired_rows(model, rows, trajectories, held_out)
     out["_settings"].update({"time_constants_s": list(time_constants),
                              "poles": [tau / (tau + params.dt) for tau in time_constants]})
     return out
@@ -550,25 +550,15 @@ def surprise_filter(model: str = "models/ngtc.pt", time_constants=SURPRISE_FILTE
 def output_bound(model: str = "models/ngtc.pt", radii=OUTPUT_BOUND_RADII, trajectories=CHANNEL_TRAJECTORIES,
                  held_out: bool = True) -> dict:
     """Q (``model``, its own wiring, not retrained) flown with a_Q projected onto the ball ‖a_Q‖ ≤ r for each of
-    ``radii`` [m/s²] (``a_q_radius`` of :class:`quad.ngtc.NGTCController`; ``None``: no bound, as trained), beside
-    DFBC alone; the projection keeps Q's certificate and bound, so each row is a certified controller. Flights as
+    ``radii`` [m/s²] (``a_q_radius`` of :class:`quad.ngtc.NGTCController`), beside DFBC alone and Q unbounded; the projection keeps Q's certificate and bound, so each row is a certified controller. Flights as
     :func:`surprise_filter`, and for each trajectory also the mean and largest ‖a_Q‖ of the unbounded row. Why: does
     the learnt Q lose ``lemniscate_inf`` by pushing too hard, so that a bound (a guarantee in itself: the acceleration
     DFBC is asked for stays within r of its own) would keep it where DFBC is? Returns as :func:`surprise_filter`, plus
     ``"a_q_size"``: {name: {"mean": …, "max": …}} [m/s²]."""
     import torch
-    from .distill import fly
-    from .dynamics import QuadDynamics
-    from .ngtc import NGTCController, checkpoint_wiring, load_q
-    from .params import QuadParams
-    rows = {("no bound" if r is None else f"r = {r:g} m/s²"): {"a_q_radius": r} for r in radii}
-    out = _fly_wired_rows(model, rows, trajectories, held_out)
-    params = QuadParams()
-    q, meta = load_q(model)
-    refs, x0 = _table_references(trajectories, params)
-    a_q = fly(NGTCController(q.to(torch.float64), params, *checkpoint_wiring(meta)[:3]), refs, x0,
-              QuadDynamics(params, drag=True, motor_lag=True))[1]
-    size = torch.linalg.norm(a_q.double(), dim=-1)   # (B, steps) [m/s²]
+    rows = {"no bound": {}, **{f"r = {r:g} m/s²": {"a_q_radius": r} for r in radii}}
+    out, a_q = _fly_wired_rows(model, rows, trajectories, held_out)
+    size = torch.linalg.norm(a_q["no bound"].double(), dim=-1)   # (B, steps) [m/s²]
     out["a_q_size"] = {name: {"mean": float(size[i].mean()), "max": float(size[i].max())}
                        for i, name in enumerate(trajectories)}
     out["_settings"]["radii_m_s2"] = list(radii)
@@ -585,11 +575,12 @@ def _table_references(trajectories, params):
             torch.as_tensor(np.stack([t.initial_state(params) for t in trajs])))
 
 
-def _fly_wired_rows(model: str, rows: dict, trajectories, held_out: bool) -> dict:
+def _fly_wired_rows(model: str, rows: dict, trajectories, held_out: bool):
     """DFBC alone and Q (``model``, its checkpoint's wiring) as NGTC with each row's extra options of
     :class:`quad.ngtc.NGTCController` (``rows``: {label: options}), flown on ``trajectories`` (batched float64,
     evaluation plant, no cutoff, 10 s from hover) and, with ``held_out``, on the selection draws by family.
-    Returns ``{"trajectories": {name: {row: RMSE}}, "held_out"…, "_settings": {"model", "rows"}}``."""
+    Returns ``({"trajectories": {name: {row: RMSE}}, "held_out"…, "_settings": {"model", "rows"}}, {row: Q's output
+    a_Q (B, steps, 3) [m/s²] on the trajectories, before any bound})``; DFBC's row has no a_Q."""
     import torch
     from .distill import ZERO_TEACHER, _controller, fly
     from .dynamics import QuadDynamics
@@ -604,12 +595,12 @@ def _fly_wired_rows(model: str, rows: dict, trajectories, held_out: bool) -> dic
         ctrls[label] = NGTCController(q, params, *wiring, **options)
     plant = QuadDynamics(params, drag=True, motor_lag=True)
     refs, x0 = _table_references(trajectories, params)
-    rmse = {row: fly(c, refs, x0, plant)[2].tolist() for row, c in ctrls.items()}
-    out = {"trajectories": {name: {row: rmse[row][i] for row in ctrls} for i, name in enumerate(trajectories)}}
+    flights = {row: fly(c, refs, x0, plant) for row, c in ctrls.items()}
+    out = {"trajectories": {name: {row: float(flights[row][2][i]) for row in ctrls} for i, name in enumerate(trajectories)}}
     if held_out:
         out["held_out"], out["held_out_groups"] = _held_out_by_family(ctrls, plant)
     out["_settings"] = {"model": model, "rows": list(ctrls)}
-    return out
+    return out, {row: flights[row][1] for row in rows}
 
 
 def _reference_kind(traj) -> str:

@@ -128,9 +128,15 @@ class NGTCController:
                  mirror: bool = False, q_inputs: str = "all", a_q_radius: float = None):
         if q_inputs not in Q_INPUTS:
             raise ValueError(f"q_inputs must be one of {', '.join(Q_INPUTS)}, got {q_inputs!r}")
-        if a_q_radius is not None and not (np.isfinite(a_q_radius) and a_q_radius > 0):
-            raise ValueError(f"a_q_radius must be a finite radius > 0 m/s² (or None), got {a_q_radius}")
-        self.a_q_radius = None if a_q_radius is None else float(a_q_radius)
+        if a_q_radius is not None:
+            try:
+                radius = float(a_q_radius)
+            except (TypeError, ValueError):
+                radius = float("nan")
+            if not (np.isfinite(radius) and radius > 0):
+                raise ValueError(f"a_q_radius must be a finite radius > 0 m/s² (or None), got {a_q_radius!r}")
+            a_q_radius = radius
+        self.a_q_radius = a_q_radius
         self.params, self.attenuate, self.symmetric, self.q_inputs = params, attenuate, symmetric, q_inputs
         self.dfbc = DFBC(params)
         self.nominal = QuadDynamics(params, drag=False, motor_lag=True)

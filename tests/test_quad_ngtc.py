@@ -327,7 +327,7 @@ def test_the_output_bound_hands_dfbc_a_q_projected_onto_the_ball_and_leaves_it_a
     assert np.allclose(fast(x[:1], r[:1], a[:1]), u[:1], atol=1e-9)
 
 
-@pytest.mark.parametrize("radius", [0.0, -1.0, float("nan"), float("inf")])
+@pytest.mark.parametrize("radius", [0.0, -1.0, float("nan"), float("inf"), "five", [5.0]])
 def test_an_output_bound_that_is_not_a_finite_positive_radius_is_refused(radius):
     with pytest.raises(ValueError, match="a_q_radius"):
         NGTCController(_random_q(), P, a_q_radius=radius)
@@ -852,7 +852,7 @@ def test_output_bound_experiment_without_a_bound_is_the_shipped_controller_and_a
     one smaller than the flight's largest a_Q changes it, and the recorded sizes are the unbounded flight's.
     An unusable model is one line, exit 2."""
     from quad.experiments import main as experiments_main, output_bound, surprise_filter
-    res = output_bound("models/ngtc.pt", (None, 1e6, 1.0), ("ver_loop_inf",), held_out=False)
+    res = output_bound("models/ngtc.pt", (1e6, 1.0), ("ver_loop_inf",), held_out=False)
     rows = res["trajectories"]["ver_loop_inf"]
     plain = surprise_filter("models/ngtc.pt", (0.0,), ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
     assert rows["no bound"] == plain["τ = 0 s"] and rows["DFBC"] == plain["DFBC"]
