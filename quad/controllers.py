@@ -50,10 +50,10 @@ def _nmpc(params: QuadParams, **_):
 
 
 @register("ngtc")
-def _ngtc(params: QuadParams, model: str = None, compiled: bool = True, **_):
+def _ngtc(params: QuadParams, model: str = None, compiled: bool = True, a_q_radius: float = None, **_):
     import os
     from .ngtc import load_ngtc
-    return load_ngtc(model or os.environ.get("NGTC_MODEL", "models/ngtc.pt"), params, compiled)
+    return load_ngtc(model or os.environ.get("NGTC_MODEL", "models/ngtc.pt"), params, compiled, a_q_radius=a_q_radius)
 
 
 def parse_spec(spec: str):

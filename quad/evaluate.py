@@ -47,9 +47,11 @@ def fly(controller, traj, x0, forces, params) -> np.ndarray:
 
 
 def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = False,
-            crash_error: float = CRASH_ERROR_M) -> dict:
-    """Simulate one combination; returns the run record (and the trace if asked)."""
-    from .controllers import make_controller
+            crash_error: float = CRASH_ERROR_M, a_q_radius: float = None) -> dict:
+    """Simulate one combination; returns the run record (and the trace if asked). ``a_q_radius`` [m/s²] bounds
+    the augmentation of an NGTC controller (``a_q_radius`` of :class:`quad.ngtc.NGTCController`; None: no bound)
+    and is recorded in its run; other controllers have no a_Q and ignore it."""
+    from .controllers import make_controller, parse_spec
     from .dynamics import QuadDynamics
     from .params import QuadParams, apply_mismatch
     from .trajectories import make_trajectory
@@ -59,7 +61,8 @@ def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = 
     window = plant_params.external_force_window
     zero = (0.0, 0.0, 0.0)
     traj = make_trajectory(trajectory, nominal)
-    ctl = make_controller(controller, nominal)
+    bounded = a_q_radius is not None and parse_spec(controller)[0] == "ngtc"
+    ctl = make_controller(controller, nominal, **({"a_q_radius": a_q_radius} if bounded else {}))
     ctl.reset()
     dt = nominal.dt
     n = int(round(traj.duration / dt))
@@ -84,6 +87,8 @@ def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = 
            "rmse": float(np.sqrt(np.mean(np.square(errs)))) if errs else float("nan"),
            "crashed": crashed, "steps": len(errs),
            "step_time_median_us": float(np.median(times) * 1e6), "step_time_max_us": float(np.max(times) * 1e6)}
+    if bounded:
+        rec["a_q_radius"] = float(a_q_radius)
     if keep_trace:
         rec["_trace"] = {"t": ts[:len(pos)].tolist(), "p": np.array(pos).tolist(), "p_ref": p_ref[:len(pos)].tolist(),
                          "err": [0.0] + errs}
@@ -101,7 +106,8 @@ def _one_thread():
 
 
 def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[str], workers: int = 1,
-             progress: bool = True, keep_traces: bool = False, crash_error: float = CRASH_ERROR_M) -> list:
+             progress: bool = True, keep_traces: bool = False, crash_error: float = CRASH_ERROR_M,
+             a_q_radius: float = None) -> list:
     """Fly every controller on every trajectory under every mismatch (:func:`run_one` each, ``workers`` processes).
 
     Parameters
@@ -111,6 +117,9 @@ def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[s
         the caller into its numbered references).
     crash_error : float
         Position error [m] at which a run counts as a crash and stops (5 m, the paper's rule).
+    a_q_radius : float, optional
+        Bound [m/s²] on every NGTC controller's augmentation, ‖a_Q‖ ≤ r (:class:`quad.ngtc.NGTCController`); the
+        certificate of Q holds with it. None (default): unbounded, the shipped deployment.
 
     Returns
     -------
@@ -118,7 +127,7 @@ def evaluate(controllers: List[str], trajectories: List[str], mismatches: List[s
         One record per run, in job order (mismatch, trajectory, controller): ``rmse`` [m], ``crashed``, ``steps``,
         compute times [µs] and, with ``keep_traces``, the trajectory.
     """
-    jobs = [(c, tr, m, keep_traces, crash_error) for m in mismatches for tr in trajectories for c in controllers]
+    jobs = [(c, tr, m, keep_traces, crash_error, a_q_radius) for m in mismatches for tr in trajectories for c in controllers]
     results = []
     bar = None
     if progress:
@@ -246,6 +255,9 @@ def _main(argv=None) -> int:
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--crash-error", type=float, default=CRASH_ERROR_M, help="position error [m] that counts as a crash")
     ap.add_argument("--ngtc-model", help="NGTC checkpoint (default models/ngtc.pt)")
+    ap.add_argument("--a-q-radius", type=float, metavar="R",
+                    help="bound every NGTC controller's augmentation to ‖a_Q‖ ≤ R [m/s²] (Q's certificate holds; "
+                         "default: no bound)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -264,6 +276,8 @@ def _main(argv=None) -> int:
                 raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
         if args.lissajous_count < 0:
             raise ValueError(f"--lissajous-count must be ≥ 0, got {args.lissajous_count}")
+        if args.a_q_radius is not None and not (np.isfinite(args.a_q_radius) and args.a_q_radius > 0):
+            raise ValueError(f"--a-q-radius must be a finite radius > 0 m/s², got {args.a_q_radius}")
         if not (ctrls and trajs and mism) or args.workers < 1 or not args.crash_error > 0:
             raise ValueError("need at least one controller, trajectory and mismatch, --workers ≥ 1, --crash-error > 0")
         if args.ngtc_model:
@@ -293,13 +307,15 @@ def _main(argv=None) -> int:
         NMPC()
     t0 = time.perf_counter()
     runs = evaluate(ctrls, trajs, mism, workers=args.workers, progress=not args.quiet, keep_traces=not args.no_plots,
-                    crash_error=args.crash_error)
+                    crash_error=args.crash_error, a_q_radius=args.a_q_radius)
     wall = time.perf_counter() - t0
     figs = [] if args.no_plots else plots(runs, out.parent)
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs]
     out.write_text(json.dumps({"runs": clean, "wall_s": wall, "crash_rule": f"position error > {args.crash_error} m or non-finite state",
-                               "figures": figs}, indent=2))
+                               "a_q_radius_m_s2": args.a_q_radius, "figures": figs}, indent=2))
     md = markdown(clean)
+    if args.a_q_radius is not None:
+        md = f"NGTC with its augmentation bounded, ‖a_Q‖ ≤ {args.a_q_radius:g} m/s².\n\n" + md
     out.with_suffix(".md").write_text(md)
     if not args.quiet:
         print(md)

@@ -1,5 +1,6 @@
 """NMPC baseline and the evaluation harness."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -97,6 +98,29 @@ def test_ngtc_with_a_path_flies_that_checkpoint_beside_the_shipped_one(tmp_path)
     assert rmse[f"ngtc:{other}"] == json.loads(out.read_text())["runs"][0]["rmse"] != rmse["ngtc"]
 
 
+def test_a_q_radius_bounds_the_ngtc_runs_only_and_flies_as_the_output_bound_experiment(tmp_path):
+    """``--a-q-radius R`` must reach the NGTC controllers in the workers (a silently dropped option would fly the
+    unbounded Q): r = 2 m/s² flies the feasible horizontal loop as ``output-bound``'s committed row does, and
+    unlike the unbounded Q; DFBC is untouched, and only the NGTC run records the radius."""
+    committed = json.loads(Path("results/output_bound/output_bound.json").read_text())["trajectories"]["hor_loop"]
+    runs = {}
+    for radius in ("2", None):
+        out = tmp_path / f"r{radius}.json"
+        assert evaluate_main(["--controllers", "ngtc,dfbc", "--trajectories", "hor_loop", "--crash-error", "30",
+                              "--out", str(out), "--workers", "2", "--quiet", "--no-plots"]
+                             + (["--a-q-radius", radius] if radius else [])) == 0
+        data = json.loads(out.read_text())
+        assert data["a_q_radius_m_s2"] == (float(radius) if radius else None)
+        runs[radius] = {r["controller"]: r for r in data["runs"]}
+    bounded, free = runs["2"], runs[None]
+    assert bounded["ngtc"]["rmse"] == pytest.approx(committed["r = 2 m/s²"], rel=1e-6)
+    assert free["ngtc"]["rmse"] == pytest.approx(committed["no bound"], rel=1e-6)
+    assert bounded["ngtc"]["rmse"] > 2 * free["ngtc"]["rmse"]
+    assert bounded["ngtc"]["a_q_radius"] == 2.0 and "a_q_radius" not in free["ngtc"]
+    assert bounded["dfbc"]["rmse"] == free["dfbc"]["rmse"] and "a_q_radius" not in bounded["dfbc"]
+    assert "‖a_Q‖ ≤ 2 m/s²" in (tmp_path / "r2.md").read_text()
+
+
 def test_evaluate_refuses_an_unwritable_out_path_with_one_line_before_any_flight(tmp_path, capsys, monkeypatch):
     import quad.evaluate as ev
     flown = []
@@ -114,7 +138,9 @@ def test_evaluate_refuses_an_unwritable_out_path_with_one_line_before_any_flight
                                   ["--workers", "0"], ["--controllers", "dfbc:models/ngtc.pt"],
                                   ["--controllers", "ngtc:"], ["--controllers", "ngtc:no/such.pt"],
                                   ["--controllers", "ngtc:README.md"],
-                                  ["--trajectories", "lissajous", "--lissajous-count", "-3"]])
+                                  ["--trajectories", "lissajous", "--lissajous-count", "-3"],
+                                  ["--a-q-radius", "0"], ["--a-q-radius", "-1"], ["--a-q-radius", "nan"],
+                                  ["--a-q-radius", "inf"]])
 def test_evaluate_rejects_bad_names_with_one_line(tmp_path, capsys, args):
     code = evaluate_main(args + ["--out", str(tmp_path / "x.json")])
     err = capsys.readouterr().err.strip().splitlines()
