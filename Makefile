@@ -32,7 +32,7 @@ comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
-# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). 39–41 min on 2 cores (AMD EPYC, 2026-12-18, a clean clone); 27–30 min on 12-23's faster host.
+# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). 39–41 min on 2 cores (AMD EPYC, 2026-12-18, a clean clone); 27–30 min on 12-23's faster host, plus 6 min for push-direction (added later that day).
 reproduce: $(STAMP)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m verify.certify models/ngtc.pt --json results/ngtc_certificate.json > results/ngtc_certificate.txt,)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json
@@ -55,6 +55,7 @@ reproduce: $(STAMP)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments channels --out results/channels/channels.json,)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments surprise-filter --out results/surprise_filter/surprise_filter.json,)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments output-bound --out results/output_bound/output_bound.json,)
+	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments push-direction --out results/push_direction/push_direction.json,)
 	$(PY) -m quad.experiments nmpc-labels --model models/ngtc_distill_V_it200.pt --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments nmpc-fit --model models/ngtc_distill_V_it200.pt --config configs/ngtc_distill_V.json \
 		--out results/nmpc_fit/nmpc_fit.json

@@ -12,6 +12,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments channels --out results/channels/channels.json
     python -m quad.experiments surprise-filter --out results/surprise_filter/surprise_filter.json
     python -m quad.experiments output-bound --out results/output_bound/output_bound.json
+    python -m quad.experiments push-direction --out results/push_direction/push_direction.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
     python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
     python -m quad.experiments training-fit --config C --teacher T --models A,B --out results/training_fit/training_fit.json
@@ -60,6 +61,10 @@ CHANNEL_ROWS = (("DFBC", None), ("NGTC", "all"), ("Q on the reference alone", "r
                 ("Q on the surprise alone", "surprise"))   # (row, quad.ngtc.NGTCController's q_inputs)
 SURPRISE_FILTER_TIME_CONSTANTS = (0.0, 0.01, 0.02, 0.05, 0.1)   # s: the surprise's low-pass (0: none, as trained)
 OUTPUT_BOUND_RADII = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0)   # m/s²: the balls a_Q is projected on (beside no bound)
+# push-direction: each infeasible trajectory's witness search restarts from the start and Adam step of
+# feedforward-bound's best row for it (results/feedforward_bound/, 12-19), alone in its batch
+PUSH_DIRECTION_STARTS = {"hor_loop_inf": (0.85, 2e-3), "ver_loop_inf": (0.95, 2e-3), "lemniscate_inf": (1.0, 5e-4)}
+PUSH_DIRECTION_WINDOW_S = 2.0            # push-direction: the cosines also over a flight's first seconds
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -565,6 +570,105 @@ def output_bound(model: str = "models/ngtc.pt", radii=OUTPUT_BOUND_RADII, trajec
     return out
 
 
+def with_size_of(size_source: np.ndarray, direction_source: np.ndarray) -> np.ndarray:
+    """The signal with, at each step, the length of ``size_source`` and the direction of ``direction_source``
+    (both (..., 3)): ‖s‖ · d / ‖d‖, and zero where d is zero (it has no direction there)."""
+    size = np.linalg.norm(size_source, axis=-1, keepdims=True)
+    length = np.linalg.norm(direction_source, axis=-1, keepdims=True)
+    return np.where(length > 0, size * direction_source / np.where(length > 0, length, 1.0), 0.0)
+
+
+def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:
+    """How two signals (steps, 3) point: the mean over steps of cos∠(a_t, b_t) (steps where either is zero left
+    out), the cosine of the whole signals as vectors (steps weighted by their size), the mean length ratio
+    ‖a_t‖ / ‖b_t‖ and the relative distance ‖a − b‖ / ‖b‖."""
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    both = (na > 0) & (nb > 0)
+    cos = (a[both] * b[both]).sum(1) / (na[both] * nb[both])
+    whole = float((a * b).sum() / math.sqrt(float((a * a).sum()) * float((b * b).sum()))) if na.any() and nb.any() else float("nan")
+    return {"mean_cos": float(cos.mean()) if both.any() else float("nan"), "whole_cos": whole,
+            "size_ratio": float((na[both] / nb[both]).mean()) if both.any() else float("nan"),
+            "relative_distance": float(np.linalg.norm(a - b) / np.linalg.norm(b)) if nb.any() else float("nan")}
+
+
+def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int = FEEDFORWARD_ITERATIONS,
+                   window_s: float = PUSH_DIRECTION_WINDOW_S, nmpc: bool = True, log=None):
+    """Is an infeasible trajectory lost by the direction of Q's push or by its size? On the evaluation plant NGTC
+    flies as DFBC plus Q's a_Q(t) replayed as a feed-forward (to float32 rounding; the replay is reported beside
+    the flight), so Q's push can be compared with signals that meet the target: the searched feed-forward
+    (:func:`quad.feedforward.optimal_feedforward` from ``starts`` {trajectory: (copy scale, Adam step)}, each alone
+    in its batch, ``iterations``) and, with ``nmpc``, the NMPC's label along its own flight
+    (:func:`quad.distill.nmpc_labels`). For each witness w: DFBC flown with w, with Q's sizes in w's directions
+    (‖a_Q‖ ŵ) and with w's sizes in Q's directions (‖w‖ â_Q), and how the two signals point
+    (:func:`direction_agreement`, over the flight and its first ``window_s`` seconds). Position RMSE [m], 10 s
+    from hover, no cutoff. Returns ``(results, signals)``: signals {"<trajectory>/<a_q | searched | nmpc>":
+    (steps, 3) float64 [m/s²]}, which the command writes beside the JSON (``signals.npz``)."""
+    from .distill import _controller, fly_nmpc
+    from .dynamics import QuadDynamics
+    from .feedforward import fly_feedforward, optimal_feedforward
+    from .params import QuadParams
+    from .trajectories import TRAJECTORIES
+    starts = dict(PUSH_DIRECTION_STARTS if starts is None else starts)
+    names = list(starts)
+    params = QuadParams()
+    flown, a_q = _fly_wired_rows(model, {"NGTC": {}}, names, held_out=False)
+    a_q = a_q["NGTC"].double().numpy()
+    window = int(round(window_s / params.dt))
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    refs, x0 = _table_references(names, params)
+    out, signals = {}, {}
+    for i, name in enumerate(names):
+        traj = TRAJECTORIES[name]
+        scale, lr = starts[name]
+        searched = optimal_feedforward([traj], [scale], iterations, lr=lr, params=params, log=log)["a"][0]
+        witnesses = {"searched": searched}
+        if nmpc:
+            witnesses["nmpc"] = fly_nmpc([traj], refs[i:i + 1], x0[i:i + 1], plant, _controller(model, params),
+                                         params)[1][0].double().numpy()
+        dfbc = flown["trajectories"][name]["DFBC"]
+        row = {"dfbc_rmse": dfbc, "target_rmse": (1 - TARGET_REDUCTION) * dfbc,
+               "ngtc_rmse": flown["trajectories"][name]["NGTC"],
+               "a_q_replayed_rmse": fly_feedforward(traj, a_q[i], params)["rmse"],
+               "a_q_mean": float(np.linalg.norm(a_q[i], axis=1).mean()), "witnesses": {}}
+        signals[f"{name}/a_q"] = a_q[i]
+        for label, w in witnesses.items():
+            signals[f"{name}/{label}"] = w
+            row["witnesses"][label] = {
+                "rmse": fly_feedforward(traj, w, params)["rmse"],
+                "q_size_witness_direction_rmse": fly_feedforward(traj, with_size_of(a_q[i], w), params)["rmse"],
+                "witness_size_q_direction_rmse": fly_feedforward(traj, with_size_of(w, a_q[i]), params)["rmse"],
+                "w_mean": float(np.linalg.norm(w, axis=1).mean()),
+                "agreement": direction_agreement(a_q[i], w),
+                "agreement_window": direction_agreement(a_q[i, :window], w[:window])}
+        out[name] = row
+    out["_settings"] = {"model": model, "starts": {n: list(v) for n, v in starts.items()}, "iterations": iterations,
+                        "window_s": window_s, "witnesses": ["searched"] + (["nmpc"] if nmpc else [])}
+    return out, signals
+
+
+def _push_direction_markdown(res: dict) -> str:
+    s = res["_settings"]
+    names = {"searched": "searched feed-forward", "nmpc": "NMPC's label"}
+    lines = [f"Is Q's push ({s['model']}) wrong in direction or in size? NGTC flies as DFBC plus its a_Q(t) replayed; "
+             "each witness is a feed-forward that meets the target (searched per trajectory with hindsight, "
+             f"{s['iterations']} Adam iterations; the NMPC's label along its own flight). DFBC flown with the witness, "
+             "with Q's sizes in the witness's directions and with the witness's sizes in Q's directions. Position "
+             "RMSE [m], 10 s from hover, no cutoff, evaluation plant; cos: mean over steps of cos∠(a_Q, w), whole "
+             f"flight / first {s['window_s']:g} s.", "",
+             "| trajectory | DFBC | target | NGTC (a_Q replayed) | witness w | w | ‖a_Q‖ ŵ | ‖w‖ â_Q | cos∠(a_Q, w) | "
+             "mean ‖a_Q‖ / ‖w‖ [m/s²] |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        for label, w in v["witnesses"].items():
+            lines.append(f"| {name} | {v['dfbc_rmse']:.2f} | {v['target_rmse']:.2f} | {v['ngtc_rmse']:.2f} "
+                         f"({v['a_q_replayed_rmse']:.2f}) | {names.get(label, label)} | {w['rmse']:.2f} | "
+                         f"{w['q_size_witness_direction_rmse']:.2f} | {w['witness_size_q_direction_rmse']:.2f} | "
+                         f"{w['agreement']['mean_cos']:+.2f} / {w['agreement_window']['mean_cos']:+.2f} | "
+                         f"{v['a_q_mean']:.1f} / {w['w_mean']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
 def _table_references(trajectories, params):
     """NGTC's reference rows (steps + 1, B, 93) and start states (B, 17) of the named trajectories, float64."""
     import torch
@@ -1061,6 +1165,10 @@ def main(argv=None) -> int:
     ob = sub.add_parser("output-bound", help="Q flown with a_Q projected onto a ball of radius r (certified as Q is)")
     ob.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     ob.add_argument("--out", required=True)
+    pd = sub.add_parser("push-direction", help="is an infeasible trajectory lost by the direction of Q's push or its size")
+    pd.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
+    pd.add_argument("--iterations", type=int, default=FEEDFORWARD_ITERATIONS)
+    pd.add_argument("--out", required=True)
     nl = sub.add_parser("nmpc-labels", help="the NMPC's label as a feed-forward, and how close a Q is to it")
     nl.add_argument("--model", default="models/ngtc.pt", help="the Q checkpoint (default models/ngtc.pt)")
     nl.add_argument("--out", required=True)
@@ -1089,7 +1197,7 @@ def main(argv=None) -> int:
     if args.cmd == "sensitivity" and not 1 <= args.draws <= 1000:   # all draws fly in one float64 batch
         print("error: --draws must be in [1, 1000]", file=sys.stderr)
         return 2
-    if args.cmd in ("feedforward-bound", "nmpc-fit") and not 0 <= args.iterations <= 10_000:
+    if args.cmd in ("feedforward-bound", "nmpc-fit", "push-direction") and not 0 <= args.iterations <= 10_000:
         print("error: --iterations must be in [0, 10000]", file=sys.stderr)
         return 2
     try:  # before the work: a long run must not end in an unwritable path
@@ -1130,6 +1238,15 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, markdown)
+    if args.cmd == "push-direction":
+        try:
+            res, signals = push_direction(args.model, iterations=args.iterations,
+                                          log=lambda m: print(m, file=sys.stderr, flush=True))
+        except (ValueError, RENError) as exc:   # unusable checkpoint
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        np.savez(out.parent / "signals.npz", **signals)
+        return _write_results(out, res, _push_direction_markdown)
     if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:
             res = (nmpc_label_margin(args.model) if args.cmd == "nmpc-labels" else

@@ -866,6 +866,77 @@ def test_output_bound_experiment_without_a_bound_is_the_shipped_controller_and_a
     assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "o.json").exists()
 
 
+_SIGNAL_ROW = st.tuples(*[st.one_of(st.just(0.0), st.floats(-1e3, 1e3, allow_subnormal=False))] * 3)
+_SIGNALS = st.lists(_SIGNAL_ROW, min_size=1, max_size=12).map(lambda rows: np.array(rows, dtype=np.float64))
+
+
+@settings(max_examples=60, deadline=None)
+@given(_SIGNALS, st.data())
+def test_a_signal_given_another_signals_sizes_has_those_sizes_in_its_own_directions(direction, data):
+    """``with_size_of(s, d)``: at each step the length of s and the direction of d; zero where d has no direction
+    (zero rows, which the strategy draws often); a signal given its own sizes is itself; and the size of d never
+    leaks in (d scaled by any c > 0 gives the same signal)."""
+    from quad.experiments import with_size_of
+    size = np.array(data.draw(st.lists(_SIGNAL_ROW, min_size=len(direction), max_size=len(direction))), dtype=np.float64)
+    out = with_size_of(size, direction)
+    has_direction = np.linalg.norm(direction, axis=1) > 0
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1)[has_direction], np.linalg.norm(size, axis=1)[has_direction],
+                               rtol=1e-12, atol=1e-300)
+    assert np.all(out[~has_direction] == 0)
+    both = has_direction & (np.linalg.norm(size, axis=1) > 0)
+    cos = (out[both] * direction[both]).sum(1) / (np.linalg.norm(out[both], axis=1) * np.linalg.norm(direction[both], axis=1))
+    np.testing.assert_allclose(cos, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(with_size_of(direction, direction), direction, rtol=1e-12, atol=1e-12)
+    c = data.draw(st.floats(1e-3, 1e3))
+    np.testing.assert_allclose(with_size_of(size, c * direction), out, rtol=1e-12, atol=1e-9)
+
+
+def test_direction_agreement_reads_parallel_opposite_and_orthogonal_pushes():
+    from quad.experiments import direction_agreement
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(200, 3))
+    same = direction_agreement(a, 2 * a)
+    assert same["mean_cos"] == pytest.approx(1.0) and same["whole_cos"] == pytest.approx(1.0)
+    assert same["size_ratio"] == pytest.approx(0.5) and same["relative_distance"] == pytest.approx(0.5)
+    assert direction_agreement(a, -a)["mean_cos"] == pytest.approx(-1.0)
+    ortho = np.cross(a, rng.normal(size=(200, 3)))   # perpendicular to a at every step
+    assert direction_agreement(a, ortho)["mean_cos"] == pytest.approx(0.0, abs=1e-12)
+    # a step where one signal is zero has no angle: it is left out of the mean cosine, not counted as 0
+    b = 3 * a
+    b[:100] = 0.0
+    assert direction_agreement(a, b)["mean_cos"] == pytest.approx(1.0)
+
+
+def test_push_direction_replays_ngtc_as_a_feedforward_and_flies_the_signals_it_stores(tmp_path, capsys):
+    """``push-direction`` on the shipped Q, the lemniscate, one search iteration: Q's a_Q replayed in DFBC flies as
+    NGTC did (the premise of the comparison); every RMSE in the result is the flight of the signal stored beside it
+    (re-flown here, the swapped ones rebuilt from the stored signals); a search from the reference itself is never
+    worse than DFBC (its first iterate is DFBC); the NMPC witness flies as `nmpc-labels`' committed replay."""
+    from quad.experiments import main as experiments_main, push_direction, with_size_of
+    from quad.feedforward import fly_feedforward
+    res, signals = push_direction("models/ngtc.pt", {"lemniscate_inf": (1.0, 5e-4)}, iterations=1)
+    row, traj = res["lemniscate_inf"], TRAJECTORIES["lemniscate_inf"]
+    assert row["a_q_replayed_rmse"] == pytest.approx(row["ngtc_rmse"], rel=1e-5)
+    assert row["ngtc_rmse"] > row["dfbc_rmse"]    # the shipped Q loses this trajectory (README, Targets)
+    a_q = signals["lemniscate_inf/a_q"]
+    assert fly_feedforward(traj, a_q)["rmse"] == row["a_q_replayed_rmse"]
+    for label in ("searched", "nmpc"):
+        w, v = signals[f"lemniscate_inf/{label}"], row["witnesses"][label]
+        assert w.shape == a_q.shape and w.dtype == np.float64
+        assert fly_feedforward(traj, w)["rmse"] == v["rmse"]
+        assert fly_feedforward(traj, with_size_of(a_q, w))["rmse"] == v["q_size_witness_direction_rmse"]
+        assert fly_feedforward(traj, with_size_of(w, a_q))["rmse"] == v["witness_size_q_direction_rmse"]
+    assert row["witnesses"]["searched"]["rmse"] <= row["dfbc_rmse"] + 1e-12
+    committed = json.loads(Path("results/nmpc_labels/nmpc_labels.json").read_text())["lemniscate_inf"]["replay"]["1"]
+    assert row["witnesses"]["nmpc"]["rmse"] == pytest.approx(committed, rel=1e-4)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    for args in (["--model", str(tmp_path / "junk.pt")], ["--iterations", "-1"]):
+        assert experiments_main(["push-direction", *args, "--out", str(tmp_path / "p.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error:") for line in err)
+    assert not (tmp_path / "p.json").exists() and not (tmp_path / "signals.npz").exists()
+
+
 def test_every_training_style_reference_falls_in_one_of_the_three_families_the_channels_table_groups_by():
     from quad.experiments import _reference_kind
     from quad.trajectories import lissajous, random_loop
