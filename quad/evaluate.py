@@ -311,8 +311,9 @@ def _main(argv=None) -> int:
     wall = time.perf_counter() - t0
     figs = [] if args.no_plots else plots(runs, out.parent)
     clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in runs]
+    bound = {} if args.a_q_radius is None else {"a_q_radius_m_s2": args.a_q_radius}   # unbounded: the format as before
     out.write_text(json.dumps({"runs": clean, "wall_s": wall, "crash_rule": f"position error > {args.crash_error} m or non-finite state",
-                               "a_q_radius_m_s2": args.a_q_radius, "figures": figs}, indent=2))
+                               **bound, "figures": figs}, indent=2))
     md = markdown(clean)
     if args.a_q_radius is not None:
         md = f"NGTC with its augmentation bounded, ‖a_Q‖ ≤ {args.a_q_radius:g} m/s².\n\n" + md

@@ -110,7 +110,9 @@ def test_a_q_radius_bounds_the_ngtc_runs_only_and_flies_as_the_output_bound_expe
                               "--out", str(out), "--workers", "2", "--quiet", "--no-plots"]
                              + (["--a-q-radius", radius] if radius else [])) == 0
         data = json.loads(out.read_text())
-        assert data["a_q_radius_m_s2"] == (float(radius) if radius else None)
+        assert data.get("a_q_radius_m_s2") == (float(radius) if radius else None)
+        if not radius:   # an unbounded run writes the committed results' format (make compare reads no new key)
+            assert set(data) == set(json.loads(Path("results/table2/table2.json").read_text()))
         runs[radius] = {r["controller"]: r for r in data["runs"]}
     bounded, free = runs["2"], runs[None]
     assert bounded["ngtc"]["rmse"] == pytest.approx(committed["r = 2 m/s²"], rel=1e-6)
