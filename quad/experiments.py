@@ -616,6 +616,7 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     window = int(round(window_s / params.dt))
     plant = QuadDynamics(params, drag=True, motor_lag=True)
     refs, x0 = _table_references(names, params)
+    wired = _controller(model, params) if nmpc else None   # the NGTC whose features the NMPC's flight records
     out, signals = {}, {}
     for i, name in enumerate(names):
         traj = TRAJECTORIES[name]
@@ -623,8 +624,7 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
         searched = optimal_feedforward([traj], [scale], iterations, lr=lr, params=params, log=log)["a"][0]
         witnesses = {"searched": searched}
         if nmpc:
-            witnesses["nmpc"] = fly_nmpc([traj], refs[i:i + 1], x0[i:i + 1], plant, _controller(model, params),
-                                         params)[1][0].double().numpy()
+            witnesses["nmpc"] = fly_nmpc([traj], refs[i:i + 1], x0[i:i + 1], plant, wired, params)[1][0].double().numpy()
         dfbc = flown["trajectories"][name]["DFBC"]
         row = {"dfbc_rmse": dfbc, "target_rmse": (1 - TARGET_REDUCTION) * dfbc,
                "ngtc_rmse": flown["trajectories"][name]["NGTC"],
