@@ -31,7 +31,8 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
   ‖a_Q‖ ≤ r, a_Q · min(1, r/‖a_Q‖). The projection is a static map with gain ≤ 1 and is nonexpansive, so Q's
   certificate and the bound s_out · γ hold, and for any weights the acceleration DFBC is asked for is at most r
   m/s² from its own, a_ref + a_PD, in the same state (the base loop's own margin has to cover r, not Q). A deployment option, not
-  recorded in checkpoints; ``python -m quad.experiments output-bound`` measures it on the shipped Q.
+  recorded in checkpoints; ``python -m quad.experiments output-bound`` measures it on the shipped Q, and
+  ``python -m quad.evaluate --a-q-radius R`` flies any NGTC with it.
 - Ablation of Q's inputs (``q_inputs``, :data:`Q_INPUTS`): ``"reference"`` zeroes the surprise (Q becomes a
   feed-forward of the reference window alone), ``"surprise"`` zeroes the window (Q a feedback of the surprise
   alone). A coordinate projection has norm ≤ 1, so Q's certificate and the bound s_out · γ hold for either; it is
