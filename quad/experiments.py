@@ -41,7 +41,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "with_size_of", "direction_agreement", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "with_size_of", "direction_agreement", "reference_frame", "frame_components", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -591,6 +591,39 @@ def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:
             "relative_distance": float(np.linalg.norm(a - b) / np.linalg.norm(b)) if nb.any() else float("nan")}
 
 
+PUSH_FRAME_AXES = ("along_track", "along_thrust", "lateral")
+
+
+def reference_frame(traj, steps: int, dt: float, gravity: float, min_speed: float = 0.1):
+    """The reference's own axes at each control step, (steps, 3, 3) with rows [along the track (v_ref), along the
+    reference thrust (a_ref + g e_z, made orthogonal to the track), lateral (their cross product)], and the mask
+    (steps,) of the steps where the frame is defined: speed ≥ ``min_speed`` [m/s] (a reference starting from hover has
+    no track direction at its first steps) and a thrust not along the track."""
+    s = traj.sample(np.arange(steps) * dt)
+    speed = np.linalg.norm(s["v"], axis=1, keepdims=True)
+    track = s["v"] / np.where(speed > 0, speed, 1.0)
+    thrust = s["a"] + np.array([0.0, 0.0, gravity])
+    thrust = thrust - (thrust * track).sum(1, keepdims=True) * track
+    size = np.linalg.norm(thrust, axis=1, keepdims=True)
+    thrust = thrust / np.where(size > 0, size, 1.0)
+    defined = (speed[:, 0] >= min_speed) & (size[:, 0] > 1e-9)
+    return np.stack([track, thrust, np.cross(track, thrust)], 1), defined
+
+
+def frame_components(a: np.ndarray, b: np.ndarray, frame: np.ndarray, defined: np.ndarray) -> dict:
+    """Per axis of ``frame`` (:func:`reference_frame`): the correlation Σ a_i b_i / √(Σ a_i² Σ b_i²) of the two
+    signals' components over the steps where the frame is defined, and each signal's RMS and mean component [m/s²]."""
+    ca, cb = (np.einsum("nij,nj->ni", frame[defined], x[defined]) for x in (a, b))
+    out = {}
+    for i, axis in enumerate(PUSH_FRAME_AXES):
+        x, y = ca[:, i], cb[:, i]
+        norm = math.sqrt(float((x * x).sum()) * float((y * y).sum()))
+        out[axis] = {"correlation": float((x * y).sum() / norm) if norm > 0 else float("nan"),
+                     "a_rms": float(np.sqrt(np.mean(x * x))), "b_rms": float(np.sqrt(np.mean(y * y))),
+                     "a_mean": float(x.mean()), "b_mean": float(y.mean())}
+    return out
+
+
 def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int = FEEDFORWARD_ITERATIONS,
                    window_s: float = PUSH_DIRECTION_WINDOW_S, nmpc: bool = True, log=None):
     """Is an infeasible trajectory lost by the direction of Q's push or by its size? On the evaluation plant NGTC
@@ -600,7 +633,8 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     in its batch, ``iterations``) and, with ``nmpc``, the NMPC's label along its own flight
     (:func:`quad.distill.nmpc_labels`). For each witness w: DFBC flown with w, with Q's sizes in w's directions
     (‖a_Q‖ ŵ) and with w's sizes in Q's directions (‖w‖ â_Q), and how the two signals point
-    (:func:`direction_agreement`, over the flight and its first ``window_s`` seconds). Position RMSE [m], 10 s
+    (:func:`direction_agreement`, over the flight and its first ``window_s`` seconds; per axis of the reference's
+    frame, :func:`frame_components`: a is Q's a_Q, b the witness). Position RMSE [m], 10 s
     from hover, no cutoff. Returns ``(results, signals)``: signals {"<trajectory>/<a_q | searched | nmpc>":
     (steps, 3) float64 [m/s²]}, which the command writes beside the JSON (``signals.npz``)."""
     from .distill import _controller, fly_nmpc
@@ -620,6 +654,7 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     out, signals = {}, {}
     for i, name in enumerate(names):
         traj = TRAJECTORIES[name]
+        frame, defined = reference_frame(traj, a_q.shape[1], params.dt, params.gravity)
         scale, lr = starts[name]
         searched = optimal_feedforward([traj], [scale], iterations, lr=lr, params=params, log=log)["a"][0]
         witnesses = {"searched": searched}
@@ -639,11 +674,43 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
                 "witness_size_q_direction_rmse": fly_feedforward(traj, with_size_of(w, a_q[i]), params)["rmse"],
                 "w_mean": float(np.linalg.norm(w, axis=1).mean()),
                 "agreement": direction_agreement(a_q[i], w),
-                "agreement_window": direction_agreement(a_q[i, :window], w[:window])}
+                "agreement_window": direction_agreement(a_q[i, :window], w[:window]),
+                "frame": frame_components(a_q[i], w, frame, defined)}
         out[name] = row
     out["_settings"] = {"model": model, "starts": {n: list(v) for n, v in starts.items()}, "iterations": iterations,
                         "window_s": window_s, "witnesses": ["searched"] + (["nmpc"] if nmpc else [])}
     return out, signals
+
+
+def plot_push_direction(signals: dict, path, dt: float = 0.01, gravity: float = 9.81) -> None:
+    """``push-direction``'s figure: for each trajectory (rows) Q's a_Q and each witness in the reference's frame
+    (columns: :data:`PUSH_FRAME_AXES`) over time [m/s²]; steps where the frame is undefined are left blank."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from .trajectories import TRAJECTORIES
+    names = list(dict.fromkeys(k.split("/")[0] for k in signals))
+    labels = {"a_q": "Q's a_Q", "searched": "searched feed-forward", "nmpc": "NMPC's label"}
+    fig, axes = plt.subplots(len(names), len(PUSH_FRAME_AXES), figsize=(14, 3 * len(names)), squeeze=False, sharex=True)
+    for r, name in enumerate(names):
+        steps = signals[f"{name}/a_q"].shape[0]
+        frame, defined = reference_frame(TRAJECTORIES[name], steps, dt, gravity)
+        t = np.arange(steps) * dt
+        for key, label in labels.items():
+            if f"{name}/{key}" not in signals:
+                continue
+            comp = np.einsum("nij,nj->ni", frame, signals[f"{name}/{key}"])
+            comp[~defined] = np.nan
+            for c, axis in enumerate(PUSH_FRAME_AXES):
+                axes[r, c].plot(t, comp[:, c], lw=1.5 if key == "a_q" else 0.9, label=label)
+        for c, axis in enumerate(PUSH_FRAME_AXES):
+            axes[r, c].set(title=f"{name}: {axis.replace('_', ' ')}", ylabel="m/s²")
+    for c in range(len(PUSH_FRAME_AXES)):
+        axes[-1, c].set(xlabel="t [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _push_direction_markdown(res: dict) -> str:
@@ -666,6 +733,17 @@ def _push_direction_markdown(res: dict) -> str:
                          f"{w['q_size_witness_direction_rmse']:.2f} | {w['witness_size_q_direction_rmse']:.2f} | "
                          f"{w['agreement']['mean_cos']:+.2f} / {w['agreement_window']['mean_cos']:+.2f} | "
                          f"{v['a_q_mean']:.1f} / {w['w_mean']:.1f} |")
+    lines += ["", "In the reference's frame (along the track, along the reference thrust, lateral): the correlation of "
+              "a_Q's and w's components over the flight; their mean and RMS, a_Q / w [m/s²].", "",
+              "| trajectory | witness w | " + " | ".join(a.replace("_", " ") for a in PUSH_FRAME_AXES) + " |",
+              "|---|---|" + "---|" * len(PUSH_FRAME_AXES)]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        for label, w in v["witnesses"].items():
+            lines.append(f"| {name} | {names.get(label, label)} | " + " | ".join(
+                f"{c['correlation']:+.2f}; mean {c['a_mean']:+.2f} / {c['b_mean']:+.2f}, RMS {c['a_rms']:.2f} / "
+                f"{c['b_rms']:.2f}" for c in (w["frame"][a] for a in PUSH_FRAME_AXES)) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -1246,6 +1324,7 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         np.savez(out.parent / "signals.npz", **signals)
+        plot_push_direction(signals, out.with_suffix(".png"))
         return _write_results(out, res, _push_direction_markdown)
     if args.cmd in ("nmpc-labels", "nmpc-fit"):
         try:

@@ -907,6 +907,38 @@ def test_direction_agreement_reads_parallel_opposite_and_orthogonal_pushes():
     assert direction_agreement(a, b)["mean_cos"] == pytest.approx(1.0)
 
 
+@settings(max_examples=20, deadline=None)
+@given(st.sampled_from(sorted(TRAJECTORIES)), st.integers(0, 2 ** 31 - 1))
+def test_the_reference_frame_is_orthonormal_along_the_track_and_splits_a_push_without_loss(name, seed):
+    """Where the frame is defined its rows are orthonormal, the first along the reference velocity, the second in the
+    plane of velocity and reference thrust on the thrust's side; the three components of any push carry its whole
+    energy; a push correlates +1 with itself and −1 with its opposite on each axis it has energy on."""
+    from quad.experiments import PUSH_FRAME_AXES, frame_components, reference_frame
+    params, steps = QuadParams(), 400
+    traj = TRAJECTORIES[name]
+    frame, defined = reference_frame(traj, steps, params.dt, params.gravity)
+    s = traj.sample(np.arange(steps) * params.dt)
+    assert defined.any()
+    assert not defined[np.linalg.norm(s["v"], axis=1) < 0.1].any()
+    f = frame[defined]
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", f, f), np.broadcast_to(np.eye(3), f.shape), atol=1e-12)
+    v = s["v"][defined]
+    np.testing.assert_allclose(f[:, 0] * np.linalg.norm(v, axis=1, keepdims=True), v, atol=1e-9)
+    thrust = s["a"][defined] + np.array([0.0, 0.0, params.gravity])
+    assert np.all((f[:, 1] * thrust).sum(1) > 0) and np.allclose((f[:, 2] * thrust).sum(1), 0.0, atol=1e-9)
+    a = np.random.default_rng(seed).normal(size=(steps, 3))
+    same, opposite = frame_components(a, a, frame, defined), frame_components(a, -a, frame, defined)
+    energy = sum(same[axis]["a_rms"] ** 2 for axis in PUSH_FRAME_AXES)
+    assert energy == pytest.approx(float(np.mean(np.sum(a[defined] ** 2, axis=1))), rel=1e-12)
+    for axis in PUSH_FRAME_AXES:
+        assert same[axis]["correlation"] == pytest.approx(1.0) and opposite[axis]["correlation"] == pytest.approx(-1.0)
+        assert opposite[axis]["b_mean"] == -same[axis]["a_mean"] and opposite[axis]["b_rms"] == same[axis]["a_rms"]
+    # a constant push along the reference thrust has its whole size as that component's mean, nothing laterally
+    push = 2.5 * frame[:, 1]
+    along = frame_components(push, push, frame, defined)
+    assert along["along_thrust"]["a_mean"] == pytest.approx(2.5) and along["lateral"]["a_rms"] == pytest.approx(0, abs=1e-12)
+
+
 def test_push_direction_replays_ngtc_as_a_feedforward_and_flies_the_signals_it_stores(tmp_path, capsys):
     """``push-direction`` on the shipped Q, the lemniscate, one search iteration: Q's a_Q replayed in DFBC flies as
     NGTC did (the premise of the comparison); every RMSE in the result is the flight of the signal stored beside it
@@ -927,6 +959,11 @@ def test_push_direction_replays_ngtc_as_a_feedforward_and_flies_the_signals_it_s
         assert fly_feedforward(traj, with_size_of(a_q, w))["rmse"] == v["q_size_witness_direction_rmse"]
         assert fly_feedforward(traj, with_size_of(w, a_q))["rmse"] == v["witness_size_q_direction_rmse"]
     assert row["witnesses"]["searched"]["rmse"] <= row["dfbc_rmse"] + 1e-12
+    from quad.experiments import PUSH_FRAME_AXES, _push_direction_markdown, plot_push_direction
+    assert set(row["witnesses"]["nmpc"]["frame"]) == set(PUSH_FRAME_AXES)
+    assert _push_direction_markdown(res).count("| lemniscate_inf |") == 4   # two witnesses in each of the two tables
+    plot_push_direction(signals, tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 10_000
     committed = json.loads(Path("results/nmpc_labels/nmpc_labels.json").read_text())["lemniscate_inf"]["replay"]["1"]
     assert row["witnesses"]["nmpc"]["rmse"] == pytest.approx(committed, rel=1e-4)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
