@@ -41,7 +41,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "with_size_of", "direction_agreement", "reference_frame", "frame_components", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "with_size_of", "direction_agreement", "reference_frame", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -624,6 +624,14 @@ def frame_components(a: np.ndarray, b: np.ndarray, frame: np.ndarray, defined: n
     return out
 
 
+def axis_parts(a: np.ndarray, frame: np.ndarray, defined: np.ndarray) -> np.ndarray:
+    """``a`` (steps, 3) split along the axes of ``frame`` (:func:`reference_frame`): (3, steps, 3), part i the
+    component along axis i in world coordinates; zero where the frame is undefined (so a minus every part is a
+    there and zero elsewhere)."""
+    comp = np.einsum("nij,nj->ni", frame, a) * defined[:, None]
+    return np.stack([comp[:, i, None] * frame[:, i] for i in range(3)])
+
+
 def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int = FEEDFORWARD_ITERATIONS,
                    window_s: float = PUSH_DIRECTION_WINDOW_S, nmpc: bool = True, log=None):
     """Is an infeasible trajectory lost by the direction of Q's push or by its size? On the evaluation plant NGTC
@@ -634,7 +642,8 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     (:func:`quad.distill.nmpc_labels`). For each witness w: DFBC flown with w, with Q's sizes in w's directions
     (‖a_Q‖ ŵ) and with w's sizes in Q's directions (‖w‖ â_Q), and how the two signals point
     (:func:`direction_agreement`, over the flight and its first ``window_s`` seconds; per axis of the reference's
-    frame, :func:`frame_components`: a is Q's a_Q, b the witness). Position RMSE [m], 10 s
+    frame, :func:`frame_components`: a is Q's a_Q, b the witness), and each of the three signals flown along one axis
+    of that frame only and without it (:func:`axis_parts`; ``"axes"``). Position RMSE [m], 10 s
     from hover, no cutoff. Returns ``(results, signals)``: signals {"<trajectory>/<a_q | searched | nmpc>":
     (steps, 3) float64 [m/s²]}, which the command writes beside the JSON (``signals.npz``)."""
     from .distill import _controller, fly_nmpc
@@ -666,6 +675,12 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
                "a_q_replayed_rmse": fly_feedforward(traj, a_q[i], params)["rmse"],
                "a_q_mean": float(np.linalg.norm(a_q[i], axis=1).mean()), "witnesses": {}}
         signals[f"{name}/a_q"] = a_q[i]
+        row["axes"] = {}   # each signal along one axis only, and without that axis
+        for label, sig in {"a_q": a_q[i], **witnesses}.items():
+            parts = axis_parts(sig, frame, defined)
+            row["axes"][label] = {axis: {"only": fly_feedforward(traj, parts[j], params)["rmse"],
+                                         "without": fly_feedforward(traj, sig - parts[j], params)["rmse"]}
+                                  for j, axis in enumerate(PUSH_FRAME_AXES)}
         for label, w in witnesses.items():
             signals[f"{name}/{label}"] = w
             row["witnesses"][label] = {
@@ -715,7 +730,7 @@ def plot_push_direction(signals: dict, path, dt: float = 0.01, gravity: float = 
 
 def _push_direction_markdown(res: dict) -> str:
     s = res["_settings"]
-    names = {"searched": "searched feed-forward", "nmpc": "NMPC's label"}
+    names = {"a_q": "Q's a_Q", "searched": "searched feed-forward", "nmpc": "NMPC's label"}
     lines = [f"Is Q's push ({s['model']}) wrong in direction or in size? NGTC flies as DFBC plus its a_Q(t) replayed; "
              "each witness is a feed-forward that meets the target (searched per trajectory with hindsight, "
              f"{s['iterations']} Adam iterations; the NMPC's label along its own flight). DFBC flown with the witness, "
@@ -744,6 +759,16 @@ def _push_direction_markdown(res: dict) -> str:
             lines.append(f"| {name} | {names.get(label, label)} | " + " | ".join(
                 f"{c['correlation']:+.2f}; mean {c['a_mean']:+.2f} / {c['b_mean']:+.2f}, RMS {c['a_rms']:.2f} / "
                 f"{c['b_rms']:.2f}" for c in (w["frame"][a] for a in PUSH_FRAME_AXES)) + " |")
+    lines += ["", "Each push along one axis only / without that axis, flown by DFBC: position RMSE [m].", "",
+              "| trajectory | push | full | " + " | ".join(a.replace("_", " ") for a in PUSH_FRAME_AXES) + " |",
+              "|---|---|---|" + "---|" * len(PUSH_FRAME_AXES)]
+    for name, v in res.items():
+        if name.startswith("_"):
+            continue
+        full = {"a_q": v["a_q_replayed_rmse"], **{k: w["rmse"] for k, w in v["witnesses"].items()}}
+        for label, axes in v["axes"].items():
+            lines.append(f"| {name} | {names.get(label, label)} | {full[label]:.2f} | " + " | ".join(
+                f"{axes[a]['only']:.2f} / {axes[a]['without']:.2f}" for a in PUSH_FRAME_AXES) + " |")
     return "\n".join(lines) + "\n"
 
 

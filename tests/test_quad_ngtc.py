@@ -913,7 +913,7 @@ def test_the_reference_frame_is_orthonormal_along_the_track_and_splits_a_push_wi
     """Where the frame is defined its rows are orthonormal, the first along the reference velocity, the second in the
     plane of velocity and reference thrust on the thrust's side; the three components of any push carry its whole
     energy; a push correlates +1 with itself and −1 with its opposite on each axis it has energy on."""
-    from quad.experiments import PUSH_FRAME_AXES, frame_components, reference_frame
+    from quad.experiments import PUSH_FRAME_AXES, axis_parts, frame_components, reference_frame
     params, steps = QuadParams(), 400
     traj = TRAJECTORIES[name]
     frame, defined = reference_frame(traj, steps, params.dt, params.gravity)
@@ -933,6 +933,12 @@ def test_the_reference_frame_is_orthonormal_along_the_track_and_splits_a_push_wi
     for axis in PUSH_FRAME_AXES:
         assert same[axis]["correlation"] == pytest.approx(1.0) and opposite[axis]["correlation"] == pytest.approx(-1.0)
         assert opposite[axis]["b_mean"] == -same[axis]["a_mean"] and opposite[axis]["b_rms"] == same[axis]["a_rms"]
+    parts = axis_parts(a, frame, defined)   # the parts add up to the push where the frame is defined, else to 0
+    np.testing.assert_allclose(parts.sum(0)[defined], a[defined], atol=1e-12)
+    assert np.all(parts[:, ~defined] == 0)
+    for i in range(3):   # part i lies along axis i
+        others = [j for j in range(3) if j != i]
+        np.testing.assert_allclose(np.einsum("nj,nkj->nk", parts[i], frame[:, others]), 0.0, atol=1e-12)
     # a constant push along the reference thrust has its whole size as that component's mean, nothing laterally
     push = 2.5 * frame[:, 1]
     along = frame_components(push, push, frame, defined)
@@ -961,7 +967,12 @@ def test_push_direction_replays_ngtc_as_a_feedforward_and_flies_the_signals_it_s
     assert row["witnesses"]["searched"]["rmse"] <= row["dfbc_rmse"] + 1e-12
     from quad.experiments import PUSH_FRAME_AXES, _push_direction_markdown, plot_push_direction
     assert set(row["witnesses"]["nmpc"]["frame"]) == set(PUSH_FRAME_AXES)
-    assert _push_direction_markdown(res).count("| lemniscate_inf |") == 4   # two witnesses in each of the two tables
+    from quad.experiments import axis_parts, reference_frame
+    lateral = axis_parts(signals["lemniscate_inf/nmpc"], *reference_frame(traj, a_q.shape[0], 0.01, 9.81))[2]
+    assert fly_feedforward(traj, lateral)["rmse"] == row["axes"]["nmpc"]["lateral"]["only"]
+    assert fly_feedforward(traj, signals["lemniscate_inf/nmpc"] - lateral)["rmse"] == row["axes"]["nmpc"]["lateral"]["without"]
+    assert set(row["axes"]) == {"a_q", "searched", "nmpc"}
+    assert _push_direction_markdown(res).count("| lemniscate_inf |") == 7   # 2 witnesses × 2 tables, 3 pushes × 1
     plot_push_direction(signals, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 10_000
     committed = json.loads(Path("results/nmpc_labels/nmpc_labels.json").read_text())["lemniscate_inf"]["replay"]["1"]
