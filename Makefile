@@ -32,7 +32,7 @@ comma      := ,
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
-# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). 39–41 min on 2 cores (AMD EPYC, 2026-12-18, a clean clone); 27–30 min on 12-23's faster host, plus 6 min for push-direction (added later that day).
+# Every table and figure (DFBC and NMPC; NGTC too once models/ngtc.pt exists). 39–41 min on 2 cores (AMD EPYC, 2026-12-18, a clean clone); 27–30 min on 12-23's faster host, 38.5 with creating the environment and push-direction (6 min, added later that day).
 reproduce: $(STAMP)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m verify.certify models/ngtc.pt --json results/ngtc_certificate.json > results/ngtc_certificate.txt,)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --out results/table2/table2.json

@@ -574,8 +574,11 @@ def with_size_of(size_source: np.ndarray, direction_source: np.ndarray) -> np.nd
     """The signal with, at each step, the length of ``size_source`` and the direction of ``direction_source``
     (both (..., 3)): ‖s‖ · d / ‖d‖, and zero where d is zero (it has no direction there)."""
     size = np.linalg.norm(size_source, axis=-1, keepdims=True)
-    length = np.linalg.norm(direction_source, axis=-1, keepdims=True)
-    return np.where(length > 0, size * direction_source / np.where(length > 0, length, 1.0), 0.0)
+    # scaled by its largest component first: the norm of a tiny row squares into subnormals and loses its digits
+    peak = np.abs(direction_source).max(axis=-1, keepdims=True)
+    scaled = direction_source / np.where(peak > 0, peak, 1.0)
+    length = np.linalg.norm(scaled, axis=-1, keepdims=True)
+    return np.where(peak > 0, size * scaled / np.where(peak > 0, length, 1.0), 0.0)
 
 
 def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:

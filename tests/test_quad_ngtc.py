@@ -879,12 +879,13 @@ def test_a_signal_given_another_signals_sizes_has_those_sizes_in_its_own_directi
     from quad.experiments import with_size_of
     size = np.array(data.draw(st.lists(_SIGNAL_ROW, min_size=len(direction), max_size=len(direction))), dtype=np.float64)
     out = with_size_of(size, direction)
-    has_direction = np.linalg.norm(direction, axis=1) > 0
+    has_direction = np.abs(direction).max(1) > 0
     np.testing.assert_allclose(np.linalg.norm(out, axis=1)[has_direction], np.linalg.norm(size, axis=1)[has_direction],
                                rtol=1e-12, atol=1e-300)
     assert np.all(out[~has_direction] == 0)
     both = has_direction & (np.linalg.norm(size, axis=1) > 0)
-    cos = (out[both] * direction[both]).sum(1) / (np.linalg.norm(out[both], axis=1) * np.linalg.norm(direction[both], axis=1))
+    d = direction[both] / np.abs(direction[both]).max(1, keepdims=True)   # cos is scale-free; tiny rows stay exact
+    cos = (out[both] * d).sum(1) / (np.linalg.norm(out[both], axis=1) * np.linalg.norm(d, axis=1))
     np.testing.assert_allclose(cos, 1.0, rtol=1e-12)
     np.testing.assert_allclose(with_size_of(direction, direction), direction, rtol=1e-12, atol=1e-12)
     c = data.draw(st.floats(1e-3, 1e3))
