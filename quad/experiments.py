@@ -65,6 +65,7 @@ OUTPUT_BOUND_RADII = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0)   # m/s²: the balls 
 # feedforward-bound's best row for it (results/feedforward_bound/, 12-19), alone in its batch
 PUSH_DIRECTION_STARTS = {"hor_loop_inf": (0.85, 2e-3), "ver_loop_inf": (0.95, 2e-3), "lemniscate_inf": (1.0, 5e-4)}
 PUSH_DIRECTION_WINDOW_S = 2.0            # push-direction: the cosines also over a flight's first seconds
+PUSH_FRAME_AXES = ("along_track", "along_thrust", "lateral")   # push-direction: the reference's frame, its rows
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -573,12 +574,14 @@ def output_bound(model: str = "models/ngtc.pt", radii=OUTPUT_BOUND_RADII, trajec
 def with_size_of(size_source: np.ndarray, direction_source: np.ndarray) -> np.ndarray:
     """The signal with, at each step, the length of ``size_source`` and the direction of ``direction_source``
     (both (..., 3)): ‖s‖ · d / ‖d‖, and zero where d is zero (it has no direction there)."""
-    size = np.linalg.norm(size_source, axis=-1, keepdims=True)
-    # scaled by its largest component first: the norm of a tiny row squares into subnormals and loses its digits
-    peak = np.abs(direction_source).max(axis=-1, keepdims=True)
-    scaled = direction_source / np.where(peak > 0, peak, 1.0)
-    length = np.linalg.norm(scaled, axis=-1, keepdims=True)
-    return np.where(peak > 0, size * scaled / np.where(peak > 0, length, 1.0), 0.0)
+    # each row scaled by its largest component before a norm: a tiny row squares into subnormals and loses digits
+    def scaled(x):
+        peak = np.abs(x).max(axis=-1, keepdims=True)
+        return peak, x / np.where(peak > 0, peak, 1.0)
+    size_peak, size_unit = scaled(size_source)
+    size = size_peak * np.linalg.norm(size_unit, axis=-1, keepdims=True)
+    peak, direction = scaled(direction_source)
+    return np.where(peak > 0, size * direction / np.linalg.norm(np.where(peak > 0, direction, 1.0), axis=-1, keepdims=True), 0.0)
 
 
 def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:
@@ -592,9 +595,6 @@ def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:
     return {"mean_cos": float(cos.mean()) if both.any() else float("nan"), "whole_cos": whole,
             "size_ratio": float((na[both] / nb[both]).mean()) if both.any() else float("nan"),
             "relative_distance": float(np.linalg.norm(a - b) / np.linalg.norm(b)) if nb.any() else float("nan")}
-
-
-PUSH_FRAME_AXES = ("along_track", "along_thrust", "lateral")
 
 
 def reference_frame(traj, steps: int, dt: float, gravity: float, min_speed: float = 0.1):
@@ -656,6 +656,9 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     from .trajectories import TRAJECTORIES
     starts = dict(PUSH_DIRECTION_STARTS if starts is None else starts)
     names = list(starts)
+    unknown = [n for n in names if n not in TRAJECTORIES]
+    if unknown or not names:
+        raise ValueError(f"push_direction needs named trajectories (of {', '.join(TRAJECTORIES)}), got {names}")
     params = QuadParams()
     flown, a_q = _fly_wired_rows(model, {"NGTC": {}}, names, held_out=False)
     a_q = a_q["NGTC"].double().numpy()
@@ -700,13 +703,17 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     return out, signals
 
 
-def plot_push_direction(signals: dict, path, dt: float = 0.01, gravity: float = 9.81) -> None:
+def plot_push_direction(signals: dict, path, params=None) -> None:
     """``push-direction``'s figure: for each trajectory (rows) Q's a_Q and each witness in the reference's frame
-    (columns: :data:`PUSH_FRAME_AXES`) over time [m/s²]; steps where the frame is undefined are left blank."""
+    (columns: :data:`PUSH_FRAME_AXES`) over time [m/s²], on the control grid of ``params`` (default
+    :class:`quad.params.QuadParams`); steps where the frame is undefined are left blank."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from .params import QuadParams
     from .trajectories import TRAJECTORIES
+    params = QuadParams() if params is None else params
+    dt, gravity = params.dt, params.gravity
     names = list(dict.fromkeys(k.split("/")[0] for k in signals))
     labels = {"a_q": "Q's a_Q", "searched": "searched feed-forward", "nmpc": "NMPC's label"}
     fig, axes = plt.subplots(len(names), len(PUSH_FRAME_AXES), figsize=(14, 3 * len(names)), squeeze=False, sharex=True)

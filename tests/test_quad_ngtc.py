@@ -1,5 +1,6 @@
 """NGTC wiring, distributed training smoke test, and certification of its checkpoint."""
 import json
+import math
 import os
 import subprocess
 import sys
@@ -880,12 +881,14 @@ def test_a_signal_given_another_signals_sizes_has_those_sizes_in_its_own_directi
     size = np.array(data.draw(st.lists(_SIGNAL_ROW, min_size=len(direction), max_size=len(direction))), dtype=np.float64)
     out = with_size_of(size, direction)
     has_direction = np.abs(direction).max(1) > 0
-    np.testing.assert_allclose(np.linalg.norm(out, axis=1)[has_direction], np.linalg.norm(size, axis=1)[has_direction],
-                               rtol=1e-12, atol=1e-300)
+    # math.hypot does not square into subnormals: the reference stays exact for rows of 1e-160 (hypothesis draws them)
+    length = lambda x: np.array([math.hypot(*row) for row in x])
+    np.testing.assert_allclose(length(out)[has_direction], length(size)[has_direction], rtol=1e-12, atol=1e-300)
     assert np.all(out[~has_direction] == 0)
     both = has_direction & (np.linalg.norm(size, axis=1) > 0)
     d = direction[both] / np.abs(direction[both]).max(1, keepdims=True)   # cos is scale-free; tiny rows stay exact
-    cos = (out[both] * d).sum(1) / (np.linalg.norm(out[both], axis=1) * np.linalg.norm(d, axis=1))
+    o = out[both] / np.abs(out[both]).max(1, keepdims=True)
+    cos = (o * d).sum(1) / (np.linalg.norm(o, axis=1) * np.linalg.norm(d, axis=1))
     np.testing.assert_allclose(cos, 1.0, rtol=1e-12)
     np.testing.assert_allclose(with_size_of(direction, direction), direction, rtol=1e-12, atol=1e-12)
     c = data.draw(st.floats(1e-3, 1e3))
@@ -984,6 +987,8 @@ def test_push_direction_replays_ngtc_as_a_feedforward_and_flies_the_signals_it_s
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error:") for line in err)
     assert not (tmp_path / "p.json").exists() and not (tmp_path / "signals.npz").exists()
+    with pytest.raises(ValueError, match="named trajectories"):
+        push_direction("models/ngtc.pt", {"spiral": (1.0, 5e-4)})
 
 
 def test_every_training_style_reference_falls_in_one_of_the_three_families_the_channels_table_groups_by():
