@@ -648,7 +648,7 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     frame, :func:`frame_components`: a is Q's a_Q, b the witness), and each of the three signals flown along one axis
     of that frame only and without it (:func:`axis_parts`; ``"axes"``). Position RMSE [m], 10 s
     from hover, no cutoff. Returns ``(results, signals)``: signals {"<trajectory>/<a_q | searched | nmpc>":
-    (steps, 3) float64 [m/s²]}, which the command writes beside the JSON (``signals.npz``)."""
+    (steps, 3) float64 [m/s²]}, which the command writes beside the JSON, as ``--out`` with the suffix ``.npz``."""
     from .distill import _controller, fly_nmpc
     from .dynamics import QuadDynamics
     from .feedforward import fly_feedforward, optimal_feedforward
@@ -1358,7 +1358,7 @@ def main(argv=None) -> int:
         except (ValueError, RENError) as exc:   # unusable checkpoint
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        np.savez(out.parent / "signals.npz", **signals)
+        np.savez(out.with_suffix(".npz"), **signals)   # named after --out, as the .md and .png
         plot_push_direction(signals, out.with_suffix(".png"))
         return _write_results(out, res, _push_direction_markdown)
     if args.cmd in ("nmpc-labels", "nmpc-fit"):

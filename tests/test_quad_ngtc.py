@@ -986,7 +986,7 @@ def test_push_direction_replays_ngtc_as_a_feedforward_and_flies_the_signals_it_s
         assert experiments_main(["push-direction", *args, "--out", str(tmp_path / "p.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error:") for line in err)
-    assert not (tmp_path / "p.json").exists() and not (tmp_path / "signals.npz").exists()
+    assert not (tmp_path / "p.json").exists() and not list(tmp_path.glob("*.npz"))
     with pytest.raises(ValueError, match="named trajectories"):
         push_direction("models/ngtc.pt", {"spiral": (1.0, 5e-4)})
 
