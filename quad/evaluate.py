@@ -276,8 +276,8 @@ def _main(argv=None) -> int:
                 raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
         if args.lissajous_count < 0:
             raise ValueError(f"--lissajous-count must be ≥ 0, got {args.lissajous_count}")
-        if args.a_q_radius is not None and not (np.isfinite(args.a_q_radius) and args.a_q_radius > 0):
-            raise ValueError(f"--a-q-radius must be a finite radius > 0 m/s², got {args.a_q_radius}")
+        from .ngtc import check_a_q_radius
+        check_a_q_radius(args.a_q_radius)   # before any worker starts: one line, not a failure in each run
         if not (ctrls and trajs and mism) or args.workers < 1 or not args.crash_error > 0:
             raise ValueError("need at least one controller, trajectory and mismatch, --workers ≥ 1, --crash-error > 0")
         if args.ngtc_model:

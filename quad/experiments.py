@@ -66,6 +66,7 @@ OUTPUT_BOUND_RADII = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0)   # m/s²: the balls 
 PUSH_DIRECTION_STARTS = {"hor_loop_inf": (0.85, 2e-3), "ver_loop_inf": (0.95, 2e-3), "lemniscate_inf": (1.0, 5e-4)}
 PUSH_DIRECTION_WINDOW_S = 2.0            # push-direction: the cosines also over a flight's first seconds
 PUSH_FRAME_AXES = ("along_track", "along_thrust", "lateral")   # push-direction: the reference's frame, its rows
+PUSH_SIGNALS = {"a_q": "Q's a_Q", "searched": "searched feed-forward", "nmpc": "NMPC's label"}   # push-direction
 FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error over a flight's first seconds
 
 
@@ -663,9 +664,9 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
     flown, a_q = _fly_wired_rows(model, {"NGTC": {}}, names, held_out=False)
     a_q = a_q["NGTC"].double().numpy()
     window = int(round(window_s / params.dt))
-    plant = QuadDynamics(params, drag=True, motor_lag=True)
-    refs, x0 = _table_references(names, params)
-    wired = _controller(model, params) if nmpc else None   # the NGTC whose features the NMPC's flight records
+    if nmpc:   # the NMPC's flights: its plant, references and the NGTC whose features they record
+        plant, wired = QuadDynamics(params, drag=True, motor_lag=True), _controller(model, params)
+        refs, x0 = _table_references(names, params)
     out, signals = {}, {}
     for i, name in enumerate(names):
         traj = TRAJECTORIES[name]
@@ -715,13 +716,12 @@ def plot_push_direction(signals: dict, path, params=None) -> None:
     params = QuadParams() if params is None else params
     dt, gravity = params.dt, params.gravity
     names = list(dict.fromkeys(k.split("/")[0] for k in signals))
-    labels = {"a_q": "Q's a_Q", "searched": "searched feed-forward", "nmpc": "NMPC's label"}
     fig, axes = plt.subplots(len(names), len(PUSH_FRAME_AXES), figsize=(14, 3 * len(names)), squeeze=False, sharex=True)
     for r, name in enumerate(names):
         steps = signals[f"{name}/a_q"].shape[0]
         frame, defined = reference_frame(TRAJECTORIES[name], steps, dt, gravity)
         t = np.arange(steps) * dt
-        for key, label in labels.items():
+        for key, label in PUSH_SIGNALS.items():
             if f"{name}/{key}" not in signals:
                 continue
             comp = np.einsum("nij,nj->ni", frame, signals[f"{name}/{key}"])
@@ -740,7 +740,7 @@ def plot_push_direction(signals: dict, path, params=None) -> None:
 
 def _push_direction_markdown(res: dict) -> str:
     s = res["_settings"]
-    names = {"a_q": "Q's a_Q", "searched": "searched feed-forward", "nmpc": "NMPC's label"}
+    names = PUSH_SIGNALS
     lines = [f"Is Q's push ({s['model']}) wrong in direction or in size? NGTC flies as DFBC plus its a_Q(t) replayed; "
              "each witness is a feed-forward that meets the target (searched per trajectory with hindsight, "
              f"{s['iterations']} Adam iterations; the NMPC's label along its own flight). DFBC flown with the witness, "

@@ -52,7 +52,7 @@ from .dynamics import STATE_DIM, QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
 __all__ = ["Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT",
-           "NGTCController", "mirror_feature_matrix", "mirror_operator", "symmetrised"]
+           "NGTCController", "check_a_q_radius", "mirror_feature_matrix", "mirror_operator", "symmetrised"]
 
 WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
@@ -114,6 +114,26 @@ def symmetrised(operator):
     return youla.GroupAverageOperator(operator, [(np.eye(FEATURE_DIM), np.eye(3)), _mirror_maps()])
 
 
+def check_a_q_radius(a_q_radius):
+    """The bound on the augmentation as a float [m/s²], or None for none; ValueError (one line) unless it is a
+    finite radius > 0. Shared by :class:`NGTCController` and the commands that take it, which check before flying.
+
+    Examples
+    --------
+    >>> check_a_q_radius("5"), check_a_q_radius(None)
+    (5.0, None)
+    """
+    if a_q_radius is None:
+        return None
+    try:
+        radius = float(a_q_radius)
+    except (TypeError, ValueError):
+        radius = float("nan")
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"a_q_radius must be a finite radius > 0 m/s² (or None), got {a_q_radius!r}")
+    return radius
+
+
 class NGTCController:
     """The NGTC wiring: :class:`youla.YoulaController` with the DFBC, the nominal model and a REN.
 
@@ -129,15 +149,7 @@ class NGTCController:
                  mirror: bool = False, q_inputs: str = "all", a_q_radius: float = None):
         if q_inputs not in Q_INPUTS:
             raise ValueError(f"q_inputs must be one of {', '.join(Q_INPUTS)}, got {q_inputs!r}")
-        if a_q_radius is not None:
-            try:
-                radius = float(a_q_radius)
-            except (TypeError, ValueError):
-                radius = float("nan")
-            if not (np.isfinite(radius) and radius > 0):
-                raise ValueError(f"a_q_radius must be a finite radius > 0 m/s² (or None), got {a_q_radius!r}")
-            a_q_radius = radius
-        self.a_q_radius = a_q_radius
+        self.a_q_radius = check_a_q_radius(a_q_radius)
         self.params, self.attenuate, self.symmetric, self.q_inputs = params, attenuate, symmetric, q_inputs
         self.dfbc = DFBC(params)
         self.nominal = QuadDynamics(params, drag=False, motor_lag=True)
