@@ -41,7 +41,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "with_size_of", "direction_agreement", "reference_frame", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "with_size_of", "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -614,10 +614,15 @@ def reference_frame(traj, steps: int, dt: float, gravity: float, min_speed: floa
     return np.stack([track, thrust, np.cross(track, thrust)], 1), defined
 
 
+def frame_coordinates(a: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """``a`` (steps, 3) in the axes of ``frame`` (steps, 3, 3) (:func:`reference_frame`): (steps, 3)."""
+    return np.einsum("nij,nj->ni", frame, a)
+
+
 def frame_components(a: np.ndarray, b: np.ndarray, frame: np.ndarray, defined: np.ndarray) -> dict:
     """Per axis of ``frame`` (:func:`reference_frame`): the correlation Σ a_i b_i / √(Σ a_i² Σ b_i²) of the two
     signals' components over the steps where the frame is defined, and each signal's RMS and mean component [m/s²]."""
-    ca, cb = (np.einsum("nij,nj->ni", frame[defined], x[defined]) for x in (a, b))
+    ca, cb = (frame_coordinates(x[defined], frame[defined]) for x in (a, b))
     out = {}
     for i, axis in enumerate(PUSH_FRAME_AXES):
         x, y = ca[:, i], cb[:, i]
@@ -632,7 +637,7 @@ def axis_parts(a: np.ndarray, frame: np.ndarray, defined: np.ndarray) -> np.ndar
     """``a`` (steps, 3) split along the axes of ``frame`` (:func:`reference_frame`): (3, steps, 3), part i the
     component along axis i in world coordinates; zero where the frame is undefined (so a minus every part is a
     there and zero elsewhere)."""
-    comp = np.einsum("nij,nj->ni", frame, a) * defined[:, None]
+    comp = frame_coordinates(a, frame) * defined[:, None]
     return np.stack([comp[:, i, None] * frame[:, i] for i in range(3)])
 
 
@@ -724,7 +729,7 @@ def plot_push_direction(signals: dict, path, params=None) -> None:
         for key, label in PUSH_SIGNALS.items():
             if f"{name}/{key}" not in signals:
                 continue
-            comp = np.einsum("nij,nj->ni", frame, signals[f"{name}/{key}"])
+            comp = frame_coordinates(signals[f"{name}/{key}"], frame)
             comp[~defined] = np.nan
             for c, axis in enumerate(PUSH_FRAME_AXES):
                 axes[r, c].plot(t, comp[:, c], lw=1.5 if key == "a_q" else 0.9, label=label)
