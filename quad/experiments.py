@@ -41,7 +41,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "with_size_of", "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "row_norms", "with_size_of", "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -572,30 +572,45 @@ def output_bound(model: str = "models/ngtc.pt", radii=OUTPUT_BOUND_RADII, trajec
     return out
 
 
+def _scaled_rows(x: np.ndarray):
+    # each row scaled by its largest component before a norm: a row of 10⁻¹⁶⁰ squares into subnormals, and a plain
+    # np.linalg.norm then loses digits in both the length and the direction
+    peak = np.abs(x).max(axis=-1, keepdims=True)
+    scaled = x / np.where(peak > 0, peak, 1.0)
+    return peak, scaled, np.linalg.norm(scaled, axis=-1, keepdims=True)
+
+
+def row_norms(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's Euclidean length and unit direction, (..., 1) and (..., 3), both exact to rounding for rows of any
+    size (no squares into subnormals or overflow); the direction is zero where the row is."""
+    peak, scaled, length = _scaled_rows(x)
+    return peak * length, scaled / np.where(peak > 0, length, 1.0)
+
+
 def with_size_of(size_source: np.ndarray, direction_source: np.ndarray) -> np.ndarray:
     """The signal with, at each step, the length of ``size_source`` and the direction of ``direction_source``
     (both (..., 3)): ‖s‖ · d / ‖d‖, and zero where d is zero (it has no direction there)."""
-    # each row scaled by its largest component before a norm: a tiny row squares into subnormals and loses digits
-    def scaled(x):
-        peak = np.abs(x).max(axis=-1, keepdims=True)
-        return peak, x / np.where(peak > 0, peak, 1.0)
-    size_peak, size_unit = scaled(size_source)
-    size = size_peak * np.linalg.norm(size_unit, axis=-1, keepdims=True)
-    peak, direction = scaled(direction_source)
-    return np.where(peak > 0, size * direction / np.linalg.norm(np.where(peak > 0, direction, 1.0), axis=-1, keepdims=True), 0.0)
+    size = row_norms(size_source)[0]
+    peak, direction, length = _scaled_rows(direction_source)
+    return np.where(peak > 0, size * direction / np.where(peak > 0, length, 1.0), 0.0)
 
 
 def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:
     """How two signals (steps, 3) point: the mean over steps of cos∠(a_t, b_t) (steps where either is zero left
     out), the cosine of the whole signals as vectors (steps weighted by their size), the mean length ratio
-    ‖a_t‖ / ‖b_t‖ and the relative distance ‖a − b‖ / ‖b‖."""
-    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    ‖a_t‖ / ‖b_t‖ and the relative distance ‖a − b‖ / ‖b‖. Lengths are taken as in :func:`row_norms`, so tiny
+    signals keep their digits."""
+    (na, ua), (nb, ub) = row_norms(a), row_norms(b)
+    na, nb = na[:, 0], nb[:, 0]
     both = (na > 0) & (nb > 0)
-    cos = (a[both] * b[both]).sum(1) / (na[both] * nb[both])
-    whole = float((a * b).sum() / math.sqrt(float((a * a).sum()) * float((b * b).sum()))) if na.any() and nb.any() else float("nan")
+    cos = (ua[both] * ub[both]).sum(1)
+    # the whole signals as one vector each, and a − b, go through the same scaling, flattened to one row
+    whole = float((row_norms(a.reshape(1, -1))[1] * row_norms(b.reshape(1, -1))[1]).sum()) if na.any() and nb.any() else float("nan")
+    distance = row_norms((a - b).reshape(1, -1))[0][0, 0] / row_norms(b.reshape(1, -1))[0][0, 0] if nb.any() else float("nan")
+    with np.errstate(over="ignore"):   # a length ratio beyond 1.8e308 is inf, and that is its value
+        ratio = float((na[both] / nb[both]).mean()) if both.any() else float("nan")
     return {"mean_cos": float(cos.mean()) if both.any() else float("nan"), "whole_cos": whole,
-            "size_ratio": float((na[both] / nb[both]).mean()) if both.any() else float("nan"),
-            "relative_distance": float(np.linalg.norm(a - b) / np.linalg.norm(b)) if nb.any() else float("nan")}
+            "size_ratio": ratio, "relative_distance": float(distance)}
 
 
 def reference_frame(traj, steps: int, dt: float, gravity: float, min_speed: float = 0.1):

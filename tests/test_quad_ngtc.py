@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from quad import DFBC, TRAJECTORIES, QuadDynamics, QuadParams
@@ -909,6 +909,33 @@ def test_direction_agreement_reads_parallel_opposite_and_orthogonal_pushes():
     b = 3 * a
     b[:100] = 0.0
     assert direction_agreement(a, b)["mean_cos"] == pytest.approx(1.0)
+
+
+@settings(max_examples=80, deadline=None)
+@given(_SIGNALS, st.data())
+def test_direction_agreement_does_not_depend_on_the_signals_scale_down_to_subnormal_squares(a, data):
+    """Cosines are scale-free and the size ratio scales with the signal: scaling ``a`` by c from 10⁻¹⁸⁰ to 10¹⁸⁰
+    (where a plain norm's squares become subnormal or overflow) moves the cosines by rounding only and the size
+    ratio by exactly c, up to rounding; every cosine lies in [−1, 1]."""
+    from quad.experiments import direction_agreement
+    b = np.array(data.draw(st.lists(_SIGNAL_ROW, min_size=len(a), max_size=len(a))), dtype=np.float64)
+    c = 10.0 ** data.draw(st.sampled_from([-180, -160, -100, 0, 100, 160, 180]))
+    # c·a itself must be a normal float: a product that is subnormal (or 0) has lost digits before the function runs
+    nonzero = np.abs(c * a[a != 0])
+    assume(np.all(nonzero >= np.finfo(float).tiny) and np.all(np.isfinite(nonzero)))
+    base, scaled = direction_agreement(a, b), direction_agreement(c * a, b)
+    for key in ("mean_cos", "whole_cos"):
+        if np.isnan(base[key]):
+            assert np.isnan(scaled[key])
+            continue
+        assert -1 - 1e-12 <= base[key] <= 1 + 1e-12
+        assert scaled[key] == pytest.approx(base[key], rel=1e-12, abs=1e-12)
+    if np.isfinite(base["size_ratio"]) and np.isfinite(c * base["size_ratio"]):   # a ratio to a 1e-308 row overflows
+        assert scaled["size_ratio"] == pytest.approx(c * base["size_ratio"], rel=1e-12)
+    swapped = direction_agreement(b, c * a)
+    assert np.isnan(swapped["mean_cos"]) == np.isnan(scaled["mean_cos"])
+    if not np.isnan(swapped["mean_cos"]):
+        assert swapped["mean_cos"] == pytest.approx(scaled["mean_cos"], rel=1e-12, abs=1e-12)
 
 
 @settings(max_examples=20, deadline=None)
