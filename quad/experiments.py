@@ -581,8 +581,15 @@ def _scaled_rows(x: np.ndarray):
 
 
 def row_norms(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each row's Euclidean length and unit direction, (..., 1) and (..., 3), both exact to rounding for rows of any
-    size (no squares into subnormals or overflow); the direction is zero where the row is."""
+    """Each row's Euclidean length (..., 1) and unit direction (the shape of ``x``, (..., k)), exact to rounding for
+    rows of any size (no squares into subnormals, no overflow); the direction is zero where the row is.
+
+    Examples
+    --------
+    >>> length, unit = row_norms(np.array([[3e-170, 4e-170, 0.0], [0.0, 0.0, 0.0]]))
+    >>> length[:, 0].tolist(), unit[0].tolist(), unit[1].tolist()
+    ([5e-170, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 0.0])
+    """
     peak, scaled, length = _scaled_rows(x)
     return peak * length, scaled / np.where(peak > 0, length, 1.0)
 
