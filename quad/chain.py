@@ -5,7 +5,7 @@
 ``models/ngtc.pt`` is the last of fifteen ``python -m quad.train`` runs (:data:`STEPS`): the paper's two APG
 stages, two specialists trained from the APG model, and eleven distillations whose teachers and starting points
 are earlier products. Each step's config is the shipped one in ``configs/`` with every ``models/NAME`` it reads
-(``init_from``, ``teachers``, ``infeasible_teacher``, ``mirror:`` teachers included) rewritten to the chain's own
+(``init_from``, ``teachers`` and the entries naming one of them, ``mirror:`` teachers included) rewritten to the chain's own
 product ``OUT/models/NAME`` — so the chain never reads a shipped checkpoint, and a config that names a file no
 earlier step makes is refused before anything runs. The order comes from those reads: a step starts when the
 files it reads exist, up to ``--workers`` steps at a time (the two specialists and the distillations F and H are
@@ -96,7 +96,9 @@ STEPS: Sequence[Step] = (
     Step("split_OV18", "configs/ngtc_distill_split_OV18.json", "ngtc.pt"),
 )
 
-_PATH_KEYS = ("init_from", "teachers", "infeasible_teacher")
+# every config entry that may name a checkpoint; the teacher-valued ones must be rewritten as ``teachers`` is, or a
+# config naming one of them would no longer find it among its teachers
+_PATH_KEYS = ("init_from", "teachers", "infeasible_teacher", "infeasible_fallback", "eight_teacher")
 _REPOSITORY = Path(__file__).resolve().parent.parent
 _MODELS = "models/"
 
@@ -121,7 +123,7 @@ def _entries(raw: dict, key: str) -> list:
 
 
 def _reads(raw: dict) -> List[str]:
-    """The checkpoint files a config reads (``init_from``, ``teachers``, ``infeasible_teacher``)."""
+    """The checkpoint files a config reads (the entries of :data:`_PATH_KEYS`)."""
     return [split[1] for key in _PATH_KEYS for entry in _entries(raw, key) if (split := _split(entry))]
 
 

@@ -102,7 +102,7 @@ from .dynamics import QuadDynamics
 from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
 from .params import QuadParams
 from .train import DrawTooSmall
-from .trajectories import mirrored
+from .trajectories import is_figure_eight, mirrored
 
 __all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "fly_feedforward", "copy_feedforward",
            "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main"]
@@ -167,6 +167,10 @@ class DistillConfig:
     infeasible_fallback: str = ""  # one of ``teachers`` (e.g. "zero": DFBC alone) that labels a reference beyond the
     #                                rotor limit instead of ``infeasible_teacher`` where its clean RMSE is below
     #                                margin × that teacher's; it labels no other reference ("": none)
+    eight_teacher: str = ""        # one of ``teachers`` that labels the figure-eights beyond the rotor limit instead of
+    #                                ``infeasible_teacher`` (clean flights; a Q teacher the disturbed ones too), so the
+    #                                circles and the eights beyond the limit may each keep the teacher that flies them
+    #                                ("": none)
     nmpc_dagger: bool = True       # false: the NMPC does not relabel the student's clean flights (those rows carry no
     #                                label); its labels depend on the state, Q sees only features (module docstring)
     validate_every: int = 100
@@ -266,6 +270,9 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
                                     or cfg.infeasible_fallback in (cfg.infeasible_teacher, NMPC_TEACHER, COPY_TEACHER)):
         bad.append("infeasible_fallback (a Q teacher or 'zero' among the teachers, other than infeasible_teacher, "
                    "which it needs)")
+    if cfg.eight_teacher and (cfg.eight_teacher not in cfg.teachers or cfg.eight_teacher == COPY_TEACHER
+                              or cfg.infeasible_fallback):
+        bad.append("eight_teacher (one of the teachers other than 'copy'; not with infeasible_fallback)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if (not isinstance(cfg.copy_scales, list) or not cfg.copy_scales
@@ -509,7 +516,7 @@ def copy_teacher(trajs, refs: torch.Tensor, x0: torch.Tensor, plant: QuadDynamic
 # DistillConfig fields the teachers' flights depend on (with the draw's NGTCTrainConfig, the teachers' files,
 # the vehicle parameters and the code); the student's fields (lr, weighting, iterations, ...) are not among them
 _FLIGHT_FIELDS = ("teachers", "references", "mirror", "margin", "nmpc_rows", "infeasible_teacher",
-                  "infeasible_fallback", "copy_scales", "copy_refine", "copy_refine_knot_dt")
+                  "infeasible_fallback", "eight_teacher", "copy_scales", "copy_refine", "copy_refine_knot_dt")
 _CODE_DIRS = ("quad", "youla", "ren")
 
 
@@ -748,6 +755,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
         return plant, f[mine], tau[mine]
 
     hard = hard_all[mine]
+    eight = torch.tensor([is_figure_eight(t) for t in train_trajs], dtype=torch.bool)
     operators = [None if c is None else c.operator for c in teachers]
 
     def fly_teachers():   # the teachers' clean and disturbed flights, the choice, the labels of both
@@ -780,6 +788,11 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
             torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, choosable), cfg.margin)
         if forced and forced_index != nmpc_index:   # a Q teacher forced there labels the disturbed flights too
             choice_disturbed = torch.where(hard, forced_index, choice_disturbed)
+        if cfg.eight_teacher:   # the eights beyond the limit: their own teacher (on the NMPC's, clean flights only)
+            eight_index = cfg.teachers.index(cfg.eight_teacher)
+            choice = torch.where(hard & eight, eight_index, choice)
+            if eight_index != nmpc_index:
+                choice_disturbed = torch.where(hard & eight, eight_index, choice_disturbed)
         if fallback_index is not None:   # beyond the limit, where the fallback beats the forced teacher by the margin
             fallback = hard & (rmse[fallback_index] < cfg.margin * rmse[forced_index])
             choice = torch.where(fallback, fallback_index, choice)

@@ -1173,8 +1173,9 @@ def loop_group(traj) -> str:
     (Table II's Gerono lemniscates lie in the horizontal plane: horizontal eights); ``"other"`` for anything else
     (a Lissajous curve, the figure circles)."""
     import re
+    from .trajectories import is_figure_eight
     d = traj.description
-    kind = "eight" if ("figure-eight" in d or "lemniscate" in d) else "circle" if "circle" in d else None
+    kind = "eight" if is_figure_eight(traj) else "circle" if "circle" in d else None
     tilt = re.search(r"plane tilt (\d+)°", d)
     if tilt:
         plane = {0: "horizontal", 90: "vertical"}.get(int(tilt.group(1)), "tilted")

@@ -19,7 +19,7 @@ from scipy.special import erf as _erf
 from .params import QuadParams
 
 __all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "random_loop", "feasibility_ratio",
-           "scaled_copy", "neighbour", "feasible_copy", "mirrored",
+           "scaled_copy", "neighbour", "feasible_copy", "mirrored", "is_figure_eight",
            "required_thrusts", "GridReference"]
 
 
@@ -383,6 +383,18 @@ def neighbour(traj: Trajectory, radius_scale: float, speed_scale: float) -> Traj
     (its phase rate × speed / radius), named after both."""
     return replace(scaled_copy(traj, radius_scale), omega=traj.omega * speed_scale / radius_scale,
                    name=f"{traj.name}_r{radius_scale:g}_v{speed_scale:g}")
+
+
+def is_figure_eight(traj: Trajectory) -> bool:
+    """Whether ``traj`` is a figure-eight: a :func:`random_loop` drawn as one, or a Gerono lemniscate (Table II's),
+    read from its description (a mirror image keeps it).
+
+    Examples
+    --------
+    >>> is_figure_eight(TRAJECTORIES["lemniscate_inf"]), is_figure_eight(TRAJECTORIES["hor_loop_inf"])
+    (True, False)
+    """
+    return "figure-eight" in traj.description or "lemniscate" in traj.description
 
 
 def mirrored(traj: Trajectory) -> Trajectory:

@@ -33,6 +33,25 @@ def test_the_chain_reads_no_shipped_checkpoint_only_earlier_products(tmp_path):
     assert shipped == json.loads((REPO / STEPS[-1].config).read_text())
 
 
+@pytest.mark.parametrize("key", ["infeasible_fallback", "eight_teacher"])
+def test_a_teacher_named_again_by_another_entry_is_rewritten_with_the_teachers_so_it_stays_among_them(tmp_path, key):
+    from quad.distill import load_distill_config
+    root = tmp_path / "repo"
+    (root / "configs").mkdir(parents=True)
+    for step in STEPS:
+        (root / step.config).write_text((REPO / step.config).read_text())
+    step = STEPS[-1]
+    raw = json.loads((root / step.config).read_text())
+    raw[key] = raw["teachers"][0]    # an earlier product, named by the teachers and by this entry
+    if key == "infeasible_fallback":
+        assert raw[key] != raw["infeasible_teacher"]
+    (root / step.config).write_text(json.dumps(raw))
+    rewritten = chain_configs(tmp_path / "c", root=root)[step.name]
+    assert rewritten[key] == str(tmp_path / "c" / "models" / Path(raw[key]).name) and rewritten[key] in rewritten["teachers"]
+    # and the shipped files themselves (the chain's products are not made here) make the same config valid
+    assert getattr(load_distill_config(raw), key) == raw[key]
+
+
 def test_a_config_that_reads_a_file_outside_the_chain_is_refused(tmp_path):
     root = tmp_path / "repo"
     (root / "configs").mkdir(parents=True)

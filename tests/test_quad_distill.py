@@ -864,6 +864,46 @@ def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_cle
         assert torch.all(per_row[hard] == 0) and torch.all(per_row[~hard] > 0), per_row
 
 
+@pytest.mark.parametrize("eight_teacher", ["models/ngtc_apg.pt", "nmpc"])
+def test_an_eight_teacher_labels_exactly_the_figure_eights_beyond_the_limit_and_the_nmpc_their_clean_flights_only(
+        tmp_path, monkeypatch, eight_teacher):
+    """``eight_teacher`` beside a forced ``infeasible_teacher`` (DFBC alone, "zero": its labels are exactly 0): beyond
+    the rotor limit the eights get the eight teacher's labels and the circles zero; within the limit (a feasible
+    eight among them) the choice keeps the APG Q. A Q teacher labels the eights' disturbed flights too; the NMPC,
+    which has no disturbance estimate, only their clean ones (the disturbed stay with the forced teacher)."""
+    from quad.distill import DistillConfig, distill
+    from quad.train import _draw_references, beyond_rotor_limit
+    from quad.trajectories import is_figure_eight
+    added = _spy_on_labels(monkeypatch)
+    teachers = ["models/ngtc_apg.pt", "zero"] + (["nmpc"] if eight_teacher == "nmpc" else [])
+    cfg = DistillConfig(duration=SHORT_S, teachers=teachers, init_from="models/ngtc_apg.pt", references=8,
+                        validation=1, infeasible_fraction=0.5, margin=0.01, iterations=1, batch=2, dagger_every=0,
+                        validate_every=1, checkpoint_every=1, log_every=1, gamma=1.0, infeasible_teacher="zero",
+                        eight_teacher=eight_teacher, checkpoint_dir=str(tmp_path / "run"))
+    trajs = _draw_references(cfg.train_config(), P, 8, offset=0)
+    hard = torch.tensor(beyond_rotor_limit(trajs, P))
+    eight = torch.tensor([is_figure_eight(t) for t in trajs])
+    assert int((hard & eight).sum()) >= 1 and int((hard & ~eight).sum()) >= 1 and int((~hard & eight).sum()) >= 1
+    distill(cfg, P, progress=False, say=lambda s: None)
+    (clean, c), (disturbed, d) = added
+    assert (c, d) == (False, True)
+    for a, eights_labelled in ((clean, True), (disturbed, eight_teacher != "nmpc")):
+        per_row = a.abs().amax(dim=(1, 2))
+        assert torch.all(per_row[hard & ~eight] == 0) and torch.all(per_row[~hard] > 0), per_row
+        assert torch.all((per_row[hard & eight] > 0) == eights_labelled), per_row
+
+
+def test_an_eight_teacher_outside_the_teachers_or_beside_a_fallback_is_refused():
+    from quad.distill import load_distill_config
+    base = dict(teachers=["models/ngtc_apg.pt", "zero", "copy"], init_from="models/ngtc_apg.pt",
+                infeasible_teacher="zero")
+    assert load_distill_config({**base, "eight_teacher": "models/ngtc_apg.pt"}).eight_teacher == "models/ngtc_apg.pt"
+    for bad in (dict(eight_teacher="nmpc"), dict(eight_teacher="models/ngtc.pt"), dict(eight_teacher="copy"),
+                dict(eight_teacher="models/ngtc_apg.pt", infeasible_fallback="models/ngtc_apg.pt")):
+        with pytest.raises(ValueError, match="eight_teacher"):
+            load_distill_config({**base, **bad})
+
+
 @pytest.mark.parametrize("margin", [0.3, 0.01])
 def test_an_infeasible_fallback_labels_exactly_the_references_beyond_the_limit_where_it_beats_the_forced_teacher(
         tmp_path, monkeypatch, margin):
