@@ -109,9 +109,10 @@ class ChainError(ValueError):
 
 def _split(entry: str):
     """(prefix, file) of a config entry that names a checkpoint, by quad.distill's teacher grammar, else None:
-    ``"mirror:PATH"`` → ("mirror:", PATH); the named teachers (``zero``, ``nmpc``, ``copy``) and "" are no files."""
-    from .distill import COPY_TEACHER, MIRROR_PREFIX, NMPC_TEACHER, ZERO_TEACHER
-    if not isinstance(entry, str) or entry in ("", ZERO_TEACHER, NMPC_TEACHER, COPY_TEACHER):
+    ``"mirror:PATH"`` → ("mirror:", PATH); the named teachers (``zero``, ``nmpc``, ``copy``), ``eight_teacher``'s
+    ``choice`` and "" are no files."""
+    from .distill import COPY_TEACHER, EIGHT_CHOICE, MIRROR_PREFIX, NMPC_TEACHER, ZERO_TEACHER
+    if not isinstance(entry, str) or entry in ("", ZERO_TEACHER, NMPC_TEACHER, COPY_TEACHER, EIGHT_CHOICE):
         return None
     prefix = MIRROR_PREFIX if entry.startswith(MIRROR_PREFIX) else ""
     return prefix, entry[len(prefix):]

@@ -114,6 +114,7 @@ ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC
 MIRROR_PREFIX = "mirror:"         # "mirror:PATH": the mirror image of PATH's Q (quad.ngtc.mirror_operator)
 NMPC_TEACHER = "nmpc"             # the NMPC baseline as a teacher of clean flights (labels from its thrust)
 COPY_TEACHER = "copy"             # DFBC tracking the best shrunk copy of each reference, + teacher 0's surprise response
+EIGHT_CHOICE = "choice"           # eight_teacher: the eights beyond the limit keep the per-reference choice
 # quad.train.NGTCTrainConfig fields the APG term may set; the draw, bound, scale, seed and dtype are the student's
 APG_KEYS = ("batch", "horizon", "loss_scale", "infeasible_loss_scale", "lost_rule", "lost_error",
             "feasible_target_ratio", "on_policy_fraction", "on_policy_refresh", "on_policy_pool",
@@ -169,8 +170,8 @@ class DistillConfig:
     #                                margin × that teacher's; it labels no other reference ("": none)
     eight_teacher: str = ""        # one of ``teachers`` that labels the figure-eights beyond the rotor limit instead of
     #                                ``infeasible_teacher`` (clean flights; a Q teacher the disturbed ones too), so the
-    #                                circles and the eights beyond the limit may each keep the teacher that flies them
-    #                                ("": none)
+    #                                circles and the eights beyond the limit may each keep the teacher that flies them;
+    #                                "choice": those eights keep the per-reference choice (``margin``) instead ("": none)
     nmpc_dagger: bool = True       # false: the NMPC does not relabel the student's clean flights (those rows carry no
     #                                label); its labels depend on the state, Q sees only features (module docstring)
     validate_every: int = 100
@@ -270,9 +271,11 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
                                     or cfg.infeasible_fallback in (cfg.infeasible_teacher, NMPC_TEACHER, COPY_TEACHER)):
         bad.append("infeasible_fallback (a Q teacher or 'zero' among the teachers, other than infeasible_teacher, "
                    "which it needs)")
-    if cfg.eight_teacher and (cfg.eight_teacher not in cfg.teachers or cfg.eight_teacher == COPY_TEACHER
-                              or cfg.infeasible_fallback):
-        bad.append("eight_teacher (one of the teachers other than 'copy'; not with infeasible_fallback)")
+    if cfg.eight_teacher and (cfg.eight_teacher not in cfg.teachers + [EIGHT_CHOICE] or cfg.eight_teacher == COPY_TEACHER
+                              or cfg.infeasible_fallback or (cfg.eight_teacher == EIGHT_CHOICE
+                                                             and not (cfg.infeasible_teacher or cfg.nmpc_rows != "best"))):
+        bad.append(f"eight_teacher (one of the teachers other than 'copy', or {EIGHT_CHOICE!r} beside a forced teacher "
+                   "beyond the limit; not with infeasible_fallback)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
         bad.append(f"row_weighting (one of {', '.join(ROW_WEIGHTINGS)})")
     if (not isinstance(cfg.copy_scales, list) or not cfg.copy_scales
@@ -781,14 +784,16 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
                 copy_base = operators[0].rollout(flights[copy_index][0].double()).float()
         forced = cfg.infeasible_teacher or (NMPC_TEACHER if cfg.nmpc_rows == "infeasible" else "")
         forced_index = cfg.teachers.index(forced) if forced else None
+        forced_rows = hard & ~eight if cfg.eight_teacher == EIGHT_CHOICE else hard
         if forced:   # one consistent teacher beyond the rotor limit, instead of the per-reference choice
-            choice = torch.where(hard, forced_index, choice)
+            choice = torch.where(forced_rows, forced_index, choice)
         # the disturbed flights' labels: the same choice among the Q teachers (the NMPC labels clean flights only)
         choice_disturbed = choice if nmpc_index is None else choose_teachers(
             torch.where(torch.arange(len(teachers))[:, None] == nmpc_index, math.inf, choosable), cfg.margin)
         if forced and forced_index != nmpc_index:   # a Q teacher forced there labels the disturbed flights too
-            choice_disturbed = torch.where(hard, forced_index, choice_disturbed)
-        if cfg.eight_teacher:   # the eights beyond the limit: their own teacher (on the NMPC's, clean flights only)
+            choice_disturbed = torch.where(forced_rows, forced_index, choice_disturbed)
+        if cfg.eight_teacher not in ("", EIGHT_CHOICE):   # the eights beyond the limit: their own teacher (the NMPC:
+            #                                               on clean flights only)
             eight_index = cfg.teachers.index(cfg.eight_teacher)
             choice = torch.where(hard & eight, eight_index, choice)
             if eight_index != nmpc_index:

@@ -864,13 +864,14 @@ def test_an_infeasible_teacher_labels_every_reference_beyond_the_rotor_limit_cle
         assert torch.all(per_row[hard] == 0) and torch.all(per_row[~hard] > 0), per_row
 
 
-@pytest.mark.parametrize("eight_teacher", ["models/ngtc_apg.pt", "nmpc"])
+@pytest.mark.parametrize("eight_teacher", ["models/ngtc_apg.pt", "nmpc", "choice"])
 def test_an_eight_teacher_labels_exactly_the_figure_eights_beyond_the_limit_and_the_nmpc_their_clean_flights_only(
         tmp_path, monkeypatch, eight_teacher):
     """``eight_teacher`` beside a forced ``infeasible_teacher`` (DFBC alone, "zero": its labels are exactly 0): beyond
     the rotor limit the eights get the eight teacher's labels and the circles zero; within the limit (a feasible
     eight among them) the choice keeps the APG Q. A Q teacher labels the eights' disturbed flights too; the NMPC,
-    which has no disturbance estimate, only their clean ones (the disturbed stay with the forced teacher)."""
+    which has no disturbance estimate, only their clean ones (the disturbed stay with the forced teacher). With
+    "choice" the eights keep the per-reference choice, here the APG Q (margin 0.01), on both flights."""
     from quad.distill import DistillConfig, distill
     from quad.train import _draw_references, beyond_rotor_limit
     from quad.trajectories import is_figure_eight
@@ -898,7 +899,9 @@ def test_an_eight_teacher_outside_the_teachers_or_beside_a_fallback_is_refused()
     base = dict(teachers=["models/ngtc_apg.pt", "zero", "copy"], init_from="models/ngtc_apg.pt",
                 infeasible_teacher="zero")
     assert load_distill_config({**base, "eight_teacher": "models/ngtc_apg.pt"}).eight_teacher == "models/ngtc_apg.pt"
+    assert load_distill_config({**base, "eight_teacher": "choice"}).eight_teacher == "choice"
     for bad in (dict(eight_teacher="nmpc"), dict(eight_teacher="models/ngtc.pt"), dict(eight_teacher="copy"),
+                dict(eight_teacher="choice", infeasible_teacher=""),   # nothing forced: the choice is everywhere
                 dict(eight_teacher="models/ngtc_apg.pt", infeasible_fallback="models/ngtc_apg.pt")):
         with pytest.raises(ValueError, match="eight_teacher"):
             load_distill_config({**base, **bad})
