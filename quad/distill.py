@@ -200,6 +200,12 @@ class DistillConfig:
     #                                they depend on, and a later run with the same key reads them ("": fly every time)
 
     @property
+    def forced_teacher(self) -> str:
+        """The one teacher of every reference beyond the rotor limit, instead of the per-reference choice ("": none):
+        ``infeasible_teacher``, or the NMPC under ``nmpc_rows: "infeasible"``."""
+        return self.infeasible_teacher or (NMPC_TEACHER if self.nmpc_rows == "infeasible" else "")
+
+    @property
     def start(self) -> str:
         """The checkpoint the student starts from: ``init_from``, else teachers[1] (teachers[0] when alone)."""
         return self.init_from or self.teachers[min(1, len(self.teachers) - 1)]
@@ -272,8 +278,7 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
         bad.append("infeasible_fallback (a Q teacher or 'zero' among the teachers, other than infeasible_teacher, "
                    "which it needs)")
     if cfg.eight_teacher and (cfg.eight_teacher not in cfg.teachers + [EIGHT_CHOICE] or cfg.eight_teacher == COPY_TEACHER
-                              or cfg.infeasible_fallback or (cfg.eight_teacher == EIGHT_CHOICE
-                                                             and not (cfg.infeasible_teacher or cfg.nmpc_rows != "best"))):
+                              or cfg.infeasible_fallback or (cfg.eight_teacher == EIGHT_CHOICE and not cfg.forced_teacher)):
         bad.append(f"eight_teacher (one of the teachers other than 'copy', or {EIGHT_CHOICE!r} beside a forced teacher "
                    "beyond the limit; not with infeasible_fallback)")
     if cfg.row_weighting not in ROW_WEIGHTINGS:
@@ -782,7 +787,7 @@ def distill(cfg: DistillConfig, params: QuadParams = QuadParams(), progress: boo
             copy_ff = flights[copy_index][1]
             with torch.no_grad():
                 copy_base = operators[0].rollout(flights[copy_index][0].double()).float()
-        forced = cfg.infeasible_teacher or (NMPC_TEACHER if cfg.nmpc_rows == "infeasible" else "")
+        forced = cfg.forced_teacher
         forced_index = cfg.teachers.index(forced) if forced else None
         forced_rows = hard & ~eight if cfg.eight_teacher == EIGHT_CHOICE else hard
         if forced:   # one consistent teacher beyond the rotor limit, instead of the per-reference choice

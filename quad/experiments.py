@@ -598,8 +598,8 @@ def with_size_of(size_source: np.ndarray, direction_source: np.ndarray) -> np.nd
     """The signal with, at each step, the length of ``size_source`` and the direction of ``direction_source``
     (both (..., 3)): ‖s‖ · d / ‖d‖, and zero where d is zero (it has no direction there)."""
     size = row_norms(size_source)[0]
-    peak, direction, length = _scaled_rows(direction_source)
-    return np.where(peak > 0, size * direction / np.where(peak > 0, length, 1.0), 0.0)
+    peak, direction, length = _scaled_rows(direction_source)   # a zero row's direction is zero: so is the result
+    return size * direction / np.where(peak > 0, length, 1.0)
 
 
 def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:
@@ -611,9 +611,9 @@ def direction_agreement(a: np.ndarray, b: np.ndarray) -> dict:
     na, nb = na[:, 0], nb[:, 0]
     both = (na > 0) & (nb > 0)
     cos = (ua[both] * ub[both]).sum(1)
-    # the whole signals as one vector each, and a − b, go through the same scaling, flattened to one row
-    whole = float((row_norms(a.reshape(1, -1))[1] * row_norms(b.reshape(1, -1))[1]).sum()) if na.any() and nb.any() else float("nan")
-    distance = row_norms((a - b).reshape(1, -1))[0][0, 0] / row_norms(b.reshape(1, -1))[0][0, 0] if nb.any() else float("nan")
+    whole_signal = lambda x: row_norms(x.reshape(1, -1))   # a signal as one vector: its length and direction
+    whole = float((whole_signal(a)[1] * whole_signal(b)[1]).sum()) if na.any() and nb.any() else float("nan")
+    distance = whole_signal(a - b)[0].item() / whole_signal(b)[0].item() if nb.any() else float("nan")
     with np.errstate(over="ignore"):   # a length ratio beyond 1.8e308 is inf, and that is its value
         ratio = float((na[both] / nb[both]).mean()) if both.any() else float("nan")
     return {"mean_cos": float(cos.mean()) if both.any() else float("nan"), "whole_cos": whole,
