@@ -15,6 +15,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments push-direction --out results/push_direction/push_direction.json
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
     python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
+    python -m quad.experiments specialist-pair --candidates zero,A.pt,B.pt --out results/specialist_pair/specialist_pair.json
     python -m quad.experiments training-fit --config C --teacher T --models A,B --out results/training_fit/training_fit.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
@@ -41,7 +42,7 @@ from .evaluate import fly
 
 __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
            "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "row_norms", "with_size_of", "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "training_fit", "loop_group", "main"]
+           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "row_norms", "with_size_of", "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "specialist_pair", "training_fit", "loop_group", "main"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -1259,6 +1260,102 @@ def _training_fit_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+PAIR_CHOICE_DRAW = (256, 90_000)   # (references, seed offset) Q_B is chosen on: no run and not the rule sees them
+PAIR_TABLE2 = ("hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
+
+
+def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_draw=PAIR_CHOICE_DRAW,
+                    margin: float = 0.01, z: float = 2.0, log=None) -> dict:
+    """Two certified Qs chosen by the reference: Q_A (``q_a``) flies every reference within the rotor limit, Q_B every
+    reference beyond it, as :func:`quad.train.beyond_rotor_limit` splits them (the thrust ratio of the whole
+    reference ≥ 1.1, the split the training data uses). Each flight is DFBC with one certified Q, so the guarantee is
+    that Q's. Why: every student trained on both kinds at once lost an infeasible loop or feasible precision, while a Q
+    fitted to the NMPC's labels beyond the limit alone (:func:`nmpc_fit`) flew all three infeasible loops of Table II
+    better than DFBC.
+
+    Q_B is the candidate with the lowest geometric-mean RMSE on the references beyond the limit of ``choice_draw``
+    ((count, seed offset), drawn as the selection draws are, seen by no run and not by the rule). The pair is then
+    judged by the rule's held-out step against Q_A alone (:func:`quad.selection.rule_verdict` on the selection draws;
+    the pair's RMSE is Q_A's within the limit and Q_B's beyond it), and Q_B and Q_A fly Table II's infeasible loops
+    (10 s from hover, each step's error capped at 30 m, Table II without the cutoff) as a diagnostic. Flights in the
+    evaluation plant. Returns the choice scores, the rule's numbers and the flights; RMSEs in m."""
+    import time
+    import torch
+    from .distill import _controller, fly as fly_batch
+    from .dynamics import QuadDynamics
+    from .params import QuadParams
+    from .selection import SELECTION_DRAW, held_out, paired_gain, rule_verdict, selection_draws
+    from .train import NGTCTrainConfig, _draw_references, _reference_tensor, beyond_rotor_limit
+    from .trajectories import TRAJECTORIES
+    candidates = list(dict.fromkeys(candidates))
+    if not candidates:
+        raise ValueError("specialist_pair needs at least one candidate for Q_B")
+    t0 = time.perf_counter()
+    say = log or (lambda m: None)
+    params = QuadParams()
+    plant = QuadDynamics(params, drag=True, motor_lag=True)
+    geo = lambda r: float(torch.exp(torch.log(r.clamp(min=1e-6)).mean()))
+    controllers = {path: _controller(path, params) for path in dict.fromkeys([q_a, *candidates])}  # all checked first
+
+    def batch(trajs):
+        return (_reference_tensor(trajs, params).to(torch.float64),
+                torch.as_tensor(np.stack([t.initial_state(params) for t in trajs])))
+
+    count, offset = choice_draw
+    drawn = _draw_references(NGTCTrainConfig(**SELECTION_DRAW), params, count, offset=offset)
+    beyond = [t for t, h in zip(drawn, beyond_rotor_limit(drawn, params)) if h]
+    refs, x0 = batch(beyond)
+    choice = {}
+    for path in candidates:
+        r = fly_batch(controllers[path], refs, x0, plant)[2]
+        choice[path] = {"geo": geo(r), "rmse": r.tolist()}
+        say(f"choice draw, {len(beyond)} references beyond the limit: {path} {choice[path]['geo']:.4f} m")
+    q_b = min(candidates, key=lambda path: choice[path]["geo"])
+    draws = selection_draws(params)
+    hard = torch.cat([d[3] for d in draws])
+    rmse = {}
+    for path in dict.fromkeys([q_a, q_b]):
+        rmse[path] = torch.cat([torch.tensor(d["rmse"]) for d in held_out(path, draws, params)["draws"].values()])
+    pair = torch.where(hard, rmse[q_b], rmse[q_a])
+    gain = paired_gain(pair, rmse[q_a])
+    rule = {"score_q_a": geo(rmse[q_a]), "score_pair": geo(pair), **gain, "margin": margin, "z": z,
+            "why_not": rule_verdict(gain, margin, z), "beyond_the_limit": int(hard.sum()),
+            "beyond_q_a": geo(rmse[q_a][hard]), "beyond_q_b": geo(rmse[q_b][hard]),
+            "rmse_pair": pair.tolist(), "beyond_rotor_limit": hard.tolist()}
+    rule["qualifies"] = rule["why_not"] is None
+    say(f"rule: pair {rule['score_pair']:.4f} against {rule['score_q_a']:.4f} m, ratio {gain['ratio']:.3f} "
+        f"± {gain['standard_error']:.3f}: {'qualifies' if rule['qualifies'] else rule['why_not']}")
+    refs, x0 = batch([TRAJECTORIES[name] for name in PAIR_TABLE2])
+    controllers.setdefault("zero", _controller("zero", params))   # DFBC alone, for scale
+    flights = {path: dict(zip(PAIR_TABLE2, fly_batch(controllers[path], refs, x0, plant)[2].tolist()))
+               for path in dict.fromkeys(["zero", q_a, q_b])}
+    return {"_settings": {"q_a": q_a, "candidates": candidates, "choice_draw": {"references": count, "seed_offset": offset,
+                                                                                  "beyond_the_limit": len(beyond)},
+                          "wall_s": time.perf_counter() - t0},
+            "choice": choice, "q_b": q_b, "rule": rule, "table2_infeasible": flights}
+
+
+def _specialist_pair_markdown(res: dict) -> str:
+    s, rule = res["_settings"], res["rule"]
+    lines = [f"Q_A `{s['q_a']}` within the rotor limit, Q_B beyond it (`quad.train.beyond_rotor_limit`). Q_B chosen on "
+             f"the {s['choice_draw']['beyond_the_limit']} references beyond the limit among {s['choice_draw']['references']} "
+             f"drawn from seed offset {s['choice_draw']['seed_offset']} (geometric-mean RMSE [m], evaluation plant, 10 s "
+             "from hover):", "", "| candidate for Q_B | choice draw |", "|---|---|"]
+    for path, c in sorted(res["choice"].items(), key=lambda kv: kv[1]["geo"]):
+        lines.append(f"| `{path}`{' (chosen)' if path == res['q_b'] else ''} | {c['geo']:.4f} |")
+    lines += ["", f"The rule's held-out step on the selection draws ({rule['references']} references, "
+              f"{rule['beyond_the_limit']} beyond the limit): the pair {rule['score_pair']:.4f} against Q_A alone "
+              f"{rule['score_q_a']:.4f} m (beyond the limit {rule['beyond_q_b']:.4f} against {rule['beyond_q_a']:.4f}), "
+              f"ratio {rule['ratio']:.3f} ± {rule['standard_error']:.3f}, lower on {rule['better_on']}: "
+              + ("**qualifies**" if rule["qualifies"] else f"does not qualify ({rule['why_not']})") + ".", "",
+              "Table II's infeasible loops, RMSE [m], 10 s from hover, each step's error capped at 30 m (a diagnostic):",
+              "", "| controller | " + " | ".join(PAIR_TABLE2) + " |", "|---|" + "---|" * len(PAIR_TABLE2)]
+    for path, row in res["table2_infeasible"].items():
+        role = "DFBC" if path == "zero" else ("Q_B" if path == res["q_b"] else "Q_A")
+        lines.append(f"| {role}: `{path}` | " + " | ".join(f"{row[n]:.2f}" for n in PAIR_TABLE2) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _write_results(out: Path, res: dict, markdown) -> int:
     """Write ``res`` as JSON to ``out`` and ``markdown(res)`` beside it (.md), print the markdown; exit code 0."""
     out.write_text(json.dumps(res, indent=2))
@@ -1319,6 +1416,11 @@ def main(argv=None) -> int:
     nf.add_argument("--iterations", type=int, default=400)
     nf.add_argument("--out", required=True)
     nf.add_argument("--save-dir", default=None, help="write the Q of every flown checkpoint here as it<N>.pt")
+    sp = sub.add_parser("specialist-pair", help="Q_A within the rotor limit, Q_B beyond it, Q_B chosen on a third draw")
+    sp.add_argument("--q-a", default="models/ngtc.pt", help="the Q within the rotor limit (default models/ngtc.pt)")
+    sp.add_argument("--candidates", required=True, help="candidates for Q_B: Q checkpoints (or zero, mirror:PATH), "
+                                                        "comma-separated")
+    sp.add_argument("--out", required=True)
     tf = sub.add_parser("training-fit", help="does a student carry its teacher's infeasible training loops (fit) "
                                              "and Table II's (generalisation)?")
     tf.add_argument("--config", default="models/ngtc_config.json", help="the distillation config whose draw to use")
@@ -1398,6 +1500,14 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, (_nmpc_labels_markdown if args.cmd == "nmpc-labels" else _nmpc_fit_markdown))
+    if args.cmd == "specialist-pair":
+        try:
+            res = specialist_pair(args.q_a, [c for c in args.candidates.split(",") if c],
+                                  log=lambda m: print(m, file=sys.stderr, flush=True))
+        except (ValueError, RENError, OSError) as exc:   # unusable checkpoint, no candidate
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return _write_results(out, res, _specialist_pair_markdown)
     if args.cmd == "training-fit":
         try:
             res = training_fit(args.config, args.teacher, [m for m in args.models.split(",") if m])

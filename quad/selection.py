@@ -47,7 +47,7 @@ import torch
 from ._paths import check_writable
 
 __all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "selection_trajectories",
-           "selection_draws", "held_out", "paired_gain", "select", "main"]
+           "selection_draws", "held_out", "paired_gain", "rule_verdict", "select", "main"]
 
 # The reference distribution of the selection draws: the distillation recipe's (configs/ngtc_distill_V.json), i.e.
 # quad.train.NGTCTrainConfig fields. A test checks that the config still says so.
@@ -112,6 +112,24 @@ def paired_gain(candidate: torch.Tensor, incumbent: torch.Tensor) -> dict:
             "references": n, "better_on": int((d < 0).sum())}
 
 
+def rule_verdict(gain: dict, margin: float, z: float):
+    """None where a :func:`paired_gain` passes the rule's held-out step (lower by more than ``margin``, resolved
+    at ``z`` standard errors), else why not (one phrase).
+
+    Examples
+    --------
+    >>> rule_verdict({"ratio": 0.97, "mean_log_ratio": math.log(0.97), "standard_error": 0.005}, 0.01, 2.0) is None
+    True
+    >>> rule_verdict({"ratio": 0.995, "mean_log_ratio": math.log(0.995), "standard_error": 0.001}, 0.01, 2.0)
+    'not lower by the margin'
+    """
+    if gain["ratio"] >= 1 - margin:
+        return "not lower by the margin"
+    if gain["mean_log_ratio"] + z * gain["standard_error"] >= 0:
+        return f"gain within {z:g} standard errors"
+    return None
+
+
 def _certified(path: str) -> dict:
     from verify.certify import certify
     rep = certify(path)
@@ -161,12 +179,9 @@ def _select(candidates, incumbent, margin, z, workers, checks, progress, say) ->
             continue
         r = torch.cat([torch.tensor(d["rmse"]) for d in models[path]["draws"].values()])
         gain = paired_gain(r, inc_r)
-        resolved = gain["mean_log_ratio"] + z * gain["standard_error"] < 0
-        rows.append({"model": path, "score": models[path]["score"], **gain,
-                     "qualifies": gain["ratio"] < 1 - margin and resolved,
-                     "why_not": None if gain["ratio"] < 1 - margin and resolved else
-                     ("not lower by the margin" if gain["ratio"] >= 1 - margin else
-                      f"gain within {z:g} standard errors")})
+        why_not = rule_verdict(gain, margin, z)
+        rows.append({"model": path, "score": models[path]["score"], **gain, "qualifies": why_not is None,
+                     "why_not": why_not})
     rows.sort(key=lambda row: row["score"])
     choice, reason = incumbent, "no candidate qualifies on the held-out draws"
     for row in rows:

@@ -1027,3 +1027,41 @@ def test_every_training_style_reference_falls_in_one_of_the_three_families_the_c
     assert set(kinds[3:]) == {"circle", "figure-eight"}      # both kinds are drawn in 12 loops
     assert [_reference_kind(TRAJECTORIES[n]) for n in ("hor_loop", "ver_loop_inf", "lemniscate_inf")] == \
         ["circle", "circle", "figure-eight"]
+
+
+def test_the_specialist_pair_flies_q_a_within_the_rotor_limit_q_b_beyond_it_and_judges_it_by_the_rule(
+        monkeypatch, tmp_path, capsys):
+    """``specialist-pair`` on small draws: Q_B is the candidate with the lowest score on the choice draw; the pair's
+    RMSE on each selection reference is Q_A's own held-out flight within the rotor limit and Q_B's beyond it (the
+    split recomputed here from the thrust ratio); Q_A as its own Q_B changes nothing and does not qualify; DFBC
+    flies Table II's infeasible loops as Table II says. Bad input is one line, exit 2."""
+    import quad.selection as sel
+    from quad.experiments import main as experiments_main, specialist_pair
+    from quad.train import INFEASIBLE_RATIO
+    from quad.trajectories import feasibility_ratio
+    monkeypatch.setattr(sel, "SELECTION_DRAWS", (("validation", 8, 50_000), ("second", 8, 70_000)))
+    copy_o = "models/ngtc_distill_copy_O_it100.pt"
+    res = specialist_pair("models/ngtc.pt", ["zero", copy_o], choice_draw=(8, 90_000))
+    q_b = res["q_b"]
+    assert q_b == min(res["choice"], key=lambda p: res["choice"][p]["geo"]) and set(res["choice"]) == {"zero", copy_o}
+    trajs = [t for _, ts in sel.selection_trajectories(P) for t in ts]
+    beyond = [feasibility_ratio(t, P) >= INFEASIBLE_RATIO - 1e-9 for t in trajs]
+    rule = res["rule"]
+    assert rule["beyond_rotor_limit"] == beyond and 0 < sum(beyond) < len(beyond)
+    draws = sel.selection_draws(P)
+    own = {p: [r for d in sel.held_out(p, draws, P)["draws"].values() for r in d["rmse"]] for p in ("models/ngtc.pt", q_b)}
+    # a second flight of the same batch agrees to ~1e-8, not bit for bit (torch's kernels)
+    assert rule["rmse_pair"] == pytest.approx([own[q_b if b else "models/ngtc.pt"][i] for i, b in enumerate(beyond)],
+                                              rel=1e-6)
+    differ = [abs(a - b) > 1e-3 * b for a, b in zip(own[q_b], own["models/ngtc.pt"])]
+    # the two fly some references on each side of the split differently: a swapped assignment could not pass
+    assert any(d and b for d, b in zip(differ, beyond)) and any(d and not b for d, b in zip(differ, beyond))
+    alone = specialist_pair("models/ngtc.pt", ["models/ngtc.pt"], choice_draw=(8, 90_000))["rule"]
+    assert alone["ratio"] == 1.0 and not alone["qualifies"] and alone["why_not"] == "not lower by the margin"
+    dfbc = res["table2_infeasible"]["zero"]
+    assert [round(dfbc[n], 2) for n in ("hor_loop_inf", "ver_loop_inf", "lemniscate_inf")] == [5.96, 2.82, 0.71]
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    for candidates in (str(tmp_path / "junk.pt"), ","):
+        assert experiments_main(["specialist-pair", "--candidates", candidates, "--out", str(tmp_path / "s.json")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "s.json").exists()
