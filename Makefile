@@ -29,6 +29,14 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_draws.py
 
 comma      := ,
+empty      :=
+space      := $(empty) $(empty)
+# every Q kept in models/ but the shipped one, and DFBC alone: the candidates for the Q beyond the rotor limit
+PAIR_CANDIDATES := zero,$(subst $(space),$(comma),$(addprefix models/,ngtc_apg.pt ngtc_distill_F_it1800.pt \
+	ngtc_distill_H_it1500.pt ngtc_distill_J_it1400.pt ngtc_distill_R_it500.pt ngtc_distill_V_it200.pt \
+	ngtc_distill_copy_A_it200.pt ngtc_distill_copy_F_it300.pt ngtc_distill_copy_O_it100.pt \
+	ngtc_distill_split_OV10_it100.pt ngtc_distill_split_OV18_it200.pt ngtc_distill_split_OV2_it200.pt \
+	ngtc_distill_split_OV7_it100.pt ngtc_gamma_W2_it150.pt ngtc_long_L1_it80.pt ngtc_stage1.pt))
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
@@ -59,6 +67,8 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments nmpc-labels --model models/ngtc_distill_V_it200.pt --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments nmpc-fit --model models/ngtc_distill_V_it200.pt --config configs/ngtc_distill_V.json \
 		--out results/nmpc_fit/nmpc_fit.json
+	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments specialist-pair --out results/specialist_pair/specialist_pair.json \
+		--candidates $(PAIR_CANDIDATES),)
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \
