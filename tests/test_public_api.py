@@ -49,3 +49,14 @@ def test_every_package_exports_its_names_in_a_fresh_interpreter():
         assert done.returncode == 0, f"{package}: {done.stderr.strip().splitlines()[-1:]}"
     for package in PACKAGES:
         _assert_exports(importlib.import_module(package))
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_every_public_name_a_package_imports_from_itself_is_in_its_all(package):
+    # A name a package's __init__ imports from its own modules is promised to users; one left out of __all__
+    # (youla.LowPassInputOperator was) is missing from `from youla import *` and from the documented API.
+    module = importlib.import_module(package)
+    own = [n for n, v in vars(module).items() if not n.startswith("_") and callable(v)
+           and getattr(v, "__module__", "").startswith(f"{package}.")]
+    unlisted = sorted(set(own) - set(module.__all__))
+    assert not unlisted, f"{package} imports but does not export: {unlisted}"

@@ -14,7 +14,7 @@ from .train import (RUN_CONTROL_FIELDS, CheckpointError, ResumeMismatch, TrainCo
                     batch_share, check_resume, config_changes, process_rank_world, sum_over_processes)
 
 __all__ = ["YoulaController", "DeployedController", "StagedDeployedController", "ControllerState", "Plant", "BaseController", "Operator",
-           "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "closed_loop_rollout", "Rollout",
+           "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "LowPassInputOperator", "closed_loop_rollout", "Rollout",
            "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch",
            "UnreadableCheckpoint", "RUN_CONTROL_FIELDS", "config_changes", "check_resume", "process_rank_world",
            "sum_over_processes", "batch_share", "small_gain_check",
