@@ -1262,10 +1262,11 @@ def _training_fit_markdown(res: dict) -> str:
 
 PAIR_CHOICE_DRAW = (256, 90_000)   # (references, seed offset) Q_B is chosen on: no run and not the rule sees them
 PAIR_TABLE2 = ("hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
+PAIR_FRESH_DRAW = (192, 110_000)   # (references, seed offset) a judgement draw nothing had flown (2026-12-24 03:55)
 
 
 def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_draw=PAIR_CHOICE_DRAW,
-                    margin: float = 0.01, z: float = 2.0, log=None) -> dict:
+                    margin: float = 0.01, z: float = 2.0, fresh_draw=None, log=None) -> dict:
     """Two certified Qs chosen by the reference: Q_A (``q_a``) flies every reference within the rotor limit, Q_B every
     reference beyond it, as :func:`quad.train.beyond_rotor_limit` splits them (the thrust ratio of the whole
     reference ≥ 1.1, the split the training data uses). Each flight is DFBC with one certified Q, so the guarantee is
@@ -1278,7 +1279,11 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
     judged by the rule's held-out step against Q_A alone (:func:`quad.selection.rule_verdict` on the selection draws;
     the pair's RMSE is Q_A's within the limit and Q_B's beyond it), and Q_B and Q_A fly Table II's infeasible loops
     (10 s from hover, each step's error capped at 30 m, Table II without the cutoff) as a diagnostic. Flights in the
-    evaluation plant. Returns the choice scores, the rule's numbers and the flights; RMSEs in m."""
+    evaluation plant. ``fresh_draw`` ((count, seed offset), or None): the rule's step also on references drawn
+    there, for a candidate whose numbers on the selection draws were seen before it was named; the pair then
+    qualifies only on both (``"fresh_rule"``, ``"qualifies"``). Candidates may be ``PATH@surprise_tau=T``
+    (:func:`quad.distill.split_low_pass`). Returns the choice scores, the rule's numbers and the flights; RMSEs in
+    m."""
     import time
     import torch
     from .distill import _controller, fly as fly_batch
@@ -1311,20 +1316,31 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
         choice[path] = {"geo": geo(r), "rmse": r.tolist()}
         say(f"choice draw, {len(beyond)} references beyond the limit: {path} {choice[path]['geo']:.4f} m")
     q_b = min(candidates, key=lambda path: choice[path]["geo"])
-    draws = selection_draws(params)
-    hard = torch.cat([d[3] for d in draws])
-    rmse = {}
-    for path in dict.fromkeys([q_a, q_b]):
-        rmse[path] = torch.cat([torch.tensor(d["rmse"]) for d in held_out(path, draws, params)["draws"].values()])
-    pair = torch.where(hard, rmse[q_b], rmse[q_a])
-    gain = paired_gain(pair, rmse[q_a])
-    rule = {"score_q_a": geo(rmse[q_a]), "score_pair": geo(pair), **gain, "margin": margin, "z": z,
-            "why_not": rule_verdict(gain, margin, z), "beyond_the_limit": int(hard.sum()),
-            "beyond_q_a": geo(rmse[q_a][hard]), "beyond_q_b": geo(rmse[q_b][hard]),
-            "rmse_pair": pair.tolist(), "beyond_rotor_limit": hard.tolist()}
-    rule["qualifies"] = rule["why_not"] is None
-    say(f"rule: pair {rule['score_pair']:.4f} against {rule['score_q_a']:.4f} m, ratio {gain['ratio']:.3f} "
-        f"± {gain['standard_error']:.3f}: {'qualifies' if rule['qualifies'] else rule['why_not']}")
+
+    def judge(draws, label):
+        hard = torch.cat([d[3] for d in draws])
+        rmse = {}
+        for path in dict.fromkeys([q_a, q_b]):
+            rmse[path] = torch.cat([torch.tensor(d["rmse"]) for d in held_out(path, draws, params)["draws"].values()])
+        pair = torch.where(hard, rmse[q_b], rmse[q_a])
+        gain = paired_gain(pair, rmse[q_a])
+        rule = {"score_q_a": geo(rmse[q_a]), "score_pair": geo(pair), **gain, "margin": margin, "z": z,
+                "why_not": rule_verdict(gain, margin, z), "beyond_the_limit": int(hard.sum()),
+                "beyond_q_a": geo(rmse[q_a][hard]), "beyond_q_b": geo(rmse[q_b][hard]),
+                "rmse_pair": pair.tolist(), "beyond_rotor_limit": hard.tolist()}
+        rule["qualifies"] = rule["why_not"] is None
+        say(f"rule on {label}: pair {rule['score_pair']:.4f} against {rule['score_q_a']:.4f} m, ratio "
+            f"{gain['ratio']:.3f} ± {gain['standard_error']:.3f}: {'qualifies' if rule['qualifies'] else rule['why_not']}")
+        return rule
+
+    rule = judge(selection_draws(params), "the selection draws")
+    result = {"rule": rule}
+    if fresh_draw is not None:
+        fresh = _draw_references(NGTCTrainConfig(**SELECTION_DRAW), params, fresh_draw[0], offset=fresh_draw[1])
+        hard = torch.tensor(beyond_rotor_limit(fresh, params), dtype=torch.bool)
+        result["fresh_rule"] = judge([("fresh", *batch(fresh), hard)], "the fresh draw")
+        result["fresh_rule"].update({"references_drawn": fresh_draw[0], "seed_offset": fresh_draw[1]})
+    result["qualifies"] = all(r["qualifies"] for k, r in result.items() if k.endswith("rule"))
     refs, x0 = batch([TRAJECTORIES[name] for name in PAIR_TABLE2])
     controllers.setdefault("zero", _controller("zero", params))   # DFBC alone, for scale
     flights = {path: dict(zip(PAIR_TABLE2, fly_batch(controllers[path], refs, x0, plant)[2].tolist()))
@@ -1332,22 +1348,30 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
     return {"_settings": {"q_a": q_a, "candidates": candidates, "choice_draw": {"references": count, "seed_offset": offset,
                                                                                   "beyond_the_limit": len(beyond)},
                           "wall_s": time.perf_counter() - t0},
-            "choice": choice, "q_b": q_b, "rule": rule, "table2_infeasible": flights}
+            "choice": choice, "q_b": q_b, **result, "table2_infeasible": flights}
 
 
 def _specialist_pair_markdown(res: dict) -> str:
-    s, rule = res["_settings"], res["rule"]
+    s = res["_settings"]
     lines = [f"Q_A `{s['q_a']}` within the rotor limit, Q_B beyond it (`quad.train.beyond_rotor_limit`). Q_B chosen on "
              f"the {s['choice_draw']['beyond_the_limit']} references beyond the limit among {s['choice_draw']['references']} "
              f"drawn from seed offset {s['choice_draw']['seed_offset']} (geometric-mean RMSE [m], evaluation plant, 10 s "
              "from hover):", "", "| candidate for Q_B | choice draw |", "|---|---|"]
     for path, c in sorted(res["choice"].items(), key=lambda kv: kv[1]["geo"]):
         lines.append(f"| `{path}`{' (chosen)' if path == res['q_b'] else ''} | {c['geo']:.4f} |")
-    lines += ["", f"The rule's held-out step on the selection draws ({rule['references']} references, "
-              f"{rule['beyond_the_limit']} beyond the limit): the pair {rule['score_pair']:.4f} against Q_A alone "
-              f"{rule['score_q_a']:.4f} m (beyond the limit {rule['beyond_q_b']:.4f} against {rule['beyond_q_a']:.4f}), "
-              f"ratio {rule['ratio']:.3f} ± {rule['standard_error']:.3f}, lower on {rule['better_on']}: "
-              + ("**qualifies**" if rule["qualifies"] else f"does not qualify ({rule['why_not']})") + ".", "",
+    for key, where in (("rule", "the selection draws"), ("fresh_rule", "a fresh draw")):
+        if key not in res:
+            continue
+        rule = res[key]
+        drawn = (f", drawn {rule['references_drawn']} from seed offset {rule['seed_offset']}"
+                 if key == "fresh_rule" else "")
+        lines += ["", f"The rule's held-out step on {where} ({rule['references']} references{drawn}, "
+                  f"{rule['beyond_the_limit']} beyond the limit): the pair {rule['score_pair']:.4f} against Q_A alone "
+                  f"{rule['score_q_a']:.4f} m (beyond the limit {rule['beyond_q_b']:.4f} against "
+                  f"{rule['beyond_q_a']:.4f}), ratio {rule['ratio']:.3f} ± {rule['standard_error']:.3f}, lower on "
+                  f"{rule['better_on']}: " + ("passes" if rule["qualifies"] else f"fails ({rule['why_not']})") + "."]
+    lines += ["", "The pair " + ("**qualifies**." if res.get("qualifies", res["rule"]["qualifies"])
+                                 else "does not qualify."), "",
               "Table II's infeasible loops, RMSE [m], 10 s from hover, each step's error capped at 30 m (a diagnostic):",
               "", "| controller | " + " | ".join(PAIR_TABLE2) + " |", "|---|" + "---|" * len(PAIR_TABLE2)]
     for path, row in res["table2_infeasible"].items():
@@ -1420,6 +1444,8 @@ def main(argv=None) -> int:
     sp.add_argument("--q-a", default="models/ngtc.pt", help="the Q within the rotor limit (default models/ngtc.pt)")
     sp.add_argument("--candidates", required=True, help="candidates for Q_B: Q checkpoints (or zero, mirror:PATH), "
                                                         "comma-separated")
+    sp.add_argument("--fresh-draw", default=None, metavar="COUNT,OFFSET",
+                    help="judge also on COUNT references drawn from seed OFFSET (e.g. 192,110000); both must pass")
     sp.add_argument("--out", required=True)
     tf = sub.add_parser("training-fit", help="does a student carry its teacher's infeasible training loops (fit) "
                                              "and Table II's (generalisation)?")
@@ -1502,7 +1528,14 @@ def main(argv=None) -> int:
         return _write_results(out, res, (_nmpc_labels_markdown if args.cmd == "nmpc-labels" else _nmpc_fit_markdown))
     if args.cmd == "specialist-pair":
         try:
-            res = specialist_pair(args.q_a, [c for c in args.candidates.split(",") if c],
+            fresh = None
+            if args.fresh_draw is not None:
+                fields = args.fresh_draw.split(",")
+                if len(fields) != 2 or not all(f.strip().isdigit() for f in fields) or int(fields[0]) < 2:
+                    raise ValueError(f"--fresh-draw {args.fresh_draw!r}: give COUNT,OFFSET, two whole numbers, "
+                                     "COUNT ≥ 2")
+                fresh = (int(fields[0]), int(fields[1]))
+            res = specialist_pair(args.q_a, [c for c in args.candidates.split(",") if c], fresh_draw=fresh,
                                   log=lambda m: print(m, file=sys.stderr, flush=True))
         except (ValueError, RENError, OSError) as exc:   # unusable checkpoint, no candidate
             print(f"error: {exc}", file=sys.stderr)

@@ -291,6 +291,31 @@ def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
     assert abs(float(rmse[0]) - (sq / 300) ** 0.5) < 1e-9 and float(rmse[0]) > 0.01
 
 
+def test_a_low_pass_suffix_flies_the_checkpoints_q_behind_that_filter_and_a_bad_one_is_refused():
+    """``PATH@surprise_tau=T`` is PATH's Q, wired as its checkpoint says, with the surprise low-passed at T: its
+    flight is that of an NGTCController built so by hand, and not the unfiltered one."""
+    from quad.distill import _controller, split_low_pass
+    from quad.ngtc import checkpoint_wiring
+    traj = TRAJECTORIES["lemniscate_inf"]
+    refs = _reference_tensor([traj], P)[:, :101].to(torch.float64)
+    x0 = torch.as_tensor(traj.initial_state(P))[None]
+    plant = QuadDynamics(P, drag=True, motor_lag=True)
+    q, meta = load_q("models/ngtc.pt")
+    scale, attenuate, symmetric, recorded = checkpoint_wiring(meta)
+    assert recorded == 0.0
+    by_hand = NGTCController(q.to(torch.float64), P, scale, attenuate, symmetric, 0.05)
+    named = _controller("models/ngtc.pt@surprise_tau=0.05", P)
+    assert named.surprise_time_constant == 0.05 and named.symmetric == symmetric
+    a_named, a_hand = fly(named, refs, x0, plant)[1], fly(by_hand, refs, x0, plant)[1]
+    a_plain = fly(_controller("models/ngtc.pt", P), refs, x0, plant)[1]
+    assert torch.equal(a_named, a_hand) and (a_named - a_plain).abs().max() > 1e-3
+    assert split_low_pass("mirror:a.pt@surprise_tau=0") == ("mirror:a.pt", 0.0)
+    for bad in ("a.pt@surprise_tau=", "a.pt@surprise_tau=fast", "a.pt@surprise_tau=-1", "a.pt@surprise_tau=nan",
+                "a.pt@surprise_tau=11"):
+        with pytest.raises(ValueError, match="surprise time constant"):
+            split_low_pass(bad)
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.sampled_from(["hor_loop_inf", "ver_loop_inf", "lemniscate_inf", "hor_loop"]), st.floats(0.0, 9.9),
        st.floats(0.3, 1.0), st.integers(0, 10_000))
