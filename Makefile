@@ -31,12 +31,15 @@ bench: $(STAMP)
 comma      := ,
 empty      :=
 space      := $(empty) $(empty)
-# every Q kept in models/ but the shipped one, and DFBC alone: the candidates for the Q beyond the rotor limit
+# every Q kept in models/ but the shipped one, DFBC alone and the shipped Q behind a low-pass on its surprise:
+# the candidates for the Q beyond the rotor limit (docs/ngtc_experiments.md, *Two specialists* and after)
 PAIR_CANDIDATES := zero,$(subst $(space),$(comma),$(addprefix models/,ngtc_apg.pt ngtc_distill_F_it1800.pt \
 	ngtc_distill_H_it1500.pt ngtc_distill_J_it1400.pt ngtc_distill_R_it500.pt ngtc_distill_V_it200.pt \
 	ngtc_distill_copy_A_it200.pt ngtc_distill_copy_F_it300.pt ngtc_distill_copy_O_it100.pt \
 	ngtc_distill_split_OV10_it100.pt ngtc_distill_split_OV18_it200.pt ngtc_distill_split_OV2_it200.pt \
-	ngtc_distill_split_OV7_it100.pt ngtc_gamma_W2_it150.pt ngtc_long_L1_it80.pt ngtc_stage1.pt))
+	ngtc_distill_split_OV7_it100.pt ngtc_gamma_W2_it150.pt ngtc_long_L1_it80.pt ngtc_stage1.pt \
+	ngtc.pt@surprise_tau=0.01 ngtc.pt@surprise_tau=0.02 ngtc.pt@surprise_tau=0.05 ngtc.pt@surprise_tau=0.1))
+PAIR_FRESH := --fresh-draw 192,110000
 MISMATCHES := none,drag_x1.5,tau_x1.3,mass_x0.7,mass_x1.3,force_10N,force_15N
 CTRLS      := dfbc,nmpc$(if $(wildcard models/ngtc.pt),$(comma)ngtc,)
 
@@ -68,7 +71,9 @@ reproduce: $(STAMP)
 	$(PY) -m quad.experiments nmpc-fit --model models/ngtc_distill_V_it200.pt --config configs/ngtc_distill_V.json \
 		--out results/nmpc_fit/nmpc_fit.json
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments specialist-pair --out results/specialist_pair/specialist_pair.json \
-		--candidates $(PAIR_CANDIDATES),)
+		--candidates $(PAIR_CANDIDATES) $(PAIR_FRESH),)
+	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments specialist-pair $(PAIR_FRESH) \
+		--out results/specialist_pair/specialist_pair_tau005.json --candidates models/ngtc.pt@surprise_tau=0.05,)
 	$(PY) -m quad.experiments eights --out results/eights/eights.json \
 		--controllers dfbc,ngtc,ngtc:models/ngtc_distill_V_it200.pt,ngtc:models/ngtc_distill_R_it500.pt,ngtc:models/ngtc_distill_J_it1400.pt,ngtc:models/ngtc_apg.pt,ngtc:models/ngtc_long_L1_it80.pt,ngtc:models/ngtc_gamma_W2_it150.pt
 	$(PY) -m quad.experiments mirror --out results/mirror/mirror.json \

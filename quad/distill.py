@@ -99,21 +99,19 @@ import torch
 import youla
 
 from .dynamics import QuadDynamics
-from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q
+from .ngtc import NGTCController, checkpoint_wiring, load_q, make_q, split_low_pass
 from .params import QuadParams
 from .train import DrawTooSmall
 from .trajectories import is_figure_eight, mirrored
 
 __all__ = ["DistillConfig", "load_distill_config", "fly", "fly_nmpc", "fly_feedforward", "copy_feedforward",
-           "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "split_low_pass",
-           "main"]
+           "copy_teacher", "copy_labels", "nmpc_labels", "choose_teachers", "sequence_loss", "distill", "main"]
 
 VALIDATION_SEED_OFFSET = 50_000   # the trainer's validation seeds: never the training references'
 NMPC_ROWS = ("best", "infeasible")
 ROW_WEIGHTINGS = ("none", "label_scale", "label_scale_clean", "label_scale_reference")
 ZERO_TEACHER = "zero"             # a teacher entry meaning a_Q ≡ 0, i.e. DFBC alone
 MIRROR_PREFIX = "mirror:"         # "mirror:PATH": the mirror image of PATH's Q (quad.ngtc.mirror_operator)
-LOW_PASS_SUFFIX = "@surprise_tau="  # "PATH@surprise_tau=T": PATH's Q with its surprise low-passed at T s (not as trained)
 NMPC_TEACHER = "nmpc"             # the NMPC baseline as a teacher of clean flights (labels from its thrust)
 COPY_TEACHER = "copy"             # DFBC tracking the best shrunk copy of each reference, + teacher 0's surprise response
 EIGHT_CHOICE = "choice"           # eight_teacher: the eights beyond the limit keep the per-reference choice
@@ -323,28 +321,6 @@ def load_distill_config(raw: dict, source: str = "config") -> DistillConfig:
     except (RENFileError, ValueError) as exc:
         raise ValueError(f"{source}: unusable init_from: {exc}") from None
     return cfg
-
-
-def split_low_pass(name: str) -> tuple[str, float | None]:
-    """``"PATH@surprise_tau=T"`` → (PATH, T [s]); any other name → (name, None). The suffix flies PATH's Q with its
-    surprise input low-passed at T instead of the time constant its checkpoint records (the cascade keeps Q's
-    certificate and bound: :class:`youla.LowPassInputOperator`). ValueError for a T that is not a number in 0–10 s.
-
-    Examples
-    --------
-    >>> split_low_pass("models/ngtc.pt@surprise_tau=0.05"), split_low_pass("models/ngtc.pt")
-    (('models/ngtc.pt', 0.05), ('models/ngtc.pt', None))
-    """
-    path, sep, tau = name.partition(LOW_PASS_SUFFIX)
-    if not sep:
-        return name, None
-    try:
-        value = float(tau)
-    except ValueError:
-        value = math.nan
-    if not 0 <= value <= 10.0:   # also refuses nan
-        raise ValueError(f"{name}: the surprise time constant after {LOW_PASS_SUFFIX!r} must be a number in 0–10 s")
-    return path, value
 
 
 def _controller(path: str, params: QuadParams) -> NGTCController:

@@ -289,11 +289,12 @@ def _main(argv=None) -> int:
             if not Path(model).is_file():
                 raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
             models.append(model)
-        from .ngtc import load_q
+        from .ngtc import load_q, split_low_pass
         for model in filter(None, models):
-            if not Path(model).is_file():
-                raise ValueError(f"{model}: no such NGTC checkpoint")
-            load_q(model)  # an unusable or wrong-size file fails here, in one line, not inside a worker
+            path = split_low_pass(model)[0]   # PATH@surprise_tau=T: a bad T fails here too
+            if not Path(path).is_file():
+                raise ValueError(f"{path}: no such NGTC checkpoint")
+            load_q(path)  # an unusable or wrong-size file fails here, in one line, not inside a worker
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1363,13 +1363,12 @@ def _specialist_pair_markdown(res: dict) -> str:
         if key not in res:
             continue
         rule = res[key]
-        drawn = (f", drawn {rule['references_drawn']} from seed offset {rule['seed_offset']}"
-                 if key == "fresh_rule" else "")
+        drawn = f" drawn from seed offset {rule['seed_offset']}" if key == "fresh_rule" else ""
         lines += ["", f"The rule's held-out step on {where} ({rule['references']} references{drawn}, "
                   f"{rule['beyond_the_limit']} beyond the limit): the pair {rule['score_pair']:.4f} against Q_A alone "
                   f"{rule['score_q_a']:.4f} m (beyond the limit {rule['beyond_q_b']:.4f} against "
                   f"{rule['beyond_q_a']:.4f}), ratio {rule['ratio']:.3f} ± {rule['standard_error']:.3f}, lower on "
-                  f"{rule['better_on']}: " + ("passes" if rule["qualifies"] else f"fails ({rule['why_not']})") + "."]
+                  f"{rule['better_on']} of the {rule['beyond_the_limit']} beyond the limit: " + ("passes" if rule["qualifies"] else f"fails ({rule['why_not']})") + "."]
     lines += ["", "The pair " + ("**qualifies**." if res.get("qualifies", res["rule"]["qualifies"])
                                  else "does not qualify."), "",
               "Table II's infeasible loops, RMSE [m], 10 s from hover, each step's error capped at 30 m (a diagnostic):",
@@ -1442,7 +1441,7 @@ def main(argv=None) -> int:
     nf.add_argument("--save-dir", default=None, help="write the Q of every flown checkpoint here as it<N>.pt")
     sp = sub.add_parser("specialist-pair", help="Q_A within the rotor limit, Q_B beyond it, Q_B chosen on a third draw")
     sp.add_argument("--q-a", default="models/ngtc.pt", help="the Q within the rotor limit (default models/ngtc.pt)")
-    sp.add_argument("--candidates", required=True, help="candidates for Q_B: Q checkpoints (or zero, mirror:PATH), "
+    sp.add_argument("--candidates", required=True, help="candidates for Q_B: Q checkpoints (or zero, mirror:PATH, PATH@surprise_tau=T), "
                                                         "comma-separated")
     sp.add_argument("--fresh-draw", default=None, metavar="COUNT,OFFSET",
                     help="judge also on COUNT references drawn from seed OFFSET (e.g. 192,110000); both must pass")

@@ -52,7 +52,8 @@ from .dynamics import STATE_DIM, QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
 __all__ = ["Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT",
-           "NGTCController", "check_a_q_radius", "mirror_feature_matrix", "mirror_operator", "symmetrised"]
+           "NGTCController", "DeployedNGTC", "check_a_q_radius", "mirror_feature_matrix", "mirror_operator",
+           "symmetrised", "load_q", "load_ngtc", "checkpoint_wiring", "split_low_pass", "LOW_PASS_SUFFIX"]
 
 WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
@@ -261,12 +262,39 @@ def load_q(path: str):
     return q, (obj.get("metadata", {}) if is_checkpoint else {})
 
 
+LOW_PASS_SUFFIX = "@surprise_tau="  # "PATH@surprise_tau=T": PATH's Q with its surprise low-passed at T s (not as trained)
+
+
+def split_low_pass(name: str) -> tuple[str, float | None]:
+    """``"PATH@surprise_tau=T"`` → (PATH, T [s]); any other name → (name, None). The suffix flies PATH's Q with its
+    surprise input low-passed at T instead of the time constant its checkpoint records (the cascade keeps Q's
+    certificate and bound: :class:`youla.LowPassInputOperator`). ValueError for a T that is not a number in 0–10 s.
+
+    Examples
+    --------
+    >>> split_low_pass("models/ngtc.pt@surprise_tau=0.05"), split_low_pass("models/ngtc.pt")
+    (('models/ngtc.pt', 0.05), ('models/ngtc.pt', None))
+    """
+    path, sep, tau = name.partition(LOW_PASS_SUFFIX)
+    if not sep:
+        return name, None
+    try:
+        value = float(tau)
+    except ValueError:
+        value = float("nan")
+    if not 0 <= value <= 10.0:   # also refuses nan
+        raise ValueError(f"{name}: the surprise time constant after {LOW_PASS_SUFFIX!r} must be a number in 0–10 s")
+    return path, value
+
+
 def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True,
               a_q_radius: float = None) -> DeployedNGTC:
     """Load the shipped checkpoint (a training checkpoint or a ``ren.save`` file); ``a_q_radius`` [m/s²] bounds
-    the augmentation (:class:`NGTCController`)."""
+    the augmentation (:class:`NGTCController`). ``path`` may end in ``@surprise_tau=T`` (:func:`split_low_pass`)."""
+    path, override = split_low_pass(path)
     q, meta = load_q(path)
     scale, attenuate, symmetric, tau = checkpoint_wiring(meta)
+    tau = tau if override is None else override
     return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate, symmetric, tau, a_q_radius)
 
 

@@ -131,8 +131,10 @@ def rule_verdict(gain: dict, margin: float, z: float):
 
 
 def _certified(path: str) -> dict:
+    # a low-pass on the surprise keeps Q's certificate (it contracts and has gain ≤ 1): the file's Q is what to certify
     from verify.certify import certify
-    rep = certify(path)
+    from .ngtc import split_low_pass
+    rep = certify(split_low_pass(path)[0])
     return {"verdict": rep["verdict"], "lipschitz_bound": rep.get("lipschitz_bound"),
             "margin": rep.get("margin")}
 
@@ -241,11 +243,12 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     from ren.errors import RENFileError
-    from .ngtc import load_q
+    from .ngtc import load_q, split_low_pass
     try:
         if not (0 <= args.margin < 1) or not (0 <= args.z < math.inf) or args.workers < 1:
             raise ValueError("need 0 ≤ --margin < 1, 0 ≤ --z < inf and --workers ≥ 1")
-        for path in [args.incumbent, *args.candidates]:
+        for name in [args.incumbent, *args.candidates]:
+            path = split_low_pass(name)[0]   # PATH@surprise_tau=T: a bad T fails here too
             if not Path(path).is_file():
                 raise ValueError(f"{path}: no such NGTC checkpoint")
             load_q(path)   # an unusable or wrong-size file fails here, in one line

@@ -294,7 +294,8 @@ def test_the_zero_teacher_is_dfbc_alone_flown_on_the_plant():
 def test_a_low_pass_suffix_flies_the_checkpoints_q_behind_that_filter_and_a_bad_one_is_refused():
     """``PATH@surprise_tau=T`` is PATH's Q, wired as its checkpoint says, with the surprise low-passed at T: its
     flight is that of an NGTCController built so by hand, and not the unfiltered one."""
-    from quad.distill import _controller, split_low_pass
+    from quad.distill import _controller
+    from quad.ngtc import split_low_pass
     from quad.ngtc import checkpoint_wiring
     traj = TRAJECTORIES["lemniscate_inf"]
     refs = _reference_tensor([traj], P)[:, :101].to(torch.float64)
@@ -310,6 +311,13 @@ def test_a_low_pass_suffix_flies_the_checkpoints_q_behind_that_filter_and_a_bad_
     a_plain = fly(_controller("models/ngtc.pt", P), refs, x0, plant)[1]
     assert torch.equal(a_named, a_hand) and (a_named - a_plain).abs().max() > 1e-3
     assert split_low_pass("mirror:a.pt@surprise_tau=0") == ("mirror:a.pt", 0.0)
+    # the harness's ngtc:PATH and the selection's certificate read the suffix too; the certificate is the file's Q's
+    from quad.ngtc import load_ngtc
+    from quad.selection import _certified
+    deployed = load_ngtc("models/ngtc.pt@surprise_tau=0.05", P, compiled=False)
+    plain = load_ngtc("models/ngtc.pt", P, compiled=False)
+    assert deployed.ctrl.surprise_time_constant == 0.05 and plain.ctrl.surprise_time_constant == 0
+    assert _certified("models/ngtc.pt@surprise_tau=0.05")["verdict"] == "certified"
     for bad in ("a.pt@surprise_tau=", "a.pt@surprise_tau=fast", "a.pt@surprise_tau=-1", "a.pt@surprise_tau=nan",
                 "a.pt@surprise_tau=11"):
         with pytest.raises(ValueError, match="surprise time constant"):

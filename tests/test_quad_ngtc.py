@@ -1041,7 +1041,7 @@ def test_the_specialist_pair_flies_q_a_within_the_rotor_limit_q_b_beyond_it_and_
     from quad.trajectories import feasibility_ratio
     monkeypatch.setattr(sel, "SELECTION_DRAWS", (("validation", 8, 50_000), ("second", 8, 70_000)))
     copy_o = "models/ngtc_distill_copy_O_it100.pt"
-    res = specialist_pair("models/ngtc.pt", ["zero", copy_o], choice_draw=(8, 90_000))
+    res = specialist_pair("models/ngtc.pt", ["zero", copy_o], choice_draw=(8, 90_000), fresh_draw=(8, 110_000))
     q_b = res["q_b"]
     assert q_b == min(res["choice"], key=lambda p: res["choice"][p]["geo"]) and set(res["choice"]) == {"zero", copy_o}
     trajs = [t for _, ts in sel.selection_trajectories(P) for t in ts]
@@ -1056,12 +1056,26 @@ def test_the_specialist_pair_flies_q_a_within_the_rotor_limit_q_b_beyond_it_and_
     differ = [abs(a - b) > 1e-3 * b for a, b in zip(own[q_b], own["models/ngtc.pt"])]
     # the two fly some references on each side of the split differently: a swapped assignment could not pass
     assert any(d and b for d, b in zip(differ, beyond)) and any(d and not b for d, b in zip(differ, beyond))
-    alone = specialist_pair("models/ngtc.pt", ["models/ngtc.pt"], choice_draw=(8, 90_000))["rule"]
-    assert alone["ratio"] == 1.0 and not alone["qualifies"] and alone["why_not"] == "not lower by the margin"
+    # the fresh draw: its own references and split, judged alike; the pair qualifies only where both steps pass
+    from quad.train import NGTCTrainConfig, _draw_references
+    fresh_trajs = _draw_references(NGTCTrainConfig(**sel.SELECTION_DRAW), P, 8, offset=110_000)
+    fresh = res["fresh_rule"]
+    assert fresh["beyond_rotor_limit"] == [feasibility_ratio(t, P) >= INFEASIBLE_RATIO - 1e-9 for t in fresh_trajs]
+    assert fresh["rmse_pair"] != rule["rmse_pair"] and fresh["references"] == 8
+    assert res["qualifies"] == (rule["qualifies"] and fresh["qualifies"])
+    # Q_A as its own Q_B changes nothing, so it cannot qualify; with the first step forced to pass, the fresh
+    # draw's failure alone must still keep the pair out
+    real, verdicts = sel.rule_verdict, []
+    monkeypatch.setattr(sel, "rule_verdict", lambda *a: verdicts.append(real(*a)) or (None if len(verdicts) == 1
+                                                                                        else verdicts[-1]))
+    alone = specialist_pair("models/ngtc.pt", ["models/ngtc.pt"], choice_draw=(8, 90_000), fresh_draw=(4, 110_000))
+    assert verdicts == ["not lower by the margin"] * 2 and alone["rule"]["ratio"] == alone["fresh_rule"]["ratio"] == 1.0
+    assert alone["rule"]["qualifies"] and not alone["fresh_rule"]["qualifies"] and not alone["qualifies"]
     dfbc = res["table2_infeasible"]["zero"]
     assert [round(dfbc[n], 2) for n in ("hor_loop_inf", "ver_loop_inf", "lemniscate_inf")] == [5.96, 2.82, 0.71]
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    for candidates in (str(tmp_path / "junk.pt"), ","):
-        assert experiments_main(["specialist-pair", "--candidates", candidates, "--out", str(tmp_path / "s.json")]) == 2
+    for args in ([str(tmp_path / "junk.pt")], [","], ["zero", "--fresh-draw", "192"], ["zero", "--fresh-draw", "1,5"],
+                 ["models/ngtc.pt@surprise_tau=-1"]):
+        assert experiments_main(["specialist-pair", "--candidates", *args, "--out", str(tmp_path / "s.json")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "s.json").exists()

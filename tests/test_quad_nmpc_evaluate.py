@@ -140,6 +140,8 @@ def test_evaluate_refuses_an_unwritable_out_path_with_one_line_before_any_flight
                                   ["--workers", "0"], ["--controllers", "dfbc:models/ngtc.pt"],
                                   ["--controllers", "ngtc:"], ["--controllers", "ngtc:no/such.pt"],
                                   ["--controllers", "ngtc:README.md"],
+                                  ["--controllers", "ngtc:models/ngtc.pt@surprise_tau=-0.1"],
+                                  ["--controllers", "ngtc:no/such.pt@surprise_tau=0.05"],
                                   ["--trajectories", "lissajous", "--lissajous-count", "-3"],
                                   ["--a-q-radius", "0"], ["--a-q-radius", "-1"], ["--a-q-radius", "nan"],
                                   ["--a-q-radius", "inf"]])

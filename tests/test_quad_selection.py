@@ -103,6 +103,7 @@ def test_the_command_scores_real_flights_and_writes_its_choice(tmp_path, monkeyp
 
 
 @pytest.mark.parametrize("args", [["no/such.pt"], ["README.md"], [SHIPPED, "--margin", "1.5"],
+                                  [SHIPPED + "@surprise_tau=fast"], ["no/such.pt@surprise_tau=0.05"],
                                   [SHIPPED, "--incumbent", "nope.pt"], [SHIPPED, "--workers", "0"]])
 def test_bad_input_gets_one_line_and_exit_2(args, capsys, tmp_path):
     assert sel.main(args + ["--out", str(tmp_path / "x.json")]) == 2
