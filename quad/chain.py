@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
-__all__ = ["Step", "STEPS", "chain_configs", "stale_products", "run_chain", "main"]
+__all__ = ["Step", "STEPS", "chain_configs", "stale_products", "run_chain", "main", "ChainError"]
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from ren.errors import RENFileError
 
 from ._paths import check_writable
 
-__all__ = ["run_one", "fly", "evaluate", "main", "CRASH_ERROR_M"]
+__all__ = ["run_one", "fly", "evaluate", "main", "CRASH_ERROR_M", "markdown", "plots"]
 
 CRASH_ERROR_M = 5.0
 

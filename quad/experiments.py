@@ -40,9 +40,12 @@ from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_env
 from ._paths import check_writable
 from .evaluate import fly
 
-__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound", "feedforward_sensitivity",
-           "smooth_signals", "neighbours", "thrust_limited_eights",
-           "mirror_symmetry", "q_channels", "surprise_filter", "output_bound", "push_direction", "row_norms", "with_size_of", "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts", "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "specialist_pair", "training_fit", "loop_group", "main"]
+__all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feedforward_bound",
+           "feedforward_sensitivity", "smooth_signals", "neighbours", "thrust_limited_eights", "mirror_symmetry",
+           "q_channels", "surprise_filter", "output_bound", "push_direction", "row_norms", "with_size_of",
+           "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts",
+           "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "specialist_pair", "training_fit", "loop_group",
+           "main", "save_q_checkpoint"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)

@@ -51,9 +51,9 @@ from .dfbc import DFBC, REF_DIM
 from .dynamics import STATE_DIM, QuadDynamics, mirror_state_matrix
 from .params import QuadParams
 
-__all__ = ["Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT",
-           "NGTCController", "DeployedNGTC", "check_a_q_radius", "mirror_feature_matrix", "mirror_operator",
-           "symmetrised", "load_q", "load_ngtc", "checkpoint_wiring", "split_low_pass", "LOW_PASS_SUFFIX"]
+__all__ = ["Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController", "DeployedNGTC",
+           "check_a_q_radius", "mirror_feature_matrix", "mirror_operator", "symmetrised", "load_q", "load_ngtc",
+           "checkpoint_wiring", "split_low_pass", "LOW_PASS_SUFFIX", "make_q", "ngtc_reference"]
 
 WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96

@@ -47,7 +47,7 @@ import torch
 from ._paths import check_writable
 
 __all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "selection_trajectories",
-           "selection_draws", "held_out", "paired_gain", "rule_verdict", "select", "main"]
+           "selection_draws", "held_out", "paired_gain", "rule_verdict", "select", "main", "markdown"]
 
 # The reference distribution of the selection draws: the distillation recipe's (configs/ngtc_distill_V.json), i.e.
 # quad.train.NGTCTrainConfig fields. A test checks that the config still says so.

@@ -39,9 +39,10 @@ from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import EIGHT_HEADINGS, flat_state, lissajous, random_loop
 
-__all__ = ["NGTCTrainConfig", "DrawTooSmall", "processes_sharing", "build_dataset", "window_sampler", "rollout", "closed_loop_costs", "rollout_loss", "OnPolicyStarts",
-           "cost_targets", "TARGET_DIM",
-           "make_loss", "make_validation", "train", "main"]
+__all__ = ["NGTCTrainConfig", "DrawTooSmall", "processes_sharing", "build_dataset", "window_sampler", "rollout",
+           "closed_loop_costs", "rollout_loss", "OnPolicyStarts", "cost_targets", "TARGET_DIM", "make_loss",
+           "make_validation", "train", "main", "beyond_rotor_limit", "loss_scales", "warm_start", "duration_problem",
+           "typed_config", "read_config", "load_config"]
 
 
 LOSS_SCALE = 0.05     # mean stage cost at which log(1 + c/scale) turns from linear to logarithmic

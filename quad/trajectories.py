@@ -20,7 +20,7 @@ from .params import QuadParams
 
 __all__ = ["Trajectory", "TRAJECTORIES", "make_trajectory", "lissajous", "random_loop", "feasibility_ratio",
            "scaled_copy", "neighbour", "feasible_copy", "mirrored", "is_figure_eight",
-           "required_thrusts", "GridReference"]
+           "required_thrusts", "GridReference", "flat_state"]
 
 
 @dataclass(frozen=True)

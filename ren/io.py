@@ -24,7 +24,8 @@ import torch
 from .errors import RENConstructionError, RENFileError
 from .direct import REN
 
-__all__ = ["save", "load", "load_payload", "export_explicit", "model_from_config", "REN_TYPES", "FORMAT"]
+__all__ = ["save", "load", "load_payload", "export_explicit", "model_from_config", "REN_TYPES", "FORMAT", "payload",
+           "from_payload"]
 
 FORMAT = "ngtc-ren"
 FORMAT_VERSION = 1

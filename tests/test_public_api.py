@@ -3,6 +3,7 @@ Two defects this caught: ``quad.ngtc.__all__`` named two functions that had been
 exports recursed on a first access (``import verify; verify.main`` raised RecursionError) — which only a fresh
 interpreter shows, since an earlier import of ``verify.certify`` hides it."""
 import importlib
+import inspect
 import pkgutil
 import subprocess
 import sys
@@ -60,3 +61,14 @@ def test_every_public_name_a_package_imports_from_itself_is_in_its_all(package):
            and getattr(v, "__module__", "").startswith(f"{package}.")]
     unlisted = sorted(set(own) - set(module.__all__))
     assert not unlisted, f"{package} imports but does not export: {unlisted}"
+
+
+@pytest.mark.parametrize("name", _submodules())
+def test_every_public_function_and_class_a_module_defines_is_in_its_all(name):
+    # a name without a leading underscore is a promise; one defined here but left out of __all__ was either meant
+    # to be private (rename it) or missing from the API (quad.train.beyond_rotor_limit, named in the docs, was)
+    module = importlib.import_module(name)
+    own = [n for n, v in vars(module).items() if not n.startswith("_") and (inspect.isfunction(v) or inspect.isclass(v))
+           and getattr(v, "__module__", None) == module.__name__]
+    unlisted = sorted(set(own) - set(getattr(module, "__all__", ())))
+    assert not unlisted, f"{name} defines but does not export: {unlisted}"
