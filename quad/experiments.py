@@ -1269,7 +1269,7 @@ PAIR_FRESH_DRAW = (192, 110_000)   # (references, seed offset) a judgement draw 
 
 
 def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_draw=PAIR_CHOICE_DRAW,
-                    margin: float = 0.01, z: float = 2.0, fresh_draw=None, log=None) -> dict:
+                    margin: float = 0.01, z: float = 2.0, fresh_draw=None, diagnostic=PAIR_TABLE2, log=None) -> dict:
     """Two certified Qs chosen by the reference: Q_A (``q_a``) flies every reference within the rotor limit, Q_B every
     reference beyond it, as :func:`quad.train.beyond_rotor_limit` splits them (the thrust ratio of the whole
     reference ≥ 1.1, the split the training data uses). Each flight is DFBC with one certified Q, so the guarantee is
@@ -1284,7 +1284,8 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
     (10 s from hover, each step's error capped at 30 m, Table II without the cutoff) as a diagnostic. Flights in the
     evaluation plant. ``fresh_draw`` ((count, seed offset), or None): the rule's step also on references drawn
     there, for a candidate whose numbers on the selection draws were seen before it was named; the pair then
-    qualifies only on both (``"fresh_rule"``, ``"qualifies"``). Candidates may be ``PATH@surprise_tau=T``
+    qualifies only on both (``"fresh_rule"``, ``"qualifies"``). ``diagnostic``: the named trajectories flown
+    afterwards (default Table II's infeasible loops; empty: none). Candidates may be ``PATH@surprise_tau=T``
     (:func:`quad.distill.split_low_pass`). Returns the choice scores, the rule's numbers and the flights; RMSEs in
     m."""
     import time
@@ -1344,10 +1345,12 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
         result["fresh_rule"] = judge([("fresh", *batch(fresh), hard)], "the fresh draw")
         result["fresh_rule"].update({"references_drawn": fresh_draw[0], "seed_offset": fresh_draw[1]})
     result["qualifies"] = all(r["qualifies"] for k, r in result.items() if k.endswith("rule"))
-    refs, x0 = batch([TRAJECTORIES[name] for name in PAIR_TABLE2])
-    controllers.setdefault("zero", _controller("zero", params))   # DFBC alone, for scale
-    flights = {path: dict(zip(PAIR_TABLE2, fly_batch(controllers[path], refs, x0, plant)[2].tolist()))
-               for path in dict.fromkeys(["zero", q_a, q_b])}
+    flights = {}
+    if diagnostic:
+        refs, x0 = batch([TRAJECTORIES[name] for name in diagnostic])
+        controllers.setdefault("zero", _controller("zero", params))   # DFBC alone, for scale
+        flights = {path: dict(zip(diagnostic, fly_batch(controllers[path], refs, x0, plant)[2].tolist()))
+                   for path in dict.fromkeys(["zero", q_a, q_b])}
     return {"_settings": {"q_a": q_a, "candidates": candidates, "choice_draw": {"references": count, "seed_offset": offset,
                                                                                   "beyond_the_limit": len(beyond)},
                           "wall_s": time.perf_counter() - t0},
@@ -1371,14 +1374,20 @@ def _specialist_pair_markdown(res: dict) -> str:
                   f"{rule['beyond_the_limit']} beyond the limit): the pair {rule['score_pair']:.4f} against Q_A alone "
                   f"{rule['score_q_a']:.4f} m (beyond the limit {rule['beyond_q_b']:.4f} against "
                   f"{rule['beyond_q_a']:.4f}), ratio {rule['ratio']:.3f} ± {rule['standard_error']:.3f}, lower on "
-                  f"{rule['better_on']} of the {rule['beyond_the_limit']} beyond the limit: " + ("passes" if rule["qualifies"] else f"fails ({rule['why_not']})") + "."]
+                  f"{rule['better_on']} of the {rule['beyond_the_limit']} beyond the limit: "
+                  + ("passes" if rule["qualifies"] else f"fails ({rule['why_not']})") + "."]
     lines += ["", "The pair " + ("**qualifies**." if res.get("qualifies", res["rule"]["qualifies"])
-                                 else "does not qualify."), "",
-              "Table II's infeasible loops, RMSE [m], 10 s from hover, each step's error capped at 30 m (a diagnostic):",
-              "", "| controller | " + " | ".join(PAIR_TABLE2) + " |", "|---|" + "---|" * len(PAIR_TABLE2)]
-    for path, row in res["table2_infeasible"].items():
+                                 else "does not qualify.")]
+    flights = res["table2_infeasible"]
+    if not flights:
+        return "\n".join(lines) + "\n"
+    names = list(next(iter(flights.values())))
+    what = "Table II's infeasible loops" if tuple(names) == PAIR_TABLE2 else "The diagnostic trajectories"
+    lines += ["", f"{what}, RMSE [m], 10 s from hover, each step's error capped at 30 m (a diagnostic):",
+              "", "| controller | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for path, row in flights.items():
         role = "DFBC" if path == "zero" else ("Q_B" if path == res["q_b"] else "Q_A")
-        lines.append(f"| {role}: `{path}` | " + " | ".join(f"{row[n]:.2f}" for n in PAIR_TABLE2) + " |")
+        lines.append(f"| {role}: `{path}` | " + " | ".join(f"{row[n]:.2f}" for n in names) + " |")
     return "\n".join(lines) + "\n"
 
 

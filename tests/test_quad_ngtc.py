@@ -1036,10 +1036,11 @@ def test_the_specialist_pair_flies_q_a_within_the_rotor_limit_q_b_beyond_it_and_
     split recomputed here from the thrust ratio); Q_A as its own Q_B changes nothing and does not qualify; DFBC
     flies Table II's infeasible loops as Table II says. Bad input is one line, exit 2."""
     import quad.selection as sel
-    from quad.experiments import main as experiments_main, specialist_pair
+    from quad.experiments import _specialist_pair_markdown, main as experiments_main, specialist_pair
     from quad.train import INFEASIBLE_RATIO
     from quad.trajectories import feasibility_ratio
     monkeypatch.setattr(sel, "SELECTION_DRAWS", (("validation", 8, 50_000), ("second", 8, 70_000)))
+    monkeypatch.setattr(sel, "SELECTION_DRAW", {**sel.SELECTION_DRAW, "duration": 4.0})   # shorter flights, same split
     copy_o = "models/ngtc_distill_copy_O_it100.pt"
     res = specialist_pair("models/ngtc.pt", ["zero", copy_o], choice_draw=(8, 90_000), fresh_draw=(8, 110_000))
     q_b = res["q_b"]
@@ -1068,7 +1069,10 @@ def test_the_specialist_pair_flies_q_a_within_the_rotor_limit_q_b_beyond_it_and_
     real, verdicts = sel.rule_verdict, []
     monkeypatch.setattr(sel, "rule_verdict", lambda *a: verdicts.append(real(*a)) or (None if len(verdicts) == 1
                                                                                         else verdicts[-1]))
-    alone = specialist_pair("models/ngtc.pt", ["models/ngtc.pt"], choice_draw=(8, 90_000), fresh_draw=(4, 110_000))
+    alone = specialist_pair("models/ngtc.pt", ["models/ngtc.pt"], choice_draw=(8, 90_000), fresh_draw=(4, 110_000),
+                            diagnostic=())
+    assert alone["table2_infeasible"] == {} and "does not qualify." in _specialist_pair_markdown(alone)
+    assert (f"| Q_B: `{q_b}` |" if q_b != "zero" else "| DFBC: `zero` |") in _specialist_pair_markdown(res)
     assert verdicts == ["not lower by the margin"] * 2 and alone["rule"]["ratio"] == alone["fresh_rule"]["ratio"] == 1.0
     assert alone["rule"]["qualifies"] and not alone["fresh_rule"]["qualifies"] and not alone["qualifies"]
     dfbc = res["table2_infeasible"]["zero"]
