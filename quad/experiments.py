@@ -1293,7 +1293,8 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
     from .distill import _controller, fly as fly_batch
     from .dynamics import QuadDynamics
     from .params import QuadParams
-    from .selection import SELECTION_DRAW, held_out, paired_gain, rule_verdict, selection_draws
+    from .selection import SELECTION_DRAW, fresh_draw as selection_fresh_draw, held_out, paired_gain, rule_verdict, \
+        selection_draws
     from .train import NGTCTrainConfig, _draw_references, _reference_tensor, beyond_rotor_limit
     from .trajectories import TRAJECTORIES
     candidates = list(dict.fromkeys(candidates))
@@ -1340,9 +1341,7 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
     rule = judge(selection_draws(params), "the selection draws")
     result = {"rule": rule}
     if fresh_draw is not None:
-        fresh = _draw_references(NGTCTrainConfig(**SELECTION_DRAW), params, fresh_draw[0], offset=fresh_draw[1])
-        hard = torch.tensor(beyond_rotor_limit(fresh, params), dtype=torch.bool)
-        result["fresh_rule"] = judge([("fresh", *batch(fresh), hard)], "the fresh draw")
+        result["fresh_rule"] = judge(selection_fresh_draw(*fresh_draw, params), "the fresh draw")
         result["fresh_rule"].update({"references_drawn": fresh_draw[0], "seed_offset": fresh_draw[1]})
     result["qualifies"] = all(r["qualifies"] for k, r in result.items() if k.endswith("rule"))
     flights = {}
@@ -1539,13 +1538,8 @@ def main(argv=None) -> int:
         return _write_results(out, res, (_nmpc_labels_markdown if args.cmd == "nmpc-labels" else _nmpc_fit_markdown))
     if args.cmd == "specialist-pair":
         try:
-            fresh = None
-            if args.fresh_draw is not None:
-                fields = args.fresh_draw.split(",")
-                if len(fields) != 2 or not all(f.strip().isdigit() for f in fields) or int(fields[0]) < 2:
-                    raise ValueError(f"--fresh-draw {args.fresh_draw!r}: give COUNT,OFFSET, two whole numbers, "
-                                     "COUNT ≥ 2")
-                fresh = (int(fields[0]), int(fields[1]))
+            from .selection import parse_draw
+            fresh = parse_draw(args.fresh_draw) if args.fresh_draw is not None else None
             res = specialist_pair(args.q_a, [c for c in args.candidates.split(",") if c], fresh_draw=fresh,
                                   log=lambda m: print(m, file=sys.stderr, flush=True))
         except (ValueError, RENError, OSError) as exc:   # unusable checkpoint, no candidate

@@ -12,7 +12,10 @@ replaces the incumbent, and why. The rule, fixed before any candidate flies Tabl
    with ``d_i = ln RMSE_cand,i − ln RMSE_inc,i`` (mean d̄ = the log of the ratio of the two scores, standard
    error s/√192), ``d̄ + z·se < 0`` (default z = 2). Why: successive fine-tunings of one model differ by fractions
    of a per cent, while seeds of one recipe spread by 3–5 % (docs/ngtc_experiments.md, *The split once more*);
-   without a margin the rule swaps models on draws, and every swap moves Table II both ways.
+   without a margin the rule swaps models on draws, and every swap moves Table II both ways. With
+   ``--fresh-draw COUNT,OFFSET`` a qualifier must pass this step again, against the incumbent, on references
+   nothing has flown (:func:`fresh_draw`): the selection draws have judged every model since 2026-12-18, so a
+   recipe tuned by their numbers can pass them by chance.
 3. **Certified, and no crash.** The best-scoring qualifier whose Q ``verify.certify`` certifies and which crashes
    in no Table III row (30 Lissajous × :data:`TABLE3_MISMATCHES`, crash: error > 5 m) replaces the incumbent; the
    expensive checks run in score order, only for qualifiers, until one passes. None: the incumbent stays.
@@ -47,7 +50,8 @@ import torch
 from ._paths import check_writable
 
 __all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "selection_trajectories",
-           "selection_draws", "held_out", "paired_gain", "rule_verdict", "select", "main", "markdown"]
+           "selection_draws", "fresh_draw", "parse_draw", "held_out", "paired_gain", "rule_verdict", "select", "main",
+           "markdown"]
 
 # The reference distribution of the selection draws: the distillation recipe's (configs/ngtc_distill_V.json), i.e.
 # quad.train.NGTCTrainConfig fields. A test checks that the config still says so.
@@ -79,6 +83,30 @@ def selection_draws(params, trajectories=None):
                     torch.as_tensor(np.stack([t.initial_state(params) for t in trajs])),
                     torch.tensor(beyond_rotor_limit(trajs, params), dtype=torch.bool)))
     return out
+
+
+def fresh_draw(count: int, offset: int, params, name: str = "fresh"):
+    """``count`` references drawn as the selection draws are (:data:`SELECTION_DRAW`) from seed offset ``offset``,
+    in :func:`selection_draws`' form (one draw named ``name``). Why: the selection draws have judged every model
+    since 2026-12-18, so a model shaped by their numbers can pass them by chance; a draw nothing has flown cannot
+    have shaped it."""
+    from .train import NGTCTrainConfig, _draw_references
+    return selection_draws(params, [(name, _draw_references(NGTCTrainConfig(**SELECTION_DRAW), params, count,
+                                                             offset=offset))])
+
+
+def parse_draw(text: str) -> tuple[int, int]:
+    """``"COUNT,OFFSET"`` → (COUNT, OFFSET), two whole numbers, COUNT ≥ 2; ValueError with one line otherwise.
+
+    Examples
+    --------
+    >>> parse_draw("192,110000")
+    (192, 110000)
+    """
+    fields = text.split(",")
+    if len(fields) != 2 or not all(f.strip().isdigit() for f in fields) or int(fields[0]) < 2:
+        raise ValueError(f"draw {text!r}: give COUNT,OFFSET, two whole numbers, COUNT ≥ 2")
+    return int(fields[0]), int(fields[1])
 
 
 def _geo(r: torch.Tensor) -> float:
@@ -150,21 +178,23 @@ def _table3_crashes(path: str, workers: int, progress: bool) -> dict:
 
 
 def select(candidates, incumbent: str = "models/ngtc.pt", margin: float = 0.01, z: float = 2.0, workers: int = 1,
-           checks: bool = True, progress: bool = False, say=print) -> dict:
+           checks: bool = True, progress: bool = False, say=print, fresh=None) -> dict:
     """Apply the rule of the module docstring; returns the report (``"choice"``: the path that should ship).
 
     ``checks=False`` skips step 3 (certificate and Table III) and says so: the choice is then only the held-out
-    one, marked ``"checked": false``.
+    one, marked ``"checked": false``. ``fresh`` ((count, seed offset), or None): a candidate that passes step 2
+    must pass it again, against the incumbent, on :func:`fresh_draw` (row ``"fresh"``); one that does not is
+    out, ``why_not`` saying so.
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)   # as every recorded score was flown: reductions may differ in the last bits by threads
     try:
-        return _select(candidates, incumbent, margin, z, workers, checks, progress, say)
+        return _select(candidates, incumbent, margin, z, workers, checks, progress, say, fresh)
     finally:
         torch.set_num_threads(threads)
 
 
-def _select(candidates, incumbent, margin, z, workers, checks, progress, say) -> dict:
+def _select(candidates, incumbent, margin, z, workers, checks, progress, say, fresh=None) -> dict:
     from .params import QuadParams
     params = QuadParams()
     t0 = time.perf_counter()
@@ -175,15 +205,27 @@ def _select(candidates, incumbent, margin, z, workers, checks, progress, say) ->
             models[path] = held_out(path, draws, params)
             say(f"held out {path}: {models[path]['score']:.4f} m")
     inc_r = torch.cat([torch.tensor(d["rmse"]) for d in models[incumbent]["draws"].values()])
-    rows = []
+    rows, fresh_models = [], {}
+    fresh_draws = fresh_draw(*fresh, params) if fresh is not None else None
     for path in dict.fromkeys(candidates):
         if path == incumbent:
             continue
         r = torch.cat([torch.tensor(d["rmse"]) for d in models[path]["draws"].values()])
         gain = paired_gain(r, inc_r)
         why_not = rule_verdict(gain, margin, z)
-        rows.append({"model": path, "score": models[path]["score"], **gain, "qualifies": why_not is None,
-                     "why_not": why_not})
+        row = {"model": path, "score": models[path]["score"], **gain, "qualifies": why_not is None,
+               "why_not": why_not}
+        if fresh is not None and row["qualifies"]:
+            if not fresh_models:
+                fresh_models[incumbent] = held_out(incumbent, fresh_draws, params)
+            fresh_models[path] = held_out(path, fresh_draws, params)
+            fresh_gain = paired_gain(torch.tensor(fresh_models[path]["draws"]["fresh"]["rmse"]),
+                                     torch.tensor(fresh_models[incumbent]["draws"]["fresh"]["rmse"]))
+            row["fresh"] = {**fresh_gain, "why_not": rule_verdict(fresh_gain, margin, z)}
+            say(f"fresh draw, {path}: ratio {fresh_gain['ratio']:.4f} ± {fresh_gain['standard_error']:.4f}")
+            if row["fresh"]["why_not"]:
+                row["qualifies"], row["why_not"] = False, f"on the fresh draw: {row['fresh']['why_not']}"
+        rows.append(row)
     rows.sort(key=lambda row: row["score"])
     choice, reason = incumbent, "no candidate qualifies on the held-out draws"
     for row in rows:
@@ -207,7 +249,9 @@ def _select(candidates, incumbent, margin, z, workers, checks, progress, say) ->
     return {"incumbent": incumbent, "incumbent_score": models[incumbent]["score"], "margin": margin, "z": z,
             "draws": [{"name": n, "references": c, "seed_offset": o} for n, c, o in SELECTION_DRAWS],
             "draw": SELECTION_DRAW, "candidates": rows, "choice": choice, "reason": reason, "checked": checks,
-            "models": models, "wall_s": time.perf_counter() - t0}
+            "models": models, **({"fresh_draw": {"references": fresh[0], "seed_offset": fresh[1]},
+                                  "fresh_models": fresh_models} if fresh is not None else {}),
+            "wall_s": time.perf_counter() - t0}
 
 
 def markdown(report: dict) -> str:
@@ -226,6 +270,15 @@ def markdown(report: dict) -> str:
                      + f" | {row['score']:.4f} | {row['ratio']:.4f} | {row['standard_error']:.4f}"
                      f" | {row['better_on']}/{row['references']} | "
                      + ("yes" if row["qualifies"] and not row["why_not"] else f"no: {row['why_not']}") + " |")
+    if "fresh_draw" in report:
+        fd = report["fresh_draw"]
+        lines.append(f"\nFresh draw ({fd['references']} references from seed offset {fd['seed_offset']}), for the "
+                     "candidates that passed the selection draws:")
+        judged = [row for row in report["candidates"] if "fresh" in row]
+        lines += [f"- `{row['model']}`: ratio {row['fresh']['ratio']:.4f} ± {row['fresh']['standard_error']:.4f}, "
+                  f"better on {row['fresh']['better_on']}/{row['fresh']['references']}: "
+                  + (f"fails ({row['fresh']['why_not']})" if row["fresh"]["why_not"] else "passes")
+                  for row in judged] or ["- none passed them"]
     lines.append(f"\n**Choice: `{report['choice']}`** — {report['reason']}.")
     return "\n".join(lines) + "\n"
 
@@ -239,6 +292,9 @@ def main(argv=None) -> int:
     ap.add_argument("--z", type=float, default=2.0, help="standard errors the paired gain must exceed (2)")
     ap.add_argument("--no-checks", action="store_true", help="held out only: skip the certificate and Table III")
     ap.add_argument("--workers", type=int, default=1, help="processes for Table III's flights")
+    ap.add_argument("--fresh-draw", default=None, metavar="COUNT,OFFSET",
+                    help="a qualifier must pass again on COUNT references drawn from seed OFFSET, one nothing has "
+                         "flown (e.g. 192,130000)")
     ap.add_argument("--out", default="results/selection/selection.json")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
@@ -247,6 +303,7 @@ def main(argv=None) -> int:
     try:
         if not (0 <= args.margin < 1) or not (0 <= args.z < math.inf) or args.workers < 1:
             raise ValueError("need 0 ≤ --margin < 1, 0 ≤ --z < inf and --workers ≥ 1")
+        fresh = parse_draw(args.fresh_draw) if args.fresh_draw is not None else None
         for name in [args.incumbent, *args.candidates]:
             path = split_low_pass(name)[0]   # PATH@surprise_tau=T: a bad T fails here too
             if not Path(path).is_file():
@@ -262,7 +319,7 @@ def main(argv=None) -> int:
         return 2
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     report = select(args.candidates, args.incumbent, args.margin, args.z, args.workers, not args.no_checks,
-                    progress=not args.quiet, say=say)
+                    progress=not args.quiet, say=say, fresh=fresh)
     out.write_text(json.dumps(report, indent=1))
     md = markdown(report)
     out.with_suffix(".md").write_text(md)

@@ -69,6 +69,32 @@ def test_the_best_qualifier_that_is_certified_and_never_crashes_replaces_the_inc
     assert checked == [("cert", "uncertified_10pc"), ("cert", "uniform_5pc"), ("table3", "uniform_5pc")]
 
 
+def test_with_a_fresh_draw_a_qualifier_must_pass_again_there_and_only_qualifiers_fly_it(monkeypatch):
+    checked = _fake(monkeypatch, RMSE, certified={"uniform_5pc", "uncertified_10pc"})
+    # the best on the selection draws (certified here) is worse on the fresh one, so the next one ships
+    fresh_rmse = {"inc": INC, "uncertified_10pc": [1.02 * r for r in INC], "uniform_5pc": [0.90 * r for r in INC]}
+    flown, real_held_out = [], sel.held_out
+    sentinel = [("fresh", None, None, None)]
+    monkeypatch.setattr(sel, "fresh_draw", lambda count, offset, params: sentinel if (count, offset) == (8, 123)
+                        else pytest.fail("the fresh draw's size and seed were not passed on"))
+
+    def held_out(path, draws, params):
+        if draws is not sentinel:
+            return real_held_out(path, draws, params)
+        flown.append(path)
+        return {"draws": {"fresh": {"rmse": fresh_rmse[path]}}}
+    monkeypatch.setattr(sel, "held_out", held_out)
+    rep = sel.select(list(RMSE)[1:], "inc", say=lambda s: None, fresh=(8, 123))
+    why = {row["model"]: row["why_not"] for row in rep["candidates"]}
+    assert why["uncertified_10pc"] == "on the fresh draw: not lower by the margin"
+    assert rep["choice"] == "uniform_5pc" and why["uniform_5pc"] is None
+    assert sorted(flown) == ["inc", "uncertified_10pc", "uniform_5pc"]   # the incumbent once, non-qualifiers never
+    assert checked == [("cert", "uniform_5pc"), ("table3", "uniform_5pc")]
+    assert rep["fresh_draw"] == {"references": 8, "seed_offset": 123}
+    md = sel.markdown(rep)
+    assert "Fresh draw (8 references from seed offset 123)" in md and "- `uncertified_10pc`: ratio 1.0200" in md
+
+
 def test_a_qualifier_that_crashes_in_a_table3_row_does_not_replace_the_incumbent(monkeypatch):
     _fake(monkeypatch, RMSE, certified={"uniform_5pc", "uncertified_10pc"}, crashes={"uniform_5pc", "uncertified_10pc"})
     rep = sel.select(list(RMSE)[1:], "inc", say=lambda s: None)
@@ -103,6 +129,7 @@ def test_the_command_scores_real_flights_and_writes_its_choice(tmp_path, monkeyp
 
 
 @pytest.mark.parametrize("args", [["no/such.pt"], ["README.md"], [SHIPPED, "--margin", "1.5"],
+                                  [SHIPPED, "--fresh-draw", "192"], [SHIPPED, "--fresh-draw", "1,5"],
                                   [SHIPPED + "@surprise_tau=fast"], ["no/such.pt@surprise_tau=0.05"],
                                   [SHIPPED, "--incumbent", "nope.pt"], [SHIPPED, "--workers", "0"]])
 def test_bad_input_gets_one_line_and_exit_2(args, capsys, tmp_path):
