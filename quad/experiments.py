@@ -1265,7 +1265,6 @@ def _training_fit_markdown(res: dict) -> str:
 
 PAIR_CHOICE_DRAW = (256, 90_000)   # (references, seed offset) Q_B is chosen on: no run and not the rule sees them
 PAIR_TABLE2 = ("hor_loop_inf", "ver_loop_inf", "lemniscate_inf")
-PAIR_FRESH_DRAW = (192, 110_000)   # (references, seed offset) a judgement draw nothing had flown (2026-12-24 03:55)
 
 
 def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_draw=PAIR_CHOICE_DRAW,
@@ -1286,7 +1285,7 @@ def specialist_pair(q_a: str = "models/ngtc.pt", candidates=("zero",), choice_dr
     there, for a candidate whose numbers on the selection draws were seen before it was named; the pair then
     qualifies only on both (``"fresh_rule"``, ``"qualifies"``). ``diagnostic``: the named trajectories flown
     afterwards (default Table II's infeasible loops; empty: none). Candidates may be ``PATH@surprise_tau=T``
-    (:func:`quad.distill.split_low_pass`). Returns the choice scores, the rule's numbers and the flights; RMSEs in
+    (:func:`quad.ngtc.split_low_pass`). Returns the choice scores, the rule's numbers and the flights; RMSEs in
     m."""
     import time
     import torch
@@ -1375,8 +1374,7 @@ def _specialist_pair_markdown(res: dict) -> str:
                   f"{rule['beyond_q_a']:.4f}), ratio {rule['ratio']:.3f} ± {rule['standard_error']:.3f}, lower on "
                   f"{rule['better_on']} of the {rule['beyond_the_limit']} beyond the limit: "
                   + ("passes" if rule["qualifies"] else f"fails ({rule['why_not']})") + "."]
-    lines += ["", "The pair " + ("**qualifies**." if res.get("qualifies", res["rule"]["qualifies"])
-                                 else "does not qualify.")]
+    lines += ["", "The pair " + ("**qualifies**." if res["qualifies"] else "does not qualify.")]
     flights = res["table2_infeasible"]
     if not flights:
         return "\n".join(lines) + "\n"
