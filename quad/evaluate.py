@@ -289,12 +289,9 @@ def _main(argv=None) -> int:
             if not Path(model).is_file():
                 raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
             models.append(model)
-        from .ngtc import load_q, split_low_pass
+        from .ngtc import check_checkpoint
         for model in filter(None, models):
-            path = split_low_pass(model)[0]   # PATH@surprise_tau=T: a bad T fails here too
-            if not Path(path).is_file():
-                raise ValueError(f"{path}: no such NGTC checkpoint")
-            load_q(path)  # an unusable or wrong-size file fails here, in one line, not inside a worker
+            check_checkpoint(model)   # here, in one line, not inside a worker
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

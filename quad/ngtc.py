@@ -40,6 +40,8 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 
@@ -53,7 +55,7 @@ from .params import QuadParams
 
 __all__ = ["Q_INPUTS", "reference_features", "FEATURE_DIM", "WINDOW", "WINDOW_DT", "NGTCController", "DeployedNGTC",
            "check_a_q_radius", "mirror_feature_matrix", "mirror_operator", "symmetrised", "load_q", "load_ngtc",
-           "checkpoint_wiring", "split_low_pass", "LOW_PASS_SUFFIX", "make_q", "ngtc_reference"]
+           "checkpoint_wiring", "check_checkpoint", "split_low_pass", "LOW_PASS_SUFFIX", "make_q", "ngtc_reference"]
 
 WINDOW, WINDOW_DT = 13, 0.1
 FEATURE_DIM = 17 + 6 * WINDOW + 1  # 96
@@ -285,6 +287,27 @@ def split_low_pass(name: str) -> tuple[str, float | None]:
     if not 0 <= value <= 10.0:   # also refuses nan
         raise ValueError(f"{name}: the surprise time constant after {LOW_PASS_SUFFIX!r} must be a number in 0–10 s")
     return path, value
+
+
+def check_checkpoint(name: str) -> str:
+    """Check an NGTC checkpoint name before anything flies, and return its file's path.
+
+    ``name`` is a checkpoint path, optionally ending in ``@surprise_tau=T`` (:func:`split_low_pass`). Raises
+    ValueError for a bad T, a missing file or a REN of other sizes, and :class:`ren.errors.RENFileError` for an
+    unusable file — each a one-line message a command line can print, rather than a failure inside a worker.
+
+    Examples
+    --------
+    >>> check_checkpoint("no/such/file.pt@surprise_tau=0.05")
+    Traceback (most recent call last):
+    ...
+    ValueError: no/such/file.pt: no such NGTC checkpoint
+    """
+    path = split_low_pass(name)[0]
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such NGTC checkpoint")
+    load_q(path)
+    return path
 
 
 def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), compiled: bool = True,

@@ -42,7 +42,6 @@ import json
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -299,16 +298,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     from ren.errors import RENFileError
-    from .ngtc import load_q, split_low_pass
+    from .ngtc import check_checkpoint
     try:
         if not (0 <= args.margin < 1) or not (0 <= args.z < math.inf) or args.workers < 1:
             raise ValueError("need 0 ≤ --margin < 1, 0 ≤ --z < inf and --workers ≥ 1")
         fresh = parse_draw(args.fresh_draw) if args.fresh_draw is not None else None
         for name in [args.incumbent, *args.candidates]:
-            path = split_low_pass(name)[0]   # PATH@surprise_tau=T: a bad T fails here too
-            if not Path(path).is_file():
-                raise ValueError(f"{path}: no such NGTC checkpoint")
-            load_q(path)   # an unusable or wrong-size file fails here, in one line
+            check_checkpoint(name)
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

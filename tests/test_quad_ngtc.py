@@ -431,6 +431,25 @@ def test_unusable_q_files_get_one_line_and_exit_2_from_train_and_evaluate(tmp_pa
     assert len(err) == 2 and all(line.startswith("error:") for line in err)
 
 
+def test_a_checked_checkpoint_name_gives_its_file_and_a_name_that_cannot_fly_is_refused_with_its_reason(tmp_path):
+    """:func:`quad.ngtc.check_checkpoint`, which the harness and ``quad.selection`` run on every name before a
+    flight: the file behind a low-pass suffix comes back; a bad time constant, a missing file, a REN of other sizes
+    and a file that is no model each raise, naming the problem."""
+    import ren
+    from ren.errors import RENFileError
+    from quad.ngtc import check_checkpoint
+    shipped = str(ROOT / "models" / "ngtc.pt")
+    assert check_checkpoint(shipped) == shipped == check_checkpoint(shipped + "@surprise_tau=0.05")
+    wrong, junk = tmp_path / "wrong.pt", tmp_path / "junk.pt"
+    ren.save(ren.LipschitzREN(4, 3, 5, 2, gamma=1.0), wrong)
+    junk.write_text("not a model")
+    for name, error, reason in ((shipped + "@surprise_tau=-1", ValueError, "0–10 s"),
+                                (str(tmp_path / "none.pt") + "@surprise_tau=0.05", ValueError, "no such NGTC"),
+                                (str(wrong), ValueError, "sizes"), (str(junk), RENFileError, "junk.pt")):
+        with pytest.raises(error, match=reason):
+            check_checkpoint(name)
+
+
 def test_truncated_rollouts_keep_exactly_the_gradient_of_their_in_control_prefix():
     from quad.train import LOSS_SCALE, LOST_COST, _reference_tensor, rollout
     from quad.trajectories import flat_state
