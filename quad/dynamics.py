@@ -185,6 +185,10 @@ class QuadDynamics:
     # (benchmarks/bench_flight.py). ``use_generated_c = False`` keeps every step in torch.
     BATCH_CHUNK, TAIL_CHUNK = 64, 8   # rows per generated-C call; the rest of a batch goes in chunks of 8
     use_generated_c = True
+    # The map is generated as a loop over one step's code. Unrolled (CasADi's ``expand``: 64 copies, 1.2 MB of C),
+    # it took 32× longer to compile (20 s against 0.6 s per vehicle; the test suite builds ~20 vehicles), and its
+    # flights were no faster (benchmarks/bench_flight.py, "plant_unrolled_and_dfbc_c"); the two agree bit for bit.
+    unroll_batch_map = False
 
     def __getstate__(self):   # the compiled functions hold CasADi buffers: rebuilt (from the cache) after a copy
         state = dict(self.__dict__)
@@ -201,19 +205,21 @@ class QuadDynamics:
     def _batched_fn(self, chunk: int):
         """The generated-C step mapped over ``chunk`` rows, or None."""
         built = self.__dict__.setdefault("_batched", {})
-        if chunk not in built:   # built once per model and chunk (None: no CasADi or no compiler)
-            built[chunk] = None
+        key = (chunk, self.unroll_batch_map)
+        if key not in built:   # built once per model and chunk (None: no CasADi or no compiler)
+            built[key] = None
             try:
                 import casadi as ca
 
                 from .codegen import FastFunction
                 x, u, fe, te = (ca.SX.sym(n, k) for n, k in (("x", STATE_DIM), ("u", 4), ("fe", 3), ("te", 3)))
                 one = ca.Function("quad_step_ext", [x, u, fe, te], [self.step_symbolic(x, u, fe, te)])
-                fn = FastFunction(one.map(chunk, "serial").expand(), "dynamics_batch")
-                built[chunk] = fn if fn.compiled else None
+                mapped = one.map(chunk, "serial")
+                fn = FastFunction(mapped.expand() if self.unroll_batch_map else mapped, "dynamics_batch")
+                built[key] = fn if fn.compiled else None
             except Exception:   # noqa: BLE001 -- any failure to build leaves the torch step
-                built[chunk] = None
-        return built[chunk]
+                built[key] = None
+        return built[key]
 
     def _step_batched_c(self, x, u_cmd, fe, te) -> torch.Tensor:
         n = x.shape[0]
