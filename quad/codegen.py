@@ -159,8 +159,18 @@ class BatchedGradientFunction:
         self.wrt, self.chunk = tuple(wrt), chunk
         self.in_sizes = [int(fun.nnz_in(i)) for i in range(fun.n_in())]
         self.out_size = int(y.numel())
-        self.forward, self.vjp = (FastFunction(f.map(chunk, "serial"), kind) for f in (fwd, vjp))
-        self.compiled = self.forward.compiled and self.vjp.compiled
+        self.forward = FastFunction(fwd.map(chunk, "serial"), kind)
+        self.compiled = self.forward.compiled
+        self._vjp_map, self._kind, self._vjp = vjp.map(chunk, "serial"), kind, None
+
+    @property
+    def vjp(self) -> FastFunction:
+        """The vector-Jacobian product, built on the first backward: a flight without gradient never pays for it
+        (DFBC's is 1.2 MB of C, ~45 s of gcc, against ~9 s for its forward). Where it cannot be compiled it runs
+        in CasADi's virtual machine — the same expression, slower — rather than fail a backward halfway."""
+        if self._vjp is None:
+            self._vjp = FastFunction(self._vjp_map, self._kind)
+        return self._vjp
 
     def rows(self, fn: FastFunction, columns: Sequence[np.ndarray], out_sizes: Sequence[int]) -> list:
         """``fn`` on (n, size) float64 ``columns``, chunk by chunk: (n, size) outputs."""

@@ -367,6 +367,25 @@ def test_a_batch_without_gradient_steps_through_generated_c_as_the_torch_step_wo
             assert torch.equal(again.step(x, u), model.step(x, u))
 
 
+def test_a_gradient_function_builds_its_vector_jacobian_product_on_the_first_backward_only(tmp_path, monkeypatch):
+    """A flight without gradient never compiles the backward (DFBC's is ~45 s of gcc); the first backward builds
+    it, and its gradient is the expression's."""
+    import casadi as ca
+    from quad.codegen import BatchedGradientFunction
+    monkeypatch.setenv("NGTC_CACHE_DIR", str(tmp_path))
+    x, k = ca.SX.sym("x", 2), ca.SX.sym("k", 1)
+    f = BatchedGradientFunction(ca.Function("cubed", [x, k], [k * x ** 3]), wrt=(0,), kind="lazy", chunk=4)
+    xb = torch.tensor([[1.0, -2.0], [0.5, 3.0], [2.0, 1.0]], dtype=torch.float64, requires_grad=True)
+    kb = torch.tensor([[2.0], [1.0], [-1.0]], dtype=torch.float64)
+    built = lambda: sorted(p.name for p in (tmp_path / "lazy").glob("*/*.so"))
+    with torch.no_grad():
+        y = f(xb, kb)
+    assert torch.equal(y, kb * xb.detach() ** 3) and built() == ["map4_cubed_fwd.so"]
+    f(xb, kb).sum().backward()
+    assert built() == ["map4_cubed_fwd.so", "map4_cubed_vjp.so"]
+    assert torch.allclose(xb.grad, 3 * kb * xb.detach() ** 2, rtol=1e-14, atol=0)
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2 ** 31 - 1), st.integers(1, 70), st.booleans(), st.booleans(), st.floats(0.0, 3.0),
        st.sampled_from([torch.float64, torch.float32]), st.floats(0.0, 1.5))
