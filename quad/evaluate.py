@@ -254,7 +254,8 @@ def _main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--crash-error", type=float, default=CRASH_ERROR_M, help="position error [m] that counts as a crash")
-    ap.add_argument("--ngtc-model", help="NGTC checkpoint (default models/ngtc.pt)")
+    ap.add_argument("--ngtc-model", help="NGTC checkpoint (default models/ngtc.pt); PATH@surprise_tau=T flies its Q "
+                                         "with the surprise low-passed at T s")
     ap.add_argument("--a-q-radius", type=float, metavar="R",
                     help="bound every NGTC controller's augmentation to ‖a_Q‖ ≤ R [m/s²] (Q's certificate holds; "
                          "default: no bound)")
@@ -280,16 +281,15 @@ def _main(argv=None) -> int:
         check_a_q_radius(args.a_q_radius)   # before any worker starts: one line, not a failure in each run
         if not (ctrls and trajs and mism) or args.workers < 1 or not args.crash_error > 0:
             raise ValueError("need at least one controller, trajectory and mismatch, --workers ≥ 1, --crash-error > 0")
-        if args.ngtc_model:
-            if not Path(args.ngtc_model).is_file():
-                raise ValueError(f"{args.ngtc_model}: no such NGTC checkpoint")
+        from .ngtc import check_checkpoint, split_low_pass
+        if args.ngtc_model:   # the names ngtc:PATH takes, PATH@surprise_tau=T included
+            check_checkpoint(args.ngtc_model)
             os.environ["NGTC_MODEL"] = args.ngtc_model
         if "ngtc" in ctrls:
             model = os.environ.get("NGTC_MODEL", "models/ngtc.pt")
-            if not Path(model).is_file():
+            if not Path(split_low_pass(model)[0]).is_file():
                 raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
             models.append(model)
-        from .ngtc import check_checkpoint
         for model in filter(None, models):
             check_checkpoint(model)   # here, in one line, not inside a worker
     except (ValueError, RENFileError) as exc:

@@ -87,15 +87,19 @@ def test_parallel_workers_finish_when_the_parent_has_started_torch_threads(tmp_p
 
 def test_ngtc_with_a_path_flies_that_checkpoint_beside_the_shipped_one(tmp_path):
     """``ngtc:PATH`` must fly PATH's Q, not the shipped one: its run equals ``--ngtc-model PATH``'s to the bit and
-    differs from the shipped model's on a trajectory where the two Qs differ."""
+    differs from the shipped model's on a trajectory where the two Qs differ; the same holds for a name with a
+    low-pass suffix (``PATH@surprise_tau=T``), which flies otherwise than PATH."""
     other = "models/ngtc_distill_split_OV7_it100.pt"
+    filtered = other + "@surprise_tau=0.05"
     out = tmp_path / "a.json"
-    assert evaluate_main(["--controllers", f"ngtc,ngtc:{other}", "--trajectories", "ver_loop_inf", "--out", str(out),
-                          "--workers", "1", "--quiet", "--no-plots"]) == 0
-    rmse = {r["controller"]: r["rmse"] for r in json.loads(out.read_text())["runs"]}
-    assert evaluate_main(["--controllers", "ngtc", "--ngtc-model", other, "--trajectories", "ver_loop_inf",
+    assert evaluate_main(["--controllers", f"ngtc,ngtc:{other},ngtc:{filtered}", "--trajectories", "ver_loop_inf",
                           "--out", str(out), "--workers", "1", "--quiet", "--no-plots"]) == 0
-    assert rmse[f"ngtc:{other}"] == json.loads(out.read_text())["runs"][0]["rmse"] != rmse["ngtc"]
+    rmse = {r["controller"]: r["rmse"] for r in json.loads(out.read_text())["runs"]}
+    for name in (other, filtered):
+        assert evaluate_main(["--controllers", "ngtc", "--ngtc-model", name, "--trajectories", "ver_loop_inf",
+                              "--out", str(out), "--workers", "1", "--quiet", "--no-plots"]) == 0
+        assert rmse[f"ngtc:{name}"] == json.loads(out.read_text())["runs"][0]["rmse"] != rmse["ngtc"]
+    assert rmse[f"ngtc:{filtered}"] != rmse[f"ngtc:{other}"]
 
 
 def test_a_q_radius_bounds_the_ngtc_runs_only_and_flies_as_the_output_bound_experiment(tmp_path):
@@ -142,6 +146,9 @@ def test_evaluate_refuses_an_unwritable_out_path_with_one_line_before_any_flight
                                   ["--controllers", "ngtc:README.md"],
                                   ["--controllers", "ngtc:models/ngtc.pt@surprise_tau=-0.1"],
                                   ["--controllers", "ngtc:no/such.pt@surprise_tau=0.05"],
+                                  ["--controllers", "ngtc", "--ngtc-model", "models/ngtc.pt@surprise_tau=-0.1"],
+                                  ["--controllers", "ngtc", "--ngtc-model", "no/such.pt"],
+                                  ["--controllers", "ngtc", "--ngtc-model", "README.md"],
                                   ["--trajectories", "lissajous", "--lissajous-count", "-3"],
                                   ["--a-q-radius", "0"], ["--a-q-radius", "-1"], ["--a-q-radius", "nan"],
                                   ["--a-q-radius", "inf"]])
