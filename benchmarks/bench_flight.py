@@ -72,29 +72,22 @@ def _plant_map(params, repeat):
     code and unrolled, on random tumbling states; whether the two give the same bits."""
     import os
     import tempfile
+    from unittest import mock
     rng = np.random.default_rng(0)
     x = rng.normal(size=(64, 17))
     x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
     args = (x.ravel(), rng.uniform(0, 8, (64, 4)).ravel(), rng.normal(size=(64, 3)).ravel(),
             0.01 * rng.normal(size=(64, 3)).ravel())
     res, outputs = {}, {}
-    saved = os.environ.get("NGTC_CACHE_DIR")
-    with tempfile.TemporaryDirectory() as cache:
-        os.environ["NGTC_CACHE_DIR"] = cache
-        try:
-            for name, unrolled in (("loop", False), ("unrolled", True)):
-                plant = QuadDynamics(params, drag=True, motor_lag=True)
-                plant.unroll_batch_map = unrolled
-                t0 = time.perf_counter()
-                fn = plant._batched_fn(64)
-                build = time.perf_counter() - t0
-                outputs[name] = fn(*args)[0]
-                res[name] = {"build_s": build, **time_calls(lambda: fn(*args), repeat)}
-        finally:
-            if saved is None:
-                os.environ.pop("NGTC_CACHE_DIR")
-            else:
-                os.environ["NGTC_CACHE_DIR"] = saved
+    with tempfile.TemporaryDirectory() as cache, mock.patch.dict(os.environ, {"NGTC_CACHE_DIR": cache}):
+        for name, unrolled in (("loop", False), ("unrolled", True)):
+            plant = QuadDynamics(params, drag=True, motor_lag=True)
+            plant.unroll_batch_map = unrolled
+            t0 = time.perf_counter()
+            fn = plant._batched_fn(64)
+            build = time.perf_counter() - t0
+            outputs[name] = fn(*args)[0]
+            res[name] = {"build_s": build, **time_calls(lambda: fn(*args), repeat)}
     res["build_ratio_unrolled_to_loop"] = res["unrolled"]["build_s"] / res["loop"]["build_s"]
     res["call_ratio_unrolled_to_loop"] = res["unrolled"]["median_us"] / res["loop"]["median_us"]
     res["bit_identical"] = bool(np.array_equal(outputs["loop"], outputs["unrolled"]))

@@ -282,15 +282,15 @@ def _main(argv=None) -> int:
         if not (ctrls and trajs and mism) or args.workers < 1 or not args.crash_error > 0:
             raise ValueError("need at least one controller, trajectory and mismatch, --workers ≥ 1, --crash-error > 0")
         from .ngtc import check_checkpoint, split_low_pass
-        if args.ngtc_model:   # the names ngtc:PATH takes, PATH@surprise_tau=T included
-            check_checkpoint(args.ngtc_model)
+        if args.ngtc_model:   # the names ngtc:PATH takes, PATH@surprise_tau=T included; checked below
             os.environ["NGTC_MODEL"] = args.ngtc_model
-        if "ngtc" in ctrls:
+            models.append(args.ngtc_model)
+        elif "ngtc" in ctrls:
             model = os.environ.get("NGTC_MODEL", "models/ngtc.pt")
             if not Path(split_low_pass(model)[0]).is_file():
                 raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
             models.append(model)
-        for model in filter(None, models):
+        for model in dict.fromkeys(filter(None, models)):
             check_checkpoint(model)   # here, in one line, not inside a worker
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
