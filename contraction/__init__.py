@@ -8,7 +8,8 @@
 - :mod:`contraction.sdp` — certificate search by SDP (cvxpy; Clarabel where it fits, SCS where it does
   not), every solver answer re-verified by :mod:`contraction.psd`.
 - :mod:`contraction.empirical` — twin trajectories, fitted (β, α) in |Δx_t| ≤ β αᵗ |Δx_0|, scenario
-  confidence, and falsification of a certified bound.
+  confidence, falsification of a certified bound, and :func:`fixed_point_test`, which refutes contraction
+  outright where a fixed point's Jacobian has spectral radius ≥ 1.
 
 Names are imported lazily, so ``import contraction`` does not import cvxpy until an SDP is asked for.
 
@@ -31,7 +32,8 @@ _SUBMODULES = {
             "choose_solver", "clarabel_memory_estimate", "SDPError"),
     "empirical": ("twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
                   "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
-                  "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta"),
+                  "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
+                  "FixedPointTest", "fixed_point_test"),
 }
 _WHERE = {name: mod for mod, names in _SUBMODULES.items() for name in names}
 

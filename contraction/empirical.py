@@ -20,7 +20,8 @@ import torch
 
 __all__ = ["twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
            "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
-           "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta"]
+           "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
+           "FixedPointTest", "fixed_point_test"]
 
 
 class ContractionContradiction(AssertionError):
@@ -262,3 +263,165 @@ def adversarial_gain(io_map: Callable, u0, du0, *, iters: int = 200, lr: float =
         (-ratio.sum()).backward()
         opt.step()
     return best
+
+
+@dataclass
+class FixedPointTest:
+    """Fixed points of an explicit model under constant inputs, and the spectral radius of its Jacobian there.
+
+    A model that contracts (|Δx_t| ≤ β αᵗ |Δx_0|, α < 1, for every pair under the same input) has at each fixed
+    point x* of a constant input a Jacobian with spectral radius ρ ≤ α < 1: a pair x*, x* + εv along an eigenvector
+    v of |λ| = ρ separates as ρᵗ ε for as long as ε ρᵗ stays small, and no β αᵗ bounds that. So one fixed point
+    with ρ ≥ 1 *refutes* contraction (``refuted``), in any metric, constant or not. ``points`` holds every distinct
+    fixed point found: its ``state`` x* and ``input`` u (lists), their norms, the residual |f(x*, u) − x*|, ρ, the
+    eigenvalue of largest modulus and ‖∂f/∂x‖₂; ``skipped`` says why nothing was tried.
+    """
+
+    points: list
+    max_spectral_radius: Optional[float]
+    refuted: bool
+    tolerance: float
+    skipped: Optional[str] = None
+
+    @property
+    def worst(self) -> Optional[dict]:
+        """The fixed point of largest ρ, or None."""
+        return max(self.points, key=lambda p: p["spectral_radius"]) if self.points else None
+
+    def as_dict(self) -> dict:
+        return {"refuted": self.refuted, "max_spectral_radius": self.max_spectral_radius, "tolerance": self.tolerance,
+                "points": self.points, "skipped": self.skipped}
+
+
+def _slopes(v: np.ndarray, activation: str):
+    """σ'(v), and whether σ is differentiable at every entry (relu is not at 0)."""
+    if activation == "tanh":
+        return 1.0 - np.tanh(v) ** 2, True
+    if activation == "relu":
+        return (v > 0).astype(np.float64), bool(np.all(np.abs(v) > 1e-9 * (1.0 + np.abs(v).max(initial=0.0))))
+    if activation == "identity":
+        return np.ones_like(v), True
+    raise ValueError(f"unknown activation {activation!r}")
+
+
+_NUMPY_ACTIVATIONS = {"tanh": np.tanh, "relu": lambda t: np.maximum(t, 0.0), "identity": lambda t: t}
+
+
+def _rowwise_equilibrium(b: np.ndarray, D11: np.ndarray, activation: str) -> np.ndarray:
+    """w = σ(b + D11 w) for the rows of b (B, q), D11 strictly lower triangular: neuron i needs only those before it."""
+    act = _NUMPY_ACTIVATIONS[activation]
+    w = np.empty_like(b)
+    for i in range(b.shape[1]):
+        w[:, i] = act(b[:, i] + w[:, :i] @ D11[i, :i])
+    return w
+
+
+def _equilibrium_rows(M: dict, activation: str, X: np.ndarray, U: np.ndarray):
+    """(v, w), each (B, q), of w = σ(v), v = C1 x + D11 w + D12 u + bv, for the rows of X (B, n), U (B, m)."""
+    b = X @ M["C1"].T + U @ M["D12"].T + M["bv"]
+    w = M["_solve"](b) if "_solve" in M else _rowwise_equilibrium(b, M["D11"], activation)
+    return b + w @ M["D11"].T, w
+
+
+def _step_rows(M: dict, activation: str, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """x⁺ = A x + B1 w + B2 u + bx for the rows of X, U."""
+    _, w = _equilibrium_rows(M, activation, X, U)
+    return X @ M["A"].T + w @ M["B1"].T + U @ M["B2"].T + M["bx"]
+
+
+def _step_and_jacobian(M: dict, activation: str, x: np.ndarray, u: np.ndarray):
+    """f(x, u), ∂f/∂x and whether σ is differentiable at this state, for the explicit model
+    x⁺ = A x + B1 w + B2 u + bx, w = σ(C1 x + D11 w + D12 u + bv)."""
+    from scipy.linalg import solve_triangular
+    q = M["D11"].shape[0]
+    v, w = (r[0] for r in _equilibrium_rows(M, activation, x[None], u[None]))
+    s, smooth = _slopes(v, activation)
+    # ∂w/∂x = (I − diag(s) D11)⁻¹ diag(s) C1; the matrix is unit lower triangular as D11 is strictly lower
+    dw = solve_triangular(np.eye(q) - s[:, None] * M["D11"], s[:, None] * M["C1"], lower=True, unit_diagonal=True) \
+        if q else np.zeros((0, x.shape[0]))
+    fx = M["A"] @ x + M["B1"] @ w + M["B2"] @ u + M["bx"]
+    return fx, M["A"] + M["B1"] @ dw, smooth
+
+
+def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, starts: int = 4, seed: int = 0,
+                     iterations: int = 40, forward_steps: int = 50, margin: float = 1e-6,
+                     equilibrium: Optional[Callable] = None) -> FixedPointTest:
+    """Look for fixed points x* = f(x*, u) by Newton's method and measure ρ(∂f/∂x) there (float64).
+
+    ``matrices``: explicit A, B1, B2, C1, D11 (strictly lower triangular), D12, C2, D21, D22 and optional biases
+    bx, bv, by, as numpy arrays. ``inputs``: the constant inputs to try, (k, m); by default u = 0 and one input of
+    unit scale. From x = 0 and ``starts`` random states per input (scales 0.1–10, seeded), and from each of them
+    after ``forward_steps`` steps of the model, Newton on f(x, u) − x with a backtracking step. A point counts when its residual is ≤ 10⁻¹⁰ (1 + |x*|) and σ is differentiable
+    there. ``equilibrium(b) -> w``: a solver of w = σ(b + D11 w) for rows b (B, q) (numpy in and out), e.g. a
+    compiled one; by default a row-by-row numpy solve. ``refuted`` when some point has ρ ≥ 1 + ``margin``·max(1, ‖∂f/∂x‖₂): the margin keeps the rounding of
+    float64 eigenvalues (and of x*) from reading a ρ just below 1 as one above it. Finding no such point shows
+    nothing: a search, not a proof of contraction.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> M = dict(A=np.array([[0.0]]), B1=np.array([[2.0]]), B2=np.zeros((1, 1)), C1=np.array([[1.0]]),
+    ...          D11=np.zeros((1, 1)), D12=np.zeros((1, 1)), C2=np.zeros((1, 1)), D21=np.zeros((1, 1)),
+    ...          D22=np.zeros((1, 1)))
+    >>> t = fixed_point_test(M)      # x⁺ = 2 tanh(x): x* = 0 is a fixed point with slope 2
+    >>> t.refuted, round(t.max_spectral_radius, 6)
+    (True, 2.0)
+    """
+    if activation not in _NUMPY_ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r}; expected one of {sorted(_NUMPY_ACTIVATIONS)}")
+    M = {k: np.asarray(v, dtype=np.float64) for k, v in matrices.items() if not k.startswith("_")}
+    n, q, m = M["A"].shape[0], M["D11"].shape[0], M["B2"].shape[1]
+    if equilibrium is not None:
+        M["_solve"] = equilibrium
+    for name, size in (("bx", n), ("bv", q), ("by", M["C2"].shape[0])):
+        M.setdefault(name, np.zeros(size))
+    if n == 0:
+        return FixedPointTest([], None, False, margin, skipped="the model has no state")
+    if np.any(np.triu(M["D11"]) != 0):
+        return FixedPointTest([], None, False, margin, skipped="D11 is not strictly lower triangular")
+    g = np.random.default_rng(seed)
+    U = np.asarray(inputs, dtype=np.float64).reshape(-1, m) if inputs is not None \
+        else np.vstack([np.zeros((1, m)), g.standard_normal((1, m))])
+    points = []
+    for u in U:
+        # Newton from random states finds repelling fixed points as well as attracting ones, each in its own basin;
+        # the same states simulated forward first land near the attracting ones
+        X = np.vstack([np.zeros((1, n))] + [g.standard_normal((1, n)) * s for s in np.geomspace(0.1, 10.0, max(starts, 0))])
+        X_run = X.copy()
+        for _ in range(forward_steps):
+            X_run = _step_rows(M, activation, X_run, np.broadcast_to(u, (X.shape[0], m)))
+        for x in np.vstack([X, X_run[np.all(np.isfinite(X_run), axis=1)]]):
+            fx, F, smooth = _step_and_jacobian(M, activation, x, u)
+            r = fx - x
+            for _ in range(iterations):
+                if np.linalg.norm(r) <= 1e-13 * (1.0 + np.linalg.norm(x)):
+                    break
+                try:
+                    dx = np.linalg.solve(F - np.eye(n), -r)
+                except np.linalg.LinAlgError:
+                    dx = np.linalg.lstsq(F - np.eye(n), -r, rcond=None)[0]
+                t = 1.0
+                for _ in range(30):   # backtracking: accept the first step that lowers the residual
+                    x_new = x + t * dx
+                    fx_new, F_new, smooth_new = _step_and_jacobian(M, activation, x_new, u)
+                    if np.linalg.norm(fx_new - x_new) < np.linalg.norm(r):
+                        break
+                    t *= 0.5
+                else:
+                    break
+                x, F, smooth, r = x_new, F_new, smooth_new, fx_new - x_new
+            res = float(np.linalg.norm(r))
+            if not (np.all(np.isfinite(x)) and res <= 1e-10 * (1.0 + np.linalg.norm(x)) and smooth):
+                continue
+            if any(np.linalg.norm(x - np.asarray(p["state"])) <= 1e-8 * (1.0 + np.linalg.norm(x)) and
+                   np.array_equal(u, np.asarray(p["input"])) for p in points):
+                continue
+            eig = np.linalg.eigvals(F)
+            k = int(np.argmax(np.abs(eig)))
+            points.append({"state": x.tolist(), "input": u.tolist(), "state_norm": float(np.linalg.norm(x)), "input_norm": float(np.linalg.norm(u)),
+                           "residual": res, "spectral_radius": float(abs(eig[k])),
+                           "eigenvalue": [float(eig[k].real), float(eig[k].imag)],
+                           "jacobian_norm": float(np.linalg.norm(F, 2))})
+    refuted = any(p["spectral_radius"] >= 1.0 + margin * max(1.0, p["jacobian_norm"]) for p in points)
+    rho = max((p["spectral_radius"] for p in points), default=None)
+    return FixedPointTest(points, rho, refuted, margin)

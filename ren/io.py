@@ -142,6 +142,11 @@ def _check_config(cfg) -> dict:
     missing = [k for k in _COMMON + _SPECIFIC[kind] if k not in cfg]
     if missing:
         raise RENFileError(f"config lacks {', '.join(missing)}")
+    # a field this reader does not know may be one that changes the model's function: refused, not ignored, so a
+    # file is never certified as a model other than the one it describes
+    unknown = sorted(str(k) for k in cfg if k not in ("type",) + _COMMON + _SPECIFIC[kind])
+    if unknown:
+        raise RENFileError(f"config has fields a {kind} REN does not have: {', '.join(unknown)}")
     for k in ("input_dim", "state_dim", "hidden_dim", "output_dim"):
         v = cfg[k]
         if isinstance(v, bool) or not isinstance(v, int) or v < 0 or v > 1_000_000:

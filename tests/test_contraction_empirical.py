@@ -8,8 +8,8 @@ from hypothesis import given, settings, strategies as st
 
 import ren
 from contraction.empirical import (adversarial_growth, alpha_for_beta, beta_for_alpha, certificate_contradictions,
-                                   empirical_contraction, log_growth_envelope, pareto_front, scenario_epsilon,
-                                   twin_distances)
+                                   empirical_contraction, fixed_point_test, log_growth_envelope, pareto_front,
+                                   scenario_epsilon, twin_distances)
 from contraction.lmi import sharpest_rate
 from contraction.sdp import search_contraction
 from conftest import build, ren_specs
@@ -116,3 +116,80 @@ def test_adversarial_search_breaks_an_overclaimed_rate_on_a_tight_system():
     x0, dx0, U = g.standard_normal((4, 2)), g.standard_normal((4, 2)), g.standard_normal((4, 20, 1))
     assert adversarial_growth(step, x0, dx0, U, iters=3, alpha=rate.alpha_bar) <= 1e-9
     assert adversarial_growth(step, x0, dx0, U, iters=3, alpha=0.88) > 0.1
+
+
+def _scalar_map(slope: float, bias: float, activation: str = "tanh") -> dict:
+    """x⁺ = slope·σ(x) + bias, one state, one neuron, one (unused) input."""
+    z = np.zeros((1, 1))
+    return dict(A=z, B1=np.array([[slope]]), B2=z, C1=np.array([[1.0]]), D11=z, D12=z, C2=z, D21=z, D22=z,
+                bx=np.array([bias]), bv=np.zeros(1), by=np.zeros(1))
+
+
+@pytest.mark.parametrize("bias", [0.0, 0.1, -0.3])
+def test_a_fixed_point_whose_jacobian_expands_refutes_contraction_and_twins_started_there_separate(bias):
+    # x⁺ = 2 tanh(x) + b has three fixed points: the middle one expands (slope > 1), the outer two attract
+    t = fixed_point_test(_scalar_map(2.0, bias), inputs=np.zeros((1, 1)), starts=12, seed=1)
+    assert t.refuted and len(t.points) == 3
+    assert sorted(p["spectral_radius"] < 1 for p in t.points) == [False, True, True]
+    for p in t.points:
+        x = p["state"][0]
+        assert 2 * math.tanh(x) + bias == pytest.approx(x, abs=1e-12)
+        assert p["spectral_radius"] == pytest.approx(2 * (1 - math.tanh(x) ** 2), rel=1e-10)
+    # what "refuted" claims, by simulation and not by the eigenvalue: a pair from the expanding point separates
+    E = ren.Explicit(**{k: torch.as_tensor(v) for k, v in _scalar_map(2.0, bias).items()})
+    x_star = t.worst["state"][0]
+    dist = twin_distances(lambda x, u: E.step(x, u), [[x_star]], [[x_star + 1e-9]], np.zeros((1, 12, 1)))
+    assert dist[0, -1] / dist[0, 0] > 100
+
+
+def test_the_fixed_point_test_refutes_nothing_it_cannot_see():
+    # x⁺ = 2 relu(x) expands every positive state, but its one fixed point is relu's kink (σ not differentiable):
+    # nothing is counted, nothing refuted — a search, not a proof either way; and a model without state is skipped
+    t = fixed_point_test(_scalar_map(2.0, 0.0, "relu"), "relu", starts=8)
+    assert not t.refuted and t.points == [] and t.max_spectral_radius is None
+    M = _scalar_map(0.5, 0.0)
+    M.update(A=np.zeros((0, 0)), B1=np.zeros((0, 1)), B2=np.zeros((0, 1)), C1=np.zeros((1, 0)), C2=np.zeros((1, 0)),
+             bx=np.zeros(0))
+    assert fixed_point_test(M).skipped == "the model has no state"
+    cyclic = _scalar_map(0.5, 0.0)
+    cyclic["D11"] = np.array([[0.2]])
+    assert fixed_point_test(cyclic).skipped == "D11 is not strictly lower triangular"
+
+
+@settings(max_examples=20, deadline=None)
+@given(ren_specs(kinds=("contracting", "lipschitz", "general", "passive")))
+def test_a_contracting_ren_has_one_fixed_point_per_input_and_its_jacobian_there_is_within_the_certified_rate(spec):
+    # contraction implies exactly one fixed point for each constant input, and ‖∂f/∂x‖_P ≤ ᾱ at every state, so
+    # ρ(∂f/∂x) ≤ the sharpest certified rate there; the inputs are large (up to 3 per component) to leave the origin
+    model = build(spec)
+    if model.state_dim == 0:
+        return
+    cert = model.certificate()
+    E = model.explicit(torch.float64).detach()
+    rate = sharpest_rate(E, cert.P, cert.multiplier, cert.alpha_bar)
+    assert rate.check.verified
+    g = np.random.default_rng(spec["seed"] % 2 ** 32)
+    U = np.vstack([np.zeros(model.input_dim), 3.0 * g.standard_normal((2, model.input_dim))])
+    t = fixed_point_test(E.numpy(), model.activation, inputs=U, starts=5, seed=spec["seed"] % 2 ** 32)
+    assert not t.refuted
+    for p in t.points:
+        x, u = torch.tensor(p["state"], dtype=torch.float64), torch.tensor(p["input"], dtype=torch.float64)
+        x_next, _ = E.step(x, u)     # the model's own step, not the test's
+        assert torch.linalg.norm(x_next - x) <= 1e-9 * (1 + torch.linalg.norm(x))
+        assert p["spectral_radius"] <= rate.alpha_bar * (1 + 1e-9) + 1e-12
+        J = torch.autograd.functional.jacobian(lambda z: E.step(z, u)[0], x)   # the Jacobian by autograd
+        assert p["spectral_radius"] == pytest.approx(float(np.abs(np.linalg.eigvals(J.numpy())).max()), abs=1e-9)
+    if model.activation == "tanh":   # smooth everywhere: Newton finds the one fixed point of every input
+        assert sorted(tuple(p["input"]) for p in t.points) == sorted(tuple(u) for u in U.tolist())
+
+
+def test_a_compiled_equilibrium_solver_finds_the_same_fixed_points_as_the_row_by_row_one():
+    from verify.certify import _compiled_equilibrium
+    model = ren.LipschitzREN(5, 6, 40, 3, gamma=2.0, seed=3)
+    M = model.explicit(torch.float64).detach().numpy()
+    plain = fixed_point_test(M, "tanh", seed=2)
+    fast = fixed_point_test(M, "tanh", seed=2, equilibrium=_compiled_equilibrium(M["D11"], "tanh"))
+    assert len(plain.points) == len(fast.points) == 2     # one per input: u = 0 and one random input
+    for a, b in zip(plain.points, fast.points):
+        assert np.allclose(a["state"], b["state"], rtol=0, atol=1e-12)
+        assert a["spectral_radius"] == pytest.approx(b["spectral_radius"], abs=1e-12)

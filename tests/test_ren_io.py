@@ -84,6 +84,9 @@ def test_truncated_missing_and_foreign_files_are_refused(tmp_path):
     (lambda p: p["config"].__setitem__("gamma", -1.0), "no valid REN"),
     (lambda p: p["config"].__setitem__("state_dim", "4"), "integer"),
     (lambda p: p["config"].pop("alpha_bar"), "lacks"),
+    # a field this reader does not know may change the model's function: refused, never ignored
+    (lambda p: p["config"].__setitem__("output_scale", 10.0), "fields a lipschitz REN does not have: output_scale"),
+    (lambda p: p["config"].__setitem__("rho", 0.5), "does not have: rho"),     # another type's field
     (lambda p: p.__setitem__("format_version", 99), "version"),
 ])
 def test_malformed_payloads_are_refused(tmp_path, mutate, message):

@@ -99,6 +99,47 @@ def test_stable_linear_npz_is_certified_and_unstable_is_not(tmp_path, capsys):
     assert rep["verdict"] == "not certified" and rep["contraction_rate"] is None and rep["lipschitz_bound"] is None
 
 
+def test_an_expanding_fixed_point_makes_the_verdict_refuted_and_a_kink_leaves_it_not_shown(tmp_path, capsys):
+    # A = diag(1.02, 0.3): the origin is a fixed point with spectral radius 1.02, so contraction is refuted; a stable
+    # model is not, and its fixed point's ρ is at most its certified rate
+    code, out, _ = _run(capsys, _lin_npz(tmp_path / "u.npz", np.array([[1.02, 0.0], [0.0, 0.3]])), "--json", tmp_path / "u.json")
+    rep = json.loads((tmp_path / "u.json").read_text())
+    assert code == 1 and rep["contraction_refuted"] is True and rep["fixed_points"]["refuted"] is True
+    assert rep["fixed_points"]["max_spectral_radius"] == pytest.approx(1.02, rel=1e-12)
+    assert "contracting: no, refuted" in out
+    code, out, _ = _run(capsys, _lin_npz(tmp_path / "s.npz", np.array([[0.5, 1.0], [0.0, 0.7]])), "--json", tmp_path / "s.json")
+    rep = json.loads((tmp_path / "s.json").read_text())
+    assert code == 0 and rep["contraction_refuted"] is False
+    rho = rep["fixed_points"]["max_spectral_radius"]
+    assert rho == pytest.approx(0.7, rel=1e-12) and rho <= rep["contraction_rate"]
+    # x⁺ = 2 relu(x) expands every positive state, but its only fixed point is the kink: not certified, not refuted
+    z = np.zeros((1, 1))
+    np.savez(tmp_path / "k.npz", A=z, B1=np.array([[2.0]]), B2=z, C1=np.array([[1.0]]), D11=z, D12=z, C2=z, D21=z,
+             D22=z, activation=np.array("relu"))
+    code, out, _ = _run(capsys, tmp_path / "k.npz", "--json", tmp_path / "k.json")
+    rep = json.loads((tmp_path / "k.json").read_text())
+    assert code == 1 and rep["contraction_refuted"] is False and "contracting: not shown" in out
+
+
+def test_a_certified_rate_above_a_fixed_points_spectral_radius_is_withdrawn(tmp_path, capsys, monkeypatch):
+    # the safety net: a certificate proves ρ(∂f/∂x) ≤ ᾱ at every state, so a fixed point beyond it means a bug, and
+    # the verdict must be withdrawn rather than reported (the fixed-point search is replaced by one that finds one)
+    import contraction.empirical as emp
+    model = ren.ContractingREN(3, 4, 8, 2, alpha_bar=0.9, seed=0)
+    ren.save(model, tmp_path / "m.pt")
+    assert _run(capsys, tmp_path / "m.pt")[0] == 0
+    real = emp.fixed_point_test
+
+    def beyond_the_rate(*args, **kwargs):
+        t = real(*args, **kwargs)
+        t.points[0]["spectral_radius"] = t.max_spectral_radius = 0.99
+        return t
+    monkeypatch.setattr(emp, "fixed_point_test", beyond_the_rate)
+    code, out, _ = _run(capsys, tmp_path / "m.pt", "--json", tmp_path / "m.json")
+    rep = json.loads((tmp_path / "m.json").read_text())
+    assert code == 1 and rep["verdict"] == "not certified" and "CONTRADICTION" in out
+
+
 def test_perturbed_ren_npz_is_not_certified(tmp_path, capsys):
     model = ren.ContractingREN(3, 4, 8, 2, seed=0)
     ren.export_explicit(model, tmp_path / "ok.npz")
@@ -170,6 +211,12 @@ def _bad_inputs(tmp: Path) -> dict:
     cases["pickled npz entry"] = tmp / "obj.npz"
     np.savez(tmp / "act.npz", **{**d, "activation": np.array("sigmoid")})
     cases["unknown activation"] = tmp / "act.npz"
+    np.savez(tmp / "empty.npz", **{k: np.zeros((0,) * v.ndim) for k, v in d.items() if k != "activation"})
+    cases["every matrix empty (npz)"] = tmp / "empty.npz"
+    p = torch.load(tmp / "good.pt", weights_only=True)
+    p["config"]["output_scale"] = 10.0
+    torch.save(p, tmp / "field.pt")
+    cases["a config field the reader does not know (pt)"] = tmp / "field.pt"
     cases["directory"] = tmp
     return cases
 
@@ -183,6 +230,7 @@ def test_every_bad_input_gets_one_line_and_exit_2(tmp_path, capsys, monkeypatch)
         lines = err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error:"), (name, err)
         assert "Traceback" not in err and out == "", name
+        assert "could not check" not in err, (name, err)   # recognised as bad input, not an internal failure
     assert not marker.exists()
 
 

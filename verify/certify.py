@@ -7,6 +7,8 @@ What "certified" means: the float64 explicit model computed from the file is con
 metric P ≻ 0 and multiplier Λ ≻ 0 were found (in closed form for a REN of this package, by SDP
 otherwise) and the explicit contraction LMI was verified positive definite by a rounding-aware
 Cholesky test. A solver status alone never certifies; an empirical test never certifies either.
+"Refuted" (``contraction_refuted``) means the opposite was shown: a fixed point under a constant input whose
+Jacobian has spectral radius ≥ 1 (:func:`contraction.empirical.fixed_point_test`).
 """
 from __future__ import annotations
 
@@ -28,6 +30,19 @@ EXIT_CERTIFIED, EXIT_NOT_CERTIFIED, EXIT_ERROR = 0, 1, 2
 def _pd(res) -> dict:
     return None if res is None else {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                      for k, v in res.as_dict().items()}
+
+
+def _compiled_equilibrium(D11: np.ndarray, activation: str):
+    """w = σ(b + D11 w) for rows b, by the REN kernel (float64), numpy in and out."""
+    import torch
+    from ren.explicit import equilibrium
+    D = torch.as_tensor(D11, dtype=torch.float64)
+    DT = D.T.contiguous()
+
+    def solve(b: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return equilibrium(torch.as_tensor(np.ascontiguousarray(b), dtype=torch.float64), D, activation, DT).numpy()
+    return solve
 
 
 def _explicit_step(M: dict, activation: str):
@@ -171,8 +186,27 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                                            "|Δx_t| ≤ √cond(P)·ᾱᵗ|Δx_0| — this is a bug; verdict withdrawn")
                     contraction_ok = False
 
+    # 4. fixed points: one whose Jacobian has spectral radius ≥ 1 refutes contraction in any metric; with a
+    # certificate, ρ there can be at most the certified rate (‖∂f/∂x‖_P ≤ ᾱ at every state)
+    fp = None
+    if acyclic and M.n > 0:
+        from contraction.empirical import fixed_point_test
+        t0 = time.perf_counter()
+        with np.errstate(all="ignore"):
+            fp = fixed_point_test(loaded.matrices, loaded.activation, seed=seed,
+                                  equilibrium=_compiled_equilibrium(loaded.matrices["D11"], loaded.activation))
+        timings["fixed_points_s"] = time.perf_counter() - t0
+        report["fixed_points"] = fp.as_dict()
+        if contraction_ok and fp.max_spectral_radius is not None and \
+                fp.max_spectral_radius > cert_alpha + fp.tolerance * max(1.0, max(p["jacobian_norm"] for p in fp.points)):
+            report["notes"].append(f"CONTRADICTION: a fixed point's Jacobian has spectral radius "
+                                   f"{fp.max_spectral_radius:.6g} > the certified rate {cert_alpha:.6g} — this is a bug; "
+                                   f"verdict withdrawn")
+            contraction_ok = False
+    refuted = bool(fp is not None and fp.refuted)
     report.update({
         "verdict": "certified" if contraction_ok else "not certified",
+        "contraction_refuted": refuted,
         "contracting": bool(contraction_ok),
         "contraction_rate": cert_alpha if contraction_ok else None,
         "certified_bound": ({"beta": _sqrt_cond(bound_P), "alpha": cert_alpha,
@@ -213,6 +247,14 @@ def _fmt(x, spec=".4g"):
     return "—" if x is None else format(x, spec)
 
 
+def _refuted_or_not_shown(report: dict) -> str:
+    fp = report.get("fixed_points") or {}
+    if not report.get("contraction_refuted"):
+        return "not shown"
+    return (f"no, refuted: a fixed point's Jacobian has spectral radius {fp['max_spectral_radius']:.6g} ≥ 1, so "
+            f"some pairs near it separate")
+
+
 def render(report: dict) -> str:
     """Human-readable report."""
     s = report["sizes"]
@@ -250,11 +292,22 @@ def render(report: dict) -> str:
                   f"    {e['confidence']['statement']}"]
         if e["contradictions"]:
             lines.append(f"    !!! {len(e['contradictions'])} CONTRADICTIONS of the certified bound, e.g. {e['contradictions'][0]}")
+    fp = report.get("fixed_points")
+    if fp and not fp.get("skipped"):
+        lines += ["", "  fixed points (Newton from the origin and random states, constant inputs)"]
+        if fp["points"]:
+            worst = max(fp["points"], key=lambda p: p["spectral_radius"])
+            lines.append(f"    {len(fp['points'])} found; largest spectral radius of the Jacobian ρ = "
+                         f"{_fmt(worst['spectral_radius'], '.6g')} at |x*| = {_fmt(worst['state_norm'])}, "
+                         f"|u| = {_fmt(worst['input_norm'])} (residual {_fmt(worst['residual'], '.2g')})"
+                         + ("  ≥ 1: contraction is refuted" if fp["refuted"] else ""))
+        else:
+            lines.append("    none found (nothing is refuted)")
     for note in report["notes"]:
         lines.append(f"  note: {note}")
     m = report.get("margin") or {}
     lines += ["", f"  VERDICT: {report['verdict'].upper()}",
-              f"    contracting: {'yes' if report['contracting'] else 'not shown'}"
+              f"    contracting: {'yes' if report['contracting'] else _refuted_or_not_shown(report)}"
               f"; certified rate ᾱ = {_fmt(report['contraction_rate'])}"
               f"; Lipschitz bound γ = {_fmt(report['lipschitz_bound'])}"]
     b = report.get("certified_bound")

@@ -108,6 +108,8 @@ def _check_shapes(path, M: dict) -> None:
         if not np.all(np.isfinite(a)):
             raise InputError(f"{path}: {k} contains NaN or Inf")
     n, q, m, p = M["A"].shape[0], M["D11"].shape[0], M["B2"].shape[1], M["C2"].shape[0]
+    if n == q == m == p == 0:
+        raise InputError(f"{path}: every matrix is empty (n = q = m = p = 0): there is no model to certify")
     if max(n, q, m, p) > _MAX_DIM:
         raise InputError(f"{path}: dimensions too large for certification ({n}, {q}, {m}, {p})")
     expected = {"A": (n, n), "B1": (n, q), "B2": (n, m), "C1": (q, n), "D11": (q, q), "D12": (q, m),
