@@ -18,7 +18,7 @@ from torch import nn
 from .errors import RENConstructionError
 from .explicit import Explicit, explicit_rollout, explicit_step, implicit_to_explicit, activation_fn
 
-__all__ = ["REN", "Certificate"]
+__all__ = ["REN", "Certificate", "check_sizes"]
 
 _INITS = ("random", "long_memory")
 
@@ -46,6 +46,17 @@ class Certificate:
 def _glorot(rows: int, cols: int, gen) -> torch.Tensor:
     std = math.sqrt(2.0 / max(rows + cols, 1))
     return torch.randn(rows, cols, generator=gen, dtype=torch.float64) * std
+
+
+def check_sizes(input_dim, state_dim, hidden_dim, output_dim) -> None:
+    """Raise :class:`RENConstructionError` unless the four sizes are non-negative integers with an input or an
+    output. Each REN type calls it before it builds anything from the sizes."""
+    for name, val in (("input_dim", input_dim), ("state_dim", state_dim),
+                      ("hidden_dim", hidden_dim), ("output_dim", output_dim)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 0:
+            raise RENConstructionError(f"{name} must be a non-negative integer, got {val!r}")
+    if input_dim + output_dim == 0:
+        raise RENConstructionError("a REN needs at least one input or output")
 
 
 class REN(nn.Module):
@@ -84,12 +95,7 @@ class REN(nn.Module):
                  init: str = "random", polar: bool = True, zero_output_init: bool = False,
                  eps: float = 1e-6, seed: Optional[int] = None, dtype: torch.dtype = torch.float32):
         super().__init__()
-        for name, val in (("input_dim", input_dim), ("state_dim", state_dim),
-                          ("hidden_dim", hidden_dim), ("output_dim", output_dim)):
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 0:
-                raise RENConstructionError(f"{name} must be a non-negative integer, got {val!r}")
-        if input_dim + output_dim == 0:
-            raise RENConstructionError("a REN needs at least one input or output")
+        check_sizes(input_dim, state_dim, hidden_dim, output_dim)
         alpha_bar = float(alpha_bar)
         if not (0.0 < alpha_bar <= 1.0):
             raise RENConstructionError(f"alpha_bar must lie in (0, 1], got {alpha_bar}")

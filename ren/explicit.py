@@ -274,12 +274,21 @@ def _as_batch(t: torch.Tensor, ndim: int):
     return t, False
 
 
+def _check_width(what: str, t: torch.Tensor, width: int, shape: str) -> None:
+    """A ValueError that names the model's size, instead of torch's error from inside a product."""
+    if t.shape[-1] != width:
+        raise ValueError(f"{what} must have shape {shape} with the last size {width} (the model's), "
+                         f"got {tuple(t.shape)}")
+
+
 def explicit_step(E: Explicit, x: torch.Tensor, u: torch.Tensor):
     """One REN step. ``x`` (n,) or (B, n), ``u`` (m,) or (B, m) → ``(x_next, y)``, same batching."""
     u_b, unbatched = _as_batch(u, 2)
+    _check_width("u", u_b, E.B2.shape[1], "(m,) or (B, m)")
     if x is None:
         x = torch.zeros(u_b.shape[0], E.A.shape[0], dtype=u_b.dtype, device=u_b.device)
     x_b, _ = _as_batch(x, 2)
+    _check_width("x", x_b, E.A.shape[0], "(n,) or (B, n)")
     b = torch.addmm(E.bv, x_b, E.C1.T) + u_b @ E.D12.T
     w = equilibrium(b, E.D11, E.activation)
     x_next = torch.addmm(E.bx, x_b, E.A.T) + w @ E.B1.T + u_b @ E.B2.T
@@ -298,12 +307,16 @@ def explicit_rollout(E: Explicit, x0: Optional[torch.Tensor], u_seq: torch.Tenso
     steps are one matrix product; each step then costs two small products and the equilibrium.
     """
     u_b, unbatched = _as_batch(u_seq, 3)
+    _check_width("u_seq", u_b, E.B2.shape[1], "(T, m) or (B, T, m)")
     Bsz, T, m = u_b.shape
     n, q, p = E.A.shape[0], E.D11.shape[0], E.C2.shape[0]
     if x0 is None:
         x = torch.zeros(Bsz, n, dtype=u_b.dtype, device=u_b.device)
     else:
         x, _ = _as_batch(x0, 2)
+        _check_width("x0", x, n, "(n,) or (B, n)")
+        if x.shape[0] not in (1, Bsz):
+            raise ValueError(f"x0 has {x.shape[0]} rows for {Bsz} input sequences (1 or {Bsz} expected)")
         x = x.expand(Bsz, n) if x.shape[0] == 1 and Bsz > 1 else x
     # Input contributions and biases for every step at once, split per step with unbind: the
     # backward of unbind is one stack, whereas indexing pre[:, t] allocates and fills a full-size

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .direct import REN, Certificate
+from .direct import REN, Certificate, check_sizes
 from .errors import RENConstructionError
 
 __all__ = ["GeneralREN", "PassiveREN"]
@@ -69,6 +69,7 @@ class GeneralREN(REN):
 
     def __init__(self, input_dim, state_dim, hidden_dim, output_dim, *, Q, S, R, d22_zero: bool = False,
                  feedthrough_margin: float = 1e-3, **options):
+        check_sizes(input_dim, state_dim, hidden_dim, output_dim)
         p, m = int(output_dim), int(input_dim)
         feedthrough_margin = float(feedthrough_margin)
         if not (0.0 <= feedthrough_margin < 1.0):
@@ -209,7 +210,8 @@ class PassiveREN(GeneralREN):
     kind = "passive"
 
     def __init__(self, input_dim, state_dim, hidden_dim, output_dim, *, rho: float, nu: float = 0.0, **options):
-        if int(input_dim) != int(output_dim):
+        check_sizes(input_dim, state_dim, hidden_dim, output_dim)
+        if input_dim != output_dim:
             raise RENConstructionError("a passive REN needs input_dim == output_dim")
         rho, nu = float(rho), float(nu)
         if not (rho > 0.0 and math.isfinite(rho)):

@@ -11,6 +11,7 @@ import math
 import numpy as np
 import torch
 
+from .direct import check_sizes
 from .errors import RENConstructionError
 from .general import GeneralREN
 
@@ -40,6 +41,7 @@ class LipschitzREN(GeneralREN):
     kind = "lipschitz"
 
     def __init__(self, input_dim, state_dim, hidden_dim, output_dim, *, gamma: float, **options):
+        check_sizes(input_dim, state_dim, hidden_dim, output_dim)
         gamma = float(gamma)
         if not (gamma > 0.0 and math.isfinite(gamma)):
             raise RENConstructionError(f"gamma must be positive and finite, got {gamma}")

@@ -179,10 +179,30 @@ def test_long_memory_init_has_slow_modes():
     lambda: ren.PassiveREN(2, 3, 4, 2, rho=0.0),                                                # Q = 0
     lambda: ren.PassiveREN(2, 3, 4, 2, rho=1.0, nu=0.3),                                        # ν ≥ 1/(4ρ)
     lambda: ren.PassiveREN(2, 3, 4, 3, rho=1.0),                                                # m ≠ p
+    # a bad size is the same typed error for every type, before any array is built from it
+    lambda: ren.LipschitzREN(-1, 3, 4, 1, gamma=1.0),
+    lambda: ren.LipschitzREN(2, 3, 4, 1.5, gamma=1.0),
+    lambda: ren.GeneralREN(2, 3, 4, -2, Q=-np.eye(2), S=np.zeros((2, 2)), R=np.eye(2)),
+    lambda: ren.PassiveREN(-2, 3, 4, -2, rho=1.0),
+    lambda: ren.PassiveREN(2.0, 3, 4, 2, rho=1.0),
 ])
 def test_uncertifiable_requests_are_refused(make):
     with pytest.raises(RENConstructionError):
         make()
+
+
+def test_an_input_or_state_of_the_wrong_size_is_refused_with_the_models_size():
+    model = ren.LipschitzREN(2, 4, 8, 3, gamma=1.0, seed=0)
+    E = model.explicit()
+    for call, what in [(lambda: model.rollout(None, torch.randn(3, 5, 7)), "u_seq .* last size 2"),
+                       (lambda: model.rollout(torch.zeros(3, 5), torch.randn(3, 5, 2)), "x0 .* last size 4"),
+                       (lambda: model.rollout(torch.zeros(2, 4), torch.randn(3, 5, 2)), "2 rows for 3"),
+                       (lambda: E.step(torch.zeros(1, 5), torch.zeros(1, 2)), "x .* last size 4"),
+                       (lambda: model.step(torch.zeros(3)), "u .* last size 2")]:
+        with pytest.raises(ValueError, match=what):
+            call()
+    y, x = model.rollout(torch.zeros(4), torch.randn(3, 5, 2))     # one initial state for every sequence
+    assert y.shape == (3, 5, 3) and x.shape == (3, 4)
 
 
 @given(ren_specs(kinds=("lipschitz",), scales=(0.3, 1.0, 3.0)), st.sampled_from([1.0, 1.5, 4.0]),
