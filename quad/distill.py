@@ -959,6 +959,10 @@ def main(raw: dict, source: str, iterations=None) -> int:
     except (youla.CheckpointError, DrawTooSmall) as exc:   # another config's checkpoint; a draw too small to split
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except youla.TrainingDiverged as exc:   # one line, as for bad input; the run's earlier checkpoints stay
+        print(f"error: training stopped: {exc}; the checkpoints written before it are kept in {cfg.checkpoint_dir} "
+              f"(a smaller lr or grad_clip is another config: give it another checkpoint_dir)", file=sys.stderr)
+        return 1
     if first:
         print(f"distilled to iteration {trainer.iteration} in {time.perf_counter() - t0:.1f} s; best validation "
               f"(geometric mean RMSE) {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "

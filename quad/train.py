@@ -582,7 +582,23 @@ def read_config(path: str) -> dict:
         raise ValueError(f"cannot read config {path}: {exc}") from None
     if not isinstance(raw, dict):
         raise ValueError(f"config {path} must be a JSON object")
+    # JSON's NaN, Infinity and overflowing literals (1e400) parse as floats; no field of any recipe means one
+    bad = list(_non_finite_numbers(raw))
+    if bad:
+        raise ValueError(f"config {path}: not a finite number: {', '.join(bad)}")
     return raw
+
+
+def _non_finite_numbers(value, where: str = ""):
+    """The places (``field``, ``field[2]``) in a parsed JSON value that hold NaN or ±inf."""
+    if isinstance(value, float) and not math.isfinite(value):
+        yield where or "<top>"
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            yield from _non_finite_numbers(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _non_finite_numbers(v, f"{where}[{i}]")
 
 
 def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
@@ -638,8 +654,8 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
 
 
 def main(argv=None) -> int:
-    """The command ``python -m quad.train --config CONFIG``; returns its exit status (0 done, 2 unusable input or a
-    refused resume)."""
+    """The command ``python -m quad.train --config CONFIG``; returns its exit status (0 done, 1 the training
+    diverged, 2 unusable input or a refused resume)."""
     ap = argparse.ArgumentParser(prog="python -m quad.train", description="Train NGTC's Youla REN")
     ap.add_argument("--config", required=True, help="JSON file with NGTCTrainConfig fields, or quad.distill.DistillConfig fields with \"method\": \"distill\"")
     ap.add_argument("--iterations", type=int, help="override the config's iteration budget")
@@ -682,6 +698,10 @@ def _train_main(cfg: NGTCTrainConfig, args) -> int:
     except (youla.CheckpointError, DrawTooSmall) as exc:   # another config's checkpoint; a draw too small to split
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except youla.TrainingDiverged as exc:   # one line, as for bad input; the run's earlier checkpoints stay
+        print(f"error: training stopped: {exc}; the checkpoints written before it are kept in {cfg.checkpoint_dir} "
+              f"(a smaller lr or grad_clip is another config: give it another checkpoint_dir)", file=sys.stderr)
+        return 1
     if trainer.rank == 0:
         last = [h["loss"] for h in history if "loss" in h]
         best = (f"; best validation {trainer.best_validation:.4g} m at iteration {trainer.best_iteration} "

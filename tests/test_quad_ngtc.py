@@ -106,7 +106,8 @@ def test_training_runs_under_torchrun_with_two_processes_and_its_checkpoint_cert
 @pytest.mark.parametrize("text", ['{"batch": "x"}', '{"batch": 0}', '[1]', '{"horizon": 5000}', '{"typo": 1}', "not json",
                                   '{"lost_rule": "ignore"}', '{"lost_error": 0}', '{"on_policy_fraction": 1.5}', '{"loss_scale": 0}', '{"infeasible_loss_scale": -1}', '{"gamma": 0}', '{"output_scale": -1}', '{"gamma": NaN}', '{"on_policy_refresh": 0}', '{"infeasible_fraction": 0.3, "infeasible_max_ratio": 1.1}', '{"eight_heading": "north"}', '{"infeasible_max_speed": 2}', '{"infeasible_max_speed": Infinity}',
                                   '{"duration": 0.5}', '{"duration": NaN}', '{"duration": 1.0, "horizon": 150}',
-                                  "binary"])
+                                  '{"lr": 1e400}', '{"method": "distill", "lr": Infinity}',
+                                  '{"method": "distill", "copy_scales": [0.5, NaN]}', "binary"])
 def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     from quad.train import main as train_main
     cfg = tmp_path / "cfg.json"
@@ -116,6 +117,28 @@ def test_bad_training_configs_get_one_line_and_exit_2(tmp_path, capsys, text):
     assert len(err) == 1 and err[0].startswith("error:")
     if text in ("binary", "not json"):   # a file that is not a JSON text: the line names it
         assert str(cfg) in err[0], err
+    if "1e400" in text or "Infinity" in text or "NaN]" in text:   # JSON's non-finite numbers, named by place
+        assert "not a finite number" in err[0] and ("copy_scales[1]" in err[0]) == ("NaN]" in text), err
+
+
+@pytest.mark.parametrize("method", ["apg", "distill"])
+def test_a_training_run_that_diverges_ends_in_one_line_and_exit_1(tmp_path, capsys, monkeypatch, method):
+    import youla
+    import quad.distill
+    import quad.train
+
+    def diverges(*args, **kwargs):
+        raise youla.TrainingDiverged(7)
+    monkeypatch.setattr(quad.train, "train", diverges)
+    monkeypatch.setattr(quad.distill, "distill", diverges)
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({"checkpoint_dir": str(tmp_path / "run")} if method == "apg" else
+                              {"method": "distill", "teachers": ["zero"], "init_from": "models/ngtc.pt", "symmetric": True,
+                               "checkpoint_dir": str(tmp_path / "run")}))
+    assert quad.train.main(["--config", str(cfg)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: training stopped: non-finite loss or gradient at iteration 7")
+    assert str(tmp_path / "run") in err[0]
 
 
 def test_shipped_configs_load_and_the_model_config_is_the_make_train_config(tmp_path, monkeypatch):

@@ -229,6 +229,29 @@ def test_trainer_resume_is_exact_and_checkpoint_certifies(tmp_path, capsys):
     assert "certified" in capsys.readouterr().out
 
 
+def test_a_non_finite_loss_stops_the_trainer_before_its_step_and_keeps_the_checkpoints_written_before(tmp_path):
+    # the loss turns NaN at iteration 3: the trainer raises TrainingDiverged there with the parameters of a run
+    # stopped after iteration 2 (the NaN step is not applied), and latest.pt is still the checkpoint written at 2
+    def run(iterations, nan_from, folder):
+        q = ren.LipschitzREN(2, 3, 4, 1, gamma=1.0, seed=0, dtype=torch.float64)
+        v = torch.ones(4, 5, 2, dtype=torch.float64)
+
+        def loss(it, gen):
+            return (q.rollout(None, v)[0] ** 2).mean() * (float("nan") if it >= nan_from else 1.0)
+        cfg = youla.TrainConfig(iterations=iterations, lr=1e-2, checkpoint_every=2, checkpoint_dir=str(folder),
+                                progress=False)
+        return q, youla.Trainer(youla.RENOperator(q), loss, cfg)
+    q, trainer = run(6, 3, tmp_path / "nan")
+    with pytest.raises(youla.TrainingDiverged, match="iteration 3") as info:
+        trainer.train()
+    assert info.value.iteration == 3 and isinstance(info.value, FloatingPointError)
+    q_clean, clean = run(3, 99, tmp_path / "clean")
+    clean.train()
+    for a, b in zip(q.parameters(), q_clean.parameters()):
+        assert torch.equal(a, b)
+    assert torch.load(tmp_path / "nan" / "latest.pt", weights_only=True)["iteration"] == 2
+
+
 def test_trainer_refuses_to_resume_a_checkpoint_of_another_config_and_accepts_run_control_changes(tmp_path):
     """A resumed run continues one optimisation: another step size, seed or caller config field must be refused
     before anything loads (the weights stay those of the checkpoint), a field added since (absent from the record)

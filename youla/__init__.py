@@ -10,12 +10,13 @@ from .operators import (FramedOperator, GroupAverageOperator, LowPassInputOperat
                         ZeroOperator)
 from .robustness import SmallGainReport, small_gain_check
 from .simulate import Rollout, closed_loop_rollout, constant_plus_noise, gaussian_disturbance
-from .train import (RUN_CONTROL_FIELDS, CheckpointError, ResumeMismatch, TrainConfig, Trainer, UnreadableCheckpoint,
-                    batch_share, check_resume, config_changes, process_rank_world, sum_over_processes)
+from .train import (RUN_CONTROL_FIELDS, CheckpointError, ResumeMismatch, TrainConfig, Trainer, TrainingDiverged,
+                    UnreadableCheckpoint, batch_share, check_resume, config_changes, process_rank_world,
+                    sum_over_processes)
 
 __all__ = ["YoulaController", "DeployedController", "StagedDeployedController", "ControllerState", "Plant", "BaseController", "Operator",
            "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "LowPassInputOperator", "closed_loop_rollout", "Rollout",
            "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch",
-           "UnreadableCheckpoint", "RUN_CONTROL_FIELDS", "config_changes", "check_resume", "process_rank_world",
+           "UnreadableCheckpoint", "TrainingDiverged", "RUN_CONTROL_FIELDS", "config_changes", "check_resume", "process_rank_world",
            "sum_over_processes", "batch_share", "small_gain_check",
            "SmallGainReport", "plants"]

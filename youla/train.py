@@ -14,7 +14,8 @@ from typing import Callable, Optional
 import torch
 from torch import nn
 
-__all__ = ["TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch", "UnreadableCheckpoint", "RUN_CONTROL_FIELDS",
+__all__ = ["TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch", "UnreadableCheckpoint", "TrainingDiverged",
+           "RUN_CONTROL_FIELDS",
            "config_changes", "check_resume", "process_rank_world", "sum_over_processes", "batch_share"]
 
 # Config fields a resumed run may change: they say how long, how verbosely, where and on how many threads it runs,
@@ -34,6 +35,15 @@ class ResumeMismatch(CheckpointError):
 class UnreadableCheckpoint(CheckpointError):
     """The file a run would resume is not a trainer checkpoint: truncated, corrupt, foreign, or refused because its
     pickle references code (nothing from it is executed)."""
+
+
+class TrainingDiverged(FloatingPointError):
+    """A training step gave a non-finite loss or gradient; nothing of that step was applied or written, and the
+    checkpoints written before it are kept. ``iteration``: the step that failed."""
+
+    def __init__(self, iteration: int):
+        super().__init__(f"non-finite loss or gradient at iteration {iteration}")
+        self.iteration = iteration
 
 
 _CHECKPOINT_KEYS = ("model", "optimizer", "scheduler", "history", "iteration", "rng")
@@ -388,7 +398,7 @@ class Trainer:
             # the mean over the processes' batches: the log is the whole step's, and a non-finite loss stops all
             loss_value = float(sum_over_processes(loss.detach().double().reshape(1))[0]) / self.world
             if not math.isfinite(loss_value) or not math.isfinite(gnorm):
-                raise FloatingPointError(f"non-finite loss or gradient at iteration {self.iteration}")
+                raise TrainingDiverged(self.iteration)
             self.opt.step()
             self.sched.step()
             self.iteration += 1
