@@ -173,9 +173,13 @@ def _committed_results(new_dir: Path, revision: str):
 def _directory_results(old_dir: Path):
     """``(names, read, ignored)`` for the JSON files under ``old_dir``, as :func:`_committed_results`."""
     if not old_dir.is_dir():
-        raise ComparisonInputError(f"{old_dir}: no such directory")
+        raise ComparisonInputError(_not_a_directory(old_dir))
     names = {p.relative_to(old_dir).as_posix() for p in old_dir.rglob("*.json")}
     return names, (lambda name: _read_file(old_dir / name)), (lambda new_names: set())
+
+
+def _not_a_directory(path: Path) -> str:
+    return f"{path}: {'not a directory' if path.exists() else 'no such directory'}"
 
 
 def _read_file(path: Path):
@@ -188,7 +192,7 @@ def compare_directories(new_dir, old_dir=None, revision: str = "HEAD") -> dict:
     as ``results/demo/``, left out). A file on one side only is one difference of relative size inf."""
     new_dir = Path(new_dir)
     if not new_dir.is_dir():
-        raise ComparisonInputError(f"{new_dir}: no such directory")
+        raise ComparisonInputError(_not_a_directory(new_dir))
     old_names, read_old, ignored = (_directory_results(Path(old_dir)) if old_dir is not None
                                     else _committed_results(new_dir, revision))
     new_names = {p.relative_to(new_dir).as_posix() for p in new_dir.rglob("*.json")}

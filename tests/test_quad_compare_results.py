@@ -139,7 +139,7 @@ def test_a_result_file_on_one_side_only_fails_the_comparison(tmp_path, capsys):
     assert main(["--old", str(old), "--new", str(new)]) == 1
 
 
-@pytest.mark.parametrize("case", ["not json", "no new dir", "no old dir", "bad tolerance", "empty"])
+@pytest.mark.parametrize("case", ["not json", "no new dir", "no old dir", "old is a file", "bad tolerance", "empty"])
 def test_unusable_input_gets_one_line_and_exit_2(tmp_path, capsys, case):
     old, new = tmp_path / "old", tmp_path / "new"
     _write(old, "a.json", {"x": 1.0})
@@ -151,6 +151,8 @@ def test_unusable_input_gets_one_line_and_exit_2(tmp_path, capsys, case):
         args[3] = str(tmp_path / "missing")
     elif case == "no old dir":
         args[1] = str(tmp_path / "missing")
+    elif case == "old is a file":
+        args[1] = str(old / "a.json")
     elif case == "bad tolerance":
         args += ["--tolerance", "nan"]
     else:   # nothing to compare on either side
@@ -159,6 +161,8 @@ def test_unusable_input_gets_one_line_and_exit_2(tmp_path, capsys, case):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
+    if "dir" in case or "file" in case:   # the line says what is wrong with the path
+        assert err.rstrip().endswith("not a directory" if case == "old is a file" else "no such directory"), err
 
 
 def _git(repo, *args):
