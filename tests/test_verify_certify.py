@@ -102,9 +102,13 @@ def test_stable_linear_npz_is_certified_and_unstable_is_not(tmp_path, capsys):
 def test_an_expanding_fixed_point_makes_the_verdict_refuted_and_a_kink_leaves_it_not_shown(tmp_path, capsys):
     # A = diag(1.02, 0.3): the origin is a fixed point with spectral radius 1.02, so contraction is refuted; a stable
     # model is not, and its fixed point's ρ is at most its certified rate
-    code, out, _ = _run(capsys, _lin_npz(tmp_path / "u.npz", np.array([[1.02, 0.0], [0.0, 0.3]])), "--json", tmp_path / "u.json")
+    code, out, _ = _run(capsys, _lin_npz(tmp_path / "u.npz", np.array([[1.02, 0.0], [0.0, 0.3]])), "--json", tmp_path / "u.json",
+                        "--empirical", "--pairs", "20", "--horizon", "50")
     rep = json.loads((tmp_path / "u.json").read_text())
     assert code == 1 and rep["contraction_refuted"] is True and rep["fixed_points"]["refuted"] is True
+    # the twins grow by 1.02 per step along the first axis: no rate below 1 fits, and the report says so
+    assert rep["empirical"]["alpha"] >= 1 and "no contraction seen over the horizon" in out
+    assert "violates" not in out
     assert rep["fixed_points"]["max_spectral_radius"] == pytest.approx(1.02, rel=1e-12)
     assert "contracting: no, refuted" in out
     code, out, _ = _run(capsys, _lin_npz(tmp_path / "s.npz", np.array([[0.5, 1.0], [0.0, 0.7]])), "--json", tmp_path / "s.json")

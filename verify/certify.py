@@ -288,8 +288,12 @@ def render(report: dict) -> str:
     if "empirical" in report:
         e = report["empirical"]
         lines += ["", "  empirical (twin trajectories, same inputs)",
-                  f"    fitted α = {_fmt(e['alpha'])} for β = {_fmt(e['beta'])} over {e['pairs']} pairs × {e['horizon']} steps",
-                  f"    {e['confidence']['statement']}"]
+                  f"    fitted α = {_fmt(e['alpha'])} for β = {_fmt(e['beta'])} over {e['pairs']} pairs × {e['horizon']} steps"]
+        if e["alpha"] >= 1.0:   # no rate below 1 fits: the pairs did not come together over the horizon
+            lines.append(f"    no contraction seen over the horizon: the largest distance ratio |Δx_t|/|Δx_0| was "
+                         f"{_fmt(e['beta'])} (evidence against contraction, not a proof either way)")
+        else:
+            lines.append(f"    {e['confidence']['statement']}")
         if e["contradictions"]:
             lines.append(f"    !!! {len(e['contradictions'])} CONTRADICTIONS of the certified bound, e.g. {e['contradictions'][0]}")
     fp = report.get("fixed_points")
