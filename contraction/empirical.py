@@ -380,8 +380,22 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
     if np.any(np.triu(M["D11"]) != 0):
         return FixedPointTest([], None, False, margin, skipped="D11 is not strictly lower triangular")
     g = np.random.default_rng(seed)
-    U = np.asarray(inputs, dtype=np.float64).reshape(-1, m) if inputs is not None \
-        else np.vstack([np.zeros((1, m)), g.standard_normal((1, m))])
+    if inputs is None:
+        U = np.vstack([np.zeros((1, m)), g.standard_normal((1, m))])
+    else:
+        U = np.asarray(inputs, dtype=np.float64)
+        U = U[None] if U.ndim == 1 else U
+        if U.ndim != 2 or U.shape[1] != m or not np.all(np.isfinite(U)):
+            raise ValueError(f"inputs must be finite, of shape (m,) or (k, m) with m = {m}, got {np.shape(inputs)}")
+    with np.errstate(all="ignore"):   # a state that overflows on the way is dropped, not warned about
+        points = _fixed_points(M, activation, U, g, n, m, starts, iterations, forward_steps)
+    refuted = any(p["spectral_radius"] >= 1.0 + margin * max(1.0, p["jacobian_norm"]) for p in points)
+    rho = max((p["spectral_radius"] for p in points), default=None)
+    return FixedPointTest(points, rho, refuted, margin)
+
+
+def _fixed_points(M, activation, U, g, n, m, starts, iterations, forward_steps) -> list:
+    """The distinct fixed points Newton reaches for each constant input in U (see :func:`fixed_point_test`)."""
     points = []
     for u in U:
         # Newton from random states finds repelling fixed points as well as attracting ones, each in its own basin;
@@ -411,17 +425,17 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
                     break
                 x, F, smooth, r = x_new, F_new, smooth_new, fx_new - x_new
             res = float(np.linalg.norm(r))
-            if not (np.all(np.isfinite(x)) and res <= 1e-10 * (1.0 + np.linalg.norm(x)) and smooth):
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(F)) and res <= 1e-10 * (1.0 + np.linalg.norm(x))
+                    and smooth):
                 continue
             if any(np.linalg.norm(x - np.asarray(p["state"])) <= 1e-8 * (1.0 + np.linalg.norm(x)) and
                    np.array_equal(u, np.asarray(p["input"])) for p in points):
                 continue
             eig = np.linalg.eigvals(F)
             k = int(np.argmax(np.abs(eig)))
-            points.append({"state": x.tolist(), "input": u.tolist(), "state_norm": float(np.linalg.norm(x)), "input_norm": float(np.linalg.norm(u)),
+            points.append({"state": x.tolist(), "input": u.tolist(), "state_norm": float(np.linalg.norm(x)),
+                           "input_norm": float(np.linalg.norm(u)),
                            "residual": res, "spectral_radius": float(abs(eig[k])),
                            "eigenvalue": [float(eig[k].real), float(eig[k].imag)],
                            "jacobian_norm": float(np.linalg.norm(F, 2))})
-    refuted = any(p["spectral_radius"] >= 1.0 + margin * max(1.0, p["jacobian_norm"]) for p in points)
-    rho = max((p["spectral_radius"] for p in points), default=None)
-    return FixedPointTest(points, rho, refuted, margin)
+    return points

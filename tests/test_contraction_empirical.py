@@ -154,6 +154,11 @@ def test_the_fixed_point_test_refutes_nothing_it_cannot_see():
     cyclic = _scalar_map(0.5, 0.0)
     cyclic["D11"] = np.array([[0.2]])
     assert fixed_point_test(cyclic).skipped == "D11 is not strictly lower triangular"
+    for bad in (np.zeros((2, 3)), np.array([np.nan]), np.zeros((1, 1, 1))):   # m = 1: (k, 1) inputs only
+        with pytest.raises(ValueError, match="inputs must be"):
+            fixed_point_test(_scalar_map(0.5, 0.0), inputs=bad)
+    with pytest.raises(ValueError, match="unknown activation"):
+        fixed_point_test(_scalar_map(0.5, 0.0), "sigmoid")
 
 
 @settings(max_examples=20, deadline=None)

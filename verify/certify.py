@@ -192,9 +192,8 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
     if acyclic and M.n > 0:
         from contraction.empirical import fixed_point_test
         t0 = time.perf_counter()
-        with np.errstate(all="ignore"):
-            fp = fixed_point_test(loaded.matrices, loaded.activation, seed=seed,
-                                  equilibrium=_compiled_equilibrium(loaded.matrices["D11"], loaded.activation))
+        fp = fixed_point_test(loaded.matrices, loaded.activation, seed=seed,
+                              equilibrium=_compiled_equilibrium(loaded.matrices["D11"], loaded.activation))
         timings["fixed_points_s"] = time.perf_counter() - t0
         report["fixed_points"] = fp.as_dict()
         if contraction_ok and fp.max_spectral_radius is not None and \
