@@ -394,6 +394,32 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
     return FixedPointTest(points, rho, refuted, margin)
 
 
+def _newton(M: dict, activation: str, x: np.ndarray, u: np.ndarray, iterations: int):
+    """Newton on f(x, u) − x = 0 from x, each step backtracked until it lowers the residual; returns
+    (x, ∂f/∂x at x, whether σ is differentiable there, the residual norm)."""
+    n = x.shape[0]
+    fx, F, smooth = _step_and_jacobian(M, activation, x, u)
+    r = fx - x
+    for _ in range(iterations):
+        if np.linalg.norm(r) <= 1e-13 * (1.0 + np.linalg.norm(x)):
+            break
+        try:
+            dx = np.linalg.solve(F - np.eye(n), -r)
+        except np.linalg.LinAlgError:   # singular: the least-squares step
+            dx = np.linalg.lstsq(F - np.eye(n), -r, rcond=None)[0]
+        t = 1.0
+        for _ in range(30):
+            x_new = x + t * dx
+            fx_new, F_new, smooth_new = _step_and_jacobian(M, activation, x_new, u)
+            if np.linalg.norm(fx_new - x_new) < np.linalg.norm(r):
+                break
+            t *= 0.5
+        else:
+            break
+        x, F, smooth, r = x_new, F_new, smooth_new, fx_new - x_new
+    return x, F, smooth, float(np.linalg.norm(r))
+
+
 def _fixed_points(M, activation, U, g, n, m, starts, iterations, forward_steps) -> list:
     """The distinct fixed points Newton reaches for each constant input in U (see :func:`fixed_point_test`)."""
     points = []
@@ -405,26 +431,10 @@ def _fixed_points(M, activation, U, g, n, m, starts, iterations, forward_steps) 
         for _ in range(forward_steps):
             X_run = _step_rows(M, activation, X_run, np.broadcast_to(u, (X.shape[0], m)))
         for x in np.vstack([X, X_run[np.all(np.isfinite(X_run), axis=1)]]):
-            fx, F, smooth = _step_and_jacobian(M, activation, x, u)
-            r = fx - x
-            for _ in range(iterations):
-                if np.linalg.norm(r) <= 1e-13 * (1.0 + np.linalg.norm(x)):
-                    break
-                try:
-                    dx = np.linalg.solve(F - np.eye(n), -r)
-                except np.linalg.LinAlgError:
-                    dx = np.linalg.lstsq(F - np.eye(n), -r, rcond=None)[0]
-                t = 1.0
-                for _ in range(30):   # backtracking: accept the first step that lowers the residual
-                    x_new = x + t * dx
-                    fx_new, F_new, smooth_new = _step_and_jacobian(M, activation, x_new, u)
-                    if np.linalg.norm(fx_new - x_new) < np.linalg.norm(r):
-                        break
-                    t *= 0.5
-                else:
-                    break
-                x, F, smooth, r = x_new, F_new, smooth_new, fx_new - x_new
-            res = float(np.linalg.norm(r))
+            try:
+                x, F, smooth, res = _newton(M, activation, x, u, iterations)
+            except np.linalg.LinAlgError:   # a start whose linear algebra broke down (non-finite on the way)
+                continue
             if not (np.all(np.isfinite(x)) and np.all(np.isfinite(F)) and res <= 1e-10 * (1.0 + np.linalg.norm(x))
                     and smooth):
                 continue
