@@ -4,9 +4,11 @@
 2. SDP contraction search (implicit form, solver chosen automatically).
 3. SDP minimum-γ search.
 4. The sharpest rate the closed-form certificate proves (``contraction.sharpest_rate``).
-5. The whole command a user runs, ``verify.certify`` on a saved file (load, hash, checks, rate).
+5. The whole command a user runs, ``verify.certify`` on a saved file (load, hash, checks, rate, fixed points).
+6. The fixed-point search (``contraction.fixed_point_test``) with its default row-by-row numpy equilibrium against
+   the REN kernel that ``verify.certify`` hands it, interleaved in one process, and the largest difference found.
 Peak memory is the process's max RSS after each part (ru_maxrss is monotone, so parts run in
-separate processes). Run: ``python benchmarks/bench_certify.py [--parts closed,rate,command,sdp,gamma]``.
+separate processes). Run: ``python benchmarks/bench_certify.py [--parts closed,rate,command,fixed,sdp,gamma]``.
 """
 import argparse
 import json
@@ -20,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-PARTS = ("closed", "rate", "command", "sdp", "gamma")
+PARTS = ("closed", "rate", "command", "fixed", "sdp", "gamma")
 
 
 def _part(name: str) -> dict:
@@ -53,6 +55,25 @@ def _part(name: str) -> dict:
         out = {"verdict": rep["verdict"], "contraction_rate": rep["contraction_rate"],
                "certified_bound": {k: rep["certified_bound"][k] for k in ("alpha", "beta")},
                "timings": rep["timings"], "target_s": 5.0}
+    elif name == "fixed":
+        from contraction.empirical import fixed_point_test
+        from verify.certify import _compiled_equilibrium
+        M = E.numpy()
+        kernel = _compiled_equilibrium(M["D11"], "tanh")
+        times = {"numpy": [], "kernel": []}
+        for _ in range(3):   # interleaved, so both see the same machine
+            for label, solver in (("numpy", None), ("kernel", kernel)):
+                t1 = time.perf_counter()
+                res = fixed_point_test(M, "tanh", equilibrium=solver)
+                times[label].append(time.perf_counter() - t1)
+                if label == "numpy":
+                    plain = res
+                else:
+                    fast = res
+        out = {"numpy_s": min(times["numpy"]), "kernel_s": min(times["kernel"]),
+               "ratio": min(times["kernel"]) / min(times["numpy"]), "points": len(fast.points),
+               "max_spectral_radius": fast.max_spectral_radius,
+               "max_spectral_radius_difference": abs(fast.max_spectral_radius - plain.max_spectral_radius)}
     elif name == "sdp":
         res = search_contraction(E, 1.0)
         out = {**res.summary(), "target_s": 60.0, "target_peak_gb": 4.0}
