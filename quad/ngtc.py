@@ -305,7 +305,7 @@ def check_checkpoint(name: str) -> str:
     """
     path = split_low_pass(name)[0]
     if not Path(path).is_file():
-        raise ValueError(f"{path}: no such NGTC checkpoint")
+        raise ValueError(f"{path}: {'not a file' if Path(path).exists() else 'no such NGTC checkpoint'}")
     load_q(path)
     return path
 

@@ -456,8 +456,8 @@ def test_unusable_q_files_get_one_line_and_exit_2_from_train_and_evaluate(tmp_pa
 
 def test_a_checked_checkpoint_name_gives_its_file_and_a_name_that_cannot_fly_is_refused_with_its_reason(tmp_path):
     """:func:`quad.ngtc.check_checkpoint`, which the harness and ``quad.selection`` run on every name before a
-    flight: the file behind a low-pass suffix comes back; a bad time constant, a missing file, a REN of other sizes
-    and a file that is no model each raise, naming the problem."""
+    flight: the file behind a low-pass suffix comes back; a bad time constant, a missing file, a folder, a REN of
+    other sizes and a file that is no model each raise, naming the problem."""
     import ren
     from ren.errors import RENFileError
     from quad.ngtc import check_checkpoint
@@ -468,7 +468,8 @@ def test_a_checked_checkpoint_name_gives_its_file_and_a_name_that_cannot_fly_is_
     junk.write_text("not a model")
     for name, error, reason in ((shipped + "@surprise_tau=-1", ValueError, "0–10 s"),
                                 (str(tmp_path / "none.pt") + "@surprise_tau=0.05", ValueError, "no such NGTC"),
-                                (str(wrong), ValueError, "sizes"), (str(junk), RENFileError, "junk.pt")):
+                                (str(wrong), ValueError, "sizes"), (str(junk), RENFileError, "junk.pt"),
+                                (str(tmp_path), ValueError, "not a file")):
         with pytest.raises(error, match=reason):
             check_checkpoint(name)
 
