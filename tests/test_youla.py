@@ -45,6 +45,20 @@ def test_zero_operator_reproduces_the_base_loop_exactly():
         assert torch.equal(ro.x[:, t + 1], x)
 
 
+def test_a_q_whose_sizes_cannot_fit_the_loop_is_refused_when_the_controller_is_built():
+    # the pendulum: n = 2 states, m = 1 input, a base controller that takes Q's output outside (added to u)
+    plant = Pendulum()
+    op = lambda m, p: youla.RENOperator(ren.LipschitzREN(m, 3, 4, p, gamma=1.0, seed=0, dtype=torch.float64))  # noqa: E731
+    with pytest.raises(ValueError, match="input_dim is 3, but it sees the surprise, 2 wide"):
+        youla.YoulaController(plant.base_controller(), plant, op(3, 1))
+    with pytest.raises(ValueError, match="output_dim is 2, but it is added to the command, 1 wide"):
+        youla.YoulaController(plant.base_controller(), plant, op(2, 2))
+    # what the sizes cannot tell is left to the user's features: a 3-wide Q behind features of width 3 flies
+    ctrl = youla.YoulaController(plant.base_controller(), plant, op(3, 1),
+                                 features=lambda s, r: torch.cat([s, s[..., :1]], dim=-1))
+    assert youla.closed_loop_rollout(plant, ctrl, torch.zeros(2, 2, dtype=torch.float64), 5).x.shape == (2, 6, 2)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_perfect_model_without_disturbance_gives_zero_surprise_and_base_input(seed):
     q = youla.RENOperator(_random_ren(seed))

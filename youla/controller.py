@@ -52,6 +52,20 @@ class YoulaController:
         self.reference_to_q = reference_to_q
         self.features = features if features is not None else self._default_features
         self.inside = bool(getattr(base, "accepts_augmentation", False))
+        self._check_sizes(features is None)
+
+    def _check_sizes(self, default_features: bool) -> None:
+        """What the sizes already tell, checked here rather than met as a product error inside the first step: Q sees
+        the surprise (n wide) under the default features without the reference, and Q's output is added to the command
+        (m wide) when the base controller does not take it inside."""
+        n, m = getattr(self.nominal, "state_dim", None), getattr(self.nominal, "input_dim", None)
+        q_in, q_out = getattr(self.operator, "input_dim", None), getattr(self.operator, "output_dim", None)
+        if default_features and not self.reference_to_q and None not in (n, q_in) and q_in != n:
+            raise ValueError(f"Q's input_dim is {q_in}, but it sees the surprise, {n} wide (the nominal model's "
+                             f"state_dim); pass features= or reference_to_q=True for other inputs")
+        if not self.inside and None not in (m, q_out) and q_out != m:
+            raise ValueError(f"Q's output_dim is {q_out}, but it is added to the command, {m} wide (the nominal "
+                             f"model's input_dim), since the base controller does not take it inside")
 
     def _default_features(self, surprise, r):
         if self.reference_to_q and r is not None:
