@@ -5,10 +5,16 @@ factorisation of M − τI succeeds, where τ bounds (a) the rounding error of t
 (Rump's criterion, INTLAB ``isspd``: Σᵢ (tᵢ + 3)·u·Mᵢᵢ for dense rows, with a safety factor) and
 (b) an optional bound on the error made while *forming* M from the model's weights. If the
 factorisation of M − τI succeeds, the exact symmetric matrix the caller means is positive definite.
+
+Where that fails, the same test runs once more on D M D, D the diagonal of powers of two nearest to M_ii^(−1/2)
+(Jacobi scaling). D M D ≻ 0 exactly when M ≻ 0; the products by powers of two are exact (checked: D⁻¹(DMD)D⁻¹
+must give M back bit for bit), and the forming error scales by at most max dᵢ². An LMI whose rows differ in scale
+by orders of magnitude — a multiplier Λ spread over 54–3000 beside a supply term of 5·10⁻⁴, say — has a relative
+margin near rounding as it stands and a comfortable one once scaled.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.linalg
@@ -44,6 +50,9 @@ class PDResult:
     tau : float
         The shift τ used (rounding bound of the test plus the forming-error bound).
     size : int
+    scaled : bool
+        The test passed on the Jacobi-scaled D M D (module docstring); ``lambda_min``, ``norm``, ``margin`` and
+        ``tau`` are then that matrix's, so that they describe the test that decided.
     """
 
     verified: bool
@@ -52,10 +61,11 @@ class PDResult:
     margin: float
     tau: float
     size: int
+    scaled: bool = False
 
     def as_dict(self) -> dict:
         return {"verified": self.verified, "lambda_min": self.lambda_min, "norm": self.norm,
-                "relative_margin": self.margin, "tau": self.tau, "size": self.size}
+                "relative_margin": self.margin, "tau": self.tau, "size": self.size, "scaled": self.scaled}
 
 
 def verify_pd(M: np.ndarray, forming_error: float = 0.0, want_eigs: bool = True) -> PDResult:
@@ -75,8 +85,11 @@ def verify_pd(M: np.ndarray, forming_error: float = 0.0, want_eigs: bool = True)
     >>> import numpy as np
     >>> verify_pd(np.eye(3)).verified
     True
-    >>> verify_pd(np.diag([1.0, 1e-17])).verified
+    >>> verify_pd(np.array([[1.0, 1.0], [1.0, 1.0 + 1e-15]])).verified     # λ_min ≈ 5·10⁻¹⁶: below rounding
     False
+    >>> r = verify_pd(np.diag([1.0, 1e-17]))     # a scale, not a margin, problem: verified once Jacobi-scaled
+    >>> r.verified, r.scaled
+    (True, True)
     """
     M = np.asarray(M, dtype=np.float64)
     if M.ndim != 2 or M.shape[0] != M.shape[1]:
@@ -87,6 +100,22 @@ def verify_pd(M: np.ndarray, forming_error: float = 0.0, want_eigs: bool = True)
     if not np.all(np.isfinite(M)):
         return PDResult(False, float("nan"), float("nan"), float("nan"), float("nan"), k)
     M = 0.5 * (M + M.T)
+    result = _shifted_cholesky(M, float(forming_error), want_eigs)
+    if result.verified or not np.all(np.diag(M) > 0):
+        return result
+    d = np.exp2(np.round(-0.5 * np.log2(np.diag(M))))
+    scaled = M * d[:, None] * d[None, :]
+    with np.errstate(all="ignore"):
+        exact = bool(np.all(np.isfinite(scaled)) and np.array_equal(scaled / d[:, None] / d[None, :], M))
+    if not exact:     # a product under- or overflowed: the scaled matrix is not D M D
+        return result
+    second = _shifted_cholesky(scaled, float(forming_error) * float(np.max(d)) ** 2, want_eigs)
+    return replace(second, scaled=True) if second.verified else result
+
+
+def _shifted_cholesky(M: np.ndarray, forming_error: float, want_eigs: bool) -> PDResult:
+    """The test itself on a symmetric, finite M: Cholesky of M − τI, τ Rump's bound plus the forming error."""
+    k = M.shape[0]
     diag = np.diag(M)
     if want_eigs:
         eig = scipy.linalg.eigvalsh(M)
@@ -98,7 +127,7 @@ def verify_pd(M: np.ndarray, forming_error: float = 0.0, want_eigs: bool = True)
     # Rump: dense row i has t_i = i entries left of the diagonal (0-based i).
     weights = np.arange(k, dtype=np.float64) + 3.0
     tau_chol = _SAFETY * gamma_k(1) * float(np.dot(weights, diag)) * (1 + 4 * gamma_k(k + 3))
-    tau = tau_chol + _SAFETY * float(forming_error) + 4 * k * 2.0 ** -1074
+    tau = tau_chol + _SAFETY * forming_error + 4 * k * 2.0 ** -1074
     shifted = M - tau * np.eye(k)
     try:
         scipy.linalg.cholesky(shifted, lower=True, check_finite=False)

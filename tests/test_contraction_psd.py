@@ -45,3 +45,38 @@ def test_degenerate_inputs_are_not_verified(bad):
 def test_shape_is_checked():
     with pytest.raises(ValueError):
         verify_pd(np.ones((2, 3)))
+
+
+@given(st.integers(2, 30), st.integers(0, 10 ** 6), st.floats(1e-3, 1.0), st.floats(2.0, 12.0))
+def test_a_definite_matrix_with_rows_of_very_different_scales_is_verified_after_a_power_of_two_scaling(k, seed, low, spread):
+    # M = D A D with A well conditioned and D spanning 10^±spread/2: as it stands the rounding bound, set by the
+    # largest diagonal entries, swamps the smallest eigenvalue; the scaled matrix is A again, up to powers of two
+    g = np.random.default_rng(seed)
+    D = 10.0 ** g.uniform(-spread / 2, spread / 2, k)
+    M = _with_spectrum(np.linspace(low, 1.0, k), seed) * D[:, None] * D[None, :]
+    res = verify_pd(M)
+    assert res.verified
+    if res.scaled:   # the numbers reported are the scaled matrix's, the test that decided
+        assert res.tau < res.lambda_min <= res.norm < 4 * k
+
+
+@given(st.integers(2, 30), st.floats(-1e-3, -1e-12), st.integers(0, 10 ** 6), st.floats(0.0, 12.0))
+def test_an_indefinite_matrix_is_never_verified_however_its_rows_are_scaled(k, neg, seed, spread):
+    # congruence keeps the inertia: D A D is indefinite with A, by however little, and must never pass either test
+    g = np.random.default_rng(seed)
+    D = 10.0 ** g.uniform(-spread / 2, spread / 2, k)
+    eigs = np.linspace(1.0, 2.0, k)
+    eigs[seed % k] = neg
+    assert not verify_pd(_with_spectrum(eigs, seed) * D[:, None] * D[None, :]).verified
+
+
+def test_the_scaled_test_is_not_used_where_scaling_would_round():
+    # rows 0 and 1 are scaled by ~1e-100 each, so their 1e-150 coupling would underflow to 0: the scaled matrix is
+    # then not D M D, and the verdict stays the unscaled test's (which the 1e-200 entry fails)
+    M = np.diag([1e200, 1e200, 1e-200])
+    M[0, 1] = M[1, 0] = 1e-150
+    res = verify_pd(M)
+    assert not res.verified and not res.scaled
+    M[0, 1] = M[1, 0] = 0.0     # nothing to round: the same matrix is verified once scaled
+    res = verify_pd(M)
+    assert res.verified and res.scaled

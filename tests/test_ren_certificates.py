@@ -6,7 +6,7 @@ not the construction's own H, so a wrong direct → explicit map cannot pass by 
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, strategies as st
+from hypothesis import example, given, strategies as st
 
 import ren
 from contraction.lmi import check_certificate
@@ -21,6 +21,10 @@ def _check(model):
 
 
 @given(ren_specs())
+# found by CI (2026-12-24): γ = 0.1 at scale 1, Λ spread over 54–3000 beside a supply term of 5·10⁻⁴; the Lipschitz
+# LMI's relative margin was 1.2·10⁻¹⁵ as it stands (not verifiable in float64) and 5·10⁻⁹ once Jacobi-scaled
+@example({"kind": "lipschitz", "m": 1, "n": 0, "q": 8, "p": 4, "alpha_bar": 1.0, "polar": False, "d22_zero": False,
+          "activation": "tanh", "seed": 170, "scale": 1.0, "gamma": 0.1})
 def test_closed_form_certificate_satisfies_explicit_lmis(spec):
     cert, chk = _check(build(spec))
     assert chk.P_positive.verified, chk.P_positive
