@@ -316,31 +316,39 @@ def _rowwise_equilibrium(b: np.ndarray, D11: np.ndarray, activation: str) -> np.
     return w
 
 
-def _equilibrium_rows(M: dict, activation: str, X: np.ndarray, U: np.ndarray):
-    """(v, w), each (B, q), of w = σ(v), v = C1 x + D11 w + D12 u + bv, for the rows of X (B, n), U (B, m)."""
-    b = X @ M["C1"].T + U @ M["D12"].T + M["bv"]
-    w = M["_solve"](b) if "_solve" in M else _rowwise_equilibrium(b, M["D11"], activation)
-    return b + w @ M["D11"].T, w
+class _ExplicitMap:
+    """x⁺ = A x + B1 w + B2 u + bx, w = σ(C1 x + D11 w + D12 u + bv) with D11 strictly lower triangular, on numpy
+    float64; ``solve(b) -> w`` solves w = σ(b + D11 w) for rows b (default: row by row)."""
 
+    def __init__(self, M: dict, activation: str, solve: Optional[Callable] = None):
+        self.M, self.activation = M, activation
+        self.solve = solve if solve is not None else (lambda b: _rowwise_equilibrium(b, M["D11"], activation))
 
-def _step_rows(M: dict, activation: str, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-    """x⁺ = A x + B1 w + B2 u + bx for the rows of X, U."""
-    _, w = _equilibrium_rows(M, activation, X, U)
-    return X @ M["A"].T + w @ M["B1"].T + U @ M["B2"].T + M["bx"]
+    def equilibrium(self, X: np.ndarray, U: np.ndarray):
+        """(v, w), each (B, q), for the rows of X (B, n), U (B, m)."""
+        M = self.M
+        b = X @ M["C1"].T + U @ M["D12"].T + M["bv"]
+        w = self.solve(b)
+        return b + w @ M["D11"].T, w
 
+    def step(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """x⁺ for the rows of X, U."""
+        M = self.M
+        _, w = self.equilibrium(X, U)
+        return X @ M["A"].T + w @ M["B1"].T + U @ M["B2"].T + M["bx"]
 
-def _step_and_jacobian(M: dict, activation: str, x: np.ndarray, u: np.ndarray):
-    """f(x, u), ∂f/∂x and whether σ is differentiable at this state, for the explicit model
-    x⁺ = A x + B1 w + B2 u + bx, w = σ(C1 x + D11 w + D12 u + bv)."""
-    from scipy.linalg import solve_triangular
-    q = M["D11"].shape[0]
-    v, w = (r[0] for r in _equilibrium_rows(M, activation, x[None], u[None]))
-    s, smooth = _slopes(v, activation)
-    # ∂w/∂x = (I − diag(s) D11)⁻¹ diag(s) C1; the matrix is unit lower triangular as D11 is strictly lower
-    dw = solve_triangular(np.eye(q) - s[:, None] * M["D11"], s[:, None] * M["C1"], lower=True, unit_diagonal=True) \
-        if q else np.zeros((0, x.shape[0]))
-    fx = M["A"] @ x + M["B1"] @ w + M["B2"] @ u + M["bx"]
-    return fx, M["A"] + M["B1"] @ dw, smooth
+    def step_and_jacobian(self, x: np.ndarray, u: np.ndarray):
+        """f(x, u), ∂f/∂x and whether σ is differentiable at this state."""
+        from scipy.linalg import solve_triangular
+        M = self.M
+        q = M["D11"].shape[0]
+        v, w = (r[0] for r in self.equilibrium(x[None], u[None]))
+        s, smooth = _slopes(v, self.activation)
+        # ∂w/∂x = (I − diag(s) D11)⁻¹ diag(s) C1; the matrix is unit lower triangular as D11 is strictly lower
+        dw = solve_triangular(np.eye(q) - s[:, None] * M["D11"], s[:, None] * M["C1"], lower=True,
+                              unit_diagonal=True) if q else np.zeros((0, x.shape[0]))
+        fx = M["A"] @ x + M["B1"] @ w + M["B2"] @ u + M["bx"]
+        return fx, M["A"] + M["B1"] @ dw, smooth
 
 
 def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, starts: int = 4, seed: int = 0,
@@ -369,10 +377,8 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
     """
     if activation not in _NUMPY_ACTIVATIONS:
         raise ValueError(f"unknown activation {activation!r}; expected one of {sorted(_NUMPY_ACTIVATIONS)}")
-    M = {k: np.asarray(v, dtype=np.float64) for k, v in matrices.items() if not k.startswith("_")}
+    M = {k: np.asarray(v, dtype=np.float64) for k, v in matrices.items()}
     n, q, m = M["A"].shape[0], M["D11"].shape[0], M["B2"].shape[1]
-    if equilibrium is not None:
-        M["_solve"] = equilibrium
     for name, size in (("bx", n), ("bv", q), ("by", M["C2"].shape[0])):
         M.setdefault(name, np.zeros(size))
     if n == 0:
@@ -388,17 +394,17 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
         if U.ndim != 2 or U.shape[1] != m or not np.all(np.isfinite(U)):
             raise ValueError(f"inputs must be finite, of shape (m,) or (k, m) with m = {m}, got {np.shape(inputs)}")
     with np.errstate(all="ignore"):   # a state that overflows on the way is dropped, not warned about
-        points = _fixed_points(M, activation, U, g, n, m, starts, iterations, forward_steps)
+        points = _fixed_points(_ExplicitMap(M, activation, equilibrium), U, g, starts, iterations, forward_steps)
     refuted = any(p["spectral_radius"] >= 1.0 + margin * max(1.0, p["jacobian_norm"]) for p in points)
     rho = max((p["spectral_radius"] for p in points), default=None)
     return FixedPointTest(points, rho, refuted, margin)
 
 
-def _newton(M: dict, activation: str, x: np.ndarray, u: np.ndarray, iterations: int):
+def _newton(f: _ExplicitMap, x: np.ndarray, u: np.ndarray, iterations: int):
     """Newton on f(x, u) − x = 0 from x, each step backtracked until it lowers the residual; returns
     (x, ∂f/∂x at x, whether σ is differentiable there, the residual norm)."""
     n = x.shape[0]
-    fx, F, smooth = _step_and_jacobian(M, activation, x, u)
+    fx, F, smooth = f.step_and_jacobian(x, u)
     r = fx - x
     for _ in range(iterations):
         if np.linalg.norm(r) <= 1e-13 * (1.0 + np.linalg.norm(x)):
@@ -410,7 +416,7 @@ def _newton(M: dict, activation: str, x: np.ndarray, u: np.ndarray, iterations: 
         t = 1.0
         for _ in range(30):
             x_new = x + t * dx
-            fx_new, F_new, smooth_new = _step_and_jacobian(M, activation, x_new, u)
+            fx_new, F_new, smooth_new = f.step_and_jacobian(x_new, u)
             if np.linalg.norm(fx_new - x_new) < np.linalg.norm(r):
                 break
             t *= 0.5
@@ -420,8 +426,9 @@ def _newton(M: dict, activation: str, x: np.ndarray, u: np.ndarray, iterations: 
     return x, F, smooth, float(np.linalg.norm(r))
 
 
-def _fixed_points(M, activation, U, g, n, m, starts, iterations, forward_steps) -> list:
+def _fixed_points(f: _ExplicitMap, U, g, starts, iterations, forward_steps) -> list:
     """The distinct fixed points Newton reaches for each constant input in U (see :func:`fixed_point_test`)."""
+    n, m = f.M["A"].shape[0], U.shape[1]
     points = []
     for u in U:
         # Newton from random states finds repelling fixed points as well as attracting ones, each in its own basin;
@@ -429,10 +436,10 @@ def _fixed_points(M, activation, U, g, n, m, starts, iterations, forward_steps) 
         X = np.vstack([np.zeros((1, n))] + [g.standard_normal((1, n)) * s for s in np.geomspace(0.1, 10.0, max(starts, 0))])
         X_run = X.copy()
         for _ in range(forward_steps):
-            X_run = _step_rows(M, activation, X_run, np.broadcast_to(u, (X.shape[0], m)))
+            X_run = f.step(X_run, np.broadcast_to(u, (X.shape[0], m)))
         for x in np.vstack([X, X_run[np.all(np.isfinite(X_run), axis=1)]]):
             try:
-                x, F, smooth, res = _newton(M, activation, x, u, iterations)
+                x, F, smooth, res = _newton(f, x, u, iterations)
             except np.linalg.LinAlgError:   # a start whose linear algebra broke down (non-finite on the way)
                 continue
             if not (np.all(np.isfinite(x)) and np.all(np.isfinite(F)) and res <= 1e-10 * (1.0 + np.linalg.norm(x))
