@@ -93,6 +93,14 @@ class FastFunction:
         self._trigger()
         return tuple(o.copy() for o in self._out)
 
+    def input_array(self, i: int) -> np.ndarray:
+        """The float64 array input ``i`` is read from (size ``nnz_in(i)``): write into it, then :meth:`trigger`."""
+        return self._in[i]
+
+    def output_array(self, i: int) -> np.ndarray:
+        """The float64 array output ``i`` is written into by :meth:`trigger` (overwritten by the next one)."""
+        return self._out[i]
+
     def trigger(self):
         """Evaluate on the bound input arrays into the bound output arrays (:meth:`bind_input`,
         :meth:`bind_output`), no copies."""
@@ -115,6 +123,24 @@ class FastFunction:
                 and array.size == size):
             raise ValueError(f"{what}: a contiguous float64 array of {size} values is needed")
         return array.reshape(-1)   # a view: the caller's memory
+
+
+def write_chunk(fn: FastFunction, columns: Sequence[np.ndarray], start: int, count: int, chunk: int) -> None:
+    """Rows ``start`` … ``start + count`` of each (n, size) float64 column — or its one (1, size) row, which every row
+    shares — written straight into the inputs of ``fn``, a function mapped over ``chunk`` rows; a short chunk is
+    padded with its first row. No concatenation and no copies: a small batch's step otherwise spends more time
+    around the generated C than in it (``benchmarks/bench_flight.py``)."""
+    n = columns[0].shape[0]
+    for i, c in enumerate(columns):
+        # CasADi is column-major: the (size × chunk) input, one column per row, is a C-ordered (chunk, size) block
+        block = fn.input_array(i).reshape(chunk, c.shape[1])
+        if c.shape[0] == n:
+            block[:count] = c[start:start + count]
+            block[count:] = c[start]
+        elif c.shape[0] == 1:
+            block[:] = c[0]
+        else:
+            raise ValueError(f"an input of {c.shape[0]} rows for {n}: {n} rows or one shared row")
 
 
 def compile_stage(fn, sizes: Sequence[int], name: str) -> FastFunction:
@@ -173,26 +199,27 @@ class BatchedGradientFunction:
         return self._vjp
 
     def rows(self, fn: FastFunction, columns: Sequence[np.ndarray], out_sizes: Sequence[int]) -> list:
-        """``fn`` on (n, size) float64 ``columns``, chunk by chunk: (n, size) outputs."""
+        """``fn`` on (n, size) float64 ``columns`` (a later one may be a (1, size) row that every row shares), chunk by
+        chunk: (n, size) outputs."""
         n = columns[0].shape[0]
         outs = [np.empty((n, k)) for k in out_sizes]
         C = self.chunk
         for s0 in range(0, n, C):
             k = min(C, n - s0)
-            args = []
-            for c in columns:
-                part = c[s0:s0 + k]
-                if k < C:
-                    part = np.concatenate([part, np.repeat(part[:1], C - k, axis=0)])
-                args.append(part.ravel())   # CasADi is column-major: the (size × C) input, one column per row
-            for o, r, size in zip(outs, fn(*args), out_sizes):
-                o[s0:s0 + k] = r.reshape(C, size)[:k]
+            write_chunk(fn, columns, s0, k, C)
+            fn.trigger()
+            for j, (o, size) in enumerate(zip(outs, out_sizes)):
+                o[s0:s0 + k] = fn.output_array(j).reshape(C, size)[:k]
         return outs
 
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
         """(B, size_i) tensors (one dtype; the first sets B; a later (1, size) or (size,) tensor is shared by every
         row) → (B, out)."""
-        return _BatchedGradient.apply(self, *inputs)
+        if torch.is_grad_enabled() and any(t.requires_grad for t in inputs):
+            return _BatchedGradient.apply(self, *inputs)
+        # no backward will read the inputs: views, not the copies the autograd function keeps
+        cols = [t.detach().to(torch.float64).reshape(-1, size).numpy() for t, size in zip(inputs, self.in_sizes)]
+        return torch.from_numpy(self.rows(self.forward, cols, (self.out_size,))[0]).to(inputs[0].dtype)
 
 
 _GRADIENT_FUNCTIONS: dict = {}   # key → BatchedGradientFunction, or None where it cannot be built

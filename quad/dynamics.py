@@ -222,24 +222,24 @@ class QuadDynamics:
         return built[key]
 
     def _step_batched_c(self, x, u_cmd, fe, te) -> torch.Tensor:
+        from .codegen import write_chunk
         n = x.shape[0]
-        cols = [x, u_cmd]
+        # the rows go straight into the generated function's input arrays: a 2-row flight's step spent ~200 µs in
+        # torch.cat, padding and copies around ~10 µs of C (benchmarks/bench_flight.py)
+        cols = [x.detach().to(torch.float64).reshape(n, STATE_DIM).numpy(),
+                u_cmd.detach().to(torch.float64).reshape(n, 4).numpy()]
         for e in (fe, te):
-            cols.append(e.to(torch.float64).expand(n, 3) if isinstance(e, torch.Tensor)
-                        else torch.as_tensor([float(a) for a in e], dtype=torch.float64).expand(n, 3))
-        rows = torch.cat([c.detach().to(torch.float64).reshape(n, -1) for c in cols], dim=1).numpy()  # (n, 27)
+            e = e.detach().to(torch.float64).numpy() if isinstance(e, torch.Tensor) else np.array([float(a) for a in e])
+            cols.append(e.reshape(-1, 3))   # (n, 3), or (1, 3) that every row shares
         out = np.empty((n, STATE_DIM))
         s0 = 0
         while s0 < n:
             C = self.BATCH_CHUNK if n - s0 >= self.BATCH_CHUNK else self.TAIL_CHUNK
             fn = self._batched_fn(C)
-            part = rows[s0:s0 + C]
-            k = part.shape[0]
-            if k < C:   # pad a short chunk with its first row
-                part = np.concatenate([part, np.repeat(part[:1], C - k, axis=0)])
-            # CasADi matrices are column-major: a (C, m) C-ordered block is the (m × C) input, one column per row
-            res = fn(part[:, :17].ravel(), part[:, 17:21].ravel(), part[:, 21:24].ravel(), part[:, 24:27].ravel())[0]
-            out[s0:s0 + k] = res.reshape(C, STATE_DIM)[:k]
+            k = min(C, n - s0)
+            write_chunk(fn, cols, s0, k, C)
+            fn.trigger()
+            out[s0:s0 + k] = fn.output_array(0).reshape(C, STATE_DIM)[:k]
             s0 += k
         return torch.from_numpy(out)
 

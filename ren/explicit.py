@@ -79,6 +79,16 @@ class Explicit:
         kw = {f: getattr(self, f).to(dtype=dtype, device=device) for f in EXPLICIT_FIELDS}
         return Explicit(**kw, activation=self.activation)
 
+    def d11_transposed(self) -> torch.Tensor:
+        """``D11.T`` detached and contiguous, what the equilibrium's backward reads; made once per D11 (a step-by-step
+        rollout calls :func:`explicit_step` with the same model at every step), again if D11 is replaced or
+        written in place."""
+        cached = self.__dict__.get("_d11t")   # (the D11 it was made from, its version, D11.T)
+        if cached is None or cached[0] is not self.D11 or cached[1] != self.D11._version:
+            cached = (self.D11, self.D11._version, self.D11.detach().T.contiguous())
+            self.__dict__["_d11t"] = cached
+        return cached[2]
+
     def detach(self) -> "Explicit":
         return Explicit(**{f: getattr(self, f).detach() for f in EXPLICIT_FIELDS}, activation=self.activation)
 
@@ -244,10 +254,10 @@ def equilibrium(b: torch.Tensor, D11: torch.Tensor, activation: str = "tanh",
     """
     if b.shape[-1] == 0:
         return b.clone()
-    if D11T is None:
-        D11T = D11.detach().T.contiguous()
     if not (torch.is_grad_enabled() and (b.requires_grad or D11.requires_grad)):
         return _eq_forward(b, D11, activation)
+    if D11T is None:   # only the backward reads it: a q = 256 copy costs more than the forward solve of a small batch
+        D11T = D11.detach().T.contiguous()
     return _AcyclicEquilibrium.apply(b, D11, D11T, activation)
 
 
@@ -290,7 +300,7 @@ def explicit_step(E: Explicit, x: torch.Tensor, u: torch.Tensor):
     x_b, _ = _as_batch(x, 2)
     _check_width("x", x_b, E.A.shape[0], "(n,) or (B, n)")
     b = torch.addmm(E.bv, x_b, E.C1.T) + u_b @ E.D12.T
-    w = equilibrium(b, E.D11, E.activation)
+    w = equilibrium(b, E.D11, E.activation, E.d11_transposed() if torch.is_grad_enabled() else None)
     x_next = torch.addmm(E.bx, x_b, E.A.T) + w @ E.B1.T + u_b @ E.B2.T
     y = torch.addmm(E.by, x_b, E.C2.T) + w @ E.D21.T + u_b @ E.D22.T
     if unbatched:

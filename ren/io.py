@@ -10,11 +10,15 @@ references code; the config is validated and the model rebuilt from its type nam
 """
 from __future__ import annotations
 
+import copy
+import hashlib
+import io
 import os
 import pickle
 import re
 import warnings
 import zipfile
+from collections import OrderedDict
 from pathlib import Path
 from typing import Union
 
@@ -79,18 +83,36 @@ def save(model: REN, path: Union[str, os.PathLike]) -> None:
     torch.save(payload(model), path)
 
 
+# Payloads already read, by the hash of the file's bytes (most recent last): the restricted unpickler takes ~40 ms
+# per 2 MB checkpoint, and validating the shipped configs reads the same seventeen files 850 times. Keyed by the
+# content, not by name and modification time, so a file rewritten in place (a tampered copy, a new checkpoint
+# within one timestamp tick) is always read afresh; callers get a deep copy and never share tensors.
+_PAYLOADS: "OrderedDict[bytes, object]" = OrderedDict()
+_PAYLOADS_KEPT = 32
+
+
 def _safe_torch_load(path) -> object:
     path = Path(path)
     if not path.exists():
         raise RENFileError(f"{path}: no such file")
     if path.is_dir():
         raise RENFileError(f"{path}: is a directory, not a file")
-    if not _looks_like_torch_file(path):
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise RENFileError(f"{path}: not a readable file: {_short(exc)}") from None
+    if not (data == b"" or data[:2] == b"PK" or data[:1] == b"\x80"):
+        # torch.save writes a zip archive (PK); its legacy format, a pickle (protocol >= 2 starts with 0x80). Anything
+        # else would reach the unpickler's first opcode and fail with a bare key such as "KeyError: 101"
         raise RENFileError(f"{path}: not a torch file (neither a zip archive nor a pickle)")
+    key = hashlib.blake2b(data, digest_size=32).digest()
+    if key in _PAYLOADS:
+        _PAYLOADS.move_to_end(key)
+        return copy.deepcopy(_PAYLOADS[key])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch warns about pickle protocols on foreign files
-            return torch.load(path, map_location="cpu", weights_only=True)
+            obj = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         text = str(exc)
         found = re.search(r"GLOBAL ([\w.]+)", text)
@@ -104,17 +126,10 @@ def _safe_torch_load(path) -> object:
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError,
             TypeError, KeyError, IndexError, MemoryError, UnicodeDecodeError) as exc:
         raise RENFileError(f"{path}: not a readable torch file (truncated or corrupt?): {_short(exc)}") from None
-
-
-def _looks_like_torch_file(path: Path) -> bool:
-    """torch.save writes a zip archive (``PK``); its legacy format, a pickle (protocol ≥ 2 starts with 0x80).
-    Anything else would reach the unpickler's first opcode and fail with a bare key such as ``KeyError: 101``."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(2)
-    except OSError:
-        return True  # let torch.load report the I/O error in its own words
-    return head == b"" or head[:2] == b"PK" or head[:1] == b"\x80"
+    _PAYLOADS[key] = obj
+    while len(_PAYLOADS) > _PAYLOADS_KEPT:
+        _PAYLOADS.popitem(last=False)
+    return copy.deepcopy(obj)
 
 
 def _short(exc) -> str:

@@ -386,6 +386,29 @@ def test_a_gradient_function_builds_its_vector_jacobian_product_on_the_first_bac
     assert torch.allclose(xb.grad, 3 * kb * xb.detach() ** 2, rtol=1e-14, atol=0)
 
 
+def test_a_gradient_function_without_gradient_gives_the_bits_of_its_autograd_forward_for_any_batch(tmp_path, monkeypatch):
+    """The no-gradient call writes rows straight into the generated function's inputs (no copies kept): for batches
+    that fill a chunk, leave it short or span several, with a shared (1, size) row, it gives the bits of the
+    autograd forward; an input whose row count is neither the batch's nor one is refused."""
+    import casadi as ca
+    from quad.codegen import BatchedGradientFunction
+    monkeypatch.setenv("NGTC_CACHE_DIR", str(tmp_path))
+    x, k = ca.SX.sym("x", 2), ca.SX.sym("k", 1)
+    f = BatchedGradientFunction(ca.Function("shared", [x, k], [ca.sin(k * x) + x[0] * x[1]]), wrt=(0,), kind="nograd",
+                                chunk=4)
+    g = torch.Generator().manual_seed(3)
+    for batch in (1, 3, 4, 5, 9):
+        xb = torch.randn(batch, 2, generator=g, dtype=torch.float64)
+        for kb in (torch.randn(batch, 1, generator=g, dtype=torch.float64), torch.tensor([[0.7]], dtype=torch.float64)):
+            with torch.no_grad():
+                fast = f(xb, kb)
+            with_graph = f(xb.clone().requires_grad_(), kb).detach()
+            assert torch.equal(fast, with_graph) and fast.shape == (batch, 2)
+            assert torch.allclose(fast, torch.sin(kb * xb) + (xb[:, :1] * xb[:, 1:]), rtol=1e-15, atol=1e-15)
+    with torch.no_grad(), pytest.raises(ValueError, match="shared row"):
+        f(torch.zeros(5, 2, dtype=torch.float64), torch.zeros(2, 1, dtype=torch.float64))
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2 ** 31 - 1), st.integers(1, 70), st.booleans(), st.booleans(), st.floats(0.0, 3.0),
        st.sampled_from([torch.float64, torch.float32]), st.floats(0.0, 1.5))

@@ -87,3 +87,30 @@ def test_float32_and_float64_agree():
     w64 = ren.equilibrium(b, D)
     w32 = ren.equilibrium(b.float(), D.float())
     assert torch.allclose(w32.double(), w64, atol=1e-5)
+
+
+def test_a_step_gradient_follows_d11_when_it_is_written_in_place_or_replaced():
+    """explicit_step keeps D11.T for the backward between steps; a changed D11 must not reuse a stale one."""
+    g = torch.Generator().manual_seed(5)
+    E = ren.ContractingREN(3, 4, 6, 2).explicit().detach().to(torch.float64)
+    x = torch.randn(2, 4, generator=g, dtype=torch.float64)
+    u = torch.randn(2, 3, generator=g, dtype=torch.float64)
+
+    def gradient_and_reference(E):
+        xs = x.clone().requires_grad_()
+        x_next, y = ex.explicit_step(E, xs, u)
+        (x_next.sum() + y.sum()).backward()
+        xr = x.clone().requires_grad_()
+        b = xr @ E.C1.T + u @ E.D12.T + E.bv
+        w = ren.equilibrium_unrolled(b, E.D11, E.activation)
+        ((xr @ E.A.T + w @ E.B1.T + u @ E.B2.T + E.bx).sum() + (xr @ E.C2.T + w @ E.D21.T + u @ E.D22.T).sum()).backward()
+        return xs.grad, xr.grad
+
+    for change in (None, "in place", "replaced"):
+        if change == "in place":
+            with torch.no_grad():
+                E.D11.mul_(-3.0)
+        elif change == "replaced":
+            E.D11 = torch.tril(torch.randn(6, 6, generator=g, dtype=torch.float64), -1)
+        got, want = gradient_and_reference(E)
+        assert torch.allclose(got, want, atol=1e-12, rtol=1e-10), change

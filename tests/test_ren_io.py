@@ -96,3 +96,33 @@ def test_malformed_payloads_are_refused(tmp_path, mutate, message):
     torch.save(payload, tmp_path / "bad.pt")
     with pytest.raises(RENFileError, match=message):
         ren.load(tmp_path / "bad.pt")
+
+
+def test_a_file_read_again_is_its_bytes_afresh_and_never_shares_tensors_with_an_earlier_read(tmp_path):
+    """Reads are remembered by the hash of the file's bytes: the same bytes give an equal, independent payload (a
+    caller writing into one does not change the next), and a file rewritten in place with the same size and time
+    stamp (a tampered copy) is its new bytes, not the remembered ones."""
+    from ren.io import load_payload
+    model, path = _saved(tmp_path)
+    first = load_payload(path)
+    first["direct"]["D12"].zero_()
+    first["config"]["gamma"] = 99.0
+    second = load_payload(path)   # the first read was the file's; this one is remembered
+    assert second["config"]["gamma"] == 1.0
+    assert torch.equal(second["direct"]["D12"], model.D12.detach())
+    second["direct"]["D12"].zero_()
+    assert torch.equal(load_payload(path)["direct"]["D12"], model.D12.detach())
+    stamp = os.stat(path)
+    other = ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=1)
+    ren.save(other, path)
+    os.utime(path, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    assert os.stat(path).st_size == stamp.st_size and os.stat(path).st_mtime_ns == stamp.st_mtime_ns
+    assert torch.equal(ren.load(path).D12, other.D12)
+    data = bytearray(path.read_bytes())
+    at = data.find(other.D12.detach().numpy().tobytes())   # D12's storage, kept raw in the archive
+    assert at > 0
+    data[at + 2] ^= 0x01   # one bit of D12[0, 0]: same size, same time stamp
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    tampered = ren.load(path).D12.detach()
+    assert tampered[0, 0] != other.D12[0, 0] and torch.equal(tampered.flatten()[1:], other.D12.detach().flatten()[1:])
