@@ -21,7 +21,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-__all__ = ["cache_dir", "compile_casadi", "FastFunction", "compile_stage", "BatchedGradientFunction",
+__all__ = ["cache_dir", "compile_casadi", "FastFunction", "write_chunk", "compile_stage", "BatchedGradientFunction",
            "cached_gradient_function"]
 
 
