@@ -281,7 +281,7 @@ def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python
                 say(f"{s.name}: started ({s.config}{'' if s.iterations is None else f', to iteration {s.iterations}'})")
         if not running:
             raise ChainError("no step can start: " + ", ".join(s.name for s in pending))
-        time.sleep(2.0)
+        time.sleep(0.2)   # a finished step is seen within 0.2 s (at 2 s, a test's sixteen short steps waited ~30 s)
         for name, (s, proc, t0, log) in list(running.items()):
             if proc.poll() is None:
                 continue

@@ -94,7 +94,7 @@ def test_each_step_is_the_recipe_recorded_in_the_shipped_file_it_replaces(step):
 
 
 _FAKE = textwrap.dedent('''
-    import json, os, sys, time, torch
+    import json, os, shutil, sys
     from pathlib import Path
     args = sys.argv[1:]
     assert args[:4] == ["-u", "-m", "quad.train", "--config"], args
@@ -108,12 +108,28 @@ _FAKE = textwrap.dedent('''
     if name == os.environ.get("CHAIN_FAIL"):
         sys.exit(3)
     d = Path(cfg["checkpoint_dir"]); d.mkdir(parents=True, exist_ok=True)
-    torch.save({"iteration": iterations}, d / "latest.pt")
-    torch.save({"iteration": max(1, iterations // 2), "best_validation": 0.5}, d / "best.pt")
+    made = Path(os.environ["CHAIN_CHECKPOINTS"])
+    if (made / f"{iterations}_latest.pt").exists():
+        shutil.copyfile(made / f"{iterations}_latest.pt", d / "latest.pt")
+        shutil.copyfile(made / f"{iterations}_best.pt", d / "best.pt")
+    else:   # a count the test did not foresee: written here, by torch
+        import torch
+        torch.save({"iteration": iterations}, d / "latest.pt")
+        torch.save({"iteration": max(1, iterations // 2), "best_validation": 0.5}, d / "best.pt")
 ''')
 
 
-def _fake_python(tmp_path):
+def _fake_python(tmp_path, monkeypatch):
+    """An interpreter that stands in for each step's training: it records the step and what it reads, and writes the
+    checkpoints a run of that many iterations would leave — copied from files made here once, so that no step pays
+    for importing torch (~2.6 s a process on this machine, sixteen processes in one test)."""
+    made = tmp_path / "checkpoints"
+    made.mkdir()
+    counts = {json.loads((REPO / s.config).read_text())["iterations"] for s in STEPS}
+    for n in counts | {s.iterations for s in STEPS if s.iterations is not None}:
+        torch.save({"iteration": n}, made / f"{n}_latest.pt")
+        torch.save({"iteration": max(1, n // 2), "best_validation": 0.5}, made / f"{n}_best.pt")
+    monkeypatch.setenv("CHAIN_CHECKPOINTS", str(made))
     script = tmp_path / "fake_train.py"
     script.write_text(_FAKE)
     exe = tmp_path / "fakepython"
@@ -126,7 +142,7 @@ def test_the_chain_runs_in_order_resumes_after_a_failure_and_takes_the_named_che
     out, order = tmp_path / "c", tmp_path / "order.jsonl"
     monkeypatch.setenv("CHAIN_ORDER", str(order))
     monkeypatch.setenv("CHAIN_FAIL", "J")
-    python = _fake_python(tmp_path)
+    python = _fake_python(tmp_path, monkeypatch)
     with pytest.raises(ChainError, match="step J failed"):
         run_chain(out, workers=2, python=python, say=lambda *_: None)
     ran = [json.loads(line) for line in order.read_text().splitlines()]
@@ -170,7 +186,7 @@ def test_a_product_made_by_another_step_or_by_another_config_is_refused_on_resum
     # split_OV10), then a config changes after its product was made
     out, order = tmp_path / "c", tmp_path / "order.jsonl"
     monkeypatch.setenv("CHAIN_ORDER", str(order))
-    python = _fake_python(tmp_path)
+    python = _fake_python(tmp_path, monkeypatch)
     root = tmp_path / "repo"
     (root / "configs").mkdir(parents=True)
     steps = STEPS[:3]   # stage1 → apg → L1: what the checks need (a product handed on, a config read), 4× faster
@@ -208,7 +224,7 @@ def test_a_damaged_record_is_refused_before_any_step_runs_not_taken_as_empty(tmp
     out, order = tmp_path / "c", tmp_path / "order.jsonl"
     monkeypatch.setenv("CHAIN_ORDER", str(order))
     first = STEPS[:2]                                           # the record check does not depend on the length
-    quiet = dict(python=_fake_python(tmp_path), say=lambda *_: None, steps=first)
+    quiet = dict(python=_fake_python(tmp_path, monkeypatch), say=lambda *_: None, steps=first)
     run_chain(out, workers=2, **quiet)
     good = (out / "chain.json").read_text()
     (out / "models" / first[-1].product).unlink()               # one step left to run on resume
