@@ -97,14 +97,14 @@ def _safe_torch_load(path) -> object:
         raise RENFileError(f"{path}: no such file")
     if path.is_dir():
         raise RENFileError(f"{path}: is a directory, not a file")
+    if not path.is_file():   # a pipe or device would block the read or never end
+        raise RENFileError(f"{path}: not a regular file")
+    if not _looks_like_torch_file(path):   # before reading the whole of what may be a large foreign file
+        raise RENFileError(f"{path}: not a torch file (neither a zip archive nor a pickle)")
     try:
         data = path.read_bytes()
-    except OSError as exc:
+    except (OSError, MemoryError) as exc:
         raise RENFileError(f"{path}: not a readable file: {_short(exc)}") from None
-    if not (data == b"" or data[:2] == b"PK" or data[:1] == b"\x80"):
-        # torch.save writes a zip archive (PK); its legacy format, a pickle (protocol >= 2 starts with 0x80). Anything
-        # else would reach the unpickler's first opcode and fail with a bare key such as "KeyError: 101"
-        raise RENFileError(f"{path}: not a torch file (neither a zip archive nor a pickle)")
     key = hashlib.blake2b(data, digest_size=32).digest()
     if key in _PAYLOADS:
         _PAYLOADS.move_to_end(key)
@@ -130,6 +130,17 @@ def _safe_torch_load(path) -> object:
     while len(_PAYLOADS) > _PAYLOADS_KEPT:
         _PAYLOADS.popitem(last=False)
     return copy.deepcopy(obj)
+
+
+def _looks_like_torch_file(path: Path) -> bool:
+    """torch.save writes a zip archive (``PK``); its legacy format, a pickle (protocol ≥ 2 starts with 0x80).
+    Anything else would reach the unpickler's first opcode and fail with a bare key such as ``KeyError: 101``."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(2)
+    except OSError:
+        return True  # the read that follows reports the I/O error in its own words
+    return head == b"" or head[:2] == b"PK" or head[:1] == b"\x80"
 
 
 def _short(exc) -> str:

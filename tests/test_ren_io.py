@@ -74,6 +74,10 @@ def test_truncated_missing_and_foreign_files_are_refused(tmp_path):
     # a text file says what it is not, rather than the unpickler's bare first-opcode error ("KeyError: 101")
     with pytest.raises(RENFileError, match="not a torch file"):
         ren.load(tmp_path / "text.pt")
+    if hasattr(os, "mkfifo"):   # a pipe with no writer would block the read for ever
+        os.mkfifo(tmp_path / "pipe.pt")
+        with pytest.raises(RENFileError, match="not a regular file"):
+            ren.load(tmp_path / "pipe.pt")
 
 
 @pytest.mark.parametrize("mutate, message", [
