@@ -83,12 +83,13 @@ def save(model: REN, path: Union[str, os.PathLike]) -> None:
     torch.save(payload(model), path)
 
 
-# Payloads already read, by the hash of the file's bytes (most recent last): the restricted unpickler takes ~40 ms
-# per 2 MB checkpoint, and validating the shipped configs reads the same seventeen files 850 times. Keyed by the
-# content, not by name and modification time, so a file rewritten in place (a tampered copy, a new checkpoint
-# within one timestamp tick) is always read afresh; callers get a deep copy and never share tensors.
-_PAYLOADS: "OrderedDict[bytes, object]" = OrderedDict()
-_PAYLOADS_KEPT = 32
+# Payloads already read, by the hash of the file's bytes (most recent last), with their files' sizes: the restricted
+# unpickler takes 14 ms per 2 MB checkpoint, and validating the shipped configs reads the same seventeen files 850
+# times. Keyed by the content, not by name and modification time, so a file rewritten in place (a tampered copy, a
+# new checkpoint within one timestamp tick) is always read afresh; callers get a deep copy and never share tensors.
+# At most _PAYLOADS_BYTES of files are kept (the oldest go first; a larger file is not kept).
+_PAYLOADS: "OrderedDict[bytes, tuple]" = OrderedDict()
+_PAYLOADS_BYTES = 64 * 2 ** 20
 
 
 def _safe_torch_load(path) -> object:
@@ -108,7 +109,7 @@ def _safe_torch_load(path) -> object:
     key = hashlib.blake2b(data, digest_size=32).digest()
     if key in _PAYLOADS:
         _PAYLOADS.move_to_end(key)
-        return copy.deepcopy(_PAYLOADS[key])
+        return copy.deepcopy(_PAYLOADS[key][1])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch warns about pickle protocols on foreign files
@@ -126,9 +127,10 @@ def _safe_torch_load(path) -> object:
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError,
             TypeError, KeyError, IndexError, MemoryError, UnicodeDecodeError) as exc:
         raise RENFileError(f"{path}: not a readable torch file (truncated or corrupt?): {_short(exc)}") from None
-    _PAYLOADS[key] = obj
-    while len(_PAYLOADS) > _PAYLOADS_KEPT:
-        _PAYLOADS.popitem(last=False)
+    if len(data) <= _PAYLOADS_BYTES:
+        _PAYLOADS[key] = (len(data), obj)
+        while sum(size for size, _ in _PAYLOADS.values()) > _PAYLOADS_BYTES:
+            _PAYLOADS.popitem(last=False)
     return copy.deepcopy(obj)
 
 

@@ -130,3 +130,22 @@ def test_a_file_read_again_is_its_bytes_afresh_and_never_shares_tensors_with_an_
     os.utime(path, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
     tampered = ren.load(path).D12.detach()
     assert tampered[0, 0] != other.D12[0, 0] and torch.equal(tampered.flatten()[1:], other.D12.detach().flatten()[1:])
+
+
+def test_remembered_reads_stay_within_their_byte_budget_the_oldest_going_first(tmp_path, monkeypatch):
+    from ren import io as ren_io
+    monkeypatch.setattr(ren_io, "_PAYLOADS", type(ren_io._PAYLOADS)())
+    paths = []
+    for seed in range(3):
+        ren.save(ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=seed), tmp_path / f"m{seed}.pt")
+        paths.append(tmp_path / f"m{seed}.pt")
+    size = max(p.stat().st_size for p in paths)
+    monkeypatch.setattr(ren_io, "_PAYLOADS_BYTES", 2 * size)
+    for p in paths:
+        ren_io.load_payload(p)
+    kept = [s for s, _ in ren_io._PAYLOADS.values()]
+    assert len(kept) == 2 and sum(kept) <= 2 * size      # the first file went when the third came
+    monkeypatch.setattr(ren_io, "_PAYLOADS_BYTES", size // 2)
+    ren_io.load_payload(tmp_path / "m0.pt")
+    assert len(ren_io._PAYLOADS) == 2                     # a file above the budget is read, not kept
+    assert torch.equal(ren.load(paths[0]).D12, ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=0).D12)
