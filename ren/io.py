@@ -16,6 +16,7 @@ import io
 import os
 import pickle
 import re
+import threading
 import warnings
 import zipfile
 from collections import OrderedDict
@@ -90,6 +91,7 @@ def save(model: REN, path: Union[str, os.PathLike]) -> None:
 # At most _PAYLOADS_BYTES of files are kept (the oldest go first; a larger file is not kept).
 _PAYLOADS: "OrderedDict[bytes, tuple]" = OrderedDict()
 _PAYLOADS_BYTES = 64 * 2 ** 20
+_PAYLOADS_LOCK = threading.Lock()   # loads from several threads share the one record
 
 
 def _safe_torch_load(path) -> object:
@@ -107,9 +109,12 @@ def _safe_torch_load(path) -> object:
     except (OSError, MemoryError) as exc:
         raise RENFileError(f"{path}: not a readable file: {_short(exc)}") from None
     key = hashlib.blake2b(data, digest_size=32).digest()
-    if key in _PAYLOADS:
-        _PAYLOADS.move_to_end(key)
-        return copy.deepcopy(_PAYLOADS[key][1])
+    with _PAYLOADS_LOCK:
+        kept = _PAYLOADS.get(key)
+        if kept is not None:
+            _PAYLOADS.move_to_end(key)
+    if kept is not None:
+        return copy.deepcopy(kept[1])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch warns about pickle protocols on foreign files
@@ -128,9 +133,10 @@ def _safe_torch_load(path) -> object:
             TypeError, KeyError, IndexError, MemoryError, UnicodeDecodeError) as exc:
         raise RENFileError(f"{path}: not a readable torch file (truncated or corrupt?): {_short(exc)}") from None
     if len(data) <= _PAYLOADS_BYTES:
-        _PAYLOADS[key] = (len(data), obj)
-        while sum(size for size, _ in _PAYLOADS.values()) > _PAYLOADS_BYTES:
-            _PAYLOADS.popitem(last=False)
+        with _PAYLOADS_LOCK:
+            _PAYLOADS[key] = (len(data), obj)
+            while sum(size for size, _ in _PAYLOADS.values()) > _PAYLOADS_BYTES:
+                _PAYLOADS.popitem(last=False)
     return copy.deepcopy(obj)
 
 

@@ -149,3 +149,14 @@ def test_remembered_reads_stay_within_their_byte_budget_the_oldest_going_first(t
     ren_io.load_payload(tmp_path / "m0.pt")
     assert len(ren_io._PAYLOADS) == 2                     # a file above the budget is read, not kept
     assert torch.equal(ren.load(paths[0]).D12, ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=0).D12)
+
+
+def test_reads_from_several_threads_each_get_the_files_own_model(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+    models = [ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=s) for s in range(6)]
+    for s, m in enumerate(models):
+        ren.save(m, tmp_path / f"m{s}.pt")
+    with ThreadPoolExecutor(4) as pool:
+        loaded = list(pool.map(lambda i: ren.load(tmp_path / f"m{i % 6}.pt"), range(48)))
+    for i, m in enumerate(loaded):
+        assert torch.equal(m.D12, models[i % 6].D12)
