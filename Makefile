@@ -27,6 +27,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_flight.py
 	$(PY) benchmarks/bench_train.py
 	$(PY) benchmarks/bench_draws.py
+	$(PY) benchmarks/bench_io.py
 
 comma      := ,
 empty      :=

@@ -11,7 +11,6 @@ references code; the config is validated and the model rebuilt from its type nam
 from __future__ import annotations
 
 import copy
-import hashlib
 import io
 import os
 import pickle
@@ -84,14 +83,16 @@ def save(model: REN, path: Union[str, os.PathLike]) -> None:
     torch.save(payload(model), path)
 
 
-# Payloads already read, by the hash of the file's bytes (most recent last), with their files' sizes: the restricted
-# unpickler takes 14 ms per 2 MB checkpoint, and validating the shipped configs reads the same seventeen files 850
-# times. Keyed by the content, not by name and modification time, so a file rewritten in place (a tampered copy, a
-# new checkpoint within one timestamp tick) is always read afresh; callers get a deep copy and never share tensors.
+# Payloads already read, keyed by the file's bytes themselves (most recent last): the restricted unpickler takes 14 ms
+# per 2 MB checkpoint, and validating the shipped configs reads the same seventeen files 850 times. A lookup is a
+# dictionary's: the bytes' hash (0.8 ms for 2 MB here, against 4.3 ms for blake2b), then a full comparison — so only
+# the very same bytes are ever answered from the record, whatever the file's name, size or time stamp (a tampered
+# copy, a new checkpoint within one timestamp tick are read afresh). Callers get a deep copy and never share tensors.
 # At most _PAYLOADS_BYTES of files are kept (the oldest go first; a larger file is not kept).
-_PAYLOADS: "OrderedDict[bytes, tuple]" = OrderedDict()
+_PAYLOADS: "OrderedDict[bytes, object]" = OrderedDict()
 _PAYLOADS_BYTES = 64 * 2 ** 20
 _PAYLOADS_LOCK = threading.Lock()   # loads from several threads share the one record
+_MISSING = object()
 
 
 def _safe_torch_load(path) -> object:
@@ -108,13 +109,12 @@ def _safe_torch_load(path) -> object:
         data = path.read_bytes()
     except (OSError, MemoryError) as exc:
         raise RENFileError(f"{path}: not a readable file: {_short(exc)}") from None
-    key = hashlib.blake2b(data, digest_size=32).digest()
     with _PAYLOADS_LOCK:
-        kept = _PAYLOADS.get(key)
-        if kept is not None:
-            _PAYLOADS.move_to_end(key)
-    if kept is not None:
-        return copy.deepcopy(kept[1])
+        kept = _PAYLOADS.get(data, _MISSING)
+        if kept is not _MISSING:
+            _PAYLOADS.move_to_end(data)
+    if kept is not _MISSING:
+        return copy.deepcopy(kept)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # torch warns about pickle protocols on foreign files
@@ -134,8 +134,8 @@ def _safe_torch_load(path) -> object:
         raise RENFileError(f"{path}: not a readable torch file (truncated or corrupt?): {_short(exc)}") from None
     if len(data) <= _PAYLOADS_BYTES:
         with _PAYLOADS_LOCK:
-            _PAYLOADS[key] = (len(data), obj)
-            while sum(size for size, _ in _PAYLOADS.values()) > _PAYLOADS_BYTES:
+            _PAYLOADS[data] = obj
+            while sum(len(kept) for kept in _PAYLOADS) > _PAYLOADS_BYTES:
                 _PAYLOADS.popitem(last=False)
     return copy.deepcopy(obj)
 

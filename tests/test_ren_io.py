@@ -103,7 +103,7 @@ def test_malformed_payloads_are_refused(tmp_path, mutate, message):
 
 
 def test_a_file_read_again_is_its_bytes_afresh_and_never_shares_tensors_with_an_earlier_read(tmp_path):
-    """Reads are remembered by the hash of the file's bytes: the same bytes give an equal, independent payload (a
+    """Reads are remembered by the file's bytes: the same bytes give an equal, independent payload (a
     caller writing into one does not change the next), and a file rewritten in place with the same size and time
     stamp (a tampered copy) is its new bytes, not the remembered ones."""
     from ren.io import load_payload
@@ -143,7 +143,7 @@ def test_remembered_reads_stay_within_their_byte_budget_the_oldest_going_first(t
     monkeypatch.setattr(ren_io, "_PAYLOADS_BYTES", 2 * size)
     for p in paths:
         ren_io.load_payload(p)
-    kept = [s for s, _ in ren_io._PAYLOADS.values()]
+    kept = [len(data) for data in ren_io._PAYLOADS]
     assert len(kept) == 2 and sum(kept) <= 2 * size      # the first file went when the third came
     monkeypatch.setattr(ren_io, "_PAYLOADS_BYTES", size // 2)
     ren_io.load_payload(tmp_path / "m0.pt")
