@@ -37,6 +37,13 @@ class NMPCWeights:
     omega_max = (10.0, 10.0, 4.0)
 
 
+def _cross(a, b):
+    """Row-wise a × b of (n, 3) arrays: what np.cross computes, product by product (the same bits), without its
+    axis handling (~60 µs a call here, two per control step)."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], 1)
+
+
 def _quat_err(q, qr):
     """e_q of q_e = q⁻¹ ⊗ q_r (components)."""
     w0, x0, y0, z0 = q[0], -q[1], -q[2], -q[3]
@@ -136,14 +143,14 @@ class NMPC:
         u_ref = the collective thrust spread evenly."""
         par = self.params
         ts = t + self.h * np.arange(self.N + 1)
-        s = traj.sample(ts)
+        s = traj.sample(ts)   # any trajectory with sample(t): p, v, a, yaw (…)
         F = par.mass * (s["a"] + np.array([0.0, 0.0, par.gravity]))
         Tn = np.linalg.norm(F, axis=1)
         z = F / Tn[:, None]
         yc = np.stack([-np.sin(s["yaw"]), np.cos(s["yaw"]), np.zeros_like(s["yaw"])], 1)
-        x = np.cross(yc, z)
+        x = _cross(yc, z)
         x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-9)
-        y = np.cross(z, x)
+        y = _cross(z, x)
         from .dfbc import quat_from_rotation
         q = quat_from_rotation(x, y, z)
         prev = q_now
