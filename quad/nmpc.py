@@ -18,6 +18,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from . import _xp as xp
 from .dynamics import rigid_body_rhs
 from .params import QuadParams
 
@@ -35,13 +36,6 @@ class NMPCWeights:
     Q_w = (1.0, 1.0, 1.0)
     R_u = (6.0, 6.0, 6.0, 6.0)
     omega_max = (10.0, 10.0, 4.0)
-
-
-def _cross(a, b):
-    """Row-wise a × b of (n, 3) arrays: what np.cross computes, product by product (the same bits), without its
-    axis handling (~60 µs a call here, two per control step)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], 1)
 
 
 def _quat_err(q, qr):
@@ -148,9 +142,9 @@ class NMPC:
         Tn = np.linalg.norm(F, axis=1)
         z = F / Tn[:, None]
         yc = np.stack([-np.sin(s["yaw"]), np.cos(s["yaw"]), np.zeros_like(s["yaw"])], 1)
-        x = _cross(yc, z)
+        x = xp.cross(yc, z)   # row-wise, product by product as np.cross (the same bits), without its axis handling
         x /= np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-9)
-        y = _cross(z, x)
+        y = xp.cross(z, x)
         from .dfbc import quat_from_rotation
         q = quat_from_rotation(x, y, z)
         prev = q_now

@@ -337,7 +337,7 @@ def explicit_rollout(E: Explicit, x0: Optional[torch.Tensor], u_seq: torch.Tenso
     pre_o = torch.addmm(torch.cat([E.bx, E.by]), flat, U_out.T).reshape(Bsz, T, n + p).unbind(1)
     M_out_T = torch.cat([torch.cat([E.A, E.B1], 1), torch.cat([E.C2, E.D21], 1)], 0).T  # (n+q, n+p)
     C1T = E.C1.T
-    D11T = E.D11.detach().T.contiguous()
+    D11T = E.d11_transposed() if torch.is_grad_enabled() else None   # read by a backward only
     ys = []
     for t in range(T):
         b = torch.addmm(pre_v[t], x, C1T)

@@ -132,11 +132,12 @@ def _safe_torch_load(path) -> object:
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, AttributeError,
             TypeError, KeyError, IndexError, MemoryError, UnicodeDecodeError) as exc:
         raise RENFileError(f"{path}: not a readable torch file (truncated or corrupt?): {_short(exc)}") from None
-    if len(data) <= _PAYLOADS_BYTES:
-        with _PAYLOADS_LOCK:
-            _PAYLOADS[data] = obj
-            while sum(len(kept) for kept in _PAYLOADS) > _PAYLOADS_BYTES:
-                _PAYLOADS.popitem(last=False)
+    if len(data) > _PAYLOADS_BYTES:
+        return obj   # not kept, so nobody else holds it: no copy needed
+    with _PAYLOADS_LOCK:
+        _PAYLOADS[data] = obj
+        while sum(len(kept) for kept in _PAYLOADS) > _PAYLOADS_BYTES:
+            _PAYLOADS.popitem(last=False)
     return copy.deepcopy(obj)
 
 
