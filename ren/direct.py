@@ -7,6 +7,8 @@ by construction (``_implicit``), and :func:`ren.explicit.implicit_to_explicit` m
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 from dataclasses import dataclass, field
 from typing import Optional
@@ -43,9 +45,32 @@ class Certificate:
     extra: dict = field(default_factory=dict)
 
 
+_NO_DRAW = object()   # the "generator" of a model built only to receive saved parameters
+_ALLOCATE_ONLY = contextvars.ContextVar("ren_allocate_only", default=False)
+
+
+@contextlib.contextmanager
+def _allocating_only():
+    """REN types built inside get zero direct parameters of the right shapes and draw no random numbers: for a
+    model whose every parameter is then overwritten (:func:`ren.io.model_from_config`). So loading a file does
+    not advance torch's global random generator, and does not pay for an initialisation it discards."""
+    token = _ALLOCATE_ONLY.set(True)
+    try:
+        yield
+    finally:
+        _ALLOCATE_ONLY.reset(token)
+
+
+def _randn(*shape: int, gen) -> torch.Tensor:
+    """Standard normal float64 draws from ``gen`` (None: torch's global generator); zeros for :data:`_NO_DRAW`."""
+    if gen is _NO_DRAW:
+        return torch.zeros(*shape, dtype=torch.float64)
+    return torch.randn(*shape, generator=gen, dtype=torch.float64)
+
+
 def _glorot(rows: int, cols: int, gen) -> torch.Tensor:
     std = math.sqrt(2.0 / max(rows + cols, 1))
-    return torch.randn(rows, cols, generator=gen, dtype=torch.float64) * std
+    return _randn(rows, cols, gen=gen) * std
 
 
 def check_sizes(input_dim, state_dim, hidden_dim, output_dim) -> None:
@@ -115,17 +140,22 @@ class REN(nn.Module):
         self._state: Optional[torch.Tensor] = None
         self._cache_key = None
         self._cache: Optional[Explicit] = None
-        gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        if _ALLOCATE_ONLY.get():
+            gen = _NO_DRAW
+        else:
+            gen = torch.Generator().manual_seed(seed) if seed is not None else None
         self._init_direct(gen, dtype)
 
     # -- direct parameters ---------------------------------------------------------------------
     def _init_direct(self, gen, dtype) -> None:
         n, q, m, p = self.state_dim, self.hidden_dim, self.input_dim, self.output_dim
         N = 2 * n + q
-        if self.init_scheme == "long_memory":
+        if gen is _NO_DRAW:
+            X = torch.zeros(N, N, dtype=torch.float64)
+        elif self.init_scheme == "long_memory":
             X = self._long_memory_X(gen)
         else:
-            X = torch.randn(N, N, generator=gen, dtype=torch.float64) / math.sqrt(max(N, 1))
+            X = _randn(N, N, gen=gen) / math.sqrt(max(N, 1))
         par = lambda t: nn.Parameter(t.to(dtype))  # noqa: E731
         self.X = par(X)
         if self.polar:

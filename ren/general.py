@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .direct import REN, Certificate, check_sizes
+from .direct import REN, Certificate, _randn, check_sizes
 from .errors import RENConstructionError
 
 __all__ = ["GeneralREN", "PassiveREN"]
@@ -108,9 +108,9 @@ class GeneralREN(REN):
             # singular and the closed-form certificate badly conditioned (measured: cond(P) ~ 1e6
             # at paper size with plain Glorot initialisation).
             std = 0.2 / math.sqrt(max(d, 1))
-            X3 = torch.eye(d, dtype=torch.float64) + torch.randn(d, d, generator=gen, dtype=torch.float64) * std
-            Y3 = torch.randn(d, d, generator=gen, dtype=torch.float64) * std
-            Z3 = torch.randn(abs(p - m), d, generator=gen, dtype=torch.float64) * (0.5 / math.sqrt(max(abs(p - m) + d, 1)))
+            X3 = torch.eye(d, dtype=torch.float64) + _randn(d, d, gen=gen) * std
+            Y3 = _randn(d, d, gen=gen) * std
+            Z3 = _randn(abs(p - m), d, gen=gen) * (0.5 / math.sqrt(max(abs(p - m) + d, 1)))
         self.X3 = nn.Parameter(X3.to(dtype))
         self.Y3 = nn.Parameter(Y3.to(dtype))
         self.Z3 = nn.Parameter(Z3.to(dtype))

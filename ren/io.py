@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from .errors import RENConstructionError, RENFileError
-from .direct import REN
+from .direct import REN, _allocating_only
 
 __all__ = ["save", "load", "load_payload", "export_explicit", "model_from_config", "REN_TYPES", "FORMAT", "payload",
            "from_payload"]
@@ -212,7 +212,8 @@ def model_from_config(cfg: dict, direct: dict, dtype=None) -> REN:
     if kwargs["dtype"] not in (torch.float32, torch.float64):
         raise RENFileError(f"direct parameters must be float32 or float64, got {kwargs['dtype']}")
     try:
-        model = _types()[kind](cfg["input_dim"], cfg["state_dim"], cfg["hidden_dim"], cfg["output_dim"], **kwargs)
+        with _allocating_only():   # every parameter is overwritten below: nothing drawn, nothing discarded
+            model = _types()[kind](cfg["input_dim"], cfg["state_dim"], cfg["hidden_dim"], cfg["output_dim"], **kwargs)
     except RENConstructionError as exc:
         raise RENFileError(f"config describes no valid REN: {exc}") from None
     expected = dict(model.named_parameters(recurse=False))

@@ -17,7 +17,9 @@ def test_save_load_export_round_trip_is_bit_exact(spec, tmp_path_factory):
     d = tmp_path_factory.mktemp("io")
     model = build(spec, dtype=torch.float32 if spec["seed"] % 2 else torch.float64)
     ren.save(model, d / "m.pt")
+    before = torch.random.get_rng_state()
     loaded = ren.load(d / "m.pt")
+    assert torch.equal(torch.random.get_rng_state(), before)   # loading drew no random numbers
     assert type(loaded) is type(model) and loaded.config() == model.config()
     for (na, a), (nb, b) in zip(model.named_parameters(), loaded.named_parameters()):
         assert na == nb and a.dtype == b.dtype and torch.equal(a, b)
@@ -30,6 +32,20 @@ def test_save_load_export_round_trip_is_bit_exact(spec, tmp_path_factory):
         assert str(a["activation"]) == model.activation
         ref = model.explicit(torch.float64).numpy()
         assert all(np.array_equal(a[k], ref[k]) for k in ren.EXPLICIT_FIELDS)
+
+
+def test_loading_leaves_torchs_random_generator_alone_and_a_model_built_afterwards_is_still_drawn(tmp_path):
+    """A file's model is built without its random initialisation (every parameter is read): a script seeded before
+    a load draws the same numbers after it as without the load. The switch ends with the load."""
+    for init in ("long_memory", "random"):
+        ren.save(ren.LipschitzREN(4, 3, 6, 2, gamma=2.0, init=init, seed=1), tmp_path / f"{init}.pt")
+        torch.manual_seed(7)
+        expected = torch.randn(5)
+        torch.manual_seed(7)
+        ren.load(tmp_path / f"{init}.pt")
+        assert torch.equal(torch.randn(5), expected)
+    a, b = (ren.LipschitzREN(4, 3, 6, 2, gamma=2.0) for _ in range(2))   # after a load: random, and drawn anew
+    assert not torch.equal(a.X, b.X) and torch.count_nonzero(a.B2) == a.B2.numel()
 
 
 class _Evil:
