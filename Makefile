@@ -28,6 +28,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_train.py
 	$(PY) benchmarks/bench_draws.py
 	$(PY) benchmarks/bench_io.py
+	$(PY) benchmarks/bench_recheck.py
 
 comma      := ,
 empty      :=

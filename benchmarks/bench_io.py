@@ -2,7 +2,9 @@
 the shipped NGTC checkpoint read for the first time (its bytes unpickled) against read again (the payload remembered
 by its bytes, a deep copy handed out), and the whole validation of the shipped configs
 (``configs/*.json``, which loads every teacher and start named there, ~850 reads of seventeen files) with the
-remembered reads and with none. One CPU thread.
+remembered reads and with none. Then building the shipped Q from its read payload (``ren.io.from_payload``): with
+nothing drawn (``ren.direct._allocating_only``, since 2026-12-24) against the former build, a random initialisation
+(a Cholesky factor of 544 × 544 for the long-memory scheme) then overwritten, interleaved. One CPU thread.
 
 Run: ``python benchmarks/bench_io.py [--quick]``; writes benchmarks/results/bench_io.json.
 """
@@ -63,11 +65,37 @@ def main():
             times[variant].append(time.perf_counter() - t0)
     ren_io._PAYLOADS_BYTES = budget
     med = {v: statistics.median(t) for v, t in times.items()}
+    build = _model_build(repeat)
     write("bench_io", {"checkpoint": str(MODEL.relative_to(ROOT)), "checkpoint_bytes": MODEL.stat().st_size,
                        "first_read": first, "remembered_read": again,
                        "ratio_remembered_to_first": again["median_us"] / first["median_us"],
                        "validate_configs": {"configs": configs, **{f"{v}_s": t for v, t in med.items()},
-                                            "ratio": med["remembered"] / med["none"]}})
+                                            "ratio": med["remembered"] / med["none"]},
+                       "model_build": build})
+
+
+def _model_build(repeat: int) -> dict:
+    """``from_payload`` of the shipped Q's payload with nothing drawn, and as before 2026-12-24 (its initialisation
+    drawn, then overwritten), interleaved; whether both give the same parameters."""
+    import contextlib
+    from unittest import mock
+    import torch
+    from quad.ngtc import load_q
+    obj = ren_io.load_payload(MODEL)["ren"]["ren"]
+    samples, models = {"allocated": [], "drawn": []}, {}
+    for _ in range(repeat):
+        for variant in samples:
+            with (mock.patch.object(ren_io, "_allocating_only", contextlib.nullcontext) if variant == "drawn"
+                  else contextlib.nullcontext()):
+                t0 = time.perf_counter()
+                models[variant] = ren_io.from_payload(obj)
+                samples[variant].append((time.perf_counter() - t0) * 1e6)
+    same = all(torch.equal(a, b) for a, b in zip(models["allocated"].parameters(), models["drawn"].parameters()))
+    t0 = time.perf_counter()
+    load_q(MODEL)
+    med = {v: statistics.median(t) for v, t in samples.items()}
+    return {**{f"{v}_median_us": t for v, t in med.items()}, "ratio": med["allocated"] / med["drawn"],
+            "same_parameters": same, "calls": repeat, "load_q_us": (time.perf_counter() - t0) * 1e6}
 
 
 if __name__ == "__main__":

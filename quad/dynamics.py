@@ -262,26 +262,35 @@ class QuadDynamics:
 
     # -- single instance numpy --------------------------------------------------------------------
     def step_numpy(self, x: np.ndarray, u_cmd: np.ndarray, f_ext=None, tau_ext=None) -> np.ndarray:
-        """x (17,), u_cmd (4,) → x⁺ (17,), float64 (same equations, scalar arithmetic)."""
+        """x (17,), u_cmd (4,) → x⁺ (17,), float64 (same equations, scalar arithmetic).
+
+        Rows x (B, 17), u_cmd (B, 4) step together, each exactly as it would step alone (the same operations
+        element by element; ``f_ext`` / ``tau_ext`` (3,) are shared by every row)."""
         fe, te = self._externals(f_ext, tau_ext)
         fe, te = [float(a) for a in fe], [float(a) for a in te]
         u = np.clip(np.asarray(u_cmd, dtype=np.float64), 0.0, self.params.u_max)
         x = np.asarray(x, dtype=np.float64)
+        rows = x.ndim == 2
+        if rows:   # component-major (17, B): each component a row of B values, as the scalar path's floats
+            x, u = x.T, u.T
         if not self.motor_lag:
             x = np.concatenate([x[:13], u])
-        uc = [float(a) for a in u]
+        uc = list(u) if rows else [float(a) for a in u]
         h = self.dt
 
         def f(z):
-            return np.array(self._deriv(z.tolist(), uc, fe, te))
+            return np.array(self._deriv(list(z) if rows else z.tolist(), uc, fe, te))
 
         k1 = f(x)
         k2 = f(x + 0.5 * h * k1)
         k3 = f(x + 0.5 * h * k2)
         k4 = f(x + h * k3)
         xn = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        xn[6:10] /= np.sqrt(xn[6:10] @ xn[6:10])
-        return xn
+        q = xn[6:10]
+        # |q|² summed in one stated order, for a row alone and in a batch alike (the same bits as the 4-vector dot
+        # product this replaced, measured on 2·10⁵ random quaternions here; a BLAS may sum in another order)
+        xn[6:10] = q / np.sqrt(((q[0] * q[0] + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3])
+        return xn.T.copy() if rows else xn
 
     # -- symbolic (CasADi), for generated C -------------------------------------------------------
     def step_symbolic(self, x, u_cmd, f_ext=None, tau_ext=None, drag_coeffs=None, clamp: bool = True):

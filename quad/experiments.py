@@ -275,18 +275,17 @@ def feedforward_bound(trajectories=("hor_loop_inf", "ver_loop_inf", "lemniscate_
                                          knot_dt=knot_dt, params=params, log=log)) for lr in lrs]
     out = {}
     for name in trajectories:
-        dfbc = fly_feedforward(TRAJECTORIES[name], np.zeros((int(round(TRAJECTORIES[name].duration / params.dt)), 3)),
-                               params)["rmse"]
+        found = [(lr, res, b, s) for lr, res in searches for b, (n, s) in enumerate(rows) if n == name]
+        zero = np.zeros((int(round(TRAJECTORIES[name].duration / params.dt)), 3))
+        dfbc, *checks = fly_feedforward(TRAJECTORIES[name], np.stack([zero] + [res["a"][b] for _, res, b, _ in found]),
+                                        params)   # DFBC and every search's best, in one batch
+        dfbc = dfbc["rmse"]
         runs = []
-        for lr, res in searches:
-            for b, (n, s) in enumerate(rows):
-                if n != name:
-                    continue
-                check = fly_feedforward(TRAJECTORIES[name], res["a"][b], params)
-                norms = np.linalg.norm(res["a"][b], axis=1)
-                runs.append({"init_scale": s, "lr": lr, "rmse_search": res["rmse"][b], "rmse": check["rmse"],
-                             "start_rmse": res["history"][0][b], "max_error": check["max_error"],
-                             "max_rate": check["max_rate"], "a_mean": float(norms.mean()), "a_max": float(norms.max())})
+        for (lr, res, b, s), check in zip(found, checks):
+            norms = np.linalg.norm(res["a"][b], axis=1)
+            runs.append({"init_scale": s, "lr": lr, "rmse_search": res["rmse"][b], "rmse": check["rmse"],
+                         "start_rmse": res["history"][0][b], "max_error": check["max_error"],
+                         "max_rate": check["max_rate"], "a_mean": float(norms.mean()), "a_max": float(norms.max())})
         best = min(runs, key=lambda r: r["rmse"])
         out[name] = {"dfbc_rmse": dfbc, "target_rmse": (1 - TARGET_REDUCTION) * dfbc, "runs": runs,
                      "best_rmse": best["rmse"], "best_init_scale": best["init_scale"], "best_lr": best["lr"],
@@ -707,24 +706,29 @@ def push_direction(model: str = "models/ngtc.pt", starts=None, iterations: int =
         witnesses = {"searched": searched}
         if nmpc:
             witnesses["nmpc"] = fly_nmpc([traj], refs[i:i + 1], x0[i:i + 1], plant, wired, params)[1][0].double().numpy()
+        # every signal this trajectory's row scores, flown in one batch (each row as it would fly alone)
+        flights = {"a_q": a_q[i]}
+        for label, sig in {"a_q": a_q[i], **witnesses}.items():   # each along one axis only, and without it
+            for axis, part in zip(PUSH_FRAME_AXES, axis_parts(sig, frame, defined)):
+                flights[label, axis, "only"], flights[label, axis, "without"] = part, sig - part
+        for label, w in witnesses.items():
+            flights[label] = w
+            flights[label, "q_size"], flights[label, "w_size"] = with_size_of(a_q[i], w), with_size_of(w, a_q[i])
+        rmse = dict(zip(flights, (f["rmse"] for f in fly_feedforward(traj, np.stack(list(flights.values())), params))))
         dfbc = flown["trajectories"][name]["DFBC"]
         row = {"dfbc_rmse": dfbc, "target_rmse": (1 - TARGET_REDUCTION) * dfbc,
                "ngtc_rmse": flown["trajectories"][name]["NGTC"],
-               "a_q_replayed_rmse": fly_feedforward(traj, a_q[i], params)["rmse"],
+               "a_q_replayed_rmse": rmse["a_q"],
                "a_q_mean": float(np.linalg.norm(a_q[i], axis=1).mean()), "witnesses": {}}
         signals[f"{name}/a_q"] = a_q[i]
-        row["axes"] = {}   # each signal along one axis only, and without that axis
-        for label, sig in {"a_q": a_q[i], **witnesses}.items():
-            parts = axis_parts(sig, frame, defined)
-            row["axes"][label] = {axis: {"only": fly_feedforward(traj, parts[j], params)["rmse"],
-                                         "without": fly_feedforward(traj, sig - parts[j], params)["rmse"]}
-                                  for j, axis in enumerate(PUSH_FRAME_AXES)}
+        row["axes"] = {label: {axis: {"only": rmse[label, axis, "only"], "without": rmse[label, axis, "without"]}
+                               for axis in PUSH_FRAME_AXES} for label in ("a_q", *witnesses)}
         for label, w in witnesses.items():
             signals[f"{name}/{label}"] = w
             row["witnesses"][label] = {
-                "rmse": fly_feedforward(traj, w, params)["rmse"],
-                "q_size_witness_direction_rmse": fly_feedforward(traj, with_size_of(a_q[i], w), params)["rmse"],
-                "witness_size_q_direction_rmse": fly_feedforward(traj, with_size_of(w, a_q[i]), params)["rmse"],
+                "rmse": rmse[label],
+                "q_size_witness_direction_rmse": rmse[label, "q_size"],
+                "witness_size_q_direction_rmse": rmse[label, "w_size"],
                 "w_mean": float(np.linalg.norm(w, axis=1).mean()),
                 "agreement": direction_agreement(a_q[i], w),
                 "agreement_window": direction_agreement(a_q[i, :window], w[:window]),
@@ -1006,10 +1010,11 @@ def nmpc_label_margin(model: str = "models/ngtc.pt", trajectories=("hor_loop_inf
         a_nq = nmpc_labels(x_q, refs, params, [tr])   # the NMPC asked along the Q's own flight
         a = a_n[0].double().numpy()
         dv, da = (v_q - v_n)[0, :k], (a_nq - a_n)[0, :k]
+        replays = [s * a for s in LABEL_SCALES] + [a + b * (a_q[0].double().numpy() - a) for b in LABEL_BLENDS]
+        replayed = [f["rmse"] for f in fly_feedforward(tr, np.stack(replays), params)]   # one batch
         row = {"nmpc_rmse": float(rmse_n), "q_rmse": float(rmse_q),
-               "replay": {f"{s:g}": fly_feedforward(tr, s * a, params)["rmse"] for s in LABEL_SCALES},
-               "towards_q": {f"{b:g}": fly_feedforward(tr, a + b * (a_q[0].double().numpy() - a), params)["rmse"]
-                             for b in LABEL_BLENDS},
+               "replay": {f"{s:g}": r for s, r in zip(LABEL_SCALES, replayed)},
+               "towards_q": {f"{b:g}": r for b, r in zip(LABEL_BLENDS, replayed[len(LABEL_SCALES):])},
                "q_relative_error": float(torch.linalg.norm(a_q - a_n) / torch.linalg.norm(a_n)),
                "q_relative_error_window": float(torch.linalg.norm(a_q[0, :k] - a_n[0, :k]) / torch.linalg.norm(a_n[0, :k])),
                "feature_diff_surprise": float(torch.linalg.norm(dv[:, :SURPRISE_FEATURES])),

@@ -114,30 +114,48 @@ def optimal_feedforward(trajs: Sequence[Trajectory], init_scales: Sequence[float
     return {"rmse": best, "a": np.array(best_a), "history": history}
 
 
-class _TabulatedFeedforward:
-    """DFBC plus a feed-forward tabulated on the control grid: the controller contract of
-    :func:`quad.evaluate.fly` (``reset``, ``control(x, t, traj)``)."""
+def fly_feedforward(traj: Trajectory, a: np.ndarray, params: QuadParams = QuadParams()):
+    """DFBC plus the tabulated feed-forward ``a`` (n, 3) [m/s²] on the evaluation plant (numpy, float64: drag,
+    motor lag, no external force, from ``traj``'s initial state): the independent re-check of a search result.
+    Returns rmse [m], max error [m], max body rate [rad/s] and the flown positions ``p`` (n + 1, 3) [m].
 
-    def __init__(self, traj: Trajectory, a: np.ndarray, params: QuadParams):
-        self.dfbc, self.dt, self.a = DFBC(params), params.dt, a
-        self.reference = traj.reference(np.arange(a.shape[0]) * params.dt)
+    A stack of signals ``a`` (k, n, 3) flies as k closed loops in one batch and returns a list of k such
+    dicts; each row is flown exactly as it would be alone (tested bit for bit), in a fraction of the time.
 
-    def reset(self):
-        pass
-
-    def control(self, x, t, traj):
-        k = int(round(t / self.dt))
-        return self.dfbc.control(x, self.reference[k], self.a[k])
-
-
-def fly_feedforward(traj: Trajectory, a: np.ndarray, params: QuadParams = QuadParams()) -> dict:
-    """DFBC plus the tabulated feed-forward ``a`` (n, 3) on the evaluation plant (numpy, float64,
-    :func:`quad.evaluate.fly`): the independent re-check of a search result. Returns rmse [m],
-    max error [m], max body rate [rad/s] and the flown positions ``p`` (n + 1, 3) [m]."""
-    from .evaluate import fly
-    n = a.shape[0]
-    xs = fly(_TabulatedFeedforward(traj, a, params), traj, traj.initial_state(params), np.zeros((n, 3)), params)
-    err = np.linalg.norm(xs[1:, :3] - traj.sample(np.arange(1, n + 1) * params.dt)["p"], axis=1)
-    rate = np.linalg.norm(xs[1:, 10:13], axis=1)
-    return {"rmse": float(np.sqrt(np.mean(err ** 2))), "max_error": float(err.max()), "max_rate": float(rate.max()),
-            "p": xs[:, :3]}
+    Examples
+    --------
+    >>> from quad.trajectories import make_trajectory
+    >>> traj = make_trajectory("ver_loop_inf")
+    >>> alone = fly_feedforward(traj, np.zeros((100, 3)))
+    >>> both = fly_feedforward(traj, np.stack([np.zeros((100, 3)), np.ones((100, 3))]))
+    >>> both[0]["rmse"] == alone["rmse"], both[1]["rmse"] != alone["rmse"]
+    (True, True)
+    """
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim not in (2, 3) or a.shape[-1] != 3 or a.shape[-2] < 1:
+        raise ValueError(f"a feed-forward is (n, 3) or a stack (k, n, 3) with n ≥ 1, got shape {a.shape}")
+    signals = a if a.ndim == 3 else a[None]
+    k, n = signals.shape[:2]
+    dfbc, plant = DFBC(params), QuadDynamics(params, drag=True, motor_lag=True)
+    reference = traj.reference(np.arange(n) * params.dt)
+    no_force = np.zeros(3)
+    if k == 1:   # one loop steps on Python floats (the plant's scalar path), twice as fast as a row of one
+        x = traj.initial_state(params)
+        xs = [x[:13]]
+        for step in range(n):
+            x = plant.step_numpy(x, dfbc.control(x, reference[step], signals[0, step]), f_ext=no_force)
+            xs.append(x[:13])
+        xs = np.stack(xs)[None]
+    else:
+        x = np.repeat(traj.initial_state(params)[None], k, axis=0)
+        xs = [x[:, :13]]
+        for step in range(n):
+            r = np.broadcast_to(reference[step], (k, reference.shape[1]))
+            x = plant.step_numpy(x, dfbc(x, r, signals[:, step]), f_ext=no_force)
+            xs.append(x[:, :13])
+        xs = np.stack(xs, axis=1)                                         # (k, n + 1, 13)
+    err = np.linalg.norm(xs[:, 1:, :3] - traj.sample(np.arange(1, n + 1) * params.dt)["p"], axis=-1)
+    rate = np.linalg.norm(xs[:, 1:, 10:13], axis=-1)
+    flights = [{"rmse": float(np.sqrt(np.mean(e ** 2))), "max_error": float(e.max()), "max_rate": float(w.max()),
+                "p": p[:, :3]} for e, w, p in zip(err, rate, xs)]
+    return flights if a.ndim == 3 else flights[0]

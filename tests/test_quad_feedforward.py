@@ -37,6 +37,28 @@ def test_zero_offset_is_dfbc_and_the_numpy_recheck_flies_the_same_closed_loop():
     assert res["rmse"][1] == pytest.approx(fly_feedforward(traj, res["a"][1], P)["rmse"], rel=1e-9)
 
 
+def test_a_stack_of_feedforwards_flies_each_row_exactly_as_it_flies_alone():
+    """The batched re-check is the single one, row for row and bit for bit, whatever the other rows do: on a loop
+    beyond the rotor limit (the allocator's active sets), DFBC alone, a large random push, a smooth offset, a
+    duplicate row; and the rows in reverse order. Bad shapes are refused."""
+    traj = _short("hor_loop_inf", 1.5)
+    rng = np.random.default_rng(3)
+    n = 150
+    signals = np.stack([np.zeros((n, 3)), rng.normal(0, 8.0, (n, 3)), np.cumsum(rng.normal(0, 0.3, (n, 3)), 0),
+                        np.zeros((n, 3))])
+    alone = [fly_feedforward(traj, s, P) for s in signals]
+    assert alone[1]["max_rate"] > alone[0]["max_rate"] and alone[2]["rmse"] != alone[0]["rmse"]   # other loops
+    for order in (slice(None), slice(None, None, -1)):
+        together = fly_feedforward(traj, signals[order], P)
+        assert isinstance(together, list) and len(together) == 4
+        for a, b in zip(together, np.array(alone)[order]):
+            assert (a["rmse"], a["max_error"], a["max_rate"]) == (b["rmse"], b["max_error"], b["max_rate"])
+            assert np.array_equal(a["p"], b["p"])
+    for shape in [(n,), (n, 2), (0, 3), (2, 3, n, 3)]:
+        with pytest.raises(ValueError, match="feed-forward"):
+            fly_feedforward(traj, np.zeros(shape), P)
+
+
 def test_a_constant_offset_feedforward_moves_the_flown_path_by_that_offset():
     # a = k_x·c is "fly p_ref + c": on a feasible reference the flown path settles at c from DFBC's own
     from quad.dfbc import DFBCGains

@@ -22,6 +22,23 @@ def test_hover_is_an_exact_equilibrium_of_plant_and_dfbc():
     assert torch.equal(dyn.step(xt, ctl(xt, torch.as_tensor(r)[None])), xt)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.integers(1, 6), st.booleans(), st.booleans())
+def test_rows_stepped_together_by_the_numpy_plant_each_step_exactly_as_alone(seed, rows, drag, motor_lag):
+    """``step_numpy`` on (B, 17) rows is B single steps, bit for bit: random tilted, spinning states and commands
+    below 0 and above u_max (the clip), with a shared external force and torque."""
+    rng = np.random.default_rng(seed)
+    dyn = QuadDynamics(P, drag=drag, motor_lag=motor_lag)
+    x = np.concatenate([rng.normal(0, 3, (rows, 6)), rng.normal(0, 1, (rows, 4)), rng.normal(0, 4, (rows, 3)),
+                        rng.uniform(-1, 1.3 * P.u_max, (rows, 4))], axis=1)
+    x[:, 6:10] /= np.linalg.norm(x[:, 6:10], axis=1, keepdims=True)
+    u = rng.uniform(-2.0, 1.5 * P.u_max, (rows, 4))
+    f, tau = rng.normal(0, 5, 3), rng.normal(0, 0.05, 3)
+    together = dyn.step_numpy(x, u, f_ext=f, tau_ext=tau)
+    assert together.shape == (rows, 17)
+    assert np.array_equal(together, np.stack([dyn.step_numpy(xi, ui, f_ext=f, tau_ext=tau) for xi, ui in zip(x, u)]))
+
+
 @pytest.mark.parametrize("rotors, axis, sign", [((0, 1), 11, -1), ((0, 3), 10, +1), ((0, 2), 12, +1)])
 def test_allocation_signs_against_the_plant(rotors, axis, sign):
     """Front rotors up → negative pitch rate; left rotors up → positive roll rate; +spin pair → +yaw."""

@@ -716,7 +716,7 @@ def test_q_sees_a_flight_only_through_the_surprise_the_reference_window_features
     # nmpc-fit: an unusable model, a missing, unparsable or invalid config, a draw without infeasible loops
     (tmp_path / "junk.json").write_text("{")
     (tmp_path / "bad.json").write_text('{"method": "distill"}')
-    feasible = json.loads(Path("models/ngtc_config.json").read_text()) | {"infeasible_fraction": 0.0}
+    feasible = json.loads(Path("models/ngtc_config.json").read_text()) | {"infeasible_fraction": 0.0, "references": 16}
     (tmp_path / "feasible.json").write_text(json.dumps(feasible))
     for extra in (["--model", str(tmp_path / "none.pt")], ["--config", str(tmp_path / "missing.json")],
                   ["--config", str(tmp_path / "junk.json")], ["--config", str(tmp_path / "bad.json")],
@@ -725,6 +725,7 @@ def test_q_sees_a_flight_only_through_the_surprise_the_reference_window_features
         assert experiments_main(["nmpc-fit", *extra, "--out", str(tmp_path / "n.json")]) == 2, extra
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 8 and all(line.startswith("error:") for line in err) and not (tmp_path / "n.json").exists()
+    assert "feasible.json: its draw has no reference beyond the rotor limit" in err[5]   # the draw was made
 
 
 def test_training_fit_scores_a_teacher_against_itself_as_exact_and_the_zero_q_as_missing_every_label(tmp_path, capsys):
@@ -1031,20 +1032,19 @@ def test_push_direction_replays_ngtc_as_a_feedforward_and_flies_the_signals_it_s
     assert row["a_q_replayed_rmse"] == pytest.approx(row["ngtc_rmse"], rel=1e-5)
     assert row["ngtc_rmse"] > row["dfbc_rmse"]    # the shipped Q loses this trajectory (README, Targets)
     a_q = signals["lemniscate_inf/a_q"]
-    assert fly_feedforward(traj, a_q)["rmse"] == row["a_q_replayed_rmse"]
+    from quad.experiments import PUSH_FRAME_AXES, _push_direction_markdown, axis_parts, plot_push_direction, reference_frame
+    lateral = axis_parts(signals["lemniscate_inf/nmpc"], *reference_frame(traj, a_q.shape[0], 0.01, 9.81))[2]
+    expected, replays = [row["a_q_replayed_rmse"]], [a_q]   # re-flown here in one batch, in another order
     for label in ("searched", "nmpc"):
         w, v = signals[f"lemniscate_inf/{label}"], row["witnesses"][label]
         assert w.shape == a_q.shape and w.dtype == np.float64
-        assert fly_feedforward(traj, w)["rmse"] == v["rmse"]
-        assert fly_feedforward(traj, with_size_of(a_q, w))["rmse"] == v["q_size_witness_direction_rmse"]
-        assert fly_feedforward(traj, with_size_of(w, a_q))["rmse"] == v["witness_size_q_direction_rmse"]
+        expected += [v["witness_size_q_direction_rmse"], v["rmse"], v["q_size_witness_direction_rmse"]]
+        replays += [with_size_of(w, a_q), w, with_size_of(a_q, w)]
+    expected += [row["axes"]["nmpc"]["lateral"]["without"], row["axes"]["nmpc"]["lateral"]["only"]]
+    replays += [signals["lemniscate_inf/nmpc"] - lateral, lateral]
+    assert [f["rmse"] for f in fly_feedforward(traj, np.stack(replays))] == expected
     assert row["witnesses"]["searched"]["rmse"] <= row["dfbc_rmse"] + 1e-12
-    from quad.experiments import PUSH_FRAME_AXES, _push_direction_markdown, plot_push_direction
     assert set(row["witnesses"]["nmpc"]["frame"]) == set(PUSH_FRAME_AXES)
-    from quad.experiments import axis_parts, reference_frame
-    lateral = axis_parts(signals["lemniscate_inf/nmpc"], *reference_frame(traj, a_q.shape[0], 0.01, 9.81))[2]
-    assert fly_feedforward(traj, lateral)["rmse"] == row["axes"]["nmpc"]["lateral"]["only"]
-    assert fly_feedforward(traj, signals["lemniscate_inf/nmpc"] - lateral)["rmse"] == row["axes"]["nmpc"]["lateral"]["without"]
     assert set(row["axes"]) == {"a_q", "searched", "nmpc"}
     assert _push_direction_markdown(res).count("| lemniscate_inf |") == 7   # 2 witnesses × 2 tables, 3 pushes × 1
     plot_push_direction(signals, tmp_path / "p.png")
