@@ -848,7 +848,8 @@ def test_q_shown_the_reference_alone_answers_the_reference_only_and_shown_the_su
 
 def test_channels_experiment_flies_dfbc_as_the_harness_does_and_refuses_an_unusable_model(tmp_path, capsys):
     """``channels`` on the shipped Q, one trajectory, no held-out draw: its DFBC row is the numpy harness's RMSE
-    (two implementations of one flight), and in the drag-free plant NGTC and the reference-only row coincide
+    (two implementations of one flight), its NGTC row the shipped controller as every loader wires it, and in the
+    drag-free plant NGTC and the reference-only row coincide
     exactly (the surprise is zero there). An unusable model is one line, exit 2, no output written."""
     from quad.controllers import make_controller
     from quad.experiments import _capped_rmse, main as experiments_main, q_channels
@@ -857,6 +858,12 @@ def test_channels_experiment_flies_dfbc_as_the_harness_does_and_refuses_an_unusa
     assert res["DFBC"]["drag"] == pytest.approx(harness, rel=1e-6)
     assert res["NGTC"]["no drag"] == res["Q on the reference alone"]["no drag"]
     assert res["NGTC"]["drag"] < 0.6 * res["DFBC"]["drag"]   # the shipped model meets this loop's target (README)
+    from quad.distill import _controller, fly
+    from quad.train import _reference_tensor
+    refs = _reference_tensor([TRAJECTORIES["ver_loop_inf"]], P).to(torch.float64)
+    x0 = torch.as_tensor(TRAJECTORIES["ver_loop_inf"].initial_state(P))[None]
+    assert res["NGTC"]["drag"] == float(fly(_controller("models/ngtc.pt", P), refs, x0,   # the shipped controller
+                                            QuadDynamics(P, drag=True, motor_lag=True))[2][0])
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     assert experiments_main(["channels", "--model", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "c.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -865,21 +872,23 @@ def test_channels_experiment_flies_dfbc_as_the_harness_does_and_refuses_an_unusa
 
 def test_surprise_filter_experiment_at_zero_is_the_shipped_controller_and_a_filter_changes_only_the_feedback(tmp_path,
                                                                                                          capsys):
-    """``surprise-filter`` on the shipped Q, one trajectory, no held-out draw: τ = 0 flies as ``channels``' NGTC row
-    (the same controller), a filter changes the flight, and in the drag-free plant — where the surprise is zero, so
-    its filter has nothing to act on — every τ flies as τ = 0. An unusable model is one line, exit 2."""
-    from quad.experiments import main as experiments_main, q_channels, surprise_filter
-    res = surprise_filter("models/ngtc.pt", (0.0, 0.05), ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
-    channels = q_channels("models/ngtc.pt", ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
-    assert res["τ = 0 s"] == channels["NGTC"]["drag"] and res["DFBC"] == channels["DFBC"]["drag"]
-    assert abs(res["τ = 0.05 s"] - res["τ = 0 s"]) > 1e-4
-    from quad.distill import fly
+    """``surprise-filter`` on the shipped Q, one trajectory, no held-out draw: τ = 0 flies as the shipped controller
+    as every loader wires it (and DFBC's row as DFBC), a filter changes the flight, and in the drag-free plant — where
+    the surprise is zero, so its filter has nothing to act on — every τ flies as τ = 0. An unusable model is one line,
+    exit 2."""
+    from quad.distill import _controller, fly
+    from quad.experiments import main as experiments_main, surprise_filter
     from quad.ngtc import checkpoint_wiring
     from quad.train import _reference_tensor
-    q, meta = load_q("models/ngtc.pt")
+    res = surprise_filter("models/ngtc.pt", (0.0, 0.05), ("ver_loop_inf",), held_out=False)["trajectories"]["ver_loop_inf"]
     traj = TRAJECTORIES["ver_loop_inf"]
     refs = _reference_tensor([traj], P).to(torch.float64)
     x0 = torch.as_tensor(traj.initial_state(P))[None]
+    drag = QuadDynamics(P, drag=True, motor_lag=True)
+    assert res["τ = 0 s"] == float(fly(_controller("models/ngtc.pt", P), refs, x0, drag)[2][0])
+    assert res["DFBC"] == float(fly(_controller("zero", P), refs, x0, drag)[2][0])
+    assert abs(res["τ = 0.05 s"] - res["τ = 0 s"]) > 1e-4
+    q, meta = load_q("models/ngtc.pt")
     no_drag = QuadDynamics(P, drag=False, motor_lag=True)
     flown = [fly(NGTCController(q.to(torch.float64), P, *checkpoint_wiring(meta)[:3], surprise_time_constant=tau),
                  refs, x0, no_drag)[2] for tau in (0.0, 0.05)]
