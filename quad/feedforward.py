@@ -114,6 +114,21 @@ def optimal_feedforward(trajs: Sequence[Trajectory], init_scales: Sequence[float
     return {"rmse": best, "a": np.array(best_a), "history": history}
 
 
+class _TabulatedFeedforward:
+    """DFBC plus a feed-forward tabulated on the control grid: the controller contract of
+    :func:`quad.evaluate.fly` (``reset``, ``control(x, t, traj)``)."""
+
+    def __init__(self, dfbc: DFBC, reference: np.ndarray, a: np.ndarray):
+        self.dfbc, self.dt, self.reference, self.a = dfbc, dfbc.params.dt, reference, a
+
+    def reset(self):
+        pass
+
+    def control(self, x, t, traj):
+        k = int(round(t / self.dt))
+        return self.dfbc.control(x, self.reference[k], self.a[k])
+
+
 def fly_feedforward(traj: Trajectory, a: np.ndarray, params: QuadParams = QuadParams()):
     """DFBC plus the tabulated feed-forward ``a`` (n, 3) [m/s²] on the evaluation plant (numpy, float64: drag,
     motor lag, no external force, from ``traj``'s initial state): the independent re-check of a search result.
@@ -139,13 +154,10 @@ def fly_feedforward(traj: Trajectory, a: np.ndarray, params: QuadParams = QuadPa
     dfbc, plant = DFBC(params), QuadDynamics(params, drag=True, motor_lag=True)
     reference = traj.reference(np.arange(n) * params.dt)
     no_force = np.zeros(3)
-    if k == 1:   # one loop steps on Python floats (the plant's scalar path), twice as fast as a row of one
-        x = traj.initial_state(params)
-        xs = [x[:13]]
-        for step in range(n):
-            x = plant.step_numpy(x, dfbc.control(x, reference[step], signals[0, step]), f_ext=no_force)
-            xs.append(x[:13])
-        xs = np.stack(xs)[None]
+    if k == 1:   # the harness's own loop, on the plant's scalar path (Python floats: ~2× faster than a row of one)
+        from .evaluate import fly
+        xs = fly(_TabulatedFeedforward(dfbc, reference, signals[0]), traj, traj.initial_state(params),
+                 np.zeros((n, 3)), params)[None]
     else:
         x = np.repeat(traj.initial_state(params)[None], k, axis=0)
         xs = [x[:, :13]]
