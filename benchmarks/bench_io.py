@@ -80,7 +80,6 @@ def _model_build(repeat: int) -> dict:
     import contextlib
     from unittest import mock
     import torch
-    from quad.ngtc import load_q
     obj = ren_io.load_payload(MODEL)["ren"]["ren"]
     samples, models = {"allocated": [], "drawn": []}, {}
     for _ in range(repeat):
@@ -91,11 +90,9 @@ def _model_build(repeat: int) -> dict:
                 models[variant] = ren_io.from_payload(obj)
                 samples[variant].append((time.perf_counter() - t0) * 1e6)
     same = all(torch.equal(a, b) for a, b in zip(models["allocated"].parameters(), models["drawn"].parameters()))
-    t0 = time.perf_counter()
-    load_q(MODEL)
     med = {v: statistics.median(t) for v, t in samples.items()}
     return {**{f"{v}_median_us": t for v, t in med.items()}, "ratio": med["allocated"] / med["drawn"],
-            "same_parameters": same, "calls": repeat, "load_q_us": (time.perf_counter() - t0) * 1e6}
+            "same_parameters": same, "calls": repeat}
 
 
 if __name__ == "__main__":

@@ -35,15 +35,17 @@ CRASH_ERROR_M = 5.0
 def fly(controller, traj, x0, forces, params) -> np.ndarray:
     """One closed loop on the evaluation plant (drag, motor lag; numpy float64) with no crash rule:
     ``controller.control(x, t, traj)`` for ``forces.shape[0]`` steps under the external force
-    ``forces`` (steps, 3) [N]. Returns the states [p, v, q, Ω] (steps + 1, 13), the start first."""
+    ``forces`` (steps, 3) [N]. Returns the states [p, v, q, Ω] (steps + 1, 13), the start first.
+    Starts ``x0`` (B, 17) fly B loops together (a controller that takes rows; the plant steps each row as alone)
+    and return (B, steps + 1, 13)."""
     from .dynamics import QuadDynamics
     plant = QuadDynamics(params, drag=True, motor_lag=True)
     controller.reset()
-    x, xs = x0, [x0[:13]]
+    x, xs = x0, [x0[..., :13]]
     for k in range(forces.shape[0]):
         x = plant.step_numpy(x, controller.control(x, k * params.dt, traj), f_ext=forces[k])
-        xs.append(x[:13])
-    return np.array(xs)
+        xs.append(x[..., :13])
+    return np.stack(xs, axis=-2)
 
 
 def run_one(controller: str, trajectory: str, mismatch: str, keep_trace: bool = False,

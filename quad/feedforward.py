@@ -115,8 +115,9 @@ def optimal_feedforward(trajs: Sequence[Trajectory], init_scales: Sequence[float
 
 
 class _TabulatedFeedforward:
-    """DFBC plus a feed-forward tabulated on the control grid: the controller contract of
-    :func:`quad.evaluate.fly` (``reset``, ``control(x, t, traj)``)."""
+    """DFBC plus feed-forwards ``a`` (B, n, 3) tabulated on the control grid: the controller contract of
+    :func:`quad.evaluate.fly` (``reset``, ``control(x, t, traj)``), for one state x (17,) (B = 1, DFBC's scalar
+    path) or rows x (B, 17)."""
 
     def __init__(self, dfbc: DFBC, reference: np.ndarray, a: np.ndarray):
         self.dfbc, self.dt, self.reference, self.a = dfbc, dfbc.params.dt, reference, a
@@ -126,7 +127,9 @@ class _TabulatedFeedforward:
 
     def control(self, x, t, traj):
         k = int(round(t / self.dt))
-        return self.dfbc.control(x, self.reference[k], self.a[k])
+        if x.ndim == 1:
+            return self.dfbc.control(x, self.reference[k], self.a[0, k])
+        return self.dfbc(x, np.broadcast_to(self.reference[k], (x.shape[0], self.reference.shape[1])), self.a[:, k])
 
 
 def fly_feedforward(traj: Trajectory, a: np.ndarray, params: QuadParams = QuadParams()):
@@ -151,21 +154,11 @@ def fly_feedforward(traj: Trajectory, a: np.ndarray, params: QuadParams = QuadPa
         raise ValueError(f"a feed-forward is (n, 3) or a stack (k, n, 3) with n ≥ 1, got shape {a.shape}")
     signals = a if a.ndim == 3 else a[None]
     k, n = signals.shape[:2]
-    dfbc, plant = DFBC(params), QuadDynamics(params, drag=True, motor_lag=True)
-    reference = traj.reference(np.arange(n) * params.dt)
-    no_force = np.zeros(3)
-    if k == 1:   # the harness's own loop, on the plant's scalar path (Python floats: ~2× faster than a row of one)
-        from .evaluate import fly
-        xs = fly(_TabulatedFeedforward(dfbc, reference, signals[0]), traj, traj.initial_state(params),
-                 np.zeros((n, 3)), params)[None]
-    else:
-        x = np.repeat(traj.initial_state(params)[None], k, axis=0)
-        xs = [x[:, :13]]
-        for step in range(n):
-            r = np.broadcast_to(reference[step], (k, reference.shape[1]))
-            x = plant.step_numpy(x, dfbc(x, r, signals[:, step]), f_ext=no_force)
-            xs.append(x[:, :13])
-        xs = np.stack(xs, axis=1)                                         # (k, n + 1, 13)
+    from .evaluate import fly
+    controller = _TabulatedFeedforward(DFBC(params), traj.reference(np.arange(n) * params.dt), signals)
+    # one loop steps on Python floats (the plant's scalar path), ~2× faster than a row of one
+    x0 = traj.initial_state(params) if k == 1 else np.repeat(traj.initial_state(params)[None], k, axis=0)
+    xs = fly(controller, traj, x0, np.zeros((n, 3)), params).reshape(k, n + 1, 13)
     err = np.linalg.norm(xs[:, 1:, :3] - traj.sample(np.arange(1, n + 1) * params.dt)["p"], axis=-1)
     rate = np.linalg.norm(xs[:, 1:, 10:13], axis=-1)
     flights = [{"rmse": float(np.sqrt(np.mean(e ** 2))), "max_error": float(e.max()), "max_rate": float(w.max()),
