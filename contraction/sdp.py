@@ -14,6 +14,17 @@ This avoids P-sandwiches AᵀPA that blow up cvxpy's canonicalisation at paper s
 
 The returned (P, λ) is *always* re-checked with :func:`contraction.lmi.check_certificate`; a
 solver status alone never certifies.
+
+Badly scaled coordinates (a state in millimetres beside one in kilometres, a Jordan block with a large
+off-diagonal) leave the solver a problem whose solution spans many orders of magnitude: it then reports
+"infeasible" or fails for a model that contracts, or returns a loose Lipschitz bound. Neither contraction
+nor the best Lipschitz bound of the LMI depends on the state's coordinates, nor on a positive scaling of
+the hidden units (the multiplier Λ absorbs it), so the search can be solved in balanced coordinates
+(:func:`balance_scaling`: powers of two, so the change of coordinates is exact) and its point mapped
+back. The rigorous re-check, and the tightest γ, are computed in the balanced coordinates when the change
+of coordinates is exact (checked bit for bit: every matrix entry and the certificate map back to the
+model's own), which proves the same statement about the model itself; otherwise in the model's own
+coordinates, where float64 rounding may cost the bound tightness.
 """
 from __future__ import annotations
 
@@ -28,9 +39,12 @@ import numpy as np
 from .lmi import CertificateCheck, as_matrices, check_certificate
 
 __all__ = ["SDPResult", "search_contraction", "search_lipschitz", "best_contraction_rate", "tightest_gamma",
-           "choose_solver", "clarabel_memory_estimate", "SDPError"]
+           "choose_solver", "clarabel_memory_estimate", "balance_scaling", "SDPError"]
 
 CLARABEL_MEMORY_LIMIT = 1.0e9  # bytes
+# balance=None solves a model as given while every balancing scale lies within [1/16, 16]: so mild a
+# scaling did not change what the solvers found, and the shipped certificates stay reproducible
+AUTO_BALANCE_LIMIT = 16.0
 
 
 class SDPError(RuntimeError):
@@ -54,6 +68,14 @@ class SDPResult:
     solve_time_s: float
     check: Optional[CertificateCheck] = None
     extra: dict = field(default_factory=dict)
+    checked_point: Optional[tuple] = field(default=None, repr=False)
+
+    def __post_init__(self):
+        # (matrices, P, λ) the check was made on: the model's own, or the same model and certificate in
+        # exactly scaled coordinates (:func:`balance_scaling`), so that a further check (a sharper rate,
+        # another γ) of this certificate can be made where this one was
+        if self.checked_point is None and self.P is not None:
+            self.checked_point = (None, self.P, self.multiplier)
 
     def summary(self) -> dict:
         d = {"verified": self.verified, "alpha_bar": self.alpha_bar, "gamma": self.gamma,
@@ -114,6 +136,101 @@ def _row_scale(lam, M):
     return cp.multiply(cp.reshape(lam, (q, 1), order="F") @ np.ones((1, k)), M)
 
 
+def balance_scaling(model, sweeps: int = 100):
+    """Powers-of-two scales (t, s) of the state (n,) and hidden units (q,) that balance the model.
+
+    The model in the coordinates x = diag(t) x̃, w = diag(s) w̃, v = diag(s) ṽ has the same incremental
+    properties (contraction at every rate; the Lipschitz bound from u to y): the slope restriction of σ to
+    [0, 1] survives the scaling w̃ = s⁻¹σ(s ṽ). The scales balance, by Osborne's iteration, each state's
+    and hidden unit's row of [[A, B1, B2], [C1, D11, D12]] (what drives it, inputs included) against its
+    column of [[A, B1], [C1, D11], [C2, D21]] (what it drives, outputs included), in the 2-norm and
+    without the diagonal; u and y keep their units, since the Lipschitz bound depends on them.
+
+    Returns
+    -------
+    t, s : ndarray
+        Positive powers of two, so that every scaled matrix entry is exact (barring overflow).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> z = lambda r, c: np.zeros((r, c))
+    >>> jordan = dict(A=np.array([[0.9, 1e4], [0.0, 0.9]]), B1=z(2, 0), B2=np.ones((2, 1)), C1=z(0, 2),
+    ...               D11=z(0, 0), D12=z(0, 1), C2=np.ones((1, 2)), D21=z(1, 0), D22=z(1, 1))
+    >>> t, s = balance_scaling(jordan)
+    >>> float(t[0] / t[1]) >= 64, s.shape
+    (True, (0,))
+    """
+    M = as_matrices(model)
+    n, q = M.n, M.q
+    k = n + q
+    if k == 0:
+        return np.ones(0), np.ones(0)
+    inner = np.block([[M.A, M.B1], [M.C1, M.D11]])      # (k, k): state and hidden to state and hidden
+    drive = np.vstack([M.B2, M.D12]) if M.m else np.zeros((k, 0))   # (k, m): inputs to them
+    read = np.hstack([M.C2, M.D21]) if M.p else np.zeros((0, k))    # (p, k): them to outputs
+    if not all(np.all(np.isfinite(a)) for a in (inner, drive, read)):
+        return np.ones(n), np.ones(q)
+    inner2 = inner ** 2
+    np.fill_diagonal(inner2, 0.0)
+    drive2, read2 = (drive ** 2).sum(1), (read ** 2).sum(0)
+    log_d = np.zeros(k)                        # d = 2^log_d; scaled inner entry (i, j) is inner_ij d_j / d_i
+    for _ in range(sweeps):
+        changed = False
+        for i in range(k):
+            d2 = np.exp2(2.0 * log_d)
+            row = (inner2[i] * d2).sum() / d2[i] + drive2[i] / d2[i]
+            col = (inner2[:, i] / d2).sum() * d2[i] + read2[i] * d2[i]
+            if row <= 0.0 or col <= 0.0:
+                continue          # a unit that drives or reads nothing: any scale balances it
+            # multiplying d_i by f divides the row's squares by f² and multiplies the column's by f²
+            step = np.round(0.25 * np.log2(row / col))
+            if step != 0.0:
+                log_d[i] += step
+                changed = True
+        if not changed:
+            break
+    d = np.exp2(log_d)
+    return d[:n].copy(), d[n:].copy()
+
+
+def _balanced(M, balance):
+    """``(M̃, (t, s))`` for ``balance`` True / False / None (None: only if a scale lies outside
+    [1/16, 16], :data:`AUTO_BALANCE_LIMIT`); ``(M, None)`` when the model is solved as given."""
+    if balance is False:
+        return M, None
+    t, s = balance_scaling(M)
+    d = np.concatenate([t, s])
+    if d.size == 0 or np.all(d == 1.0) or (balance is None and np.all(np.abs(np.log2(d)) <= np.log2(AUTO_BALANCE_LIMIT))):
+        return M, None
+    Mb = _in_coordinates(M, t, s)
+    back = _in_coordinates(Mb, 1.0 / t, 1.0 / s)
+    if not all(np.array_equal(getattr(back, k), getattr(M, k)) for k in _NAMES):
+        return M, None          # an entry under- or overflowed: the scaled model would be another model
+    return Mb, (t, s)
+
+
+_NAMES = ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22")
+
+
+def _in_coordinates(M, t, s):
+    """The model in the coordinates x = diag(t) x̃, w = diag(s) w̃ (exact for powers of two)."""
+    from .lmi import ExplicitMatrices
+    return ExplicitMatrices(A=M.A * t[None, :] / t[:, None], B1=M.B1 * s[None, :] / t[:, None],
+                            B2=M.B2 / t[:, None], C1=M.C1 * t[None, :] / s[:, None],
+                            D11=M.D11 * s[None, :] / s[:, None], D12=M.D12 / s[:, None], C2=M.C2 * t[None, :],
+                            D21=M.D21 * s[None, :], D22=M.D22.copy())
+
+
+def _balance_note(scaling, checked_balanced: bool = False) -> dict:
+    if scaling is None:
+        return {"balanced": False}
+    d = np.concatenate(scaling)
+    return {"balanced": True, "balance_range": [float(d.min()), float(d.max())],
+            "checked_in": ("balanced coordinates (powers of two: model and certificate map back bit for bit)"
+                           if checked_balanced else "the model's coordinates")}
+
+
 def _data_scale(M) -> float:
     return max(1.0, max((float(np.abs(a).max(initial=0.0)) for a in
                          (M.A, M.B1, M.B2, M.C1, M.D11, M.D12, M.C2, M.D21, M.D22)), default=1.0))
@@ -139,7 +256,7 @@ def _implicit_blocks(M, E, Pc, lam, alpha_bar, with_input: bool):
 
 
 def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] = None, margin: float = 1e-7,
-                       verbose: bool = False, scs_eps: float = 1e-7) -> SDPResult:
+                       verbose: bool = False, scs_eps: float = 1e-7, balance: Optional[bool] = None) -> SDPResult:
     """Search (P, Λ) certifying contraction with rate ``alpha_bar``.
 
     Parameters
@@ -151,6 +268,10 @@ def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] =
         'CLARABEL' or 'SCS'; ``None`` chooses by Clarabel's memory estimate.
     margin : float
         The LMI is asked to be ⪰ margin·max(1, max|data|)·I (cvxpy has no strict inequalities).
+    balance : bool, optional
+        Solve in balanced coordinates (:func:`balance_scaling`) and map the point back: ``True`` always,
+        ``False`` never, ``None`` (default) when a balancing scale lies outside [1/16, 16].
+        The re-check is in the model's own coordinates either way; ``extra["balanced"]`` says which ran.
 
     Examples
     --------
@@ -160,14 +281,23 @@ def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] =
     ...            D12=z(0, 1), C2=np.ones((1, 1)), D21=z(1, 0), D22=z(1, 1))
     >>> search_contraction(lin, 0.9).verified
     True
+
+    A contracting Jordan block whose metric spans eight orders of magnitude:
+
+    >>> jordan = dict(lin, A=np.array([[0.9, 1e4], [0.0, 0.9]]), B2=np.ones((2, 1)), C1=z(0, 2),
+    ...               C2=np.ones((1, 2)), B1=z(2, 0))
+    >>> search_contraction(jordan, balance=False).verified, search_contraction(jordan).verified
+    (False, True)
     """
     import cvxpy as cp
-    M = as_matrices(model)
+    model_matrices = as_matrices(model)
+    M, scaling = _balanced(model_matrices, balance)
     n, q = M.n, M.q
     k = 2 * n + q
     chosen = choose_solver([k], solver)
     if n == 0 and q == 0:
-        return _finish(M, np.zeros((0, 0)), np.zeros(0), alpha_bar, None, chosen, "trivial", 0.0)
+        return _finish(model_matrices, np.zeros((0, 0)), np.zeros(0), alpha_bar, None, chosen, "trivial", 0.0,
+                       _balance_note(None))
     E = cp.Variable((n, n)) if n else np.zeros((0, 0))
     Pc = cp.Variable((n, n), symmetric=True) if n else np.zeros((0, 0))
     lam = cp.Variable(q) if q else np.zeros(0)
@@ -184,11 +314,15 @@ def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] =
         cons.append(lam >= s)
     prob = cp.Problem(cp.Minimize(0), cons)
     status, dt = _solve(prob, chosen, verbose, scs_eps)
-    return _recover(M, E, Pc, lam, alpha_bar, None, chosen, status, dt)
+    return _recover(model_matrices, M, scaling, E, Pc, lam, alpha_bar, None, chosen, status, dt)
 
 
-def _recover(M, E, Pc, lam, alpha_bar, gamma, solver, status, dt, extra=None):
+def _recover(M, Mb, scaling, E, Pc, lam, alpha_bar, gamma, solver, status, dt, extra=None):
+    """The solver's point (in the coordinates of ``Mb``, ``scaling`` (t, s) from the model's, or None)
+    mapped back to the model's own coordinates, and re-checked: in the balanced coordinates when the
+    certificate maps back exactly, else in the model's."""
     n, q = M.n, M.q
+    extra = {**_balance_note(scaling), **(extra or {})}
     try:
         Ev = np.asarray(E.value, dtype=np.float64) if n else np.zeros((0, 0))
         Pv = np.asarray(Pc.value, dtype=np.float64) if n else np.zeros((0, 0))
@@ -202,16 +336,35 @@ def _recover(M, E, Pc, lam, alpha_bar, gamma, solver, status, dt, extra=None):
         P = Ev.T @ np.linalg.solve(Pv, Ev) if n else Pv
     except np.linalg.LinAlgError:
         return SDPResult(False, None, None, alpha_bar, gamma, solver, status, dt, extra=extra or {})
-    return _finish(M, 0.5 * (P + P.T), lv, alpha_bar, gamma, solver, status, dt, extra)
+    P = 0.5 * (P + P.T)
+    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(lv))):
+        return SDPResult(False, None, None, alpha_bar, gamma, solver, status, dt, extra=extra)
+    if scaling is None:
+        return _finish(M, P, lv, alpha_bar, gamma, solver, status, dt, extra)
+    # x̃ = x / t: the metric x̃ᵀP̃x̃ is xᵀ(P̃ / (t tᵀ))x, and Λ̃ = SΛS (w = s w̃)
+    t, s = scaling
+    P_model, lam_model = P / t[:, None] / t[None, :], lv / s ** 2
+    exact = (np.array_equal(P_model * t[:, None] * t[None, :], P) and np.array_equal(lam_model * s ** 2, lv)
+             and np.all(np.isfinite(P_model)) and np.all(np.isfinite(lam_model)))
+    if not exact:
+        return _finish(M, P_model, lam_model, alpha_bar, gamma, solver, status, dt, extra)
+    extra.update(_balance_note(scaling, checked_balanced=True))
+    return _finish(Mb, P, lv, alpha_bar, gamma, solver, status, dt, extra, model_point=(P_model, lam_model))
 
 
-def _finish(M, P, lam, alpha_bar, gamma, solver, status, dt, extra=None):
+def _finish(M, P, lam, alpha_bar, gamma, solver, status, dt, extra=None, model_point=None):
+    """Check (P, λ) on the matrices ``M``; ``model_point`` is the same certificate in the model's own
+    coordinates when ``M`` is the model in exactly scaled ones."""
     chk = check_certificate(M, P, lam, alpha_bar, gamma=gamma)
-    return SDPResult(chk.verified, P, lam, alpha_bar, gamma, solver, status, dt, chk, extra or {})
+    if model_point is None:
+        return SDPResult(chk.verified, P, lam, alpha_bar, gamma, solver, status, dt, chk, extra or {})
+    return SDPResult(chk.verified, *model_point, alpha_bar, gamma, solver, status, dt, chk, extra or {},
+                     checked_point=(M, P, lam))
 
 
 def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.0, *, solver: Optional[str] = None,
-                     margin: float = 1e-7, verbose: bool = False, scs_eps: float = 1e-5) -> SDPResult:
+                     margin: float = 1e-7, verbose: bool = False, scs_eps: float = 1e-5,
+                     balance: Optional[bool] = None) -> SDPResult:
     """Certify a Lipschitz bound: the smallest γ (``gamma=None``) or a given one.
 
     Implicit Schur form, jointly linear in (E, 𝒫, λ, γ), size 2n+q+m+p::
@@ -222,10 +375,12 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
 
     The SDP is solved to a loose tolerance (its point is a hint); the returned γ is then the
     smallest value at which the recovered (P, λ) passes the rigorous explicit check
-    (:func:`tightest_gamma`), so solver inaccuracy costs tightness, never soundness.
+    (:func:`tightest_gamma`), so solver inaccuracy costs tightness, never soundness. ``balance`` as in
+    :func:`search_contraction`: the SDP in balanced coordinates, the check and γ in the model's own.
     """
     import cvxpy as cp
-    M = as_matrices(model)
+    model_matrices = as_matrices(model)
+    M, scaling = _balanced(model_matrices, balance)
     n, q, m, p = M.n, M.q, M.m, M.p
     k = 2 * n + q + m + p
     chosen = choose_solver([k], solver)
@@ -259,23 +414,27 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
     prob = cp.Problem(objective, cons)
     status, dt = _solve(prob, chosen, verbose, scs_eps)
     if gamma is not None:
-        return _recover(M, E, Pc, lam, alpha_bar, float(gamma), chosen, status, dt)
+        return _recover(model_matrices, M, scaling, E, Pc, lam, alpha_bar, float(gamma), chosen, status, dt)
     gv = g.value
     if gv is None or not np.isfinite(gv):
-        return SDPResult(False, None, None, alpha_bar, None, chosen, status, dt)
+        return SDPResult(False, None, None, alpha_bar, None, chosen, status, dt, extra=_balance_note(scaling))
     sdp_gamma = float(gv)
     # The SDP point is only a hint: with (P, λ) fixed, find the smallest γ the rigorous check accepts.
-    res = _recover(M, E, Pc, lam, alpha_bar, None, chosen, status, dt, extra={"sdp_gamma": sdp_gamma})
+    res = _recover(model_matrices, M, scaling, E, Pc, lam, alpha_bar, None, chosen, status, dt,
+                   extra={"sdp_gamma": sdp_gamma})
     if res.P is None:
         return res
     t0 = time.perf_counter()
-    best = tightest_gamma(M, res.P, res.multiplier, alpha_bar, hint=sdp_gamma)
+    where, P_checked, lam_checked = res.checked_point
+    where = model_matrices if where is None else where
+    best = tightest_gamma(where, P_checked, lam_checked, alpha_bar, hint=sdp_gamma)
     if best is None:
         res.verified = False
         return res
-    final = _finish(M, res.P, res.multiplier, alpha_bar, best, chosen, status, dt,
-                    extra={"sdp_gamma": sdp_gamma, "refine_s": round(time.perf_counter() - t0, 3)})
-    return final
+    extra = {**{k: v for k, v in res.extra.items() if k != "sdp_gamma"}, "sdp_gamma": sdp_gamma,
+             "refine_s": round(time.perf_counter() - t0, 3)}
+    model_point = (res.P, res.multiplier) if where is not model_matrices else None
+    return _finish(where, P_checked, lam_checked, alpha_bar, best, chosen, status, dt, extra, model_point)
 
 
 def tightest_gamma(model, P, lam, alpha_bar: float = 1.0, hint: Optional[float] = None, rtol: float = 1e-4) -> Optional[float]:
@@ -311,9 +470,10 @@ def tightest_gamma(model, P, lam, alpha_bar: float = 1.0, hint: Optional[float] 
 
 
 def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = None, margin: float = 1e-7,
-                          verbose: bool = False) -> SDPResult:
-    """Smallest certifiable ᾱ by bisection (the problem is quasi-convex in ᾱ); each probe is verified."""
-    best = search_contraction(model, 1.0, solver=solver, margin=margin, verbose=verbose)
+                          verbose: bool = False, balance: Optional[bool] = None) -> SDPResult:
+    """Smallest certifiable ᾱ by bisection (the problem is quasi-convex in ᾱ); each probe is verified
+    (``balance`` as in :func:`search_contraction`)."""
+    best = search_contraction(model, 1.0, solver=solver, margin=margin, verbose=verbose, balance=balance)
     if not best.verified:
         return best
     lo, hi = 0.0, 1.0
@@ -321,7 +481,7 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
     total = best.solve_time_s
     while hi - lo > tol:
         mid = 0.5 * (lo + hi)
-        res = search_contraction(model, mid, solver=solver, margin=margin, verbose=verbose)
+        res = search_contraction(model, mid, solver=solver, margin=margin, verbose=verbose, balance=balance)
         probes += 1
         total += res.solve_time_s
         if res.verified:

@@ -5,7 +5,8 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 import ren
-from contraction.sdp import (best_contraction_rate, choose_solver, clarabel_memory_estimate,
+from contraction.lmi import as_matrices, check_certificate
+from contraction.sdp import (balance_scaling, best_contraction_rate, choose_solver, clarabel_memory_estimate,
                              search_contraction, search_lipschitz)
 from conftest import build, ren_specs
 
@@ -67,3 +68,92 @@ def test_solver_choice_follows_clarabel_memory_estimate():
     assert clarabel_memory_estimate([320]) > 1e10
     assert choose_solver([320]) == "SCS"
     assert choose_solver([320], "clarabel") == "CLARABEL"
+
+
+def _in_units(model, t, s):
+    """The same model with its state in units x = diag(t) x̃ and its hidden units w = diag(s) w̃."""
+    M = as_matrices(model)
+    return dict(A=M.A * t[None, :] / t[:, None], B1=M.B1 * s[None, :] / t[:, None], B2=M.B2 / t[:, None],
+                C1=M.C1 * t[None, :] / s[:, None], D11=M.D11 * s[None, :] / s[:, None], D12=M.D12 / s[:, None],
+                C2=M.C2 * t[None, :], D21=M.D21 * s[None, :], D22=M.D22)
+
+
+@settings(max_examples=10)
+@given(ren_specs(kinds=("contracting", "lipschitz"), max_dim=4, max_hidden=6),
+       st.lists(st.integers(-12, 12), min_size=4, max_size=4), st.lists(st.integers(-6, 6), min_size=6, max_size=6))
+def test_the_sdp_verdict_and_lipschitz_bound_do_not_depend_on_the_state_units(spec, state_exp, hidden_exp):
+    """Powers of two make the rescaled model exactly the same system in other units: contraction and the
+    LMI's best Lipschitz bound are the same there, so the search must find them again (scales spread up to
+    2²⁴ on the state and 2¹² on the hidden units), and the certificate it returns must hold for the
+    rescaled matrices themselves, checked here independently of the search."""
+    spec = dict(spec, n=max(spec["n"], 1))
+    E = build(spec).explicit(torch.float64).detach().numpy()
+    t = np.exp2(np.array(state_exp[:spec["n"]], dtype=float))
+    s = np.exp2(np.array(hidden_exp[:spec["q"]], dtype=float))
+    units = _in_units(E, t, s)
+    res = search_contraction(units, spec["alpha_bar"])
+    assert res.verified, res.summary()
+    _check_independently(units, res, spec["alpha_bar"], None)
+    other_units = search_lipschitz(units)
+    assert other_units.verified, other_units.summary()
+    _check_independently(units, other_units, 1.0, other_units.gamma)
+    # balanced from either set of units, the two searches solve the same problem up to a power of two in
+    # each scale (Osborne's iteration stops anywhere within a factor 2 of balance), so they agree closely
+    given_units, other_units = search_lipschitz(E, balance=True), search_lipschitz(units, balance=True)
+    assert given_units.verified and other_units.verified, (given_units.summary(), other_units.summary())
+    assert other_units.gamma <= 1.01 * given_units.gamma and given_units.gamma <= 1.01 * other_units.gamma
+
+
+def _check_independently(model, res, alpha_bar, gamma):
+    """The returned certificate proves the claim about ``model`` itself: checked on the model's own matrices,
+    or on matrices that are the model in power-of-two coordinates and the certificate mapped there, each
+    link checked bit for bit here."""
+    where, P, lam = res.checked_point
+    if where is None:
+        assert check_certificate(model, res.P, res.multiplier, alpha_bar, gamma=gamma).verified
+        return
+    t, s = balance_scaling(model)
+    assert np.all(np.log2(np.concatenate([t, s])) % 1 == 0)
+    scaled = as_matrices(_in_units(model, t, s))
+    for name in ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22"):
+        assert np.array_equal(getattr(where, name), getattr(scaled, name)), name
+    assert np.array_equal(P, res.P * t[:, None] * t[None, :]) and np.array_equal(lam, res.multiplier * s ** 2)
+    assert check_certificate(where, P, lam, alpha_bar, gamma=gamma).verified
+
+
+def test_a_badly_scaled_jordan_block_is_certified_only_in_balanced_coordinates_with_its_true_rate_and_gain():
+    """x⁺ = [[0.9, 10⁴], [0, 0.9]] x + [1, 1]ᵀ u contracts (ρ = 0.9), but its metrics span eight orders of
+    magnitude: the solver, given it as it is, says infeasible. Balanced, the search finds ᾱ at the spectral
+    radius and γ at the system's peak gain (its DC gain |C (I − A)⁻¹ B| = 10⁶ + 20), a sound bound that is
+    at least the gain of every frequency on a grid."""
+    A = np.array([[0.9, 1e4], [0.0, 0.9]])
+    jordan = _linear(A)
+    t, s = balance_scaling(jordan)
+    assert t[0] / t[1] >= 2 ** 6 and s.shape == (0,)
+    assert not search_contraction(jordan, 1.0, balance=False).verified
+    res = best_contraction_rate(jordan, tol=1e-3)
+    assert res.verified and res.extra["balanced"]
+    assert 0.9 <= res.alpha_bar <= 0.91   # near ρ a Jordan block's metric blows up like 1/(ᾱ − ρ)²
+    lip = search_lipschitz(jordan)
+    assert lip.verified and lip.extra["balanced"]
+    w = np.linspace(0.0, np.pi, 2001)
+    peak = max(abs((np.ones((1, 2)) @ np.linalg.solve(np.exp(1j * f) * np.eye(2) - A, np.ones((2, 1))))[0, 0])
+               for f in w)
+    assert peak == pytest.approx(1e6 + 20, rel=1e-9)
+    assert peak <= lip.gamma <= 1.01 * peak
+
+
+def test_a_well_scaled_model_is_solved_as_given_unless_balancing_is_asked_for():
+    """``balance=None`` leaves a model whose balancing scales lie in [1/16, 16] as it is (so the certificates
+    of well-scaled models, the shipped one among them, are what they were); ``True`` balances it anyway."""
+    model = ren.ContractingREN(3, 4, 8, 2, seed=0, dtype=torch.float64).explicit(torch.float64).detach()
+    t, s = balance_scaling(model)
+    d = np.concatenate([t, s])
+    assert np.all(np.log2(d) == np.round(np.log2(d)))   # powers of two
+    assert np.all((1 / 16 <= d) & (d <= 16))
+    assert search_contraction(model, 1.0).extra["balanced"] is False
+    forced = search_contraction(model, 1.0, balance=True)
+    assert forced.verified and forced.extra["balanced"] is (not np.all(d == 1.0))
+    assert search_contraction(model, 1.0, balance=False).extra["balanced"] is False
+    one_state_in_other_units = search_contraction(_in_units(model, np.array([1.0, 1.0, 2.0 ** 10, 1.0]), np.ones(8)), 1.0)
+    assert one_state_in_other_units.verified and one_state_in_other_units.extra["balanced"]

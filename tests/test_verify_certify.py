@@ -99,6 +99,23 @@ def test_stable_linear_npz_is_certified_and_unstable_is_not(tmp_path, capsys):
     assert rep["verdict"] == "not certified" and rep["contraction_rate"] is None and rep["lipschitz_bound"] is None
 
 
+def test_a_contracting_model_in_badly_scaled_units_is_certified_with_its_rate_gain_and_transient(tmp_path, capsys):
+    """A Jordan block with a 10⁴ off-diagonal: the solver fails on it as given; the command solves it in
+    balanced coordinates, checks it there (an exact change of coordinates) and reports, in the file's own
+    coordinates, ᾱ near ρ = 0.9, γ at the DC gain 10⁶ + 20, and a decay bound whose β shows the transient
+    growth the Euclidean norm of the file's state really has (|A¹⁰| ≈ 3.9·10⁴)."""
+    A = np.array([[0.9, 1e4], [0.0, 0.9]])
+    code, out, _ = _run(capsys, _lin_npz(tmp_path / "j.npz", A), "--json", tmp_path / "j.json")
+    assert code == 0, out
+    rep = json.loads((tmp_path / "j.json").read_text())
+    assert 0.9 <= rep["contraction_rate"] <= 0.91
+    assert 1e6 + 20 <= rep["lipschitz_bound"] <= 1.01 * (1e6 + 20)
+    assert rep["certified_bound"]["beta"] >= np.linalg.norm(np.linalg.matrix_power(A, 10), 2) / 0.91 ** 10
+    sdp = [c for c in rep["checks"] if c["check"].startswith("SDP")]
+    assert len(sdp) == 2 and all(c["balanced"] and c["checked_in"].startswith("balanced") for c in sdp)
+    assert "solved in balanced coordinates" in out
+
+
 def test_an_expanding_fixed_point_makes_the_verdict_refuted_and_a_kink_leaves_it_not_shown(tmp_path, capsys):
     # A = diag(1.02, 0.3): the origin is a fixed point with spectral radius 1.02, so contraction is refuted; a stable
     # model is not, and its fixed point's ρ is at most its certified rate

@@ -78,9 +78,10 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
     # |Δx_t| ≤ √cond(P)·ᾱᵗ·|Δx_0|, so they must never come from two different certificates
     bound_P = None
 
-    def sharpen(P, lam, alpha):
+    def sharpen(P, lam, alpha, where=None):
+        # where: the model in the exactly scaled coordinates an SDP certificate was checked in (P, λ there)
         t0 = time.perf_counter()
-        r = sharpest_rate(M, P, lam, alpha, min_relative_margin=margin)
+        r = sharpest_rate(M if where is None else where, P, lam, alpha, min_relative_margin=margin)
         timings["sharpest_rate_s"] = timings.get("sharpest_rate_s", 0.0) + time.perf_counter() - t0
         return r
 
@@ -136,7 +137,7 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         entry["verified"] = bool(ok)
         report["checks"].append(entry)
         if ok:
-            rate = sharpen(res.P, res.multiplier, res.alpha_bar)
+            rate = sharpen(*res.checked_point[1:], res.alpha_bar, where=res.checked_point[0])
             entry["sharpest_rate"] = _rate_entry(rate, res.P)
             if not contraction_ok or rate.alpha_bar < cert_alpha:
                 solver_used = res.solver
@@ -156,7 +157,7 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         if lres.verified and lres.gamma is not None:
             cert_gamma = lres.gamma if cert_gamma is None else min(cert_gamma, lres.gamma)
             if not contraction_ok and lres.check.contraction.verified:
-                rate = sharpen(lres.P, lres.multiplier, 1.0)
+                rate = sharpen(*lres.checked_point[1:], 1.0, where=lres.checked_point[0])
                 report["checks"][-1]["sharpest_rate"] = _rate_entry(rate, lres.P)
                 contraction_ok, cert_alpha, bound_P = True, rate.alpha_bar, lres.P
 
@@ -277,7 +278,10 @@ def render(report: dict) -> str:
         if "solver" in c:
             lines.append(f"        solver {c['solver']}, status {c['status']}, {c['solve_time_s']} s"
                          + (f", ᾱ = {_fmt(c['alpha_bar'])}" if c.get("alpha_bar") is not None else "")
-                         + (f", γ = {_fmt(c['gamma'])}" if c.get("gamma") is not None else ""))
+                         + (f", γ = {_fmt(c['gamma'])}" if c.get("gamma") is not None else "")
+                         + (f"; solved in balanced coordinates (scales {_fmt(c['balance_range'][0], '.3g')} to "
+                            f"{_fmt(c['balance_range'][1], '.3g')}), "
+                            f"checked in {c['checked_in']}" if c.get("balanced") and "checked_in" in c else ""))
         elif "alpha_bar" in c:
             lines.append(f"        prescribed ᾱ = {c['alpha_bar']}" + (f", γ = {c['gamma']}" if "gamma" in c else ""))
         sr = c.get("sharpest_rate")
