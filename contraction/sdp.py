@@ -222,13 +222,16 @@ def _in_coordinates(M, t, s):
                             D21=M.D21 * s[None, :], D22=M.D22.copy())
 
 
-def _balance_note(scaling, checked_balanced: bool = False) -> dict:
+def _balance_note(scaling, checked_balanced: Optional[bool] = None) -> dict:
+    """What the result's JSON says of the coordinates: ``checked_balanced`` None when nothing was checked."""
     if scaling is None:
         return {"balanced": False}
     d = np.concatenate(scaling)
-    return {"balanced": True, "balance_range": [float(d.min()), float(d.max())],
-            "checked_in": ("balanced coordinates (powers of two: model and certificate map back bit for bit)"
-                           if checked_balanced else "the model's coordinates")}
+    note = {"balanced": True, "balance_range": [float(d.min()), float(d.max())]}
+    if checked_balanced is not None:
+        note["checked_in"] = ("balanced coordinates (powers of two: model and certificate map back bit for bit)"
+                              if checked_balanced else "the model's coordinates")
+    return note
 
 
 def _data_scale(M) -> float:
@@ -347,6 +350,7 @@ def _recover(M, Mb, scaling, E, Pc, lam, alpha_bar, gamma, solver, status, dt, e
     exact = (np.array_equal(P_model * t[:, None] * t[None, :], P) and np.array_equal(lam_model * s ** 2, lv)
              and np.all(np.isfinite(P_model)) and np.all(np.isfinite(lam_model)))
     if not exact:
+        extra.update(_balance_note(scaling, checked_balanced=False))
         return _finish(M, P_model, lam_model, alpha_bar, gamma, solver, status, dt, extra)
     extra.update(_balance_note(scaling, checked_balanced=True))
     return _finish(Mb, P, lv, alpha_bar, gamma, solver, status, dt, extra, model_point=(P_model, lam_model))

@@ -141,6 +141,15 @@ def test_a_badly_scaled_jordan_block_is_certified_only_in_balanced_coordinates_w
                for f in w)
     assert peak == pytest.approx(1e6 + 20, rel=1e-9)
     assert peak <= lip.gamma <= 1.01 * peak
+    # 10⁹: the metric spans twenty orders of magnitude, past float64 in the model's own coordinates; the
+    # check in balanced ones still proves contraction. Its γ (≈ 10¹¹) is not found: a failed search says
+    # where it was solved and nothing of where it was checked
+    wider = _linear(np.array([[0.9, 1e9], [0.0, 0.9]]))
+    res = search_contraction(wider, 1.0)
+    assert res.verified and res.extra["checked_in"].startswith("balanced")
+    assert not search_contraction(wider, 1.0, balance=False).verified
+    lip = search_lipschitz(wider)
+    assert not lip.verified and lip.extra["balanced"] and "checked_in" not in lip.extra
 
 
 def test_a_well_scaled_model_is_solved_as_given_unless_balancing_is_asked_for():

@@ -280,8 +280,8 @@ def render(report: dict) -> str:
                          + (f", ᾱ = {_fmt(c['alpha_bar'])}" if c.get("alpha_bar") is not None else "")
                          + (f", γ = {_fmt(c['gamma'])}" if c.get("gamma") is not None else "")
                          + (f"; solved in balanced coordinates (scales {_fmt(c['balance_range'][0], '.3g')} to "
-                            f"{_fmt(c['balance_range'][1], '.3g')}), "
-                            f"checked in {c['checked_in']}" if c.get("balanced") and "checked_in" in c else ""))
+                            f"{_fmt(c['balance_range'][1], '.3g')})" if c.get("balanced") else "")
+                         + (f", checked in {c['checked_in']}" if c.get("balanced") and "checked_in" in c else ""))
         elif "alpha_bar" in c:
             lines.append(f"        prescribed ᾱ = {c['alpha_bar']}" + (f", γ = {c['gamma']}" if "gamma" in c else ""))
         sr = c.get("sharpest_rate")
