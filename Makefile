@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_draws.py
 	$(PY) benchmarks/bench_io.py
 	$(PY) benchmarks/bench_recheck.py
+	$(PY) benchmarks/bench_units.py
 
 comma      := ,
 empty      :=
