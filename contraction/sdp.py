@@ -380,10 +380,67 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
     The SDP is solved to a loose tolerance (its point is a hint); the returned γ is then the
     smallest value at which the recovered (P, λ) passes the rigorous explicit check
     (:func:`tightest_gamma`), so solver inaccuracy costs tightness, never soundness. ``balance`` as in
-    :func:`search_contraction`: the SDP in balanced coordinates, the check and γ in the model's own.
+    :func:`search_contraction`: the SDP in balanced coordinates, the check there or in the model's own.
+
+    A large gain makes the γI and I/γ blocks ill-conditioned however the state is scaled. So where the
+    smallest-γ search fails (``balance`` not False) and the gain of the model's linearisation at the origin
+    lies outside [1/16, 16], it is tried once more with the output in other units, ỹ = b·y, b the power of
+    two nearest the inverse of that gain: a bound γ̃ checked for ỹ is the bound γ̃ / b for y, exactly
+    (``extra["output_scale"]`` = b; the check's own γ is γ̃).
     """
-    import cvxpy as cp
     model_matrices = as_matrices(model)
+    res = _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
+    if res.verified or gamma is not None or balance is False:
+        return res
+    b = _output_normaliser(model_matrices)
+    scaled = None if b is None else _with_output_scale(model_matrices, b)
+    if scaled is None:
+        return res
+    retry = _search_lipschitz(scaled, None, alpha_bar, solver, margin, verbose, scs_eps, balance)
+    if not retry.verified:
+        return res
+    retry.gamma = retry.gamma / b            # exact: b is a power of two
+    retry.extra.update(output_scale=b, sdp_gamma=retry.extra["sdp_gamma"] / b,
+                       first_try={"status": res.status, "solve_time_s": round(res.solve_time_s, 3)})
+    retry.solve_time_s += res.solve_time_s
+    return retry
+
+
+def _output_normaliser(M) -> Optional[float]:
+    """The power of two nearest 1 / (peak gain of the model's linearisation at the origin, slope 1, else
+    slope 0, on a frequency grid), or None when that gain is within [1/16, 16] or not finite."""
+    n, q = M.n, M.q
+    try:
+        K = np.linalg.solve(np.eye(q) - M.D11, np.eye(q)) if q else np.zeros((0, 0))
+        A, B, C, D = (M.A + M.B1 @ K @ M.C1, M.B2 + M.B1 @ K @ M.D12, M.C2 + M.D21 @ K @ M.C1,
+                      M.D22 + M.D21 @ K @ M.D12)
+        if n and max(abs(np.linalg.eigvals(A))) >= 1.0:
+            A, B, C, D = M.A, M.B2, M.C2, M.D22
+            if max(abs(np.linalg.eigvals(A))) >= 1.0:
+                return None
+        gain = max(np.linalg.norm((C @ np.linalg.solve(np.exp(1j * w) * np.eye(n) - A, B) if n else 0) + D, 2)
+                   for w in np.linspace(0.0, np.pi, 65))
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if not np.isfinite(gain) or gain <= 0.0 or 1 / AUTO_BALANCE_LIMIT <= gain <= AUTO_BALANCE_LIMIT:
+        return None
+    return float(np.exp2(-np.round(np.log2(gain))))
+
+
+def _with_output_scale(M, b: float):
+    """The model with its output y replaced by b·y (b a power of two), or None if an entry would not scale
+    exactly."""
+    from .lmi import ExplicitMatrices
+    scaled = ExplicitMatrices(A=M.A, B1=M.B1, B2=M.B2, C1=M.C1, D11=M.D11, D12=M.D12, C2=M.C2 * b, D21=M.D21 * b,
+                              D22=M.D22 * b)
+    if not all(np.array_equal(getattr(scaled, k) / b, getattr(M, k)) for k in ("C2", "D21", "D22")):
+        return None
+    return scaled
+
+
+def _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance) -> SDPResult:
+    """One γ search of :func:`search_lipschitz` on ``model_matrices`` as they are."""
+    import cvxpy as cp
     M, scaling = _balanced(model_matrices, balance)
     n, q, m, p = M.n, M.q, M.m, M.p
     k = 2 * n + q + m + p

@@ -142,14 +142,37 @@ def test_a_badly_scaled_jordan_block_is_certified_only_in_balanced_coordinates_w
     assert peak == pytest.approx(1e6 + 20, rel=1e-9)
     assert peak <= lip.gamma <= 1.01 * peak
     # 10⁹: the metric spans twenty orders of magnitude, past float64 in the model's own coordinates; the
-    # check in balanced ones still proves contraction. Its γ (≈ 10¹¹) is not found: a failed search says
-    # where it was solved and nothing of where it was checked
+    # check in balanced ones still proves contraction
     wider = _linear(np.array([[0.9, 1e9], [0.0, 0.9]]))
     res = search_contraction(wider, 1.0)
     assert res.verified and res.extra["checked_in"].startswith("balanced")
     assert not search_contraction(wider, 1.0, balance=False).verified
-    lip = search_lipschitz(wider)
-    assert not lip.verified and lip.extra["balanced"] and "checked_in" not in lip.extra
+
+
+@pytest.mark.parametrize("off_diagonal", [1e6, 1e9])
+def test_a_gain_too_large_for_the_solver_is_found_with_the_output_in_other_units(off_diagonal):
+    """γ = 10⁸ + 20 and 10¹¹ + 20 (the DC gains): the γI and I/γ blocks defeat the solver in any state
+    coordinates, and a failed search says where it was solved and nothing of where it was checked. With
+    ỹ = b·y (b = 2⁻²⁷, 2⁻³⁷ from the linearisation's gain) the bound is found, checked for ỹ, and is the
+    bound for y divided by b exactly; checked here link by link."""
+    A = np.array([[0.9, off_diagonal], [0.0, 0.9]])
+    jordan = _linear(A)
+    peak = abs((np.ones((1, 2)) @ np.linalg.solve(np.eye(2) - A, np.ones((2, 1))))[0, 0])
+    assert peak == pytest.approx(100 * off_diagonal + 20, rel=1e-9)
+    as_given = search_lipschitz(jordan, balance=False)
+    assert not as_given.verified and "checked_in" not in as_given.extra
+    lip = search_lipschitz(jordan)
+    assert lip.verified and peak <= lip.gamma <= 1.01 * peak
+    b = lip.extra["output_scale"]
+    assert b == 2.0 ** -round(np.log2(peak)) and "solver" in lip.extra["first_try"]["status"]
+    where, P, lam = lip.checked_point
+    in_units = dict(jordan, C2=jordan["C2"] * b)
+    t, s = balance_scaling(in_units)
+    scaled = as_matrices(_in_units(in_units, t, s))
+    assert all(np.array_equal(getattr(where, k), getattr(scaled, k)) for k in ("A", "B2", "C2", "D22"))
+    assert np.array_equal(P, lip.P * t[:, None] * t[None, :])
+    assert check_certificate(where, P, lam, 1.0, gamma=lip.gamma * b).verified
+    assert not check_certificate(where, P, lam, 1.0, gamma=0.99 * peak * b).verified   # no bound below the gain
 
 
 def test_a_well_scaled_model_is_solved_as_given_unless_balancing_is_asked_for():

@@ -114,6 +114,13 @@ def test_a_contracting_model_in_badly_scaled_units_is_certified_with_its_rate_ga
     sdp = [c for c in rep["checks"] if c["check"].startswith("SDP")]
     assert len(sdp) == 2 and all(c["balanced"] and c["checked_in"].startswith("balanced") for c in sdp)
     assert "solved in balanced coordinates" in out
+    # 10⁹ off the diagonal: contraction in balanced coordinates, γ = 10¹¹ + 20 with the output in other units
+    code, out, _ = _run(capsys, _lin_npz(tmp_path / "w.npz", np.array([[0.9, 1e9], [0.0, 0.9]])), "--json",
+                        tmp_path / "w.json")
+    rep = json.loads((tmp_path / "w.json").read_text())
+    assert code == 0 and 0.9 <= rep["contraction_rate"] <= 0.95
+    assert 1e11 + 20 <= rep["lipschitz_bound"] <= 1.01 * (1e11 + 20)
+    assert "output in the units" in out
 
 
 def test_an_expanding_fixed_point_makes_the_verdict_refuted_and_a_kink_leaves_it_not_shown(tmp_path, capsys):

@@ -281,7 +281,9 @@ def render(report: dict) -> str:
                          + (f", γ = {_fmt(c['gamma'])}" if c.get("gamma") is not None else "")
                          + (f"; solved in balanced coordinates (scales {_fmt(c['balance_range'][0], '.3g')} to "
                             f"{_fmt(c['balance_range'][1], '.3g')})" if c.get("balanced") else "")
-                         + (f", checked in {c['checked_in']}" if c.get("balanced") and "checked_in" in c else ""))
+                         + (f", checked in {c['checked_in']}" if c.get("balanced") and "checked_in" in c else "")
+                         + (f"; output in the units ỹ = {_fmt(c['output_scale'], '.3g')}·y (γ too large for the solver "
+                            "in the file's), the bound divided back exactly" if "output_scale" in c else ""))
         elif "alpha_bar" in c:
             lines.append(f"        prescribed ᾱ = {c['alpha_bar']}" + (f", γ = {c['gamma']}" if "gamma" in c else ""))
         sr = c.get("sharpest_rate")
