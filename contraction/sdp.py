@@ -382,28 +382,29 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
     (:func:`tightest_gamma`), so solver inaccuracy costs tightness, never soundness. ``balance`` as in
     :func:`search_contraction`: the SDP in balanced coordinates, the check there or in the model's own.
 
-    A large gain makes the γI and I/γ blocks ill-conditioned however the state is scaled. So where the
-    smallest-γ search fails (``balance`` not False) and the gain of the model's linearisation at the origin
-    lies outside [1/16, 16], it is tried once more with the output in other units, ỹ = b·y, b the power of
-    two nearest the inverse of that gain: a bound γ̃ checked for ỹ is the bound γ̃ / b for y, exactly
-    (``extra["output_scale"]`` = b; the check's own γ is γ̃).
+    A gain far from 1 makes the γI and I/γ blocks ill-conditioned however the state is scaled: a large one
+    defeats the solver, a small one is swamped by the margin the SDP asks for (a bound 40× loose at
+    γ ≈ 10⁻⁷, measured). So where the gain of the model's linearisation at the origin lies outside
+    [1/16, 16] (``balance`` not False), the search runs with the output in other units, ỹ = b·y, b the power
+    of two nearest the inverse of that gain: a bound γ̃ checked for ỹ is the bound γ̃ / b for y, exactly
+    (``extra["output_scale"]`` = b; the check's own γ is γ̃). If that search fails, the model is searched
+    as given.
     """
     model_matrices = as_matrices(model)
-    res = _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
-    if res.verified or gamma is not None or balance is False:
-        return res
-    b = _output_normaliser(model_matrices)
+    b = None if balance is False else _output_normaliser(model_matrices)
     scaled = None if b is None else _with_output_scale(model_matrices, b)
-    if scaled is None:
-        return res
-    retry = _search_lipschitz(scaled, None, alpha_bar, solver, margin, verbose, scs_eps, balance)
-    if not retry.verified:
-        return res
-    retry.gamma = retry.gamma / b            # exact: b is a power of two
-    retry.extra.update(output_scale=b, sdp_gamma=retry.extra["sdp_gamma"] / b,
-                       first_try={"status": res.status, "solve_time_s": round(res.solve_time_s, 3)})
-    retry.solve_time_s += res.solve_time_s
-    return retry
+    if scaled is not None:
+        res = _search_lipschitz(scaled, None if gamma is None else float(gamma) * b, alpha_bar, solver, margin,
+                                verbose, scs_eps, balance)
+        if res.verified:
+            res.gamma = res.gamma / b            # exact: b is a power of two
+            res.extra["output_scale"] = b
+            where, P, lam = res.checked_point    # checked on the model with ỹ = b·y, whether balanced or not
+            res.checked_point = (scaled if where is None else where, P, lam)
+            if "sdp_gamma" in res.extra:
+                res.extra["sdp_gamma"] /= b
+            return res
+    return _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
 
 
 def _output_normaliser(M) -> Optional[float]:

@@ -104,12 +104,35 @@ def test_the_sdp_verdict_and_lipschitz_bound_do_not_depend_on_the_state_units(sp
     assert other_units.gamma <= 1.01 * given_units.gamma and given_units.gamma <= 1.01 * other_units.gamma
 
 
+@settings(max_examples=10)
+@given(ren_specs(kinds=("contracting", "lipschitz"), max_dim=4, max_hidden=6), st.integers(-40, 40))
+def test_the_lipschitz_bound_scales_with_the_units_of_the_output_and_nothing_else(spec, output_exp):
+    """y in other units, ỹ = 2ᵏ·y, k up to ±40: the bound must be 2ᵏ times the bound for y (within 1 %), which
+    for large |k| the solver reaches only with the output put back in units of gain ~1 (as given, a large
+    gain fails, a small one comes out loose)."""
+    spec = dict(spec, n=max(spec["n"], 1))
+    E = build(spec).explicit(torch.float64).detach().numpy()
+    b = 2.0 ** output_exp
+    units = dict(E, C2=E["C2"] * b, D21=E["D21"] * b, D22=E["D22"] * b)
+    own, other = search_lipschitz(E), search_lipschitz(units)
+    assert own.verified and other.verified, (own.summary(), other.summary())
+    assert other.gamma <= 1.01 * b * own.gamma and b * own.gamma <= 1.01 * other.gamma
+    _check_independently(units, other, 1.0, other.gamma)
+
+
 def _check_independently(model, res, alpha_bar, gamma):
     """The returned certificate proves the claim about ``model`` itself: checked on the model's own matrices,
     or on matrices that are the model in power-of-two coordinates and the certificate mapped there, each
     link checked bit for bit here."""
     where, P, lam = res.checked_point
-    if where is None:
+    b = res.extra.get("output_scale", 1.0)       # the γ search may have run with the output as ỹ = b·y
+    if b != 1.0:
+        assert np.log2(b) % 1 == 0
+        model = {k: v * b if k in ("C2", "D21", "D22") else v for k, v in as_matrices(model).__dict__.items()}
+        gamma = gamma * b
+    as_is = as_matrices(model)
+    if where is None or all(np.array_equal(getattr(where, k), getattr(as_is, k)) for k in as_is.__dict__):
+        assert where is None or (np.array_equal(P, res.P) and np.array_equal(lam, res.multiplier))
         assert check_certificate(model, res.P, res.multiplier, alpha_bar, gamma=gamma).verified
         return
     t, s = balance_scaling(model)
@@ -164,7 +187,7 @@ def test_a_gain_too_large_for_the_solver_is_found_with_the_output_in_other_units
     lip = search_lipschitz(jordan)
     assert lip.verified and peak <= lip.gamma <= 1.01 * peak
     b = lip.extra["output_scale"]
-    assert b == 2.0 ** -round(np.log2(peak)) and "solver" in lip.extra["first_try"]["status"]
+    assert b == 2.0 ** -round(np.log2(peak))
     where, P, lam = lip.checked_point
     in_units = dict(jordan, C2=jordan["C2"] * b)
     t, s = balance_scaling(in_units)
