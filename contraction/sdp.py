@@ -384,7 +384,7 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
 
     A gain far from 1 makes the γI and I/γ blocks ill-conditioned however the state is scaled: a large one
     defeats the solver, a small one is swamped by the margin the SDP asks for (a bound 40× loose at
-    γ ≈ 10⁻⁷, measured). So where the gain of the model's linearisation at the origin lies outside
+    γ ≈ 2·10⁻⁸, measured). So where the gain of the model's linearisation at the origin lies outside
     [1/16, 16] (``balance`` not False), the search runs with the output in other units, ỹ = b·y, b the power
     of two nearest the inverse of that gain: a bound γ̃ checked for ỹ is the bound γ̃ / b for y, exactly
     (``extra["output_scale"]`` = b; the check's own γ is γ̃). If that search fails, the model is searched
