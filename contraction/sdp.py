@@ -36,7 +36,7 @@ from typing import Optional
 
 import numpy as np
 
-from .lmi import CertificateCheck, as_matrices, check_certificate
+from .lmi import _NAMES, CertificateCheck, ExplicitMatrices, as_matrices, check_certificate
 
 __all__ = ["SDPResult", "search_contraction", "search_lipschitz", "best_contraction_rate", "tightest_gamma",
            "choose_solver", "clarabel_memory_estimate", "balance_scaling", "SDPError"]
@@ -203,23 +203,24 @@ def _balanced(M, balance):
     d = np.concatenate([t, s])
     if d.size == 0 or np.all(d == 1.0) or (balance is None and np.all(np.abs(np.log2(d)) <= np.log2(AUTO_BALANCE_LIMIT))):
         return M, None
-    Mb = _in_coordinates(M, t, s)
-    back = _in_coordinates(Mb, 1.0 / t, 1.0 / s)
-    if not all(np.array_equal(getattr(back, k), getattr(M, k)) for k in _NAMES):
-        return M, None          # an entry under- or overflowed: the scaled model would be another model
-    return Mb, (t, s)
+    Mb = _exactly_rescaled(M, t, s)
+    return (M, None) if Mb is None else (Mb, (t, s))
 
 
-_NAMES = ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22")
-
-
-def _in_coordinates(M, t, s):
-    """The model in the coordinates x = diag(t) x̃, w = diag(s) w̃ (exact for powers of two)."""
-    from .lmi import ExplicitMatrices
+def _in_coordinates(M, t, s, b=1.0):
+    """The model in the coordinates x = diag(t) x̃, w = diag(s) w̃ and with output ỹ = b·y."""
     return ExplicitMatrices(A=M.A * t[None, :] / t[:, None], B1=M.B1 * s[None, :] / t[:, None],
                             B2=M.B2 / t[:, None], C1=M.C1 * t[None, :] / s[:, None],
-                            D11=M.D11 * s[None, :] / s[:, None], D12=M.D12 / s[:, None], C2=M.C2 * t[None, :],
-                            D21=M.D21 * s[None, :], D22=M.D22.copy())
+                            D11=M.D11 * s[None, :] / s[:, None], D12=M.D12 / s[:, None], C2=M.C2 * t[None, :] * b,
+                            D21=M.D21 * s[None, :] * b, D22=M.D22 * b)
+
+
+def _exactly_rescaled(M, t, s, b=1.0):
+    """:func:`_in_coordinates` for powers of two, or None where an entry under- or overflowed (the scaled
+    model would then be another model): checked by mapping every entry back, bit for bit."""
+    scaled = _in_coordinates(M, t, s, b)
+    back = _in_coordinates(scaled, 1.0 / t, 1.0 / s, 1.0 / b)
+    return scaled if all(np.array_equal(getattr(back, k), getattr(M, k)) for k in _NAMES) else None
 
 
 def _balance_note(scaling, checked_balanced: Optional[bool] = None) -> dict:
@@ -274,7 +275,8 @@ def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] =
     balance : bool, optional
         Solve in balanced coordinates (:func:`balance_scaling`) and map the point back: ``True`` always,
         ``False`` never, ``None`` (default) when a balancing scale lies outside [1/16, 16].
-        The re-check is in the model's own coordinates either way; ``extra["balanced"]`` says which ran.
+        The re-check runs in the balanced coordinates when model and certificate map back bit for bit, else
+        in the model's own; ``extra["balanced"]`` and ``extra["checked_in"]`` say which.
 
     Examples
     --------
@@ -392,7 +394,8 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
     """
     model_matrices = as_matrices(model)
     b = None if balance is False else _output_normaliser(model_matrices)
-    scaled = None if b is None else _with_output_scale(model_matrices, b)
+    scaled = None if b is None else _exactly_rescaled(model_matrices, np.ones(model_matrices.n),
+                                                       np.ones(model_matrices.q), b)
     if scaled is not None:
         res = _search_lipschitz(scaled, None if gamma is None else float(gamma) * b, alpha_bar, solver, margin,
                                 verbose, scs_eps, balance)
@@ -426,17 +429,6 @@ def _output_normaliser(M) -> Optional[float]:
     if not np.isfinite(gain) or gain <= 0.0 or 1 / AUTO_BALANCE_LIMIT <= gain <= AUTO_BALANCE_LIMIT:
         return None
     return float(np.exp2(-np.round(np.log2(gain))))
-
-
-def _with_output_scale(M, b: float):
-    """The model with its output y replaced by b·y (b a power of two), or None if an entry would not scale
-    exactly."""
-    from .lmi import ExplicitMatrices
-    scaled = ExplicitMatrices(A=M.A, B1=M.B1, B2=M.B2, C1=M.C1, D11=M.D11, D12=M.D12, C2=M.C2 * b, D21=M.D21 * b,
-                              D22=M.D22 * b)
-    if not all(np.array_equal(getattr(scaled, k) / b, getattr(M, k)) for k in ("C2", "D21", "D22")):
-        return None
-    return scaled
 
 
 def _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance) -> SDPResult:
