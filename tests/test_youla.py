@@ -179,12 +179,88 @@ def test_small_gain_check_sees_the_mismatch_channel():
     q = youla.RENOperator(_random_ren(0, gamma=2.0))
     plant, ctrl = _pendulum_loop(q)
     x0 = torch.randn(8, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    exact = youla.small_gain_check(plant, ctrl, x0, 40, iters=5)
-    assert exact.gamma_delta_estimate == 0.0 and exact.holds
-    mismatched = youla.small_gain_check(Pendulum(mass=1.5), ctrl, x0, 40, iters=10)
+    exact = youla.small_gain_check(plant, ctrl, x0, 25, iters=2)
+    assert exact.gamma_delta_estimate == 0.0 and exact.holds and exact.method == "estimate"
+    mismatched = youla.small_gain_check(Pendulum(mass=1.5), ctrl, x0, 25, iters=4)
     assert mismatched.gamma_delta_estimate > 0 and mismatched.gamma_q == pytest.approx(2.0)
-    big = youla.small_gain_check(Pendulum(mass=1.5), ctrl, x0, 40, iters=10, gamma_q=1e6)
+    assert mismatched.gamma_q_source == "checked"
+    big = youla.small_gain_check(Pendulum(mass=1.5), ctrl, x0, 25, iters=2, gamma_q=1e6)
     assert big.holds is False
+
+
+def _random_linear_loop(seed, n, m, mismatch, q_gamma=1.0):
+    rng = np.random.default_rng(seed)
+    A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
+    plant = LinearPlant(A, B, dt=0.1)
+    nominal = LinearPlant(A + mismatch * rng.normal(size=(n, n)), B + mismatch * rng.normal(size=(n, m)), dt=0.1)
+    q = youla.RENOperator(ren.LipschitzREN(n, 3, 6, m, gamma=q_gamma, seed=seed, dtype=torch.float64))
+    return plant, youla.YoulaController(nominal.lqr(np.eye(n), np.eye(m)), nominal, q)
+
+
+def _channel_toeplitz(plant, ctrl, T):
+    """The channel a ↦ x̃ over T steps as a (T·n, T·p) matrix, column by column: unit impulses in a flown
+    through the loop's own rollout code from rest (independent of the state-space algebra under test)."""
+    n, p = plant.state_dim, ctrl.operator.output_dim
+    a = torch.eye(T * p, dtype=torch.float64).reshape(T * p, T, p)
+    with torch.no_grad():
+        x_tilde = youla.robustness.mismatch_channel(plant, ctrl, torch.zeros(T * p, n, dtype=torch.float64), a)
+    return x_tilde.reshape(T * p, T * n).numpy().T
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10 ** 6), st.integers(1, 3), st.integers(1, 2), st.sampled_from([0.02, 0.1, 0.3]))
+def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tight(seed, n, m, mismatch):
+    plant, ctrl = _random_linear_loop(seed, n, m, mismatch)
+    g = youla.mismatch_gain_bound(plant, ctrl)
+    rho = max(abs(np.linalg.eigvals(plant.A - plant.B @ ctrl.base.K)))
+    assert g.stable == (rho < 1)
+    if not g.stable:
+        assert g.bound is None
+        report = youla.small_gain_check(plant, ctrl)
+        assert report.method == "certified" and report.holds is False and "unstable" in str(report)
+        return
+    assert g.bound is not None, g.result
+    sigma = np.linalg.svd(_channel_toeplitz(plant, ctrl, 120), compute_uv=False)[0]
+    assert sigma <= g.bound * (1 + 1e-9)           # every horizon's gain is below the certificate
+    assert g.lower <= g.bound * (1 + 1e-9)
+    assert g.bound <= 1.01 * max(g.lower, sigma)   # and the certificate is tight
+    # the estimate is a lower bound: never above the exact finite-horizon gain
+    x0 = torch.randn(4, n, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    est = youla.small_gain_check(plant, ctrl, x0, 30, method="estimate", iters=15)
+    assert est.method == "estimate" and est.gamma_delta_estimate <= sigma * (1 + 1e-9)
+
+
+def test_a_certified_small_gain_verdict_is_proven_refuted_or_not_shown_by_the_two_bounds():
+    plant, ctrl = _random_linear_loop(4, 2, 1, 0.1)
+    g = youla.mismatch_gain_bound(plant, ctrl)
+    assert g.stable and g.bound is not None and 0 < g.lower <= g.bound
+    report = youla.small_gain_check(plant, ctrl)       # linear: certified by default, Q's γ re-checked
+    assert report.method == "certified" and report.gamma_q_source == "checked" and report.gamma_q == 1.0
+    assert report.gamma_delta_bound == g.bound and report.holds == (g.bound < 1)
+    assert youla.small_gain_check(plant, ctrl, gamma_q=0.99 / g.bound).holds is True
+    assert youla.small_gain_check(plant, ctrl, gamma_q=1.0 / g.lower).holds is False
+    between = youla.small_gain_check(plant, ctrl, gamma_q=2.0 / (g.lower + g.bound))
+    assert (between.holds is None) == (g.bound > g.lower) and between.gamma_q_source == "given"
+    # Q's bound is used only once its REN certificate passes the check at that γ
+    broken = ctrl.operator.ren.certificate()
+    broken.P = 0.0 * broken.P
+    ctrl.operator.ren.certificate = lambda: broken
+    unchecked = youla.small_gain_check(plant, ctrl)
+    assert unchecked.gamma_q is None and unchecked.holds is None and "no Lipschitz bound" in str(unchecked)
+    assert unchecked.gamma_q_source == "REN certificate failed its check"
+    del ctrl.operator.ren.certificate
+    # a perfect model has no mismatch channel at all
+    perfect = youla.YoulaController(ctrl.base, plant, ctrl.operator)
+    assert youla.mismatch_gain_bound(plant, perfect).bound == 0.0
+    assert youla.small_gain_check(plant, perfect, gamma_q=1e9).holds is True
+    # not a linear loop: no certificate, and the default is the estimate
+    pend, pctrl = _pendulum_loop(youla.RENOperator(_random_ren(0, gamma=2.0)), nominal=Pendulum(mass=1.2))
+    with pytest.raises(ValueError, match="needs a linear loop"):
+        youla.small_gain_check(pend, pctrl, method="certified")
+    with pytest.raises(ValueError, match="method must be"):
+        youla.small_gain_check(plant, ctrl, method="exact")
+    x0 = torch.zeros(2, 2, dtype=torch.float64)
+    assert youla.small_gain_check(pend, pctrl, x0, 10, iters=2).method == "estimate"
 
 
 @pytest.mark.parametrize("kind", ["ren", "parallel", "group_average"])

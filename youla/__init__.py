@@ -8,7 +8,8 @@ from .controller import ControllerState, DeployedController, StagedDeployedContr
 from .interfaces import BaseController, Operator, Plant
 from .operators import (FramedOperator, GroupAverageOperator, LowPassInputOperator, ParallelOperator, RENOperator,
                         ZeroOperator)
-from .robustness import SmallGainReport, small_gain_check
+from .robustness import (MismatchGainBound, SmallGainReport, linear_mismatch_channel, mismatch_gain_bound,
+                         small_gain_check)
 from .simulate import Rollout, closed_loop_rollout, constant_plus_noise, gaussian_disturbance
 from .train import (RUN_CONTROL_FIELDS, CheckpointError, ResumeMismatch, TrainConfig, Trainer, TrainingDiverged,
                     UnreadableCheckpoint, batch_share, check_resume, config_changes, process_rank_world,
@@ -18,5 +19,5 @@ __all__ = ["YoulaController", "DeployedController", "StagedDeployedController", 
            "RENOperator", "ZeroOperator", "ParallelOperator", "FramedOperator", "GroupAverageOperator", "LowPassInputOperator", "closed_loop_rollout", "Rollout",
            "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch",
            "UnreadableCheckpoint", "TrainingDiverged", "RUN_CONTROL_FIELDS", "config_changes", "check_resume", "process_rank_world",
-           "sum_over_processes", "batch_share", "small_gain_check",
+           "sum_over_processes", "batch_share", "small_gain_check", "mismatch_gain_bound", "linear_mismatch_channel", "MismatchGainBound",
            "SmallGainReport", "plants"]

@@ -12,39 +12,82 @@ Assumptions (stated in every report):
    given initial states give a lower bound on the true gain, so a "holds" verdict is evidence,
    not a proof; a "fails" verdict (γ_Q·γ̂_Δ ≥ 1) is conclusive that the condition cannot be used;
 3. the gains are incremental ℓ2 gains over the same horizon, with both copies sharing x0 and d.
+
+Where the loop is linear — true plant and nominal model :class:`youla.plants.LinearPlant`, base controller
+:class:`youla.plants.LinearStateFeedback` — the channel a ↦ x̃ is itself a linear system, and its gain over
+every horizon and initial state is bounded by a *certificate* instead: the bounded-real LMI, found by
+:func:`contraction.search_lipschitz` and re-checked by the same rounding-aware test as every other certificate
+(:func:`mismatch_gain_bound`). Assumption 1 is then checked too (that LMI holds only if A − BK is Schur), and a
+"holds" verdict proves γ_Q · γ_Δ < 1 (``method="certified"``, the default for such loops).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Optional
 
+import numpy as np
 import torch
 
-__all__ = ["SmallGainReport", "mismatch_channel", "small_gain_check"]
+__all__ = ["SmallGainReport", "MismatchGainBound", "mismatch_channel", "linear_mismatch_channel",
+           "mismatch_gain_bound", "small_gain_check"]
 
 ASSUMPTIONS = ("base closed loop with the true plant incrementally stable from (d, a) to x; "
                "gamma_delta is a sampled/gradient-ascent LOWER bound over the horizon and initial states given; "
                "incremental l2 gains over the same horizon, both copies sharing x0 and d")
+ASSUMPTIONS_CERTIFIED = ("linear loop: true plant, nominal model and base controller exactly as given; "
+                         "gamma_delta bounded over every horizon and initial state by a checked bounded-real "
+                         "certificate, which also proves the base closed loop stable; both copies sharing x0, r and d")
 
 
 @dataclass
 class SmallGainReport:
+    """The small-gain condition γ_Q · γ_Δ < 1 for the loop through Q, and how much of it is proven.
+
+    ``method`` is ``"estimate"`` (γ_Δ from below by sampled and gradient-ascent input pairs: "holds" is
+    evidence, "fails" conclusive) or ``"certified"`` (linear loops: γ_Δ from above by a checked certificate,
+    ``gamma_delta_bound``, and from below by the channel's gain at sampled frequencies,
+    ``gamma_delta_estimate``). With a bound, ``holds`` is True when γ_Q · bound < 1 (proven), False when
+    γ_Q · estimate ≥ 1 (the condition cannot be used) and None in between or when Q has no bound.
+    ``gamma_q_source``: ``"checked"`` (Q's REN certificate re-checked at γ_Q), ``"declared"`` (the operator's
+    bound, not re-checked here) or ``"given"`` (the caller's number).
+    """
+
     gamma_q: Optional[float]
     gamma_delta_estimate: float
     product: Optional[float]
     holds: Optional[bool]
-    horizon: int
+    horizon: Optional[int]
     pairs: int
     assumptions: str = ASSUMPTIONS
+    method: str = "estimate"
+    gamma_delta_bound: Optional[float] = None
+    gamma_q_source: Optional[str] = None
+    base_spectral_radius: Optional[float] = None
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
 
     def __str__(self) -> str:
+        src = f" ({self.gamma_q_source})" if self.gamma_q_source else ""
+        if self.method == "certified" and self.base_spectral_radius is not None and self.base_spectral_radius >= 1:
+            return (f"small-gain: the base closed loop with the true plant is unstable (spectral radius of A − BK "
+                    f"{self.base_spectral_radius:.4g} ≥ 1), so γ_Δ is infinite: FAILS")
+        if self.method == "certified":
+            g = (f"γ_Δ ≤ {self.gamma_delta_bound:.4g} (certified; ≥ {self.gamma_delta_estimate:.4g} at sampled "
+                 f"frequencies)")
+            if self.gamma_q is None:
+                return f"small-gain: {g}; Q has no Lipschitz bound"
+            if self.holds:
+                return f"small-gain: γ_Q = {self.gamma_q:.4g}{src} × {g} → {self.product:.4g} < 1: holds (certified)"
+            if self.holds is False:
+                return (f"small-gain: γ_Q = {self.gamma_q:.4g}{src} × {g} → "
+                        f"{self.gamma_q * self.gamma_delta_estimate:.4g} ≥ 1 at a sampled frequency: FAILS")
+            return (f"small-gain: γ_Q = {self.gamma_q:.4g}{src} × {g} → {self.product:.4g} ≥ 1: not shown "
+                    f"(between the bounds)")
         if self.gamma_q is None:
             return f"small-gain: γ̂_Δ = {self.gamma_delta_estimate:.4g}; Q has no certified Lipschitz bound"
         verdict = "holds (estimated)" if self.holds else "FAILS"
-        return (f"small-gain: γ_Q = {self.gamma_q:.4g} × γ̂_Δ = {self.gamma_delta_estimate:.4g} "
+        return (f"small-gain: γ_Q = {self.gamma_q:.4g}{src} × γ̂_Δ = {self.gamma_delta_estimate:.4g} "
                 f"→ {self.product:.4g} {'<' if self.holds else '≥'} 1: {verdict}")
 
 
@@ -67,15 +110,167 @@ def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None)
     return torch.stack(out, 1)
 
 
-def small_gain_check(plant, controller, x0, horizon: int = 100, *, gamma_q: Optional[float] = None,
-                     feature_gain: float = 1.0, a_scale: float = 1.0, disturbances=None, refs=None,
-                     iters: int = 60, lr: float = 0.05, seed: int = 0) -> SmallGainReport:
-    """Estimate γ_Δ of the channel a ↦ x̃ and compare γ_Q · γ_Δ with 1.
+def linear_mismatch_channel(plant, controller):
+    """The channel a ↦ x̃ as explicit matrices (no hidden units) where the loop is linear, else None.
 
-    ``gamma_q`` defaults to ``controller.operator.lipschitz_bound`` (certified), times ``feature_gain``.
+    With x⁺ = A x + B u + d (true plant), x̂⁺ = Â x + B̂ u (nominal) and u = −K (x − r) + a, the
+    increments of two copies sharing x0, r and d obey δx⁺ = (A − BK) δx + B δa and
+    δx̃⁺ = (A − Â − (B − B̂) K) δx + (B − B̂) δa: a linear system from δa_t to δx̃_{t+1} (x̃_0 = 0), whose
+    ℓ2 gain is the incremental gain of the channel over every horizon and initial state.
     """
+    from contraction.lmi import ExplicitMatrices
+    from .plants.linear import LinearPlant, LinearStateFeedback
+
+    base, nominal = controller.base, controller.nominal
+    if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant)
+            and isinstance(base, LinearStateFeedback) and not controller.inside):
+        return None
+    A, B, K = plant.A, plant.B, base.K
+    if nominal.A.shape != A.shape or nominal.B.shape != B.shape or K.shape != (B.shape[1], A.shape[0]):
+        raise ValueError(f"the linear loop's sizes do not match: plant A {A.shape}, B {B.shape}; nominal A "
+                         f"{nominal.A.shape}, B {nominal.B.shape}; base K {K.shape}")
+    dA, dB = A - nominal.A, B - nominal.B
+    n, m = B.shape
+    return ExplicitMatrices(A=A - B @ K, B1=np.zeros((n, 0)), B2=B.copy(), C1=np.zeros((0, n)),
+                            D11=np.zeros((0, 0)), D12=np.zeros((0, m)), C2=dA - dB @ K, D21=np.zeros((n, 0)),
+                            D22=dB.copy())
+
+
+@dataclass
+class MismatchGainBound:
+    """The ℓ2 gain of a linear mismatch channel: ``bound`` (certified from above; None where no certificate
+    was found) and ``lower`` (its largest singular value on a grid of frequencies in [0, π], a lower bound);
+    ``stable`` is whether the base closed loop A − BK is Schur (spectral radius ``spectral_radius``);
+    ``result`` the :class:`contraction.SDPResult` of the search (None where the loop is unstable or has no
+    mismatch)."""
+
+    bound: Optional[float]
+    lower: float
+    stable: bool
+    spectral_radius: float
+    result: object = None
+
+
+def _frequency_peak(M, points: int = 513) -> float:
+    n = M.n
+    A, B, C, D = M.A, M.B2, M.C2, M.D22
+    w = np.linspace(0.0, np.pi, points)
+    z = np.exp(1j * w)
+    G = C[None] @ np.linalg.solve(z[:, None, None] * np.eye(n)[None] - A[None], np.broadcast_to(B, (points,) + B.shape)) + D[None]
+    return float(np.linalg.norm(G, ord=2, axis=(1, 2)).max())
+
+
+def mismatch_gain_bound(plant, controller, *, solver: Optional[str] = None) -> MismatchGainBound:
+    """Certify an upper bound on the incremental ℓ2 gain of the channel a ↦ x̃ of a linear loop.
+
+    The bounded-real lemma for :func:`linear_mismatch_channel`: :func:`contraction.search_lipschitz` finds
+    (P, γ) and the rounding-aware check re-verifies them; γ is the smallest value (to 10⁻⁴ relative) at which
+    that fixed P passes. A perfect model (ΔA = ΔB = 0) has gain 0 exactly. Raises ``ValueError`` where the loop
+    is not linear.
+
+    Examples
+    --------
+    >>> import numpy as np, ren, youla
+    >>> from youla.plants import LinearPlant
+    >>> plant = LinearPlant([[0, 1], [0, -0.5]], [[0], [1]], dt=0.1)
+    >>> nominal = LinearPlant([[0, 1], [0, -0.3]], [[0], [1.3]], dt=0.1)
+    >>> q = youla.RENOperator(ren.LipschitzREN(2, 4, 8, 1, gamma=1.0))
+    >>> ctrl = youla.YoulaController(nominal.lqr(np.eye(2), np.eye(1)), nominal, q)
+    >>> g = youla.mismatch_gain_bound(plant, ctrl)
+    >>> g.stable, g.lower <= g.bound <= 1.001 * g.lower
+    (True, True)
+    """
+    M = linear_mismatch_channel(plant, controller)
+    if M is None:
+        raise ValueError("mismatch_gain_bound needs a linear loop: true plant and nominal model LinearPlant, "
+                         "base controller LinearStateFeedback (Q added to its command)")
+    if not all(np.isfinite(getattr(M, k)).all() for k in ("A", "B2", "C2", "D22")):
+        raise ValueError("the linear loop's matrices are not finite")
+    rho = float(max(abs(np.linalg.eigvals(M.A)))) if M.n else 0.0
+    if rho >= 1.0:
+        return MismatchGainBound(None, float("inf"), False, rho)
+    if not (M.C2.any() or M.D22.any()):
+        return MismatchGainBound(0.0, 0.0, True, rho)
+    from contraction.sdp import search_lipschitz
+    lower = _frequency_peak(M)
+    res = search_lipschitz(M, solver=solver)
+    return MismatchGainBound(float(res.gamma) if res.verified else None, lower, True, rho, res)
+
+
+def _checked_gamma_q(operator):
+    """Q's Lipschitz bound and where it comes from: a RENOperator's REN certificate re-checked at its γ
+    (float64, rounding-aware), else the operator's declared bound."""
+    gamma = getattr(operator, "lipschitz_bound", None)
+    if gamma is None:
+        return None, None
+    model = getattr(operator, "ren", None)
+    if model is not None and hasattr(model, "certificate"):
+        from contraction.lmi import check_certificate
+        cert, ren_gamma = model.certificate(), getattr(model, "gamma", None)
+        if ren_gamma is not None:
+            with torch.no_grad():
+                explicit = model.explicit(torch.float64)
+            if check_certificate(explicit, cert.P, cert.multiplier, cert.alpha_bar, gamma=float(ren_gamma)).verified:
+                return float(gamma), "checked"
+            return None, "REN certificate failed its check"
+    return float(gamma), "declared"
+
+
+def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q: Optional[float] = None,
+                     feature_gain: float = 1.0, a_scale: float = 1.0, disturbances=None, refs=None,
+                     iters: int = 60, lr: float = 0.05, seed: int = 0, method: Optional[str] = None,
+                     solver: Optional[str] = None) -> SmallGainReport:
+    """Bound or estimate γ_Δ of the channel a ↦ x̃ and compare γ_Q · γ_Δ with 1.
+
+    Parameters
+    ----------
+    plant : Plant
+        The true plant (the mismatch is between it and ``controller.nominal``).
+    controller : YoulaController
+    x0 : tensor (B, n)
+        Initial states of the estimate's input pairs (unused by the certificate).
+    horizon : int
+        Steps of the estimate's rollouts.
+    gamma_q : float, optional
+        Q's Lipschitz bound. Default: ``controller.operator.lipschitz_bound`` — for a REN operator checked
+        against its certificate (``gamma_q_source``) — times ``feature_gain``, the Lipschitz constant of
+        the features in the surprise.
+    method : {None, "certified", "estimate"}
+        ``"certified"``: the bounded-real certificate of :func:`mismatch_gain_bound` (linear loops only;
+        ``ValueError`` otherwise). ``"estimate"``: sampled and gradient-ascent input pairs over ``horizon``
+        from ``x0`` (a lower bound). None: certified where the loop is linear, else the estimate.
+    """
+    linear = linear_mismatch_channel(plant, controller) is not None
+    if method is None:
+        method = "certified" if linear else "estimate"
+    if method not in ("certified", "estimate"):
+        raise ValueError(f"method must be None, 'certified' or 'estimate', not {method!r}")
+    if gamma_q is None:
+        gamma_q, source = _checked_gamma_q(controller.operator)
+    else:
+        source = "given"
+    gq = None if gamma_q is None else float(gamma_q) * feature_gain
+    if method == "certified":
+        g = mismatch_gain_bound(plant, controller, solver=solver)
+        if gq is None or g.bound is None:
+            holds = False if (not g.stable or (gq is not None and gq * g.lower >= 1.0)) else None
+            return SmallGainReport(gq, g.lower, None, holds, None, 0, ASSUMPTIONS_CERTIFIED, "certified", g.bound,
+                                   source, g.spectral_radius)
+        prod = gq * g.bound
+        holds = True if prod < 1.0 else (False if gq * g.lower >= 1.0 else None)
+        return SmallGainReport(gq, g.lower, prod, holds, None, 0, ASSUMPTIONS_CERTIFIED, "certified", g.bound, source,
+                               g.spectral_radius)
+    if x0 is None:
+        raise ValueError("the estimate needs initial states x0 (B, n)")
+    best = _estimate_gain(plant, controller, x0.double(), horizon, a_scale, disturbances, refs, iters, lr, seed)
+    prod = None if gq is None else gq * best
+    return SmallGainReport(gq, best, prod, None if prod is None else prod < 1.0, horizon, x0.shape[0],
+                           gamma_q_source=source)
+
+
+def _estimate_gain(plant, controller, x0, horizon, a_scale, disturbances, refs, iters, lr, seed) -> float:
+    """The largest ratio |δx̃| / |δa| seen over sampled pairs refined by gradient ascent (a lower bound)."""
     g = torch.Generator().manual_seed(seed)
-    x0 = x0.double()
     B = x0.shape[0]
     p = controller.operator.output_dim
     a = (torch.randn(B, horizon, p, generator=g, dtype=torch.float64) * a_scale).requires_grad_()
@@ -92,8 +287,4 @@ def small_gain_check(plant, controller, x0, horizon: int = 100, *, gamma_q: Opti
         opt.zero_grad()
         (-ratio.sum()).backward()
         opt.step()
-    if gamma_q is None:
-        gamma_q = getattr(controller.operator, "lipschitz_bound", None)
-    gq = None if gamma_q is None else float(gamma_q) * feature_gain
-    prod = None if gq is None else gq * best
-    return SmallGainReport(gq, best, prod, None if prod is None else prod < 1.0, horizon, B)
+    return best
