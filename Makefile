@@ -69,6 +69,7 @@ reproduce: $(STAMP)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments channels --out results/channels/channels.json,)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments surprise-filter --out results/surprise_filter/surprise_filter.json,)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments output-bound --out results/output_bound/output_bound.json,)
+	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments small-gain --out results/small_gain/small_gain.json,)
 	$(if $(wildcard models/ngtc.pt),$(PY) -m quad.experiments push-direction --out results/push_direction/push_direction.json,)
 	$(PY) -m quad.experiments nmpc-labels --model models/ngtc_distill_V_it200.pt --out results/nmpc_labels/nmpc_labels.json
 	$(PY) -m quad.experiments nmpc-fit --model models/ngtc_distill_V_it200.pt --config configs/ngtc_distill_V.json \

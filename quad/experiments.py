@@ -16,6 +16,7 @@ with a prior on stability, and what a reference-only feed-forward can reach on i
     python -m quad.experiments nmpc-labels --out results/nmpc_labels/nmpc_labels.json
     python -m quad.experiments nmpc-fit --out results/nmpc_fit/nmpc_fit.json
     python -m quad.experiments specialist-pair --candidates zero,A.pt,B.pt --out results/specialist_pair/specialist_pair.json
+    python -m quad.experiments small-gain --out results/small_gain/small_gain.json
     python -m quad.experiments training-fit --config C --teacher T --models A,B --out results/training_fit/training_fit.json
 
 For each controller, pairs of closed loops fly the same reference (the horizontal loop) under the
@@ -45,7 +46,7 @@ __all__ = ["closed_loop_contraction", "learning_with_prior", "inner_copy", "feed
            "q_channels", "surprise_filter", "output_bound", "push_direction", "row_norms", "with_size_of",
            "direction_agreement", "reference_frame", "frame_coordinates", "frame_components", "axis_parts",
            "plot_push_direction", "nmpc_label_margin", "nmpc_fit", "specialist_pair", "training_fit", "loop_group",
-           "main", "save_q_checkpoint"]
+           "main", "save_q_checkpoint", "small_gain"]
 
 INNER_COPY_SCALES = (1.0, 0.95, 0.9, 0.85, 0.8, 0.75, 0.7)
 FEEDFORWARD_INITS = (1.0, 0.95, 0.85)  # scaled-copy offsets the search starts from (one row each)
@@ -1393,6 +1394,72 @@ def _specialist_pair_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+SMALL_GAIN_MISMATCHES = ("none", "drag_x1.5", "tau_x1.3", "mass_x0.7", "mass_x1.3", "force_10N", "force_15N")
+
+
+def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, references: int = 4,
+               seconds: float = 1.0, a_scale: float = 0.1, power_iters: int = 8, iters: int = 10) -> dict:
+    """Does the small-gain argument cover NGTC under Table III's mismatches? For each mismatch the true plant is the
+    evaluation plant with it (drag, motor lag; the nominal model Ĝ has no drag, so even ``none`` has a mismatch),
+    and :func:`youla.small_gain_check` estimates the incremental gain γ̂_Δ of the channel a_Q ↦ Q's input (the
+    scaled surprise; the reference window cancels between the two copies) along the first ``references`` feasible
+    Lissajous references of Table III, ``seconds`` from their start, with inputs a_Q of size ``a_scale`` [m/s²]
+    around zero (power iteration, then gradient ascent). γ̂_Δ is a lower bound, so γ_Q · γ̂_Δ ≥ 1 proves that
+    the condition cannot be used for this Q; below 1 it is evidence for small a_Q only. ``gamma_q_max`` = 1/γ̂_Δ:
+    no Q with a larger bound can be covered. Returns ``{"mismatches": {name: {...}}, "_settings": {...}}``."""
+    import torch
+    import youla
+    from .dynamics import QuadDynamics
+    from .ngtc import NGTCController, checkpoint_wiring, load_q, ngtc_reference
+    from .params import MISMATCHES, QuadParams, apply_mismatch
+    from .trajectories import make_trajectory
+    unknown = [m for m in mismatches if m not in MISMATCHES]
+    if unknown:
+        raise ValueError(f"unknown mismatch {unknown[0]!r}; expected one of {', '.join(MISMATCHES)}")
+    if references < 1 or not 0.01 <= seconds <= 10.0 or not a_scale > 0:
+        raise ValueError("need references ≥ 1, seconds in [0.01, 10], a_scale > 0")
+    q, meta = load_q(model)
+    scale, attenuate, symmetric, tau = checkpoint_wiring(meta)
+    P = QuadParams()
+    ngtc = NGTCController(q.to(torch.float64), P, scale, attenuate, symmetric, tau)
+    steps = int(round(seconds / P.dt))
+    names = [f"lissajous_{i}" for i in range(references)]
+    trajs = [make_trajectory(n, P) for n in names]
+    t = np.arange(steps) * P.dt
+    refs = torch.as_tensor(np.stack([ngtc_reference(tr, t) for tr in trajs]))
+    x0 = torch.as_tensor(np.stack([tr.initial_state(P) for tr in trajs]))
+    out = {}
+    for name in mismatches:
+        plant = QuadDynamics(apply_mismatch(P, name), drag=True, motor_lag=True)
+        with torch.random.fork_rng():
+            rep = youla.small_gain_check(plant, ngtc.youla, x0, steps, refs=refs, a_scale=a_scale, iters=iters,
+                                         power_iters=power_iters, through_features=True)
+        g = rep.gamma_delta_estimate
+        out[name] = {"gamma_q": rep.gamma_q, "gamma_q_source": rep.gamma_q_source, "gamma_delta_estimate": g,
+                     "product": rep.product, "verdict": "fails" if not rep.holds else "holds (estimated, small a_Q)",
+                     "gamma_q_max": (1.0 / g) if g > 0 else None}
+    return {"mismatches": out, "_settings": {"model": model, "references": names, "seconds": seconds,
+                                            "a_scale_m_s2": a_scale, "power_iters": power_iters, "iters": iters,
+                                            "gain": "a_Q [m/s²] to Q's input (the scaled surprise), incremental ℓ2",
+                                            "statement": "gamma_delta_estimate is a lower bound: 'fails' is conclusive, "
+                                                         "'holds' is evidence"}}
+
+
+def _small_gain_markdown(res: dict) -> str:
+    st = res["_settings"]
+    lines = [f"Small-gain condition γ_Q · γ_Δ < 1 for {st['model']} under each mismatch: γ̂_Δ the incremental gain of "
+             f"a_Q ↦ Q's input (the scaled surprise) through the true plant, estimated from below along "
+             f"{len(st['references'])} feasible Lissajous references ({st['seconds']} s, a_Q of size "
+             f"{st['a_scale_m_s2']} m/s²). \"fails\" is conclusive; \"holds\" is evidence for small a_Q only. "
+             "γ_Q,max = 1/γ̂_Δ: no Q with a larger bound is covered.", "",
+             "| mismatch | γ_Q | γ̂_Δ | γ_Q · γ̂_Δ | verdict | γ_Q,max |", "|---|---|---|---|---|---|"]
+    for name, v in res["mismatches"].items():
+        gmax = "∞" if v["gamma_q_max"] is None else f"{v['gamma_q_max']:.3g}"
+        lines.append(f"| {name} | {v['gamma_q']:.3g} | {v['gamma_delta_estimate']:.4g} | {v['product']:.3g} | "
+                     f"{v['verdict']} | {gmax} |")
+    return "\n".join(lines) + "\n"
+
+
 def _write_results(out: Path, res: dict, markdown) -> int:
     """Write ``res`` as JSON to ``out`` and ``markdown(res)`` beside it (.md), print the markdown; exit code 0."""
     out.write_text(json.dumps(res, indent=2))
@@ -1460,6 +1527,10 @@ def main(argv=None) -> int:
     sp.add_argument("--fresh-draw", default=None, metavar="COUNT,OFFSET",
                     help="judge also on COUNT references drawn from seed OFFSET (e.g. 192,110000); both must pass")
     sp.add_argument("--out", required=True)
+    sg = sub.add_parser("small-gain", help="does the small-gain condition cover NGTC under Table III's mismatches")
+    sg.add_argument("--model", default="models/ngtc.pt")
+    sg.add_argument("--references", type=int, default=4)
+    sg.add_argument("--out", required=True)
     tf = sub.add_parser("training-fit", help="does a student carry its teacher's infeasible training loops (fit) "
                                              "and Table II's (generalisation)?")
     tf.add_argument("--config", default="models/ngtc_config.json", help="the distillation config whose draw to use")
@@ -1549,6 +1620,13 @@ def main(argv=None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return _write_results(out, res, _specialist_pair_markdown)
+    if args.cmd == "small-gain":
+        try:
+            res = small_gain(args.model, references=args.references)
+        except (ValueError, RENError, OSError) as exc:   # unusable checkpoint, bad settings
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return _write_results(out, res, _small_gain_markdown)
     if args.cmd == "training-fit":
         try:
             res = training_fit(args.config, args.teacher, [m for m in args.models.split(",") if m])

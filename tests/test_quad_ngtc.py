@@ -920,6 +920,34 @@ def test_output_bound_experiment_without_a_bound_is_the_shipped_controller_and_a
     assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "o.json").exists()
 
 
+def test_small_gain_experiment_sees_no_channel_without_a_mismatch_and_a_conclusive_verdict_with_one(tmp_path, capsys):
+    """``small-gain`` on the shipped Q: γ_Q = s_out · γ = 30, re-checked against Q's certificate through the mirror
+    average; the channel a_Q ↦ Q's input through the quadrotor's own torch code is exactly zero when the true plant is
+    the nominal model, and positive under a mismatch, with the verdict its product says. An unusable model is one
+    line, exit 2."""
+    import youla
+    from quad.experiments import main as experiments_main, small_gain
+    res = small_gain("models/ngtc.pt", ("none", "tau_x1.3"), references=1, seconds=0.1, power_iters=2, iters=1)
+    for v in res["mismatches"].values():
+        assert v["gamma_q"] == pytest.approx(30.0) and v["gamma_q_source"] == "checked"
+        assert v["gamma_delta_estimate"] > 0 and v["product"] == pytest.approx(30.0 * v["gamma_delta_estimate"])
+        assert (v["verdict"] == "fails") == (v["product"] >= 1) and v["gamma_q_max"] == 1 / v["gamma_delta_estimate"]
+    q, _ = load_q("models/ngtc.pt")
+    ngtc = NGTCController(q.to(torch.float64), QuadParams(), 10.0, symmetric=True)
+    tr = TRAJECTORIES["hor_loop"]
+    t = np.arange(10) * 0.01
+    from quad.ngtc import ngtc_reference
+    refs = torch.as_tensor(ngtc_reference(tr, t))[None]
+    x0 = torch.as_tensor(tr.initial_state(QuadParams()))[None]
+    perfect = youla.small_gain_check(ngtc.nominal, ngtc.youla, x0, 10, refs=refs, iters=1, power_iters=1,
+                                     through_features=True)
+    assert perfect.gamma_delta_estimate == 0.0 and perfect.holds
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    assert experiments_main(["small-gain", "--model", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "o.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "o.json").exists()
+
+
 _SIGNAL_ROW = st.tuples(*[st.one_of(st.just(0.0), st.floats(-1e3, 1e3, allow_subnormal=False))] * 3)
 _SIGNALS = st.lists(_SIGNAL_ROW, min_size=1, max_size=12).map(lambda rows: np.array(rows, dtype=np.float64))
 

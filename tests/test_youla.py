@@ -224,10 +224,19 @@ def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tigh
     assert sigma <= g.bound * (1 + 1e-9)           # every horizon's gain is below the certificate
     assert g.lower <= g.bound * (1 + 1e-9)
     assert g.bound <= 1.01 * max(g.lower, sigma)   # and the certificate is tight
-    # the estimate is a lower bound: never above the exact finite-horizon gain
+    # the estimate is a lower bound, never above the exact gain of its horizon, and the power iteration on the
+    # channel's Jacobian brings it within 10 % of that gain; the same up to Q's input through unequal features
     x0 = torch.randn(4, n, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    est = youla.small_gain_check(plant, ctrl, x0, 30, method="estimate", iters=15)
-    assert est.method == "estimate" and est.gamma_delta_estimate <= sigma * (1 + 1e-9)
+    sigma30 = np.linalg.svd(_channel_toeplitz(plant, ctrl, 30), compute_uv=False)[0]
+    est = youla.small_gain_check(plant, ctrl, x0, 30, method="estimate", iters=2)
+    assert est.method == "estimate" and 0.9 * sigma30 <= est.gamma_delta_estimate <= sigma30 * (1 + 1e-9)
+    weights = torch.as_tensor(np.random.default_rng(seed).uniform(0.1, 10.0, n))
+    weighted = youla.YoulaController(ctrl.base, ctrl.nominal, ctrl.operator, features=lambda s_, r: s_ * weights)
+    sigma_w = np.linalg.svd(np.kron(np.eye(30), np.diag(weights.numpy())) @ _channel_toeplitz(plant, ctrl, 30),
+                            compute_uv=False)[0]
+    est_w = youla.small_gain_check(plant, weighted, x0, 30, iters=2, through_features=True)
+    assert est_w.through_features and 0.9 * sigma_w <= est_w.gamma_delta_estimate <= sigma_w * (1 + 1e-9)
+    assert est_w.gamma_delta_estimate <= weights.max().item() * est.gamma_delta_estimate * 1.11
 
 
 def test_a_certified_small_gain_verdict_is_proven_refuted_or_not_shown_by_the_two_bounds():
@@ -257,6 +266,8 @@ def test_a_certified_small_gain_verdict_is_proven_refuted_or_not_shown_by_the_tw
     pend, pctrl = _pendulum_loop(youla.RENOperator(_random_ren(0, gamma=2.0)), nominal=Pendulum(mass=1.2))
     with pytest.raises(ValueError, match="needs a linear loop"):
         youla.small_gain_check(pend, pctrl, method="certified")
+    with pytest.raises(ValueError, match="feature_gain stays 1"):
+        youla.small_gain_check(plant, ctrl, torch.zeros(1, 2), through_features=True, feature_gain=2.0)
     with pytest.raises(ValueError, match="method must be"):
         youla.small_gain_check(plant, ctrl, method="exact")
     x0 = torch.zeros(2, 2, dtype=torch.float64)

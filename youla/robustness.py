@@ -49,7 +49,8 @@ class SmallGainReport:
     ``gamma_delta_estimate``). With a bound, ``holds`` is True when γ_Q · bound < 1 (proven), False when
     γ_Q · estimate ≥ 1 (the condition cannot be used) and None in between or when Q has no bound.
     ``gamma_q_source``: ``"checked"`` (Q's REN certificate re-checked at γ_Q), ``"declared"`` (the operator's
-    bound, not re-checked here) or ``"given"`` (the caller's number).
+    bound, not re-checked here) or ``"given"`` (the caller's number). ``through_features``: γ̂_Δ is the gain up
+    to Q's input (the features of the surprise), not up to the surprise.
     """
 
     gamma_q: Optional[float]
@@ -63,6 +64,7 @@ class SmallGainReport:
     gamma_delta_bound: Optional[float] = None
     gamma_q_source: Optional[str] = None
     base_spectral_radius: Optional[float] = None
+    through_features: bool = False
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -87,12 +89,14 @@ class SmallGainReport:
         if self.gamma_q is None:
             return f"small-gain: γ̂_Δ = {self.gamma_delta_estimate:.4g}; Q has no certified Lipschitz bound"
         verdict = "holds (estimated)" if self.holds else "FAILS"
-        return (f"small-gain: γ_Q = {self.gamma_q:.4g}{src} × γ̂_Δ = {self.gamma_delta_estimate:.4g} "
+        to = " (to Q's input)" if self.through_features else ""
+        return (f"small-gain: γ_Q = {self.gamma_q:.4g}{src} × γ̂_Δ{to} = {self.gamma_delta_estimate:.4g} "
                 f"→ {self.product:.4g} {'<' if self.holds else '≥'} 1: {verdict}")
 
 
-def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None):
-    """Surprises x̃ (B, T, n) of the base loop with the true ``plant`` when Q's output is ``a_seq``."""
+def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None, through_features: bool = False):
+    """Surprises x̃ (B, T, n) of the base loop with the true ``plant`` when Q's output is ``a_seq``; with
+    ``through_features``, Q's inputs ``controller.features(x̃, r)`` (B, T, input_dim) instead."""
     base, nominal = controller.base, controller.nominal
     inside = controller.inside
     x = x0
@@ -100,8 +104,8 @@ def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None)
     out = []
     for t in range(a_seq.shape[1]):
         s = torch.zeros_like(x) if x_prev is None else x - nominal.step(x_prev, u_prev)
-        out.append(s)
         r = None if refs is None else refs[:, t]
+        out.append(controller.features(s, r) if through_features else s)
         a = a_seq[:, t]
         u = base(x, r, a) if inside else base(x, r, None) + a
         d = None if disturbances is None else disturbances[:, t]
@@ -139,7 +143,7 @@ def linear_mismatch_channel(plant, controller):
 @dataclass
 class MismatchGainBound:
     """The ℓ2 gain of a linear mismatch channel: ``bound`` (certified from above; None where no certificate
-    was found) and ``lower`` (its largest singular value on a grid of frequencies in [0, π], a lower bound);
+    was found) and ``lower`` (its largest singular value found over frequencies in [0, π], a lower bound);
     ``stable`` is whether the base closed loop A − BK is Schur (spectral radius ``spectral_radius``);
     ``result`` the :class:`contraction.SDPResult` of the search (None where the loop is unstable or has no
     mismatch)."""
@@ -152,12 +156,30 @@ class MismatchGainBound:
 
 
 def _frequency_peak(M, points: int = 513) -> float:
+    """The largest singular value of the channel's frequency response over a grid of [0, π] joined by the
+    angles of A's eigenvalues (where lightly damped peaks sit), each of the best few refined by a bounded scalar
+    search between its neighbours: a lower bound on the H∞ norm (every value is one at some frequency)."""
+    from scipy.optimize import minimize_scalar
     n = M.n
     A, B, C, D = M.A, M.B2, M.C2, M.D22
-    w = np.linspace(0.0, np.pi, points)
-    z = np.exp(1j * w)
-    G = C[None] @ np.linalg.solve(z[:, None, None] * np.eye(n)[None] - A[None], np.broadcast_to(B, (points,) + B.shape)) + D[None]
-    return float(np.linalg.norm(G, ord=2, axis=(1, 2)).max())
+    eye = np.eye(n)
+
+    def gain(w):
+        w = np.atleast_1d(np.asarray(w, dtype=float))
+        G = C[None] @ np.linalg.solve(np.exp(1j * w)[:, None, None] * eye[None] - A[None],
+                                      np.broadcast_to(B, w.shape + B.shape)) + D[None]
+        return np.linalg.norm(G, ord=2, axis=(1, 2))
+
+    w = np.unique(np.concatenate([np.linspace(0.0, np.pi, points), np.abs(np.angle(np.linalg.eigvals(A)))]))
+    g = gain(w)
+    best = float(g.max())
+    for k in np.argsort(g)[-4:]:
+        lo, hi = w[max(k - 1, 0)], w[min(k + 1, len(w) - 1)]
+        if hi > lo:
+            r = minimize_scalar(lambda x: -gain(x)[0], bounds=(lo, hi), method="bounded",
+                                options={"xatol": 1e-12 * max(1.0, hi)})
+            best = max(best, float(gain(r.x)[0]))
+    return best
 
 
 def mismatch_gain_bound(plant, controller, *, solver: Optional[str] = None) -> MismatchGainBound:
@@ -203,6 +225,10 @@ def _checked_gamma_q(operator):
     gamma = getattr(operator, "lipschitz_bound", None)
     if gamma is None:
         return None, None
+    inner = getattr(operator, "operator", None)
+    if inner is not None and getattr(inner, "lipschitz_bound", None) == gamma:
+        # a wrapper that keeps its operator's bound by construction (frames, group averages, low-pass inputs)
+        return _checked_gamma_q(inner)
     model = getattr(operator, "ren", None)
     if model is not None and hasattr(model, "certificate"):
         from contraction.lmi import check_certificate
@@ -219,7 +245,8 @@ def _checked_gamma_q(operator):
 def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q: Optional[float] = None,
                      feature_gain: float = 1.0, a_scale: float = 1.0, disturbances=None, refs=None,
                      iters: int = 60, lr: float = 0.05, seed: int = 0, method: Optional[str] = None,
-                     solver: Optional[str] = None) -> SmallGainReport:
+                     solver: Optional[str] = None, through_features: bool = False,
+                     power_iters: int = 8) -> SmallGainReport:
     """Bound or estimate γ_Δ of the channel a ↦ x̃ and compare γ_Q · γ_Δ with 1.
 
     Parameters
@@ -235,11 +262,24 @@ def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q:
         Q's Lipschitz bound. Default: ``controller.operator.lipschitz_bound`` — for a REN operator checked
         against its certificate (``gamma_q_source``) — times ``feature_gain``, the Lipschitz constant of
         the features in the surprise.
+    iters, lr, power_iters, a_scale, seed : the estimate's effort
+        ``power_iters`` steps of power iteration on the channel's Jacobian at a random input of size ``a_scale``
+        (each step's central difference is a real input pair), then ``iters`` steps of Adam (step ``lr·a_scale``)
+        on the input and its increment.
     method : {None, "certified", "estimate"}
         ``"certified"``: the bounded-real certificate of :func:`mismatch_gain_bound` (linear loops only;
         ``ValueError`` otherwise). ``"estimate"``: sampled and gradient-ascent input pairs over ``horizon``
         from ``x0`` (a lower bound). None: certified where the loop is linear, else the estimate.
+    through_features : bool
+        Estimate the gain of a ↦ ``controller.features(x̃, r)``, Q's own input, instead of a ↦ x̃ (then
+        ``feature_gain`` must stay 1): tighter where the features weigh the surprise's components unequally,
+        since the product of the two gains is then not needed. The estimate only.
     """
+    if through_features and (feature_gain != 1.0 or method == "certified"):
+        raise ValueError("through_features estimates the gain up to Q's input: feature_gain stays 1 and the "
+                         "method is the estimate")
+    if through_features:
+        method = "estimate"
     linear = linear_mismatch_channel(plant, controller) is not None
     if method is None:
         method = "certified" if linear else "estimate"
@@ -262,24 +302,61 @@ def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q:
                                g.spectral_radius)
     if x0 is None:
         raise ValueError("the estimate needs initial states x0 (B, n)")
-    best = _estimate_gain(plant, controller, x0.double(), horizon, a_scale, disturbances, refs, iters, lr, seed)
+    best = _estimate_gain(plant, controller, x0.double(), horizon, a_scale, disturbances, refs, iters, lr, seed,
+                          through_features, power_iters)
     prod = None if gq is None else gq * best
     return SmallGainReport(gq, best, prod, None if prod is None else prod < 1.0, horizon, x0.shape[0],
-                           gamma_q_source=source)
+                           gamma_q_source=source, through_features=through_features)
 
 
-def _estimate_gain(plant, controller, x0, horizon, a_scale, disturbances, refs, iters, lr, seed) -> float:
-    """The largest ratio |δx̃| / |δa| seen over sampled pairs refined by gradient ascent (a lower bound)."""
+def _unit_rows(v):
+    n = torch.linalg.norm(v.flatten(1), dim=1).clamp_min(1e-300)
+    return v / n.view(-1, *([1] * (v.dim() - 1)))
+
+
+def _power_directions(channel, a, iters, h):
+    """Per batch row, the direction of the largest local gain of ``channel`` at ``a`` by power iteration on JᵀJ:
+    J v by central differences (each a real input pair, a±h·v, whose ratio is a lower bound too), Jᵀ w by
+    one backward pass. Returns (best pair ratio seen, directions (B, T, p))."""
+    g = torch.Generator().manual_seed(1)
+    v = _unit_rows(torch.randn(a.shape, generator=g, dtype=a.dtype))
+    best = 0.0
+    for _ in range(iters):
+        with torch.no_grad():
+            jv = (channel(a + h * v) - channel(a - h * v)) / (2 * h)
+        best = max(best, float(torch.linalg.norm(jv.flatten(1), dim=1).max()))   # |δx̃| / |δa|, |v| = 1
+        a_req = a.detach().requires_grad_()
+        out = channel(a_req)
+        if not out.requires_grad:
+            break
+        (jtjv,) = torch.autograd.grad(out, a_req, grad_outputs=jv)
+        if not torch.isfinite(jtjv).all() or not jtjv.flatten(1).abs().sum(1).gt(0).all():
+            break
+        v = _unit_rows(jtjv)
+    return best, v
+
+
+def _estimate_gain(plant, controller, x0, horizon, a_scale, disturbances, refs, iters, lr, seed,
+                   through_features=False, power_iters: int = 8) -> float:
+    """The largest ratio |δx̃| / |δa| seen over input pairs (a lower bound): first along the direction of the
+    largest local gain at a sampled input (power iteration), then refined by gradient ascent on both the input
+    and the increment (which also finds gains that saturations make larger for finite increments)."""
     g = torch.Generator().manual_seed(seed)
     B = x0.shape[0]
     p = controller.operator.output_dim
-    a = (torch.randn(B, horizon, p, generator=g, dtype=torch.float64) * a_scale).requires_grad_()
-    da = (torch.randn(B, horizon, p, generator=g, dtype=torch.float64) * 0.1 * a_scale).requires_grad_()
+    a0 = torch.randn(B, horizon, p, generator=g, dtype=torch.float64) * a_scale
+    da0 = torch.randn(B, horizon, p, generator=g, dtype=torch.float64) * 0.1 * a_scale
+
+    def channel(a_seq):
+        return mismatch_channel(plant, controller, x0, a_seq, refs, disturbances, through_features)
+
+    best, v = _power_directions(channel, a0, power_iters, 1e-4 * a_scale) if power_iters else (0.0, None)
+    if v is not None:   # start the refinement along that direction, at the random increment's size
+        da0 = v * torch.linalg.norm(da0.flatten(1), dim=1).view(-1, 1, 1)
+    a, da = a0.clone().requires_grad_(), da0.clone().requires_grad_()
     opt = torch.optim.Adam([a, da], lr=lr * a_scale)
-    best = 0.0
     for _ in range(iters):
-        s1 = mismatch_channel(plant, controller, x0, a, refs, disturbances)
-        s2 = mismatch_channel(plant, controller, x0, a + da, refs, disturbances)
+        s1, s2 = channel(a), channel(a + da)
         ratio = torch.linalg.norm((s1 - s2).flatten(1), dim=1) / torch.linalg.norm(da.flatten(1), dim=1)
         best = max(best, float(ratio.detach().max()))
         if not ratio.requires_grad:  # the channel does not depend on a (perfect model)
