@@ -438,6 +438,26 @@ def test_trained_pendulum_example_beats_base_and_stays_certified(tmp_path, capsy
     assert certify_main([str(tmp_path / "q.pt"), "--quiet"]) == 0
 
 
+def test_linear_example_trains_a_q_inside_its_certified_small_gain_and_it_removes_the_offset(tmp_path):
+    """``examples.youla_linear``: the mismatch channel is certified first and Q's γ set below what it allows; after
+    training on the nominal model, on the true plant Q removes most of the steady offset LQR leaves under a constant
+    force, the small-gain verdict is proven (Q's certificate re-checked), twin trajectories on the true plant
+    converge, and the saved Q certifies."""
+    from examples.youla_linear import DT, evaluate, train, twin_trajectories
+    from verify.certify import main as certify_main
+    torch.set_num_threads(1)
+    true, nominal, controller, operator, bound, gamma = train(iterations=15, batch=32, progress=False)
+    assert bound > 0 and gamma == pytest.approx(0.8 * DT / bound)
+    e = evaluate(true, controller, batch=128)
+    assert e["augmented_offset_m"] <= 0.5 * e["base_offset_m"] and e["augmented_cost"] < e["base_cost"], e
+    sg = youla.small_gain_check(true, controller, feature_gain=1 / DT)
+    assert sg.method == "certified" and sg.holds is True and sg.gamma_q_source == "checked"
+    assert sg.product == pytest.approx(0.8, rel=1e-9)
+    assert twin_trajectories(true, controller, pairs=8)["final_ratio_max"] < 1e-3
+    ren.save(operator.ren, tmp_path / "q.pt")
+    assert certify_main([str(tmp_path / "q.pt"), "--quiet"]) == 0
+
+
 def test_trainer_keeps_the_best_validated_module_across_resume(tmp_path):
     """Scores 3, 1, 2, 5 at iterations 2, 4, 6, 8: best.pt must hold iteration 4 before and after a
     resume, and its weights must be those of iteration 4 (not a later, worse iterate)."""

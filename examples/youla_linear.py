@@ -1,0 +1,158 @@
+"""A Youla operator Q whose robustness to a known model error is certified before it is trained.
+
+Plant: a damped mass (x = [position m, velocity m/s], force input N, dt = 0.05 s) whose true mass is 25 % above
+the nominal model's; base controller: the nominal model's LQR. Disturbance: a constant force per episode,
+U(−1, 1) N, plus white noise (0.1 N), entering as the command does. LQR leaves a constant force as a steady
+offset; Q, fed with the surprise x_t − Ĝ(x_{t−1}, u_{t−1}) divided by dt, can learn to cancel it.
+
+The order is the point. First the mismatch channel a ↦ x̃ of the *true* plant under LQR is certified
+(:func:`youla.mismatch_gain_bound`: a bounded-real certificate, re-checked), which fixes the largest Lipschitz
+bound γ_Q a Q may have for the small-gain condition γ_Q · γ_Δ < 1 to be *proven*. Q is then built as a Lipschitz
+REN with γ at 80 % of that, so every Q the training can reach keeps the certificate. Training runs on the nominal
+model (a simulator); the evaluation flies the true plant. Printed: the certified γ_Δ, the base and augmented costs
+on the true plant, the certified small-gain verdict, twin trajectories of the augmented loop on the true plant
+(a (β, α) fit; evidence, not a proof), and the ``python -m verify.certify`` verdict of the trained Q.
+
+Run: ``python -m examples.youla_linear [--iterations 200] [--out results/youla_linear]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import ren
+import youla
+from contraction.empirical import alpha_for_beta, log_growth_envelope
+from youla.plants import LinearPlant
+
+ROOT = Path(__file__).resolve().parents[1]
+DT = 0.05
+HORIZON = 120
+NOMINAL_MASS, TRUE_MASS, DAMPING = 1.0, 1.25, 0.2    # kg, kg, N·s/m
+GAMMA_SHARE = 0.8      # Q's γ as a share of the largest the certificate allows
+
+
+def mass_plant(mass: float) -> LinearPlant:
+    return LinearPlant([[0.0, 1.0], [0.0, -DAMPING / mass]], [[0.0], [1.0 / mass]], dt=DT)
+
+
+def make_task(seed: int = 0):
+    """(true plant, nominal model, controller, operator, certified γ_Δ bound [m, m/s per N], γ of Q's REN)."""
+    true, nominal = mass_plant(TRUE_MASS), mass_plant(NOMINAL_MASS)
+    base = nominal.lqr(np.diag([10.0, 1.0]), np.array([[0.1]]))
+    probe = youla.YoulaController(base, nominal, youla.ZeroOperator(2, 1))
+    bound = youla.mismatch_gain_bound(true, probe)
+    if bound.bound is None:
+        raise RuntimeError(f"the mismatch channel could not be certified (base loop stable: {bound.stable})")
+    gamma = GAMMA_SHARE * DT / bound.bound   # the features are x̃ / dt: γ_Q = γ / dt
+    q_ren = ren.LipschitzREN(2, 8, 32, 1, gamma=gamma, bias=False, zero_output_init=True, seed=seed,
+                             dtype=torch.float64)
+    operator = youla.RENOperator(q_ren)
+    controller = youla.YoulaController(base, nominal, operator, features=lambda s, r: s / DT)
+    return true, nominal, controller, operator, bound.bound, gamma
+
+
+def sample_episode(plant: LinearPlant, batch: int, gen: torch.Generator):
+    """Initial states (B, 2) and the force disturbance as a state disturbance d = B f (B, T, 2)."""
+    x0 = (2 * torch.rand(batch, 2, generator=gen, dtype=torch.float64) - 1) * 0.5
+    force = youla.constant_plus_noise(batch, HORIZON, 1, 1.0, 0.1, generator=gen)
+    return x0, force @ torch.as_tensor(plant.B.T)
+
+
+def cost(rollout) -> torch.Tensor:
+    p, v = rollout.x[:, 1:, 0], rollout.x[:, 1:, 1]
+    return (p ** 2 + 0.1 * v ** 2).sum(1).mean() + 1e-2 * (rollout.u ** 2).sum((1, 2)).mean()
+
+
+def offset(rollout) -> float:
+    """The mean |position| [m] over the episodes' last second: the steady offset a constant force leaves."""
+    return float(rollout.x[:, -int(round(1.0 / DT)):, 0].abs().mean())
+
+
+def evaluate(plant, controller, batch: int = 256, seed: int = 12345):
+    """{"base_cost", "augmented_cost", "base_offset_m", "augmented_offset_m"} on ``plant``, the same episodes."""
+    x0, d = sample_episode(plant, batch, torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        aug = youla.closed_loop_rollout(plant, controller, x0, HORIZON, disturbances=d)
+        zero = youla.YoulaController(controller.base, controller.nominal, youla.ZeroOperator(2, 1))
+        base = youla.closed_loop_rollout(plant, zero, x0, HORIZON, disturbances=d)
+    return {"base_cost": float(cost(base)), "augmented_cost": float(cost(aug)), "base_offset_m": offset(base),
+            "augmented_offset_m": offset(aug)}
+
+
+def twin_trajectories(plant, controller, pairs: int = 32, seed: int = 7) -> dict:
+    """Pairs of augmented closed loops on ``plant`` with the same disturbance from different initial states:
+    the largest final/initial distance ratio and a fitted α per step for β = 10 (evidence, not a proof)."""
+    gen = torch.Generator().manual_seed(seed)
+    x0, d = sample_episode(plant, pairs, gen)
+    x1 = x0 + (2 * torch.rand(x0.shape, generator=gen, dtype=torch.float64) - 1) * 0.5
+    with torch.no_grad():
+        a = youla.closed_loop_rollout(plant, controller, x0, HORIZON, disturbances=d).x
+        b = youla.closed_loop_rollout(plant, controller, x1, HORIZON, disturbances=d).x
+    dist = torch.linalg.norm(a - b, dim=2).numpy()
+    M = log_growth_envelope(dist)
+    return {"pairs": pairs, "final_ratio_max": float((dist[:, -1] / dist[:, 0]).max()),
+            "alpha_per_step_for_beta_10": float(alpha_for_beta(M, 10.0))}
+
+
+def train(iterations: int = 200, batch: int = 64, lr: float = 1e-2, seed: int = 0, checkpoint_dir=None,
+          progress: bool = True):
+    torch.manual_seed(seed)
+    true, nominal, controller, operator, bound, gamma = make_task(seed)
+
+    def loss_fn(it, gen):   # trained on the nominal model: the true plant is what it is deployed on
+        x0, d = sample_episode(nominal, batch, gen)
+        return cost(youla.closed_loop_rollout(nominal, controller, x0, HORIZON, disturbances=d))
+
+    cfg = youla.TrainConfig(iterations=iterations, lr=lr, grad_clip=10.0, log_every=10, checkpoint_every=100,
+                            checkpoint_dir=checkpoint_dir, seed=seed, progress=progress, lr_decay=0.995)
+    youla.Trainer(operator, loss_fn, cfg, metadata={"task": "youla_linear"}).train()
+    return true, nominal, controller, operator, bound, gamma
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Certify a mismatch, then train a Youla operator that keeps the proof")
+    ap.add_argument("--iterations", type=int, default=200)
+    ap.add_argument("--out", default=str(ROOT / "results" / "youla_linear"))
+    args = ap.parse_args(argv)
+    if args.iterations < 1:
+        print("error: --iterations must be ≥ 1", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    true, nominal, controller, operator, bound, gamma = train(args.iterations, checkpoint_dir=str(out / "checkpoints"))
+    wall = time.perf_counter() - t0
+    on_nominal, on_true = evaluate(nominal, controller), evaluate(true, controller)
+    base, aug = on_true["base_cost"], on_true["augmented_cost"]
+    sg = youla.small_gain_check(true, controller, feature_gain=1 / DT)
+    twins = twin_trajectories(true, controller)
+    ren.save(operator.ren, out / "q.pt")
+    print(f"certified mismatch gain γ_Δ ≤ {bound:.5g}; Q's REN built with γ = {gamma:.4g} (γ_Q = {gamma / DT:.4g})")
+    print(f"trained {args.iterations} iterations in {wall:.1f} s on the nominal model")
+    for name, e in (("true plant", on_true), ("nominal model", on_nominal)):
+        print(f"{name}: base controller cost {e['base_cost']:.4f}, Q-augmented {e['augmented_cost']:.4f} "
+              f"({100 * (1 - e['augmented_cost'] / e['base_cost']):.1f} % lower); offset over the last second "
+              f"{e['base_offset_m'] * 1e3:.1f} → {e['augmented_offset_m'] * 1e3:.1f} mm")
+    print(sg)
+    print(f"twin trajectories on the true plant: largest final/initial distance {twins['final_ratio_max']:.3g} "
+          f"over {twins['pairs']} pairs, α ≈ {twins['alpha_per_step_for_beta_10']:.4f} per step for β = 10")
+    cmd = [sys.executable, "-m", "verify.certify", str(out / "q.pt"), "--quiet", "--json", str(out / "certificate.json")]
+    code = subprocess.call(cmd, cwd=ROOT)
+    summary = {"iterations": args.iterations, "train_wall_s": wall, "gamma_delta_bound": bound, "ren_gamma": gamma,
+               "true_plant": {**on_true, "reduction": 1 - aug / base}, "nominal_model": on_nominal,
+               "small_gain": sg.as_dict(), "twin_trajectories": twins, "certify_exit": code}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return 0 if (code == 0 and sg.holds) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
