@@ -8,7 +8,7 @@ incremental ℓ2 gain of the channel a ↦ x̃ of the base closed loop with the 
 
 Assumptions (stated in every report):
 1. the base closed loop (true plant with k) is incrementally stable from (d, a) to x;
-2. γ_Δ is *estimated*: sampled and gradient-ascent input pairs over a finite horizon from the
+2. γ_Δ is *estimated*: input pairs found by power iteration and gradient ascent over a finite horizon from the
    given initial states give a lower bound on the true gain, so a "holds" verdict is evidence,
    not a proof; a "fails" verdict (γ_Q·γ̂_Δ ≥ 1) is conclusive that the condition cannot be used;
 3. the gains are incremental ℓ2 gains over the same horizon, with both copies sharing x0 and d.
@@ -32,7 +32,7 @@ __all__ = ["SmallGainReport", "MismatchGainBound", "mismatch_channel", "linear_m
            "mismatch_gain_bound", "small_gain_check"]
 
 ASSUMPTIONS = ("base closed loop with the true plant incrementally stable from (d, a) to x; "
-               "gamma_delta is a sampled/gradient-ascent LOWER bound over the horizon and initial states given; "
+               "gamma_delta is a power-iteration/gradient-ascent LOWER bound over the horizon and initial states given; "
                "incremental l2 gains over the same horizon, both copies sharing x0 and d")
 ASSUMPTIONS_CERTIFIED = ("linear loop: true plant, nominal model and base controller exactly as given; "
                          "gamma_delta bounded over every horizon and initial state by a checked bounded-real "
@@ -43,7 +43,7 @@ ASSUMPTIONS_CERTIFIED = ("linear loop: true plant, nominal model and base contro
 class SmallGainReport:
     """The small-gain condition γ_Q · γ_Δ < 1 for the loop through Q, and how much of it is proven.
 
-    ``method`` is ``"estimate"`` (γ_Δ from below by sampled and gradient-ascent input pairs: "holds" is
+    ``method`` is ``"estimate"`` (γ_Δ from below by power-iteration and gradient-ascent input pairs: "holds" is
     evidence, "fails" conclusive) or ``"certified"`` (linear loops: γ_Δ from above by a checked certificate,
     ``gamma_delta_bound``, and from below by the channel's gain at sampled frequencies,
     ``gamma_delta_estimate``). With a bound, ``holds`` is True when γ_Q · bound < 1 (proven), False when
@@ -268,7 +268,7 @@ def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q:
         on the input and its increment.
     method : {None, "certified", "estimate"}
         ``"certified"``: the bounded-real certificate of :func:`mismatch_gain_bound` (linear loops only;
-        ``ValueError`` otherwise). ``"estimate"``: sampled and gradient-ascent input pairs over ``horizon``
+        ``ValueError`` otherwise). ``"estimate"``: power-iteration and gradient-ascent input pairs over ``horizon``
         from ``x0`` (a lower bound). None: certified where the loop is linear, else the estimate.
     through_features : bool
         Estimate the gain of a ↦ ``controller.features(x̃, r)``, Q's own input, instead of a ↦ x̃ (then
