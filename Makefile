@@ -87,6 +87,8 @@ reproduce: $(STAMP)
 		models/ngtc_distill_V_it200.pt models/ngtc_distill_copy_O_it100.pt models/ngtc_distill_copy_F_it300.pt \
 		models/ngtc_distill_copy_A_it200.pt models/ngtc_distill_R_it500.pt models/ngtc_distill_J_it1400.pt \
 		models/ngtc_apg.pt --out results/selection/selection.json
+	$(PY) -m examples.youla_pendulum
+	$(PY) -m examples.youla_linear
 	$(PY) benchmarks/bench_quad.py
 	@echo "--- what moved against the committed results (make compare; informational, does not fail the run):"
 	-$(PY) -m quad.compare_results
