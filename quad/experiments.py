@@ -1436,7 +1436,9 @@ def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, 
                                          power_iters=power_iters, through_features=True)
         g = rep.gamma_delta_estimate
         out[name] = {"gamma_q": rep.gamma_q, "gamma_q_source": rep.gamma_q_source, "gamma_delta_estimate": g,
-                     "product": rep.product, "verdict": "fails" if not rep.holds else "holds (estimated, small a_Q)",
+                     "product": rep.product,
+                     "verdict": ("no certified bound on Q" if rep.holds is None else
+                                 "fails" if not rep.holds else "holds (estimated, small a_Q)"),
                      "gamma_q_max": (1.0 / g) if g > 0 else None}
     return {"mismatches": out, "_settings": {"model": model, "references": names, "seconds": seconds,
                                             "a_scale_m_s2": a_scale, "power_iters": power_iters, "iters": iters,
@@ -1455,8 +1457,8 @@ def _small_gain_markdown(res: dict) -> str:
              "| mismatch | γ_Q | γ̂_Δ | γ_Q · γ̂_Δ | verdict | γ_Q,max |", "|---|---|---|---|---|---|"]
     for name, v in res["mismatches"].items():
         gmax = "∞" if v["gamma_q_max"] is None else f"{v['gamma_q_max']:.3g}"
-        lines.append(f"| {name} | {v['gamma_q']:.3g} | {v['gamma_delta_estimate']:.4g} | {v['product']:.3g} | "
-                     f"{v['verdict']} | {gmax} |")
+        gq, prod = (("none", "–") if v["gamma_q"] is None else (f"{v['gamma_q']:.3g}", f"{v['product']:.3g}"))
+        lines.append(f"| {name} | {gq} | {v['gamma_delta_estimate']:.4g} | {prod} | {v['verdict']} | {gmax} |")
     return "\n".join(lines) + "\n"
 
 
