@@ -60,6 +60,8 @@ reproduce: $(STAMP)
 	$(PY) -m quad.evaluate --controllers $(CTRLS) --trajectories circle_fig3 --mismatch force_15N_window \
 		--crash-error 30 --out results/fig3/fig3.json
 	$(PY) -m quad.experiments contraction --controllers $(subst nmpc$(comma),,$(CTRLS)) --out results/contraction/contraction.json
+	$(foreach m,drag_x1.5 tau_x1.3 mass_x0.7 mass_x1.3,$(PY) -m quad.experiments contraction --mismatch $(m) \
+		--controllers $(subst nmpc$(comma),,$(CTRLS)) --out results/contraction/contraction_$(m).json &&) true
 	$(PY) -m quad.experiments prior --out results/prior/prior.json
 	$(PY) -m quad.experiments inner-copy --out results/inner_copy/inner_copy.json
 	$(PY) -m quad.experiments feedforward-bound --out results/feedforward_bound/feedforward_bound.json

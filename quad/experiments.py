@@ -76,17 +76,22 @@ FIT_WINDOW_S = 2.5                       # training-fit: the relative a_Q error 
 
 
 def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, seconds: float = 5.0, seed: int = 0,
-                            delta: float = 1e-2) -> dict:
+                            delta: float = 1e-2, mismatch: str = "none") -> dict:
     """Twin-trajectory contraction of the whole closed loop: each controller flies ``hor_loop`` from two initial
     states (±0.5 m, ±0.5 m/s apart) under the same reference and the same 5 N force (20 % noise per step), ``pairs``
     times for ``seconds``; (β, α) fitted to the pairs' distances |Δx_t| ≤ β αᵗ |Δx_0| (α per 10 ms step),
-    with a scenario-approach confidence (ε at ``delta``; a probabilistic statement, not a bound).
+    with a scenario-approach confidence (ε at ``delta``; a probabilistic statement, not a bound). ``mismatch``
+    (a Table III row, :data:`quad.params.MISMATCHES`) changes the plant, not the controllers: where the small-gain
+    condition cannot carry Q's certificate over (:func:`small_gain`), what the loop does is measured here.
     Returns ``{controller: {"alpha_per_step", "beta", "alpha_per_second", "final_ratio_max", "pareto_front",
     "confidence", ...}}``."""
     from .controllers import make_controller
-    from .params import QuadParams
+    from .params import MISMATCHES, QuadParams, apply_mismatch
     from .trajectories import TRAJECTORIES
+    if mismatch not in MISMATCHES:
+        raise ValueError(f"unknown mismatch {mismatch!r}; expected one of {', '.join(MISMATCHES)}")
     P = QuadParams()
+    plant_params = apply_mismatch(P, mismatch)
     traj = TRAJECTORIES["hor_loop"]
     steps = int(round(seconds / P.dt))
     out = {}
@@ -96,17 +101,17 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
         gg = np.random.default_rng(seed)
         for _ in range(pairs):
             f = np.array([5.0, 0.0, 0.0]) * (1 + 0.2 * gg.standard_normal((steps, 1)))
-            x0 = traj.initial_state(P)
+            x0 = traj.initial_state(plant_params)
             x1 = x0.copy()
             x1[0:3] += gg.uniform(-0.5, 0.5, 3)
             x1[3:6] += gg.uniform(-0.5, 0.5, 3)
-            a, b = fly(ctl, traj, x0, f, P), fly(ctl, traj, x1, f, P)
+            a, b = fly(ctl, traj, x0, f, plant_params), fly(ctl, traj, x1, f, plant_params)
             dists.append(np.linalg.norm(a - b, axis=1))
         D = np.array(dists)
         D = np.where(D > 1e-12, D, np.nan)
         M = log_growth_envelope(D)
         beta = beta_for_alpha(M, 1.0)
-        out[name] = {"alpha_per_step": alpha_for_beta(M, 2.0 * beta), "beta": 2.0 * beta,
+        out[name] = {"mismatch": mismatch, "alpha_per_step": alpha_for_beta(M, 2.0 * beta), "beta": 2.0 * beta,
                      "alpha_per_second": alpha_for_beta(M, 2.0 * beta) ** (1 / P.dt),
                      "final_ratio_max": float(np.nanmax(D[:, -1] / D[:, 0])), "pairs": pairs, "horizon_steps": steps,
                      "confidence": {"epsilon": scenario_epsilon(pairs, delta), "delta": delta,
@@ -1478,6 +1483,7 @@ def main(argv=None) -> int:
     c = sub.add_parser("contraction", help="closed-loop twin-trajectory contraction, DFBC vs NGTC")
     c.add_argument("--controllers", default="dfbc,ngtc")
     c.add_argument("--pairs", type=int, default=40)
+    c.add_argument("--mismatch", default="none", help="a Table III row: the plant's, not the controllers'")
     c.add_argument("--out", required=True)
     pr = sub.add_parser("prior", help="learning with a prior on stability: NGTC vs an end-to-end policy")
     pr.add_argument("--iterations", type=int, default=PRIOR_ITERATIONS)
@@ -1650,7 +1656,8 @@ def main(argv=None) -> int:
             print(f"{k}: final loss {v['final_loss']:.3f} (mean of the last ten logged){extra}")
         return 0
     try:
-        res = closed_loop_contraction(tuple(a for a in args.controllers.split(",") if a), pairs=args.pairs)
+        res = closed_loop_contraction(tuple(a for a in args.controllers.split(",") if a), pairs=args.pairs,
+                                      mismatch=args.mismatch)
     except (ValueError, FileNotFoundError, RENError) as exc:   # unknown controller, unusable checkpoint
         print(f"error: {exc}", file=sys.stderr)
         return 2

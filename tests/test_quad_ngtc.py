@@ -920,6 +920,19 @@ def test_output_bound_experiment_without_a_bound_is_the_shipped_controller_and_a
     assert len(err) == 1 and err[0].startswith("error:") and not (tmp_path / "o.json").exists()
 
 
+def test_closed_loop_contraction_under_a_mismatch_flies_the_other_plant_with_the_same_controllers(tmp_path, capsys):
+    """``contraction --mismatch``: the same controllers and pairs on another plant (here 30 % heavier) give other
+    distances, each recorded with its mismatch; an unknown mismatch is one line, exit 2."""
+    from quad.experiments import closed_loop_contraction, main as experiments_main
+    same = dict(controllers=("dfbc",), pairs=2, seconds=0.3)
+    nominal, heavier = closed_loop_contraction(**same), closed_loop_contraction(**same, mismatch="mass_x1.3")
+    assert nominal["dfbc"]["mismatch"] == "none" and heavier["dfbc"]["mismatch"] == "mass_x1.3"
+    assert nominal["dfbc"]["final_ratio_max"] != heavier["dfbc"]["final_ratio_max"]
+    assert experiments_main(["contraction", "--mismatch", "mass_x9", "--out", str(tmp_path / "c.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown mismatch 'mass_x9'" in err[0] and not (tmp_path / "c.json").exists()
+
+
 def test_small_gain_experiment_sees_no_channel_without_a_mismatch_and_a_conclusive_verdict_with_one(tmp_path, capsys):
     """``small-gain`` on the shipped Q: γ_Q = s_out · γ = 30, re-checked against Q's certificate through the mirror
     average; the channel a_Q ↦ Q's input through the quadrotor's own torch code is exactly zero when the true plant is
