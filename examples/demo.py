@@ -6,7 +6,8 @@ report (verdict, sharpest certified rate, decay bound, Lipschitz γ, margins) is
 ``results/demo/ngtc_certificate.json``; the fresh REN (Q's size: input 96, state 32, hidden 256, output 3,
 γ = 1), saved with :func:`ren.save`, is certified with the empirical twin-trajectory test as well, its
 report in ``results/demo/certificate.json``. The comparison flies DFBC and NGTC once each on
-``ver_loop_inf`` and plots both (``results/demo/``).
+``ver_loop_inf`` and plots both (``results/demo/``), then says whether the small-gain condition carries Q's
+certificate over to a 30 % heavier vehicle (it does not: the estimate is a lower bound and already exceeds 1).
 """
 import subprocess
 import sys
@@ -38,6 +39,13 @@ def ngtc_demo(out: Path) -> int:
               f"{r['step_time_median_us']:.0f} µs per step")
     figs = plots(runs, out)
     print(f"  plot: {Path(figs[0]).relative_to(ROOT)}")
+    # what the certificate does not cover: under a model mismatch the loop through Q closes (README, *Results*)
+    from quad.experiments import small_gain
+    sg = small_gain(str(model), ("mass_x1.3",), references=1)["mismatches"]["mass_x1.3"]
+    print(f"  small-gain under a 30 % heavier vehicle: γ_Q = {sg['gamma_q']:.3g} × γ̂_Δ = "
+          f"{sg['gamma_delta_estimate']:.3g} → {sg['product']:.3g}: {sg['verdict']} "
+          f"({'conclusive: Q' if sg['verdict'] == 'fails' else 'evidence only: Q'}'s certificate "
+          f"{'does not carry over; the robustness in Table III is measured' if sg['verdict'] == 'fails' else 'may carry over'})")
     return code
 
 
