@@ -449,7 +449,7 @@ def test_linear_example_trains_a_q_inside_its_certified_small_gain_and_it_remove
     true, nominal, controller, operator, bound, gamma = train(iterations=15, batch=32, progress=False)
     assert bound > 0 and gamma == pytest.approx(0.8 * DT / bound)
     e = evaluate(true, controller, batch=128)
-    assert e["augmented_offset_m"] <= 0.5 * e["base_offset_m"] and e["augmented_cost"] < e["base_cost"], e
+    assert e["augmented_offset_m"] <= 0.2 * e["base_offset_m"] and e["augmented_cost"] < e["base_cost"], e
     sg = youla.small_gain_check(true, controller, feature_gain=1 / DT)
     assert sg.method == "certified" and sg.holds is True and sg.gamma_q_source == "checked"
     assert sg.product == pytest.approx(0.8, rel=1e-9)
