@@ -257,7 +257,13 @@ def test_a_certified_small_gain_verdict_is_proven_refuted_or_not_shown_by_the_tw
     unchecked = youla.small_gain_check(plant, ctrl)
     assert unchecked.gamma_q is None and unchecked.holds is None and "no Lipschitz bound" in str(unchecked)
     assert unchecked.gamma_q_source == "REN certificate failed its check"
+    # a weighted sum of RENs: checked summand by summand, and one failing check withdraws the bound
+    other = youla.RENOperator(ren.LipschitzREN(2, 3, 6, 1, gamma=0.5, seed=9, dtype=torch.float64))
+    both = youla.YoulaController(ctrl.base, ctrl.nominal, youla.ParallelOperator([other, ctrl.operator], [0.5, -2.0]))
+    assert youla.small_gain_check(plant, both).gamma_q is None
     del ctrl.operator.ren.certificate
+    summed = youla.small_gain_check(plant, both)
+    assert summed.gamma_q == pytest.approx(0.5 * 0.5 + 2.0 * 1.0) and summed.gamma_q_source == "checked"
     # a perfect model has no mismatch channel at all
     perfect = youla.YoulaController(ctrl.base, plant, ctrl.operator)
     assert youla.mismatch_gain_bound(plant, perfect).bound == 0.0

@@ -225,6 +225,12 @@ def _checked_gamma_q(operator):
     gamma = getattr(operator, "lipschitz_bound", None)
     if gamma is None:
         return None, None
+    children = getattr(operator, "operators", None)
+    if children is not None:   # a weighted sum: its bound Σ|cᵢ|γᵢ stands once every γᵢ does
+        checked = [_checked_gamma_q(c) for c in children]
+        if any(g is None for g, _ in checked):
+            return None, "a summand's REN certificate failed its check"
+        return float(gamma), ("checked" if all(src == "checked" for _, src in checked) else "declared")
     inner = getattr(operator, "operator", None)
     if inner is not None and getattr(inner, "lipschitz_bound", None) == gamma:
         # a wrapper that keeps its operator's bound by construction (frames, group averages, low-pass inputs)
