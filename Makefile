@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_io.py
 	$(PY) benchmarks/bench_recheck.py
 	$(PY) benchmarks/bench_units.py
+	$(PY) benchmarks/bench_small_gain.py
 
 comma      := ,
 empty      :=
