@@ -3,6 +3,8 @@
 ``verify.certify`` is the command's module (``verify.certify.certify(path)`` returns the report as a dict,
 ``verify.certify.main(argv)`` is the command), ``verify.loading`` identifies and reads model files without executing
 anything in them. ``main``, ``render``, ``load_model``, ``InputError`` and ``LoadedModel`` are re-exported here.
+``verify.small_gain`` is a second command, ``python -m verify.small_gain LOOP.npz --q Q_FILE``: whether a Q's
+certified Lipschitz bound proves the small-gain condition on a linear loop's model error.
 
 Examples
 --------
@@ -13,9 +15,9 @@ Examples
 """
 import importlib
 
-__all__ = ["certify", "loading", "main", "render", "InputError", "LoadedModel", "load_model"]
+__all__ = ["certify", "loading", "small_gain", "main", "render", "InputError", "LoadedModel", "load_model"]
 
-_SUBMODULES = ("certify", "loading")
+_SUBMODULES = ("certify", "loading", "small_gain")
 _REEXPORTED = {"main": "certify", "render": "certify", "InputError": "loading", "LoadedModel": "loading",
                "load_model": "loading"}
 

@@ -13,7 +13,6 @@ Jacobian has spectral radius ≥ 1 (:func:`contraction.empirical.fixed_point_tes
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -353,32 +352,15 @@ def _parser():
 def main(argv=None) -> int:
     """The command ``python -m verify.certify``; returns 0 certified, 1 not certified, 2 unusable input."""
     args = _parser().parse_args(argv)
-    from .loading import InputError
     if not (math.isfinite(args.margin) and 0 <= args.margin < 1) or args.pairs < 2 or args.horizon < 1:
         print("error: --margin must lie in [0, 1), --pairs ≥ 2 and --horizon ≥ 1", file=sys.stderr)
         return EXIT_ERROR
-    try:
-        report = certify(args.path, sdp=args.sdp, empirical=args.empirical, margin=args.margin,
-                         solver=args.solver.upper() if args.solver else None, pairs=args.pairs,
-                         horizon=args.horizon, seed=args.seed)
-    except (InputError, _Unusable) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    from ._cli import run_check, write_json
+    report = run_check(lambda: certify(args.path, sdp=args.sdp, empirical=args.empirical, margin=args.margin,
+                                       solver=args.solver.upper() if args.solver else None, pairs=args.pairs,
+                                       horizon=args.horizon, seed=args.seed), args.path, args.debug)
+    if report is None or not write_json(args.json, report, _json_default):
         return EXIT_ERROR
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return EXIT_ERROR
-    except Exception as exc:  # never a traceback, never a verdict from a half-run check
-        if args.debug:
-            raise
-        print(f"error: could not check {args.path}: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}",
-              file=sys.stderr)
-        return EXIT_ERROR
-    if args.json:
-        try:
-            Path(args.json).write_text(json.dumps(report, indent=2, default=_json_default))
-        except OSError as exc:
-            print(f"error: cannot write {args.json}: {exc.strerror}", file=sys.stderr)
-            return EXIT_ERROR
     print(f"{report['verdict']}: {args.path}" if args.quiet else render(report))
     return EXIT_CERTIFIED if report["contracting"] else EXIT_NOT_CERTIFIED
 

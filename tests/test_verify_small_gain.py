@@ -1,0 +1,84 @@
+"""``python -m verify.small_gain``: the small-gain verdict of a Q on a linear loop's model error, from files."""
+import json
+
+import numpy as np
+import pytest
+
+from verify.small_gain import main
+
+DT = 0.05
+
+
+def _loop(tmp_path, true_mass=1.25, name="loop.npz", **override):
+    """The linear example's loop (examples/youla_linear.py): a damped mass, the nominal model's LQR."""
+    from examples.youla_linear import mass_plant
+    true, nominal = mass_plant(true_mass), mass_plant(1.0)
+    K = nominal.lqr(np.diag([10.0, 1.0]), np.array([[0.1]])).K
+    arrays = {"A": true.A, "B": true.B, "A_nominal": nominal.A, "B_nominal": nominal.B, "K": K, **override}
+    path = tmp_path / name
+    np.savez(path, **arrays)
+    return path
+
+
+@pytest.fixture(scope="module")
+def trained_q(tmp_path_factory):
+    """A Q of the linear example, built at 80 % of the γ its loop's certificate allows, saved with ren.save."""
+    import ren
+    from examples.youla_linear import make_task
+    *_, operator, bound, gamma = make_task(0)
+    path = tmp_path_factory.mktemp("q") / "q.pt"
+    ren.save(operator.ren, path)
+    return path, bound, gamma
+
+
+def test_the_verdict_is_proven_refuted_or_not_shown_by_the_certified_bound_and_its_lower_bound(tmp_path, capsys,
+                                                                                                 trained_q):
+    q, bound, gamma = trained_q
+    loop = _loop(tmp_path)
+    assert main([str(loop), "--q", str(q), "--feature-gain", str(1 / DT), "--json", str(tmp_path / "r.json")]) == 0
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["verdict"] == "HOLDS" and r["holds"] is True and r["base_stable"]
+    assert r["gamma_q"] == pytest.approx(gamma) and r["gamma_q_source"] == "verify.certify: certified"
+    assert r["gamma_delta_bound"] == pytest.approx(bound) and r["gamma_delta_lower"] <= r["gamma_delta_bound"]
+    assert r["product"] == pytest.approx(0.8, rel=1e-9)
+    assert "VERDICT: HOLDS" in capsys.readouterr().out
+    # the features' gain multiplies Q's: twice the example's 1/dt and the same Q is refuted
+    assert main([str(loop), "--q", str(q), "--feature-gain", str(2 / DT)]) == 1
+    assert "VERDICT: FAILS" in capsys.readouterr().out
+    # a Q 1/lower too large is refuted; one between the bounds is neither
+    lower, upper = r["gamma_delta_lower"], r["gamma_delta_bound"]
+    assert main([str(loop), "--gamma-q", str(1.0 / lower)]) == 1
+    assert "VERDICT: FAILS" in capsys.readouterr().out
+    if upper > lower * (1 + 1e-9):
+        assert main([str(loop), "--gamma-q", str(2.0 / (lower + upper))]) == 1
+        assert "VERDICT: NOT SHOWN" in capsys.readouterr().out
+    # a base loop the true plant destabilises: the condition cannot be used
+    unstable = _loop(tmp_path, name="unstable.npz", K=-np.array([[5.0, 5.0]]))
+    assert main([str(unstable), "--gamma-q", "0.0"]) == 1
+    out = capsys.readouterr().out
+    assert "UNSTABLE" in out and "VERDICT: FAILS: the base loop is unstable" in out
+
+
+def test_unusable_input_is_one_line_and_exit_2_and_nothing_is_executed(tmp_path, capsys, trained_q):
+    q, _, _ = trained_q
+    good = _loop(tmp_path)
+    cases = [[str(tmp_path / "none.npz"), "--gamma-q", "1"],
+             [str(_loop(tmp_path, name="nan.npz", K=np.array([[np.nan, 1.0]]))), "--gamma-q", "1"],
+             [str(_loop(tmp_path, name="shape.npz", K=np.ones((2, 2)))), "--gamma-q", "1"],
+             [str(good), "--gamma-q", "-1"], [str(good), "--gamma-q", "inf"], [str(good), "--gamma-q", "1",
+                                                                             "--feature-gain", "nan"],
+             [str(good), "--q", str(tmp_path / "missing.pt")]]
+    np.savez(tmp_path / "short.npz", A=np.eye(2))
+    cases.append([str(tmp_path / "short.npz"), "--gamma-q", "1"])
+    np.savez(tmp_path / "objects.npz", A=np.array([{"x": 1}], dtype=object), B=np.ones((2, 1)), A_nominal=np.eye(2),
+             B_nominal=np.ones((2, 1)), K=np.ones((1, 2)))
+    cases.append([str(tmp_path / "objects.npz"), "--gamma-q", "1"])
+    (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    cases.append([str(tmp_path / "junk.npz"), "--gamma-q", "1"])
+    (tmp_path / "junk.pt").write_bytes(b"not a REN")
+    cases.append([str(good), "--q", str(tmp_path / "junk.pt")])
+    for argv in cases:
+        assert main(argv) == 2, argv
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == len(cases) and all(line.startswith("error:") for line in err), err
+    assert "missing B, A_nominal, B_nominal, K" in err[7] and "not finite" in err[1] and "shapes do not fit" in err[2]

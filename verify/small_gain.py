@@ -1,0 +1,170 @@
+"""``python -m verify.small_gain LOOP.npz --q Q_FILE``: is a Q robust to a linear loop's model error, proven?
+
+LOOP.npz holds a discrete-time linear loop, float arrays only:
+
+- ``A`` (n, n), ``B`` (n, m): the true plant, x⁺ = A x + B u + d;
+- ``A_nominal``, ``B_nominal``: the nominal model Ĝ inside the Youla controller;
+- ``K`` (m, n): the base controller u = −K (x − r), Q's output added to u.
+
+The mismatch channel a ↦ x̃ of the true plant under K is certified from above (:func:`youla.mismatch_gain_bound`:
+the bounded-real LMI, re-checked by the rounding-aware test; it also proves A − BK Schur) and bounded from below
+(the frequency response's peak). Q's Lipschitz bound γ_Q comes from ``python -m verify.certify`` on ``--q`` (a
+REN file, a checkpoint holding one, or an ``.npz`` of explicit matrices), only when that certifies it, or from
+``--gamma-q``. ``--feature-gain`` is the Lipschitz constant of Q's features in the surprise (1 when Q sees the
+surprise itself; 1/dt for the surprise divided by dt). Then, with the incremental small-gain theorem:
+
+- ``HOLDS``: γ_Q · feature gain · γ_Δ < 1 with the certified γ_Δ — proven (exit 0);
+- ``FAILS``: already with γ_Δ's lower bound, or the base loop is unstable — the condition cannot be used (exit 1);
+- ``NOT SHOWN``: between the two bounds, or Q has no certified Lipschitz bound (exit 1).
+
+Unusable input (a missing or malformed file, shapes that do not fit, values that are not finite) is one line on
+stderr and exit 2. Files are read with ``np.load(allow_pickle=False)`` and ``verify.certify``'s loader: nothing in
+them is executed.
+
+Examples
+--------
+``python -m verify.small_gain loop.npz --q q.pt --feature-gain 20 --json report.json``
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import zipfile
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+__all__ = ["check_loop", "load_loop", "main", "render"]
+
+EXIT_HOLDS, EXIT_NOT_SHOWN, EXIT_ERROR = 0, 1, 2
+_LOOP_KEYS = ("A", "B", "A_nominal", "B_nominal", "K")
+_MAX_DIM = 2_000
+
+
+def load_loop(path: str) -> dict:
+    """The loop's five float64 arrays from ``path``; :class:`verify.loading.InputError` (one line) otherwise."""
+    from .loading import InputError
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{path}: no such file")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            missing = [k for k in _LOOP_KEYS if k not in z.files]
+            if missing:
+                raise InputError(f"{path}: the loop needs arrays {', '.join(_LOOP_KEYS)}; missing {', '.join(missing)}")
+            arrays = {k: np.asarray(z[k]) for k in _LOOP_KEYS}
+    except InputError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise InputError(f"{path}: not a readable .npz of float arrays ({type(exc).__name__})") from None
+    for k, a in arrays.items():
+        if a.dtype.kind not in "biuf" or a.ndim != 2 or max(a.shape) > _MAX_DIM:
+            raise InputError(f"{path}: {k} must be a 2-D real array (at most {_MAX_DIM} wide), got "
+                             f"{a.dtype} of shape {a.shape}")
+        arrays[k] = a.astype(np.float64)
+        if not np.isfinite(arrays[k]).all():
+            raise InputError(f"{path}: {k} has entries that are not finite")
+    n, m = arrays["B"].shape
+    want = {"A": (n, n), "B": (n, m), "A_nominal": (n, n), "B_nominal": (n, m), "K": (m, n)}
+    wrong = [f"{k} {arrays[k].shape} (expected {s})" for k, s in want.items() if arrays[k].shape != s]
+    if n == 0 or m == 0 or wrong:
+        raise InputError(f"{path}: shapes do not fit B's {(n, m)}: " + ("; ".join(wrong) or "empty"))
+    return arrays
+
+
+def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, *, gamma_q_source: str = "given",
+               solver: Optional[str] = None) -> dict:
+    """The small-gain report of a Q with Lipschitz bound ``gamma_q`` (None: unknown) on ``loop``
+    (:func:`load_loop`'s arrays): ``{"verdict", "holds", "gamma_delta_bound", "gamma_delta_lower",
+    "base_spectral_radius", "gamma_q", "feature_gain", "product", ...}``."""
+    import youla
+    from youla.plants import LinearPlant, LinearStateFeedback
+    plant = LinearPlant(loop["A"], loop["B"], discrete=True)
+    nominal = LinearPlant(loop["A_nominal"], loop["B_nominal"], discrete=True)
+    n, m = loop["B"].shape
+    ctrl = youla.YoulaController(LinearStateFeedback(loop["K"]), nominal, youla.ZeroOperator(n, m))
+    rep = youla.small_gain_check(plant, ctrl, gamma_q=gamma_q if gamma_q is not None else 0.0,
+                                 feature_gain=feature_gain, method="certified", solver=solver)
+    holds = None if gamma_q is None and rep.base_spectral_radius < 1 else rep.holds
+    verdict = {True: "HOLDS", False: "FAILS", None: "NOT SHOWN"}[holds]
+    return {"verdict": verdict, "holds": holds, "states": n, "inputs": m,
+            "base_spectral_radius": rep.base_spectral_radius, "base_stable": rep.base_spectral_radius < 1,
+            "gamma_delta_bound": rep.gamma_delta_bound, "gamma_delta_lower": rep.gamma_delta_estimate,
+            "gamma_q": gamma_q, "gamma_q_source": gamma_q_source if gamma_q is not None else None,
+            "feature_gain": feature_gain, "product": None if gamma_q is None else rep.product,
+            "assumptions": rep.assumptions}
+
+
+def render(report: dict) -> str:
+    lines = [f"loop       {report['states']} states, {report['inputs']} inputs; base loop A − BK spectral radius "
+             f"{report['base_spectral_radius']:.6g} ({'stable' if report['base_stable'] else 'UNSTABLE'})"]
+    if report["gamma_delta_bound"] is not None:
+        lines.append(f"mismatch   γ_Δ ≤ {report['gamma_delta_bound']:.6g} (certified, re-checked); "
+                     f"≥ {report['gamma_delta_lower']:.6g} (frequency response)")
+    elif report["base_stable"]:
+        lines.append(f"mismatch   no certificate found; γ_Δ ≥ {report['gamma_delta_lower']:.6g} (frequency response)")
+    else:
+        lines.append("mismatch   γ_Δ = ∞ (the base loop is unstable)")
+    if report["gamma_q"] is None:
+        lines.append("Q          no certified Lipschitz bound")
+    else:
+        lines.append(f"Q          γ_Q = {report['gamma_q']:.6g} ({report['gamma_q_source']}) × feature gain "
+                     f"{report['feature_gain']:.6g}")
+    v = report["verdict"]
+    if v == "HOLDS":
+        why = f"γ_Q·γ_Δ ≤ {report['product']:.6g} < 1: the loop through Q inherits incremental stability (proven)"
+    elif v == "FAILS":
+        why = ("the base loop is unstable" if not report["base_stable"] else
+               f"already γ_Q·(lower bound) = {report['gamma_q'] * report['feature_gain'] * report['gamma_delta_lower']:.6g}"
+               " ≥ 1: the condition cannot be used")
+    else:
+        why = ("Q has no certified Lipschitz bound" if report["gamma_q"] is None else
+               "between the bounds: neither proven nor refuted")
+    return "\n".join(lines + [f"VERDICT: {v}: {why}"])
+
+
+def _parser():
+    ap = argparse.ArgumentParser(prog="python -m verify.small_gain", description=(
+        "Prove (or refute) the small-gain condition of a Q on a linear loop's model error. Exit 0 holds, "
+        "1 fails or not shown, 2 unusable input."))
+    ap.add_argument("loop", help=".npz with A, B (true plant), A_nominal, B_nominal (nominal model), K (u = -K x)")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--q", metavar="FILE", help="Q's file: its Lipschitz bound as verify.certify certifies it")
+    src.add_argument("--gamma-q", type=float, metavar="G", help="Q's Lipschitz bound, given")
+    ap.add_argument("--feature-gain", type=float, default=1.0,
+                    help="Lipschitz constant of Q's features in the surprise (default 1; 1/dt for surprise/dt)")
+    ap.add_argument("--json", metavar="OUT", help="also write the report as JSON to OUT")
+    ap.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
+    return ap
+
+
+def main(argv=None) -> int:
+    """The command ``python -m verify.small_gain``; returns 0 holds, 1 fails or not shown, 2 unusable input."""
+    args = _parser().parse_args(argv)
+    from ._cli import run_check, write_json
+    from .certify import certify
+    for name, value in (("--gamma-q", args.gamma_q), ("--feature-gain", args.feature_gain)):
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            print(f"error: {name} must be a finite number ≥ 0, got {value}", file=sys.stderr)
+            return EXIT_ERROR
+
+    def work():
+        loop = load_loop(args.loop)
+        if args.q is not None:
+            q_report = certify(args.q, best_rate=False)
+            gamma_q, source = q_report["lipschitz_bound"], "verify.certify: " + q_report["verdict"]
+        else:
+            gamma_q, source = args.gamma_q, "given"
+        return check_loop(loop, gamma_q, args.feature_gain, gamma_q_source=source)
+
+    report = run_check(work, args.loop, args.debug)
+    if report is None or not write_json(args.json, report):
+        return EXIT_ERROR
+    print(render(report))
+    return EXIT_HOLDS if report["holds"] else EXIT_NOT_SHOWN
+
+
+if __name__ == "__main__":
+    sys.exit(main())
