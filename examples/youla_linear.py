@@ -11,7 +11,9 @@ bound γ_Q a Q may have for the small-gain condition γ_Q · γ_Δ < 1 to be *pr
 REN with γ at 80 % of that, so every Q the training can reach keeps the certificate. Training runs on the nominal
 model (a simulator); the evaluation flies the true plant. Printed: the certified γ_Δ, the base and augmented costs
 on the true plant, the certified small-gain verdict, twin trajectories of the augmented loop on the true plant
-(a (β, α) fit; evidence, not a proof), and the ``python -m verify.certify`` verdict of the trained Q.
+(a (β, α) fit; evidence, not a proof), and the ``python -m verify.certify`` verdict of the trained Q. The loop is
+written as ``loop.npz`` beside Q's ``q.pt``, so ``python -m verify.small_gain loop.npz --q q.pt --feature-gain 20``
+checks the same verdict from the files.
 
 Run: ``python -m examples.youla_linear [--iterations 200] [--out results/youla_linear]``.
 """
@@ -136,6 +138,8 @@ def main(argv=None) -> int:
     sg = youla.small_gain_check(true, controller, feature_gain=1 / DT)
     twins = twin_trajectories(true, controller)
     ren.save(operator.ren, out / "q.pt")
+    # the loop as a file too, for `python -m verify.small_gain loop.npz --q q.pt --feature-gain 20`
+    np.savez(out / "loop.npz", A=true.A, B=true.B, A_nominal=nominal.A, B_nominal=nominal.B, K=controller.base.K)
     print(f"certified mismatch gain γ_Δ ≤ {bound:.5g}; Q's REN built with γ = {gamma:.4g} (γ_Q = {gamma / DT:.4g})")
     print(f"trained {args.iterations} iterations in {wall:.1f} s on the nominal model")
     for name, e in (("true plant", on_true), ("nominal model", on_nominal)):
