@@ -40,7 +40,7 @@ __all__ = ["check_loop", "load_loop", "main", "render"]
 
 EXIT_HOLDS, EXIT_NOT_SHOWN, EXIT_ERROR = 0, 1, 2
 _LOOP_KEYS = ("A", "B", "A_nominal", "B_nominal", "K")
-_MAX_DIM = 2_000
+_MAX_DIM = 300   # the bounded-real LMI is (3n + m)²: beyond a few hundred states the SDP takes hours
 
 
 def load_loop(path: str) -> dict:
