@@ -77,14 +77,13 @@ def main():
                      "share_of_exact": {v: {"min": min(s), "median": statistics.median(s)} for v, s in shares.items()},
                      "median_s": {v: statistics.median(t) for v, t in times.items()}}
     # the quadrotor: against the best any variant finds
+    from quad.distill import _controller
     from quad.dynamics import QuadDynamics
-    from quad.ngtc import NGTCController, checkpoint_wiring, load_q, ngtc_reference
+    from quad.ngtc import ngtc_reference
     from quad.params import QuadParams, apply_mismatch
     from quad.trajectories import make_trajectory
-    q, meta = load_q("models/ngtc.pt")
-    scale, attenuate, symmetric, tau = checkpoint_wiring(meta)
     P = QuadParams()
-    ngtc = NGTCController(q.to(torch.float64), P, scale, attenuate, symmetric, tau)
+    ngtc = _controller("models/ngtc.pt", P)
     trajs = [make_trajectory(f"lissajous_{i}", P) for i in range(4)]
     t = np.arange(100) * P.dt
     refs = torch.as_tensor(np.stack([ngtc_reference(tr, t) for tr in trajs]))

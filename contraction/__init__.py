@@ -29,7 +29,7 @@ _SUBMODULES = {
             "lipschitz_lmi", "check_certificate", "CertificateCheck", "RateCheck", "sharpest_rate"),
     "psd": ("PDResult", "verify_pd", "gamma_k", "UNIT_ROUNDOFF"),
     "sdp": ("SDPResult", "search_contraction", "search_lipschitz", "best_contraction_rate", "tightest_gamma",
-            "choose_solver", "clarabel_memory_estimate", "balance_scaling", "SDPError"),
+            "choose_solver", "clarabel_memory_estimate", "balance_scaling", "frequency_peak", "SDPError"),
     "empirical": ("twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
                   "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
                   "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",

@@ -39,7 +39,7 @@ import numpy as np
 from .lmi import _NAMES, CertificateCheck, ExplicitMatrices, as_matrices, check_certificate
 
 __all__ = ["SDPResult", "search_contraction", "search_lipschitz", "best_contraction_rate", "tightest_gamma",
-           "choose_solver", "clarabel_memory_estimate", "balance_scaling", "SDPError"]
+           "choose_solver", "clarabel_memory_estimate", "balance_scaling", "frequency_peak", "SDPError"]
 
 CLARABEL_MEMORY_LIMIT = 1.0e9  # bytes
 # balance=None solves a model as given while every balancing scale lies within [1/16, 16]: so mild a
@@ -422,13 +422,42 @@ def _output_normaliser(M) -> Optional[float]:
             A, B, C, D = M.A, M.B2, M.C2, M.D22
             if max(abs(np.linalg.eigvals(A))) >= 1.0:
                 return None
-        gain = max(np.linalg.norm((C @ np.linalg.solve(np.exp(1j * w) * np.eye(n) - A, B) if n else 0) + D, 2)
-                   for w in np.linspace(0.0, np.pi, 65))
+        gain = frequency_peak(A, B, C, D, points=65)
     except (np.linalg.LinAlgError, ValueError):
         return None
     if not np.isfinite(gain) or gain <= 0.0 or 1 / AUTO_BALANCE_LIMIT <= gain <= AUTO_BALANCE_LIMIT:
         return None
     return float(np.exp2(-np.round(np.log2(gain))))
+
+
+def frequency_peak(A, B, C, D, points: int = 513) -> float:
+    """The largest singular value found of the frequency response C (zI − A)⁻¹ B + D of a discrete-time system on
+    the unit circle: a grid of ``points`` frequencies in [0, π] joined by the angles of A's eigenvalues (where lightly
+    damped peaks sit), the best four refined by a bounded scalar search between their neighbours. A lower bound on
+    the H∞ norm (each value is the gain at some frequency); for A Schur."""
+    from scipy.optimize import minimize_scalar
+    A, B, C, D = (np.asarray(X, dtype=np.float64) for X in (A, B, C, D))
+    n = A.shape[0]
+    if n == 0:
+        return float(np.linalg.norm(D, 2)) if D.size else 0.0
+    eye = np.eye(n)
+
+    def gain(w):
+        w = np.atleast_1d(np.asarray(w, dtype=float))
+        G = C[None] @ np.linalg.solve(np.exp(1j * w)[:, None, None] * eye[None] - A[None],
+                                      np.broadcast_to(B, w.shape + B.shape)) + D[None]
+        return np.linalg.norm(G, ord=2, axis=(1, 2))
+
+    w = np.unique(np.concatenate([np.linspace(0.0, np.pi, points), np.abs(np.angle(np.linalg.eigvals(A)))]))
+    g = gain(w)
+    best = float(g.max())
+    for k in np.argsort(g)[-4:]:
+        lo, hi = w[max(k - 1, 0)], w[min(k + 1, len(w) - 1)]
+        if hi > lo:
+            r = minimize_scalar(lambda x: -gain(x)[0], bounds=(lo, hi), method="bounded",
+                                options={"xatol": 1e-12 * max(1.0, hi)})
+            best = max(best, float(gain(r.x)[0]))
+    return best
 
 
 def _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance) -> SDPResult:

@@ -1414,8 +1414,9 @@ def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, 
     no Q with a larger bound can be covered. Returns ``{"mismatches": {name: {...}}, "_settings": {...}}``."""
     import torch
     import youla
+    from .distill import _controller
     from .dynamics import QuadDynamics
-    from .ngtc import NGTCController, checkpoint_wiring, load_q, ngtc_reference
+    from .ngtc import ngtc_reference
     from .params import MISMATCHES, QuadParams, apply_mismatch
     from .trajectories import make_trajectory
     unknown = [m for m in mismatches if m not in MISMATCHES]
@@ -1423,10 +1424,8 @@ def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, 
         raise ValueError(f"unknown mismatch {unknown[0]!r}; expected one of {', '.join(MISMATCHES)}")
     if references < 1 or not 0.01 <= seconds <= 10.0 or not a_scale > 0:
         raise ValueError("need references ≥ 1, seconds in [0.01, 10], a_scale > 0")
-    q, meta = load_q(model)
-    scale, attenuate, symmetric, tau = checkpoint_wiring(meta)
     P = QuadParams()
-    ngtc = NGTCController(q.to(torch.float64), P, scale, attenuate, symmetric, tau)
+    ngtc = _controller(model, P)   # Q in float64 with its checkpoint's wiring
     steps = int(round(seconds / P.dt))
     names = [f"lissajous_{i}" for i in range(references)]
     trajs = [make_trajectory(n, P) for n in names]
@@ -1436,9 +1435,8 @@ def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, 
     out = {}
     for name in mismatches:
         plant = QuadDynamics(apply_mismatch(P, name), drag=True, motor_lag=True)
-        with torch.random.fork_rng():
-            rep = youla.small_gain_check(plant, ngtc.youla, x0, steps, refs=refs, a_scale=a_scale, iters=iters,
-                                         power_iters=power_iters, through_features=True)
+        rep = youla.small_gain_check(plant, ngtc.youla, x0, steps, refs=refs, a_scale=a_scale, iters=iters,
+                                     power_iters=power_iters, through_features=True)
         g = rep.gamma_delta_estimate
         out[name] = {"gamma_q": rep.gamma_q, "gamma_q_source": rep.gamma_q_source, "gamma_delta_estimate": g,
                      "product": rep.product,

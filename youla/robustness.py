@@ -155,33 +155,6 @@ class MismatchGainBound:
     result: object = None
 
 
-def _frequency_peak(M, points: int = 513) -> float:
-    """The largest singular value of the channel's frequency response over a grid of [0, π] joined by the
-    angles of A's eigenvalues (where lightly damped peaks sit), each of the best few refined by a bounded scalar
-    search between its neighbours: a lower bound on the H∞ norm (every value is one at some frequency)."""
-    from scipy.optimize import minimize_scalar
-    n = M.n
-    A, B, C, D = M.A, M.B2, M.C2, M.D22
-    eye = np.eye(n)
-
-    def gain(w):
-        w = np.atleast_1d(np.asarray(w, dtype=float))
-        G = C[None] @ np.linalg.solve(np.exp(1j * w)[:, None, None] * eye[None] - A[None],
-                                      np.broadcast_to(B, w.shape + B.shape)) + D[None]
-        return np.linalg.norm(G, ord=2, axis=(1, 2))
-
-    w = np.unique(np.concatenate([np.linspace(0.0, np.pi, points), np.abs(np.angle(np.linalg.eigvals(A)))]))
-    g = gain(w)
-    best = float(g.max())
-    for k in np.argsort(g)[-4:]:
-        lo, hi = w[max(k - 1, 0)], w[min(k + 1, len(w) - 1)]
-        if hi > lo:
-            r = minimize_scalar(lambda x: -gain(x)[0], bounds=(lo, hi), method="bounded",
-                                options={"xatol": 1e-12 * max(1.0, hi)})
-            best = max(best, float(gain(r.x)[0]))
-    return best
-
-
 def mismatch_gain_bound(plant, controller, *, solver: Optional[str] = None) -> MismatchGainBound:
     """Certify an upper bound on the incremental ℓ2 gain of the channel a ↦ x̃ of a linear loop.
 
@@ -213,8 +186,8 @@ def mismatch_gain_bound(plant, controller, *, solver: Optional[str] = None) -> M
         return MismatchGainBound(None, float("inf"), False, rho)
     if not (M.C2.any() or M.D22.any()):
         return MismatchGainBound(0.0, 0.0, True, rho)
-    from contraction.sdp import search_lipschitz
-    lower = _frequency_peak(M)
+    from contraction.sdp import frequency_peak, search_lipschitz
+    lower = frequency_peak(M.A, M.B2, M.C2, M.D22)
     res = search_lipschitz(M, solver=solver)
     return MismatchGainBound(float(res.gamma) if res.verified else None, lower, True, rho, res)
 
@@ -298,12 +271,9 @@ def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q:
     gq = None if gamma_q is None else float(gamma_q) * feature_gain
     if method == "certified":
         g = mismatch_gain_bound(plant, controller, solver=solver)
-        if gq is None or g.bound is None:
-            holds = False if (not g.stable or (gq is not None and gq * g.lower >= 1.0)) else None
-            return SmallGainReport(gq, g.lower, None, holds, None, 0, ASSUMPTIONS_CERTIFIED, "certified", g.bound,
-                                   source, g.spectral_radius)
-        prod = gq * g.bound
-        holds = True if prod < 1.0 else (False if gq * g.lower >= 1.0 else None)
+        prod = None if gq is None or g.bound is None else gq * g.bound
+        refuted = not g.stable or (gq is not None and gq * g.lower >= 1.0)
+        holds = True if prod is not None and prod < 1.0 else (False if refuted else None)
         return SmallGainReport(gq, g.lower, prod, holds, None, 0, ASSUMPTIONS_CERTIFIED, "certified", g.bound, source,
                                g.spectral_radius)
     if x0 is None:
