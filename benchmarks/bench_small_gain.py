@@ -4,6 +4,11 @@ ascent alone, by the gain each finds (a lower bound: higher is better) and its t
 - Random linear loops (``youla.plants.LinearPlant`` under LQR, 3 states, 2 inputs, mismatch 0.1): the estimate over
   30 steps as a share of the exact gain of that horizon (the largest singular value of the channel's Toeplitz matrix);
   the certified bound ``youla.mismatch_gain_bound`` beside it.
+- The certified bound itself, on the same loops and on loops under LQR with integral action (``LinearPlant.lqi``, a
+  base controller with a state; mismatch 0.3, whose slow poles sit near the unit circle): the bounded-real
+  Riccati equation (``contraction.riccati_lipschitz``, the default) against the SDP (``contraction.search_lipschitz``,
+  Clarabel), each re-checked, as a ratio to the frequency response's peak (a lower bound: 1 is exact) and by time;
+  and the same on the integral-action loops whose spectral radius lies in [0.999, 1), lightly damped.
 - The quadrotor (the shipped NGTC, ``quad.experiments.small_gain``'s setting: four Lissajous, 1 s, a_Q of size
   0.1 m/s², the gain up to Q's input) under τ_mot ×1.3 and mass ×1.3: the estimate as a share of the best found by
   any variant.
@@ -30,13 +35,49 @@ VARIANTS = ((0, 10), (0, 30), (8, 0), (16, 0), (8, 10))
 HORIZON = 30
 
 
-def _linear_loop(seed):
+def _linear_loop(seed, integral=False):
     rng = np.random.default_rng(seed)
     A, B = rng.normal(size=(3, 3)), rng.normal(size=(3, 2))
     plant = LinearPlant(A, B, dt=0.1)
-    nominal = LinearPlant(A + 0.1 * rng.normal(size=(3, 3)), B + 0.1 * rng.normal(size=(3, 2)), dt=0.1)
-    ctrl = youla.YoulaController(nominal.lqr(np.eye(3), np.eye(2)), nominal, youla.ZeroOperator(3, 2))
-    return plant, ctrl
+    mismatch = 0.3 if integral else 0.1
+    nominal = LinearPlant(A + mismatch * rng.normal(size=(3, 3)), B + mismatch * rng.normal(size=(3, 2)), dt=0.1)
+    base = (nominal.lqi(np.eye(3), np.eye(2), rng.normal(size=(1, 3)), [[0.5]]) if integral
+            else nominal.lqr(np.eye(3), np.eye(2)))
+    return plant, youla.YoulaController(base, nominal, youla.ZeroOperator(3, 2))
+
+
+def _certificates(quick):
+    """Riccati against SDP on the channel of stable loops of both kinds: bound / frequency peak, and seconds."""
+    from contraction.sdp import frequency_peak, riccati_lipschitz, search_lipschitz
+    rows = {}
+    for kind, integral, min_rho in (("lqr", False, 0.0), ("integral action", True, 0.0),
+                                    ("integral action, spectral radius in [0.999, 1)", True, 0.999)):
+        found = []
+        for seed in range(20000):
+            plant, ctrl = _linear_loop(seed, integral)
+            M = youla.linear_mismatch_channel(plant, ctrl)
+            rho = float(max(abs(np.linalg.eigvals(M.A))))
+            if not min_rho <= rho < 1:
+                continue
+            lower = frequency_peak(M.A, M.B2, M.C2, M.D22)
+            ric, t_ric = _timed(lambda: riccati_lipschitz(M, lower))
+            sdp, t_sdp = _timed(lambda: search_lipschitz(M, solver="CLARABEL"))
+            found.append({"seed": seed, "spectral_radius": rho, "frequency_peak": lower,
+                          "riccati": {"verified": ric.verified, "ratio": ric.gamma / lower if ric.verified else None,
+                                      "s": t_ric},
+                          "sdp": {"verified": sdp.verified, "ratio": sdp.gamma / lower if sdp.verified else None,
+                                  "s": t_sdp}})
+            if len(found) == (4 if quick else 12):
+                break
+        summary = {}
+        for method in ("riccati", "sdp"):
+            ratios = [r[method]["ratio"] for r in found if r[method]["verified"]]
+            summary[method] = {"verified": len(ratios), "of": len(found),
+                               "ratio_median": statistics.median(ratios) if ratios else None,
+                               "ratio_max": max(ratios) if ratios else None,
+                               "median_s": statistics.median(r[method]["s"] for r in found)}
+        rows[kind] = {"loops": found, "summary": summary}
+    return rows
 
 
 def _exact_gain(plant, ctrl, T):
@@ -76,6 +117,7 @@ def main():
     out["linear"] = {"loops": len(seeds), "horizon": HORIZON, "certified": cert,
                      "share_of_exact": {v: {"min": min(s), "median": statistics.median(s)} for v, s in shares.items()},
                      "median_s": {v: statistics.median(t) for v, t in times.items()}}
+    out["certificate"] = _certificates(quick)
     # the quadrotor: against the best any variant finds
     from quad.distill import _controller
     from quad.dynamics import QuadDynamics

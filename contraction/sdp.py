@@ -39,7 +39,8 @@ import numpy as np
 from .lmi import _NAMES, CertificateCheck, ExplicitMatrices, as_matrices, check_certificate
 
 __all__ = ["SDPResult", "search_contraction", "search_lipschitz", "best_contraction_rate", "tightest_gamma",
-           "choose_solver", "clarabel_memory_estimate", "balance_scaling", "frequency_peak", "SDPError"]
+           "choose_solver", "clarabel_memory_estimate", "balance_scaling", "frequency_peak", "riccati_lipschitz",
+           "SDPError"]
 
 CLARABEL_MEMORY_LIMIT = 1.0e9  # bytes
 # balance=None solves a model as given while every balancing scale lies within [1/16, 16]: so mild a
@@ -428,6 +429,71 @@ def _output_normaliser(M) -> Optional[float]:
     if not np.isfinite(gain) or gain <= 0.0 or 1 / AUTO_BALANCE_LIMIT <= gain <= AUTO_BALANCE_LIMIT:
         return None
     return float(np.exp2(-np.round(np.log2(gain))))
+
+
+def riccati_lipschitz(model, lower: Optional[float] = None,
+                      steps: tuple = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)) -> SDPResult:
+    """Certify the ℓ2 gain of a linear system (a model with no hidden units) from the bounded-real Riccati equation.
+
+    For x⁺ = A x + B u, y = C x + D u with A Schur and γ above its H∞ norm, the stabilising solution X of the
+    discrete Riccati equation X = AᵀXA + CᵀC + εI + (AᵀXB + CᵀD)(γ²I − DᵀD − BᵀXB)⁻¹(BᵀXA + DᵀC) gives the
+    Lipschitz LMI's P = X / γ with margin; no SDP is solved. γ is tried at ``lower`` · (1 + δ) for each δ of
+    ``steps`` in turn (``lower``: the H∞ norm's lower bound, by default :func:`frequency_peak`), each P with the
+    smallest γ at which it passes the rigorous check (:func:`tightest_gamma`), until one passes within 10⁻⁵ of
+    the γ it was solved for; the smallest γ that passed is returned. Near a
+    lightly damped pole, where the SDP's solvers stop several per cent above the norm (measured: 100.75 against
+    a norm of 94.107 at spectral radius 0.99988), this lands within 10⁻⁵ of it.
+
+    Returns an :class:`SDPResult` (``solver="riccati"``, ``extra["step"]`` = the δ used, ``extra["epsilon"]`` the
+    margin ε relative to ‖CᵀC‖); ``verified`` is False where no step passes (A not Schur, or a lower bound far below the norm), the model has hidden units, or
+    no Riccati solution exists. ᾱ is 1.
+    """
+    from scipy.linalg import solve_discrete_are
+    M = as_matrices(model)
+    t0 = time.perf_counter()
+    n, m = M.n, M.m
+    lam = np.zeros(0)
+    if M.q or n == 0 or not all(np.isfinite(X).all() for X in (M.A, M.B2, M.C2, M.D22)):
+        return SDPResult(False, None, None, 1.0, None, "riccati", "not a linear system with a state", 0.0)
+    A, B, C, D = M.A, M.B2, M.C2, M.D22
+    if max(abs(np.linalg.eigvals(A))) >= 1.0:
+        return SDPResult(False, None, None, 1.0, None, "riccati", "A is not Schur", 0.0)
+    if lower is None:
+        lower = frequency_peak(A, B, C, D)
+    CtC = C.T @ C
+    scale = max(float(np.linalg.norm(CtC, 2)), 1e-300)
+    floor = max(float(lower), float(np.linalg.norm(D, 2)) if D.size else 0.0, 1e-300)
+    found = None
+    for step in steps:
+        g1 = floor * (1.0 + step)
+        # εI in the state block buys the strict margin the rounding-aware check needs; too little and P passes only
+        # well above g1 (2.5 % at ε = 10⁻⁹‖CᵀC‖ on a pole at 0.999, measured), too much and it costs γ itself
+        for eps in (1e-6, 1e-4, 1e-8):
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    X = solve_discrete_are(A, B, CtC + eps * scale * np.eye(n), D.T @ D - g1 ** 2 * np.eye(m),
+                                           s=C.T @ D)
+            except (np.linalg.LinAlgError, ValueError):
+                continue
+            if not np.isfinite(X).all():
+                continue
+            P = 0.5 * (X + X.T) / g1
+            best = tightest_gamma(M, P, lam, 1.0, hint=g1, rtol=1e-6)   # each probe is cheap: no SDP
+            if best is None or (found is not None and best >= found.gamma):
+                continue
+            res = _finish(M, P, lam, 1.0, best, "riccati", "solved", time.perf_counter() - t0,
+                          {"step": step, "epsilon": eps, "lower": float(lower)})
+            if res.verified:
+                found = res
+            if found is not None and found.gamma <= g1 * (1.0 + 1e-5):   # as tight as this step allows
+                found.solve_time_s = time.perf_counter() - t0
+                return found
+    if found is not None:
+        found.solve_time_s = time.perf_counter() - t0
+        return found
+    return SDPResult(False, None, None, 1.0, None, "riccati", "no step passed the check", time.perf_counter() - t0,
+                     extra={"lower": float(lower)})
 
 
 def frequency_peak(A, B, C, D, points: int = 513) -> float:

@@ -212,3 +212,52 @@ def test_a_well_scaled_model_is_solved_as_given_unless_balancing_is_asked_for():
     assert search_contraction(model, 1.0, balance=False).extra["balanced"] is False
     one_state_in_other_units = search_contraction(_in_units(model, np.array([1.0, 1.0, 2.0 ** 10, 1.0]), np.ones(8)), 1.0)
     assert one_state_in_other_units.verified and one_state_in_other_units.extra["balanced"]
+
+
+def _toeplitz_gain(A, B, C, D, T):
+    """The exact ℓ2 gain of the system over T steps from rest: the largest singular value of its block Toeplitz
+    matrix of Markov parameters D, CB, CAB, … (independent of any Riccati or LMI algebra)."""
+    n, m = B.shape
+    p = C.shape[0]
+    markov, AkB = [D], B
+    for _ in range(T - 1):
+        markov.append(C @ AkB)
+        AkB = A @ AkB
+    Tm = np.zeros((T * p, T * m))
+    for i in range(T):
+        for j in range(i + 1):
+            Tm[i * p:(i + 1) * p, j * m:(j + 1) * m] = markov[i - j]
+    return np.linalg.svd(Tm, compute_uv=False)[0]
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10 ** 6), st.integers(1, 4), st.integers(1, 2), st.integers(1, 2),
+       st.sampled_from([0.5, 0.9, 0.99, 0.999, 0.9999]))
+def test_the_riccati_gain_certificate_holds_over_every_horizon_and_sits_on_the_frequency_peak(seed, n, m, p, rho):
+    from contraction.sdp import frequency_peak, riccati_lipschitz
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    A *= rho / max(abs(np.linalg.eigvals(A)))          # spectral radius rho: lightly damped poles at 0.999+
+    B, C, D = rng.normal(size=(n, m)), rng.normal(size=(p, n)), rng.normal(size=(p, m)) * rng.integers(0, 2)
+    model = _linear(A, B, C)
+    model["D22"] = D
+    res = riccati_lipschitz(model)
+    peak = frequency_peak(A, B, C, D)
+    assert res.verified and res.solver == "riccati", res
+    assert check_certificate(model, res.P, res.multiplier, 1.0, gamma=res.gamma).verified   # checked again here
+    assert _toeplitz_gain(A, B, C, D, 200) <= res.gamma * (1 + 1e-9)    # above the gain of a long horizon
+    assert peak <= res.gamma * (1 + 1e-9) and res.gamma <= peak * (1 + 1e-4)   # and on the norm
+    # a lower bound given too low still gives a sound bound, or none; too high, a sound and looser one
+    for lower in (0.5 * peak, 3.0 * peak):
+        other = riccati_lipschitz(model, lower)
+        if other.verified:
+            assert other.gamma >= peak * (1 - 1e-9)
+
+
+def test_the_riccati_gain_certificate_refuses_an_unstable_system_and_a_model_with_hidden_units():
+    from contraction.sdp import riccati_lipschitz
+    unstable = riccati_lipschitz(_linear(np.array([[1.01]])))
+    assert not unstable.verified and "not Schur" in unstable.status
+    model = ren.LipschitzREN(2, 3, 4, 1, gamma=1.0, seed=0, dtype=torch.float64).explicit(torch.float64).detach()
+    hidden = riccati_lipschitz(model)
+    assert not hidden.verified and hidden.P is None

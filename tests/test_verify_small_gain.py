@@ -82,3 +82,35 @@ def test_unusable_input_is_one_line_and_exit_2_and_nothing_is_executed(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == len(cases) and all(line.startswith("error:") for line in err), err
     assert "missing B, A_nominal, B_nominal, K" in err[7] and "not finite" in err[1] and "shapes do not fit" in err[2]
+
+
+def test_a_base_controller_with_a_state_gets_the_verdict_youla_gives_it_and_bad_matrices_are_refused(tmp_path, capsys):
+    # the linear example's loop under integral action on the position (LinearPlant.lqi): the loop is stored as
+    # the controller's four matrices, and the command agrees with youla.small_gain_check on the same objects
+    import youla
+    from examples.youla_linear import mass_plant
+    true, nominal = mass_plant(1.25), mass_plant(1.0)
+    base = nominal.lqi(np.diag([10.0, 1.0]), np.array([[0.1]]), [[1.0, 0.0]], [[20.0]])
+    loop = tmp_path / "pi.npz"
+    np.savez(loop, A=true.A, B=true.B, A_nominal=nominal.A, B_nominal=nominal.B, A_k=base.A_k, B_k=base.B_k,
+             C_k=base.C_k, D_k=base.D_k)
+    ctrl = youla.YoulaController(base, nominal, youla.ZeroOperator(2, 1))
+    g = youla.mismatch_gain_bound(true, ctrl)
+    assert g.stable and g.bound is not None and g.lower <= g.bound <= g.lower * (1 + 1e-4)
+    for gamma_q, code, verdict in ((0.9 / g.bound, 0, "HOLDS"), (1.01 / g.lower, 1, "FAILS")):
+        assert main([str(loop), "--gamma-q", str(gamma_q), "--json", str(tmp_path / "r.json")]) == code
+        r = json.loads((tmp_path / "r.json").read_text())
+        assert r["verdict"] == verdict and r["controller_states"] == 1
+        assert r["gamma_delta_bound"] == pytest.approx(g.bound, rel=1e-12)
+        assert youla.small_gain_check(true, ctrl, gamma_q=gamma_q).holds == (code == 0)
+    assert "base controller with 1 state of its own" in capsys.readouterr().out
+    # both kinds of base controller at once, a missing matrix, a matrix of the wrong shape
+    cases = [dict(K=np.ones((1, 2))), dict(C_k=None), dict(C_k=np.ones((1, 3)))]
+    for i, change in enumerate(cases):
+        arrays = {"A": true.A, "B": true.B, "A_nominal": nominal.A, "B_nominal": nominal.B, "A_k": base.A_k,
+                  "B_k": base.B_k, "C_k": base.C_k, "D_k": base.D_k, **change}
+        np.savez(tmp_path / f"bad{i}.npz", **{k: v for k, v in arrays.items() if v is not None})
+        assert main([str(tmp_path / f"bad{i}.npz"), "--gamma-q", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error:") for line in err), err
+    assert "not both" in err[0] and "missing C_k" in err[1] and "C_k (1, 3) (expected (1, 1))" in err[2], err

@@ -97,25 +97,39 @@ def _linear_q(seed, scale):
     return m
 
 
+def _base_matrices(base):
+    """(A_k, B_k, C_k, D_k) of a linear base controller, a static gain K being the state-free D_k = −K."""
+    if isinstance(base, youla.plants.LinearDynamicFeedback):
+        return base.A_k, base.B_k, base.C_k, base.D_k
+    m, n = base.K.shape
+    return np.zeros((0, 0)), np.zeros((0, n)), np.zeros((m, 0)), -base.K
+
+
 def _python_control_closed_loop(plant, base, q_model):
     """Closed loop d → x built and simulated with python-control (Ĝ = G, so Q sees d_{t−1})."""
     import control
     E = q_model.explicit(torch.float64).numpy()
     Aq, Bq, Cq, Dq = E["A"], E["B2"], E["C2"], E["D22"]
-    n, nq = 2, Aq.shape[0]
-    A, B, K = plant.A, plant.B, base.K
-    # states [x, ξ, z] with z = d_{t−1} (delay), ξ the Q state; u = −Kx + Cq ξ + Dq z
-    Acl = np.block([[A - B @ K, B @ Cq, B @ Dq], [np.zeros((nq, n)), Aq, Bq], [np.zeros((n, n + nq)), np.zeros((n, n))]])
-    Bcl = np.vstack([np.eye(n), np.zeros((nq, n)), np.eye(n)])
-    Ccl = np.hstack([np.eye(n), np.zeros((n, nq + n))])
+    Ak, Bk, Ck, Dk = _base_matrices(base)
+    n, nk, nq = 2, Ak.shape[0], Aq.shape[0]
+    A, B = plant.A, plant.B
+    Z = np.zeros
+    # states [x, ξ_k, ξ_q, z]: ξ_k the base controller's state, ξ_q Q's, z = d_{t−1} (delay);
+    # u = D_k x + C_k ξ_k + C_q ξ_q + D_q z
+    Acl = np.block([[A + B @ Dk, B @ Ck, B @ Cq, B @ Dq], [Bk, Ak, Z((nk, nq)), Z((nk, n))],
+                    [Z((nq, n + nk)), Aq, Bq], [Z((n, n + nk + nq)), Z((n, n))]])
+    Bcl = np.vstack([np.eye(n), Z((nk + nq, n)), np.eye(n)])
+    Ccl = np.hstack([np.eye(n), Z((n, nk + nq + n))])
     return control.ss(Acl, Bcl, Ccl, np.zeros((n, n)), plant.dt)
 
 
 @settings(max_examples=15)
-@given(st.integers(0, 10 ** 6), st.floats(0.2, 3.0))
-def test_linear_closed_loop_is_stable_and_matches_python_control(seed, scale):
+@given(st.integers(0, 10 ** 6), st.floats(0.2, 3.0), st.sampled_from(["static gain", "integral action"]))
+def test_linear_closed_loop_is_stable_and_matches_python_control(seed, scale, kind):
     import control
     plant, base = _linear_setup()
+    if kind == "integral action":   # a base controller with a state of its own
+        base = plant.lqi(np.eye(2), np.eye(1), [[1.0, 0.0]], [[2.0]])
     qm = _linear_q(seed, scale)
     sys_cl = _python_control_closed_loop(plant, base, qm)
     assert np.all(np.abs(sys_cl.poles()) < 1)  # stable for every drawn contracting Q
@@ -129,6 +143,72 @@ def test_linear_closed_loop_is_stable_and_matches_python_control(seed, scale):
     resp = control.forced_response(sys_cl, T=np.arange(T) * plant.dt, U=d.T)
     # python-control's output at step t is the state before d_t is applied
     assert np.allclose(ro.x[0, :T].numpy(), np.asarray(resp.outputs).T, atol=1e-10)
+
+
+def test_a_base_controller_with_a_state_flies_as_written_by_hand_deploys_and_q_cannot_move_its_surprise():
+    plant, _ = _linear_setup()
+    base = plant.lqi(np.eye(2), np.eye(1), [[1.0, 0.0]], [[2.0]])
+    Ak, Bk, Ck, Dk = base.A_k, base.B_k, base.C_k, base.D_k
+    assert Ak.shape == (1, 1) and base.state_dim == 1
+    g = torch.Generator().manual_seed(3)
+    x0 = torch.randn(4, 2, generator=g, dtype=torch.float64)
+    d = torch.randn(4, 60, 2, generator=g, dtype=torch.float64) * 0.05
+    refs = torch.randn(4, 60, 2, generator=g, dtype=torch.float64)
+    # Q ≡ 0: exactly the base loop, written here by hand on numpy (the integrator of the position error)
+    ctrl = youla.YoulaController(base, plant, youla.ZeroOperator(2, 1))
+    with torch.no_grad():
+        ro = youla.closed_loop_rollout(plant, ctrl, x0, 60, refs=refs, disturbances=d)
+    x, xi = x0.numpy(), np.zeros((4, 1))
+    for t in range(60):
+        e = x - refs[:, t].numpy()
+        u = xi @ Ck.T + e @ Dk.T
+        xi = xi @ Ak.T + e @ Bk.T
+        assert np.allclose(ro.u[:, t].numpy(), u, atol=1e-12)
+        x = x @ plant.A.T + u @ plant.B.T + d[:, t].numpy()
+        assert np.allclose(ro.x[:, t + 1].numpy(), x, atol=1e-12)
+    # with the nominal model exact, the surprise is the disturbance whatever Q does: a Q of large gain and the
+    # zero Q see the same surprises, though they fly apart (the Youla property, with the base state in the loop)
+    q = youla.RENOperator(_random_ren(1, gamma=30.0))
+    with torch.no_grad():
+        ro_q = youla.closed_loop_rollout(plant, youla.YoulaController(base, plant, q), x0, 60, refs=refs,
+                                         disturbances=d)
+    assert (ro_q.x - ro.x).abs().max() > 1e-2
+    assert torch.allclose(ro_q.surprise, ro.surprise, atol=1e-12)
+    assert torch.allclose(ro.surprise[:, 1:], d[:, :-1], atol=1e-12)
+    # integral action: under a constant push the static LQR keeps an offset in the position, the base with a state
+    # does not
+    push = torch.tensor([0.0, 0.02], dtype=torch.float64).expand(1, 400, 2)
+    lqr = youla.YoulaController(plant.lqr(np.eye(2), np.eye(1)), plant, youla.ZeroOperator(2, 1))
+    with torch.no_grad():
+        offset = [youla.closed_loop_rollout(plant, c, torch.zeros(1, 2, dtype=torch.float64), 400,
+                                            disturbances=push).x[0, -1, 0].abs().item() for c in (lqr, ctrl)]
+    assert offset[0] > 1e-2 and offset[1] < 1e-8, offset
+    # deployed, one instance at a time, the same commands; a staged deployment is not offered (its compiled
+    # command has no base state), so the plain one runs; the static command refuses, naming base_step
+    calls = []
+    dep = youla.YoulaController(base, plant.__class__(plant.A * 1.01, plant.B, discrete=True), q).deploy(
+        stage_compiler=lambda *a: calls.append(a), sizes=(2, 2, 1))
+    assert type(dep) is youla.DeployedController and calls == []
+    ctrl_m = dep.controller
+    st_, step = ctrl_m.initial_state(1, torch.float64), ctrl_m.step_fn(torch.float64)
+    xt = np.array([0.5, -0.3])
+    for t in range(30):
+        r = refs[0, t].numpy()
+        u_np = dep(xt, r)
+        with torch.no_grad():
+            st_, u_t = step(st_, torch.as_tensor(xt)[None], torch.as_tensor(r)[None])
+        assert np.allclose(u_np, u_t[0].numpy(), atol=1e-13)
+        xt = plant.step(torch.as_tensor(xt)[None], torch.as_tensor(u_np)[None])[0].numpy()
+    assert st_.base_state.abs().max() > 0
+    dep.reset()
+    assert np.allclose(dep(np.array([0.5, -0.3]), refs[0, 0].numpy()),
+                       youla.YoulaController(base, plant, q).deploy()(np.array([0.5, -0.3]), refs[0, 0].numpy()))
+    with pytest.raises(TypeError, match="base_step"):
+        ctrl.command(x0, None, torch.zeros(4, 1, dtype=torch.float64))
+    with pytest.raises(ValueError, match="do not fit"):
+        youla.plants.LinearDynamicFeedback(np.eye(2), np.ones((1, 2)), np.ones((1, 2)), np.ones((1, 2)))
+    with pytest.raises(ValueError, match="columns"):
+        plant.lqi(np.eye(2), np.eye(1), [[1.0, 0.0, 0.0]], [[1.0]])
 
 
 @pytest.mark.parametrize("theta", [0.0, 0.3, 1.0, 1.7])
@@ -188,13 +268,16 @@ def test_small_gain_check_sees_the_mismatch_channel():
     assert big.holds is False
 
 
-def _random_linear_loop(seed, n, m, mismatch, q_gamma=1.0):
+def _random_linear_loop(seed, n, m, mismatch, q_gamma=1.0, integral=False):
     rng = np.random.default_rng(seed)
     A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
     plant = LinearPlant(A, B, dt=0.1)
     nominal = LinearPlant(A + mismatch * rng.normal(size=(n, n)), B + mismatch * rng.normal(size=(n, m)), dt=0.1)
     q = youla.RENOperator(ren.LipschitzREN(n, 3, 6, m, gamma=q_gamma, seed=seed, dtype=torch.float64))
-    return plant, youla.YoulaController(nominal.lqr(np.eye(n), np.eye(m)), nominal, q)
+    # the nominal model's LQR, or its LQR with integral action on a random output (a base with a state)
+    base = (nominal.lqi(np.eye(n), np.eye(m), rng.normal(size=(1, n)), [[0.5]]) if integral
+            else nominal.lqr(np.eye(n), np.eye(m)))
+    return plant, youla.YoulaController(base, nominal, q)
 
 
 def _channel_toeplitz(plant, ctrl, T):
@@ -208,11 +291,12 @@ def _channel_toeplitz(plant, ctrl, T):
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.integers(0, 10 ** 6), st.integers(1, 3), st.integers(1, 2), st.sampled_from([0.02, 0.1, 0.3]))
-def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tight(seed, n, m, mismatch):
-    plant, ctrl = _random_linear_loop(seed, n, m, mismatch)
+@given(st.integers(0, 10 ** 6), st.integers(1, 3), st.integers(1, 2), st.sampled_from([0.02, 0.1, 0.3]), st.booleans())
+def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tight(seed, n, m, mismatch, integral):
+    plant, ctrl = _random_linear_loop(seed, n, m, mismatch, integral=integral)
     g = youla.mismatch_gain_bound(plant, ctrl)
-    rho = max(abs(np.linalg.eigvals(plant.A - plant.B @ ctrl.base.K)))
+    Ak, Bk, Ck, Dk = _base_matrices(ctrl.base)
+    rho = max(abs(np.linalg.eigvals(np.block([[plant.A + plant.B @ Dk, plant.B @ Ck], [Bk, Ak]]))))
     assert g.stable == (rho < 1)
     if not g.stable:
         assert g.bound is None

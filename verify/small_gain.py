@@ -4,10 +4,14 @@ LOOP.npz holds a discrete-time linear loop, float arrays only:
 
 - ``A`` (n, n), ``B`` (n, m): the true plant, x⁺ = A x + B u + d;
 - ``A_nominal``, ``B_nominal``: the nominal model Ĝ inside the Youla controller;
-- ``K`` (m, n): the base controller u = −K (x − r), Q's output added to u.
+- the base controller, Q's output added to its command, either
+  - ``K`` (m, n): a static gain, u = −K (x − r), or
+  - ``A_k`` (q, q), ``B_k`` (q, n), ``C_k`` (m, q), ``D_k`` (m, n): a controller with a state of its own
+    (integral action, a compensator), ξ⁺ = A_k ξ + B_k (x − r), u = C_k ξ + D_k (x − r), ξ_0 = 0.
 
-The mismatch channel a ↦ x̃ of the true plant under K is certified from above (:func:`youla.mismatch_gain_bound`:
-the bounded-real LMI, re-checked by the rounding-aware test; it also proves A − BK Schur) and bounded from below
+The mismatch channel a ↦ x̃ of the true plant under the base controller is certified from above
+(:func:`youla.mismatch_gain_bound`: the bounded-real LMI, re-checked by the rounding-aware test; it also proves the
+base closed loop Schur) and bounded from below
 (the frequency response's peak). Q's Lipschitz bound γ_Q comes from ``python -m verify.certify`` on ``--q`` (a
 REN file, a checkpoint holding one, or an ``.npz`` of explicit matrices), only when that certifies it, or from
 ``--gamma-q``. ``--feature-gain`` is the Lipschitz constant of Q's features in the surprise (1 when Q sees the
@@ -39,22 +43,29 @@ import numpy as np
 __all__ = ["check_loop", "load_loop", "main", "render"]
 
 EXIT_HOLDS, EXIT_NOT_SHOWN, EXIT_ERROR = 0, 1, 2
-_LOOP_KEYS = ("A", "B", "A_nominal", "B_nominal", "K")
+_PLANT_KEYS = ("A", "B", "A_nominal", "B_nominal")
+_STATIC_KEYS, _DYNAMIC_KEYS = ("K",), ("A_k", "B_k", "C_k", "D_k")
 _MAX_DIM = 300   # the bounded-real LMI is (3n + m)²: beyond a few hundred states the SDP takes hours
 
 
 def load_loop(path: str) -> dict:
-    """The loop's five float64 arrays from ``path``; :class:`verify.loading.InputError` (one line) otherwise."""
+    """The loop's float64 arrays from ``path`` (the plant's four and ``K`` or ``A_k, B_k, C_k, D_k``);
+    :class:`verify.loading.InputError` (one line) otherwise."""
     from .loading import InputError
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{path}: no such file")
     try:
         with np.load(p, allow_pickle=False) as z:
-            missing = [k for k in _LOOP_KEYS if k not in z.files]
+            static, dynamic = "K" in z.files, any(k in z.files for k in _DYNAMIC_KEYS)
+            if static and dynamic:
+                raise InputError(f"{path}: the base controller is K or A_k, B_k, C_k, D_k, not both")
+            keys = _PLANT_KEYS + (_DYNAMIC_KEYS if dynamic else _STATIC_KEYS)
+            missing = [k for k in keys if k not in z.files]
             if missing:
-                raise InputError(f"{path}: the loop needs arrays {', '.join(_LOOP_KEYS)}; missing {', '.join(missing)}")
-            arrays = {k: np.asarray(z[k]) for k in _LOOP_KEYS}
+                raise InputError(f"{path}: the loop needs arrays {', '.join(_PLANT_KEYS)} and K (or A_k, B_k, C_k, "
+                                 f"D_k); missing {', '.join(missing)}")
+            arrays = {k: np.asarray(z[k]) for k in keys}
     except InputError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
@@ -67,10 +78,15 @@ def load_loop(path: str) -> dict:
         if not np.isfinite(arrays[k]).all():
             raise InputError(f"{path}: {k} has entries that are not finite")
     n, m = arrays["B"].shape
-    want = {"A": (n, n), "B": (n, m), "A_nominal": (n, n), "B_nominal": (n, m), "K": (m, n)}
-    wrong = [f"{k} {arrays[k].shape} (expected {s})" for k, s in want.items() if arrays[k].shape != s]
+    q = arrays["A_k"].shape[0] if "A_k" in arrays else 0
+    want = {"A": (n, n), "B": (n, m), "A_nominal": (n, n), "B_nominal": (n, m), "K": (m, n),
+            "A_k": (q, q), "B_k": (q, n), "C_k": (m, q), "D_k": (m, n)}
+    wrong = [f"{k} {a.shape} (expected {want[k]})" for k, a in arrays.items() if a.shape != want[k]]
     if n == 0 or m == 0 or wrong:
-        raise InputError(f"{path}: shapes do not fit B's {(n, m)}: " + ("; ".join(wrong) or "empty"))
+        raise InputError(f"{path}: shapes do not fit B's {(n, m)}" + (f" and A_k's {(q, q)}" if "A_k" in arrays
+                                                                      else "") + ": " + ("; ".join(wrong) or "empty"))
+    if n + q > _MAX_DIM:
+        raise InputError(f"{path}: the loop has {n} + {q} states, more than {_MAX_DIM}")
     return arrays
 
 
@@ -80,16 +96,19 @@ def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, 
     (:func:`load_loop`'s arrays): ``{"verdict", "holds", "gamma_delta_bound", "gamma_delta_lower",
     "base_spectral_radius", "gamma_q", "feature_gain", "product", ...}``."""
     import youla
-    from youla.plants import LinearPlant, LinearStateFeedback
+    from youla.plants import LinearDynamicFeedback, LinearPlant, LinearStateFeedback
     plant = LinearPlant(loop["A"], loop["B"], discrete=True)
     nominal = LinearPlant(loop["A_nominal"], loop["B_nominal"], discrete=True)
     n, m = loop["B"].shape
-    ctrl = youla.YoulaController(LinearStateFeedback(loop["K"]), nominal, youla.ZeroOperator(n, m))
+    base = (LinearStateFeedback(loop["K"]) if "K" in loop else
+            LinearDynamicFeedback(*(loop[k] for k in _DYNAMIC_KEYS)))
+    ctrl = youla.YoulaController(base, nominal, youla.ZeroOperator(n, m))
     rep = youla.small_gain_check(plant, ctrl, gamma_q=gamma_q if gamma_q is not None else 0.0,
                                  feature_gain=feature_gain, method="certified", solver=solver)
     holds = None if gamma_q is None and rep.base_spectral_radius < 1 else rep.holds
     verdict = {True: "HOLDS", False: "FAILS", None: "NOT SHOWN"}[holds]
     return {"verdict": verdict, "holds": holds, "states": n, "inputs": m,
+            "controller_states": 0 if "K" in loop else int(loop["A_k"].shape[0]),
             "base_spectral_radius": rep.base_spectral_radius, "base_stable": rep.base_spectral_radius < 1,
             "gamma_delta_bound": rep.gamma_delta_bound, "gamma_delta_lower": rep.gamma_delta_estimate,
             "gamma_q": gamma_q, "gamma_q_source": gamma_q_source if gamma_q is not None else None,
@@ -98,8 +117,10 @@ def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, 
 
 
 def render(report: dict) -> str:
-    lines = [f"loop       {report['states']} states, {report['inputs']} inputs; base loop A − BK spectral radius "
-             f"{report['base_spectral_radius']:.6g} ({'stable' if report['base_stable'] else 'UNSTABLE'})"]
+    q = report.get("controller_states", 0)
+    base = f"base controller with {q} state{'s' if q > 1 else ''} of its own" if q else "static base gain K"
+    lines = [f"loop       {report['states']} states, {report['inputs']} inputs, {base}; base closed loop spectral "
+             f"radius {report['base_spectral_radius']:.6g} ({'stable' if report['base_stable'] else 'UNSTABLE'})"]
     if report["gamma_delta_bound"] is not None:
         lines.append(f"mismatch   γ_Δ ≤ {report['gamma_delta_bound']:.6g} (certified, re-checked); "
                      f"≥ {report['gamma_delta_lower']:.6g} (frequency response)")
@@ -129,7 +150,8 @@ def _parser():
     ap = argparse.ArgumentParser(prog="python -m verify.small_gain", description=(
         "Prove (or refute) the small-gain condition of a Q on a linear loop's model error. Exit 0 holds, "
         "1 fails or not shown, 2 unusable input."))
-    ap.add_argument("loop", help=".npz with A, B (true plant), A_nominal, B_nominal (nominal model), K (u = -K x)")
+    ap.add_argument("loop", help=".npz with A, B (true plant), A_nominal, B_nominal (nominal model), and K (u = -K x) "
+                                 "or A_k, B_k, C_k, D_k (a base controller with a state)")
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--q", metavar="FILE", help="Q's file: its Lipschitz bound as verify.certify certifies it")
     src.add_argument("--gamma-q", type=float, metavar="G", help="Q's Lipschitz bound, given")

@@ -1,8 +1,9 @@
 """The Q-augmented controller: u_t = k(x_t, r_t [, a_t]) with a_t = Q(x_t − x̂_t, r_t).
 
 x̂_t = Ĝ(x_{t−1}, u_{t−1}) is the nominal prediction; at t = 0 it is matched to x_0, so the first
-surprise is zero. The controller carries its own memory (previous state and command, Q's state)
-and nothing else reaches into it: data flows plant and references in, commands out.
+surprise is zero. The controller carries its own memory (previous state and command, Q's state, and the base
+controller's state where it has one: integral action, a filter) and nothing else reaches into it: data flows
+plant and references in, commands out.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ class ControllerState:
     x_prev: Optional[torch.Tensor]
     u_prev: Optional[torch.Tensor]
     q_state: object
+    base_state: object = None   # a dynamic base controller's own state (None for a static one)
 
 
 class YoulaController:
@@ -28,6 +30,8 @@ class YoulaController:
     Parameters
     ----------
     base : BaseController
+        Static (``base(x, r, a) -> u``) or with a state of its own (``base.initial_state(batch, dtype, device)``
+        and ``base.step(state, x, r, a) -> (state, u)``, e.g. :class:`youla.plants.LinearDynamicFeedback`).
     nominal : object with ``step(x, u, d=None)`` (the model Ĝ inside the controller)
     operator : Operator (e.g. :class:`youla.RENOperator`, :class:`youla.ZeroOperator`)
     features : callable, optional
@@ -52,6 +56,7 @@ class YoulaController:
         self.reference_to_q = reference_to_q
         self.features = features if features is not None else self._default_features
         self.inside = bool(getattr(base, "accepts_augmentation", False))
+        self.dynamic_base = callable(getattr(base, "initial_state", None)) and callable(getattr(base, "step", None))
         self._check_sizes(features is None)
 
     def _check_sizes(self, default_features: bool) -> None:
@@ -79,11 +84,25 @@ class YoulaController:
         return self.features(surprise, r)
 
     def command(self, x, r, a):
-        """The command u from the base controller and Q's output ``a`` (inside it or added to its command)."""
+        """The command u from a static base controller and Q's output ``a`` (inside it or added to its command);
+        a base controller with a state of its own steps through :meth:`base_step` instead."""
+        if self.dynamic_base:
+            raise TypeError("the base controller has a state of its own: use base_step(state, x, r, a)")
         return self.base(x, r, a) if self.inside else self.base(x, r, None) + a
 
+    def base_step(self, base_state, x, r, a):
+        """``(base_state, u)`` after one step of the base controller with Q's output ``a``, for static and dynamic
+        base controllers alike (a static one keeps ``base_state`` None)."""
+        if not self.dynamic_base:
+            return base_state, self.command(x, r, a)
+        if self.inside:
+            return self.base.step(base_state, x, r, a)
+        base_state, u = self.base.step(base_state, x, r, None)
+        return base_state, u + a
+
     def initial_state(self, batch: int, dtype=torch.float64, device=None) -> ControllerState:
-        return ControllerState(None, None, self.operator.initial_state(batch, dtype, device))
+        base_state = self.base.initial_state(batch, dtype, device) if self.dynamic_base else None
+        return ControllerState(None, None, self.operator.initial_state(batch, dtype, device), base_state)
 
     def step_fn(self, dtype=torch.float64, backend: str = "torch", with_io: bool = False):
         """A function ``(state, x, r) -> (state, u)``; Q's explicit model is built once, here.
@@ -100,10 +119,10 @@ class YoulaController:
         def step(state: ControllerState, x, r):
             v = self.q_input(x, state.x_prev, state.u_prev, r)
             q_state, a = q_step(state.q_state, v)
-            u = self.command(x, r, a)
+            base_state, u = self.base_step(state.base_state, x, r, a)
             if with_io:
-                return ControllerState(x, u, q_state), u, (v, a)
-            return ControllerState(x, u, q_state), u
+                return ControllerState(x, u, q_state, base_state), u, (v, a)
+            return ControllerState(x, u, q_state, base_state), u
 
         return step
 
@@ -121,7 +140,7 @@ class YoulaController:
         sizes, to compile here rather than on the first call (which takes the command size from
         ``nominal.input_dim``).
         """
-        if stage_compiler is not None and hasattr(self.operator, "linear_core"):
+        if stage_compiler is not None and hasattr(self.operator, "linear_core") and not self.dynamic_base:
             try:
                 return StagedDeployedController(self, stage_compiler, sizes)
             except NotImplementedError:
@@ -144,7 +163,7 @@ class DeployedController:
     def reset(self):
         st = self.controller.initial_state(1, torch.float64)
         if self.numpy:   # tensors to arrays; a combination of operators keeps a list of states
-            st.q_state = _to_numpy(st.q_state)
+            st.q_state, st.base_state = _to_numpy(st.q_state), _to_numpy(st.base_state)
         self._state = st
 
     def __call__(self, x: np.ndarray, r: Optional[np.ndarray] = None) -> np.ndarray:

@@ -17,7 +17,12 @@ Base controller k (``youla.BaseController``)
     output when the controller takes it *inside* (e.g. an added acceleration in a position loop);
     controllers that do not take it set ``accepts_augmentation = False`` and the wrapper adds
     Q's output to u (then p = m). Assumption the guarantee rests on: the closed loop of the plant
-    with k is contracting from (d, a) to x.
+    with k is contracting from (d, a) to x (and to k's own state, where it has one).
+
+    A base controller with a state of its own (integral action, a filter, a dynamic compensator) instead
+    provides ``initial_state(batch, dtype, device) -> state`` and ``step(state, x, r, a) -> (state_next, u)``
+    (e.g. :class:`youla.plants.LinearDynamicFeedback`); :class:`youla.YoulaController` carries that state
+    (``ControllerState.base_state``) beside Q's. Its deployment is the plain one (no staged, compiled command).
 
 Operator Q (``youla.Operator``)
     ``input_dim``, ``output_dim``; ``initial_state(batch, dtype, device)``; ``stepper(dtype)``

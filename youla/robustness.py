@@ -14,10 +14,11 @@ Assumptions (stated in every report):
 3. the gains are incremental ℓ2 gains over the same horizon, with both copies sharing x0 and d.
 
 Where the loop is linear — true plant and nominal model :class:`youla.plants.LinearPlant`, base controller
-:class:`youla.plants.LinearStateFeedback` — the channel a ↦ x̃ is itself a linear system, and its gain over
+:class:`youla.plants.LinearStateFeedback` or, with a state of its own (integral action, a compensator),
+:class:`youla.plants.LinearDynamicFeedback` — the channel a ↦ x̃ is itself a linear system, and its gain over
 every horizon and initial state is bounded by a *certificate* instead: the bounded-real LMI, found by
 :func:`contraction.search_lipschitz` and re-checked by the same rounding-aware test as every other certificate
-(:func:`mismatch_gain_bound`). Assumption 1 is then checked too (that LMI holds only if A − BK is Schur), and a
+(:func:`mismatch_gain_bound`). Assumption 1 is then checked too (that LMI holds only if the base closed loop is Schur), and a
 "holds" verdict proves γ_Q · γ_Δ < 1 (``method="certified"``, the default for such loops).
 """
 from __future__ import annotations
@@ -72,7 +73,7 @@ class SmallGainReport:
     def __str__(self) -> str:
         src = f" ({self.gamma_q_source})" if self.gamma_q_source else ""
         if self.method == "certified" and self.base_spectral_radius is not None and self.base_spectral_radius >= 1:
-            return (f"small-gain: the base closed loop with the true plant is unstable (spectral radius of A − BK "
+            return (f"small-gain: the base closed loop with the true plant is unstable (spectral radius "
                     f"{self.base_spectral_radius:.4g} ≥ 1), so γ_Δ is infinite: FAILS")
         if self.method == "certified":
             g = (f"γ_Δ ≤ {self.gamma_delta_bound:.4g} (certified; ≥ {self.gamma_delta_estimate:.4g} at sampled "
@@ -97,54 +98,77 @@ class SmallGainReport:
 def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None, through_features: bool = False):
     """Surprises x̃ (B, T, n) of the base loop with the true ``plant`` when Q's output is ``a_seq``; with
     ``through_features``, Q's inputs ``controller.features(x̃, r)`` (B, T, input_dim) instead."""
-    base, nominal = controller.base, controller.nominal
-    inside = controller.inside
+    nominal = controller.nominal
     x = x0
     x_prev = u_prev = None
+    base_state = controller.base.initial_state(x0.shape[0], x0.dtype, x0.device) if controller.dynamic_base else None
     out = []
     for t in range(a_seq.shape[1]):
         s = torch.zeros_like(x) if x_prev is None else x - nominal.step(x_prev, u_prev)
         r = None if refs is None else refs[:, t]
         out.append(controller.features(s, r) if through_features else s)
-        a = a_seq[:, t]
-        u = base(x, r, a) if inside else base(x, r, None) + a
+        base_state, u = controller.base_step(base_state, x, r, a_seq[:, t])
         d = None if disturbances is None else disturbances[:, t]
         x_prev, u_prev = x, u
         x = plant.step(x, u, d)
     return torch.stack(out, 1)
 
 
+def _linear_base(base):
+    """A linear base controller as (A_k, B_k, C_k, D_k) of ξ⁺ = A_k ξ + B_k e, u = C_k ξ + D_k e; None if not linear."""
+    from .plants.linear import LinearDynamicFeedback, LinearStateFeedback
+    if isinstance(base, LinearDynamicFeedback):
+        return base.A_k, base.B_k, base.C_k, base.D_k
+    if isinstance(base, LinearStateFeedback):
+        m, n = base.K.shape
+        return np.zeros((0, 0)), np.zeros((0, n)), np.zeros((m, 0)), -base.K
+    return None
+
+
 def linear_mismatch_channel(plant, controller):
     """The channel a ↦ x̃ as explicit matrices (no hidden units) where the loop is linear, else None.
 
-    With x⁺ = A x + B u + d (true plant), x̂⁺ = Â x + B̂ u (nominal) and u = −K (x − r) + a, the
-    increments of two copies sharing x0, r and d obey δx⁺ = (A − BK) δx + B δa and
-    δx̃⁺ = (A − Â − (B − B̂) K) δx + (B − B̂) δa: a linear system from δa_t to δx̃_{t+1} (x̃_0 = 0), whose
-    ℓ2 gain is the incremental gain of the channel over every horizon and initial state.
+    With x⁺ = A x + B u + d (true plant), x̂⁺ = Â x + B̂ u (nominal) and the base controller
+    ξ⁺ = A_k ξ + B_k (x − r), u = C_k ξ + D_k (x − r) + a (:class:`youla.plants.LinearDynamicFeedback`; a
+    :class:`youla.plants.LinearStateFeedback` is ξ-free with D_k = −K), the increments of two copies sharing x0,
+    r and d obey, with z = (x, ξ),
+
+        δz⁺ = [[A + B D_k, B C_k], [B_k, A_k]] δz + [B; 0] δa,
+        δx̃⁺ = [ΔA + ΔB D_k, ΔB C_k] δz + ΔB δa,      ΔA = A − Â, ΔB = B − B̂:
+
+    a linear system from δa_t to δx̃_{t+1} (x̃_0 = 0), whose ℓ2 gain is the incremental gain of the channel over
+    every horizon and initial state.
     """
     from contraction.lmi import ExplicitMatrices
-    from .plants.linear import LinearPlant, LinearStateFeedback
+    from .plants.linear import LinearPlant
 
     base, nominal = controller.base, controller.nominal
-    if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant)
-            and isinstance(base, LinearStateFeedback) and not controller.inside):
+    K = _linear_base(base)
+    if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant) and K is not None
+            and not controller.inside):
         return None
-    A, B, K = plant.A, plant.B, base.K
-    if nominal.A.shape != A.shape or nominal.B.shape != B.shape or K.shape != (B.shape[1], A.shape[0]):
-        raise ValueError(f"the linear loop's sizes do not match: plant A {A.shape}, B {B.shape}; nominal A "
-                         f"{nominal.A.shape}, B {nominal.B.shape}; base K {K.shape}")
-    dA, dB = A - nominal.A, B - nominal.B
+    A, B = plant.A, plant.B
+    A_k, B_k, C_k, D_k = K
     n, m = B.shape
-    return ExplicitMatrices(A=A - B @ K, B1=np.zeros((n, 0)), B2=B.copy(), C1=np.zeros((0, n)),
-                            D11=np.zeros((0, 0)), D12=np.zeros((0, m)), C2=dA - dB @ K, D21=np.zeros((n, 0)),
-                            D22=dB.copy())
+    q = A_k.shape[0]
+    if nominal.A.shape != A.shape or nominal.B.shape != B.shape or D_k.shape != (m, n) or B_k.shape != (q, n):
+        raise ValueError(f"the linear loop's sizes do not match: plant A {A.shape}, B {B.shape}; nominal A "
+                         f"{nominal.A.shape}, B {nominal.B.shape}; base controller's gain on x {D_k.shape}, "
+                         f"its state's input map {B_k.shape}")
+    dA, dB = A - nominal.A, B - nominal.B
+    A_cl = np.block([[A + B @ D_k, B @ C_k], [B_k, A_k]])
+    B_cl = np.vstack([B, np.zeros((q, m))])
+    C_cl = np.hstack([dA + dB @ D_k, dB @ C_k])
+    z = n + q
+    return ExplicitMatrices(A=A_cl, B1=np.zeros((z, 0)), B2=B_cl, C1=np.zeros((0, z)), D11=np.zeros((0, 0)),
+                            D12=np.zeros((0, m)), C2=C_cl, D21=np.zeros((n, 0)), D22=dB.copy())
 
 
 @dataclass
 class MismatchGainBound:
     """The ℓ2 gain of a linear mismatch channel: ``bound`` (certified from above; None where no certificate
     was found) and ``lower`` (its largest singular value found over frequencies in [0, π], a lower bound);
-    ``stable`` is whether the base closed loop A − BK is Schur (spectral radius ``spectral_radius``);
+    ``stable`` is whether the base closed loop (A − BK for a static gain) is Schur (spectral radius ``spectral_radius``);
     ``result`` the :class:`contraction.SDPResult` of the search (None where the loop is unstable or has no
     mismatch)."""
 
@@ -158,10 +182,13 @@ class MismatchGainBound:
 def mismatch_gain_bound(plant, controller, *, solver: Optional[str] = None) -> MismatchGainBound:
     """Certify an upper bound on the incremental ℓ2 gain of the channel a ↦ x̃ of a linear loop.
 
-    The bounded-real lemma for :func:`linear_mismatch_channel`: :func:`contraction.search_lipschitz` finds
-    (P, γ) and the rounding-aware check re-verifies them; γ is the smallest value (to 10⁻⁴ relative) at which
-    that fixed P passes. A perfect model (ΔA = ΔB = 0) has gain 0 exactly. Raises ``ValueError`` where the loop
-    is not linear.
+    The bounded-real lemma for :func:`linear_mismatch_channel`: its Riccati equation just above the frequency
+    response's peak (:func:`contraction.riccati_lipschitz`) or, where that gives no certificate or ``solver``
+    names an SDP solver, :func:`contraction.search_lipschitz` finds (P, γ), and the rounding-aware check
+    re-verifies them; γ is the smallest value (to 10⁻⁶ relative after the Riccati equation, 10⁻⁴ after an SDP)
+    at which that fixed P passes
+    (``result.solver`` says which found it). A perfect model (ΔA = ΔB = 0) has gain 0 exactly. Raises
+    ``ValueError`` where the loop is not linear.
 
     Examples
     --------
@@ -178,7 +205,7 @@ def mismatch_gain_bound(plant, controller, *, solver: Optional[str] = None) -> M
     M = linear_mismatch_channel(plant, controller)
     if M is None:
         raise ValueError("mismatch_gain_bound needs a linear loop: true plant and nominal model LinearPlant, "
-                         "base controller LinearStateFeedback (Q added to its command)")
+                         "base controller LinearStateFeedback or LinearDynamicFeedback (Q added to its command)")
     if not all(np.isfinite(getattr(M, k)).all() for k in ("A", "B2", "C2", "D22")):
         raise ValueError("the linear loop's matrices are not finite")
     rho = float(max(abs(np.linalg.eigvals(M.A)))) if M.n else 0.0
@@ -186,9 +213,14 @@ def mismatch_gain_bound(plant, controller, *, solver: Optional[str] = None) -> M
         return MismatchGainBound(None, float("inf"), False, rho)
     if not (M.C2.any() or M.D22.any()):
         return MismatchGainBound(0.0, 0.0, True, rho)
-    from contraction.sdp import frequency_peak, search_lipschitz
+    from contraction.sdp import frequency_peak, riccati_lipschitz, search_lipschitz
     lower = frequency_peak(M.A, M.B2, M.C2, M.D22)
-    res = search_lipschitz(M, solver=solver)
+    res = riccati_lipschitz(M, lower) if solver is None else None
+    if res is None or not res.verified or res.gamma > 1.01 * lower:
+        # the SDP where the Riccati equation gives no certificate, or only a loose one, or where it is asked for
+        sdp = search_lipschitz(M, solver=solver)
+        if res is None or not res.verified or (sdp.verified and sdp.gamma < res.gamma):
+            res = sdp
     return MismatchGainBound(float(res.gamma) if res.verified else None, lower, True, rho, res)
 
 

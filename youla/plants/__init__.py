@@ -1,5 +1,5 @@
 """Example plants with their own stabilising base controllers."""
-from .linear import LinearPlant, LinearStateFeedback
+from .linear import LinearDynamicFeedback, LinearPlant, LinearStateFeedback
 from .pendulum import Pendulum, PendulumController
 
-__all__ = ["LinearPlant", "LinearStateFeedback", "Pendulum", "PendulumController"]
+__all__ = ["LinearPlant", "LinearStateFeedback", "LinearDynamicFeedback", "Pendulum", "PendulumController"]
