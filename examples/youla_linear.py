@@ -131,7 +131,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    true, nominal, controller, operator, bound, gamma = train(args.iterations, checkpoint_dir=str(out / "checkpoints"))
+    try:
+        true, nominal, controller, operator, bound, gamma = train(args.iterations,
+                                                                  checkpoint_dir=str(out / "checkpoints"))
+    except youla.CheckpointError as exc:   # e.g. checkpoints of a REN built for another certified bound
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     wall = time.perf_counter() - t0
     on_nominal, on_true = evaluate(nominal, controller), evaluate(true, controller)
     base, aug = on_true["base_cost"], on_true["augmented_cost"]

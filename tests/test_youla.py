@@ -418,6 +418,14 @@ def test_trainer_resume_is_exact_and_checkpoint_certifies(tmp_path, capsys):
         assert torch.allclose(a, b, atol=1e-12)
     assert certify_main([str(tmp_path / "latest.pt"), "--quiet"]) == 0
     assert "certified" in capsys.readouterr().out
+    # the same folder resumed into a REN of another γ (its direct parameters would load and mean another model):
+    # refused, naming the field, and the module is left as it was
+    other = youla.RENOperator(ren.LipschitzREN(2, 3, 4, 1, gamma=1.5, seed=0, dtype=torch.float64))
+    before = [p.detach().clone() for p in other.parameters()]
+    cfg.iterations = 10
+    with pytest.raises(youla.ResumeMismatch, match=r"ren: gamma 1\.0 → 1\.5"):
+        youla.Trainer(other, loss_for(other), cfg).train()
+    assert all(torch.equal(a, b) for a, b in zip(before, other.parameters()))
 
 
 def test_a_non_finite_loss_stops_the_trainer_before_its_step_and_keeps_the_checkpoints_written_before(tmp_path):

@@ -333,6 +333,7 @@ class Trainer:
                                                            self.config_defaults)
         if ck is None:
             return False
+        self._check_ren_configs(path, ck.get("ren", {}))
         self.module.load_state_dict(ck.get("raw_model", ck["model"]))
         self.average = ({k: v.clone() for k, v in ck["weight_average"].items()} if "weight_average" in ck else None)
         self.opt.load_state_dict(ck["optimizer"])
@@ -349,6 +350,21 @@ class Trainer:
         self.best_validation = float(ck.get("best_validation", math.inf))
         self.best_iteration = ck.get("best_iteration")
         return True
+
+    def _check_ren_configs(self, path, recorded: dict):
+        """:class:`ResumeMismatch` where a REN of the module is configured otherwise than the checkpoint's (another
+        γ, rate, activation): its direct parameters would load, and mean another model under this configuration.
+        A field the checkpoint's REN lacks (added to the class since) is not compared."""
+        from ren import REN
+        changes = []
+        for name, m in self.module.named_modules():
+            was = recorded.get(name or "root", {}).get("config") if isinstance(m, REN) else None
+            if was is not None:
+                now = m.config()
+                changes += [f"{name or 'root'}: {c}" for c in config_changes(was, now, now, ignore=())]
+        if changes:
+            raise ResumeMismatch(f"{path} holds a REN configured otherwise ({'; '.join(changes)}); resume it with "
+                                 "its own configuration or train into a fresh checkpoint_dir")
 
     def _run_validation(self):
         """Score the module; log it; keep ``best.pt`` when it improves (rank 0 writes)."""
