@@ -445,7 +445,7 @@ def riccati_lipschitz(model, lower: Optional[float] = None,
     a norm of 94.107 at spectral radius 0.99988), this lands within 10⁻⁵ of it.
 
     Returns an :class:`SDPResult` (``solver="riccati"``, ``extra["step"]`` = the δ used, ``extra["epsilon"]`` the
-    margin ε relative to ‖CᵀC‖); ``verified`` is False where no step passes (A not Schur, or a lower bound far below the norm), the model has hidden units, or
+    margin ε, ``extra["margin_share"]`` the share of δ it costs at most); ``verified`` is False where no step passes (A not Schur, or a lower bound far below the norm), the model has hidden units, or
     no Riccati solution exists. ᾱ is 1.
     """
     from scipy.linalg import solve_discrete_are
@@ -461,18 +461,21 @@ def riccati_lipschitz(model, lower: Optional[float] = None,
     if lower is None:
         lower = frequency_peak(A, B, C, D)
     CtC = C.T @ C
-    scale = max(float(np.linalg.norm(CtC, 2)), 1e-300)
     floor = max(float(lower), float(np.linalg.norm(D, 2)) if D.size else 0.0, 1e-300)
+    # εI in the state block buys the strict margin the rounding-aware check needs, at a price: it adds an output
+    # √ε·x, whose gain is √ε times the state's peak gain h from u. ε = c·δ·γ²/h² keeps the price at a share c of
+    # the step δ. A fixed ε (10⁻⁹‖CᵀC‖) passed only 2.5 % above the norm on a pole at 0.999, and on one at 0.9999
+    # (h far larger at DC) passed only 1.0001× above it, or left no Riccati solution (both measured)
+    h = max(frequency_peak(A, B, np.eye(n), np.zeros((n, m))), 1e-300)
     found = None
     for step in steps:
         g1 = floor * (1.0 + step)
-        # εI in the state block buys the strict margin the rounding-aware check needs; too little and P passes only
-        # well above g1 (2.5 % at ε = 10⁻⁹‖CᵀC‖ on a pole at 0.999, measured), too much and it costs γ itself
-        for eps in (1e-6, 1e-4, 1e-8):
+        for share in (0.3, 0.03, 0.003):
+            eps = share * step * floor ** 2 / h ** 2
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    X = solve_discrete_are(A, B, CtC + eps * scale * np.eye(n), D.T @ D - g1 ** 2 * np.eye(m),
+                    X = solve_discrete_are(A, B, CtC + eps * np.eye(n), D.T @ D - g1 ** 2 * np.eye(m),
                                            s=C.T @ D)
             except (np.linalg.LinAlgError, ValueError):
                 continue
@@ -483,7 +486,7 @@ def riccati_lipschitz(model, lower: Optional[float] = None,
             if best is None or (found is not None and best >= found.gamma):
                 continue
             res = _finish(M, P, lam, 1.0, best, "riccati", "solved", time.perf_counter() - t0,
-                          {"step": step, "epsilon": eps, "lower": float(lower)})
+                          {"step": step, "epsilon": eps, "margin_share": share, "lower": float(lower)})
             if res.verified:
                 found = res
             if found is not None and found.gamma <= g1 * (1.0 + 1e-5):   # as tight as this step allows
