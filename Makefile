@@ -92,6 +92,7 @@ reproduce: $(STAMP)
 		models/ngtc_apg.pt --out results/selection/selection.json
 	$(PY) -m examples.youla_pendulum
 	$(PY) -m examples.youla_linear
+	$(PY) -m examples.youla_linear --base lqi
 	$(PY) benchmarks/bench_quad.py
 	@echo "--- what moved against the committed results (make compare; informational, does not fail the run):"
 	-$(PY) -m quad.compare_results

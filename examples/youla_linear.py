@@ -1,7 +1,8 @@
 """A Youla operator Q whose robustness to a known model error is certified before it is trained.
 
 Plant: a damped mass (x = [position m, velocity m/s], force input N, dt = 0.05 s) whose true mass is 25 % above
-the nominal model's; base controller: the nominal model's LQR. Disturbance: a constant force per episode,
+the nominal model's; base controller: the nominal model's LQR (``--base lqi``: its LQR with integral action on the
+position, a base controller with a state of its own). Disturbance: a constant force per episode,
 U(−1, 1) N, plus white noise (0.1 N), entering as the command does. LQR leaves a constant force as a steady
 offset; Q, fed with the surprise x_t − Ĝ(x_{t−1}, u_{t−1}) divided by dt, can learn to cancel it.
 
@@ -15,7 +16,8 @@ on the true plant, the certified small-gain verdict, twin trajectories of the au
 written as ``loop.npz`` beside Q's ``q.pt``, so ``python -m verify.small_gain loop.npz --q q.pt --feature-gain 20``
 checks the same verdict from the files.
 
-Run: ``python -m examples.youla_linear [--iterations 200] [--out results/youla_linear]``.
+Run: ``python -m examples.youla_linear [--iterations 200] [--base lqr|lqi] [--out results/youla_linear]``
+(``--base lqi`` writes to ``results/youla_linear_lqi`` unless told otherwise).
 """
 from __future__ import annotations
 
@@ -45,10 +47,19 @@ def mass_plant(mass: float) -> LinearPlant:
     return LinearPlant([[0.0, 1.0], [0.0, -DAMPING / mass]], [[0.0], [1.0 / mass]], dt=DT)
 
 
-def make_task(seed: int = 0):
+def make_base(nominal: LinearPlant, kind: str = "lqr"):
+    """The nominal model's LQR, or (``"lqi"``) its LQR with integral action on the position."""
+    if kind == "lqi":
+        return nominal.lqi(np.diag([10.0, 1.0]), np.array([[0.1]]), [[1.0, 0.0]], [[20.0]])
+    if kind != "lqr":
+        raise ValueError(f"base must be 'lqr' or 'lqi', not {kind!r}")
+    return nominal.lqr(np.diag([10.0, 1.0]), np.array([[0.1]]))
+
+
+def make_task(seed: int = 0, base_kind: str = "lqr"):
     """(true plant, nominal model, controller, operator, certified γ_Δ bound [m, m/s per N], γ of Q's REN)."""
     true, nominal = mass_plant(TRUE_MASS), mass_plant(NOMINAL_MASS)
-    base = nominal.lqr(np.diag([10.0, 1.0]), np.array([[0.1]]))
+    base = make_base(nominal, base_kind)
     probe = youla.YoulaController(base, nominal, youla.ZeroOperator(2, 1))
     bound = youla.mismatch_gain_bound(true, probe)
     if bound.bound is None:
@@ -105,9 +116,9 @@ def twin_trajectories(plant, controller, pairs: int = 32, seed: int = 7) -> dict
 
 
 def train(iterations: int = 200, batch: int = 64, lr: float = 1e-2, seed: int = 0, checkpoint_dir=None,
-          progress: bool = True):
+          progress: bool = True, base_kind: str = "lqr"):
     torch.manual_seed(seed)
-    true, nominal, controller, operator, bound, gamma = make_task(seed)
+    true, nominal, controller, operator, bound, gamma = make_task(seed, base_kind)
 
     def loss_fn(it, gen):   # trained on the nominal model: the true plant is what it is deployed on
         x0, d = sample_episode(nominal, batch, gen)
@@ -115,24 +126,27 @@ def train(iterations: int = 200, batch: int = 64, lr: float = 1e-2, seed: int = 
 
     cfg = youla.TrainConfig(iterations=iterations, lr=lr, grad_clip=10.0, log_every=10, checkpoint_every=100,
                             checkpoint_dir=checkpoint_dir, seed=seed, progress=progress, lr_decay=0.995)
-    youla.Trainer(operator, loss_fn, cfg, metadata={"task": "youla_linear"}).train()
+    meta = {"task": "youla_linear"} if base_kind == "lqr" else {"task": "youla_linear", "config": {"base": base_kind}}
+    youla.Trainer(operator, loss_fn, cfg, metadata=meta).train()
     return true, nominal, controller, operator, bound, gamma
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Certify a mismatch, then train a Youla operator that keeps the proof")
     ap.add_argument("--iterations", type=int, default=200)
-    ap.add_argument("--out", default=str(ROOT / "results" / "youla_linear"))
+    ap.add_argument("--base", choices=("lqr", "lqi"), default="lqr",
+                    help="the base controller: the nominal model's LQR, or its LQR with integral action")
+    ap.add_argument("--out", default=None, help="default results/youla_linear (results/youla_linear_lqi for lqi)")
     args = ap.parse_args(argv)
     if args.iterations < 1:
         print("error: --iterations must be ≥ 1", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
-    out = Path(args.out)
+    out = Path(args.out or ROOT / "results" / ("youla_linear" if args.base == "lqr" else "youla_linear_lqi"))
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     try:
-        true, nominal, controller, operator, bound, gamma = train(args.iterations,
+        true, nominal, controller, operator, bound, gamma = train(args.iterations, base_kind=args.base,
                                                                   checkpoint_dir=str(out / "checkpoints"))
     except youla.CheckpointError as exc:   # e.g. checkpoints of a REN built for another certified bound
         print(f"error: {exc}", file=sys.stderr)
@@ -144,7 +158,9 @@ def main(argv=None) -> int:
     twins = twin_trajectories(true, controller)
     ren.save(operator.ren, out / "q.pt")
     # the loop as a file too, for `python -m verify.small_gain loop.npz --q q.pt --feature-gain 20`
-    np.savez(out / "loop.npz", A=true.A, B=true.B, A_nominal=nominal.A, B_nominal=nominal.B, K=controller.base.K)
+    b = controller.base
+    gains = {"K": b.K} if args.base == "lqr" else {"A_k": b.A_k, "B_k": b.B_k, "C_k": b.C_k, "D_k": b.D_k}
+    np.savez(out / "loop.npz", A=true.A, B=true.B, A_nominal=nominal.A, B_nominal=nominal.B, **gains)
     print(f"certified mismatch gain γ_Δ ≤ {bound:.5g}; Q's REN built with γ = {gamma:.4g} (γ_Q = {gamma / DT:.4g})")
     print(f"trained {args.iterations} iterations in {wall:.1f} s on the nominal model")
     for name, e in (("true plant", on_true), ("nominal model", on_nominal)):
@@ -156,7 +172,7 @@ def main(argv=None) -> int:
           f"over {twins['pairs']} pairs, α ≈ {twins['alpha_per_step_for_beta_10']:.4f} per step for β = 10")
     cmd = [sys.executable, "-m", "verify.certify", str(out / "q.pt"), "--quiet", "--json", str(out / "certificate.json")]
     code = subprocess.call(cmd, cwd=ROOT)
-    summary = {"iterations": args.iterations, "train_wall_s": wall, "gamma_delta_bound": bound, "ren_gamma": gamma,
+    summary = {"iterations": args.iterations, "base": args.base, "train_wall_s": wall, "gamma_delta_bound": bound, "ren_gamma": gamma,
                "true_plant": {**on_true, "reduction": 1 - aug / base}, "nominal_model": on_nominal,
                "small_gain": sg.as_dict(), "twin_trajectories": twins, "certify_exit": code}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -556,6 +556,29 @@ def test_linear_example_trains_a_q_inside_its_certified_small_gain_and_it_remove
     assert certify_main([str(tmp_path / "q.pt"), "--quiet"]) == 0
 
 
+def test_the_linear_example_with_integral_action_trains_through_the_base_state_and_the_files_prove_it(tmp_path):
+    """``examples.youla_linear --base lqi``: the base controller has a state (the position error's integral), the
+    training's gradient reaches Q through it, and the loop file the example writes (the base's four matrices) gives
+    the certified verdict back through ``verify.small_gain``."""
+    from examples.youla_linear import DT, main as example_main, make_task
+    from verify.small_gain import main as small_gain_main
+    torch.set_num_threads(1)
+    *_, controller, operator, bound, gamma = make_task(0, "lqi")
+    assert controller.dynamic_base and gamma == pytest.approx(0.8 * DT / bound)
+    before = {k: v.clone() for k, v in operator.ren.state_dict().items()}
+    assert example_main(["--base", "lqi", "--iterations", "3", "--out", str(tmp_path)]) == 0
+    summary = __import__("json").loads((tmp_path / "summary.json").read_text())
+    assert summary["base"] == "lqi" and summary["small_gain"]["holds"] is True
+    assert summary["gamma_delta_bound"] == pytest.approx(bound, rel=1e-12)
+    trained = ren.load(tmp_path / "q.pt").state_dict()
+    assert trained.keys() == before.keys()
+    assert any(not torch.equal(before[k], trained[k]) for k in before)   # the gradient reached Q
+    with np.load(tmp_path / "loop.npz") as z:
+        assert {"A_k", "B_k", "C_k", "D_k"} <= set(z.files) and "K" not in z.files
+    assert small_gain_main([str(tmp_path / "loop.npz"), "--q", str(tmp_path / "q.pt"), "--feature-gain",
+                            str(1 / DT)]) == 0
+
+
 def test_trainer_keeps_the_best_validated_module_across_resume(tmp_path):
     """Scores 3, 1, 2, 5 at iterations 2, 4, 6, 8: best.pt must hold iteration 4 before and after a
     resume, and its weights must be those of iteration 4 (not a later, worse iterate)."""
