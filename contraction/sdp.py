@@ -445,8 +445,9 @@ def riccati_lipschitz(model, lower: Optional[float] = None,
     a norm of 94.107 at spectral radius 0.99988), this lands within 10⁻⁵ of it.
 
     Returns an :class:`SDPResult` (``solver="riccati"``, ``extra["step"]`` = the δ used, ``extra["epsilon"]`` the
-    margin ε, ``extra["margin_share"]`` the share of δ it costs at most); ``verified`` is False where no step passes (A not Schur, or a lower bound far below the norm), the model has hidden units, or
-    no Riccati solution exists. ᾱ is 1.
+    margin ε, ``extra["margin_share"]`` the share of δ it costs at most); ``verified`` is False where no step passes
+    (A not Schur, or a lower bound far below the norm), the model has hidden units, or no Riccati solution exists.
+    ᾱ is 1.
     """
     from scipy.linalg import solve_discrete_are
     M = as_matrices(model)

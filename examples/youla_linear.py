@@ -126,8 +126,9 @@ def train(iterations: int = 200, batch: int = 64, lr: float = 1e-2, seed: int = 
 
     cfg = youla.TrainConfig(iterations=iterations, lr=lr, grad_clip=10.0, log_every=10, checkpoint_every=100,
                             checkpoint_dir=checkpoint_dir, seed=seed, progress=progress, lr_decay=0.995)
-    meta = {"task": "youla_linear"} if base_kind == "lqr" else {"task": "youla_linear", "config": {"base": base_kind}}
-    youla.Trainer(operator, loss_fn, cfg, metadata=meta).train()
+    # the base is part of the run's config; a checkpoint from before it was recorded is an LQR run
+    youla.Trainer(operator, loss_fn, cfg, metadata={"task": "youla_linear", "config": {"base": base_kind}},
+                  config_defaults={"base": "lqr"}).train()
     return true, nominal, controller, operator, bound, gamma
 
 
@@ -159,7 +160,7 @@ def main(argv=None) -> int:
     ren.save(operator.ren, out / "q.pt")
     # the loop as a file too, for `python -m verify.small_gain loop.npz --q q.pt --feature-gain 20`
     b = controller.base
-    gains = {"K": b.K} if args.base == "lqr" else {"A_k": b.A_k, "B_k": b.B_k, "C_k": b.C_k, "D_k": b.D_k}
+    gains = {"K": b.K} if args.base == "lqr" else dict(zip(("A_k", "B_k", "C_k", "D_k"), b.matrices()))
     np.savez(out / "loop.npz", A=true.A, B=true.B, A_nominal=nominal.A, B_nominal=nominal.B, **gains)
     print(f"certified mismatch gain γ_Δ ≤ {bound:.5g}; Q's REN built with γ = {gamma:.4g} (γ_Q = {gamma / DT:.4g})")
     print(f"trained {args.iterations} iterations in {wall:.1f} s on the nominal model")
@@ -172,7 +173,8 @@ def main(argv=None) -> int:
           f"over {twins['pairs']} pairs, α ≈ {twins['alpha_per_step_for_beta_10']:.4f} per step for β = 10")
     cmd = [sys.executable, "-m", "verify.certify", str(out / "q.pt"), "--quiet", "--json", str(out / "certificate.json")]
     code = subprocess.call(cmd, cwd=ROOT)
-    summary = {"iterations": args.iterations, "base": args.base, "train_wall_s": wall, "gamma_delta_bound": bound, "ren_gamma": gamma,
+    summary = {"iterations": args.iterations, "base": args.base, "train_wall_s": wall, "gamma_delta_bound": bound,
+               "ren_gamma": gamma,
                "true_plant": {**on_true, "reduction": 1 - aug / base}, "nominal_model": on_nominal,
                "small_gain": sg.as_dict(), "twin_trajectories": twins, "certify_exit": code}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

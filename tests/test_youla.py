@@ -97,20 +97,12 @@ def _linear_q(seed, scale):
     return m
 
 
-def _base_matrices(base):
-    """(A_k, B_k, C_k, D_k) of a linear base controller, a static gain K being the state-free D_k = −K."""
-    if isinstance(base, youla.plants.LinearDynamicFeedback):
-        return base.A_k, base.B_k, base.C_k, base.D_k
-    m, n = base.K.shape
-    return np.zeros((0, 0)), np.zeros((0, n)), np.zeros((m, 0)), -base.K
-
-
 def _python_control_closed_loop(plant, base, q_model):
     """Closed loop d → x built and simulated with python-control (Ĝ = G, so Q sees d_{t−1})."""
     import control
     E = q_model.explicit(torch.float64).numpy()
     Aq, Bq, Cq, Dq = E["A"], E["B2"], E["C2"], E["D22"]
-    Ak, Bk, Ck, Dk = _base_matrices(base)
+    Ak, Bk, Ck, Dk = base.matrices()
     n, nk, nq = 2, Ak.shape[0], Aq.shape[0]
     A, B = plant.A, plant.B
     Z = np.zeros
@@ -295,7 +287,7 @@ def _channel_toeplitz(plant, ctrl, T):
 def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tight(seed, n, m, mismatch, integral):
     plant, ctrl = _random_linear_loop(seed, n, m, mismatch, integral=integral)
     g = youla.mismatch_gain_bound(plant, ctrl)
-    Ak, Bk, Ck, Dk = _base_matrices(ctrl.base)
+    Ak, Bk, Ck, Dk = ctrl.base.matrices()
     rho = max(abs(np.linalg.eigvals(np.block([[plant.A + plant.B @ Dk, plant.B @ Ck], [Bk, Ak]]))))
     assert g.stable == (rho < 1)
     if not g.stable:

@@ -10,7 +10,7 @@ LOOP.npz holds a discrete-time linear loop, float arrays only:
     (integral action, a compensator), ξ⁺ = A_k ξ + B_k (x − r), u = C_k ξ + D_k (x − r), ξ_0 = 0.
 
 The mismatch channel a ↦ x̃ of the true plant under the base controller is certified from above
-(:func:`youla.mismatch_gain_bound`: the bounded-real LMI, re-checked by the rounding-aware test; it also proves the
+(:func:`youla.mismatch_gain_bound`: the bounded-real lemma, re-checked by the rounding-aware test; it also proves the
 base closed loop Schur) and bounded from below
 (the frequency response's peak). Q's Lipschitz bound γ_Q comes from ``python -m verify.certify`` on ``--q`` (a
 REN file, a checkpoint holding one, or an ``.npz`` of explicit matrices), only when that certifies it, or from

@@ -16,10 +16,11 @@ Assumptions (stated in every report):
 Where the loop is linear — true plant and nominal model :class:`youla.plants.LinearPlant`, base controller
 :class:`youla.plants.LinearStateFeedback` or, with a state of its own (integral action, a compensator),
 :class:`youla.plants.LinearDynamicFeedback` — the channel a ↦ x̃ is itself a linear system, and its gain over
-every horizon and initial state is bounded by a *certificate* instead: the bounded-real LMI, found by
-:func:`contraction.search_lipschitz` and re-checked by the same rounding-aware test as every other certificate
-(:func:`mismatch_gain_bound`). Assumption 1 is then checked too (that LMI holds only if the base closed loop is Schur), and a
-"holds" verdict proves γ_Q · γ_Δ < 1 (``method="certified"``, the default for such loops).
+every horizon and initial state is bounded by a *certificate* instead: the bounded-real lemma's P, from its
+Riccati equation (:func:`contraction.riccati_lipschitz`) or else by :func:`contraction.search_lipschitz`, re-checked
+by the same rounding-aware test as every other certificate (:func:`mismatch_gain_bound`). Assumption 1 is then
+checked too (that LMI holds only if the base closed loop is Schur), and a "holds" verdict proves γ_Q · γ_Δ < 1
+(``method="certified"``, the default for such loops).
 """
 from __future__ import annotations
 
@@ -114,17 +115,6 @@ def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None,
     return torch.stack(out, 1)
 
 
-def _linear_base(base):
-    """A linear base controller as (A_k, B_k, C_k, D_k) of ξ⁺ = A_k ξ + B_k e, u = C_k ξ + D_k e; None if not linear."""
-    from .plants.linear import LinearDynamicFeedback, LinearStateFeedback
-    if isinstance(base, LinearDynamicFeedback):
-        return base.A_k, base.B_k, base.C_k, base.D_k
-    if isinstance(base, LinearStateFeedback):
-        m, n = base.K.shape
-        return np.zeros((0, 0)), np.zeros((0, n)), np.zeros((m, 0)), -base.K
-    return None
-
-
 def linear_mismatch_channel(plant, controller):
     """The channel a ↦ x̃ as explicit matrices (no hidden units) where the loop is linear, else None.
 
@@ -140,15 +130,14 @@ def linear_mismatch_channel(plant, controller):
     every horizon and initial state.
     """
     from contraction.lmi import ExplicitMatrices
-    from .plants.linear import LinearPlant
+    from .plants.linear import LinearDynamicFeedback, LinearPlant, LinearStateFeedback
 
     base, nominal = controller.base, controller.nominal
-    K = _linear_base(base)
-    if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant) and K is not None
-            and not controller.inside):
+    if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant) and not controller.inside
+            and isinstance(base, (LinearStateFeedback, LinearDynamicFeedback))):
         return None
     A, B = plant.A, plant.B
-    A_k, B_k, C_k, D_k = K
+    A_k, B_k, C_k, D_k = base.matrices()
     n, m = B.shape
     q = A_k.shape[0]
     if nominal.A.shape != A.shape or nominal.B.shape != B.shape or D_k.shape != (m, n) or B_k.shape != (q, n):
@@ -168,7 +157,8 @@ def linear_mismatch_channel(plant, controller):
 class MismatchGainBound:
     """The ℓ2 gain of a linear mismatch channel: ``bound`` (certified from above; None where no certificate
     was found) and ``lower`` (its largest singular value found over frequencies in [0, π], a lower bound);
-    ``stable`` is whether the base closed loop (A − BK for a static gain) is Schur (spectral radius ``spectral_radius``);
+    ``stable`` is whether the base closed loop (A − BK for a static gain) is Schur (spectral radius
+    ``spectral_radius``);
     ``result`` the :class:`contraction.SDPResult` of the search (None where the loop is unstable or has no
     mismatch)."""
 

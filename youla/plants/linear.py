@@ -101,6 +101,11 @@ class LinearStateFeedback:
         e = x if r is None else x - r
         return -(e @ self._Kt.to(x.dtype))
 
+    def matrices(self) -> tuple:
+        """(A_k, B_k, C_k, D_k) as :meth:`LinearDynamicFeedback.matrices` gives them: no state, D_k = −K."""
+        m, n = self.K.shape
+        return np.zeros((0, 0)), np.zeros((0, n)), np.zeros((m, 0)), -self.K
+
 
 class LinearDynamicFeedback:
     """A linear base controller with a state of its own: ξ⁺ = A_k ξ + B_k e, u = C_k ξ + D_k e, e = x − r.
@@ -116,7 +121,8 @@ class LinearDynamicFeedback:
     accepts_augmentation = False
 
     def __init__(self, A_k, B_k, C_k, D_k):
-        self.A_k, self.B_k, self.C_k, self.D_k = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A_k, B_k, C_k, D_k))
+        self.A_k, self.B_k, self.C_k, self.D_k = (np.atleast_2d(np.asarray(M, dtype=float))
+                                                  for M in (A_k, B_k, C_k, D_k))
         q, n = self.B_k.shape
         m = self.D_k.shape[0]
         want = {"A_k": (q, q), "B_k": (q, n), "C_k": (m, q), "D_k": (m, n)}
@@ -125,6 +131,10 @@ class LinearDynamicFeedback:
             raise ValueError("the controller's matrices do not fit B_k's shape: " + "; ".join(wrong))
         self.state_dim = q
         self._T = {k: torch.as_tensor(getattr(self, k).T.copy()) for k in want}
+
+    def matrices(self) -> tuple:
+        """(A_k, B_k, C_k, D_k)."""
+        return self.A_k, self.B_k, self.C_k, self.D_k
 
     def initial_state(self, batch: int, dtype=torch.float64, device=None) -> torch.Tensor:
         return torch.zeros(batch, self.state_dim, dtype=dtype, device=device)
