@@ -41,12 +41,21 @@ def time_calls(fn, repeat: int, warmup: int = 5) -> dict:
 def quick_run(doc: str) -> bool:
     """The command line of a benchmark whose only option is ``--quick`` (one repeat instead of three); also sets
     one torch thread, as every benchmark here measures."""
-    import argparse
-    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    from verify._cli import ArgumentParser
+    ap = ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one repeat instead of three")
     quick = ap.parse_args().quick
     torch.set_num_threads(1)
     return quick
+
+
+def no_options(doc: str) -> None:
+    """The command line of a benchmark without options: ``--help`` describes it, and anything else given is refused
+    in one line (a mistyped ``--quick`` must not start a full run that overwrites the committed JSON); also sets
+    one torch thread."""
+    from verify._cli import ArgumentParser
+    ArgumentParser(description=doc.splitlines()[0]).parse_args()
+    torch.set_num_threads(1)
 
 
 def write(name: str, data: dict) -> Path:

@@ -20,6 +20,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from verify._cli import ArgumentParser
 
 
 PARTS = ("closed", "rate", "command", "fixed", "sdp", "gamma")
@@ -86,7 +87,7 @@ def _part(name: str) -> dict:
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parts", default=",".join(PARTS))
     ap.add_argument("--part", help=argparse.SUPPRESS)
     args = ap.parse_args()

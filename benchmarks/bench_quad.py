@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks._common import write  # noqa: E402
+from benchmarks._common import no_options, write  # noqa: E402
 from quad import DFBC, TRAJECTORIES, QuadDynamics, QuadParams  # noqa: E402
 from quad.controllers import make_controller  # noqa: E402
 from quad.nmpc import NMPC  # noqa: E402
@@ -49,7 +49,7 @@ def closed_loop(control, steps=300, repeats=5):
 
 
 def main():
-    torch.set_num_threads(1)
+    no_options(__doc__)
     P = QuadParams()
     dfbc = DFBC(P)
     res = {"dfbc_numpy": closed_loop(lambda x, t, tr: dfbc.control(x, tr.reference(np.array(t))))}

@@ -12,7 +12,6 @@
 
 Run: ``python benchmarks/bench_ren.py [--quick]``; writes benchmarks/results/bench_ren.json.
 """
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import ren  # noqa: E402
 from ren.explicit import equilibrium_unrolled, explicit_rollout  # noqa: E402
 from benchmarks._common import time_calls, write  # noqa: E402
+from verify._cli import ArgumentParser  # noqa: E402
 
 M, N, Q, P = 96, 32, 256, 3
 
@@ -118,7 +118,7 @@ def bench_equilibrium(repeat):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats")
     args = ap.parse_args()
     torch.set_num_threads(1)

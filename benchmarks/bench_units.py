@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks._common import write  # noqa: E402
+from benchmarks._common import no_options, write  # noqa: E402
 import ren  # noqa: E402
 from contraction.sdp import search_contraction, search_lipschitz  # noqa: E402
 
@@ -33,7 +33,7 @@ def in_units(E, t, s):
 
 
 def main():
-    torch.set_num_threads(1)
+    no_options(__doc__)
     models = []
     for i in range(MODELS):
         for kind in ("contracting", "lipschitz"):

@@ -21,7 +21,6 @@ Run: ``python -m examples.youla_linear [--iterations 200] [--base lqr|lqi] [--ou
 """
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -35,6 +34,7 @@ import ren
 import youla
 from contraction.empirical import alpha_for_beta, log_growth_envelope
 from youla.plants import LinearPlant
+from verify._cli import ArgumentParser
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 0.05
@@ -133,7 +133,7 @@ def train(iterations: int = 200, batch: int = 64, lr: float = 1e-2, seed: int = 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Certify a mismatch, then train a Youla operator that keeps the proof")
+    ap = ArgumentParser(description="Certify a mismatch, then train a Youla operator that keeps the proof")
     ap.add_argument("--iterations", type=int, default=200)
     ap.add_argument("--base", choices=("lqr", "lqi"), default="lqr",
                     help="the base controller: the nominal model's LQR, or its LQR with integral action")

@@ -11,7 +11,6 @@ Run: ``python -m examples.youla_pendulum [--iterations 300] [--out results/youla
 """
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -23,6 +22,7 @@ import torch
 import ren
 import youla
 from youla.plants.pendulum import Pendulum
+from verify._cli import ArgumentParser
 
 ROOT = Path(__file__).resolve().parents[1]
 DT = 0.02
@@ -78,7 +78,7 @@ def train(iterations: int = 300, batch: int = 64, lr: float = 1e-2, seed: int = 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Train and certify a Youla operator for a pendulum")
+    ap = ArgumentParser(description="Train and certify a Youla operator for a pendulum")
     ap.add_argument("--iterations", type=int, default=300)
     ap.add_argument("--out", default=str(ROOT / "results" / "youla_pendulum"))
     args = ap.parse_args(argv)

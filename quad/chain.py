@@ -30,7 +30,6 @@ versions), only the recipe.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
@@ -42,6 +41,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
+
+from verify._cli import ArgumentParser
 
 __all__ = ["Step", "STEPS", "chain_configs", "stale_products", "run_chain", "main", "ChainError"]
 
@@ -314,7 +315,7 @@ def run_chain(out: Path, workers: int = 2, steps: Sequence[Step] = STEPS, python
 def main(argv=None) -> int:
     """The command ``python -m quad.chain``; returns its exit status (0 done; 2 unusable input, a refused product
     or a failed step)."""
-    ap = argparse.ArgumentParser(prog="python -m quad.chain", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m quad.chain", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="runs/chain", help="folder for configs, runs, logs and products (default runs/chain)")
     ap.add_argument("--workers", type=int, default=2, help="steps run at once, one core each (default 2)")
     ap.add_argument("--dry-run", action="store_true",

@@ -27,13 +27,14 @@ Examples
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from verify._cli import ArgumentParser
 
 __all__ = ["Difference", "FileReport", "compare_trees", "compare_directories", "is_machine_measurement",
            "ComparisonInputError", "main", "SETTINGS_IN_SECONDS", "ENVIRONMENT_KEYS"]
@@ -215,7 +216,7 @@ def _short(x) -> str:
 
 def main(argv=None) -> int:
     """The command ``python -m quad.compare_results``; returns its exit status (0 within, 1 beyond, 2 input)."""
-    ap = argparse.ArgumentParser(prog="python -m quad.compare_results", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m quad.compare_results", description=__doc__.splitlines()[0])
     ap.add_argument("--new", default="results", help="the regenerated results (default results/)")
     ap.add_argument("--old", default=None, help="a directory of results to compare against, instead of git")
     ap.add_argument("--against", default="HEAD", help="the git revision to compare against (default HEAD)")

@@ -11,7 +11,6 @@ aggregates and counted in the crash rate. The plant always simulates drag and th
 """
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import os
@@ -25,6 +24,7 @@ import numpy as np
 
 from ren.errors import RENFileError
 
+from verify._cli import ArgumentParser
 from ._paths import check_writable
 
 __all__ = ["run_one", "fly", "evaluate", "main", "CRASH_ERROR_M", "markdown", "plots"]
@@ -246,7 +246,7 @@ def _main(argv=None) -> int:
     from .controllers import parse_spec
     from .params import MISMATCHES
     from .trajectories import TRAJECTORIES
-    ap = argparse.ArgumentParser(prog="python -m quad.evaluate", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m quad.evaluate", description=__doc__.splitlines()[0])
     ap.add_argument("--controllers", default="dfbc,nmpc", help="names, or ngtc:<checkpoint>, comma-separated")
     ap.add_argument("--trajectories", default="hor_loop,ver_loop,lemniscate,hor_loop_inf,ver_loop_inf,lemniscate_inf")
     ap.add_argument("--mismatch", default="none")

@@ -26,7 +26,6 @@ by up to 0.5 m and 0.5 m/s; the distance of the plant states [p, v, q, Ω] is fi
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -38,6 +37,7 @@ import numpy as np
 from ren.errors import RENError
 from contraction.empirical import alpha_for_beta, beta_for_alpha, log_growth_envelope, pareto_front, scenario_epsilon
 
+from verify._cli import ArgumentParser
 from ._paths import check_writable
 from .evaluate import fly
 
@@ -1476,7 +1476,7 @@ def _write_results(out: Path, res: dict, markdown) -> int:
 
 def main(argv=None) -> int:
     """The command ``python -m quad.experiments SUBCOMMAND``; returns its exit status (0 done, 2 unusable input)."""
-    ap = argparse.ArgumentParser(prog="python -m quad.experiments")
+    ap = ArgumentParser(prog="python -m quad.experiments")
     sub = ap.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("contraction", help="closed-loop twin-trajectory contraction, DFBC vs NGTC")
     c.add_argument("--controllers", default="dfbc,ngtc")

@@ -37,7 +37,6 @@ Examples
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -46,6 +45,7 @@ import time
 import numpy as np
 import torch
 
+from verify._cli import ArgumentParser
 from ._paths import check_writable
 
 __all__ = ["SELECTION_DRAW", "SELECTION_DRAWS", "TABLE3_MISMATCHES", "TABLE3_LISSAJOUS", "selection_trajectories",
@@ -284,7 +284,7 @@ def markdown(report: dict) -> str:
 
 def main(argv=None) -> int:
     """The command ``python -m quad.selection``; returns its exit status (0 done, 2 unusable input)."""
-    ap = argparse.ArgumentParser(prog="python -m quad.selection", description=__doc__.splitlines()[0])
+    ap = ArgumentParser(prog="python -m quad.selection", description=__doc__.splitlines()[0])
     ap.add_argument("candidates", nargs="+", help="NGTC checkpoints (e.g. runs/X/best.pt)")
     ap.add_argument("--incumbent", default="models/ngtc.pt", help="the model in service (default models/ngtc.pt)")
     ap.add_argument("--margin", type=float, default=0.01, help="relative score gain a candidate must exceed (0.01)")

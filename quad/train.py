@@ -19,7 +19,6 @@ rollouts from states the current Q reaches when flying references from hover (:c
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -35,6 +34,7 @@ import torch
 import ren
 import youla
 
+from verify._cli import ArgumentParser
 from .ngtc import NGTCController, load_q, make_q, reference_features
 from .params import QuadParams
 from .trajectories import EIGHT_HEADINGS, flat_state, lissajous, random_loop
@@ -656,7 +656,7 @@ def load_config(path: str, raw: Optional[dict] = None) -> NGTCTrainConfig:
 def main(argv=None) -> int:
     """The command ``python -m quad.train --config CONFIG``; returns its exit status (0 done, 1 the training
     diverged, 2 unusable input or a refused resume)."""
-    ap = argparse.ArgumentParser(prog="python -m quad.train", description="Train NGTC's Youla REN")
+    ap = ArgumentParser(prog="python -m quad.train", description="Train NGTC's Youla REN")
     ap.add_argument("--config", required=True, help="JSON file with NGTCTrainConfig fields, or quad.distill.DistillConfig fields with \"method\": \"distill\"")
     ap.add_argument("--iterations", type=int, help="override the config's iteration budget")
     args = ap.parse_args(argv)

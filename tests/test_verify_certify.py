@@ -274,3 +274,34 @@ def test_command_line_exit_status_and_no_traceback(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "verify.certify", str(tmp_path / "bad.pt")],
                          capture_output=True, text=True, env=env, cwd=ROOT)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "Traceback" not in bad.stderr
+
+
+_COMMANDS = ("verify.certify", "verify.small_gain", "quad.train", "quad.evaluate", "quad.chain", "quad.selection",
+             "quad.compare_results", "quad.experiments", "examples.youla_linear", "examples.youla_pendulum")
+
+
+@pytest.mark.parametrize("command", _COMMANDS)
+def test_a_mistyped_command_line_is_one_line_naming_the_fault_and_exit_2_in_every_command(command, capsys):
+    import importlib
+    main = importlib.import_module(command).main
+    for argv, fault in ((["--no-such-flag"], "--no-such-flag"), (["--help"], None)):
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        out, err = capsys.readouterr()
+        if fault is None:                      # --help still shows the whole usage, on stdout, exit 0
+            assert stop.value.code == 0 and out.startswith("usage:") and err == ""
+            continue
+        assert stop.value.code == 2 and out == ""
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "error:" in lines[0] and (fault in lines[0] or "required" in lines[0]), err
+        assert "usage:" not in err and "Traceback" not in err
+
+
+def test_no_command_builds_a_parser_of_its_own():
+    """Every command line goes through verify._cli.ArgumentParser: a plain argparse parser in a new command would
+    print its multi-line usage block on a mistyped flag."""
+    offenders = [str(p.relative_to(ROOT)) for d in ("ren", "contraction", "youla", "quad", "verify", "examples",
+                                                    "benchmarks")
+                 for p in (ROOT / d).rglob("*.py")
+                 if "argparse.ArgumentParser(" in p.read_text() and p.name != "_cli.py"]
+    assert offenders == []

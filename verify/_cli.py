@@ -2,11 +2,26 @@
 traceback and never a verdict from a half-run check; the report goes to ``--json`` when asked."""
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, NoReturn, Optional
 
+__all__ = ["ArgumentParser", "run_check", "write_json"]
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose usage errors are one line on stderr and exit 2.
+
+    argparse prints the whole usage block before its error; for a user who mistyped a flag that block buries the
+    line that says what was wrong, and a script reading stderr gets several lines for one fault. ``--help`` still
+    prints the usage. Every command of the package (``verify``, ``quad``, the examples, the benchmarks) uses this
+    class; subcommands inherit it.
+    """
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (--help lists the options)\n")
 
 
 def run_check(work: Callable[[], dict], label: str, debug: bool = False) -> Optional[dict]:

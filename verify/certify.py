@@ -12,7 +12,6 @@ Jacobian has spectral radius ≥ 1 (:func:`contraction.empirical.fixed_point_tes
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+from ._cli import ArgumentParser
 
 __all__ = ["certify", "main", "render"]
 
@@ -331,7 +331,7 @@ def render(report: dict) -> str:
 
 
 def _parser():
-    ap = argparse.ArgumentParser(prog="python -m verify.certify", description=(
+    ap = ArgumentParser(prog="python -m verify.certify", description=(
         "Certify contraction (and a Lipschitz bound) of a REN file, a checkpoint containing one, "
         "or an .npz of explicit matrices. Exit 0 certified, 1 not certified, 2 unusable input."))
     ap.add_argument("path", help="ren.save file (.pt), controller checkpoint, or .npz of explicit matrices")

@@ -31,7 +31,6 @@ Examples
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import zipfile
@@ -39,6 +38,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+from ._cli import ArgumentParser
 
 __all__ = ["check_loop", "load_loop", "main", "render"]
 
@@ -147,7 +147,7 @@ def render(report: dict) -> str:
 
 
 def _parser():
-    ap = argparse.ArgumentParser(prog="python -m verify.small_gain", description=(
+    ap = ArgumentParser(prog="python -m verify.small_gain", description=(
         "Prove (or refute) the small-gain condition of a Q on a linear loop's model error. Exit 0 holds, "
         "1 fails or not shown, 2 unusable input."))
     ap.add_argument("loop", help=".npz with A, B (true plant), A_nominal, B_nominal (nominal model), and K (u = -K x) "
