@@ -9,7 +9,8 @@
   not), every solver answer re-verified by :mod:`contraction.psd`.
 - :mod:`contraction.empirical` — twin trajectories, fitted (β, α) in |Δx_t| ≤ β αᵗ |Δx_0|, scenario
   confidence, falsification of a certified bound, and :func:`fixed_point_test`, which refutes contraction
-  outright where a fixed point's Jacobian has spectral radius ≥ 1.
+  outright where a fixed point's Jacobian has spectral radius ≥ 1 (on relu's kink: where a linear piece stretches a
+  ray from it by λ ≥ 1 per step).
 
 Names are imported lazily, so ``import contraction`` does not import cvxpy until an SDP is asked for.
 

@@ -274,7 +274,9 @@ class FixedPointTest:
     v of |λ| = ρ separates as ρᵗ ε for as long as ε ρᵗ stays small, and no β αᵗ bounds that. So one fixed point
     with ρ ≥ 1 *refutes* contraction (``refuted``), in any metric, constant or not. ``points`` holds every distinct
     fixed point found: its ``state`` x* and ``input`` u (lists), their norms, the residual |f(x*, u) − x*|, ρ, the
-    eigenvalue of largest modulus and ‖∂f/∂x‖₂; ``skipped`` says why nothing was tried.
+    eigenvalue of largest modulus and ‖∂f/∂x‖₂; ``skipped`` says why nothing was tried. At a point on relu's kink,
+    where there is no Jacobian, ρ is the largest growth λ along a ray that one linear piece maps into itself, flown
+    through the model (a point's ``kink`` entry; see :func:`_cone_growth`): it refutes in the same way.
     """
 
     points: list
@@ -337,18 +339,24 @@ class _ExplicitMap:
         _, w = self.equilibrium(X, U)
         return X @ M["A"].T + w @ M["B1"].T + U @ M["B2"].T + M["bx"]
 
-    def step_and_jacobian(self, x: np.ndarray, u: np.ndarray):
-        """f(x, u), ∂f/∂x and whether σ is differentiable at this state."""
+    def jacobian(self, s: np.ndarray):
+        """(∂f/∂x, ∂v/∂x) of the piece where σ has the slopes ``s`` (q,)."""
         from scipy.linalg import solve_triangular
         M = self.M
         q = M["D11"].shape[0]
+        if not q:
+            return M["A"] + 0.0, np.zeros((0, M["A"].shape[0]))
+        # ∂w/∂x = (I − diag(s) D11)⁻¹ diag(s) C1; the matrix is unit lower triangular as D11 is strictly lower
+        dw = solve_triangular(np.eye(q) - s[:, None] * M["D11"], s[:, None] * M["C1"], lower=True, unit_diagonal=True)
+        return M["A"] + M["B1"] @ dw, M["C1"] + M["D11"] @ dw
+
+    def step_and_jacobian(self, x: np.ndarray, u: np.ndarray):
+        """f(x, u), ∂f/∂x and whether σ is differentiable at this state."""
+        M = self.M
         v, w = (r[0] for r in self.equilibrium(x[None], u[None]))
         s, smooth = _slopes(v, self.activation)
-        # ∂w/∂x = (I − diag(s) D11)⁻¹ diag(s) C1; the matrix is unit lower triangular as D11 is strictly lower
-        dw = solve_triangular(np.eye(q) - s[:, None] * M["D11"], s[:, None] * M["C1"], lower=True,
-                              unit_diagonal=True) if q else np.zeros((0, x.shape[0]))
         fx = M["A"] @ x + M["B1"] @ w + M["B2"] @ u + M["bx"]
-        return fx, M["A"] + M["B1"] @ dw, smooth
+        return fx, self.jacobian(s)[0], smooth
 
 
 def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, starts: int = 4, seed: int = 0,
@@ -359,8 +367,9 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
     ``matrices``: explicit A, B1, B2, C1, D11 (strictly lower triangular), D12, C2, D21, D22 and optional biases
     bx, bv, by, as numpy arrays. ``inputs``: the constant inputs to try, (k, m); by default u = 0 and one input of
     unit scale. From x = 0 and ``starts`` random states per input (scales 0.1–10, seeded), and from each of them
-    after ``forward_steps`` steps of the model, Newton on f(x, u) − x with a backtracking step. A point counts when its residual is ≤ 10⁻¹⁰ (1 + |x*|) and σ is differentiable
-    there. ``equilibrium(b) -> w``: a solver of w = σ(b + D11 w) for rows b (B, q) (numpy in and out), e.g. a
+    after ``forward_steps`` steps of the model, Newton on f(x, u) − x with a backtracking step. A point counts when
+    its residual is ≤ 10⁻¹⁰ (1 + |x*|) and σ is differentiable there, or, on relu's kink, when a ray of one of the
+    linear pieces meeting there is mapped into itself (its growth flown through the model). ``equilibrium(b) -> w``: a solver of w = σ(b + D11 w) for rows b (B, q) (numpy in and out), e.g. a
     compiled one; by default a row-by-row numpy solve. ``refuted`` when some point has ρ ≥ 1 + ``margin``·max(1, ‖∂f/∂x‖₂): the margin keeps the rounding of
     float64 eigenvalues (and of x*) from reading a ρ just below 1 as one above it. Finding no such point shows
     nothing: a search, not a proof of contraction.
@@ -442,17 +451,85 @@ def _fixed_points(f: _ExplicitMap, U, g, starts, iterations, forward_steps) -> l
                 x, F, smooth, res = _newton(f, x, u, iterations)
             except np.linalg.LinAlgError:   # a start whose linear algebra broke down (non-finite on the way)
                 continue
-            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(F)) and res <= 1e-10 * (1.0 + np.linalg.norm(x))
-                    and smooth):
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(F)) and res <= 1e-10 * (1.0 + np.linalg.norm(x))):
                 continue
             if any(np.linalg.norm(x - np.asarray(p["state"])) <= 1e-8 * (1.0 + np.linalg.norm(x)) and
                    np.array_equal(u, np.asarray(p["input"])) for p in points):
                 continue
-            eig = np.linalg.eigvals(F)
-            k = int(np.argmax(np.abs(eig)))
-            points.append({"state": x.tolist(), "input": u.tolist(), "state_norm": float(np.linalg.norm(x)),
-                           "input_norm": float(np.linalg.norm(u)),
-                           "residual": res, "spectral_radius": float(abs(eig[k])),
-                           "eigenvalue": [float(eig[k].real), float(eig[k].imag)],
-                           "jacobian_norm": float(np.linalg.norm(F, 2))})
+            point = {"state": x.tolist(), "input": u.tolist(), "state_norm": float(np.linalg.norm(x)),
+                     "input_norm": float(np.linalg.norm(u)), "residual": res}
+            if smooth:
+                eig = np.linalg.eigvals(F)
+                k = int(np.argmax(np.abs(eig)))
+                point.update(spectral_radius=float(abs(eig[k])), eigenvalue=[float(eig[k].real), float(eig[k].imag)],
+                             jacobian_norm=float(np.linalg.norm(F, 2)))
+            else:
+                growth = _cone_growth(f, x, u)
+                if growth is None:   # σ not differentiable here and no growth along a cone shown: nothing counted
+                    continue
+                point.update(growth)
+            points.append(point)
     return points
+
+
+#: the most kinked neurons whose slope patterns (2^k) :func:`_cone_growth` tries
+MAX_KINKED_NEURONS = 10
+
+
+def _cone_growth(f: _ExplicitMap, x: np.ndarray, u: np.ndarray, steps: int = 20) -> Optional[dict]:
+    """At a fixed point x* on relu's kink: the largest growth a pair x*, x* + εd shows along a cone of one linear piece.
+
+    Near x* the model is piecewise linear: the neurons at the kink (v_i = 0) pick slope 0 or 1 by the sign of
+    their pre-activation's change, the others keep theirs. For each pattern s of the kinked slopes, an eigenvector d
+    of that piece's Jacobian J_s with a real eigenvalue λ > 0 whose direction keeps every kinked neuron strictly on
+    its pattern's side (∂v_i·d > 0 where s_i = 1, < 0 where s_i = 0) spans a ray that the model maps into itself:
+    f(x* + εd) = x* + ελd for small ε, so the pair separates as λᵗ and no contraction at a rate below λ holds, in
+    any metric. The growth is then flown: the pair from x*, x* + εd through the model's own step for up to ``steps``
+    steps must separate by λ^steps (to 10⁻⁶ either way), or the point is not counted. Returns the point's fields as
+    :class:`FixedPointTest` lists them (``spectral_radius`` = the largest such λ, ``kink`` = how many neurons sit
+    at the kink, how many patterns were tried, the ray's ``direction`` d and the growth flown), or None where no
+    ray was found or more than :data:`MAX_KINKED_NEURONS` neurons are kinked.
+    """
+    v = f.equilibrium(x[None], u[None])[0][0]
+    s0, _ = _slopes(v, f.activation)
+    kinked = np.flatnonzero(np.abs(v) <= 1e-9 * (1.0 + np.abs(v).max(initial=0.0)))
+    if f.activation != "relu" or not 0 < len(kinked) <= MAX_KINKED_NEURONS:
+        return None
+    best = None
+    for pattern in range(2 ** len(kinked)):
+        s = s0.copy()
+        s[kinked] = [(pattern >> i) & 1 for i in range(len(kinked))]
+        J, dv = f.jacobian(s)
+        eig, vec = np.linalg.eig(J)
+        for lam, d in zip(eig, vec.T):
+            if abs(lam.imag) > 1e-12 * max(1.0, abs(lam)) or lam.real <= 0 or (best and lam.real <= best[0]):
+                continue
+            d = np.real(d)
+            for sign in (1.0, -1.0):
+                change = (dv @ (sign * d))[kinked]
+                tol = 1e-9 * max(1.0, float(np.abs(dv @ d).max(initial=0.0)))
+                if np.all(np.where(s[kinked] > 0, change > tol, change < -tol)):
+                    best = (float(lam.real), sign * d, J)
+                    break
+    if best is None:
+        return None
+    lam, d, J = best
+    # the ray, flown: at most ``steps`` steps and as many as keep λᵗ within 10^±3, from ε small enough that the pair
+    # stays on the piece while it grows, and large enough that rounding (10⁻¹⁶ of |x*|) stays below 10⁻⁷ of it.
+    # d's own rounding has components along the piece's other eigenvectors, which grow faster where their
+    # eigenvalues are larger (r = max|μ| / λ > 1): few enough steps that r^steps·10⁻¹⁶ stays below 10⁻⁷
+    if lam != 1.0:
+        steps = int(min(steps, max(1, math.floor(math.log(1e3) / abs(math.log(lam))))))
+    r = float(np.abs(np.linalg.eigvals(J)).max()) / lam
+    if r > 1.0 + 1e-12:
+        steps = int(min(steps, max(1, math.floor(math.log(1e9) / math.log(r)))))
+    eps = 1e-6 * (1.0 + float(np.linalg.norm(x))) / max(1.0, lam ** steps)
+    xa, xb = x[None].copy(), (x + eps * d)[None]
+    for _ in range(steps):
+        xa, xb = f.step(xa, u[None]), f.step(xb, u[None])
+    grown = float(np.linalg.norm(xb - xa)) / (eps * float(np.linalg.norm(d)))
+    if not abs(grown / lam ** steps - 1.0) <= 1e-6:   # off the ray, or off the piece: not what was claimed
+        return None
+    return {"spectral_radius": lam, "eigenvalue": [lam, 0.0], "jacobian_norm": float(np.linalg.norm(J, 2)),
+            "kink": {"neurons": int(len(kinked)), "patterns": 2 ** len(kinked), "direction": d.tolist(),
+                     "flown_growth": grown, "flown_steps": steps}}

@@ -142,10 +142,72 @@ def test_a_fixed_point_whose_jacobian_expands_refutes_contraction_and_twins_star
     assert dist[0, -1] / dist[0, 0] > 100
 
 
+def _flown_ray_growth(matrices: dict, point: dict) -> float:
+    """|Δx_T| / |Δx_0| of the pair x*, x* + εd flown through ren.Explicit's own step (torch, not the test's numpy
+    map), d the point's reported ray and T its flown steps."""
+    E = ren.Explicit(**{k: torch.as_tensor(np.asarray(v, dtype=np.float64)) for k, v in matrices.items()},
+                     activation="relu")
+    x = torch.tensor([point["state"]], dtype=torch.float64)
+    d = torch.tensor([point["kink"]["direction"]], dtype=torch.float64)
+    u = torch.tensor([point["input"]], dtype=torch.float64)
+    eps = 1e-6 * (1 + float(torch.linalg.norm(x))) / max(1.0, point["spectral_radius"] ** point["kink"]["flown_steps"])
+    xa, xb = x, x + eps * d
+    for _ in range(point["kink"]["flown_steps"]):
+        xa, xb = E.step(xa, u)[0], E.step(xb, u)[0]
+    return float(torch.linalg.norm(xb - xa) / (eps * torch.linalg.norm(d)))
+
+
+def test_a_ray_that_relus_kink_stretches_refutes_contraction_and_the_pair_along_it_separates():
+    # x⁺ = 2 relu(x): its one fixed point, 0, is the kink, where there is no Jacobian; but the piece x > 0 maps the
+    # ray d = +1 into itself with λ = 2, so the pair 0, ε separates as 2ᵗ
+    M = _scalar_map(2.0, 0.0)
+    t = fixed_point_test(M, "relu", inputs=np.zeros((1, 1)), starts=8)
+    assert t.refuted and len(t.points) == 1 and t.max_spectral_radius == 2.0
+    p = t.points[0]
+    assert p["kink"]["neurons"] == 1 and p["kink"]["patterns"] == 2 and p["kink"]["direction"][0] > 0
+    assert _flown_ray_growth(M, p) == pytest.approx(2.0 ** p["kink"]["flown_steps"], rel=1e-9)
+    # x⁺ = −2 relu(x) stretches no ray (the positive one flips sign, the negative one is flattened): nothing counted
+    t = fixed_point_test(_scalar_map(-2.0, 0.0), "relu", starts=8)
+    assert not t.refuted and t.points == []
+    # two states, the second neuron fed by the first (D11): x⁺ = A x + B1 w. The piece where both neurons are on
+    # stretches a ray by 1.5 only in the positive cone; the refutation must find that pattern and that sign
+    M2 = dict(A=np.array([[0.2, 0.0], [0.0, 0.1]]), B1=np.array([[1.3, 0.0], [0.0, 0.5]]), B2=np.zeros((2, 1)),
+              C1=np.eye(2), D11=np.array([[0.0, 0.0], [1.0, 0.0]]), D12=np.zeros((2, 1)), C2=np.zeros((1, 2)),
+              D21=np.zeros((1, 2)), D22=np.zeros((1, 1)), bx=np.zeros(2), bv=np.zeros(2), by=np.zeros(1))
+    t = fixed_point_test(M2, "relu", inputs=np.zeros((1, 1)), starts=8)
+    assert t.refuted and t.max_spectral_radius == pytest.approx(1.5, rel=1e-12)
+    p = t.points[0]
+    assert p["kink"]["neurons"] == 2 and min(p["kink"]["direction"][0], 0.0) == 0.0
+    assert _flown_ray_growth(M2, p) == pytest.approx(1.5 ** p["kink"]["flown_steps"], rel=1e-9)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 4), st.integers(0, 2 ** 31 - 1), st.floats(0.3, 2.0))
+def test_every_ray_counted_at_relus_kink_grows_as_claimed_when_flown_through_the_model(n, q, seed, scale):
+    # random relu models without biases, so the origin is a fixed point with every neuron on the kink; whatever
+    # growth λ the test reports there, refuting or not, the pair along its ray must show when flown by ren.Explicit
+    g = np.random.default_rng(seed)
+    M = dict(A=scale * g.standard_normal((n, n)) / np.sqrt(n), B1=scale * g.standard_normal((n, q)),
+             B2=np.zeros((n, 1)), C1=g.standard_normal((q, n)), D11=np.tril(g.standard_normal((q, q)), -1),
+             D12=np.zeros((q, 1)), C2=np.zeros((1, n)), D21=np.zeros((1, q)), D22=np.zeros((1, 1)),
+             bx=np.zeros(n), bv=np.zeros(q), by=np.zeros(1))
+    t = fixed_point_test(M, "relu", inputs=np.zeros((1, 1)), starts=3, seed=seed % 2 ** 32)
+    for p in t.points:
+        if "kink" not in p:
+            continue
+        lam, steps = p["spectral_radius"], p["kink"]["flown_steps"]
+        assert lam > 0 and p["eigenvalue"] == [lam, 0.0]
+        assert _flown_ray_growth(M, p) == pytest.approx(lam ** steps, rel=1e-5)
+    assert t.refuted == any(p["spectral_radius"] >= 1 + t.tolerance * max(1.0, p["jacobian_norm"]) for p in t.points)
+
+
 def test_the_fixed_point_test_refutes_nothing_it_cannot_see():
-    # x⁺ = 2 relu(x) expands every positive state, but its one fixed point is relu's kink (σ not differentiable):
-    # nothing is counted, nothing refuted — a search, not a proof either way; and a model without state is skipped
-    t = fixed_point_test(_scalar_map(2.0, 0.0, "relu"), "relu", starts=8)
+    # x⁺ = Σ (2/11) relu(x) over eleven neurons is 2 relu(x) again, but eleven neurons sit at the kink: more patterns
+    # than the test tries (2¹¹), so nothing is counted, nothing refuted — a search, not a proof either way; and a
+    # model without state is skipped
+    wide = dict(_scalar_map(2.0, 0.0), B1=np.full((1, 11), 2.0 / 11), C1=np.ones((11, 1)), D11=np.zeros((11, 11)),
+                D12=np.zeros((11, 1)), D21=np.zeros((1, 11)), bv=np.zeros(11))
+    t = fixed_point_test(wide, "relu", starts=8)
     assert not t.refuted and t.points == [] and t.max_spectral_radius is None
     M = _scalar_map(0.5, 0.0)
     M.update(A=np.zeros((0, 0)), B1=np.zeros((0, 1)), B2=np.zeros((0, 1)), C1=np.zeros((1, 0)), C2=np.zeros((1, 0)),
@@ -182,6 +244,10 @@ def test_a_contracting_ren_has_one_fixed_point_per_input_and_its_jacobian_there_
         x_next, _ = E.step(x, u)     # the model's own step, not the test's
         assert torch.linalg.norm(x_next - x) <= 1e-9 * (1 + torch.linalg.norm(x))
         assert p["spectral_radius"] <= rate.alpha_bar * (1 + 1e-9) + 1e-12
+        if "kink" in p:   # relu's kink, no Jacobian: the ray's growth, flown through the model's own step
+            steps = p["kink"]["flown_steps"]
+            assert _flown_ray_growth(E.numpy(), p) == pytest.approx(p["spectral_radius"] ** steps, rel=1e-5)
+            continue
         J = torch.autograd.functional.jacobian(lambda z: E.step(z, u)[0], x)   # the Jacobian by autograd
         assert p["spectral_radius"] == pytest.approx(float(np.abs(np.linalg.eigvals(J.numpy())).max()), abs=1e-9)
     if model.activation == "tanh":   # smooth everywhere: Newton finds the one fixed point of every input

@@ -123,7 +123,7 @@ def test_a_contracting_model_in_badly_scaled_units_is_certified_with_its_rate_ga
     assert "output in the units" in out
 
 
-def test_an_expanding_fixed_point_makes_the_verdict_refuted_and_a_kink_leaves_it_not_shown(tmp_path, capsys):
+def test_an_expanding_fixed_point_makes_the_verdict_refuted_on_a_smooth_piece_and_on_relus_kink(tmp_path, capsys):
     # A = diag(1.02, 0.3): the origin is a fixed point with spectral radius 1.02, so contraction is refuted; a stable
     # model is not, and its fixed point's ρ is at most its certified rate
     code, out, _ = _run(capsys, _lin_npz(tmp_path / "u.npz", np.array([[1.02, 0.0], [0.0, 0.3]])), "--json", tmp_path / "u.json",
@@ -140,13 +140,20 @@ def test_an_expanding_fixed_point_makes_the_verdict_refuted_and_a_kink_leaves_it
     assert code == 0 and rep["contraction_refuted"] is False
     rho = rep["fixed_points"]["max_spectral_radius"]
     assert rho == pytest.approx(0.7, rel=1e-12) and rho <= rep["contraction_rate"]
-    # x⁺ = 2 relu(x) expands every positive state, but its only fixed point is the kink: not certified, not refuted
+    # x⁺ = 2 relu(x): its only fixed point is the kink, with no Jacobian, but the piece x > 0 stretches the ray
+    # x > 0 by 2: refuted. x⁺ = −2 relu(x) stretches no ray there: not certified, not refuted
     z = np.zeros((1, 1))
-    np.savez(tmp_path / "k.npz", A=z, B1=np.array([[2.0]]), B2=z, C1=np.array([[1.0]]), D11=z, D12=z, C2=z, D21=z,
-             D22=z, activation=np.array("relu"))
-    code, out, _ = _run(capsys, tmp_path / "k.npz", "--json", tmp_path / "k.json")
-    rep = json.loads((tmp_path / "k.json").read_text())
-    assert code == 1 and rep["contraction_refuted"] is False and "contracting: not shown" in out
+    for slope, refuted in ((2.0, True), (-2.0, False)):
+        np.savez(tmp_path / "k.npz", A=z, B1=np.array([[slope]]), B2=z, C1=np.array([[1.0]]), D11=z, D12=z, C2=z,
+                 D21=z, D22=z, activation=np.array("relu"))
+        code, out, _ = _run(capsys, tmp_path / "k.npz", "--json", tmp_path / "k.json")
+        rep = json.loads((tmp_path / "k.json").read_text())
+        assert code == 1 and rep["contraction_refuted"] is refuted and rep["contracting"] is False
+        if refuted:
+            assert rep["fixed_points"]["max_spectral_radius"] == 2.0 and "kink" in rep["fixed_points"]["points"][0]
+            assert "contracting: no, refuted: at a fixed point on relu's kink" in out and "relu's kink (1 neuron" in out
+        else:
+            assert "contracting: not shown" in out
 
 
 def test_a_certified_rate_above_a_fixed_points_spectral_radius_is_withdrawn(tmp_path, capsys, monkeypatch):

@@ -8,7 +8,8 @@ metric P ≻ 0 and multiplier Λ ≻ 0 were found (in closed form for a REN of t
 otherwise) and the explicit contraction LMI was verified positive definite by a rounding-aware
 Cholesky test. A solver status alone never certifies; an empirical test never certifies either.
 "Refuted" (``contraction_refuted``) means the opposite was shown: a fixed point under a constant input whose
-Jacobian has spectral radius ≥ 1 (:func:`contraction.empirical.fixed_point_test`).
+Jacobian has spectral radius ≥ 1, or, on relu's kink, a ray from it that the model stretches by λ ≥ 1 per step
+(:func:`contraction.empirical.fixed_point_test`).
 """
 from __future__ import annotations
 
@@ -198,8 +199,8 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         report["fixed_points"] = fp.as_dict()
         if contraction_ok and fp.max_spectral_radius is not None and \
                 fp.max_spectral_radius > cert_alpha + fp.tolerance * max(1.0, max(p["jacobian_norm"] for p in fp.points)):
-            report["notes"].append(f"CONTRADICTION: a fixed point's Jacobian has spectral radius "
-                                   f"{fp.max_spectral_radius:.6g} > the certified rate {cert_alpha:.6g} — this is a bug; "
+            report["notes"].append(f"CONTRADICTION: a fixed point's Jacobian (or a ray at relu's kink) has spectral "
+                                   f"radius {fp.max_spectral_radius:.6g} > the certified rate {cert_alpha:.6g} — this is a bug; "
                                    f"verdict withdrawn")
             contraction_ok = False
     refuted = bool(fp is not None and fp.refuted)
@@ -250,8 +251,10 @@ def _refuted_or_not_shown(report: dict) -> str:
     fp = report.get("fixed_points") or {}
     if not report.get("contraction_refuted"):
         return "not shown"
-    return (f"no, refuted: a fixed point's Jacobian has spectral radius {fp['max_spectral_radius']:.6g} ≥ 1, so "
-            f"some pairs near it separate")
+    worst = max(fp["points"], key=lambda p: p["spectral_radius"])
+    what = ("a fixed point's Jacobian has spectral radius" if "kink" not in worst else
+            "at a fixed point on relu's kink, a linear piece stretches a ray by")
+    return f"no, refuted: {what} {fp['max_spectral_radius']:.6g} ≥ 1, so some pairs near it separate"
 
 
 def render(report: dict) -> str:
@@ -305,7 +308,11 @@ def render(report: dict) -> str:
         lines += ["", "  fixed points (Newton from the origin and random states, constant inputs)"]
         if fp["points"]:
             worst = max(fp["points"], key=lambda p: p["spectral_radius"])
-            lines.append(f"    {len(fp['points'])} found; largest spectral radius of the Jacobian ρ = "
+            kink = worst.get("kink")
+            what = ("largest spectral radius of the Jacobian ρ" if kink is None else
+                    f"largest growth along a ray of a linear piece at relu's kink ({kink['neurons']} neuron(s) there; "
+                    f"flown {kink['flown_steps']} steps) λ")
+            lines.append(f"    {len(fp['points'])} found; {what} = "
                          f"{_fmt(worst['spectral_radius'], '.6g')} at |x*| = {_fmt(worst['state_norm'])}, "
                          f"|u| = {_fmt(worst['input_norm'])} (residual {_fmt(worst['residual'], '.2g')})"
                          + ("  ≥ 1: contraction is refuted" if fp["refuted"] else ""))
