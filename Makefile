@@ -93,6 +93,7 @@ reproduce: $(STAMP)
 	$(PY) -m examples.youla_pendulum
 	$(PY) -m examples.youla_linear
 	$(PY) -m examples.youla_linear --base lqi
+	$(PY) -m examples.youla_linear --base lqg
 	$(PY) benchmarks/bench_quad.py
 	@echo "--- what moved against the committed results (make compare; informational, does not fail the run):"
 	-$(PY) -m quad.compare_results

@@ -2,8 +2,9 @@
 
 Plant: a damped mass (x = [position m, velocity m/s], force input N, dt = 0.05 s) whose true mass is 25 % above
 the nominal model's; base controller: the nominal model's LQR (``--base lqi``: its LQR with integral action on the
-position, a base controller with a state of its own). Disturbance: a constant force per episode,
-U(−1, 1) N, plus white noise (0.1 N), entering as the command does. LQR leaves a constant force as a steady
+position, a base controller with a state of its own; ``--base lqg``: the LQR on the estimate of a Kalman observer
+that measures the position alone, :class:`youla.OutputFeedback`, where Q's surprise is the observer's innovation).
+Disturbance: a constant force per episode, U(−1, 1) N, plus white noise (0.1 N), entering as the command does. LQR leaves a constant force as a steady
 offset; Q, fed with the surprise x_t − Ĝ(x_{t−1}, u_{t−1}) divided by dt, can learn to cancel it.
 
 The order is the point. First the mismatch channel a ↦ x̃ of the *true* plant under LQR is certified
@@ -16,8 +17,9 @@ on the true plant, the certified small-gain verdict, twin trajectories of the au
 written as ``loop.npz`` beside Q's ``q.pt``, so ``python -m verify.small_gain loop.npz --q q.pt --feature-gain 20``
 checks the same verdict from the files.
 
-Run: ``python -m examples.youla_linear [--iterations 200] [--base lqr|lqi] [--out results/youla_linear]``
-(``--base lqi`` writes to ``results/youla_linear_lqi`` unless told otherwise).
+Run: ``python -m examples.youla_linear [--iterations 200] [--base lqr|lqi|lqg] [--out results/youla_linear]``
+(``--base lqi`` writes to ``results/youla_linear_lqi``, ``--base lqg`` to ``results/youla_linear_lqg``, unless told
+otherwise).
 """
 from __future__ import annotations
 
@@ -47,20 +49,41 @@ def mass_plant(mass: float) -> LinearPlant:
     return LinearPlant([[0.0, 1.0], [0.0, -DAMPING / mass]], [[0.0], [1.0 / mass]], dt=DT)
 
 
+BASES = ("lqr", "lqi", "lqg")
+
+
 def make_base(nominal: LinearPlant, kind: str = "lqr"):
-    """The nominal model's LQR, or (``"lqi"``) its LQR with integral action on the position."""
+    """The nominal model's LQR, or (``"lqi"``) its LQR with integral action on the position (``"lqg"``: the LQR, to be
+    flown on an observer's estimate, :func:`make_observer`)."""
     if kind == "lqi":
         return nominal.lqi(np.diag([10.0, 1.0]), np.array([[0.1]]), [[1.0, 0.0]], [[20.0]])
-    if kind != "lqr":
-        raise ValueError(f"base must be 'lqr' or 'lqi', not {kind!r}")
+    if kind not in BASES:
+        raise ValueError(f"base must be one of {', '.join(BASES)}, not {kind!r}")
     return nominal.lqr(np.diag([10.0, 1.0]), np.array([[0.1]]))
+
+
+def make_observer(nominal: LinearPlant) -> youla.LinearObserver:
+    """The nominal model's steady-state Kalman observer of the position alone [m] (process noise 10⁻³ per state,
+    measurement noise 10⁻⁴ m²)."""
+    return nominal.kalman([[1.0, 0.0]], 1e-3 * np.eye(2), [[1e-4]])
+
+
+def with_operator(controller, operator):
+    """The same loop (base, nominal model, features and observer, if any) with another operator."""
+    observer = getattr(controller, "observer", None)
+    inner = controller.controller if observer is not None else controller
+    c = youla.YoulaController(inner.base, inner.nominal, operator, features=inner.features)
+    return c if observer is None else youla.OutputFeedback(c, observer)
 
 
 def make_task(seed: int = 0, base_kind: str = "lqr"):
     """(true plant, nominal model, controller, operator, certified γ_Δ bound [m, m/s per N], γ of Q's REN)."""
     true, nominal = mass_plant(TRUE_MASS), mass_plant(NOMINAL_MASS)
     base = make_base(nominal, base_kind)
+    observer = make_observer(nominal) if base_kind == "lqg" else None
     probe = youla.YoulaController(base, nominal, youla.ZeroOperator(2, 1))
+    if observer is not None:
+        probe = youla.OutputFeedback(probe, observer)
     bound = youla.mismatch_gain_bound(true, probe)
     if bound.bound is None:
         raise RuntimeError(f"the mismatch channel could not be certified (base loop stable: {bound.stable})")
@@ -69,6 +92,8 @@ def make_task(seed: int = 0, base_kind: str = "lqr"):
                              dtype=torch.float64)
     operator = youla.RENOperator(q_ren)
     controller = youla.YoulaController(base, nominal, operator, features=lambda s, r: s / DT)
+    if observer is not None:
+        controller = youla.OutputFeedback(controller, observer)
     return true, nominal, controller, operator, bound.bound, gamma
 
 
@@ -94,7 +119,7 @@ def evaluate(plant, controller, batch: int = 256, seed: int = 12345):
     x0, d = sample_episode(plant, batch, torch.Generator().manual_seed(seed))
     with torch.no_grad():
         aug = youla.closed_loop_rollout(plant, controller, x0, HORIZON, disturbances=d)
-        zero = youla.YoulaController(controller.base, controller.nominal, youla.ZeroOperator(2, 1))
+        zero = with_operator(controller, youla.ZeroOperator(2, 1))
         base = youla.closed_loop_rollout(plant, zero, x0, HORIZON, disturbances=d)
     return {"base_cost": float(cost(base)), "augmented_cost": float(cost(aug)), "base_offset_m": offset(base),
             "augmented_offset_m": offset(aug)}
@@ -135,15 +160,17 @@ def train(iterations: int = 200, batch: int = 64, lr: float = 1e-2, seed: int = 
 def main(argv=None) -> int:
     ap = ArgumentParser(description="Certify a mismatch, then train a Youla operator that keeps the proof")
     ap.add_argument("--iterations", type=int, default=200)
-    ap.add_argument("--base", choices=("lqr", "lqi"), default="lqr",
-                    help="the base controller: the nominal model's LQR, or its LQR with integral action")
-    ap.add_argument("--out", default=None, help="default results/youla_linear (results/youla_linear_lqi for lqi)")
+    ap.add_argument("--base", choices=BASES, default="lqr",
+                    help="the base controller: the nominal model's LQR, its LQR with integral action, or its LQR on "
+                         "a Kalman observer's estimate from the position alone")
+    ap.add_argument("--out", default=None, help="default results/youla_linear (results/youla_linear_lqi or "
+                                                "results/youla_linear_lqg for the other bases)")
     args = ap.parse_args(argv)
     if args.iterations < 1:
         print("error: --iterations must be ≥ 1", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
-    out = Path(args.out or ROOT / "results" / ("youla_linear" if args.base == "lqr" else "youla_linear_lqi"))
+    out = Path(args.out or ROOT / "results" / ("youla_linear" if args.base == "lqr" else f"youla_linear_{args.base}"))
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     try:
@@ -160,7 +187,9 @@ def main(argv=None) -> int:
     ren.save(operator.ren, out / "q.pt")
     # the loop as a file too, for `python -m verify.small_gain loop.npz --q q.pt --feature-gain 20`
     b = controller.base
-    gains = {"K": b.K} if args.base == "lqr" else dict(zip(("A_k", "B_k", "C_k", "D_k"), b.matrices()))
+    gains = {"K": b.K} if args.base != "lqi" else dict(zip(("A_k", "B_k", "C_k", "D_k"), b.matrices()))
+    if args.base == "lqg":
+        gains.update(C=controller.observer.C, L=controller.observer.L)
     np.savez(out / "loop.npz", A=true.A, B=true.B, A_nominal=nominal.A, B_nominal=nominal.B, **gains)
     print(f"certified mismatch gain γ_Δ ≤ {bound:.5g}; Q's REN built with γ = {gamma:.4g} (γ_Q = {gamma / DT:.4g})")
     print(f"trained {args.iterations} iterations in {wall:.1f} s on the nominal model")

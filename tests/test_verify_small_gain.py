@@ -114,3 +114,36 @@ def test_a_base_controller_with_a_state_gets_the_verdict_youla_gives_it_and_bad_
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("error:") for line in err), err
     assert "not both" in err[0] and "missing C_k" in err[1] and "C_k (1, 3) (expected (1, 1))" in err[2], err
+
+
+def test_output_feedback_gets_the_verdict_youla_gives_it_and_a_half_given_observer_is_refused(tmp_path, capsys):
+    # the linear example's mass with its position alone measured, a Kalman observer of the nominal model in front
+    # of its LQR: the loop file adds C and L, and the command agrees with youla.small_gain_check on the same objects
+    import youla
+    from examples.youla_linear import mass_plant
+    true, nominal = mass_plant(1.25), mass_plant(1.0)
+    base = nominal.lqr(np.diag([10.0, 1.0]), np.array([[0.1]]))
+    obs = nominal.kalman([[1.0, 0.0]], 1e-3 * np.eye(2), [[1e-4]])
+    loop = tmp_path / "lqg.npz"
+    arrays = dict(A=true.A, B=true.B, A_nominal=nominal.A, B_nominal=nominal.B, K=base.K, C=obs.C, L=obs.L)
+    np.savez(loop, **arrays)
+    ctrl = youla.OutputFeedback(youla.YoulaController(base, nominal, youla.ZeroOperator(2, 1)), obs)
+    g = youla.mismatch_gain_bound(true, ctrl)
+    state_feedback = youla.mismatch_gain_bound(true, youla.YoulaController(base, nominal, youla.ZeroOperator(2, 1)))
+    assert g.stable and g.bound is not None and g.lower <= g.bound <= g.lower * (1 + 1e-4)
+    assert g.bound != pytest.approx(state_feedback.bound, rel=1e-3)   # the observer is in the channel
+    for gamma_q, code, verdict in ((0.9 / g.bound, 0, "HOLDS"), (1.01 / g.lower, 1, "FAILS")):
+        assert main([str(loop), "--gamma-q", str(gamma_q), "--json", str(tmp_path / "r.json")]) == code
+        r = json.loads((tmp_path / "r.json").read_text())
+        assert r["verdict"] == verdict and r["measured_outputs"] == 1 and r["controller_states"] == 0
+        assert r["gamma_delta_bound"] == pytest.approx(g.bound, rel=1e-12)
+        assert youla.small_gain_check(true, ctrl, gamma_q=gamma_q).holds == (code == 0)
+    assert "from 1 measured output" in capsys.readouterr().out
+    # C without L, and an L of the wrong shape
+    for i, change in enumerate([dict(L=None), dict(L=np.ones((2, 2)))]):
+        bad = {k: v for k, v in {**arrays, **change}.items() if v is not None}
+        np.savez(tmp_path / f"bad{i}.npz", **bad)
+        assert main([str(tmp_path / f"bad{i}.npz"), "--gamma-q", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("error:") for line in err), err
+    assert "needs both C and L" in err[0] and "L (2, 2) (expected (2, 1))" in err[1], err

@@ -260,7 +260,71 @@ def test_small_gain_check_sees_the_mismatch_channel():
     assert big.holds is False
 
 
-def _random_linear_loop(seed, n, m, mismatch, q_gamma=1.0, integral=False):
+def test_output_feedback_flies_as_written_by_hand_keeps_the_youla_property_and_deploys():
+    # the damped oscillator with its position alone measured: a Kalman observer in front of the LQR
+    plant, base = _linear_setup()
+    obs = plant.kalman([[1.0, 0.0]], 0.01 * np.eye(2), [[1e-3]])
+    C, L, K = obs.C, obs.L, base.K
+    g = torch.Generator().manual_seed(5)
+    x0 = torch.randn(4, 2, generator=g, dtype=torch.float64)
+    d = torch.randn(4, 80, 2, generator=g, dtype=torch.float64) * 0.05
+    q = youla.RENOperator(_random_ren(2, gamma=30.0))
+    zero = youla.OutputFeedback(youla.YoulaController(base, plant, youla.ZeroOperator(2, 1)), obs)
+    aug = youla.OutputFeedback(youla.YoulaController(base, plant, q), obs, initial_estimate=[0.2, -0.1])
+    with torch.no_grad():
+        ro = youla.closed_loop_rollout(plant, zero, x0, 80, disturbances=d)
+        ro_q = youla.closed_loop_rollout(plant, aug, x0, 80, disturbances=d)
+        ro_q0 = youla.closed_loop_rollout(plant, youla.OutputFeedback(aug.controller, obs), x0, 80, disturbances=d)
+    # Q ≡ 0: the observer-based LQR, written here by hand on numpy from the position measurement alone
+    x, x_hat, u = x0.numpy(), None, None
+    for t in range(80):
+        pred = np.zeros_like(x) if x_hat is None else x_hat @ plant.A.T + u @ plant.B.T
+        x_hat = pred + (x @ C.T - pred @ C.T) @ L.T
+        u = -x_hat @ K.T
+        assert np.allclose(ro.u[:, t].numpy(), u, atol=1e-12)
+        x = x @ plant.A.T + u @ plant.B.T + d[:, t].numpy()
+        assert np.allclose(ro.x[:, t + 1].numpy(), x, atol=1e-12)
+    # the model exact: what Q sees is the innovation through L, which a Q of large gain cannot move, though the
+    # flights differ; the prior changes the surprises only through the estimation error, which Q does not move
+    assert (ro_q0.x - ro.x).abs().max() > 1e-2
+    assert torch.allclose(ro_q0.surprise, ro.surprise, atol=1e-12)
+    assert not torch.allclose(ro_q.surprise, ro.surprise, atol=1e-6)
+    # without disturbance the separation principle: the loop's modes are the LQR's and the observer's (both Schur)
+    rho = max(max(abs(np.linalg.eigvals(plant.A - plant.B @ K))),
+              max(abs(np.linalg.eigvals((np.eye(2) - L @ C) @ plant.A))))
+    gb = youla.mismatch_gain_bound(plant, aug)
+    assert gb.stable and gb.spectral_radius == pytest.approx(rho, rel=1e-9)
+    # exact model: the channel a ↦ x̃ has no gain (its frequency response is zero to rounding); the certificate
+    # is sound and small, not zero — the states that carry the estimation error are unreachable from a, and the
+    # SDP's margin is what remains
+    assert gb.lower < 1e-12 and gb.bound is not None and gb.bound < 1e-3
+    # deployed on the measured output, one instance at a time, the same commands, also after reset
+    dep = aug.deploy()
+    st_, step = aug.initial_state(1, torch.float64), aug.step_fn(torch.float64)
+    for episode in range(2):
+        xt = np.array([0.5, -0.3])
+        for t in range(30):
+            u_np = dep(obs.measure(xt[None])[0], None)
+            with torch.no_grad():
+                st_, u_t = step(st_, aug.measure(torch.as_tensor(xt)[None]), None)
+            assert np.allclose(u_np, u_t[0].numpy(), atol=1e-13)
+            xt = plant.step(torch.as_tensor(xt)[None], torch.as_tensor(u_np)[None])[0].numpy()
+        dep.reset()
+        st_ = aug.initial_state(1, torch.float64)
+    # what does not fit is refused when it is built
+    with pytest.raises(ValueError, match="observer gain L must be"):
+        youla.LinearObserver([[1.0, 0.0]], [[1.0, 2.0]])
+    with pytest.raises(TypeError, match="measure"):
+        youla.OutputFeedback(aug.controller, object())
+    with pytest.raises(TypeError, match="wraps a youla.YoulaController"):
+        youla.OutputFeedback(aug, obs)
+    with pytest.raises(ValueError, match="initial_estimate"):
+        youla.OutputFeedback(aug.controller, obs, initial_estimate=[1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="estimates 3 states"):
+        youla.OutputFeedback(aug.controller, youla.LinearObserver(np.ones((1, 3)), np.ones((3, 1))))
+
+
+def _random_linear_loop(seed, n, m, mismatch, q_gamma=1.0, integral=False, observed=False):
     rng = np.random.default_rng(seed)
     A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
     plant = LinearPlant(A, B, dt=0.1)
@@ -269,7 +333,10 @@ def _random_linear_loop(seed, n, m, mismatch, q_gamma=1.0, integral=False):
     # the nominal model's LQR, or its LQR with integral action on a random output (a base with a state)
     base = (nominal.lqi(np.eye(n), np.eye(m), rng.normal(size=(1, n)), [[0.5]]) if integral
             else nominal.lqr(np.eye(n), np.eye(m)))
-    return plant, youla.YoulaController(base, nominal, q)
+    ctrl = youla.YoulaController(base, nominal, q)
+    if observed:   # output feedback: one random output measured, the nominal model's Kalman observer
+        ctrl = youla.OutputFeedback(ctrl, nominal.kalman(rng.normal(size=(1, n)), 0.1 * np.eye(n), [[0.01]]))
+    return plant, ctrl
 
 
 def _channel_toeplitz(plant, ctrl, T):
@@ -282,14 +349,17 @@ def _channel_toeplitz(plant, ctrl, T):
     return x_tilde.reshape(T * p, T * n).numpy().T
 
 
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, 10 ** 6), st.integers(1, 3), st.integers(1, 2), st.sampled_from([0.02, 0.1, 0.3]), st.booleans())
-def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tight(seed, n, m, mismatch, integral):
-    plant, ctrl = _random_linear_loop(seed, n, m, mismatch, integral=integral)
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10 ** 6), st.integers(1, 3), st.integers(1, 2), st.sampled_from([0.02, 0.1, 0.3]), st.booleans(),
+       st.booleans())
+def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tight(seed, n, m, mismatch, integral,
+                                                                                   observed):
+    plant, ctrl = _random_linear_loop(seed, n, m, mismatch, integral=integral, observed=observed)
     g = youla.mismatch_gain_bound(plant, ctrl)
     Ak, Bk, Ck, Dk = ctrl.base.matrices()
-    rho = max(abs(np.linalg.eigvals(np.block([[plant.A + plant.B @ Dk, plant.B @ Ck], [Bk, Ak]]))))
-    assert g.stable == (rho < 1)
+    if not observed:
+        rho = max(abs(np.linalg.eigvals(np.block([[plant.A + plant.B @ Dk, plant.B @ Ck], [Bk, Ak]]))))
+        assert g.stable == (rho < 1)
     if not g.stable:
         assert g.bound is None
         report = youla.small_gain_check(plant, ctrl)
@@ -303,11 +373,25 @@ def test_the_certified_mismatch_gain_bounds_every_horizon_from_above_and_is_tigh
     # the estimate is a lower bound, never above the exact gain of its horizon, and the power iteration on the
     # channel's Jacobian brings it within 10 % of that gain; the same up to Q's input through unequal features
     x0 = torch.randn(4, n, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    sigma30 = np.linalg.svd(_channel_toeplitz(plant, ctrl, 30), compute_uv=False)[0]
+    toeplitz30 = _channel_toeplitz(plant, ctrl, 30)
+    sigma30 = np.linalg.svd(toeplitz30, compute_uv=False)[0]
+    # the certified system is the channel the rollout code flies: its Markov parameters are the impulse responses
+    M = youla.linear_mismatch_channel(plant, ctrl)
+    blocks, Ak_pow = [M.D22], np.eye(M.A.shape[0])
+    for _ in range(28):
+        blocks.append(M.C2 @ Ak_pow @ M.B2)
+        Ak_pow = M.A @ Ak_pow
+    markov = np.zeros_like(toeplitz30)
+    for i in range(1, 30):          # x̃_i from a_j, j < i: the block i − j − 1
+        for j in range(i):
+            markov[i * n:(i + 1) * n, j * m:(j + 1) * m] = blocks[i - j - 1]
+    assert np.allclose(markov, toeplitz30, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(toeplitz30).max()))
     est = youla.small_gain_check(plant, ctrl, x0, 30, method="estimate", iters=2)
     assert est.method == "estimate" and 0.9 * sigma30 <= est.gamma_delta_estimate <= sigma30 * (1 + 1e-9)
     weights = torch.as_tensor(np.random.default_rng(seed).uniform(0.1, 10.0, n))
     weighted = youla.YoulaController(ctrl.base, ctrl.nominal, ctrl.operator, features=lambda s_, r: s_ * weights)
+    if observed:
+        weighted = youla.OutputFeedback(weighted, ctrl.observer)
     sigma_w = np.linalg.svd(np.kron(np.eye(30), np.diag(weights.numpy())) @ _channel_toeplitz(plant, ctrl, 30),
                             compute_uv=False)[0]
     est_w = youla.small_gain_check(plant, weighted, x0, 30, iters=2, through_features=True)
@@ -567,6 +651,30 @@ def test_the_linear_example_with_integral_action_trains_through_the_base_state_a
     assert any(not torch.equal(before[k], trained[k]) for k in before)   # the gradient reached Q
     with np.load(tmp_path / "loop.npz") as z:
         assert {"A_k", "B_k", "C_k", "D_k"} <= set(z.files) and "K" not in z.files
+    assert small_gain_main([str(tmp_path / "loop.npz"), "--q", str(tmp_path / "q.pt"), "--feature-gain",
+                            str(1 / DT)]) == 0
+
+
+def test_the_linear_example_under_output_feedback_trains_through_the_observer_and_the_files_prove_it(tmp_path):
+    """``examples.youla_linear --base lqg``: the LQR flies on a Kalman observer's estimate from the position alone,
+    Q sees the innovation, the channel through the estimate is certified first, the gradient reaches Q, and the
+    loop file the example writes (K, C and L) gives the certified verdict back through ``verify.small_gain``."""
+    from examples.youla_linear import DT, main as example_main, make_task
+    from verify.small_gain import main as small_gain_main
+    torch.set_num_threads(1)
+    true, nominal, controller, operator, bound, gamma = make_task(0, "lqg")
+    assert isinstance(controller, youla.OutputFeedback) and gamma == pytest.approx(0.8 * DT / bound)
+    full_state = youla.mismatch_gain_bound(true, controller.controller)
+    assert bound != pytest.approx(full_state.bound, rel=1e-3)   # the observer is in the certified channel
+    before = {k: v.clone() for k, v in operator.ren.state_dict().items()}
+    assert example_main(["--base", "lqg", "--iterations", "3", "--out", str(tmp_path)]) == 0
+    summary = __import__("json").loads((tmp_path / "summary.json").read_text())
+    assert summary["base"] == "lqg" and summary["small_gain"]["holds"] is True
+    assert summary["gamma_delta_bound"] == pytest.approx(bound, rel=1e-12)
+    trained = ren.load(tmp_path / "q.pt").state_dict()
+    assert any(not torch.equal(before[k], trained[k]) for k in before)   # the gradient reached Q
+    with np.load(tmp_path / "loop.npz") as z:
+        assert {"K", "C", "L"} <= set(z.files) and np.array_equal(z["L"], controller.observer.L)
     assert small_gain_main([str(tmp_path / "loop.npz"), "--q", str(tmp_path / "q.pt"), "--feature-gain",
                             str(1 / DT)]) == 0
 

@@ -7,7 +7,10 @@ LOOP.npz holds a discrete-time linear loop, float arrays only:
 - the base controller, Q's output added to its command, either
   - ``K`` (m, n): a static gain, u = −K (x − r), or
   - ``A_k`` (q, q), ``B_k`` (q, n), ``C_k`` (m, q), ``D_k`` (m, n): a controller with a state of its own
-    (integral action, a compensator), ξ⁺ = A_k ξ + B_k (x − r), u = C_k ξ + D_k (x − r), ξ_0 = 0.
+    (integral action, a compensator), ξ⁺ = A_k ξ + B_k (x − r), u = C_k ξ + D_k (x − r), ξ_0 = 0;
+- optionally, output feedback: ``C`` (p, n) and ``L`` (n, p), the measured output y = C x and the gain of the
+  observer x̂ = x̂_pred + L (y − C x̂_pred), x̂_pred from the nominal model; the base controller then acts on x̂
+  (:class:`youla.OutputFeedback`).
 
 The mismatch channel a ↦ x̃ of the true plant under the base controller is certified from above
 (:func:`youla.mismatch_gain_bound`: the bounded-real lemma, re-checked by the rounding-aware test; it also proves the
@@ -44,13 +47,13 @@ __all__ = ["check_loop", "load_loop", "main", "render"]
 
 EXIT_HOLDS, EXIT_NOT_SHOWN, EXIT_ERROR = 0, 1, 2
 _PLANT_KEYS = ("A", "B", "A_nominal", "B_nominal")
-_STATIC_KEYS, _DYNAMIC_KEYS = ("K",), ("A_k", "B_k", "C_k", "D_k")
+_STATIC_KEYS, _DYNAMIC_KEYS, _OBSERVER_KEYS = ("K",), ("A_k", "B_k", "C_k", "D_k"), ("C", "L")
 _MAX_DIM = 300   # the bounded-real LMI is (3n + m)²: beyond a few hundred states the SDP takes hours
 
 
 def load_loop(path: str) -> dict:
-    """The loop's float64 arrays from ``path`` (the plant's four and ``K`` or ``A_k, B_k, C_k, D_k``);
-    :class:`verify.loading.InputError` (one line) otherwise."""
+    """The loop's float64 arrays from ``path`` (the plant's four, ``K`` or ``A_k, B_k, C_k, D_k``, and ``C, L``
+    under output feedback); :class:`verify.loading.InputError` (one line) otherwise."""
     from .loading import InputError
     p = Path(path)
     if not p.is_file():
@@ -60,7 +63,10 @@ def load_loop(path: str) -> dict:
             static, dynamic = "K" in z.files, any(k in z.files for k in _DYNAMIC_KEYS)
             if static and dynamic:
                 raise InputError(f"{path}: the base controller is K or A_k, B_k, C_k, D_k, not both")
-            keys = _PLANT_KEYS + (_DYNAMIC_KEYS if dynamic else _STATIC_KEYS)
+            observed = [k for k in _OBSERVER_KEYS if k in z.files]
+            if len(observed) == 1:
+                raise InputError(f"{path}: output feedback needs both C and L, got only {observed[0]}")
+            keys = _PLANT_KEYS + (_DYNAMIC_KEYS if dynamic else _STATIC_KEYS) + (_OBSERVER_KEYS if observed else ())
             missing = [k for k in keys if k not in z.files]
             if missing:
                 raise InputError(f"{path}: the loop needs arrays {', '.join(_PLANT_KEYS)} and K (or A_k, B_k, C_k, "
@@ -79,14 +85,16 @@ def load_loop(path: str) -> dict:
             raise InputError(f"{path}: {k} has entries that are not finite")
     n, m = arrays["B"].shape
     q = arrays["A_k"].shape[0] if "A_k" in arrays else 0
+    p_out = arrays["C"].shape[0] if "C" in arrays else 0
     want = {"A": (n, n), "B": (n, m), "A_nominal": (n, n), "B_nominal": (n, m), "K": (m, n),
-            "A_k": (q, q), "B_k": (q, n), "C_k": (m, q), "D_k": (m, n)}
+            "A_k": (q, q), "B_k": (q, n), "C_k": (m, q), "D_k": (m, n), "C": (p_out, n), "L": (n, p_out)}
     wrong = [f"{k} {a.shape} (expected {want[k]})" for k, a in arrays.items() if a.shape != want[k]]
     if n == 0 or m == 0 or wrong:
         raise InputError(f"{path}: shapes do not fit B's {(n, m)}" + (f" and A_k's {(q, q)}" if "A_k" in arrays
                                                                       else "") + ": " + ("; ".join(wrong) or "empty"))
-    if n + q > _MAX_DIM:
-        raise InputError(f"{path}: the loop has {n} + {q} states, more than {_MAX_DIM}")
+    states = n + q + (n if "C" in arrays else 0)
+    if states > _MAX_DIM or ("C" in arrays and p_out == 0):
+        raise InputError(f"{path}: the loop has {states} states (more than {_MAX_DIM}) or C measures nothing")
     return arrays
 
 
@@ -103,12 +111,15 @@ def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, 
     base = (LinearStateFeedback(loop["K"]) if "K" in loop else
             LinearDynamicFeedback(*(loop[k] for k in _DYNAMIC_KEYS)))
     ctrl = youla.YoulaController(base, nominal, youla.ZeroOperator(n, m))
+    if "C" in loop:
+        ctrl = youla.OutputFeedback(ctrl, youla.LinearObserver(loop["C"], loop["L"]))
     rep = youla.small_gain_check(plant, ctrl, gamma_q=gamma_q if gamma_q is not None else 0.0,
                                  feature_gain=feature_gain, method="certified", solver=solver)
     holds = None if gamma_q is None and rep.base_spectral_radius < 1 else rep.holds
     verdict = {True: "HOLDS", False: "FAILS", None: "NOT SHOWN"}[holds]
     return {"verdict": verdict, "holds": holds, "states": n, "inputs": m,
             "controller_states": 0 if "K" in loop else int(loop["A_k"].shape[0]),
+            "measured_outputs": int(loop["C"].shape[0]) if "C" in loop else None,
             "base_spectral_radius": rep.base_spectral_radius, "base_stable": rep.base_spectral_radius < 1,
             "gamma_delta_bound": rep.gamma_delta_bound, "gamma_delta_lower": rep.gamma_delta_estimate,
             "gamma_q": gamma_q, "gamma_q_source": gamma_q_source if gamma_q is not None else None,
@@ -119,6 +130,9 @@ def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, 
 def render(report: dict) -> str:
     q = report.get("controller_states", 0)
     base = f"base controller with {q} state{'s' if q > 1 else ''} of its own" if q else "static base gain K"
+    p_out = report.get("measured_outputs")
+    if p_out:
+        base += f", on an observer's estimate from {p_out} measured output{'s' if p_out > 1 else ''}"
     lines = [f"loop       {report['states']} states, {report['inputs']} inputs, {base}; base closed loop spectral "
              f"radius {report['base_spectral_radius']:.6g} ({'stable' if report['base_stable'] else 'UNSTABLE'})"]
     if report["gamma_delta_bound"] is not None:

@@ -6,6 +6,7 @@ See :mod:`youla.interfaces` for the plug-in contracts.
 from . import plants
 from .controller import ControllerState, DeployedController, StagedDeployedController, YoulaController
 from .interfaces import BaseController, Operator, Plant
+from .observer import LinearObserver, OutputFeedback
 from .operators import (FramedOperator, GroupAverageOperator, LowPassInputOperator, ParallelOperator, RENOperator,
                         ZeroOperator)
 from .robustness import (MismatchGainBound, SmallGainReport, linear_mismatch_channel, mismatch_gain_bound,
@@ -20,4 +21,4 @@ __all__ = ["YoulaController", "DeployedController", "StagedDeployedController", 
            "constant_plus_noise", "gaussian_disturbance", "TrainConfig", "Trainer", "CheckpointError", "ResumeMismatch",
            "UnreadableCheckpoint", "TrainingDiverged", "RUN_CONTROL_FIELDS", "config_changes", "check_resume", "process_rank_world",
            "sum_over_processes", "batch_share", "small_gain_check", "mismatch_gain_bound", "linear_mismatch_channel", "MismatchGainBound",
-           "SmallGainReport", "plants"]
+           "SmallGainReport", "plants", "LinearObserver", "OutputFeedback"]

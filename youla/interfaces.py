@@ -24,6 +24,12 @@ Base controller k (``youla.BaseController``)
     (e.g. :class:`youla.plants.LinearDynamicFeedback`); :class:`youla.YoulaController` carries that state
     (``ControllerState.base_state``) beside Q's. Its deployment is the plain one (no staged, compiled command).
 
+Observer (output feedback, :class:`youla.OutputFeedback`)
+    ``measure(x (B, n)) -> y (B, p)``, the sensor, and ``correct(x_pred (B, n), y (B, p)) -> x_hat (B, n)``, the
+    estimate from the nominal model's prediction (e.g. :class:`youla.LinearObserver`: x̂ = x̂_pred + L (y − C x̂_pred)),
+    on numpy rows and torch rows alike. The controller then flies on x̂, and Q sees x̂'s surprise, the innovation
+    through the observer.
+
 Operator Q (``youla.Operator``)
     ``input_dim``, ``output_dim``; ``initial_state(batch, dtype, device)``; ``stepper(dtype)``
     returns ``f(state, v (B, input_dim)) -> (state_next, y (B, output_dim))`` — built once per

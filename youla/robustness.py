@@ -36,8 +36,8 @@ __all__ = ["SmallGainReport", "MismatchGainBound", "mismatch_channel", "linear_m
 ASSUMPTIONS = ("base closed loop with the true plant incrementally stable from (d, a) to x; "
                "gamma_delta is a power-iteration/gradient-ascent LOWER bound over the horizon and initial states given; "
                "incremental l2 gains over the same horizon, both copies sharing x0 and d")
-ASSUMPTIONS_CERTIFIED = ("linear loop: true plant, nominal model and base controller exactly as given; "
-                         "gamma_delta bounded over every horizon and initial state by a checked bounded-real "
+ASSUMPTIONS_CERTIFIED = ("linear loop: true plant, nominal model, base controller and observer (if any) exactly as "
+                         "given; gamma_delta bounded over every horizon and initial state by a checked bounded-real "
                          "certificate, which also proves the base closed loop stable; both copies sharing x0, r and d")
 
 
@@ -98,19 +98,24 @@ class SmallGainReport:
 
 def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None, through_features: bool = False):
     """Surprises x̃ (B, T, n) of the base loop with the true ``plant`` when Q's output is ``a_seq``; with
-    ``through_features``, Q's inputs ``controller.features(x̃, r)`` (B, T, input_dim) instead."""
-    nominal = controller.nominal
+    ``through_features``, Q's inputs ``controller.features(x̃, r)`` (B, T, input_dim) instead. Under output feedback
+    (:class:`youla.OutputFeedback`) the loop flies on the observer's estimate and x̃ is the estimate's surprise."""
+    from .observer import OutputFeedback
+    observed = isinstance(controller, OutputFeedback)
+    inner = controller.controller if observed else controller
+    nominal = inner.nominal
     x = x0
-    x_prev = u_prev = None
-    base_state = controller.base.initial_state(x0.shape[0], x0.dtype, x0.device) if controller.dynamic_base else None
+    seen_prev = u_prev = None
+    base_state = inner.base.initial_state(x0.shape[0], x0.dtype, x0.device) if inner.dynamic_base else None
     out = []
     for t in range(a_seq.shape[1]):
-        s = torch.zeros_like(x) if x_prev is None else x - nominal.step(x_prev, u_prev)
+        seen = controller.estimate(seen_prev, u_prev, controller.measure(x)) if observed else x
+        s = torch.zeros_like(seen) if seen_prev is None else seen - nominal.step(seen_prev, u_prev)
         r = None if refs is None else refs[:, t]
-        out.append(controller.features(s, r) if through_features else s)
-        base_state, u = controller.base_step(base_state, x, r, a_seq[:, t])
+        out.append(inner.features(s, r) if through_features else s)
+        base_state, u = inner.base_step(base_state, seen, r, a_seq[:, t])
         d = None if disturbances is None else disturbances[:, t]
-        x_prev, u_prev = x, u
+        seen_prev, u_prev = seen, u
         x = plant.step(x, u, d)
     return torch.stack(out, 1)
 
@@ -128,13 +133,26 @@ def linear_mismatch_channel(plant, controller):
 
     a linear system from δa_t to δx̃_{t+1} (x̃_0 = 0), whose ℓ2 gain is the incremental gain of the channel over
     every horizon and initial state.
+
+    Under output feedback (:class:`youla.OutputFeedback` with a :class:`youla.LinearObserver` y = C x, gain L) the
+    base flies on the estimate x̂, predicted by the nominal model and corrected, x̂⁺ = (I − LC)(Â x̂ + B̂ u)
+    + LC (A x + B u), and x̃⁺ = LC (A x + B u − Â x̂ − B̂ u) is the innovation through L. With z = (x, x̂, ξ),
+    M = (I − LC) B̂ + LC B and u = D_k x̂ + C_k ξ + a:
+
+        δz⁺ = [[A, B D_k, B C_k], [LC A, (I − LC) Â + M D_k, M C_k], [0, B_k, A_k]] δz + [B; M; 0] δa,
+        δx̃⁺ = [LC A, LC (ΔB D_k − Â), LC ΔB C_k] δz + LC ΔB δa.
+
+    For an exact model x̃ depends on the estimation error x − x̂ alone, which δa does not move: the gain is zero.
     """
     from contraction.lmi import ExplicitMatrices
+    from .observer import LinearObserver, OutputFeedback
     from .plants.linear import LinearDynamicFeedback, LinearPlant, LinearStateFeedback
 
+    observer = controller.observer if isinstance(controller, OutputFeedback) else None
     base, nominal = controller.base, controller.nominal
     if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant) and not controller.inside
-            and isinstance(base, (LinearStateFeedback, LinearDynamicFeedback))):
+            and isinstance(base, (LinearStateFeedback, LinearDynamicFeedback))
+            and (observer is None or isinstance(observer, LinearObserver))):
         return None
     A, B = plant.A, plant.B
     A_k, B_k, C_k, D_k = base.matrices()
@@ -145,12 +163,25 @@ def linear_mismatch_channel(plant, controller):
                          f"{nominal.A.shape}, B {nominal.B.shape}; base controller's gain on x {D_k.shape}, "
                          f"its state's input map {B_k.shape}")
     dA, dB = A - nominal.A, B - nominal.B
-    A_cl = np.block([[A + B @ D_k, B @ C_k], [B_k, A_k]])
-    B_cl = np.vstack([B, np.zeros((q, m))])
-    C_cl = np.hstack([dA + dB @ D_k, dB @ C_k])
-    z = n + q
+    if observer is None:
+        A_cl = np.block([[A + B @ D_k, B @ C_k], [B_k, A_k]])
+        B_cl = np.vstack([B, np.zeros((q, m))])
+        C_cl = np.hstack([dA + dB @ D_k, dB @ C_k])
+        D_cl = dB.copy()
+    else:
+        if observer.C.shape[1] != n:
+            raise ValueError(f"the observer's C has {observer.C.shape[1]} columns, the plant {n} states")
+        LC = observer.L @ observer.C
+        Ah, Bh, I_n = nominal.A, nominal.B, np.eye(n)
+        M = (I_n - LC) @ Bh + LC @ B
+        A_cl = np.block([[A, B @ D_k, B @ C_k], [LC @ A, (I_n - LC) @ Ah + M @ D_k, M @ C_k],
+                         [np.zeros((q, n)), B_k, A_k]])
+        B_cl = np.vstack([B, M, np.zeros((q, m))])
+        C_cl = np.hstack([LC @ A, LC @ (dB @ D_k - Ah), LC @ dB @ C_k])
+        D_cl = LC @ dB
+    z = A_cl.shape[0]
     return ExplicitMatrices(A=A_cl, B1=np.zeros((z, 0)), B2=B_cl, C1=np.zeros((0, z)), D11=np.zeros((0, 0)),
-                            D12=np.zeros((0, m)), C2=C_cl, D21=np.zeros((n, 0)), D22=dB.copy())
+                            D12=np.zeros((0, m)), C2=C_cl, D21=np.zeros((n, 0)), D22=D_cl)
 
 
 @dataclass

@@ -29,27 +29,32 @@ def _ref_at(refs, t):
 def closed_loop_rollout(plant, controller, x0: torch.Tensor, T: int,
                         refs: Union[None, torch.Tensor, Callable] = None,
                         disturbances: Optional[torch.Tensor] = None, dtype=torch.float64) -> Rollout:
-    """Simulate ``plant`` under ``controller`` (a :class:`youla.YoulaController`) for T steps.
+    """Simulate ``plant`` under ``controller`` (a :class:`youla.YoulaController`, or a
+    :class:`youla.OutputFeedback`, which is given its ``measure`` of the state) for T steps.
 
     ``x0`` (B, n); ``refs`` (B, T, n_r) or ``t -> (B, n_r)``; ``disturbances`` (B, T, n) added to the
-    state: x_{t+1} = G(x_t, u_t) + d_t. Differentiable end to end.
+    state: x_{t+1} = G(x_t, u_t) + d_t. Differentiable end to end. The surprises are those Q saw: of the state, or
+    of the observer's estimate under output feedback.
     """
     B = x0.shape[0]
     state = controller.initial_state(B, dtype, x0.device)
     step = controller.step_fn(dtype)
+    measure = getattr(controller, "measure", None)
     x = x0.to(dtype)
     xs, us, ss = [x], [], []
+    seen_prev = None
     for t in range(T):
-        state, u = step(state, x, _ref_at(refs, t))
+        state, u = step(state, x if measure is None else measure(x), _ref_at(refs, t))
+        seen = state.x_prev   # what the controller flew on: the state, or its estimate
         d = None if disturbances is None else disturbances[:, t]
         x_next = plant.step(x, u, d)
         if t > 0:
-            ss.append(x - controller.nominal.step(xs[-2], us[-1]))
+            ss.append(seen - controller.nominal.step(seen_prev, us[-1]))
         else:
-            ss.append(torch.zeros_like(x))
+            ss.append(torch.zeros_like(seen))
         us.append(u)
         xs.append(x_next)
-        x = x_next
+        x, seen_prev = x_next, seen
     return Rollout(torch.stack(xs, 1), torch.stack(us, 1), torch.stack(ss, 1))
 
 

@@ -81,6 +81,13 @@ class LinearPlant:
         K = np.asarray(K)
         return LinearDynamicFeedback(np.eye(c), self.dt * C, -K[:, n:], -K[:, :n])
 
+    def kalman(self, C, process_noise, measurement_noise):
+        """A :class:`youla.LinearObserver` of y = C x with the steady-state Kalman gain for process noise of
+        covariance ``process_noise`` (n, n) and measurement noise ``measurement_noise`` (p, p)
+        (:func:`youla.observer.kalman_gain`), for :class:`youla.OutputFeedback`."""
+        from ..observer import LinearObserver, kalman_gain
+        return LinearObserver(C, kalman_gain(self.A, C, process_noise, measurement_noise))
+
     def statespace(self):
         """The plant as a python-control discrete system with full-state output and inputs [u, d]."""
         import control
