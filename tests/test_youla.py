@@ -115,17 +115,45 @@ def _python_control_closed_loop(plant, base, q_model):
     return control.ss(Acl, Bcl, Ccl, np.zeros((n, n)), plant.dt)
 
 
+def _python_control_observer_loop(plant, base, observer, q_model):
+    """Closed loop d → x under output feedback, built in python-control (Ĝ = G, x_0 = 0, prior x̂ = 0): states
+    [x, p, ξ_q], p_t = A x̂_{t−1} + B u_{t−1} the prediction, x̂_t = (I − LC) p_t + LC x_t, Q's input
+    s_t = LC (x_t − p_t), u_t = −K x̂_t + C_q ξ_q + D_q s_t."""
+    import control
+    E = q_model.explicit(torch.float64).numpy()
+    Aq, Bq, Cq, Dq = E["A"], E["B2"], E["C2"], E["D22"]
+    A, B, K, LC = plant.A, plant.B, base.K, observer.L @ observer.C
+    n, nq = A.shape[0], Aq.shape[0]
+    I_n = np.eye(n)
+    # x̂ = H [x; p], s = S [x; p], u = U [x; p; ξ_q]
+    H, S = np.hstack([LC, I_n - LC]), np.hstack([LC, -LC])
+    U = np.hstack([-K @ H + Dq @ S, Cq])
+    Acl = np.vstack([np.hstack([A, np.zeros((n, n)), np.zeros((n, nq))]) + B @ U,
+                     np.hstack([A @ H, np.zeros((n, nq))]) + B @ U,
+                     np.hstack([Bq @ S, Aq])])
+    Bcl = np.vstack([I_n, np.zeros((n + nq, n))])
+    Ccl = np.hstack([I_n, np.zeros((n, n + nq))])
+    return control.ss(Acl, Bcl, Ccl, np.zeros((n, n)), plant.dt)
+
+
 @settings(max_examples=15)
-@given(st.integers(0, 10 ** 6), st.floats(0.2, 3.0), st.sampled_from(["static gain", "integral action"]))
+@given(st.integers(0, 10 ** 6), st.floats(0.2, 3.0), st.sampled_from(["static gain", "integral action",
+                                                                      "output feedback"]))
 def test_linear_closed_loop_is_stable_and_matches_python_control(seed, scale, kind):
     import control
     plant, base = _linear_setup()
     if kind == "integral action":   # a base controller with a state of its own
         base = plant.lqi(np.eye(2), np.eye(1), [[1.0, 0.0]], [[2.0]])
     qm = _linear_q(seed, scale)
-    sys_cl = _python_control_closed_loop(plant, base, qm)
+    if kind == "output feedback":   # the position alone measured: Youla's theorem, every stable Q keeps it stable
+        observer = plant.kalman([[1.0, 0.0]], 0.01 * np.eye(2), [[1e-3]])
+        sys_cl = _python_control_observer_loop(plant, base, observer, qm)
+    else:
+        sys_cl = _python_control_closed_loop(plant, base, qm)
     assert np.all(np.abs(sys_cl.poles()) < 1)  # stable for every drawn contracting Q
     ctrl = youla.YoulaController(base, plant, youla.RENOperator(qm))
+    if kind == "output feedback":
+        ctrl = youla.OutputFeedback(ctrl, observer)
     g = np.random.default_rng(seed)
     T = 50
     d = g.standard_normal((T, 2)) * 0.1
