@@ -660,49 +660,37 @@ def test_linear_example_trains_a_q_inside_its_certified_small_gain_and_it_remove
     assert certify_main([str(tmp_path / "q.pt"), "--quiet"]) == 0
 
 
-def test_the_linear_example_with_integral_action_trains_through_the_base_state_and_the_files_prove_it(tmp_path):
-    """``examples.youla_linear --base lqi``: the base controller has a state (the position error's integral), the
-    training's gradient reaches Q through it, and the loop file the example writes (the base's four matrices) gives
-    the certified verdict back through ``verify.small_gain``."""
+@pytest.mark.parametrize("base", ["lqi", "lqg"])
+def test_the_linear_example_trains_through_the_base_state_or_the_observer_and_the_files_prove_it(tmp_path, base):
+    """``examples.youla_linear --base lqi``: the base controller has a state (the position error's integral);
+    ``--base lqg``: the LQR flies on a Kalman observer's estimate from the position alone, and Q sees the innovation.
+    Either way the channel is certified first, the training's gradient reaches Q through the base's state or the
+    observer, and the loop file the example writes (the base's four matrices; K, C and L) gives the certified verdict
+    back through ``verify.small_gain``."""
     from examples.youla_linear import DT, main as example_main, make_task
     from verify.small_gain import main as small_gain_main
     torch.set_num_threads(1)
-    *_, controller, operator, bound, gamma = make_task(0, "lqi")
-    assert controller.dynamic_base and gamma == pytest.approx(0.8 * DT / bound)
+    true, _, controller, operator, bound, gamma = make_task(0, base)
+    assert gamma == pytest.approx(0.8 * DT / bound)
+    if base == "lqi":
+        assert controller.dynamic_base
+    else:
+        assert isinstance(controller, youla.OutputFeedback)
+        full_state = youla.mismatch_gain_bound(true, controller.controller)
+        assert bound != pytest.approx(full_state.bound, rel=1e-3)   # the observer is in the certified channel
     before = {k: v.clone() for k, v in operator.ren.state_dict().items()}
-    assert example_main(["--base", "lqi", "--iterations", "3", "--out", str(tmp_path)]) == 0
+    assert example_main(["--base", base, "--iterations", "3", "--out", str(tmp_path)]) == 0
     summary = __import__("json").loads((tmp_path / "summary.json").read_text())
-    assert summary["base"] == "lqi" and summary["small_gain"]["holds"] is True
+    assert summary["base"] == base and summary["small_gain"]["holds"] is True
     assert summary["gamma_delta_bound"] == pytest.approx(bound, rel=1e-12)
     trained = ren.load(tmp_path / "q.pt").state_dict()
     assert trained.keys() == before.keys()
     assert any(not torch.equal(before[k], trained[k]) for k in before)   # the gradient reached Q
     with np.load(tmp_path / "loop.npz") as z:
-        assert {"A_k", "B_k", "C_k", "D_k"} <= set(z.files) and "K" not in z.files
-    assert small_gain_main([str(tmp_path / "loop.npz"), "--q", str(tmp_path / "q.pt"), "--feature-gain",
-                            str(1 / DT)]) == 0
-
-
-def test_the_linear_example_under_output_feedback_trains_through_the_observer_and_the_files_prove_it(tmp_path):
-    """``examples.youla_linear --base lqg``: the LQR flies on a Kalman observer's estimate from the position alone,
-    Q sees the innovation, the channel through the estimate is certified first, the gradient reaches Q, and the
-    loop file the example writes (K, C and L) gives the certified verdict back through ``verify.small_gain``."""
-    from examples.youla_linear import DT, main as example_main, make_task
-    from verify.small_gain import main as small_gain_main
-    torch.set_num_threads(1)
-    true, nominal, controller, operator, bound, gamma = make_task(0, "lqg")
-    assert isinstance(controller, youla.OutputFeedback) and gamma == pytest.approx(0.8 * DT / bound)
-    full_state = youla.mismatch_gain_bound(true, controller.controller)
-    assert bound != pytest.approx(full_state.bound, rel=1e-3)   # the observer is in the certified channel
-    before = {k: v.clone() for k, v in operator.ren.state_dict().items()}
-    assert example_main(["--base", "lqg", "--iterations", "3", "--out", str(tmp_path)]) == 0
-    summary = __import__("json").loads((tmp_path / "summary.json").read_text())
-    assert summary["base"] == "lqg" and summary["small_gain"]["holds"] is True
-    assert summary["gamma_delta_bound"] == pytest.approx(bound, rel=1e-12)
-    trained = ren.load(tmp_path / "q.pt").state_dict()
-    assert any(not torch.equal(before[k], trained[k]) for k in before)   # the gradient reached Q
-    with np.load(tmp_path / "loop.npz") as z:
-        assert {"K", "C", "L"} <= set(z.files) and np.array_equal(z["L"], controller.observer.L)
+        if base == "lqi":
+            assert {"A_k", "B_k", "C_k", "D_k"} <= set(z.files) and "K" not in z.files
+        else:
+            assert {"K", "C", "L"} <= set(z.files) and np.array_equal(z["L"], controller.observer.L)
     assert small_gain_main([str(tmp_path / "loop.npz"), "--q", str(tmp_path / "q.pt"), "--feature-gain",
                             str(1 / DT)]) == 0
 
