@@ -8,7 +8,9 @@ ascent alone, by the gain each finds (a lower bound: higher is better) and its t
   base controller with a state; mismatch 0.3, whose slow poles sit near the unit circle): the bounded-real
   Riccati equation (``contraction.riccati_lipschitz``, the default) against the SDP (``contraction.search_lipschitz``,
   Clarabel), each re-checked, as a ratio to the frequency response's peak (a lower bound: 1 is exact) and by time;
-  and the same on the integral-action loops whose spectral radius lies in [0.999, 1), lightly damped.
+  and the same on the integral-action loops whose spectral radius lies in [0.999, 1), lightly damped, and on LQR
+  loops under output feedback (one random output measured through the nominal model's Kalman observer,
+  ``youla.OutputFeedback``: the channel through the estimate, 6 states).
 - The quadrotor (the shipped NGTC, ``quad.experiments.small_gain``'s setting: four Lissajous, 1 s, a_Q of size
   0.1 m/s², the gain up to Q's input) under τ_mot ×1.3 and mass ×1.3: the estimate as a share of the best found by
   any variant.
@@ -35,7 +37,7 @@ VARIANTS = ((0, 10), (0, 30), (8, 0), (16, 0), (8, 10))
 HORIZON = 30
 
 
-def _linear_loop(seed, integral=False):
+def _linear_loop(seed, integral=False, observed=False):
     rng = np.random.default_rng(seed)
     A, B = rng.normal(size=(3, 3)), rng.normal(size=(3, 2))
     plant = LinearPlant(A, B, dt=0.1)
@@ -43,18 +45,23 @@ def _linear_loop(seed, integral=False):
     nominal = LinearPlant(A + mismatch * rng.normal(size=(3, 3)), B + mismatch * rng.normal(size=(3, 2)), dt=0.1)
     base = (nominal.lqi(np.eye(3), np.eye(2), rng.normal(size=(1, 3)), [[0.5]]) if integral
             else nominal.lqr(np.eye(3), np.eye(2)))
-    return plant, youla.YoulaController(base, nominal, youla.ZeroOperator(3, 2))
+    ctrl = youla.YoulaController(base, nominal, youla.ZeroOperator(3, 2))
+    if observed:   # one random output measured, through the nominal model's Kalman observer
+        ctrl = youla.OutputFeedback(ctrl, nominal.kalman(rng.normal(size=(1, 3)), 0.1 * np.eye(3), [[0.01]]))
+    return plant, ctrl
 
 
 def _certificates(quick):
     """Riccati against SDP on the channel of stable loops of both kinds: bound / frequency peak, and seconds."""
     from contraction.sdp import frequency_peak, riccati_lipschitz, search_lipschitz
     rows = {}
-    for kind, integral, min_rho in (("lqr", False, 0.0), ("integral action", True, 0.0),
-                                    ("integral action, spectral radius in [0.999, 1)", True, 0.999)):
+    for kind, integral, observed, min_rho in (
+            ("lqr", False, False, 0.0), ("integral action", True, False, 0.0),
+            ("integral action, spectral radius in [0.999, 1)", True, False, 0.999),
+            ("lqr on a Kalman observer of one output", False, True, 0.0)):
         found = []
         for seed in range(20000):
-            plant, ctrl = _linear_loop(seed, integral)
+            plant, ctrl = _linear_loop(seed, integral, observed)
             M = youla.linear_mismatch_channel(plant, ctrl)
             rho = float(max(abs(np.linalg.eigvals(M.A))))
             if not min_rho <= rho < 1:
