@@ -352,6 +352,28 @@ def test_output_feedback_flies_as_written_by_hand_keeps_the_youla_property_and_d
         youla.OutputFeedback(aug.controller, youla.LinearObserver(np.ones((1, 3)), np.ones((3, 1))))
 
 
+def test_output_feedback_on_the_nonlinear_pendulum_estimates_the_channel_through_the_observer():
+    # the angle alone measured, a constant-gain observer (its error dynamics at the origin contract, ρ = 0.84). The
+    # plant's RK4 step is not affine in the torque, so even an exact model lets Q move the innovation a little; the
+    # estimated channel gain is then over an order of magnitude below that under a 30 % heavier pendulum, and the
+    # surprise moves far less than the flight
+    plant = Pendulum()
+    obs = youla.LinearObserver([[1.0, 0.0]], [[0.6], [4.0]])
+    q = youla.RENOperator(ren.LipschitzREN(2, 4, 8, 1, gamma=2.0, bias=False, seed=0, dtype=torch.float64))
+    ctrl = youla.OutputFeedback(youla.YoulaController(plant.base_controller(), plant, q), obs)
+    zero = youla.OutputFeedback(youla.YoulaController(plant.base_controller(), plant, youla.ZeroOperator(2, 1)), obs)
+    x0 = torch.randn(2, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.5
+    exact = youla.small_gain_check(plant, ctrl, x0, 15, iters=2, power_iters=4)
+    heavier = youla.small_gain_check(Pendulum(mass=1.3), ctrl, x0, 15, iters=2, power_iters=4)
+    assert exact.method == heavier.method == "estimate" and exact.gamma_q_source == "checked"
+    assert 0 < 10 * exact.gamma_delta_estimate < heavier.gamma_delta_estimate < 1e-2, (exact, heavier)
+    with torch.no_grad():
+        a = youla.closed_loop_rollout(plant, ctrl, x0, 100)
+        b = youla.closed_loop_rollout(plant, zero, x0, 100)
+    assert (a.x - b.x).abs().max() > 1e3 * (a.surprise - b.surprise).abs().max()
+    assert a.x[:, -1].abs().max() < 0.05      # the loop settles on the angle alone
+
+
 def _random_linear_loop(seed, n, m, mismatch, q_gamma=1.0, integral=False, observed=False):
     rng = np.random.default_rng(seed)
     A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
