@@ -369,9 +369,10 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
     unit scale. From x = 0 and ``starts`` random states per input (scales 0.1–10, seeded), and from each of them
     after ``forward_steps`` steps of the model, Newton on f(x, u) − x with a backtracking step. A point counts when
     its residual is ≤ 10⁻¹⁰ (1 + |x*|) and σ is differentiable there, or, on relu's kink, when a ray of one of the
-    linear pieces meeting there is mapped into itself (its growth flown through the model). ``equilibrium(b) -> w``: a solver of w = σ(b + D11 w) for rows b (B, q) (numpy in and out), e.g. a
-    compiled one; by default a row-by-row numpy solve. ``refuted`` when some point has ρ ≥ 1 + ``margin``·max(1, ‖∂f/∂x‖₂): the margin keeps the rounding of
-    float64 eigenvalues (and of x*) from reading a ρ just below 1 as one above it. Finding no such point shows
+    linear pieces meeting there is mapped into itself (its growth flown through the model).
+    ``equilibrium(b) -> w``: a solver of w = σ(b + D11 w) for rows b (B, q) (numpy in and out), e.g. a compiled
+    one; by default a row-by-row numpy solve. ``refuted`` when some point has ρ ≥ 1 + ``margin``·max(1, ‖∂f/∂x‖₂):
+    the margin keeps the rounding of float64 eigenvalues (and of x*) from reading a ρ just below 1 as one above it. Finding no such point shows
     nothing: a search, not a proof of contraction.
 
     Examples

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
 from ._cli import ArgumentParser
 
 __all__ = ["certify", "main", "render"]
@@ -200,8 +201,8 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         if contraction_ok and fp.max_spectral_radius is not None and \
                 fp.max_spectral_radius > cert_alpha + fp.tolerance * max(1.0, max(p["jacobian_norm"] for p in fp.points)):
             report["notes"].append(f"CONTRADICTION: a fixed point's Jacobian (or a ray at relu's kink) has spectral "
-                                   f"radius {fp.max_spectral_radius:.6g} > the certified rate {cert_alpha:.6g} — this is a bug; "
-                                   f"verdict withdrawn")
+                                   f"radius {fp.max_spectral_radius:.6g} > the certified rate {cert_alpha:.6g} — "
+                                   f"this is a bug; verdict withdrawn")
             contraction_ok = False
     refuted = bool(fp is not None and fp.refuted)
     report.update({

@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
 from ._cli import ArgumentParser
 
 __all__ = ["check_loop", "load_loop", "main", "render"]
