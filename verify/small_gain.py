@@ -166,7 +166,8 @@ def _parser():
         "Prove (or refute) the small-gain condition of a Q on a linear loop's model error. Exit 0 holds, "
         "1 fails or not shown, 2 unusable input."))
     ap.add_argument("loop", help=".npz with A, B (true plant), A_nominal, B_nominal (nominal model), and K (u = -K x) "
-                                 "or A_k, B_k, C_k, D_k (a base controller with a state)")
+                                 "or A_k, B_k, C_k, D_k (a base controller with a state); under output feedback "
+                                 "also C and L (y = C x, the observer's gain)")
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--q", metavar="FILE", help="Q's file: its Lipschitz bound as verify.certify certifies it")
     src.add_argument("--gamma-q", type=float, metavar="G", help="Q's Lipschitz bound, given")
