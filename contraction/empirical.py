@@ -506,10 +506,10 @@ def _cone_growth(f: _ExplicitMap, x: np.ndarray, u: np.ndarray, steps: int = 20)
             if abs(lam.imag) > 1e-12 * max(1.0, abs(lam)) or lam.real <= 0 or (best and lam.real <= best[0]):
                 continue
             d = np.real(d)
+            change = dv @ d
+            tol = 1e-9 * max(1.0, float(np.abs(change).max(initial=0.0)))
             for sign in (1.0, -1.0):
-                change = (dv @ (sign * d))[kinked]
-                tol = 1e-9 * max(1.0, float(np.abs(dv @ d).max(initial=0.0)))
-                if np.all(np.where(s[kinked] > 0, change > tol, change < -tol)):
+                if np.all(np.where(s[kinked] > 0, sign * change[kinked] > tol, sign * change[kinked] < -tol)):
                     best = (float(lam.real), sign * d, J)
                     break
     if best is None:

@@ -70,8 +70,7 @@ def make_observer(nominal: LinearPlant) -> youla.LinearObserver:
 
 def with_operator(controller, operator):
     """The same loop (base, nominal model, features and observer, if any) with another operator."""
-    observer = getattr(controller, "observer", None)
-    inner = controller.controller if observer is not None else controller
+    inner, observer = youla.observer.split_observer(controller)
     c = youla.YoulaController(inner.base, inner.nominal, operator, features=inner.features)
     return c if observer is None else youla.OutputFeedback(c, observer)
 

@@ -17,7 +17,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["LinearObserver", "OutputFeedback", "kalman_gain"]
+from .controller import DeployedController, YoulaController
+
+__all__ = ["LinearObserver", "OutputFeedback", "kalman_gain", "split_observer"]
 
 
 class LinearObserver:
@@ -54,16 +56,18 @@ class LinearObserver:
         self.state_dim, self.output_dim = n, p
         self._Ct, self._Lt = torch.as_tensor(self.C.T.copy()), torch.as_tensor(self.L.T.copy())
 
-    def _t(self, M, like):
-        return M.to(like.dtype) if isinstance(like, torch.Tensor) else M.numpy()
+    @staticmethod
+    def _like(M, rows):
+        """The matrix ``M`` (a tensor) as ``rows`` are: a tensor of their dtype, or a numpy array."""
+        return M.to(rows.dtype) if isinstance(rows, torch.Tensor) else M.numpy()
 
     def measure(self, x):
         """y = C x for rows x (B, n) -> (B, p)."""
-        return x @ self._t(self._Ct, x)
+        return x @ self._like(self._Ct, x)
 
     def correct(self, x_pred, y):
         """x̂ = x̂_pred + L (y − C x̂_pred) for rows (B, n) and (B, p)."""
-        return x_pred + (y - x_pred @ self._t(self._Ct, x_pred)) @ self._t(self._Lt, x_pred)
+        return x_pred + (y - x_pred @ self._like(self._Ct, x_pred)) @ self._like(self._Lt, x_pred)
 
 
 class OutputFeedback:
@@ -94,7 +98,6 @@ class OutputFeedback:
     """
 
     def __init__(self, controller, observer, initial_estimate=None):
-        from .controller import YoulaController
         if not isinstance(controller, YoulaController):
             raise TypeError(f"OutputFeedback wraps a youla.YoulaController, got {type(controller).__name__}")
         if not (callable(getattr(observer, "measure", None)) and callable(getattr(observer, "correct", None))):
@@ -108,7 +111,8 @@ class OutputFeedback:
         if self.initial_estimate is not None and n is not None and self.initial_estimate.shape != (n,):
             raise ValueError(f"initial_estimate must have shape ({n},), got {self.initial_estimate.shape}")
 
-    # what the robustness checks and the deployment read from a controller
+    # what rollouts, the small-gain check and the deployment read from any controller; the rest of the wrapped
+    # controller is reached through split_observer
     @property
     def nominal(self):
         return self.controller.nominal
@@ -120,18 +124,6 @@ class OutputFeedback:
     @property
     def base(self):
         return self.controller.base
-
-    @property
-    def features(self):
-        return self.controller.features
-
-    @property
-    def dynamic_base(self) -> bool:
-        return self.controller.dynamic_base
-
-    @property
-    def inside(self) -> bool:
-        return self.controller.inside
 
     def measure(self, x):
         """The sensor: y = h(x) for rows of the plant's state."""
@@ -165,8 +157,15 @@ class OutputFeedback:
 
     def deploy(self):
         """Single-instance float64 controller on the measured output: ``u = ctrl(y, r)``, ``ctrl.reset()``."""
-        from .controller import DeployedController
         return DeployedController(self)
+
+
+def split_observer(controller):
+    """``(youla controller, observer)`` of an :class:`OutputFeedback`; ``(controller, None)`` for a controller that
+    measures the state."""
+    if isinstance(controller, OutputFeedback):
+        return controller.controller, controller.observer
+    return controller, None
 
 
 def kalman_gain(A, C, process_noise, measurement_noise) -> np.ndarray:

@@ -100,16 +100,15 @@ def mismatch_channel(plant, controller, x0, a_seq, refs=None, disturbances=None,
     """Surprises x̃ (B, T, n) of the base loop with the true ``plant`` when Q's output is ``a_seq``; with
     ``through_features``, Q's inputs ``controller.features(x̃, r)`` (B, T, input_dim) instead. Under output feedback
     (:class:`youla.OutputFeedback`) the loop flies on the observer's estimate and x̃ is the estimate's surprise."""
-    from .observer import OutputFeedback
-    observed = isinstance(controller, OutputFeedback)
-    inner = controller.controller if observed else controller
+    from .observer import split_observer
+    inner, observer = split_observer(controller)
     nominal = inner.nominal
     x = x0
     seen_prev = u_prev = None
     base_state = inner.base.initial_state(x0.shape[0], x0.dtype, x0.device) if inner.dynamic_base else None
     out = []
     for t in range(a_seq.shape[1]):
-        seen = controller.estimate(seen_prev, u_prev, controller.measure(x)) if observed else x
+        seen = x if observer is None else controller.estimate(seen_prev, u_prev, observer.measure(x))
         s = torch.zeros_like(seen) if seen_prev is None else seen - nominal.step(seen_prev, u_prev)
         r = None if refs is None else refs[:, t]
         out.append(inner.features(s, r) if through_features else s)
@@ -145,12 +144,12 @@ def linear_mismatch_channel(plant, controller):
     For an exact model x̃ depends on the estimation error x − x̂ alone, which δa does not move: the gain is zero.
     """
     from contraction.lmi import ExplicitMatrices
-    from .observer import LinearObserver, OutputFeedback
+    from .observer import LinearObserver, split_observer
     from .plants.linear import LinearDynamicFeedback, LinearPlant, LinearStateFeedback
 
-    observer = controller.observer if isinstance(controller, OutputFeedback) else None
-    base, nominal = controller.base, controller.nominal
-    if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant) and not controller.inside
+    inner, observer = split_observer(controller)
+    base, nominal = inner.base, inner.nominal
+    if not (isinstance(plant, LinearPlant) and isinstance(nominal, LinearPlant) and not inner.inside
             and isinstance(base, (LinearStateFeedback, LinearDynamicFeedback))
             and (observer is None or isinstance(observer, LinearObserver))):
         return None
