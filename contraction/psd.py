@@ -99,7 +99,10 @@ def verify_pd(M: np.ndarray, forming_error: float = 0.0, want_eigs: bool = True)
         return PDResult(True, float("inf"), 0.0, float("inf"), 0.0, 0)
     if not np.all(np.isfinite(M)):
         return PDResult(False, float("nan"), float("nan"), float("nan"), float("nan"), k)
-    M = 0.5 * (M + M.T)
+    with np.errstate(over="ignore"):
+        M = 0.5 * (M + M.T)
+    if not np.all(np.isfinite(M)):     # entries near float64's limit overflowed in the sum: nothing can be shown
+        return PDResult(False, float("nan"), float("nan"), float("nan"), float("inf"), k)
     result = _shifted_cholesky(M, float(forming_error), want_eigs)
     if result.verified or not np.all(np.diag(M) > 0):
         return result
@@ -126,8 +129,13 @@ def _shifted_cholesky(M: np.ndarray, forming_error: float, want_eigs: bool) -> P
         return PDResult(False, lam_min, norm, lam_min / max(norm, 1e-300), float("nan"), k)
     # Rump: dense row i has t_i = i entries left of the diagonal (0-based i).
     weights = np.arange(k, dtype=np.float64) + 3.0
-    tau_chol = _SAFETY * gamma_k(1) * float(np.dot(weights, diag)) * (1 + 4 * gamma_k(k + 3))
-    tau = tau_chol + _SAFETY * forming_error + 4 * k * 2.0 ** -1074
+    with np.errstate(over="ignore", invalid="ignore"):
+        tau_chol = _SAFETY * gamma_k(1) * float(np.dot(weights, diag)) * (1 + 4 * gamma_k(k + 3))
+        tau = tau_chol + _SAFETY * forming_error + 4 * k * 2.0 ** -1074
+    if not np.isfinite(tau):
+        # the entries are near float64's limit: the bound overflowed, so nothing can be shown (and M − τI would
+        # hold NaN, whose Cholesky is LAPACK's to judge)
+        return PDResult(False, lam_min, norm, lam_min / max(norm, 1e-300), float("inf"), k)
     shifted = M - tau * np.eye(k)
     try:
         scipy.linalg.cholesky(shifted, lower=True, check_finite=False)

@@ -472,11 +472,13 @@ def riccati_lipschitz(model, lower: Optional[float] = None,
     for step in steps:
         g1 = floor * (1.0 + step)
         for share in (0.3, 0.03, 0.003):
-            eps = share * step * floor ** 2 / h ** 2
+            eps = share * step * (floor / h) * (floor / h)     # products, not **: inf on overflow, not an exception
+            if not math.isfinite(eps) or not math.isfinite(g1 * g1):
+                continue
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    X = solve_discrete_are(A, B, CtC + eps * np.eye(n), D.T @ D - g1 ** 2 * np.eye(m),
+                    X = solve_discrete_are(A, B, CtC + eps * np.eye(n), D.T @ D - g1 * g1 * np.eye(m),
                                            s=C.T @ D)
             except (np.linalg.LinAlgError, ValueError):
                 continue

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import io
+import math
 import os
 import pickle
 import re
@@ -168,11 +169,19 @@ def load_payload(path: Union[str, os.PathLike]) -> dict:
     return obj
 
 
+def _finite(v) -> bool:
+    """Whether a number read from a file is a finite float64 (a Python int may be too large for either)."""
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
 def _check_config(cfg) -> dict:
     if not isinstance(cfg, dict):
         raise RENFileError("config is not a dictionary")
     kind = cfg.get("type")
-    if kind not in _SPECIFIC:
+    if not isinstance(kind, str) or kind not in _SPECIFIC:
         raise RENFileError(f"unknown model type {kind!r}; expected one of {', '.join(REN_TYPES)}")
     missing = [k for k in _COMMON + _SPECIFIC[kind] if k not in cfg]
     if missing:
@@ -188,7 +197,7 @@ def _check_config(cfg) -> dict:
             raise RENFileError(f"config {k} must be a non-negative integer, got {v!r}")
     for k in ("alpha_bar", "eps") + tuple(k for k in ("gamma", "rho", "nu", "feedthrough_margin") if k in _SPECIFIC[kind]):
         v = cfg[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
             raise RENFileError(f"config {k} must be a finite number, got {v!r}")
     for k in ("bias", "polar", "zero_output_init", "d22_zero"):
         if not isinstance(cfg.get(k), bool):
@@ -229,7 +238,14 @@ def model_from_config(cfg: dict, direct: dict, dtype=None) -> REN:
                 raise RENFileError(f"parameter {name} is not floating point")
             if not torch.isfinite(t).all():
                 raise RENFileError(f"parameter {name} contains NaN or Inf")
-            prm.copy_(t.to(prm.dtype))
+            cast = t.to(prm.dtype)
+            # a float64 tensor in a float32 model would be rounded (or overflow to Inf): the model loaded, and
+            # certified, would not be the one the file holds
+            if cast.to(t.dtype).ne(t).any():
+                raise RENFileError(f"parameter {name} ({str(t.dtype).removeprefix('torch.')}) does not fit the "
+                                   f"model's {str(prm.dtype).removeprefix('torch.')} exactly (the dtype of its "
+                                   f"first parameter); save every parameter in one dtype")
+            prm.copy_(cast)
     return model
 
 
@@ -239,7 +255,10 @@ def from_payload(obj: dict, source: str = "file") -> REN:
         raise RENFileError(f"{source}: not a REN file (format {obj.get('format')!r}, expected {FORMAT!r})")
     if obj.get("format_version") != FORMAT_VERSION:
         raise RENFileError(f"{source}: unsupported REN file version {obj.get('format_version')!r}")
-    return model_from_config(obj.get("config"), obj.get("direct"))
+    try:
+        return model_from_config(obj.get("config"), obj.get("direct"))
+    except RENFileError as exc:
+        raise RENFileError(f"{source}: {exc}") from None      # the reader should know which file it was
 
 
 def load(path: Union[str, os.PathLike]) -> REN:

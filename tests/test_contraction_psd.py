@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, strategies as st
 from scipy.stats import ortho_group
 
-from contraction.psd import verify_pd
+from contraction.psd import _shifted_cholesky, verify_pd
 
 
 def _with_spectrum(eigs, seed):
@@ -40,6 +40,20 @@ def test_forming_error_is_charged():
 @pytest.mark.parametrize("bad", [np.array([[1.0, 0], [0, np.nan]]), np.array([[0.0, 0], [0, 1.0]]), -np.eye(3)])
 def test_degenerate_inputs_are_not_verified(bad):
     assert not verify_pd(bad).verified
+
+
+def test_a_matrix_whose_rounding_bound_overflows_is_not_verified_and_raises_no_warning():
+    # finite entries near float64's limit: τ (a weighted sum of the diagonal) overflows, so nothing is shown
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r = verify_pd(np.diag([1e308, 1e308, 1e308]))                  # M + Mᵀ overflows
+        big = np.diag([5e307, 5e307, 5e307])        # M + Mᵀ fits; the weighted sum of the diagonal in τ overflows
+        unscaled = _shifted_cholesky(big, 0.0, True)
+        rescued = verify_pd(big)                    # the power-of-two Jacobi scaling turns it into a margin again
+    assert not r.verified and r.tau == float("inf")
+    assert not unscaled.verified and unscaled.tau == float("inf") and rescued.verified and rescued.scaled
+    assert verify_pd(np.diag([1e300, 1e300, 1e300])).verified       # below the limit: still a margin
 
 
 def test_shape_is_checked():

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hypothesis import HealthCheck, event, given, settings, strategies as st
 
 import ren
 from verify.certify import main
@@ -252,6 +253,18 @@ def _bad_inputs(tmp: Path) -> dict:
     p["config"]["output_scale"] = 10.0
     torch.save(p, tmp / "field.pt")
     cases["a config field the reader does not know (pt)"] = tmp / "field.pt"
+    np.savez(tmp / "long.npz", **{**d, "A": d["A"].astype(np.longdouble) + np.longdouble(2) ** -60})
+    cases["a long double that float64 would round (npz)"] = tmp / "long.npz"
+    np.savez(tmp / "int.npz", **{**d, "D22": np.full(d["D22"].shape, 2 ** 53 + 1, dtype=np.int64)})
+    cases["an integer beyond 2^53 (npz)"] = tmp / "int.npz"
+    p = torch.load(tmp / "good.pt", weights_only=True)
+    p["config"]["type"] = ["lipschitz"]
+    torch.save(p, tmp / "type.pt")
+    cases["a type that is not a name (pt)"] = tmp / "type.pt"
+    p = torch.load(tmp / "good.pt", weights_only=True)
+    p["direct"]["B2"] = p["direct"]["B2"].double() + 2.0 ** -40          # the model is float32: rounded away
+    torch.save(p, tmp / "rounded.pt")
+    cases["a float64 parameter a float32 model would round (pt)"] = tmp / "rounded.pt"
     cases["directory"] = tmp
     return cases
 
@@ -312,3 +325,122 @@ def test_no_command_builds_a_parser_of_its_own():
                  for p in (ROOT / d).rglob("*.py")
                  if "argparse.ArgumentParser(" in p.read_text() and p.name != "_cli.py"]
     assert offenders == []
+
+
+def test_a_report_is_written_as_strict_json_with_every_non_finite_number_as_null(tmp_path):
+    # Python's json writes NaN and Infinity, which are not JSON: jq, JavaScript and most other readers refuse them
+    from verify._cli import write_json
+    report = {"lambda_min": float("inf"), "checks": [{"tau": np.float64("nan"), "size": np.int64(3)}],
+              "bound": np.array([1.5, -np.inf]), "ok": True}
+    assert write_json(str(tmp_path / "r.json"), report, lambda o: o.tolist() if isinstance(o, np.ndarray) else o.item())
+    assert _strict_json(tmp_path / "r.json") == {"lambda_min": None, "checks": [{"tau": None, "size": 3}],
+                                                 "bound": [1.5, None], "ok": True}
+
+
+_CONFIG_VALUES = ("x", None, -1, 0, 0.5, 1e300, float("nan"), float("inf"), [1], {"a": 1}, True, 2 ** 70, "tanh",
+                  "contracting", "relu")
+_TORCH_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.int64, torch.bool,
+                 torch.complex64)
+_NUMPY_DTYPES = (np.float16, np.float32, np.int8, np.int64, np.uint8, np.longdouble, np.bool_, np.complex128,
+                 ">f8", "U3")
+
+
+def _strict_json(path):
+    """The report as a strict JSON reader sees it: NaN and Infinity are not JSON."""
+    def refuse(token):
+        raise AssertionError(f"non-standard JSON token {token}")
+    return json.loads(Path(path).read_text(), parse_constant=refuse)
+
+
+def _mutated_array(data, a, dtypes, name):
+    how = data.draw(st.sampled_from(("dtype", "finer", "scale", "entry", "shape", "not an array")), label=f"{name}: how")
+    if how == "finer":        # digits the model's dtype (float32 for a REN here, float64 for an .npz) cannot hold
+        if isinstance(a, torch.Tensor):
+            return a.double() + 2.0 ** -data.draw(st.integers(30, 60), label="log2 change")
+        return a.astype(np.longdouble) + np.longdouble(2) ** -data.draw(st.integers(56, 62), label="log2 change")
+    if how == "dtype":
+        dt = data.draw(st.sampled_from(dtypes), label="dtype")
+        return a.to(dt) if isinstance(a, torch.Tensor) else a.astype(dt)
+    if how == "scale":
+        return a * float(np.float64(10.0) ** data.draw(st.integers(-320, 320), label="log10 scale"))
+    size = a.numel() if isinstance(a, torch.Tensor) else a.size
+    if how == "entry" and size:
+        b = a.double().clone() if isinstance(a, torch.Tensor) else a.astype(np.float64)
+        value = data.draw(st.sampled_from((float("nan"), float("inf"), 1e300, 2.0 ** 60 + 1, -0.0, 5e-324)), label="v")
+        b.reshape(-1)[data.draw(st.integers(0, size - 1), label="index")] = value
+        return b
+    if how == "shape":
+        reshapes = (lambda x: x.reshape(-1), lambda x: x[None], lambda x: x.T if x.ndim == 2 else x,
+                    lambda x: x.reshape(-1)[:1].reshape(()))
+        return data.draw(st.sampled_from(reshapes), label="reshape")(a)
+    return data.draw(st.sampled_from(([1.0, 2.0], "A", None, 3.0)), label="replacement")
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_no_change_to_a_good_file_gets_a_traceback_an_internal_error_or_a_model_other_than_its_own(
+        data, tmp_path, capsys):
+    """Starting from good files (a REN file, a checkpoint holding one, an .npz), one change anywhere — a config
+    value, a parameter's dtype, scale, entry or shape, a missing or foreign key, the activation — must give a
+    verdict (exit 0 / 1) with a strict-JSON report, or one line and exit 2 naming the input's fault; never an
+    internal error. Where a verdict is given, the model checked is the file's own, bit for bit: no entry was
+    rounded on the way into float64 (nor into the model's dtype)."""
+    form = data.draw(st.sampled_from(("ren", "checkpoint", "npz")), label="form")
+    model = ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=0)
+    path, report = tmp_path / f"case.{'npz' if form == 'npz' else 'pt'}", tmp_path / "report.json"
+    if form == "npz":
+        ren.export_explicit(model, tmp_path / "good.npz")
+        arrays = dict(np.load(tmp_path / "good.npz"))
+        key = data.draw(st.sampled_from(sorted(arrays) + ["extra"]), label="key")
+        if key == "activation":
+            arrays[key] = np.array(data.draw(st.sampled_from(("relu", "identity", "sigmoid", b"tanh", 3,
+                                                                ["tanh", "relu"]))))
+        elif key == "extra":
+            del arrays[data.draw(st.sampled_from(sorted(arrays)), label="removed")]
+        else:
+            arrays[key] = _mutated_array(data, arrays[key], _NUMPY_DTYPES, key)
+            if not isinstance(arrays[key], np.ndarray):
+                arrays[key] = np.array(arrays[key])
+        np.savez(path, **arrays)
+    else:
+        ren.save(model, tmp_path / "good.pt")
+        payload = torch.load(tmp_path / "good.pt", weights_only=True)
+        part = data.draw(st.sampled_from(("config", "direct", "top")), label="part")
+        if part == "config":
+            k = data.draw(st.sampled_from(sorted(payload["config"])), label="config key")
+            payload["config"][k] = data.draw(st.sampled_from(_CONFIG_VALUES), label="value")
+        elif part == "direct":
+            k = data.draw(st.sampled_from(sorted(payload["direct"]) + ["(removed)", "(added)"]), label="direct key")
+            if k == "(removed)":
+                del payload["direct"][data.draw(st.sampled_from(sorted(payload["direct"])))]
+            elif k == "(added)":
+                payload["direct"]["W9"] = torch.zeros(2)
+            else:
+                payload["direct"][k] = _mutated_array(data, payload["direct"][k], _TORCH_DTYPES, k)
+        else:
+            k = data.draw(st.sampled_from(("format", "format_version", "config", "direct")), label="top key")
+            payload[k] = data.draw(st.sampled_from(_CONFIG_VALUES), label="value")
+        torch.save(payload if form == "ren" else {"step": 3, "ren": payload}, path)
+    code = main([str(path), "--json", str(report)])
+    out, err = capsys.readouterr()
+    event(f"exit {code}")
+    assert "Traceback" not in out + err
+    if code == 2:
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and "could not check" not in lines[0], err
+        return
+    assert code in (0, 1) and err == "", (code, err)
+    rep = _strict_json(report)
+    assert rep["contracting"] == (code == 0) and rep["verdict"] == ("certified" if code == 0 else "not certified")
+    if form == "npz":
+        with np.load(path) as f:
+            for k in f.files:
+                if k != "activation":
+                    assert np.array_equal(np.asarray(f[k], dtype=np.float64), f[k]), k   # ==, in the file's dtype
+    else:
+        loaded = ren.load(path) if form == "ren" else None
+        direct = torch.load(path, weights_only=True)
+        direct = (direct if form == "ren" else direct["ren"])["direct"]
+        if loaded is not None:
+            for name, prm in loaded.named_parameters(recurse=False):
+                assert torch.equal(prm.detach().double(), direct[name].double()), name

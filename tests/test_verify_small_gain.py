@@ -57,6 +57,11 @@ def test_the_verdict_is_proven_refuted_or_not_shown_by_the_certified_bound_and_i
     assert main([str(unstable), "--gamma-q", "0.0"]) == 1
     out = capsys.readouterr().out
     assert "UNSTABLE" in out and "VERDICT: FAILS: the base loop is unstable" in out
+    # a nominal model off by 10²⁴⁰: the mismatch gain is near float64's limit (γ² overflows), still a verdict
+    far = _loop(tmp_path, name="far.npz", B_nominal=np.array([[0.0], [1e240]]))
+    assert main([str(far), "--gamma-q", "1", "--json", str(tmp_path / "far.json")]) == 1
+    r = json.loads((tmp_path / "far.json").read_text())
+    assert r["verdict"] == "FAILS" and 1e239 < r["gamma_delta_lower"] <= r["gamma_delta_bound"] < float("inf")
 
 
 def test_unusable_input_is_one_line_and_exit_2_and_nothing_is_executed(tmp_path, capsys, trained_q):
@@ -77,11 +82,15 @@ def test_unusable_input_is_one_line_and_exit_2_and_nothing_is_executed(tmp_path,
     cases.append([str(tmp_path / "junk.npz"), "--gamma-q", "1"])
     (tmp_path / "junk.pt").write_bytes(b"not a REN")
     cases.append([str(good), "--q", str(tmp_path / "junk.pt")])
+    # a long double K that float64 would round: the loop checked would not be the file's
+    cases.append([str(_loop(tmp_path, name="long.npz", K=np.array([[1.0, 1.0]], dtype=np.longdouble)
+                            + np.longdouble(2) ** -60)), "--gamma-q", "1"])
     for argv in cases:
         assert main(argv) == 2, argv
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == len(cases) and all(line.startswith("error:") for line in err), err
     assert "missing B, A_nominal, B_nominal, K" in err[7] and "not finite" in err[1] and "shapes do not fit" in err[2]
+    assert "float64 cannot hold exactly" in err[-1]
 
 
 def test_a_base_controller_with_a_state_gets_the_verdict_youla_gives_it_and_bad_matrices_are_refused(tmp_path, capsys):

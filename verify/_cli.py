@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import warnings
 from pathlib import Path
 from typing import Callable, NoReturn, Optional
 
@@ -25,11 +27,17 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def run_check(work: Callable[[], dict], label: str, debug: bool = False) -> Optional[dict]:
-    """``work()``'s report, or None after one line on stderr (``label``: what could not be checked)."""
+    """``work()``'s report, or None after one line on stderr (``label``: what could not be checked).
+
+    Floating-point warnings (overflow in a model near float64's limits) are not printed: every check treats a
+    non-finite number as failed, and the report shows it, so they would only be lines of noise on stderr."""
+    import numpy as np
     from .certify import _Unusable
     from .loading import InputError
     try:
-        return work()
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return work()
     except (InputError, _Unusable) as exc:
         print(f"error: {exc}", file=sys.stderr)
     except KeyboardInterrupt:
@@ -42,12 +50,26 @@ def run_check(work: Callable[[], dict], label: str, debug: bool = False) -> Opti
     return None
 
 
+def _strict(obj):
+    """``obj`` with every non-finite float replaced by None: strict JSON has no NaN or Infinity (Python writes
+    them, and most other readers refuse the file)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    return obj
+
+
 def write_json(path: Optional[str], report: dict, default=None) -> bool:
-    """Write ``report`` to ``path`` (nothing when None); False after one line on stderr if it cannot be written."""
+    """Write ``report`` to ``path`` (nothing when None) as strict JSON, non-finite numbers as null; False after
+    one line on stderr if it cannot be written."""
     if path is None:
         return True
     try:
-        Path(path).write_text(json.dumps(report, indent=2, default=default))
+        plain = json.loads(json.dumps(report, default=default))     # numpy values to Python ones first
+        Path(path).write_text(json.dumps(_strict(plain), indent=2, allow_nan=False))
     except OSError as exc:
         print(f"error: cannot write {path}: {exc.strerror}", file=sys.stderr)
         return False

@@ -272,7 +272,9 @@ def render(report: dict) -> str:
         con = c.get("contraction")
         if con:
             lines.append(f"        contraction LMI (size {con['size']}): λ_min = {_fmt(con['lambda_min'])}, "
-                         f"relative margin {_fmt(con['relative_margin'])}, rounding bound τ = {_fmt(con['tau'])}")
+                         f"relative margin {_fmt(con['relative_margin'])}, rounding bound τ = {_fmt(con['tau'])}"
+                         + (" (not finite: the entries are near float64's limits, so nothing is shown)"
+                            if con["tau"] is None and con["lambda_min"] is not None else ""))
         for key, label in (("lipschitz", "Lipschitz LMI"), ("qsr", "(Q,S,R) LMI")):
             if c.get(key):
                 r = c[key]

@@ -83,7 +83,7 @@ def _load_npz(path: Path) -> LoadedModel:
                     a = data[k]
                     if a.dtype.kind not in "fiu":
                         raise InputError(f"{path}: {k} is not a real numeric array (dtype {a.dtype})")
-                    arrays[k] = np.asarray(a, dtype=np.float64)
+                    arrays[k] = _exactly_float64(path, k, a)
             act = "tanh"
             if "activation" in names:
                 a = data["activation"]
@@ -98,6 +98,23 @@ def _load_npz(path: Path) -> LoadedModel:
         raise InputError(f"{path}: unknown activation {act!r} (certificates cover slope-[0, 1] nonlinearities: tanh, relu, identity)")
     _check_shapes(path, arrays)
     return LoadedModel("npz", f"explicit model from {path.name}", arrays, act)
+
+
+def _exactly_float64(path, name: str, a: np.ndarray) -> np.ndarray:
+    """``a`` as float64, refused where that rounds an entry (a long double, an integer beyond 2⁵³): the
+    certificate is of the float64 matrices, so they must be the file's own."""
+    if a.dtype.kind == "f":
+        with np.errstate(over="ignore"):
+            b = a.astype(np.float64)
+        exact = bool(np.all((b == a) | (np.isnan(a) & np.isnan(b))))      # NaN is refused later, by name
+    else:
+        b = a.astype(np.float64)
+        limit = a.dtype.type(2 ** 53) if a.dtype.itemsize > 4 else None      # every 32-bit integer fits
+        exact = limit is None or bool(np.all(a <= limit) and (a.dtype.kind == "u" or np.all(a >= -limit)))
+    if not exact:
+        raise InputError(f"{path}: {name} ({a.dtype}) has entries that float64 cannot hold exactly; "
+                         f"certification is in float64, so save the matrices as float64")
+    return b
 
 
 def _check_shapes(path, M: dict) -> None:

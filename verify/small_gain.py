@@ -55,7 +55,7 @@ _MAX_DIM = 300   # the bounded-real LMI is (3n + m)²: beyond a few hundred stat
 def load_loop(path: str) -> dict:
     """The loop's float64 arrays from ``path`` (the plant's four, ``K`` or ``A_k, B_k, C_k, D_k``, and ``C, L``
     under output feedback); :class:`verify.loading.InputError` (one line) otherwise."""
-    from .loading import InputError
+    from .loading import InputError, _exactly_float64
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{path}: no such file")
@@ -81,7 +81,7 @@ def load_loop(path: str) -> dict:
         if a.dtype.kind not in "biuf" or a.ndim != 2 or max(a.shape) > _MAX_DIM:
             raise InputError(f"{path}: {k} must be a 2-D real array (at most {_MAX_DIM} wide), got "
                              f"{a.dtype} of shape {a.shape}")
-        arrays[k] = a.astype(np.float64)
+        arrays[k] = _exactly_float64(path, k, a)
         if not np.isfinite(arrays[k]).all():
             raise InputError(f"{path}: {k} has entries that are not finite")
     n, m = arrays["B"].shape
