@@ -40,6 +40,7 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -253,15 +254,24 @@ class DeployedNGTC:
 def load_q(path: str):
     """(Q, training metadata) from a training checkpoint or a ``ren.save`` file (metadata ``{}``).
     Raises :class:`ren.errors.RENFileError` for unusable files, ValueError for a REN of other sizes."""
+    from ren.errors import RENFileError
     from ren.io import from_payload, load_payload
     obj = load_payload(path)
     is_checkpoint = obj.get("kind") == "ngtc-training-checkpoint"
-    q = from_payload(obj["ren"]["ren"] if is_checkpoint else obj, path)
+    payload = obj
+    if is_checkpoint:
+        inner = obj.get("ren")
+        payload = inner.get("ren") if isinstance(inner, dict) else None
+        if not isinstance(payload, dict):
+            raise RENFileError(f"{path}: an NGTC training checkpoint without its Q (no REN payload at 'ren.ren')")
+    q = from_payload(payload, path)
     sizes = (q.input_dim, q.state_dim, q.hidden_dim, q.output_dim)
     if not isinstance(q, ren.LipschitzREN) or sizes != (FEATURE_DIM, 32, 256, 3):
         raise ValueError(f"{path}: NGTC's Q must be a LipschitzREN of sizes ({FEATURE_DIM}, 32, 256, 3), "
                          f"got {type(q).__name__} {sizes}")
-    return q, (obj.get("metadata", {}) if is_checkpoint else {})
+    meta = obj.get("metadata", {}) if is_checkpoint else {}
+    checkpoint_wiring(meta, path)        # a wiring no controller can fly is refused here, before anything flies
+    return q, meta
 
 
 LOW_PASS_SUFFIX = "@surprise_tau="  # "PATH@surprise_tau=T": PATH's Q with its surprise low-passed at T s (not as trained)
@@ -321,10 +331,29 @@ def load_ngtc(path: str = "models/ngtc.pt", params: QuadParams = QuadParams(), c
     return DeployedNGTC(q.to(torch.float64), params, scale, compiled, attenuate, symmetric, tau, a_q_radius)
 
 
-def checkpoint_wiring(meta: dict):
+def checkpoint_wiring(meta: dict, source: str = "checkpoint"):
     """(output_scale [m/s² per unit of Q's output], attenuate, symmetric, surprise_time_constant [s]) a checkpoint's Q
     was trained with, from its metadata (:func:`load_q`) — :class:`NGTCController`'s arguments after ``params``; a
-    bare ``ren.save`` file (no metadata) gets the defaults (10, False, False, 0)."""
-    config = meta.get("config", {})
-    return (float(meta.get("output_scale", 10.0)), bool(config.get("attenuate", False)),
-            bool(config.get("symmetric", False)), float(config.get("surprise_time_constant", 0.0)))
+    bare ``ren.save`` file (no metadata) gets the defaults (10, False, False, 0).
+
+    Raises :class:`ren.errors.RENFileError` (one line, naming ``source``) for a wiring no controller can fly: a scale
+    that is not a positive finite number (it multiplies Q's bound), a flag that is not true or false (``bool("false")``
+    is True), a time constant outside 0–10 s."""
+    from ren.errors import RENFileError
+    config = meta.get("config", {}) if isinstance(meta, dict) else None
+    if not isinstance(config, dict):
+        raise RENFileError(f"{source}: the checkpoint's metadata is not a dictionary with a config dictionary")
+    scale = meta.get("output_scale", 10.0)
+    flags = {k: config.get(k, False) for k in ("attenuate", "symmetric")}
+    tau = config.get("surprise_time_constant", 0.0)
+
+    def number(v):
+        return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+    if not (number(scale) and scale > 0):
+        raise RENFileError(f"{source}: output_scale must be a positive finite number [m/s²], got {scale!r}")
+    for k, v in flags.items():
+        if not isinstance(v, bool):
+            raise RENFileError(f"{source}: config {k} must be true or false, got {v!r}")
+    if not (number(tau) and 0 <= tau <= 10.0):
+        raise RENFileError(f"{source}: config surprise_time_constant must be a number in 0–10 s, got {tau!r}")
+    return float(scale), flags["attenuate"], flags["symmetric"], float(tau)

@@ -472,6 +472,29 @@ def test_a_checked_checkpoint_name_gives_its_file_and_a_name_that_cannot_fly_is_
                                 (str(tmp_path), ValueError, "not a file")):
         with pytest.raises(error, match=reason):
             check_checkpoint(name)
+    # a checkpoint whose recorded wiring no controller can fly: each refused by name, before any flight (a flag
+    # "false" would have been read as True, a NaN scale flown as NaN commands, and 10⁹ s of low-pass as no feedback)
+    good = torch.load(shipped, weights_only=True)
+    cases = (("output_scale", float("nan"), "output_scale"), ("output_scale", -10.0, "output_scale"),
+             ("output_scale", True, "output_scale"), ("output_scale", "10", "output_scale"),
+             ("symmetric", "false", "symmetric"), ("attenuate", 1, "attenuate"),
+             ("surprise_time_constant", 1e9, "0–10 s"), ("surprise_time_constant", float("nan"), "0–10 s"),
+             ("config", [1], "metadata"), ("metadata", None, "metadata"), ("ren", {"ren": 3}, "without its Q"))
+    for key, value, reason in cases:
+        bad = {**good, "metadata": {**good["metadata"], "config": dict(good["metadata"]["config"])}}
+        if key == "output_scale":
+            bad["metadata"]["output_scale"] = value
+        elif key in ("metadata", "ren"):
+            bad[key] = value
+        elif key == "config":
+            bad["metadata"]["config"] = value
+        else:
+            bad["metadata"]["config"][key] = value
+        path = tmp_path / "wired.pt"
+        torch.save(bad, path)
+        with pytest.raises(RENFileError, match=reason) as caught:
+            check_checkpoint(str(path))
+        assert str(path) in str(caught.value) and "\n" not in str(caught.value), (key, value)
 
 
 def test_truncated_rollouts_keep_exactly_the_gradient_of_their_in_control_prefix():

@@ -1,8 +1,10 @@
 """``python -m verify.small_gain``: the small-gain verdict of a Q on a linear loop's model error, from files."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from verify.small_gain import main
 
@@ -156,3 +158,63 @@ def test_output_feedback_gets_the_verdict_youla_gives_it_and_a_half_given_observ
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("error:") for line in err), err
     assert "needs both C and L" in err[0] and "L (2, 2) (expected (2, 1))" in err[1], err
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_any_change_to_a_loop_file_gets_a_verdict_its_numbers_support_or_one_line(data, tmp_path, capsys):
+    """One change to a good loop — a matrix scaled by 10^±300, another dtype (one float64 cannot hold among them), a
+    transpose, one entry NaN, Inf or 10³⁰⁰, an observer or a base controller with a state added — and any γ_Q: the
+    command answers with a verdict its own numbers support (HOLDS: stable and γ_Q·γ_Δ ≤ product < 1; FAILS:
+    unstable or γ_Q times the lower bound ≥ 1; NOT SHOWN: between) in strict JSON, or one line and exit 2; never an
+    internal error."""
+    from examples.youla_linear import mass_plant
+    true, nominal = mass_plant(1.25), mass_plant(1.0)
+    arrays = {"A": true.A, "B": true.B, "A_nominal": nominal.A, "B_nominal": nominal.B,
+              "K": nominal.lqr(np.diag([10.0, 1.0]), np.array([[0.1]])).K}
+    key = data.draw(st.sampled_from(sorted(arrays) + ["observer", "dynamic"]), label="key")
+    if key == "observer":
+        arrays.update(C=np.array([[1.0, 0.0]]), L=np.array([[data.draw(st.floats(-2, 2), label="L0")], [0.5]]))
+    elif key == "dynamic":
+        q = data.draw(st.integers(0, 2), label="controller states")
+        g = np.random.default_rng(data.draw(st.integers(0, 2 ** 16), label="seed"))
+        arrays.update(A_k=0.5 * g.standard_normal((q, q)) / max(q, 1), B_k=g.standard_normal((q, 2)),
+                      C_k=g.standard_normal((1, q)), D_k=arrays.pop("K"))
+    else:
+        a = arrays[key]
+        how = data.draw(st.sampled_from(("scale", "dtype", "transpose", "entry")), label="how")
+        if how == "scale":
+            a = a * float(np.float64(10.0) ** data.draw(st.integers(-300, 300), label="log10 scale"))
+        elif how == "dtype":
+            dt = data.draw(st.sampled_from((np.float16, np.float32, np.int64, np.bool_, np.longdouble)), label="dt")
+            a = a.astype(dt) + (np.longdouble(2) ** -60 if dt is np.longdouble else 0)
+        elif how == "transpose":
+            a = a.T.copy()
+        else:
+            a = a.copy()
+            a.reshape(-1)[data.draw(st.integers(0, a.size - 1), label="index")] = data.draw(
+                st.sampled_from((float("nan"), float("inf"), 1e300)), label="value")
+        arrays[key] = a
+    np.savez(tmp_path / "loop.npz", **arrays)
+    gamma_q = data.draw(st.sampled_from((0.0, 1e-300, 1e-5, 1.0, 100.0, 1e300)), label="gamma_q")
+    code = main([str(tmp_path / "loop.npz"), "--gamma-q", repr(gamma_q), "--json", str(tmp_path / "r.json")])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err
+    if code == 2:
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and "could not check" not in lines[0], err
+        return
+    assert err == ""
+
+    def refuse(token):
+        raise AssertionError(f"non-standard JSON token {token}")
+    r = json.loads(Path(tmp_path / "r.json").read_text(), parse_constant=refuse)
+    assert (code == 0) == (r["verdict"] == "HOLDS") and r["gamma_q"] == gamma_q
+    lower, bound = r["gamma_delta_lower"], r["gamma_delta_bound"]
+    if r["verdict"] == "HOLDS":
+        assert r["base_stable"] and bound is not None and lower <= bound * (1 + 1e-9)
+        assert gamma_q * bound <= r["product"] * (1 + 1e-12) and r["product"] < 1
+    elif r["verdict"] == "FAILS":
+        assert not r["base_stable"] or gamma_q * lower >= 1
+    else:
+        assert r["base_stable"] and gamma_q * lower < 1 and (bound is None or r["product"] >= 1)
