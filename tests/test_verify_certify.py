@@ -353,7 +353,8 @@ def _strict_json(path):
 
 
 def _mutated_array(data, a, dtypes, name):
-    how = data.draw(st.sampled_from(("dtype", "finer", "scale", "entry", "shape", "not an array")), label=f"{name}: how")
+    hows = ("dtype", "finer", "scale", "entry", "shape", "not an array")
+    how = data.draw(st.sampled_from(hows), label=f"{name}: how")
     if how == "finer":        # digits the model's dtype (float32 for a REN here, float64 for an .npz) cannot hold
         if isinstance(a, torch.Tensor):
             return a.double() + 2.0 ** -data.draw(st.integers(30, 60), label="log2 change")
