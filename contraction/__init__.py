@@ -7,6 +7,8 @@
 - :mod:`contraction.psd` — the rounding-aware positive-definiteness test every verdict rests on.
 - :mod:`contraction.sdp` — certificate search by SDP (cvxpy; Clarabel where it fits, SCS where it does
   not), every solver answer re-verified by :mod:`contraction.psd`.
+- :mod:`contraction.feedforward` — a feed-forward network as an explicit model without a state, so that the
+  Lipschitz search certifies it (LipSDP-Neuron, re-checked in float64), bracketed by a gradient-ascent lower bound.
 - :mod:`contraction.empirical` — twin trajectories, fitted (β, α) in |Δx_t| ≤ β αᵗ |Δx_0|, scenario
   confidence, falsification of a certified bound, and :func:`fixed_point_test`, which refutes contraction
   outright where a fixed point's Jacobian has spectral radius ≥ 1 (on relu's kink: where a linear piece stretches a
@@ -36,6 +38,7 @@ _SUBMODULES = {
                   "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
                   "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
                   "FixedPointTest", "fixed_point_test"),
+    "feedforward": ("feedforward_matrices", "feedforward_lipschitz", "FeedforwardBound", "UnsupportedLayer"),
 }
 _WHERE = {name: mod for mod, names in _SUBMODULES.items() for name in names}
 
