@@ -73,6 +73,17 @@ def _glorot(rows: int, cols: int, gen) -> torch.Tensor:
     return _randn(rows, cols, gen=gen) * std
 
 
+def real_number(name: str, value) -> float:
+    """``value`` as a float, or :class:`RENConstructionError` naming ``name`` for what is no real number (None, a
+    string, a bool, a complex) — rather than the TypeError of ``float()`` or a comparison deep in the constructor."""
+    if isinstance(value, (bool, str, bytes, complex)) or np.iscomplexobj(value) or not hasattr(value, "__float__"):
+        raise RENConstructionError(f"{name} must be a real number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):     # e.g. a tensor of more than one element
+        raise RENConstructionError(f"{name} must be a real number, got {value!r}") from None
+
+
 def check_sizes(input_dim, state_dim, hidden_dim, output_dim) -> None:
     """Raise :class:`RENConstructionError` unless the four sizes are non-negative integers with an input or an
     output. Each REN type calls it before it builds anything from the sizes."""
@@ -121,7 +132,10 @@ class REN(nn.Module):
                  eps: float = 1e-6, seed: Optional[int] = None, dtype: torch.dtype = torch.float32):
         super().__init__()
         check_sizes(input_dim, state_dim, hidden_dim, output_dim)
-        alpha_bar = float(alpha_bar)
+        alpha_bar, eps = real_number("alpha_bar", alpha_bar), real_number("eps", eps)
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise RENConstructionError(f"seed must be an integer or None, got {seed!r}")
+        seed = None if seed is None else int(seed)         # torch's generator takes a Python int only
         if not (0.0 < alpha_bar <= 1.0):
             raise RENConstructionError(f"alpha_bar must lie in (0, 1], got {alpha_bar}")
         try:

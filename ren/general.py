@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .direct import REN, Certificate, _randn, check_sizes
+from .direct import REN, Certificate, _randn, check_sizes, real_number
 from .errors import RENConstructionError
 
 __all__ = ["GeneralREN", "PassiveREN"]
@@ -71,7 +71,7 @@ class GeneralREN(REN):
                  feedthrough_margin: float = 1e-3, **options):
         check_sizes(input_dim, state_dim, hidden_dim, output_dim)
         p, m = int(output_dim), int(input_dim)
-        feedthrough_margin = float(feedthrough_margin)
+        feedthrough_margin = real_number("feedthrough_margin", feedthrough_margin)
         if not (0.0 <= feedthrough_margin < 1.0):
             raise RENConstructionError(f"feedthrough_margin must lie in [0, 1), got {feedthrough_margin}")
         self.feedthrough_margin = feedthrough_margin
@@ -213,7 +213,7 @@ class PassiveREN(GeneralREN):
         check_sizes(input_dim, state_dim, hidden_dim, output_dim)
         if input_dim != output_dim:
             raise RENConstructionError("a passive REN needs input_dim == output_dim")
-        rho, nu = float(rho), float(nu)
+        rho, nu = real_number("rho", rho), real_number("nu", nu)
         if not (rho > 0.0 and math.isfinite(rho)):
             raise RENConstructionError(
                 f"passive REN with rho={rho} is not certifiable by this construction (needs rho > 0)")

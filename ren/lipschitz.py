@@ -11,7 +11,7 @@ import math
 import numpy as np
 import torch
 
-from .direct import check_sizes
+from .direct import check_sizes, real_number
 from .errors import RENConstructionError
 from .general import GeneralREN
 
@@ -42,7 +42,7 @@ class LipschitzREN(GeneralREN):
 
     def __init__(self, input_dim, state_dim, hidden_dim, output_dim, *, gamma: float, **options):
         check_sizes(input_dim, state_dim, hidden_dim, output_dim)
-        gamma = float(gamma)
+        gamma = real_number("gamma", gamma)
         if not (gamma > 0.0 and math.isfinite(gamma)):
             raise RENConstructionError(f"gamma must be positive and finite, got {gamma}")
         self.gamma = gamma
@@ -89,7 +89,7 @@ class LipschitzREN(GeneralREN):
         >>> bool(torch.allclose(wide.double().rollout(None, u)[0], m.double().rollout(None, u)[0], atol=1e-6))
         True
         """
-        gamma, c = float(gamma), float(output_factor)
+        gamma, c = real_number("gamma", gamma), real_number("output_factor", output_factor)
         if not (c > 0.0 and math.isfinite(c)):
             raise RENConstructionError(f"output_factor must be positive and finite, got {c}")
         if not (gamma > 0.0 and math.isfinite(gamma)):

@@ -185,10 +185,38 @@ def test_long_memory_init_has_slow_modes():
     lambda: ren.GeneralREN(2, 3, 4, -2, Q=-np.eye(2), S=np.zeros((2, 2)), R=np.eye(2)),
     lambda: ren.PassiveREN(-2, 3, 4, -2, rho=1.0),
     lambda: ren.PassiveREN(2.0, 3, 4, 2, rho=1.0),
+    # what is no real number is the same typed error, naming the argument, not float()'s TypeError
+    lambda: ren.LipschitzREN(2, 3, 4, 1, gamma=None),
+    lambda: ren.LipschitzREN(2, 3, 4, 1, gamma="3"),
+    lambda: ren.LipschitzREN(2, 3, 4, 1, gamma=True),
+    lambda: ren.LipschitzREN(2, 3, 4, 1, gamma=2 + 0j),
+    lambda: ren.ContractingREN(2, 3, 4, 1, alpha_bar=None),
+    lambda: ren.ContractingREN(2, 3, 4, 1, eps="1e-6"),
+    lambda: ren.ContractingREN(2, 3, 4, 1, seed=1.5),
+    lambda: ren.ContractingREN(2, 3, 4, 1, seed=True),
+    lambda: ren.GeneralREN(2, 3, 4, 2, Q=-np.eye(2), S=np.zeros((2, 2)), R=np.eye(2), feedthrough_margin=None),
+    lambda: ren.PassiveREN(2, 3, 4, 2, rho=torch.ones(2)),
 ])
 def test_uncertifiable_requests_are_refused(make):
     with pytest.raises(RENConstructionError):
         make()
+
+
+def test_numpy_and_torch_scalars_are_numbers_and_a_numpy_seed_draws_as_the_same_int():
+    a = ren.LipschitzREN(2, 3, 4, 1, gamma=torch.tensor(2.0), seed=3)
+    b = ren.LipschitzREN(2, 3, 4, 1, gamma=np.float32(2.0), seed=np.int64(3))
+    assert a.gamma == b.gamma == 2.0 and all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters()))
+
+
+@pytest.mark.parametrize("gamma", [1e-6, 1e20])
+def test_outside_the_range_float64_can_verify_the_bound_is_not_claimed_and_contraction_still_is(gamma):
+    # README, design notes: the Lipschitz LMI's margin falls as γ² below 1 while its rounding bound grows as 1/γ (and
+    # as γ above): outside about [10⁻², 10⁸] the closed-form certificate may not verify. It must then say so
+    from contraction.lmi import check_certificate
+    model = ren.LipschitzREN(2, 3, 4, 1, gamma=gamma, seed=0)
+    cert = model.certificate()
+    chk = check_certificate(model.explicit(torch.float64), cert.P, cert.multiplier, cert.alpha_bar, gamma=gamma)
+    assert not chk.supply.verified and not chk.verified and chk.contraction.verified
 
 
 def test_an_input_or_state_of_the_wrong_size_is_refused_with_the_models_size():
