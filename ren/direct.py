@@ -20,7 +20,7 @@ from torch import nn
 from .errors import RENConstructionError
 from .explicit import Explicit, explicit_rollout, explicit_step, implicit_to_explicit, activation_fn
 
-__all__ = ["REN", "Certificate", "check_sizes"]
+__all__ = ["REN", "Certificate", "check_sizes", "real_number"]
 
 _INITS = ("random", "long_memory")
 
