@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_recheck.py
 	$(PY) benchmarks/bench_units.py
 	$(PY) benchmarks/bench_small_gain.py
+	$(PY) benchmarks/bench_feedforward.py
 
 comma      := ,
 empty      :=
