@@ -7,10 +7,12 @@ the first layer, D21 the last. Its Lipschitz LMI is then LipSDP-Neuron (Fazlyab 
 neuron — and :func:`contraction.search_lipschitz` finds the smallest γ and re-checks it rigorously in float64,
 never trusting the solver's status.
 
-Activations: ``Tanh``, ``ReLU``, ``Hardtanh``, ``LeakyReLU`` (slope ≥ 0), ``ELU`` (α ≤ 1), ``Softplus`` and
-``Identity``-like layers in [0, 1]; ``Sigmoid`` (slope in [0, 1/4]) as 4σ, slope [0, 1], with the ¼ moved into the
-next layer's weights — exact, since ¼ is a power of two. Two linear layers in a row get an identity layer between
-them (slope 1 lies in [0, 1]), so their product is never rounded. Biases do not enter an incremental bound.
+Activations with slopes in [0, 1]: ``Tanh``, ``ReLU``, ``ReLU6``, ``Hardtanh``, ``LeakyReLU`` (slope ≥ 0), ``ELU``
+(α ≤ 1), ``Softplus``. ``Sigmoid`` and ``Hardsigmoid`` (slopes in [0, 1/4]) enter as 4σ, slope [0, 1], with the ¼
+moved into the next layer's weights — exact, since ¼ is a power of two. ``Identity``, ``Dropout`` and ``Flatten`` are
+skipped (the identity at evaluation). Two linear layers in a row get an identity layer between them (slope 1 lies in
+[0, 1]), so their product is never rounded. Biases do not enter an incremental bound; weights that are not finite are
+refused (ValueError).
 
 Examples
 --------
@@ -41,7 +43,7 @@ class UnsupportedLayer(TypeError):
 # activation name → the largest slope c (every one of these has slopes in [0, c]); c must be a power of two, so
 # that dividing the unit by c (to make its slope [0, 1]) and multiplying the next weights by c are exact
 _SLOPE = {"Tanh": 1.0, "ReLU": 1.0, "ReLU6": 1.0, "Hardtanh": 1.0, "Softplus": 1.0, "Sigmoid": 0.25,
-          "Hardsigmoid": 0.25, "Identity": 1.0}
+          "Hardsigmoid": 0.25}
 
 
 @dataclass
@@ -89,7 +91,7 @@ def _layers(net) -> list:
             out += _layers(module)
         elif isinstance(module, nn.Linear):
             out.append(("linear", module.weight.detach().to("cpu").double().numpy().copy()))
-        elif isinstance(module, (nn.Dropout, nn.Flatten)):
+        elif isinstance(module, (nn.Dropout, nn.Flatten, nn.Identity)):
             continue      # the identity at evaluation; Flatten of a (batch, features) input changes nothing
         elif name == "LeakyReLU" and 0 <= module.negative_slope <= 1:
             out.append(("act", name, 1.0))
@@ -119,6 +121,10 @@ def feedforward_matrices(net) -> ExplicitMatrices:
     layers = _layers(net)
     if not layers:
         raise UnsupportedLayer("the network has no layers")
+    for k, item in enumerate(layers):
+        if item[0] == "linear" and not np.all(np.isfinite(item[1])):
+            rows, cols = item[1].shape
+            raise ValueError(f"layer {k} (Linear {cols} → {rows}) has weights that are not finite")
     # each hidden layer: (rows: its pre-activation's weights on the previous source, source index, size, c);
     # source -1 is the input u
     hidden, pending, source, width, scale = [], None, -1, None, 1.0
@@ -180,7 +186,8 @@ def _gradient_lower_bound(net, m: int, starts: int, iters: int, seed: int) -> fl
         u = (scale * torch.randn(starts, m, generator=g, dtype=torch.float64)).requires_grad_(True)
         opt = torch.optim.Adam([u], lr=0.05 * scale)
         for _ in range(iters):
-            J = torch.func.vmap(torch.func.jacrev(modules))(u)
+            # each input as a batch of one: layers such as Flatten expect a batch dimension
+            J = torch.func.vmap(torch.func.jacrev(lambda x: modules(x.unsqueeze(0)).squeeze(0)))(u)
             top = torch.linalg.matrix_norm(J, ord=2)
             best = max(best, top.max().item())
             opt.zero_grad()

@@ -134,3 +134,13 @@ def test_the_end_to_end_policy_network_is_certified_and_what_cannot_be_modelled_
                         (nn.Sequential(), "no layers")):
         with pytest.raises(UnsupportedLayer, match=reason):
             feedforward_matrices(net)
+    nan = nn.Sequential(nn.Linear(3, 2), nn.Tanh(), nn.Linear(2, 1))
+    with torch.no_grad():
+        nan[0].weight[0, 0] = float("nan")
+    with pytest.raises(ValueError, match="layer 0 .* not finite"):
+        feedforward_lipschitz(nan)
+    # what is the identity at evaluation adds no layer, and a batch-shaped layer (Flatten) still gets its lower bound
+    wrapped = nn.Sequential(nn.Flatten(), nn.Sequential(nn.Linear(3, 4), nn.ReLU()), nn.Dropout(0.5), nn.Identity(),
+                            nn.Linear(4, 2))
+    b = feedforward_lipschitz(wrapped, starts=4, iters=10)
+    assert feedforward_matrices(wrapped).q == 4 and b.verified and 0 < b.lower <= b.gamma
