@@ -226,7 +226,9 @@ def plots(runs: list, out_dir: Path) -> list:
 
 
 def _split(s: str) -> list:
-    return [a.strip() for a in s.split(",") if a.strip()]
+    """The names of a comma-separated option, in order, each once (a name given twice would fly twice, and its
+    second run overwrite the first in the results)."""
+    return list(dict.fromkeys(a.strip() for a in s.split(",") if a.strip()))
 
 
 def main(argv=None) -> int:

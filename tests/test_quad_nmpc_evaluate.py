@@ -156,3 +156,8 @@ def test_evaluate_rejects_bad_names_with_one_line(tmp_path, capsys, args):
     code = evaluate_main(args + ["--out", str(tmp_path / "x.json")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith("error:")
+
+
+def test_a_name_given_twice_in_a_list_option_flies_once_in_the_order_first_given():
+    from quad.evaluate import _split
+    assert _split(" mass_x1.3, none ,mass_x1.3,,dfbc ") == ["mass_x1.3", "none", "dfbc"]
