@@ -41,6 +41,7 @@ u_t = DFBC(x_t, r_t, a_Q,t),  a_Q,t = s_out · Q(features(x_t − Ĝ(x_{t−1}, 
 from __future__ import annotations
 
 import math
+import numbers
 from pathlib import Path
 
 import numpy as np
@@ -348,12 +349,13 @@ def checkpoint_wiring(meta: dict, source: str = "checkpoint"):
     tau = config.get("surprise_time_constant", 0.0)
 
     def number(v):
-        return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+        return not isinstance(v, (bool, np.bool_)) and isinstance(v, numbers.Real) and math.isfinite(v)
     if not (number(scale) and scale > 0):
         raise RENFileError(f"{source}: output_scale must be a positive finite number [m/s²], got {scale!r}")
     for k, v in flags.items():
-        if not isinstance(v, bool):
+        if not isinstance(v, (bool, np.bool_)):
             raise RENFileError(f"{source}: config {k} must be true or false, got {v!r}")
+        flags[k] = bool(v)
     if not (number(tau) and 0 <= tau <= 10.0):
         raise RENFileError(f"{source}: config surprise_time_constant must be a number in 0–10 s, got {tau!r}")
     return float(scale), flags["attenuate"], flags["symmetric"], float(tau)
