@@ -1047,7 +1047,9 @@ def test_direction_agreement_does_not_depend_on_the_signals_scale_down_to_subnor
             continue
         assert -1 - 1e-12 <= base[key] <= 1 + 1e-12
         assert scaled[key] == pytest.approx(base[key], rel=1e-12, abs=1e-12)
-    if np.isfinite(base["size_ratio"]) and np.isfinite(c * base["size_ratio"]):   # a ratio to a 1e-308 row overflows
+    # a ratio to a 1e-308 row overflows; so may one row's ratio where the mean of them would not (every row's ratio is
+    # at most len(a) times the mean), and the function gives inf there, as documented
+    if np.isfinite(base["size_ratio"]) and np.isfinite(c * base["size_ratio"] * len(a)):
         assert scaled["size_ratio"] == pytest.approx(c * base["size_ratio"], rel=1e-12)
     swapped = direction_agreement(b, c * a)
     assert np.isnan(swapped["mean_cos"]) == np.isnan(scaled["mean_cos"])
