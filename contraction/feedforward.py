@@ -72,11 +72,16 @@ class FeedforwardBound:
     sdp: object
 
 
+def _given_as_arrays(net) -> bool:
+    return all(isinstance(a, np.ndarray) for a in list(net))
+
+
 def _layers(net) -> list:
     """``[("linear", W) | ("act", name, c), …]`` from a torch ``nn.Sequential`` / list of modules, or from a list of
-    weight arrays (tanh between consecutive ones)."""
+    weight arrays (tanh between consecutive ones). Modules are matched by their exact type: a subclass may override
+    ``forward`` (a Linear with an adapter, say), and then its weight is not the map it computes."""
     items = list(net)
-    if all(isinstance(a, np.ndarray) for a in items):
+    if _given_as_arrays(items):
         out = []
         for k, W in enumerate(items):
             out.append(("linear", np.asarray(W, dtype=np.float64)))
@@ -87,17 +92,17 @@ def _layers(net) -> list:
     out = []
     for module in items:
         name = type(module).__name__
-        if isinstance(module, nn.Sequential):
+        if type(module) is nn.Sequential:
             out += _layers(module)
-        elif isinstance(module, nn.Linear):
+        elif type(module) is nn.Linear:
             out.append(("linear", module.weight.detach().to("cpu").double().numpy().copy()))
-        elif isinstance(module, (nn.Dropout, nn.Flatten, nn.Identity)):
+        elif type(module) in (nn.Dropout, nn.Flatten, nn.Identity):
             continue      # the identity at evaluation; Flatten of a (batch, features) input changes nothing
-        elif name == "LeakyReLU" and 0 <= module.negative_slope <= 1:
+        elif type(module) is nn.LeakyReLU and 0 <= module.negative_slope <= 1:
             out.append(("act", name, 1.0))
-        elif name == "ELU" and 0 <= module.alpha <= 1:
+        elif type(module) is nn.ELU and 0 <= module.alpha <= 1:
             out.append(("act", name, 1.0))
-        elif name in _SLOPE:
+        elif name in _SLOPE and type(module) is getattr(nn, name):
             out.append(("act", name, _SLOPE[name]))
         else:
             raise UnsupportedLayer(f"cannot model {name}: supported are Linear and activations with slopes in [0, c] "
@@ -118,7 +123,11 @@ def feedforward_matrices(net) -> ExplicitMatrices:
     ExplicitMatrices
         With A, B1, B2, C1, C2 empty; D11 (q, q), D12 (q, m), D21 (p, q), D22 (p, m), q the hidden units in all.
     """
-    layers = _layers(net)
+    return _matrices(_layers(net))
+
+
+def _matrices(layers: list) -> ExplicitMatrices:
+    """:func:`feedforward_matrices` of the parsed layers (:func:`_layers`)."""
     if not layers:
         raise UnsupportedLayer("the network has no layers")
     for k, item in enumerate(layers):
@@ -215,10 +224,10 @@ def feedforward_lipschitz(net, *, solver: Optional[str] = None, starts: int = 16
     """
     from .sdp import search_lipschitz
     layers = _layers(net)
-    M = feedforward_matrices(net)
+    M = _matrices(layers)
     res = search_lipschitz(M, solver=solver)
-    is_torch = not all(isinstance(a, np.ndarray) for a in list(net))
-    lower = _gradient_lower_bound(net, M.m, starts, iters, seed) if is_torch and iters > 0 else float("nan")
+    modules = not _given_as_arrays(net)
+    lower = _gradient_lower_bound(net, M.m, starts, iters, seed) if modules and iters > 0 else float("nan")
     return FeedforwardBound(res.gamma if res.verified else None, bool(res.verified), lower, _product_bound(layers),
                             res)
 

@@ -121,6 +121,11 @@ def test_one_neuron_is_certified_at_its_exact_constant_and_a_linear_net_at_its_n
     assert np.linalg.norm(W2 @ W, 2) * (1 - 1e-9) <= b.lower <= b.gamma <= b.product_bound * (1 + 1e-3)
 
 
+class _AdaptedLinear(nn.Linear):
+    def forward(self, x):
+        return super().forward(x) + 5.0 * x.sum(-1, keepdim=True)
+
+
 def test_the_end_to_end_policy_network_is_certified_and_what_cannot_be_modelled_is_refused_by_name():
     from quad.baselines import EndToEndPolicy
     policy = EndToEndPolicy(seed=0)
@@ -131,7 +136,8 @@ def test_the_end_to_end_policy_network_is_certified_and_what_cannot_be_modelled_
                         (nn.Sequential(nn.Tanh(), nn.Linear(2, 3)), "starts with an activation"),
                         (nn.Sequential(nn.Linear(2, 3), nn.Tanh(), nn.Linear(4, 1)), "reads 4 features"),
                         (nn.Sequential(nn.Linear(2, 3), nn.LeakyReLU(-0.5)), "LeakyReLU"),
-                        (nn.Sequential(), "no layers")):
+                        (nn.Sequential(), "no layers"),
+                        (nn.Sequential(_AdaptedLinear(2, 3), nn.Tanh()), "_AdaptedLinear")):   # not its weight
         with pytest.raises(UnsupportedLayer, match=reason):
             feedforward_matrices(net)
     nan = nn.Sequential(nn.Linear(3, 2), nn.Tanh(), nn.Linear(2, 1))
