@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_units.py
 	$(PY) benchmarks/bench_small_gain.py
 	$(PY) benchmarks/bench_feedforward.py
+	$(PY) benchmarks/bench_sdp_solvers.py
 
 comma      := ,
 empty      :=

@@ -1,0 +1,116 @@
+"""Clarabel against SCS on the certificate searches ``verify.certify --sdp`` runs, by LMI size.
+
+For each size, random contracting RENs (``ren.ContractingREN``, ᾱ = 0.95, input and output 4) are searched
+twice, once per solver, in one process and interleaved (this machine is shared and noisy: compare ratios):
+
+- ``rate``: :func:`contraction.best_contraction_rate` (bisection on ᾱ, tol 10⁻³, every probe re-checked in
+  float64), the contraction LMI of size 2n + q;
+- ``gamma``: :func:`contraction.search_lipschitz` (smallest γ, re-checked and refined), LMI size 2n + q + m + p.
+
+Half the models are the REN as built, half have every explicit matrix perturbed by 3 % (relative, entrywise),
+so that the metric is no longer the one the parameterisation built in. What is compared: wall time, whether
+the point verified, the certified ᾱ and γ (a verified result is a true bound; the lower one is the better).
+
+Run: ``python benchmarks/bench_sdp_solvers.py [--sizes 32,48,64,80] [--models 4]``; writes
+``benchmarks/results/sdp_solvers.json``.
+"""
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from benchmarks._common import RESULTS, machine  # noqa: E402
+
+SOLVERS = ("CLARABEL", "SCS")
+IO = 4   # input and output size of every model
+
+
+def _model(size: int, index: int):
+    """Explicit matrices of a random contracting REN with contraction-LMI size ``size`` (= 2n + q, q = 2n ± 1)."""
+    import torch
+    import ren
+    from contraction.lmi import as_matrices
+    n = size // 4
+    q = size - 2 * n
+    net = ren.ContractingREN(IO, n, q, IO, alpha_bar=0.95, seed=1000 * size + index, dtype=torch.float64)
+    M = as_matrices(net.explicit(torch.float64).detach())
+    mats = {k: np.array(getattr(M, k), dtype=np.float64) for k in ("A", "B1", "B2", "C1", "D11", "D12", "C2",
+                                                                      "D21", "D22")}
+    if index % 2:
+        rng = np.random.default_rng(size * 7919 + index)
+        mats = {k: v * (1.0 + 0.03 * rng.standard_normal(v.shape)) for k, v in mats.items()}
+    return mats, n, q
+
+
+def _run(task: str, M, solver: str) -> dict:
+    from contraction.sdp import best_contraction_rate, search_lipschitz
+    t0 = time.perf_counter()
+    if task == "rate":
+        res = best_contraction_rate(M, solver=solver)
+        value = res.alpha_bar if res.verified else None
+    else:
+        res = search_lipschitz(M, solver=solver)
+        value = res.gamma if res.verified else None
+    return {"solver": solver, "wall_s": round(time.perf_counter() - t0, 3), "verified": bool(res.verified),
+            "value": value, "probes": res.extra.get("bisection_probes"), "status": res.status}
+
+
+def main() -> None:
+    from verify._cli import ArgumentParser
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="32,48,64,80", help="contraction-LMI sizes 2n + q, comma separated")
+    ap.add_argument("--models", type=int, default=4, help="models per size (half of them perturbed)")
+    ap.add_argument("--out", default=str(RESULTS / "sdp_solvers.json"))
+    args = ap.parse_args()
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")]
+    except ValueError:
+        ap.error(f"--sizes must be integers separated by commas, got {args.sizes!r}")
+    if any(s < 8 for s in sizes) or args.models < 1:
+        ap.error("sizes must be at least 8 and --models at least 1")
+    import torch
+    torch.set_num_threads(1)
+    rows = []
+    for size in sizes:
+        for index in range(args.models):
+            M, n, q = _model(size, index)
+            for task in ("rate", "gamma"):
+                k = 2 * n + q + (2 * IO if task == "gamma" else 0)
+                runs = [_run(task, M, s) for s in (SOLVERS if index % 2 == 0 else SOLVERS[::-1])]
+                by = {r["solver"]: r for r in runs}
+                row = {"task": task, "lmi_size": k, "n": n, "q": q, "model": index, "perturbed": bool(index % 2),
+                       **{s.lower(): by[s] for s in SOLVERS}}
+                c, s = by["CLARABEL"], by["SCS"]
+                row["time_ratio_clarabel_over_scs"] = round(c["wall_s"] / max(s["wall_s"], 1e-9), 2)
+                if c["value"] is not None and s["value"] is not None:
+                    row["relative_difference_scs_minus_clarabel"] = (s["value"] - c["value"]) / c["value"]
+                rows.append(row)
+                print(f"{task:5s} size {k:3d} model {index} ({'perturbed' if index % 2 else 'as built'}): "
+                      f"Clarabel {c['wall_s']:7.2f} s {c['value']}  SCS {s['wall_s']:6.2f} s {s['value']}", flush=True)
+    summary = []
+    for task in ("rate", "gamma"):
+        for k in sorted({r["lmi_size"] for r in rows if r["task"] == task}):
+            sel = [r for r in rows if r["task"] == task and r["lmi_size"] == k]
+            diffs = [r["relative_difference_scs_minus_clarabel"] for r in sel
+                     if "relative_difference_scs_minus_clarabel" in r]
+            summary.append({
+                "task": task, "lmi_size": k, "models": len(sel),
+                "clarabel_median_s": float(np.median([r["clarabel"]["wall_s"] for r in sel])),
+                "scs_median_s": float(np.median([r["scs"]["wall_s"] for r in sel])),
+                "time_ratio_median": float(np.median([r["time_ratio_clarabel_over_scs"] for r in sel])),
+                "verified": {s.lower(): sum(r[s.lower()]["verified"] for r in sel) for s in SOLVERS},
+                "largest_relative_loss_of_scs": max(diffs) if diffs else None,
+                "largest_relative_gain_of_scs": -min(diffs) if diffs else None})
+    out = {"benchmark": "sdp_solvers", "date": time.strftime("%Y-%m-%d %H:%M"), "machine": machine(),
+           "summary": summary, "runs": rows}
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    for s in summary:
+        print(json.dumps(s))
+
+
+if __name__ == "__main__":
+    main()
