@@ -32,7 +32,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -625,23 +625,67 @@ def tightest_gamma(model, P, lam, alpha_bar: float = 1.0, hint: Optional[float] 
 
 
 def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = None, margin: float = 1e-7,
-                          verbose: bool = False, balance: Optional[bool] = None) -> SDPResult:
-    """Smallest certifiable ᾱ by bisection (the problem is quasi-convex in ᾱ); each probe is verified
-    (``balance`` as in :func:`search_contraction`)."""
-    best = search_contraction(model, 1.0, solver=solver, margin=margin, verbose=verbose, balance=balance)
-    if not best.verified:
-        return best
-    lo, hi = 0.0, 1.0
-    probes = 1
+                          verbose: bool = False, balance: Optional[bool] = None,
+                          callback: Optional[Callable[[int, int, SDPResult], None]] = None) -> SDPResult:
+    """Smallest certifiable ᾱ by bisection on (0, 1] (the problem is quasi-convex in ᾱ); each probe is verified.
+
+    Parameters
+    ----------
+    model : Explicit, mapping of arrays, or ExplicitMatrices
+    tol : float
+        Width of the final bracket: the returned ᾱ is within ``tol`` of the smallest one the solver certifies.
+    solver, margin, verbose, balance
+        As in :func:`search_contraction`.
+    callback : callable, optional
+        ``callback(probe, probes, result)`` after each probe: its number (1-based), the number of probes the
+        bisection makes (``1 + ⌈log₂(1/tol)⌉``, fewer when the first, ᾱ = 1, fails) and its
+        :class:`SDPResult` (``result.alpha_bar`` the rate probed, ``result.verified`` the re-check). For a
+        progress display: at paper size (LMI size 320, SCS) a bisection takes minutes.
+
+    Returns
+    -------
+    SDPResult
+        The certificate of the smallest verified rate (or the failed ᾱ = 1 probe); ``extra["probes"]`` lists
+        every probe as ``{"alpha_bar", "verified", "status", "wall_s"}``, ``extra["bisection_probes"]`` their
+        number and ``extra["total_solve_time_s"]`` the solvers' time.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> z = lambda r, c: np.zeros((r, c))
+    >>> lin = dict(A=np.array([[0.5]]), B1=z(1, 0), B2=np.ones((1, 1)), C1=z(0, 1), D11=z(0, 0),
+    ...            D12=z(0, 1), C2=np.ones((1, 1)), D21=z(1, 0), D22=z(1, 1))
+    >>> seen = []
+    >>> res = best_contraction_rate(lin, tol=0.01, callback=lambda i, k, r: seen.append((i, k, r.verified)))
+    >>> 0.5 < res.alpha_bar <= 0.51, len(seen), seen[0]   # the rate is ρ(A) = 0.5, within tol
+    (True, 8, (1, 8, True))
+    """
+    width, steps = 1.0, 0
+    while width > tol:
+        width, steps = 0.5 * width, steps + 1
+    planned = 1 + steps
+    log = []
+
+    def probe(alpha):
+        t0 = time.perf_counter()
+        res = search_contraction(model, alpha, solver=solver, margin=margin, verbose=verbose, balance=balance)
+        log.append({"alpha_bar": alpha, "verified": bool(res.verified), "status": res.status,
+                    "wall_s": round(time.perf_counter() - t0, 3)})
+        if callback is not None:
+            callback(len(log), planned if log[0]["verified"] else 1, res)
+        return res
+
+    best = probe(1.0)
     total = best.solve_time_s
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        res = search_contraction(model, mid, solver=solver, margin=margin, verbose=verbose, balance=balance)
-        probes += 1
-        total += res.solve_time_s
-        if res.verified:
-            hi, best = mid, res
-        else:
-            lo = mid
-    best.extra.update(bisection_probes=probes, total_solve_time_s=total)
+    if best.verified:
+        lo, hi = 0.0, 1.0
+        while hi - lo > tol:
+            mid = 0.5 * (lo + hi)
+            res = probe(mid)
+            total += res.solve_time_s
+            if res.verified:
+                hi, best = mid, res
+            else:
+                lo = mid
+    best.extra.update(bisection_probes=len(log), total_solve_time_s=total, probes=log)
     return best

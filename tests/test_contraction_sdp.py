@@ -58,6 +58,32 @@ def test_linear_system_best_rate_is_its_spectral_radius(n, seed, rho):
     assert rho - 1e-9 <= res.alpha_bar <= rho + 5e-3
 
 
+@given(st.integers(0, 10 ** 6), st.sampled_from([1e-2, 1e-3]), st.booleans())
+@settings(max_examples=8, deadline=None)
+def test_the_best_rate_is_the_smallest_probe_that_verified_and_every_probe_is_reported(seed, tol, perturb):
+    model = ren.ContractingREN(2, 3, 6, 2, alpha_bar=0.9, seed=seed % 1000, dtype=torch.float64)
+    Mx = as_matrices(model.explicit(torch.float64).detach())
+    M = {k: np.array(getattr(Mx, k)) for k in ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22")}
+    if perturb:   # no longer the metric the parameterisation built in
+        g = np.random.default_rng(seed)
+        M = {k: v * (1.0 + 0.05 * g.standard_normal(v.shape)) for k, v in M.items()}
+    seen = []
+    res = best_contraction_rate(M, tol=tol, callback=lambda i, k, r: seen.append((i, k, r.alpha_bar, r.verified)))
+    probes = res.extra["probes"]
+    assert [(p["alpha_bar"], p["verified"]) for p in probes] == [(a, v) for _, _, a, v in seen]
+    assert [i for i, _, _, _ in seen] == list(range(1, res.extra["bisection_probes"] + 1))
+    if not res.verified:   # the ᾱ = 1 probe failed: nothing else was tried
+        assert len(seen) == 1 and seen[0][1] == 1
+        return
+    assert all(k == len(seen) for _, k, _, _ in seen)   # the announced count is the count made
+    verified = [a for _, _, a, v in seen if v]
+    failed = [a for _, _, a, v in seen if not v]
+    assert res.alpha_bar == min(verified)
+    assert all(a < res.alpha_bar for a in failed)   # bisection: nothing below the answer verified
+    assert not failed or res.alpha_bar - max(failed) <= tol
+    assert check_certificate(M, res.P, res.multiplier, res.alpha_bar).verified   # the answer is a true certificate
+
+
 def test_unstable_linear_system_is_not_certified():
     res = search_contraction(_linear(np.array([[1.05, 0.3], [0.0, 0.5]])), 1.0)
     assert not res.verified

@@ -79,6 +79,11 @@ def test_sdp_and_empirical_sections(tmp_path, capsys):
     assert rep["certified_bound"]["beta"] == best["beta"] == emp["beta"] != rates[0]["beta"]
     assert rep["lipschitz_bound"] <= 2.0  # the SDP may only tighten the prescribed γ
     assert any(c["check"].startswith("SDP") for c in rep["checks"])
+    bisection = next(c for c in rep["checks"] if c["check"].startswith("SDP contraction search"))
+    probes = bisection["probes"]
+    assert len(probes) == bisection["bisection_probes"] == 11   # tol 10⁻³ on (0, 1]: ᾱ = 1, then ten halvings
+    assert bisection["alpha_bar"] == min(p["alpha_bar"] for p in probes if p["verified"])
+    assert err == ""   # the progress bar is for a terminal: none in a captured stream
 
 
 def test_checkpoint_containing_a_ren_is_certified(tmp_path, capsys):

@@ -55,8 +55,11 @@ def _explicit_step(M: dict, activation: str):
 
 def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: float = 0.0,
             solver: Optional[str] = None, pairs: int = 1000, horizon: int = 100, seed: int = 0,
-            best_rate: bool = True) -> dict:
-    """Run the checks and return the report dictionary (see the module docstring for the verdict)."""
+            best_rate: bool = True, progress: bool = False) -> dict:
+    """Run the checks and return the report dictionary (see the module docstring for the verdict).
+
+    ``progress``: show the SDP searches' progress on stderr (a terminal only; they take minutes at paper size).
+    """
     from contraction.lmi import as_matrices, check_certificate, sharpest_rate
     from .loading import load_model, sha256_of
     t_start = time.perf_counter()
@@ -127,10 +130,16 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
     if sdp:
         from contraction.sdp import SDPError, best_contraction_rate, search_contraction, search_lipschitz
         t0 = time.perf_counter()
+        bar = _bar(progress, "SDP best rate" if best_rate else "SDP contraction search")
         try:
-            res = best_contraction_rate(M, solver=solver) if best_rate else search_contraction(M, 1.0, solver=solver)
+            if best_rate:
+                res = best_contraction_rate(M, solver=solver, callback=lambda i, k, r: _advance(bar, i, k, r))
+            else:
+                res = search_contraction(M, 1.0, solver=solver)
         except SDPError as exc:
             raise _Unusable(str(exc)) from None
+        finally:
+            bar.close()
         timings["sdp_contraction_s"] = time.perf_counter() - t0
         entry = {"check": "SDP contraction search" + (" (best rate by bisection)" if best_rate else ""),
                  **res.summary(), "contraction": _pd(res.check.contraction) if res.check else None}
@@ -148,10 +157,15 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                 cert_alpha, bound_P = rate.alpha_bar, res.P
             contraction_ok = True
         t0 = time.perf_counter()
+        bar = _bar(progress, "SDP minimum γ")
         try:
             lres = search_lipschitz(M, solver=solver)
+            bar.set_postfix_str(f"γ {lres.gamma:.5g}" if lres.verified and lres.gamma is not None else "none")
+            bar.update(1)
         except SDPError as exc:
             raise _Unusable(str(exc)) from None
+        finally:
+            bar.close()
         timings["sdp_lipschitz_s"] = time.perf_counter() - t0
         report["checks"].append({"check": "SDP minimum Lipschitz bound", **lres.summary(),
                                  "lipschitz": _pd(lres.check.supply) if lres.check else None})
@@ -231,6 +245,19 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
 
 class _Unusable(Exception):
     pass
+
+
+def _bar(progress: bool, desc: str):
+    """A progress bar on stderr, shown only on a terminal (``disable=None``), so reports and logs stay clean."""
+    from tqdm import tqdm
+    return tqdm(total=1, desc=desc, file=sys.stderr, leave=False, disable=None if progress else True)
+
+
+def _advance(bar, probe: int, probes: int, res) -> None:
+    """One bisection probe done: ``probes`` is the number the bisection makes (1 when ᾱ = 1 fails)."""
+    bar.total = probes
+    bar.set_postfix_str(f"ᾱ {res.alpha_bar:.5g} {'certified' if res.verified else 'not certified'}")
+    bar.update(1)
 
 
 def _rate_entry(rate, P) -> dict:
@@ -368,7 +395,8 @@ def main(argv=None) -> int:
     from ._cli import run_check, write_json
     report = run_check(lambda: certify(args.path, sdp=args.sdp, empirical=args.empirical, margin=args.margin,
                                        solver=args.solver.upper() if args.solver else None, pairs=args.pairs,
-                                       horizon=args.horizon, seed=args.seed), args.path, args.debug)
+                                       horizon=args.horizon, seed=args.seed, progress=not args.quiet),
+                       args.path, args.debug)
     if report is None or not write_json(args.json, report, _json_default):
         return EXIT_ERROR
     print(f"{report['verdict']}: {args.path}" if args.quiet else render(report))
