@@ -651,14 +651,13 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
 
     Examples
     --------
-    >>> import numpy as np
-    >>> z = lambda r, c: np.zeros((r, c))
-    >>> lin = dict(A=np.array([[0.5]]), B1=z(1, 0), B2=np.ones((1, 1)), C1=z(0, 1), D11=z(0, 0),
-    ...            D12=z(0, 1), C2=np.ones((1, 1)), D21=z(1, 0), D22=z(1, 1))
+    >>> import torch, ren
+    >>> net = ren.ContractingREN(1, 2, 4, 1, alpha_bar=0.9, seed=0, dtype=torch.float64)
     >>> seen = []
-    >>> res = best_contraction_rate(lin, tol=0.01, callback=lambda i, k, r: seen.append((i, k, r.verified)))
-    >>> 0.5 < res.alpha_bar <= 0.51, len(seen), seen[0]   # the rate is ρ(A) = 0.5, within tol
-    (True, 8, (1, 8, True))
+    >>> res = best_contraction_rate(net.explicit(torch.float64).detach(), tol=0.01,
+    ...                             callback=lambda i, k, r: seen.append((i, k, r.verified)))
+    >>> res.verified, res.alpha_bar < 0.9, len(seen), seen[0]   # built at 0.9; the SDP finds a sharper rate
+    (True, True, 8, (1, 8, True))
     """
     width, steps = 1.0, 0
     while width > tol:
