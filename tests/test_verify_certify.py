@@ -12,6 +12,7 @@ import torch
 from hypothesis import HealthCheck, event, given, settings, strategies as st
 
 import ren
+from contraction.lmi import as_matrices, check_certificate
 from verify.certify import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,6 +85,39 @@ def test_sdp_and_empirical_sections(tmp_path, capsys):
     assert len(probes) == bisection["bisection_probes"] == 11   # tol 10⁻³ on (0, 1]: ᾱ = 1, then ten halvings
     assert bisection["alpha_bar"] == min(p["alpha_bar"] for p in probes if p["verified"])
     assert err == ""   # the progress bar is for a terminal: none in a captured stream
+
+
+@pytest.mark.parametrize("gamma, within", [(1e-4, 1.01), (3e-5, 1.1)])
+def test_a_gamma_too_small_to_check_in_float64_is_replaced_by_the_smallest_one_its_certificate_proves(
+        tmp_path, capsys, gamma, within):
+    model = ren.LipschitzREN(4, 8, 16, 2, gamma=gamma, seed=0)
+    ren.save(model, tmp_path / "m.pt")
+    code, out, err = _run(capsys, tmp_path / "m.pt", "--json", tmp_path / "r.json")
+    assert code == 0, err
+    rep = json.loads((tmp_path / "r.json").read_text())
+    closed = rep["checks"][0]
+    assert not closed["lipschitz"]["verified"]   # the prescribed γ: its margin drowns in the rounding bound
+    proved = closed["gamma_proved"]["gamma"]
+    assert rep["lipschitz_bound"] == proved and gamma < proved <= within * gamma
+    assert "not verifiable in float64" in " ".join(rep["notes"]) and "at γ = " in out
+    # an independent re-check of the claim, and a search for inputs that would refute it
+    cert = model.certificate()
+    E = model.explicit(torch.float64).detach()
+    assert check_certificate(as_matrices(E), cert.P, cert.multiplier, cert.alpha_bar, gamma=proved).verified
+    u0 = torch.randn(16, 20, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    du = (1e-3 * torch.randn(16, 20, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1)))
+    du.requires_grad_(True)
+    opt = torch.optim.Adam([du], lr=1e-4)
+    worst = 0.0
+    for _ in range(30):
+        y1, _ = E.rollout(None, u0)
+        y2, _ = E.rollout(None, u0 + du)
+        ratio = torch.linalg.norm((y2 - y1).flatten(1), dim=1) / torch.linalg.norm(du.flatten(1), dim=1)
+        worst = max(worst, float(ratio.max().detach()))
+        opt.zero_grad()
+        (-ratio.sum()).backward()
+        opt.step()
+    assert 0.9 * gamma < worst <= proved, (worst, proved)   # the ascent gets within 1 % of γ: a claim below it fails
 
 
 def test_checkpoint_containing_a_ren_is_certified(tmp_path, capsys):

@@ -120,6 +120,10 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
             if cert.gamma is not None and chk.supply.verified:
                 cert_gamma = cert.gamma
                 margin_info["lipschitz_lambda_min"] = chk.supply.lambda_min
+            elif cert.gamma is not None:
+                cert_gamma = _proved_gamma(M, cert, chk, entry, report)
+                if cert_gamma is not None:
+                    margin_info["lipschitz_lambda_min"] = entry["gamma_proved"]["lambda_min"]
         elif not rel_ok:
             report["notes"].append(f"closed-form margin {chk.contraction.margin:.3g} is below --margin {margin:g}")
     else:
@@ -247,6 +251,29 @@ class _Unusable(Exception):
     pass
 
 
+def _proved_gamma(M, cert, chk, entry: dict, report: dict) -> Optional[float]:
+    """The smallest γ the closed-form (P, Λ) proves when the prescribed one fails the float64 check, or None.
+
+    A REN built with a small γ has a Lipschitz-LMI margin that shrinks like γ² against entries that do not, so below
+    γ ≈ 10⁻⁴ it drowns in the rounding bound although the construction is exact. The LMI's margin grows with γ, so
+    the same certificate proves a slightly larger bound, found by bisection with the same rigorous check
+    (:func:`contraction.tightest_gamma`); that bound, not the prescribed one, is what the report may claim.
+    """
+    from contraction.lmi import lipschitz_lmi
+    from contraction.sdp import tightest_gamma
+    g = tightest_gamma(M, cert.P, cert.multiplier, cert.alpha_bar, hint=cert.gamma)
+    res = None if g is None else lipschitz_lmi(M, cert.P, cert.multiplier, g, cert.alpha_bar).verify()
+    why = (f"the prescribed γ = {cert.gamma:.6g} is not verifiable in float64 with the construction's certificate "
+           f"(Lipschitz LMI λ_min {chk.supply.lambda_min:.3g} against a rounding bound {chk.supply.tau:.3g})")
+    if res is None or not res.verified:   # tightest_gamma returns a verified γ; never claim one that did not re-check
+        report["notes"].append(why + ", nor is any larger γ: no Lipschitz bound is claimed")
+        return None
+    entry["gamma_proved"] = {"gamma": g, **_pd(res)}
+    report["notes"].append(why + f"; the same (P, Λ) proves γ = {g:.6g}. Below γ ≈ 10⁻⁴ the construction's margin "
+                           "shrinks like γ²: a REN built with γ = 1 and its output scaled by the γ wanted keeps it")
+    return g
+
+
 def _bar(progress: bool, desc: str):
     """A progress bar on stderr, shown only on a terminal (``disable=None``), so reports and logs stay clean."""
     from tqdm import tqdm
@@ -318,6 +345,11 @@ def render(report: dict) -> str:
                             "in the file's), the bound divided back exactly" if "output_scale" in c else ""))
         elif "alpha_bar" in c:
             lines.append(f"        prescribed ᾱ = {c['alpha_bar']}" + (f", γ = {c['gamma']}" if "gamma" in c else ""))
+        gp = c.get("gamma_proved")
+        if gp:
+            lines.append(f"        same (P, Λ) at γ = {_fmt(gp['gamma'], '.6g')} (from {_fmt(c['gamma'], '.6g')}): "
+                         f"λ_min = {_fmt(gp['lambda_min'])}, τ = {_fmt(gp['tau'])}, verified (the smallest γ this "
+                         "certificate proves in float64)")
         sr = c.get("sharpest_rate")
         if sr and sr["alpha_bar"] < sr["prescribed"]:
             lines.append(f"        same (P, Λ) at ᾱ = {_fmt(sr['alpha_bar'], '.6g')} (from {_fmt(sr['prescribed'], '.6g')}): λ_min = {_fmt(sr['contraction']['lambda_min'])}, "
