@@ -264,9 +264,10 @@ def _proved_gamma(M, cert, chk, entry: dict, report: dict) -> Optional[float]:
     g = tightest_gamma(M, cert.P, cert.multiplier, cert.alpha_bar, hint=cert.gamma)
     res = None if g is None else lipschitz_lmi(M, cert.P, cert.multiplier, g, cert.alpha_bar).verify()
     why = (f"the prescribed γ = {cert.gamma:.6g} is not verifiable in float64 with the construction's certificate "
-           f"(Lipschitz LMI λ_min {chk.supply.lambda_min:.3g} against a rounding bound {chk.supply.tau:.3g})")
+           f"(Lipschitz LMI λ_min {_fmt(chk.supply.lambda_min, '.3g')} against a rounding bound "
+           f"{_fmt(chk.supply.tau, '.3g')})")
     if res is None or not res.verified:   # tightest_gamma returns a verified γ; never claim one that did not re-check
-        report["notes"].append(why + ", nor is any larger γ: no Lipschitz bound is claimed")
+        report["notes"].append(why + ", nor is any γ up to 4³⁰ times it: no Lipschitz bound is claimed")
         return None
     entry["gamma_proved"] = {"gamma": g, **_pd(res)}
     report["notes"].append(why + f"; the same (P, Λ) proves γ = {g:.6g}. Below γ ≈ 10⁻⁴ the construction's margin "
