@@ -43,6 +43,10 @@ __all__ = ["SDPResult", "search_contraction", "search_lipschitz", "best_contract
            "SDPError"]
 
 CLARABEL_MEMORY_LIMIT = 1.0e9  # bytes
+# search_lipschitz asks SCS for 10⁻⁵ (its point is only a hint), but on 2 of 16 random RENs (LMI sizes 72, 88) that
+# point failed the re-check outright; at 10⁻⁷ both verified, γ within 10⁻⁷ of Clarabel's, for 1.5× the time
+# (benchmarks/bench_sdp_solvers.py, docs/benchmarks.md)
+SCS_RETRY_EPS = 1e-7
 # balance=None solves a model as given while every balancing scale lies within [1/16, 16]: so mild a
 # scaling did not change what the solvers found, and the shipped certificates stay reproducible
 AUTO_BALANCE_LIMIT = 16.0
@@ -392,6 +396,9 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
     of two nearest the inverse of that gain: a bound γ̃ checked for ỹ is the bound γ̃ / b for y, exactly
     (``extra["output_scale"]`` = b; the check's own γ is γ̃). If that search fails, the model is searched
     as given.
+
+    With SCS, a point that fails the re-check is searched once more at the tolerance ``SCS_RETRY_EPS`` = 10⁻⁷
+    (``extra["scs_retry"]`` says so, with the first try's status and time; ``solve_time_s`` is both tries').
     """
     model_matrices = as_matrices(model)
     b = None if balance is False else _output_normaliser(model_matrices)
@@ -533,7 +540,22 @@ def frequency_peak(A, B, C, D, points: int = 513) -> float:
 
 
 def _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance) -> SDPResult:
-    """One γ search of :func:`search_lipschitz` on ``model_matrices`` as they are."""
+    """One γ search of :func:`search_lipschitz` on ``model_matrices`` as they are, searched once more at SCS's
+    tolerance :data:`SCS_RETRY_EPS` when SCS's point fails the re-check."""
+    res = _search_lipschitz_once(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
+    if res.verified or res.solver != "SCS" or scs_eps <= SCS_RETRY_EPS:
+        return res
+    retry = _search_lipschitz_once(model_matrices, gamma, alpha_bar, res.solver, margin, verbose, SCS_RETRY_EPS,
+                                   balance)
+    retry.extra["scs_retry"] = {"first_eps": scs_eps, "first_status": res.status, "eps": SCS_RETRY_EPS,
+                                "first_solve_time_s": round(res.solve_time_s, 3)}
+    retry.solve_time_s += res.solve_time_s
+    return retry
+
+
+def _search_lipschitz_once(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps,
+                           balance) -> SDPResult:
+    """One SDP solve of :func:`_search_lipschitz` at one tolerance."""
     import cvxpy as cp
     M, scaling = _balanced(model_matrices, balance)
     n, q, m, p = M.n, M.q, M.m, M.p

@@ -84,6 +84,41 @@ def test_the_best_rate_is_the_smallest_probe_that_verified_and_every_probe_is_re
     assert check_certificate(M, res.P, res.multiplier, res.alpha_bar).verified   # the answer is a true certificate
 
 
+def test_scs_gamma_search_that_fails_its_check_is_searched_again_at_a_tighter_tolerance(monkeypatch):
+    # the mechanism: a failed SCS point is searched once more at SCS_RETRY_EPS, a failed Clarabel point is not
+    from contraction import sdp
+    calls = []
+    real = sdp._search_lipschitz_once
+
+    def first_fails(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance):
+        res = real(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
+        calls.append((res.solver, scs_eps))
+        if len(calls) == 1:
+            res.verified = False
+        return res
+
+    model = _linear(np.array([[0.5, 0.2], [0.0, 0.3]]))
+    monkeypatch.setattr(sdp, "_search_lipschitz_once", first_fails)
+    res = search_lipschitz(model, solver="SCS", balance=False)
+    assert calls == [("SCS", 1e-5), ("SCS", sdp.SCS_RETRY_EPS)] and res.verified
+    assert res.extra["scs_retry"]["first_eps"] == 1e-5
+    calls.clear()
+    res = search_lipschitz(model, solver="CLARABEL", balance=False)
+    assert calls == [("CLARABEL", 1e-5)] and not res.verified and "scs_retry" not in res.extra
+
+
+def test_scs_certifies_a_gamma_on_a_ren_where_its_loose_point_failed_the_check():
+    # benchmarks/bench_sdp_solvers.py, size 72, model 2: SCS at 10⁻⁵ returned "optimal" and a point that failed
+    # the re-check (scs 3.4.0). Whatever SCS's version does with the first try, the bound must come out, tight
+    net = ren.ContractingREN(4, 16, 32, 4, alpha_bar=0.95, seed=64_002, dtype=torch.float64)
+    M = as_matrices(net.explicit(torch.float64).detach())
+    scs = search_lipschitz(M, solver="SCS")
+    clarabel = search_lipschitz(M, solver="CLARABEL")
+    assert scs.verified and clarabel.verified
+    assert check_certificate(M, scs.P, scs.multiplier, 1.0, gamma=scs.gamma).verified
+    assert clarabel.gamma * (1 - 1e-3) <= scs.gamma <= clarabel.gamma * (1 + 1e-3)
+
+
 def test_unstable_linear_system_is_not_certified():
     res = search_contraction(_linear(np.array([[1.05, 0.3], [0.0, 0.5]])), 1.0)
     assert not res.verified
