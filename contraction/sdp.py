@@ -47,6 +47,9 @@ CLARABEL_MEMORY_LIMIT = 1.0e9  # bytes
 # point failed the re-check outright; at 10⁻⁷ both verified, γ within 10⁻⁷ of Clarabel's, for 1.5× the time
 # (benchmarks/bench_sdp_solvers.py, docs/benchmarks.md)
 SCS_RETRY_EPS = 1e-7
+# ... and the same retry where the point verifies but proves a γ more than this above the SDP's own optimum: 7.9 %
+# on one of them (size 88; 10⁻⁷ closed it to 10⁻⁴). On the shipped Q (size 419) the gap is 0.09 %: no retry
+SCS_RETRY_GAP = 0.01
 # balance=None solves a model as given while every balancing scale lies within [1/16, 16]: so mild a
 # scaling did not change what the solvers found, and the shipped certificates stay reproducible
 AUTO_BALANCE_LIMIT = 16.0
@@ -397,8 +400,9 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
     (``extra["output_scale"]`` = b; the check's own γ is γ̃). If that search fails, the model is searched
     as given.
 
-    With SCS, a point that fails the re-check is searched once more at the tolerance ``SCS_RETRY_EPS`` = 10⁻⁷
-    (``extra["scs_retry"]`` says so, with the first try's status and time; ``solve_time_s`` is both tries').
+    With SCS, a point that fails the re-check, or proves a γ more than ``SCS_RETRY_GAP`` = 1 % above the SDP's
+    own, is searched once more at the tolerance ``SCS_RETRY_EPS`` = 10⁻⁷, and the smaller verified γ kept
+    (``extra["scs_retry"]``: why, both tries' γ, which was kept; ``solve_time_s`` is both tries').
     """
     model_matrices = as_matrices(model)
     b = None if balance is False else _output_normaliser(model_matrices)
@@ -541,16 +545,26 @@ def frequency_peak(A, B, C, D, points: int = 513) -> float:
 
 def _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance) -> SDPResult:
     """One γ search of :func:`search_lipschitz` on ``model_matrices`` as they are, searched once more at SCS's
-    tolerance :data:`SCS_RETRY_EPS` when SCS's point fails the re-check."""
+    tolerance ``SCS_RETRY_EPS`` when SCS's point fails the re-check or proves a γ more than ``SCS_RETRY_GAP``
+    above the SDP's own (then the smaller verified γ of the two tries is kept)."""
     res = _search_lipschitz_once(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
-    if res.verified or res.solver != "SCS" or scs_eps <= SCS_RETRY_EPS:
+    if res.solver != "SCS" or scs_eps <= SCS_RETRY_EPS:
+        return res
+    if not res.verified:
+        reason = "the point failed the re-check"
+    elif gamma is None and res.gamma > res.extra.get("sdp_gamma", math.inf) * (1 + SCS_RETRY_GAP):
+        reason = f"the point proves γ {res.gamma / res.extra['sdp_gamma'] - 1:.2%} above the SDP's"
+    else:
         return res
     retry = _search_lipschitz_once(model_matrices, gamma, alpha_bar, res.solver, margin, verbose, SCS_RETRY_EPS,
                                    balance)
-    retry.extra["scs_retry"] = {"first_eps": scs_eps, "first_status": res.status, "eps": SCS_RETRY_EPS,
-                                "first_solve_time_s": round(res.solve_time_s, 3)}
-    retry.solve_time_s += res.solve_time_s
-    return retry
+    kept = retry if retry.verified and (not res.verified or retry.gamma < res.gamma) else res
+    kept.extra["scs_retry"] = {"reason": reason, "first_eps": scs_eps, "first_status": res.status,
+                               "first_gamma": res.gamma if res.verified else None, "eps": SCS_RETRY_EPS,
+                               "retry_gamma": retry.gamma if retry.verified else None,
+                               "kept": "retry" if kept is retry else "first"}
+    kept.solve_time_s = res.solve_time_s + retry.solve_time_s
+    return kept
 
 
 def _search_lipschitz_once(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps,

@@ -101,10 +101,29 @@ def test_scs_gamma_search_that_fails_its_check_is_searched_again_at_a_tighter_to
     monkeypatch.setattr(sdp, "_search_lipschitz_once", first_fails)
     res = search_lipschitz(model, solver="SCS", balance=False)
     assert calls == [("SCS", 1e-5), ("SCS", sdp.SCS_RETRY_EPS)] and res.verified
-    assert res.extra["scs_retry"]["first_eps"] == 1e-5
+    assert res.extra["scs_retry"]["first_eps"] == 1e-5 and res.extra["scs_retry"]["kept"] == "retry"
     calls.clear()
     res = search_lipschitz(model, solver="CLARABEL", balance=False)
     assert calls == [("CLARABEL", 1e-5)] and not res.verified and "scs_retry" not in res.extra
+
+
+def test_an_scs_bound_far_above_the_sdps_own_is_searched_again_and_the_smaller_verified_one_kept(monkeypatch):
+    from contraction import sdp
+    calls = []
+    real = sdp._search_lipschitz_once
+
+    def first_loose(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance):
+        res = real(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
+        calls.append(scs_eps)
+        if len(calls) == 1:   # a looser bound that still holds (γ only grows the LMI's margin)
+            res.gamma *= 1.05
+        return res
+
+    monkeypatch.setattr(sdp, "_search_lipschitz_once", first_loose)
+    res = search_lipschitz(_linear(np.array([[0.5, 0.2], [0.0, 0.3]])), solver="SCS", balance=False)
+    retry = res.extra["scs_retry"]
+    assert calls == [1e-5, sdp.SCS_RETRY_EPS] and res.verified and retry["kept"] == "retry"
+    assert res.gamma == retry["retry_gamma"] < retry["first_gamma"] and "above the SDP's" in retry["reason"]
 
 
 def test_scs_certifies_a_gamma_on_a_ren_where_its_loose_point_failed_the_check():
