@@ -31,15 +31,14 @@ IO = 4   # input and output size of every model
 
 def _model(size: int, index: int):
     """Explicit matrices of a random contracting REN with contraction-LMI size ``size`` (= 2n + q, q = 2n ± 1)."""
+    import dataclasses
     import torch
     import ren
     from contraction.lmi import as_matrices
     n = size // 4
     q = size - 2 * n
     net = ren.ContractingREN(IO, n, q, IO, alpha_bar=0.95, seed=1000 * size + index, dtype=torch.float64)
-    M = as_matrices(net.explicit(torch.float64).detach())
-    mats = {k: np.array(getattr(M, k), dtype=np.float64) for k in ("A", "B1", "B2", "C1", "D11", "D12", "C2",
-                                                                      "D21", "D22")}
+    mats = dataclasses.asdict(as_matrices(net.explicit(torch.float64).detach()))
     if index % 2:
         rng = np.random.default_rng(size * 7919 + index)
         mats = {k: v * (1.0 + 0.03 * rng.standard_normal(v.shape)) for k, v in mats.items()}

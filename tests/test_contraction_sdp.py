@@ -62,8 +62,7 @@ def test_linear_system_best_rate_is_its_spectral_radius(n, seed, rho):
 @settings(max_examples=8, deadline=None)
 def test_the_best_rate_is_the_smallest_probe_that_verified_and_every_probe_is_reported(seed, tol, perturb):
     model = ren.ContractingREN(2, 3, 6, 2, alpha_bar=0.9, seed=seed % 1000, dtype=torch.float64)
-    Mx = as_matrices(model.explicit(torch.float64).detach())
-    M = {k: np.array(getattr(Mx, k)) for k in ("A", "B1", "B2", "C1", "D11", "D12", "C2", "D21", "D22")}
+    M = model.explicit(torch.float64).numpy()
     if perturb:   # no longer the metric the parameterisation built in
         g = np.random.default_rng(seed)
         M = {k: v * (1.0 + 0.05 * g.standard_normal(v.shape)) for k, v in M.items()}
@@ -84,21 +83,32 @@ def test_the_best_rate_is_the_smallest_probe_that_verified_and_every_probe_is_re
     assert check_certificate(M, res.P, res.multiplier, res.alpha_bar).verified   # the answer is a true certificate
 
 
-def test_scs_gamma_search_that_fails_its_check_is_searched_again_at_a_tighter_tolerance(monkeypatch):
-    # the mechanism: a failed SCS point is searched once more at SCS_RETRY_EPS, a failed Clarabel point is not
+def _spoil_the_first_solve(monkeypatch, spoil):
+    """Make ``spoil(result)`` change the first SDP solve of each γ search; returns the (solver, tolerance) calls."""
     from contraction import sdp
     calls = []
     real = sdp._search_lipschitz_once
 
-    def first_fails(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance):
+    def once(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance):
         res = real(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
         calls.append((res.solver, scs_eps))
         if len(calls) == 1:
-            res.verified = False
+            spoil(res)
         return res
 
+    monkeypatch.setattr(sdp, "_search_lipschitz_once", once)
+    return calls
+
+
+def test_scs_gamma_search_that_fails_its_check_is_searched_again_at_a_tighter_tolerance(monkeypatch):
+    # the mechanism: a failed SCS point is searched once more at SCS_RETRY_EPS, a failed Clarabel point is not
+    from contraction import sdp
+
+    def fail(res):
+        res.verified = False
+
+    calls = _spoil_the_first_solve(monkeypatch, fail)
     model = _linear(np.array([[0.5, 0.2], [0.0, 0.3]]))
-    monkeypatch.setattr(sdp, "_search_lipschitz_once", first_fails)
     res = search_lipschitz(model, solver="SCS", balance=False)
     assert calls == [("SCS", 1e-5), ("SCS", sdp.SCS_RETRY_EPS)] and res.verified
     assert res.extra["scs_retry"]["first_eps"] == 1e-5 and res.extra["scs_retry"]["kept"] == "retry"
@@ -109,20 +119,14 @@ def test_scs_gamma_search_that_fails_its_check_is_searched_again_at_a_tighter_to
 
 def test_an_scs_bound_far_above_the_sdps_own_is_searched_again_and_the_smaller_verified_one_kept(monkeypatch):
     from contraction import sdp
-    calls = []
-    real = sdp._search_lipschitz_once
 
-    def first_loose(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance):
-        res = real(M, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
-        calls.append(scs_eps)
-        if len(calls) == 1:   # a looser bound that still holds (γ only grows the LMI's margin)
-            res.gamma *= 1.05
-        return res
+    def loosen(res):   # a looser bound that still holds (γ only grows the LMI's margin)
+        res.gamma *= 1.05
 
-    monkeypatch.setattr(sdp, "_search_lipschitz_once", first_loose)
+    calls = _spoil_the_first_solve(monkeypatch, loosen)
     res = search_lipschitz(_linear(np.array([[0.5, 0.2], [0.0, 0.3]])), solver="SCS", balance=False)
     retry = res.extra["scs_retry"]
-    assert calls == [1e-5, sdp.SCS_RETRY_EPS] and res.verified and retry["kept"] == "retry"
+    assert calls == [("SCS", 1e-5), ("SCS", sdp.SCS_RETRY_EPS)] and res.verified and retry["kept"] == "retry"
     assert res.gamma == retry["retry_gamma"] < retry["first_gamma"] and "above the SDP's" in retry["reason"]
 
 
