@@ -7,6 +7,9 @@
 - :mod:`contraction.psd` — the rounding-aware positive-definiteness test every verdict rests on.
 - :mod:`contraction.sdp` — certificate search by SDP (cvxpy; Clarabel where it fits, SCS where it does
   not), every solver answer re-verified by :mod:`contraction.psd`.
+- :mod:`contraction.barrier` — a log-barrier interior-point method for these LMIs (``solver="BARRIER"``),
+  Newton on the few variables with the Hessian formed from low-rank coefficient matrices: no dense block of
+  the cone's size, so it runs at paper size, where Clarabel does not fit.
 - :mod:`contraction.feedforward` — a feed-forward network as an explicit model without a state, so that the
   Lipschitz search certifies it (LipSDP-Neuron, re-checked in float64), bracketed by a gradient-ascent lower bound.
 - :mod:`contraction.empirical` — twin trajectories, fitted (β, α) in |Δx_t| ≤ β αᵗ |Δx_0|, scenario
@@ -38,6 +41,7 @@ _SUBMODULES = {
                   "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
                   "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
                   "FixedPointTest", "fixed_point_test"),
+    "barrier": ("BarrierResult", "BarrierUnsupported", "solve_conic", "solve_problem"),
     "feedforward": ("feedforward_matrices", "feedforward_lipschitz", "FeedforwardBound", "UnsupportedLayer"),
 }
 _WHERE = {name: mod for mod, names in _SUBMODULES.items() for name in names}

@@ -107,7 +107,7 @@ def clarabel_memory_estimate(psd_sizes) -> float:
 def choose_solver(psd_sizes, solver: Optional[str] = None) -> str:
     """``solver=None``: Clarabel where its memory estimate fits, SCS otherwise."""
     import cvxpy as cp
-    installed = set(cp.installed_solvers())
+    installed = set(cp.installed_solvers()) | {"BARRIER"}
     if solver is not None:
         solver = solver.upper()
         if solver not in installed:
@@ -120,12 +120,19 @@ def choose_solver(psd_sizes, solver: Optional[str] = None) -> str:
     raise SDPError("no SDP solver available (install scs or clarabel)")
 
 
-def _solve(problem, solver: str, verbose: bool, scs_eps: float):
+def _solve(problem, solver: str, verbose: bool, scs_eps: float, warm_start: Optional[dict] = None):
     import cvxpy as cp
     kwargs = {"verbose": verbose}
     if solver == "SCS":
         kwargs.update(eps_abs=scs_eps, eps_rel=scs_eps, max_iters=200_000)
     t0 = time.perf_counter()
+    if solver == "BARRIER":
+        from .barrier import BarrierUnsupported, solve_problem
+        try:
+            solve_problem(problem, warm_start=warm_start)
+        except BarrierUnsupported as exc:
+            return f"solver_error: {exc}", time.perf_counter() - t0
+        return str(problem.status), time.perf_counter() - t0
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "inaccurate" is reported in the status instead
@@ -268,7 +275,8 @@ def _implicit_blocks(M, E, Pc, lam, alpha_bar, with_input: bool):
 
 
 def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] = None, margin: float = 1e-7,
-                       verbose: bool = False, scs_eps: float = 1e-7, balance: Optional[bool] = None) -> SDPResult:
+                       verbose: bool = False, scs_eps: float = 1e-7, balance: Optional[bool] = None,
+                       warm_start: Optional[dict] = None) -> SDPResult:
     """Search (P, Λ) certifying contraction with rate ``alpha_bar``.
 
     Parameters
@@ -285,6 +293,10 @@ def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] =
         ``False`` never, ``None`` (default) when a balancing scale lies outside [1/16, 16].
         The re-check runs in the balanced coordinates when model and certificate map back bit for bit, else
         in the model's own; ``extra["balanced"]`` and ``extra["checked_in"]`` say which.
+    warm_start : dict, optional
+        For ``solver="BARRIER"``: a dict it starts from (key ``"x"``, the solver's variable vector) and writes
+        its point to. Pass one dict to successive searches of one model, as :func:`best_contraction_rate` does;
+        a vector of another length is ignored. The start only saves Newton steps; the point is re-checked.
 
     Examples
     --------
@@ -326,7 +338,7 @@ def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] =
     if q:
         cons.append(lam >= s)
     prob = cp.Problem(cp.Minimize(0), cons)
-    status, dt = _solve(prob, chosen, verbose, scs_eps)
+    status, dt = _solve(prob, chosen, verbose, scs_eps, warm_start)
     return _recover(model_matrices, M, scaling, E, Pc, lam, alpha_bar, None, chosen, status, dt)
 
 
@@ -700,10 +712,12 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
         width, steps = 0.5 * width, steps + 1
     planned = 1 + steps
     log = []
+    warm = {}  # the barrier's point at one probe starts the next (same model, same variables)
 
     def probe(alpha):
         t0 = time.perf_counter()
-        res = search_contraction(model, alpha, solver=solver, margin=margin, verbose=verbose, balance=balance)
+        res = search_contraction(model, alpha, solver=solver, margin=margin, verbose=verbose, balance=balance,
+                                 warm_start=warm)
         log.append({"alpha_bar": alpha, "verified": bool(res.verified), "status": res.status,
                     "wall_s": round(time.perf_counter() - t0, 3)})
         if callback is not None:

@@ -1,0 +1,154 @@
+"""contraction.barrier: the log-barrier method on problems whose answers are known, and on the package's LMIs
+beside Clarabel."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+from hypothesis import given, settings, strategies as st
+
+import ren
+from contraction import barrier
+from contraction.sdp import search_contraction, search_lipschitz
+
+
+def _svec(S: np.ndarray) -> np.ndarray:
+    """SCS's vectorisation: upper triangle row by row, off-diagonal entries × √2."""
+    r, c = np.triu_indices(S.shape[0])
+    return np.where(r == c, 1.0, np.sqrt(2.0)) * S[r, c]
+
+
+def _lmax_problem(S: np.ndarray):
+    """min t s.t. tI − S ⪰ 0: s = b − A t with b = −svec(S), A = −svec(I)."""
+    k = S.shape[0]
+    return np.array([1.0]), -_svec(np.eye(k))[:, None], -_svec(S)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 7), st.integers(0, 2 ** 31 - 1))
+def test_largest_eigenvalue_is_found_to_the_gap_it_reports(k, seed):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((k, k)) * 10.0 ** rng.uniform(-2, 2)
+    S = 0.5 * (X + X.T)
+    res = barrier.solve_conic(*_lmax_problem(S), 0, [k])
+    exact = float(np.linalg.eigvalsh(S)[-1])
+    assert res.status == "optimal"
+    # a strictly feasible point above the optimum by no more than the gap bound (and some rounding)
+    assert exact < res.objective <= exact + res.gap_bound + 1e-9 * max(1.0, abs(exact))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 9), st.integers(1, 4), st.floats(0.05, 0.6), st.integers(0, 2 ** 31 - 1))
+def test_low_rank_factors_rebuild_every_coefficient_matrix(k, m, density, seed):
+    """F_j = Σ_t (e_p bᵀ + b e_pᵀ) must equal mat(A_j) exactly whatever the sparsity pattern, diagonal included."""
+    rng = np.random.default_rng(seed)
+    rows = k * (k + 1) // 2
+    A = sp.random(rows, m, density=density, random_state=rng, data_rvs=rng.standard_normal).tocsc()
+    b = rng.standard_normal(rows)
+    cone = barrier._PsdCone(k, A, b)
+    r, c = np.triu_indices(k)
+    for j in range(m):
+        F = np.zeros((k, k))
+        col = A[:, j].toarray().ravel() * np.where(r == c, 1.0, 1 / np.sqrt(2.0))
+        F[r, c] = col
+        F[c, r] = col
+        rebuilt = np.zeros((k, k))
+        run = np.flatnonzero(cone.variables == j)
+        if run.size:
+            start = cone.starts[run[0]]
+            stop = cone.starts[run[0] + 1] if run[0] + 1 < len(cone.starts) else len(cone.p)
+            for t in range(start, stop):
+                e = np.zeros(k)
+                e[cone.p[t]] = 1.0
+                rebuilt += np.outer(e, cone.V[:, t]) + np.outer(cone.V[:, t], e)
+        np.testing.assert_allclose(rebuilt, F, atol=1e-14)
+
+
+def test_gradient_and_hessian_match_finite_differences():
+    rng = np.random.default_rng(3)
+    k, m = 5, 4
+    A = sp.random(k * (k + 1) // 2, m, density=0.4, random_state=rng, data_rvs=rng.standard_normal)
+    b = _svec(np.eye(k) * 3.0)
+    lp_A = rng.standard_normal((2, m))
+    prob = barrier._Conic(np.zeros(m), sp.vstack([sp.csr_matrix(lp_A), A]), np.concatenate([[4.0, 4.0], b]),
+                          2, [k])
+    x = 0.05 * rng.standard_normal(m)
+    phi, cache = prob.value(x)
+    g, H = prob.grad_hess(x, cache)
+    h = 1e-6
+    for i in range(m):
+        e = np.zeros(m)
+        e[i] = h
+        gp = prob.grad_hess(x + e, prob.value(x + e)[1])[0]
+        gm = prob.grad_hess(x - e, prob.value(x - e)[1])[0]
+        np.testing.assert_allclose((prob.value(x + e)[0] - prob.value(x - e)[0]) / (2 * h), g[i], rtol=1e-6)
+        np.testing.assert_allclose((gp - gm) / (2 * h), H[:, i], rtol=1e-5, atol=1e-8)
+
+
+def test_an_infeasible_lmi_is_reported_infeasible():
+    # find x with diag(x, −x − 1) ⪰ 0: none exists
+    A = -np.array([[1.0], [0.0], [-1.0]])
+    b = np.array([0.0, 0.0, -1.0])
+    res = barrier.solve_conic(np.zeros(1), A, b, 0, [2])
+    assert res.status == "infeasible" and res.x is None
+
+
+def test_a_feasibility_problem_ends_well_inside_its_cone():
+    # x ⪰ 0 scalar cone, diag(x, 2 − x) ⪰ 0: phase I ends at t ≤ −floor/2 or at the most interior point
+    A = -np.array([[1.0], [0.0], [-1.0]])
+    b = np.array([0.0, 0.0, 2.0])
+    res = barrier.solve_conic(np.zeros(1), A, b, 0, [2])
+    assert res.status == "optimal"
+    assert 0.4 < res.x[0] < 1.6
+
+
+def test_other_cones_are_refused():
+    import cvxpy as cp
+    x = cp.Variable(2)
+    prob = cp.Problem(cp.Minimize(cp.norm(x, 2)), [x[0] == 1])
+    with pytest.raises(barrier.BarrierUnsupported):
+        barrier.solve_problem(prob)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_lipschitz_bound_matches_clarabel_and_verifies(seed):
+    net = ren.LipschitzREN(3, 4, 10, 2, gamma=2.0, seed=seed, dtype=torch.float64)
+    M = net.explicit(torch.float64).detach()
+    ours = search_lipschitz(M, solver="BARRIER")
+    ref = search_lipschitz(M, solver="CLARABEL")
+    assert ours.verified and ref.verified
+    assert ours.status == "optimal"
+    assert abs(ours.extra["sdp_gamma"] / ref.extra["sdp_gamma"] - 1) < 1e-5
+    assert ours.gamma <= 2.0 * (1 + 1e-4)   # the construction's own bound is feasible for the SDP
+
+
+def test_contraction_probes_agree_with_clarabel_either_side_of_the_rate():
+    net = ren.ContractingREN(2, 4, 8, 2, alpha_bar=0.9, seed=5, dtype=torch.float64)
+    M = net.explicit(torch.float64).detach()
+    assert search_contraction(M, 0.9, solver="BARRIER").verified
+    # far below the spectral radius of A no metric exists; both solvers must say so
+    rho = float(np.max(np.abs(np.linalg.eigvals(M.numpy()["A"]))))
+    low = 0.5 * rho
+    ours, ref = search_contraction(M, low, solver="BARRIER"), search_contraction(M, low, solver="CLARABEL")
+    assert not ours.verified and not ref.verified
+    assert ours.status == "infeasible"
+
+
+def test_rate_bisection_with_warm_starts_finds_clarabels_rate():
+    from contraction.sdp import best_contraction_rate
+    net = ren.ContractingREN(2, 4, 8, 2, alpha_bar=0.95, seed=3, dtype=torch.float64)
+    M = net.explicit(torch.float64).detach()
+    ours = best_contraction_rate(M, tol=1e-2, solver="BARRIER")
+    ref = best_contraction_rate(M, tol=1e-2, solver="CLARABEL")
+    assert ours.verified and ref.verified
+    assert abs(ours.alpha_bar - ref.alpha_bar) <= 1e-2 + 1e-12
+    assert ours.check.verified and ours.alpha_bar < 0.95
+
+
+def test_a_warm_start_of_another_length_is_ignored_and_the_point_is_written_back():
+    net = ren.ContractingREN(2, 3, 6, 2, alpha_bar=0.9, seed=1, dtype=torch.float64)
+    M = net.explicit(torch.float64).detach()
+    warm = {"x": np.ones(3)}
+    assert search_contraction(M, 0.95, solver="BARRIER", warm_start=warm).verified
+    assert warm["x"].shape != (3,)
+    again = search_contraction(M, 0.93, solver="BARRIER", warm_start=warm)
+    assert again.verified and again.status == "optimal"
