@@ -5,8 +5,8 @@
   :func:`check_certificate` verifies a given (P, Λ), :func:`sharpest_rate` lowers ᾱ as far as a
   fixed (P, Λ) allows.
 - :mod:`contraction.psd` — the rounding-aware positive-definiteness test every verdict rests on.
-- :mod:`contraction.sdp` — certificate search by SDP (cvxpy; Clarabel where it fits, SCS where it does
-  not), every solver answer re-verified by :mod:`contraction.psd`.
+- :mod:`contraction.sdp` — certificate search by SDP (cvxpy; Clarabel where it fits, the barrier method below
+  where it does not, SCS as fallback and option), every solver answer re-verified by :mod:`contraction.psd`.
 - :mod:`contraction.barrier` — a log-barrier interior-point method for these LMIs (``solver="BARRIER"``),
   Newton on the few variables with the Hessian formed from low-rank coefficient matrices: no dense block of
   the cone's size, so it runs at paper size, where Clarabel does not fit.

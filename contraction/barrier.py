@@ -16,10 +16,11 @@ The problem is taken in the conic form cvxpy compiles for SCS (``problem.get_pro
 (PSD cones vectorised as SCS does: upper triangle row by row, off-diagonal entries × √2), and its point handed
 back through ``problem.unpack_results``, so the LMIs are written once, in :mod:`contraction.sdp`. The method is
 the barrier method of Boyd & Vandenberghe (*Convex Optimization*, §11.3–11.4): a phase I that minimises t with
-S(x) + tI ≻ 0 (a floor t ≥ −1 keeps it bounded), then the central path of τcᵀx − log det S(x) with τ ×
-``TAU_FACTOR`` per step, damped Newton with backtracking and a Cholesky test of every trial point. A problem
-with no objective (the contraction probes) ends with phase I at the most interior point it finds, which is
-what the rigorous re-check needs.
+S(x) + tI ≻ 0 (the trace of that slack bounded, which keeps it bounded), then the central path of
+τcᵀx − log det S(x) with τ × ``TAU_FACTOR`` per step, each new centring started from a step along the path's
+tangent, damped Newton with backtracking and a Cholesky test of every trial point. A problem with no objective
+(the contraction probes) ends with phase I at the most interior point it finds — the largest margin relative to
+the slack's size — which is what the rigorous re-check needs, and a point ``sharpest_rate`` gains much from.
 
 Nothing here certifies anything: :mod:`contraction.sdp` re-checks every point this returns, exactly as it does
 SCS's and Clarabel's.
@@ -36,14 +37,14 @@ import scipy.sparse as sp
 
 __all__ = ["BarrierResult", "BarrierUnsupported", "solve_conic", "solve_problem"]
 
-TAU_FACTOR = 20.0
+TAU_FACTOR = 4.0
 # Phase I bounds the trace of the shifted slack, eᵀ(s(x) + t·e) ≤ R, R this factor times its value at the start.
 # Without it the barrier of a homogeneous LMI (the contraction probes) falls without bound along the ray that
 # scales the certificate up, and Newton follows it; with it, phase I maximises the margin relative to the
 # slack's size, which is what the rigorous re-check asks of the point. The factor leaves room for metrics whose
 # eigenvalues span 10⁴ beyond the problem's own normalisation (𝒫 ⪰ I).
 PHASE1_TRACE_FACTOR = 1e4
-# ... and from a warm start (the previous bisection probe's point, already at its scale) this much
+# ... and from a warm start (the previous rate probe's point, already at its scale) this much
 PHASE1_WARM_TRACE_FACTOR = 4.0
 # a feasibility problem ends phase I once its margin t < 0 is known to within this share of itself
 PHASE1_RELATIVE_GAP = 0.1
@@ -272,7 +273,6 @@ def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newt
     Smallest t with [[t, 1], [1, t]] ⪰ 0 (t = 1), as vectorised for SCS:
 
     >>> import numpy as np
-    >>> r = 1 / np.sqrt(2)
     >>> res = solve_conic([1.0], np.array([[-1.0], [0.0], [-1.0]]), np.array([0.0, np.sqrt(2) * 1.0, 0.0]),
     ...                   0, [2])
     >>> res.status, round(res.objective, 6)
@@ -306,7 +306,7 @@ def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newt
             if t - gap > 0:
                 status = "infeasible"
                 break
-            if gap < 1e-13 * max(1.0, abs(t)) or k == 0:
+            if gap < 1e-13 * max(1.0, abs(t)):
                 break
             tau *= TAU_FACTOR
         phase1_t = float(z[-1])

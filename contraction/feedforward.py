@@ -214,7 +214,7 @@ def feedforward_lipschitz(net, *, solver: Optional[str] = None, starts: int = 16
     net : torch.nn.Sequential, list of modules, or list of weight arrays
         See :func:`feedforward_matrices`. The network itself is not changed (a float64 copy is evaluated).
     solver : str, optional
-        As in :func:`contraction.search_lipschitz` (None: Clarabel where it fits, SCS otherwise).
+        As in :func:`contraction.search_lipschitz` (None: Clarabel where it fits, the barrier method otherwise).
     starts, iters, seed
         The gradient-ascent lower bound: ``starts`` random inputs at each of three scales, ``iters`` Adam steps.
 

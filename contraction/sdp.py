@@ -53,6 +53,9 @@ SCS_RETRY_GAP = 0.01
 # balance=None solves a model as given while every balancing scale lies within [1/16, 16]: so mild a
 # scaling did not change what the solvers found, and the shipped certificates stay reproducible
 AUTO_BALANCE_LIMIT = 16.0
+# best_contraction_rate(method="centers") stops after this many probes whatever it gains (it gains about half the
+# distance to the answer per probe: 10 probes from ᾱ = 1 to within 10⁻⁴ on a size-60 REN, measured)
+CENTERS_MAX_PROBES = 40
 
 
 class SDPError(RuntimeError):
@@ -105,7 +108,10 @@ def clarabel_memory_estimate(psd_sizes) -> float:
 
 
 def choose_solver(psd_sizes, solver: Optional[str] = None) -> str:
-    """``solver=None``: Clarabel where its memory estimate fits, SCS otherwise."""
+    """``solver=None``: Clarabel where its memory estimate fits, the package's barrier method
+    (:mod:`contraction.barrier`, ``"BARRIER"``) otherwise — faster than SCS there and at an interior-point
+    method's accuracy (``benchmarks/bench_sdp_solvers.py``). SCS is the fallback where a barrier search of that
+    default certifies nothing, and an option (``solver="SCS"``)."""
     import cvxpy as cp
     installed = set(cp.installed_solvers()) | {"BARRIER"}
     if solver is not None:
@@ -115,9 +121,24 @@ def choose_solver(psd_sizes, solver: Optional[str] = None) -> str:
         return solver
     if "CLARABEL" in installed and clarabel_memory_estimate(psd_sizes) <= CLARABEL_MEMORY_LIMIT:
         return "CLARABEL"
-    if "SCS" in installed:
-        return "SCS"
-    raise SDPError("no SDP solver available (install scs or clarabel)")
+    return "BARRIER"
+
+
+def _with_fallback(search, solver: Optional[str]) -> SDPResult:
+    """``search(solver)``; where the default chose the barrier method and its point certifies nothing, SCS
+    searches once more and is kept if it certifies (``extra["fallback"]`` says what happened)."""
+    res = search(solver)
+    if solver is not None or res.solver != "BARRIER" or res.verified:
+        return res
+    import cvxpy as cp
+    if "SCS" not in cp.installed_solvers():
+        return res
+    alt = search("SCS")
+    note = {"from": "BARRIER", "status": res.status, "to": "SCS", "verified": bool(alt.verified)}
+    kept = alt if alt.verified else res
+    kept.extra["fallback"] = note
+    kept.solve_time_s = res.solve_time_s + alt.solve_time_s
+    return kept
 
 
 def _solve(problem, solver: str, verbose: bool, scs_eps: float, warm_start: Optional[dict] = None):
@@ -314,6 +335,12 @@ def search_contraction(model, alpha_bar: float = 1.0, *, solver: Optional[str] =
     >>> search_contraction(jordan, balance=False).verified, search_contraction(jordan).verified
     (False, True)
     """
+    return _with_fallback(lambda s: _search_contraction_once(model, alpha_bar, s, margin, verbose, scs_eps, balance,
+                                                             warm_start), solver)
+
+
+def _search_contraction_once(model, alpha_bar, solver, margin, verbose, scs_eps, balance, warm_start) -> SDPResult:
+    """One solve of :func:`search_contraction` with one solver."""
     import cvxpy as cp
     model_matrices = as_matrices(model)
     M, scaling = _balanced(model_matrices, balance)
@@ -421,8 +448,8 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
     scaled = None if b is None else _exactly_rescaled(model_matrices, np.ones(model_matrices.n),
                                                        np.ones(model_matrices.q), b)
     if scaled is not None:
-        res = _search_lipschitz(scaled, None if gamma is None else float(gamma) * b, alpha_bar, solver, margin,
-                                verbose, scs_eps, balance)
+        res = _with_fallback(lambda s: _search_lipschitz(scaled, None if gamma is None else float(gamma) * b,
+                                                         alpha_bar, s, margin, verbose, scs_eps, balance), solver)
         if res.verified:
             res.gamma = res.gamma / b            # exact: b is a power of two
             res.extra["output_scale"] = b
@@ -431,7 +458,8 @@ def search_lipschitz(model, gamma: Optional[float] = None, alpha_bar: float = 1.
             if "sdp_gamma" in res.extra:
                 res.extra["sdp_gamma"] /= b
             return res
-    return _search_lipschitz(model_matrices, gamma, alpha_bar, solver, margin, verbose, scs_eps, balance)
+    return _with_fallback(lambda s: _search_lipschitz(model_matrices, gamma, alpha_bar, s, margin, verbose, scs_eps,
+                                                      balance), solver)
 
 
 def _output_normaliser(M) -> Optional[float]:
@@ -674,28 +702,42 @@ def tightest_gamma(model, P, lam, alpha_bar: float = 1.0, hint: Optional[float] 
 
 def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = None, margin: float = 1e-7,
                           verbose: bool = False, balance: Optional[bool] = None,
-                          callback: Optional[Callable[[int, int, SDPResult], None]] = None) -> SDPResult:
-    """Smallest certifiable ᾱ by bisection on (0, 1] (the problem is quasi-convex in ᾱ); each probe is verified.
+                          callback: Optional[Callable[[int, Optional[int], SDPResult], None]] = None,
+                          method: Optional[str] = None) -> SDPResult:
+    """Smallest certifiable ᾱ on (0, 1] (the problem is quasi-convex in ᾱ); each probe is verified.
 
     Parameters
     ----------
     model : Explicit, mapping of arrays, or ExplicitMatrices
     tol : float
-        Width of the final bracket: the returned ᾱ is within ``tol`` of the smallest one the solver certifies.
+        ``"bisection"``: width of the final bracket, so the returned ᾱ is within ``tol`` of the smallest one the
+        solver certifies. ``"centers"``: it stops when a step gains less than ``tol``/4 (each step gains about
+        half of what is left, so the rest is then about ``tol``/4; no lower end is proved).
     solver, margin, verbose, balance
         As in :func:`search_contraction`.
     callback : callable, optional
         ``callback(probe, probes, result)`` after each probe: its number (1-based), the number of probes the
-        bisection makes (``1 + ⌈log₂(1/tol)⌉``, fewer when the first, ᾱ = 1, fails) and its
-        :class:`SDPResult` (``result.alpha_bar`` the rate probed, ``result.verified`` the re-check). For a
-        progress display: at paper size (LMI size 320, SCS) a bisection takes minutes.
+        search makes (bisection: ``1 + ⌈log₂(1/tol)⌉``, fewer when the first, ᾱ = 1, fails; centers: None,
+        not known in advance) and its :class:`SDPResult` (``result.alpha_bar`` the
+        rate probed, ``result.verified`` the re-check). For a progress display: at paper size (LMI size 320) a
+        search takes minutes.
+    method : {"bisection", "centers"}, optional
+        ``"bisection"`` halves a bracket, probing rates on both sides of the answer. ``"centers"`` (the method
+        of centres for this generalised eigenvalue problem) probes only rates a certificate already proves: each
+        probe's point, the most interior one the barrier finds, is sharpened by :func:`contraction.sharpest_rate`
+        with (P, Λ) fixed, and that rate is the next probe. Every probe is then feasible and starts from the last
+        point, which suits the barrier method, whose infeasible probes near the boundary are its slow ones
+        (paper size: 64–108 s each against 56 s for a first feasible one, measured). ``None``: centers with
+        ``solver="BARRIER"``, bisection otherwise (SCS's and Clarabel's points are not central, so the sharpened
+        rate gains little per step).
 
     Returns
     -------
     SDPResult
         The certificate of the smallest verified rate (or the failed ᾱ = 1 probe); ``extra["probes"]`` lists
         every probe as ``{"alpha_bar", "verified", "status", "wall_s"}``, ``extra["bisection_probes"]`` their
-        number and ``extra["total_solve_time_s"]`` the solvers' time.
+        number (under either method), ``extra["method"]`` the method and ``extra["total_solve_time_s"]`` the
+        solvers' time.
 
     Examples
     --------
@@ -707,16 +749,22 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
     >>> res.verified, res.alpha_bar < 0.9, len(seen), seen[0]   # built at 0.9; the SDP finds a sharper rate
     (True, True, 8, (1, 8, True))
     """
+    chosen = choose_solver([2 * as_matrices(model).n + as_matrices(model).q], solver)
+    method = method or ("centers" if chosen == "BARRIER" else "bisection")
+    if method not in ("bisection", "centers"):
+        raise SDPError(f"unknown method {method!r} (bisection or centers)")
     width, steps = 1.0, 0
     while width > tol:
         width, steps = 0.5 * width, steps + 1
-    planned = 1 + steps
+    planned = 1 + steps if method == "bisection" else None
     log = []
     warm = {}  # the barrier's point at one probe starts the next (same model, same variables)
 
     def probe(alpha):
         t0 = time.perf_counter()
-        res = search_contraction(model, alpha, solver=solver, margin=margin, verbose=verbose, balance=balance,
+        # the chosen solver by name: a probe the barrier cannot certify is an answer of the search, not a failure
+        # to fall back from
+        res = search_contraction(model, alpha, solver=chosen, margin=margin, verbose=verbose, balance=balance,
                                  warm_start=warm)
         log.append({"alpha_bar": alpha, "verified": bool(res.verified), "status": res.status,
                     "wall_s": round(time.perf_counter() - t0, 3)})
@@ -726,7 +774,25 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
 
     best = probe(1.0)
     total = best.solve_time_s
-    if best.verified:
+    if not best.verified and solver is None and chosen == "BARRIER":
+        alt = best_contraction_rate(model, tol=tol, solver="SCS", margin=margin, verbose=verbose, balance=balance,
+                                    callback=callback, method="bisection")
+        alt.extra["fallback"] = {"from": "BARRIER", "status": best.status, "to": "SCS",
+                                 "verified": bool(alt.verified)}
+        return alt
+    if best.verified and method == "centers":
+        from .lmi import sharpest_rate
+        while len(log) < CENTERS_MAX_PROBES:
+            where, P, lam = best.checked_point
+            nxt = sharpest_rate(model if where is None else where, P, lam, best.alpha_bar, decimals=6).alpha_bar
+            if best.alpha_bar - nxt < 0.25 * tol:  # each step gains about half the rest: stop within ~tol/4
+                break
+            res = probe(nxt)
+            total += res.solve_time_s
+            if not res.verified:
+                break
+            best = res
+    elif best.verified:
         lo, hi = 0.0, 1.0
         while hi - lo > tol:
             mid = 0.5 * (lo + hi)
@@ -736,5 +802,5 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
                 hi, best = mid, res
             else:
                 lo = mid
-    best.extra.update(bisection_probes=len(log), total_solve_time_s=total, probes=log)
+    best.extra.update(bisection_probes=len(log), total_solve_time_s=total, probes=log, method=method)
     return best

@@ -137,11 +137,37 @@ def test_rate_bisection_with_warm_starts_finds_clarabels_rate():
     from contraction.sdp import best_contraction_rate
     net = ren.ContractingREN(2, 4, 8, 2, alpha_bar=0.95, seed=3, dtype=torch.float64)
     M = net.explicit(torch.float64).detach()
-    ours = best_contraction_rate(M, tol=1e-2, solver="BARRIER")
+    ours = best_contraction_rate(M, tol=1e-2, solver="BARRIER", method="bisection")
     ref = best_contraction_rate(M, tol=1e-2, solver="CLARABEL")
-    assert ours.verified and ref.verified
+    assert ours.verified and ref.verified and ref.extra["method"] == "bisection"
     assert abs(ours.alpha_bar - ref.alpha_bar) <= 1e-2 + 1e-12
     assert ours.check.verified and ours.alpha_bar < 0.95
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_method_of_centres_probes_only_proved_rates_and_ends_near_the_bisections(seed):
+    from contraction.sdp import best_contraction_rate
+    net = ren.ContractingREN(2, 4, 8, 2, alpha_bar=0.95, seed=seed, dtype=torch.float64)
+    M = net.explicit(torch.float64).detach()
+    seen = []
+    ours = best_contraction_rate(M, tol=1e-3, solver="BARRIER", callback=lambda i, k, r: seen.append((i, k)))
+    ref = best_contraction_rate(M, tol=1e-3, solver="CLARABEL")
+    probes = ours.extra["probes"]
+    assert ours.extra["method"] == "centers" and ours.verified and ours.check.verified
+    assert all(p["verified"] for p in probes)          # every probe a rate the last certificate proved
+    rates = [p["alpha_bar"] for p in probes]
+    assert all(b < a for a, b in zip(rates, rates[1:]))
+    assert ours.alpha_bar == rates[-1]
+    assert seen == [(i + 1, None) for i in range(len(probes))]
+    # the bisection's answer lies within tol of the solver's boundary; the centres' within about tol/4 of it
+    assert ours.alpha_bar <= ref.alpha_bar + 1e-3
+
+
+def test_an_unknown_rate_method_is_refused():
+    from contraction.sdp import SDPError, best_contraction_rate
+    net = ren.ContractingREN(1, 2, 2, 1, alpha_bar=0.9, seed=0, dtype=torch.float64)
+    with pytest.raises(SDPError, match="unknown method"):
+        best_contraction_rate(net.explicit(torch.float64).detach(), method="newton")
 
 
 def test_a_warm_start_of_another_length_is_ignored_and_the_point_is_written_back():

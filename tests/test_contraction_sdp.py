@@ -150,8 +150,29 @@ def test_unstable_linear_system_is_not_certified():
 def test_solver_choice_follows_clarabel_memory_estimate():
     assert choose_solver([40]) == "CLARABEL"
     assert clarabel_memory_estimate([320]) > 1e10
-    assert choose_solver([320]) == "SCS"
+    assert choose_solver([320]) == "BARRIER"
     assert choose_solver([320], "clarabel") == "CLARABEL"
+    assert choose_solver([320], "scs") == "SCS"
+
+
+def test_where_the_default_barrier_certifies_nothing_scs_searches_again(monkeypatch):
+    import contraction.barrier as barrier
+    import contraction.sdp as sdp
+    monkeypatch.setattr(sdp, "CLARABEL_MEMORY_LIMIT", 0.0)   # the barrier is the default at every size
+
+    def fails(problem, **kwargs):
+        raise barrier.BarrierUnsupported("forced")
+    monkeypatch.setattr(barrier, "solve_problem", fails)
+    M = ren.LipschitzREN(2, 3, 6, 2, gamma=2.0, seed=0, dtype=torch.float64).explicit(torch.float64).detach()
+    lip = search_lipschitz(M)
+    assert lip.verified and lip.solver == "SCS"
+    assert lip.extra["fallback"] == {"from": "BARRIER", "status": "solver_error: forced", "to": "SCS",
+                                     "verified": True}
+    assert search_contraction(M, 1.0).extra["fallback"]["to"] == "SCS"
+    rate = best_contraction_rate(M, tol=0.05)
+    assert rate.verified and rate.solver == "SCS" and rate.extra["method"] == "bisection"
+    # a solver asked for by name is not second-guessed
+    assert not search_lipschitz(M, solver="BARRIER").verified
 
 
 def _in_units(model, t, s):

@@ -145,7 +145,8 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         finally:
             bar.close()
         timings["sdp_contraction_s"] = time.perf_counter() - t0
-        entry = {"check": "SDP contraction search" + (" (best rate by bisection)" if best_rate else ""),
+        how = {"centers": "the method of centres"}.get(res.extra.get("method"), "bisection")
+        entry = {"check": "SDP contraction search" + (f" (best rate by {how})" if best_rate else ""),
                  **res.summary(), "contraction": _pd(res.check.contraction) if res.check else None}
         ok = res.verified and res.check.contraction.margin >= margin
         entry["verified"] = bool(ok)
@@ -282,7 +283,8 @@ def _bar(progress: bool, desc: str):
 
 
 def _advance(bar, probe: int, probes: int, res) -> None:
-    """One bisection probe done: ``probes`` is the number the bisection makes (1 when ᾱ = 1 fails)."""
+    """One probe of the rate search done: ``probes`` is the number the search makes (1 when ᾱ = 1 fails; None
+    when it is not known in advance, as under the method of centres)."""
     bar.total = probes
     bar.set_postfix_str(f"ᾱ {res.alpha_bar:.5g} {'certified' if res.verified else 'not certified'}")
     bar.update(1)
@@ -410,7 +412,8 @@ def _parser():
     ap.add_argument("--empirical", action="store_true", help="also run twin-trajectory tests and fit (β, α)")
     ap.add_argument("--margin", type=float, default=0.0,
                     help="smallest relative LMI margin λ_min/‖M‖ accepted (default 0: any verified margin)")
-    ap.add_argument("--solver", choices=["CLARABEL", "SCS", "clarabel", "scs"], help="SDP solver (default: by size)")
+    ap.add_argument("--solver", choices=["CLARABEL", "SCS", "BARRIER", "clarabel", "scs", "barrier"],
+                    help="SDP solver (default: by size)")
     ap.add_argument("--pairs", type=int, default=1000, help="twin pairs for --empirical (default 1000)")
     ap.add_argument("--horizon", type=int, default=100, help="steps per pair for --empirical (default 100)")
     ap.add_argument("--seed", type=int, default=0)
