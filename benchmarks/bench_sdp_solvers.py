@@ -14,7 +14,7 @@ the point verified, the certified ᾱ and γ (a verified result is a true bound;
 each solver's loss is measured against the best verified value on the same model).
 
 Run: ``python benchmarks/bench_sdp_solvers.py [--sizes 32,48,64,80] [--models 4] [--solvers SCS,BARRIER]
-[--out FILE]``; writes ``benchmarks/results/sdp_solvers.json``.
+[--tasks rate,gamma] [--out FILE]``; writes ``benchmarks/results/sdp_solvers.json``.
 """
 import json
 import sys
@@ -67,6 +67,7 @@ def main() -> None:
     ap.add_argument("--sizes", default="32,48,64,80", help="contraction-LMI sizes 2n + q, comma separated")
     ap.add_argument("--models", type=int, default=4, help="models per size (half of them perturbed)")
     ap.add_argument("--solvers", default=",".join(SOLVERS), help="solvers compared, comma separated")
+    ap.add_argument("--tasks", default="rate,gamma", help="rate, gamma or both, comma separated")
     ap.add_argument("--out", default=str(RESULTS / "sdp_solvers.json"))
     args = ap.parse_args()
     try:
@@ -78,13 +79,16 @@ def main() -> None:
     solvers = tuple(s.strip().upper() for s in args.solvers.split(",") if s.strip())
     if not solvers or any(s not in SOLVERS for s in solvers):
         ap.error(f"--solvers must name some of {', '.join(SOLVERS)}, got {args.solvers!r}")
+    tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
+    if not tasks or any(t not in ("rate", "gamma") for t in tasks):
+        ap.error(f"--tasks must name rate and/or gamma, got {args.tasks!r}")
     import torch
     torch.set_num_threads(1)
     rows = []
     for size in sizes:
         for index in range(args.models):
             M, n, q = _model(size, index)
-            for task in ("rate", "gamma"):
+            for task in tasks:
                 k = 2 * n + q + (2 * IO if task == "gamma" else 0)
                 # Clarabel only where its dense block fits, as choose_solver decides
                 here = [s for s in solvers
@@ -102,7 +106,7 @@ def main() -> None:
                 print(f"{task:5s} size {k:3d} model {index} ({'perturbed' if index % 2 else 'as built'}): "
                       + "  ".join(f"{s} {by[s]['wall_s']:7.2f} s {by[s]['value']}" for s in here), flush=True)
     summary = []
-    for task in ("rate", "gamma"):
+    for task in tasks:
         for k in sorted({r["lmi_size"] for r in rows if r["task"] == task}):
             sel = [r for r in rows if r["task"] == task and r["lmi_size"] == k]
             entry = {"task": task, "lmi_size": k, "models": len(sel)}

@@ -48,6 +48,9 @@ PHASE1_TRACE_FACTOR = 1e4
 PHASE1_WARM_TRACE_FACTOR = 4.0
 # a feasibility problem ends phase I once its margin t < 0 is known to within this share of itself
 PHASE1_RELATIVE_GAP = 0.1
+# phase I's first τ is this over t at the start for a problem with an objective (1 for a feasibility problem):
+# 0.1 / 1 / 10 / 100 took 36 / 104 / 263 / 257 Newton steps to t < 0 (γ search, LMI size 72), 50 against 143 at 120
+PHASE1_TAU_SCALE = 0.1
 
 
 class BarrierUnsupported(ValueError):
@@ -292,7 +295,7 @@ def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newt
         A1, b1, c1 = _phase_one_data(prob, A, b, nonneg, psd_sizes, x, t_start, factor)
         p1 = _Conic(c1, A1, b1, nonneg + 2, list(psd_sizes))
         z = np.concatenate([x, [t_start]])
-        tau = 1.0 / max(1.0, t_start)
+        tau = (1.0 if feasibility else PHASE1_TAU_SCALE) / max(1.0, t_start)
         status = None
         while steps < max_newton:
             z, k, hit, short, _ = _center(p1, z, tau, max_newton - steps,
