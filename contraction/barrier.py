@@ -73,16 +73,14 @@ class BarrierResult:
 
 
 class _PsdCone:
-    """One k×k PSD block of s = b − Ax, as S(x) = F0 − Σ_j x_j F_j with F_j = Σ_t (e_p bᵀ + b e_pᵀ)."""
+    """One k×k PSD block of s = b − Ax: S(x) = mat(b) − Σ_j x_j F_j, each F_j = mat(A_j) stored as its terms
+    Σ_t (e_p bᵀ + b e_pᵀ), a pivot row p and a vector b per term (``p``, ``V``), a variable's terms contiguous."""
 
     def __init__(self, k: int, A_rows: sp.csc_matrix, b_rows: np.ndarray):
         self.k = k
         r, c = np.triu_indices(k)
         scale = np.where(r == c, 1.0, 1.0 / np.sqrt(2.0))
-        F0 = np.zeros((k, k))
-        F0[r, c] = b_rows * scale
-        F0[c, r] = b_rows * scale
-        self.F0 = F0
+        self._r, self._c, self._scale = r, c, scale
         pivots, owners, vectors = [], [], []
         A_rows = A_rows.tocsc()
         for j in range(A_rows.shape[1]):
@@ -114,13 +112,11 @@ class _PsdCone:
         self.b_rows = b_rows
 
     def matrix(self, x: np.ndarray) -> np.ndarray:
-        s = self.b_rows - self.A_rows @ x
-        k = self.k
-        r, c = np.triu_indices(k)
-        vals = np.where(r == c, s, s / np.sqrt(2.0))
-        S = np.empty((k, k))
-        S[r, c] = vals
-        S[c, r] = vals
+        """S(x), k×k."""
+        vals = (self.b_rows - self.A_rows @ x) * self._scale
+        S = np.empty((self.k, self.k))
+        S[self._r, self._c] = vals
+        S[self._c, self._r] = vals
         return S
 
     def grad_hess(self, W: np.ndarray):
