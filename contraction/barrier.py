@@ -288,7 +288,7 @@ def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newt
     phase1_t = None
     if feasibility or t_start > 1.0 or prob.value(x)[0] is None:
         factor = PHASE1_TRACE_FACTOR if x0 is None else PHASE1_WARM_TRACE_FACTOR
-        A1, b1, c1 = _phase_one_data(prob, A, b, nonneg, psd_sizes, x, t_start, factor)
+        A1, b1, c1 = _phase_one_data(prob, A, b, x, t_start, factor)
         p1 = _Conic(c1, A1, b1, nonneg + 2, list(psd_sizes))
         z = np.concatenate([x, [t_start]])
         tau = (1.0 if feasibility else PHASE1_TAU_SCALE) / max(1.0, t_start)
@@ -364,20 +364,14 @@ def _first_tau(prob: _Conic, x, obj) -> float:
     return tau if np.isfinite(tau) and tau > 0 else fallback
 
 
-def _phase_one_data(prob: _Conic, A, b, nonneg, psd_sizes, x, t_start, factor):
+def _phase_one_data(prob: _Conic, A, b, x, t_start, factor):
     """(A, b, c) of phase I in (x, t): the column −e for t, and two rows first: the trace bound
     eᵀ(b − Ax + t·e) ≤ R and a floor t ≥ −R (for an LMI whose slack can grow along e alone)."""
     A = sp.csr_matrix(A, dtype=np.float64)
-    rows = A.shape[0]
-    e = np.zeros(rows)
-    e[:nonneg] = 1.0
-    row = nonneg
-    for k in psd_sizes:
-        r, c = np.triu_indices(k)
-        e[row:row + len(r)] = (r == c).astype(np.float64)
-        row += len(r)
+    # e: the identity of each cone, vectorised (ones in the LP rows and on each PSD cone's diagonal)
+    e = np.concatenate([np.ones(prob.b_lp.size)] + [(cone._r == cone._c).astype(np.float64) for cone in prob.cones])
     b = np.asarray(b, dtype=np.float64)
-    nu = float(e @ e)
+    nu = float(prob.nu)
     R = factor * max(1.0, float(e @ (b - A @ x)) + nu * t_start)
     A1 = sp.hstack([A, sp.csr_matrix(-e[:, None])]).tocsr()
     trace_row = sp.hstack([sp.csr_matrix(-(A.T @ e)[None, :]), sp.csr_matrix([[nu]])])

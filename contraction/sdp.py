@@ -749,6 +749,12 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
     >>> res.verified, res.alpha_bar < 0.9, len(seen), seen[0]   # built at 0.9; the SDP finds a sharper rate
     (True, True, 8, (1, 8, True))
     """
+    return _with_fallback(lambda s: _best_contraction_rate(model, tol, s, margin, verbose, balance, callback, method),
+                          solver)
+
+
+def _best_contraction_rate(model, tol, solver, margin, verbose, balance, callback, method) -> SDPResult:
+    """:func:`best_contraction_rate` with one solver."""
     chosen = choose_solver([2 * as_matrices(model).n + as_matrices(model).q], solver)
     method = method or ("centers" if chosen == "BARRIER" else "bisection")
     if method not in ("bisection", "centers"):
@@ -774,12 +780,6 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
 
     best = probe(1.0)
     total = best.solve_time_s
-    if not best.verified and solver is None and chosen == "BARRIER":
-        alt = best_contraction_rate(model, tol=tol, solver="SCS", margin=margin, verbose=verbose, balance=balance,
-                                    callback=callback, method="bisection")
-        alt.extra["fallback"] = {"from": "BARRIER", "status": best.status, "to": "SCS",
-                                 "verified": bool(alt.verified)}
-        return alt
     if best.verified and method == "centers":
         from .lmi import sharpest_rate
         while len(log) < CENTERS_MAX_PROBES:
