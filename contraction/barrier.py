@@ -18,8 +18,10 @@ back through ``problem.unpack_results``, so the LMIs are written once, in :mod:`
 the barrier method of Boyd & Vandenberghe (*Convex Optimization*, §11.3–11.4): a phase I that minimises t with
 S(x) + tI ≻ 0 (the trace of that slack bounded, which keeps it bounded), then the central path of
 τcᵀx − log det S(x) with τ × ``TAU_FACTOR`` per step, each new centring started from a step along the path's
-tangent, damped Newton with backtracking and a Cholesky test of every trial point. A problem with no objective
-(the contraction probes) ends with phase I at the most interior point it finds — the largest margin relative to
+tangent, damped Newton with backtracking and a Cholesky test of every trial point, and a full step doubled while it
+keeps lowering the objective (far from the centre a block of the certificate may have to grow by orders of
+magnitude, and a Newton step of a log barrier grows it by a bounded factor: at paper size one centring took 58
+Newton steps). A problem with no objective (the contraction probes) ends with phase I at the most interior point it finds — the largest margin relative to
 the slack's size — which is what the rigorous re-check needs, and a point ``sharpest_rate`` gains much from.
 
 Nothing here certifies anything: :mod:`contraction.sdp` re-checks every point this returns, exactly as it does
@@ -51,6 +53,10 @@ PHASE1_RELATIVE_GAP = 0.1
 # phase I's first τ is this over t at the start for a problem with an objective (1 for a feasibility problem):
 # 0.1 / 1 / 10 / 100 took 36 / 104 / 263 / 257 Newton steps to t < 0 (γ search, LMI size 72), 50 against 143 at 120
 PHASE1_TAU_SCALE = 0.1
+# An accepted full Newton step is doubled, up to this factor, while the objective keeps falling (``_extend``), but only
+# where the decrement λ² exceeds EXTEND_DECREMENT: inside the region of quadratic convergence a full step is right.
+EXTEND_MAX = 64.0
+EXTEND_DECREMENT = 0.5
 
 
 class BarrierUnsupported(ValueError):
@@ -212,12 +218,12 @@ def _newton_solve(H, g):
 
 
 def _center(prob: _Conic, x, tau, budget, stop=None, tol=1e-6):
-    """Damped Newton on τcᵀx + φ(x) from the strictly feasible x.
+    """Damped Newton on τcᵀx + φ(x) from the strictly feasible x, the step extended where a full one is short.
 
-    Returns (x, Newton steps, whether ``stop`` ended it, damped steps, the last Hessian)."""
+    Returns (x, Newton steps, whether ``stop`` ended it, damped steps, extended steps, the last Hessian)."""
     phi, cache = prob.value(x)
     f = tau * float(prob.c @ x) + phi
-    steps, short, H = 0, 0, None
+    steps, short, extended, H = 0, 0, 0, None
     while steps < budget:
         g, H = prob.grad_hess(x, cache)
         g = tau * prob.c + g
@@ -236,12 +242,35 @@ def _center(prob: _Conic, x, tau, budget, stop=None, tol=1e-6):
             step *= 0.5
         else:
             break
+        if step == 1.0 and dec2 > EXTEND_DECREMENT:
+            step, xn, phin, cachen, fn = _extend(prob, tau, x, dx, xn, phin, cachen, fn)
+            extended += step > 1.0
         x, phi, cache, f = xn, phin, cachen, fn
         steps += 1
         short += step < 1.0
         if stop is not None and stop(x):
-            return x, steps, True, short, H
-    return x, steps, False, short, H
+            return x, steps, True, short, extended, H
+    return x, steps, False, short, extended, H
+
+
+def _extend(prob: _Conic, tau, x, dx, xn, phin, cachen, fn):
+    """Double an accepted full Newton step while the objective keeps falling (at most ``EXTEND_MAX``×).
+
+    Why: far from the centre along a direction where the barrier is logarithmic (a block of the certificate that must
+    grow by orders of magnitude), a Newton step is limited to a fixed *factor* of growth; the decrement then stays
+    near a constant and centring takes one Hessian per factor. Each doubling costs one Cholesky test, no Hessian;
+    near the centre the first doubling already raises the objective and is refused."""
+    step = 1.0
+    while step < EXTEND_MAX:
+        xt = x + 2.0 * step * dx
+        phit, cachet = prob.value(xt)
+        if phit is None:
+            break
+        ft = tau * float(prob.c @ xt) + phit
+        if not ft < fn:
+            break
+        step, xn, phin, cachen, fn = 2.0 * step, xt, phit, cachet, ft
+    return step, xn, phin, cachen, fn
 
 
 def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newton: int = 400,
@@ -294,12 +323,12 @@ def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newt
         tau = (1.0 if feasibility else PHASE1_TAU_SCALE) / max(1.0, t_start)
         status = None
         while steps < max_newton:
-            z, k, hit, short, _ = _center(p1, z, tau, max_newton - steps,
-                                       stop=(lambda zz: zz[-1] < 0.0) if not feasibility else None)
+            z, k, hit, short, ext, _ = _center(p1, z, tau, max_newton - steps,
+                                            stop=(lambda zz: zz[-1] < 0.0) if not feasibility else None)
             steps += k
             t = float(z[-1])
             gap = p1.nu / tau
-            history.append({"phase": 1, "tau": tau, "newton": k, "damped": short, "t": t})
+            history.append({"phase": 1, "tau": tau, "newton": k, "damped": short, "extended": ext, "t": t})
             if hit or (t < 0 and (not feasibility or gap <= PHASE1_RELATIVE_GAP * abs(t))):
                 break
             if t - gap > 0:
@@ -319,11 +348,11 @@ def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newt
     obj = float(prob.c @ x)
     tau = _first_tau(prob, x, obj)
     while True:
-        x, k, _, short, H = _center(prob, x, tau, max_newton - steps)
+        x, k, _, short, ext, H = _center(prob, x, tau, max_newton - steps)
         steps += k
         obj = float(prob.c @ x)
         gap = prob.nu / tau
-        history.append({"phase": 2, "tau": tau, "newton": k, "damped": short, "objective": obj})
+        history.append({"phase": 2, "tau": tau, "newton": k, "damped": short, "extended": ext, "objective": obj})
         if gap <= rtol * max(1.0, abs(obj)):
             return BarrierResult("optimal", x, obj, gap, steps, phase1_t, time.perf_counter() - t0, history)
         if steps >= max_newton:

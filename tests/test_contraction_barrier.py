@@ -178,3 +178,22 @@ def test_a_warm_start_of_another_length_is_ignored_and_the_point_is_written_back
     assert warm["x"].shape != (3,)
     again = search_contraction(M, 0.93, solver="BARRIER", warm_start=warm)
     assert again.verified and again.status == "optimal"
+
+
+@pytest.mark.parametrize("x0", [1e-6, 1e-3, 0.5, 3.0])
+def test_extended_steps_reach_the_same_centre_in_fewer_newton_steps(x0, monkeypatch):
+    """min x − log x from far below its centre x* = 1: a full Newton step at most doubles x (x ← 2x − x²), so plain
+    Newton needs a step per doubling; doubling an accepted full step must get there in fewer, and to the same point.
+    From above the centre (x0 = 3) the doubled step overshoots and must be refused, not taken."""
+    prob = barrier._Conic([1.0], np.array([[-1.0]]), np.array([0.0]), 1, [])
+    found = {}
+    for extend_max in (1.0, barrier.EXTEND_MAX):
+        monkeypatch.setattr(barrier, "EXTEND_MAX", extend_max)
+        x, steps, _, _, extended, _ = barrier._center(prob, np.array([x0]), 1.0, 400, tol=1e-12)
+        found[extend_max] = (float(x[0]), steps, extended)
+    (x_plain, n_plain, e_plain), (x_ext, n_ext, e_ext) = found[1.0], found[barrier.EXTEND_MAX]
+    assert e_plain == 0 and x_plain == pytest.approx(1.0, abs=1e-5) and x_ext == pytest.approx(1.0, abs=1e-5)
+    if x0 < 1e-2:
+        assert e_ext >= 1 and n_ext <= n_plain // 2
+    else:
+        assert n_ext <= n_plain
