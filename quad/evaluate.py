@@ -245,11 +245,12 @@ def main(argv=None) -> int:
 
 
 def _main(argv=None) -> int:
-    from .controllers import parse_spec
+    from .controllers import check_spec_file, parse_spec
     from .params import MISMATCHES
     from .trajectories import TRAJECTORIES
     ap = ArgumentParser(prog="python -m quad.evaluate", description=__doc__.splitlines()[0])
-    ap.add_argument("--controllers", default="dfbc,nmpc", help="names, or ngtc:<checkpoint>, comma-separated")
+    ap.add_argument("--controllers", default="dfbc,nmpc",
+                    help="names, ngtc:<checkpoint> or e2e:<policy file>, comma-separated")
     ap.add_argument("--trajectories", default="hor_loop,ver_loop,lemniscate,hor_loop_inf,ver_loop_inf,lemniscate_inf")
     ap.add_argument("--mismatch", default="none")
     ap.add_argument("--lissajous-count", type=int, default=30, help="trajectories drawn for 'lissajous'")
@@ -275,7 +276,9 @@ def _main(argv=None) -> int:
                 trajs.append(t)
             else:
                 raise ValueError(f"unknown trajectory {t!r}; expected one of {', '.join(TRAJECTORIES)}, lissajous")
-        models = [parse_spec(c)[1].get("model") for c in ctrls]   # ngtc:PATH flies the Q of PATH
+        # ngtc:PATH flies the Q of PATH, e2e:PATH the policy of PATH
+        models = [f"ngtc:{o['model']}" for name, o in map(parse_spec, ctrls) if name == "ngtc" and "model" in o]
+        policies = [c for c in ctrls if parse_spec(c)[0] == "e2e"]
         for m in mism:
             if m not in MISMATCHES:
                 raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
@@ -285,17 +288,17 @@ def _main(argv=None) -> int:
         check_a_q_radius(args.a_q_radius)   # before any worker starts: one line, not a failure in each run
         if not (ctrls and trajs and mism) or args.workers < 1 or not args.crash_error > 0:
             raise ValueError("need at least one controller, trajectory and mismatch, --workers ≥ 1, --crash-error > 0")
-        from .ngtc import check_checkpoint, split_low_pass
+        from .ngtc import split_low_pass
         if args.ngtc_model:   # the names ngtc:PATH takes, PATH@surprise_tau=T included; checked below
             os.environ["NGTC_MODEL"] = args.ngtc_model
-            models.append(args.ngtc_model)
+            models.append(f"ngtc:{args.ngtc_model}")
         elif "ngtc" in ctrls:
             model = os.environ.get("NGTC_MODEL", "models/ngtc.pt")
             if not Path(split_low_pass(model)[0]).is_file():
                 raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
-            models.append(model)
-        for model in dict.fromkeys(filter(None, models)):
-            check_checkpoint(model)   # here, in one line, not inside a worker
+            models.append(f"ngtc:{model}")
+        for spec in dict.fromkeys(models + policies):
+            check_spec_file(spec)   # here, in one line, not inside a worker
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from typing import Optional
 from pathlib import Path
@@ -123,8 +124,12 @@ def closed_loop_contraction(controllers=("dfbc", "ngtc"), pairs: int = 40, secon
 PRIOR_ITERATIONS = 600
 
 
+# what the trained learners of ``prior`` fly afterwards: Table III's 30 Lissajous and Table II's feasible trajectories
+PRIOR_FLIGHTS = tuple(f"lissajous_{i}" for i in range(30)) + ("hor_loop", "ver_loop", "lemniscate")
+
+
 def learning_with_prior(iterations: int = PRIOR_ITERATIONS, batch: int = 32, horizon: int = 100, seed: int = 0,
-                        dataset: int = 256) -> dict:
+                        dataset: int = 256, save_dir: Optional[Path] = None, flights=(), workers: int = 1) -> dict:
     """NGTC against an end-to-end policy (with and without a curriculum), trained here with one
     loss, one dataset and one disturbance sampler, so only the policy class differs.
 
@@ -133,7 +138,16 @@ def learning_with_prior(iterations: int = PRIOR_ITERATIONS, batch: int = 32, hor
     rollout, the log cost of :mod:`quad.train` with no gradient from diverged rollouts. The
     curriculum ramps horizon and force magnitude up over the first half. Logged: loss curve, final loss (the
     mean of the last ten logged), fraction of diverged rollouts (cost > 1) at the start and at the end, wall time.
+
+    ``save_dir``: each trained learner is written there, ``<name>.pt`` — the end-to-end policies by
+    :func:`quad.baselines.save_policy` (``e2e:PATH`` in the harness), NGTC's Q by :func:`ren.save` (``ngtc:PATH``;
+    ``python -m verify.certify`` certifies it). ``flights``: trajectory names the saved learners then fly, with DFBC
+    beside them, in the evaluation's conditions (:func:`quad.evaluate.evaluate`: drag, 10 s from hover, the 5 m crash
+    rule); their records and a per-learner summary (crashes, RMSE mean ± std without the crashed runs) go in the
+    result's ``"flights"``. Flights need ``save_dir``.
     """
+    if flights and save_dir is None:
+        raise ValueError("flying the trained learners needs save_dir: the harness flies them from their files")
     import torch
     import youla
     from .baselines import EndToEndPolicy
@@ -188,7 +202,66 @@ def learning_with_prior(iterations: int = PRIOR_ITERATIONS, batch: int = 32, hor
                      "final_loss": float(np.mean([v for _, v in logged[-10:]])) if logged else float("nan"),
                      "diverged_fraction_last20": float(np.mean(diverged[-20:])),
                      "diverged_fraction_first20": float(np.mean(diverged[:20])), "wall_s": hist[-1]["wall_s"]}
+        if save_dir is not None:
+            out[name]["file"] = str(_save_learner(name, module, q, Path(save_dir), iterations, seed))
+    if flights:
+        out["flights"] = _fly_learners(out, list(flights), workers)
     return out
+
+
+def _save_learner(name: str, module, q, save_dir: Path, iterations: int, seed: int) -> Path:
+    """Write one trained learner of :func:`learning_with_prior` as a file the harness flies and, for NGTC, certifies."""
+    import ren
+    from .baselines import save_policy
+    save_dir.mkdir(parents=True, exist_ok=True)
+    path = save_dir / f"{name}.pt"
+    if name == "ngtc":
+        ren.save(q, path)   # a bare REN file flies with the default wiring, the one trained here (a_Q × 10 m/s²)
+    else:
+        save_policy(module, path, metadata={"experiment": "prior", "learner": name, "iterations": iterations,
+                                             "seed": seed})
+    return path
+
+
+def _fly_learners(res: dict, flights: list, workers: int) -> dict:
+    """Fly DFBC and every saved learner of ``res`` on ``flights``; the runs and a summary per controller."""
+    from .evaluate import evaluate
+    specs = {"dfbc": "dfbc"}
+    specs.update({name: f"{'ngtc' if name == 'ngtc' else 'e2e'}:{v['file']}" for name, v in res.items()})
+    runs = evaluate(list(specs.values()), flights, ["none"], workers=workers, progress=False)
+    summary = {}
+    for name, spec in specs.items():
+        mine = [r for r in runs if r["controller"] == spec]
+        kept = [r["rmse"] for r in mine if not r["crashed"]]
+        summary[name] = {"runs": len(mine), "crashed": sum(r["crashed"] for r in mine),
+                         "rmse_mean": float(np.mean(kept)) if kept else None,
+                         "rmse_std": float(np.std(kept)) if kept else None,
+                         "crashed_trajectories": [r["trajectory"] for r in mine if r["crashed"]]}
+    return {"trajectories": flights, "controllers": specs, "summary": summary,
+            "runs": [{k: r[k] for k in ("controller", "trajectory", "rmse", "crashed", "steps")} for r in runs]}
+
+
+def _prior_markdown(res: dict) -> str:
+    learners = [k for k in res if k != "flights"]
+    lines = ["# Learning with a prior on stability", "",
+             "Training (one loss, dataset and disturbance sampler; only the policy class differs):", "",
+             "| learner | final loss | diverged rollouts, first → last 20 iterations | wall [s] |", "|---|---|---|---|"]
+    for k in learners:
+        v = res[k]
+        lines.append(f"| {k} | {v['final_loss']:.3f} | {v['diverged_fraction_first20']:.0%} → "
+                     f"{v['diverged_fraction_last20']:.0%} | {v['wall_s']:.0f} |")
+    fl = res.get("flights")
+    if fl:
+        names = fl["trajectories"]
+        which = ("Table III's 30 Lissajous and Table II's three feasible trajectories"
+                 if tuple(names) == PRIOR_FLIGHTS else ", ".join(f"`{n}`" for n in names))
+        lines += ["", f"The trained learners flown afterwards, beside DFBC, on {len(names)} trajectories ({which}; "
+                  "drag, 10 s from hover, 5 m crash rule):", "",
+                  "| controller | crashed | RMSE [m] without the crashed runs |", "|---|---|---|"]
+        for k, v in fl["summary"].items():
+            rmse = "—" if v["rmse_mean"] is None else f"{v['rmse_mean']:.3f} ± {v['rmse_std']:.3f}"
+            lines.append(f"| {k} | {v['crashed']} / {v['runs']} | {rmse} |")
+    return "\n".join(lines) + "\n"
 
 
 def _plot_prior(res, path):
@@ -197,7 +270,7 @@ def _plot_prior(res, path):
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4))
     for k, v in res.items():
-        if v["loss"]:
+        if k != "flights" and v["loss"]:
             it, l = zip(*v["loss"])
             ax.plot(it, l, label=k)
     ax.set(xlabel="iteration", ylabel="training loss (log cost per rollout)", title="learning with a prior on stability")
@@ -1485,7 +1558,8 @@ def main(argv=None) -> int:
     c.add_argument("--out", required=True)
     pr = sub.add_parser("prior", help="learning with a prior on stability: NGTC vs an end-to-end policy")
     pr.add_argument("--iterations", type=int, default=PRIOR_ITERATIONS)
-    pr.add_argument("--out", required=True)
+    pr.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes for the flights afterwards")
+    pr.add_argument("--out", required=True, help="results JSON; the trained learners are written beside it")
     ic = sub.add_parser("inner-copy", help="DFBC on shrunk copies of the infeasible references (a feed-forward yardstick)")
     ic.add_argument("--out", required=True)
     fb = sub.add_parser("feedforward-bound", help="the best feed-forward in NGTC's channel per infeasible trajectory")
@@ -1546,6 +1620,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if (args.cmd == "prior" and not 10 <= args.iterations <= 100_000) or (args.cmd == "contraction" and args.pairs < 2):
         print("error: --iterations must be in [10, 100000] and --pairs ≥ 2", file=sys.stderr)
+        return 2
+    if args.cmd == "prior" and args.workers < 1:
+        print(f"error: --workers must be ≥ 1, got {args.workers}", file=sys.stderr)
         return 2
     if args.cmd in ("mirror", "neighbours") and not [c for c in args.controllers.split(",") if c]:
         print("error: --controllers must name at least one controller", file=sys.stderr)
@@ -1646,13 +1723,9 @@ def main(argv=None) -> int:
         res = feedforward_bound(iterations=args.iterations, log=lambda m: print(m, file=sys.stderr, flush=True))
         return _write_results(out, res, _feedforward_markdown)
     if args.cmd == "prior":
-        res = learning_with_prior(args.iterations)
-        out.write_text(json.dumps(res, indent=2))
+        res = learning_with_prior(args.iterations, save_dir=out.parent, flights=PRIOR_FLIGHTS, workers=args.workers)
         _plot_prior(res, out.with_suffix(".png"))
-        for k, v in res.items():
-            extra = f", diverged rollouts {v['diverged_fraction_first20']:.0%} → {v['diverged_fraction_last20']:.0%}" if "diverged_fraction_last20" in v else ""
-            print(f"{k}: final loss {v['final_loss']:.3f} (mean of the last ten logged){extra}")
-        return 0
+        return _write_results(out, res, _prior_markdown)
     try:
         res = closed_loop_contraction(tuple(a for a in args.controllers.split(",") if a), pairs=args.pairs,
                                       mismatch=args.mismatch)

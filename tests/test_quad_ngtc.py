@@ -299,6 +299,44 @@ def test_learning_with_prior_trains_all_three_learners_on_one_loss():
         assert v["final_loss"] == pytest.approx(np.mean([l for _, l in v["loss"][-10:]]))
 
 
+def test_prior_saves_each_trained_learner_as_the_file_it_flies_and_certifies(tmp_path):
+    """The saved files are the trained learners (not their initialisations): each end-to-end file loads to a map
+    that differs from a fresh policy's; NGTC's to a REN whose explicit step differs from its seed's, and that
+    ``verify.certify`` certifies. The flights are the files' (DFBC beside them) and the summary counts those runs."""
+    import ren
+    from quad.baselines import EndToEndPolicy, load_policy
+    from quad.experiments import _prior_markdown, learning_with_prior
+    from quad.ngtc import make_q
+    from verify.certify import certify
+    res = learning_with_prior(iterations=5, batch=2, horizon=10, dataset=3, save_dir=tmp_path, flights=("hor_loop",))
+    g = torch.Generator().manual_seed(0)
+    x, r = torch.randn(8, 17, generator=g, dtype=torch.float64), torch.randn(8, 14, generator=g, dtype=torch.float64)
+    fresh = EndToEndPolicy(P, seed=0).double()
+    for name in ("end_to_end", "end_to_end_curriculum"):
+        with torch.no_grad():
+            assert not torch.allclose(load_policy(res[name]["file"])(x, r), fresh(x, r), rtol=0, atol=1e-9), name
+    q = ren.load(res["ngtc"]["file"])
+    seed_q = make_q(0, 3.0, torch.float64)
+    u = torch.randn(4, 5, q.input_dim, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        (y, xf), (y0, xf0) = q.double()(u), seed_q(u)
+    assert not torch.allclose(xf, xf0, rtol=0, atol=1e-9)
+    assert float(y.abs().max()) > 1e-9 and float(y0.abs().max()) == 0.0   # Q starts with a zero output
+    assert certify(res["ngtc"]["file"])["verdict"] == "certified"
+    fl = res["flights"]
+    assert fl["trajectories"] == ["hor_loop"] and len(fl["runs"]) == 4
+    assert {r["controller"] for r in fl["runs"]} == set(fl["controllers"].values())
+    for name, spec in fl["controllers"].items():
+        mine = [r for r in fl["runs"] if r["controller"] == spec]
+        assert fl["summary"][name]["crashed"] == sum(r["crashed"] for r in mine) and fl["summary"][name]["runs"] == 1
+    dfbc = fl["summary"]["dfbc"]
+    assert dfbc["crashed"] == 0 and dfbc["rmse_mean"] == pytest.approx(0.200, abs=1e-3)
+    md = _prior_markdown(res)
+    assert "| dfbc | 0 / 1 |" in md and "`hor_loop`" in md
+    with pytest.raises(ValueError):
+        learning_with_prior(iterations=5, batch=2, horizon=10, dataset=3, flights=("hor_loop",))
+
+
 def test_thrust_aware_attenuation_scales_a_q_by_the_reference_thrust_only():
     from quad.ngtc import _SplitReference
     dfbc = DFBC(P)
