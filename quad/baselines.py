@@ -78,7 +78,8 @@ def load_policy(path: Union[str, os.PathLike], params: QuadParams = QuadParams()
     if isinstance(hidden, bool) or not isinstance(hidden, int) or not 1 <= hidden <= 4096:
         raise RENFileError(f"{path}: 'hidden' must be an integer in 1–4096, got {hidden!r}")
     state = obj.get("state_dict")
-    policy = EndToEndPolicy(params, hidden=hidden).to(torch.float64)
+    with torch.random.fork_rng(devices=[]):   # the constructor seeds torch's global generator; a load must not
+        policy = EndToEndPolicy(params, hidden=hidden).to(torch.float64)
     expected = policy.net.state_dict()
     if not isinstance(state, dict) or set(state) != set(expected):
         have = sorted(state) if isinstance(state, dict) else type(state).__name__

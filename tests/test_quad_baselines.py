@@ -29,7 +29,10 @@ def test_a_saved_policy_loads_back_to_the_same_map_in_float64(tmp_path):
     pi = _trained_looking()
     path = tmp_path / "p.pt"
     save_policy(pi, path, metadata={"note": "x"})
+    torch.manual_seed(12345)
+    before = torch.get_rng_state()
     back = load_policy(path)
+    assert torch.equal(torch.get_rng_state(), before)   # loading leaves a user's random stream where it was
     assert back.hidden == 16 and next(back.parameters()).dtype == torch.float64
     g = torch.Generator().manual_seed(0)
     x, r = torch.randn(64, 17, generator=g), torch.randn(64, 14, generator=g)
