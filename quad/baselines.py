@@ -48,6 +48,8 @@ class EndToEndPolicy(nn.Module):
             self.net[-1].bias.fill_(float(torch.logit(torch.tensor(hover))))
 
     def forward(self, x, r):
+        # the last three features are zeros: the policy is not shown the rotor states (they are the controller's own
+        # past commands, lagged); kept as zero columns so that every saved policy file has FEATURES inputs
         feats = torch.cat([(x[:, 0:3] - r[:, 0:3]) / 2.0, (x[:, 3:6] - r[:, 3:6]) / 5.0, x[:, 6:10],
                            x[:, 10:13] / 10.0, r[:, 6:9] / 20.0, x[:, 13:16] * 0], dim=1)
         return torch.sigmoid(self.net(feats)) * self.params.u_max
