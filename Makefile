@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_small_gain.py
 	$(PY) benchmarks/bench_feedforward.py
 	$(PY) benchmarks/bench_sdp_solvers.py
+	$(PY) benchmarks/bench_barrier_extend.py
 
 comma      := ,
 empty      :=
