@@ -162,3 +162,14 @@ def test_ngtc_refuses_a_policy_file_as_its_checkpoint(tmp_path, capsys):
                           "--out", str(tmp_path / "x.json")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith("error:"), err
+
+
+def test_certify_says_a_policy_file_has_nothing_to_certify_in_one_line(tmp_path, capsys):
+    """An end-to-end policy is not 'not certified' (no certificate failed): it is unusable input, exit 2, one line."""
+    from verify.certify import main as certify_main
+    path = tmp_path / "p.pt"
+    save_policy(EndToEndPolicy(P, hidden=8), path)
+    code = certify_main([str(path)])
+    out = capsys.readouterr()
+    err = out.err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "end-to-end policy" in err[0] and "CERTIFIED" not in out.out, err

@@ -172,6 +172,10 @@ def load_model(path_str: str) -> LoadedModel:
     except RENFileError as exc:
         raise InputError(str(exc)) from None
     found = _find_ren(obj)
+    # "end-to-end-policy" is quad.baselines.POLICY_KIND (verify/ does not import quad; a test ties the two)
+    if found is None and isinstance(obj, dict) and obj.get("kind") == "end-to-end-policy":
+        raise InputError(f"{path}: an end-to-end policy (quad.baselines), a network with no stability structure: "
+                         "there is no certificate to check")
     if found is None:
         raise InputError(f"{path}: not a REN file, nor a checkpoint containing one (no '{'ngtc-ren'}' payload found)")
     payload, where = found
