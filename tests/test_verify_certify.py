@@ -120,6 +120,25 @@ def test_a_gamma_too_small_to_check_in_float64_is_replaced_by_the_smallest_one_i
     assert 0.9 * gamma < worst <= proved, (worst, proved)   # the ascent gets within 1 % of γ: a claim below it fails
 
 
+def test_a_ren_whose_own_certificate_drowns_in_rounding_is_not_certified_without_the_search_and_is_with_it(
+        tmp_path, capsys):
+    """γ = 10⁻⁸: the construction's contraction LMI has a margin far below its rounding bound, so the closed form
+    proves nothing — the verdict must say so, and say why and what to do, not blame ``--margin``. The model is
+    contracting and 10⁻⁸-Lipschitz all the same, which ``--sdp`` (balanced coordinates) proves."""
+    model = ren.LipschitzREN(4, 8, 16, 3, gamma=1e-8, seed=0, dtype=torch.float64)
+    ren.save(model, tmp_path / "m.pt")
+    code, out, err = _run(capsys, tmp_path / "m.pt", "--json", tmp_path / "r.json")
+    rep = json.loads((tmp_path / "r.json").read_text())
+    notes = " ".join(rep["notes"])
+    assert code == 1 and not rep["checks"][0]["contraction"]["verified"] and rep["lipschitz_bound"] is None
+    assert "does not verify in float64" in notes and "γ = 1 and scale its output" in notes and "--sdp" in notes
+    assert "--margin" not in notes
+    code, out, err = _run(capsys, tmp_path / "m.pt", "--sdp", "--json", tmp_path / "s.json")
+    rep = json.loads((tmp_path / "s.json").read_text())
+    assert code == 0, out + err
+    assert 0 < rep["lipschitz_bound"] <= 1.01e-8 and rep["contraction_rate"] < 1.0
+
+
 def test_checkpoint_containing_a_ren_is_certified(tmp_path, capsys):
     model = ren.ContractingREN(3, 4, 8, 2, seed=0)
     from ren.io import payload

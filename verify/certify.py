@@ -25,6 +25,10 @@ from ._cli import ArgumentParser
 
 __all__ = ["certify", "main", "render"]
 
+# below this prescribed γ a Lipschitz REN's closed-form margin shrinks like γ² and drowns in rounding (measured:
+# γ = 10⁻⁴ fails the Lipschitz check by a factor 3 000, γ = 10⁻⁸ the contraction check too; γ = 10⁻² passes both)
+SMALL_GAMMA = 1e-4
+
 EXIT_CERTIFIED, EXIT_NOT_CERTIFIED, EXIT_ERROR = 0, 1, 2
 
 
@@ -124,6 +128,14 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                 cert_gamma = _proved_gamma(M, cert, chk, entry, report)
                 if cert_gamma is not None:
                     margin_info["lipschitz_lambda_min"] = entry["gamma_proved"]["lambda_min"]
+        elif not chk.contraction.verified:
+            note = (f"the model's own contraction certificate does not verify in float64 (contraction LMI λ_min "
+                    f"{_fmt(chk.contraction.lambda_min, '.3g')} against a rounding bound "
+                    f"{_fmt(chk.contraction.tau, '.3g')})")
+            if cert.gamma is not None and cert.gamma < SMALL_GAMMA:
+                note += (f"; a REN built with γ = {cert.gamma:.3g} is this ill-conditioned by construction (its margin "
+                         "shrinks like γ²): build it with γ = 1 and scale its output by the γ wanted")
+            report["notes"].append(note + "; --sdp searches a certificate of its own")
         elif not rel_ok:
             report["notes"].append(f"closed-form margin {chk.contraction.margin:.3g} is below --margin {margin:g}")
     else:
