@@ -21,7 +21,7 @@ import torch
 __all__ = ["twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
            "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
            "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
-           "FixedPointTest", "fixed_point_test"]
+           "metric_directions", "FixedPointTest", "fixed_point_test"]
 
 
 class ContractionContradiction(AssertionError):
@@ -150,6 +150,8 @@ class EmpiricalResult:
     envelope: np.ndarray
     contradictions: list = field(default_factory=list)
     adversarial_log_growth: Optional[float] = None
+    directed_pairs: int = 0
+    bound_share: Optional[dict] = None
 
     def confidence_statement(self) -> str:
         return (f"with confidence {1 - self.delta:.4g} over the {self.pairs} sampled pairs, a new pair drawn "
@@ -160,7 +162,8 @@ class EmpiricalResult:
         return {"alpha": self.alpha, "beta": self.beta, "pairs": self.pairs, "horizon": self.horizon,
                 "confidence": {"epsilon": self.epsilon, "delta": self.delta, "statement": self.confidence_statement()},
                 "pareto_front": [{"alpha": a, "beta": b} for a, b in self.front],
-                "contradictions": self.contradictions, "adversarial_log_growth": self.adversarial_log_growth}
+                "contradictions": self.contradictions, "adversarial_log_growth": self.adversarial_log_growth,
+                "directed_pairs": self.directed_pairs, "bound_share": self.bound_share}
 
 
 def certificate_contradictions(dist: np.ndarray, P: np.ndarray, alpha_bar: float, rtol: float = 1e-6) -> list:
@@ -178,13 +181,22 @@ def certificate_contradictions(dist: np.ndarray, P: np.ndarray, alpha_bar: float
 def empirical_contraction(step: Callable, state_dim: int, input_dim: int, *, pairs: int = 2000, horizon: int = 100,
                           x_scale: float = 1.0, u_scale: float = 1.0, dx_scales=(1e-4, 1.0), beta: Optional[float] = None,
                           delta: float = 1e-3, seed: int = 0, certificate_P: Optional[np.ndarray] = None,
-                          certified_alpha: Optional[float] = None, inputs: Optional[np.ndarray] = None) -> EmpiricalResult:
+                          certified_alpha: Optional[float] = None, inputs: Optional[np.ndarray] = None,
+                          dx_directions: Optional[np.ndarray] = None) -> EmpiricalResult:
     """Sample twin pairs, fit (β, α), state the scenario confidence; check a certificate if given.
 
     Half the pairs start ``dx_scales[0]`` apart (local behaviour) and half ``dx_scales[1]`` apart
     (large deviations). ``beta`` fixes β (e.g. √cond(P)) and fits α; by default β is the smallest
     value with α = 1 and α is then fitted (one point of :func:`pareto_front`).
-    Raises :class:`ContractionContradiction` if a certified bound is violated.
+
+    ``dx_directions`` (k, n): 2k more pairs start along these directions, each at both scales, from random x0 and
+    with the sampled pairs' inputs. Why: in n dimensions a random direction has a component of only ~1/√n along any
+    given one, so sampled pairs rarely start where growth is largest; a metric P's eigenvectors are where its bound
+    √cond(P)·ᾱᵗ can be tight, and :func:`metric_directions` gives them. The directed pairs are not a random sample:
+    they are checked against the certificate, but (β, α) and the scenario confidence come from the sampled pairs
+    alone. ``bound_share`` (with a certificate): the largest share of the certified bound that the sampled and the
+    directed pairs reached (1 would be the bound attained). A violation of the certified bound, impossible for a
+    valid certificate, is listed in ``contradictions`` (``verify.certify`` withdraws its verdict on any).
     """
     g = np.random.default_rng(seed)
     x0 = g.standard_normal((pairs, state_dim)) * x_scale
@@ -193,18 +205,57 @@ def empirical_contraction(step: Callable, state_dim: int, input_dim: int, *, pai
     scales = np.where(np.arange(pairs) % 2 == 0, dx_scales[0], dx_scales[1])[:, None]
     x1 = x0 + scales * dirs
     U = inputs if inputs is not None else g.standard_normal((pairs, horizon, input_dim)) * u_scale
+    directed = 0
+    if dx_directions is not None:   # drawn after the sampled pairs, which stay what they were without directions
+        D = np.asarray(dx_directions, dtype=np.float64).reshape(-1, state_dim)
+        D = D[np.linalg.norm(D, axis=1) > 0]
+        D = np.repeat(D / np.linalg.norm(D, axis=1, keepdims=True), 2, axis=0)
+        directed = D.shape[0]
+        xd = g.standard_normal((directed, state_dim)) * x_scale
+        sd = np.where(np.arange(directed) % 2 == 0, dx_scales[0], dx_scales[1])[:, None]
+        x0, x1 = np.vstack([x0, xd]), np.vstack([x1, xd + sd * D])
+        U = np.concatenate([np.asarray(U), np.asarray(U)[np.arange(directed) % pairs]])
     dist = twin_distances(step, x0, x1, U)
-    M = log_growth_envelope(dist)
+    M = log_growth_envelope(dist[:pairs])
     if beta is None:
         beta = beta_for_alpha(M, 1.0) if np.any(np.isfinite(M[1:])) else 1.0
     alpha = alpha_for_beta(M, beta)
-    contradictions = []
+    contradictions, share = [], None
     if certificate_P is not None and certified_alpha is not None:
         contradictions = certificate_contradictions(dist, certificate_P, certified_alpha)
-    res = EmpiricalResult(alpha=alpha, beta=beta, pairs=pairs, horizon=U.shape[1],
-                          epsilon=scenario_epsilon(pairs, delta, 1), delta=delta, front=pareto_front(M),
-                          envelope=M, contradictions=contradictions)
-    return res
+        share = _bound_share(dist, certificate_P, certified_alpha, pairs)
+    return EmpiricalResult(alpha=alpha, beta=beta, pairs=pairs, horizon=U.shape[1],
+                           epsilon=scenario_epsilon(pairs, delta, 1), delta=delta, front=pareto_front(M),
+                           envelope=M, contradictions=contradictions, directed_pairs=directed, bound_share=share)
+
+
+def _bound_share(dist: np.ndarray, P: np.ndarray, alpha_bar: float, sampled: int) -> Optional[dict]:
+    """max over pairs and t ≥ 1 of (|Δx_t|/|Δx_0|) / (√cond(P)·ᾱᵗ), for the sampled rows and the directed rest."""
+    beta = metric_beta(P)
+    if not math.isfinite(beta) or dist.shape[1] < 2:
+        return None
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = (dist[:, 1:] / dist[:, :1]) / (beta * alpha_bar ** np.arange(1, dist.shape[1]))
+
+    def top(rows):
+        return float(np.nanmax(rows)) if rows.size and np.any(np.isfinite(rows)) else None
+    return {"sampled": top(share[:sampled]), "directed": top(share[sampled:])}
+
+
+def metric_directions(P: np.ndarray) -> np.ndarray:
+    """The eigenvectors of the metric P (n, n) as rows (n, n), largest eigenvalue first: the starting directions
+    along which a contraction certificate's Euclidean bound |Δx_t| ≤ √cond(P)·ᾱᵗ·|Δx_0| can be tight.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> metric_directions(np.diag([1.0, 9.0]))
+    array([[0., 1.],
+           [1., 0.]])
+    """
+    P = np.asarray(P, dtype=np.float64)
+    _, V = np.linalg.eigh(0.5 * (P + P.T))
+    return np.ascontiguousarray(V[:, ::-1].T)
 
 
 def adversarial_growth(step: Callable, x0, dx0, inputs, *, iters: int = 100, lr: float = 0.05,

@@ -8,8 +8,8 @@ from hypothesis import given, settings, strategies as st
 
 import ren
 from contraction.empirical import (adversarial_growth, alpha_for_beta, beta_for_alpha, certificate_contradictions,
-                                   empirical_contraction, fixed_point_test, log_growth_envelope, pareto_front,
-                                   scenario_epsilon, twin_distances)
+                                   empirical_contraction, fixed_point_test, log_growth_envelope, metric_beta,
+                                   metric_directions, pareto_front, scenario_epsilon, twin_distances)
 from contraction.lmi import sharpest_rate
 from contraction.sdp import search_contraction
 from conftest import build, ren_specs
@@ -264,3 +264,40 @@ def test_a_compiled_equilibrium_solver_finds_the_same_fixed_points_as_the_row_by
     for a, b in zip(plain.points, fast.points):
         assert np.allclose(a["state"], b["state"], rtol=0, atol=1e-12)
         assert a["spectral_radius"] == pytest.approx(b["spectral_radius"], abs=1e-12)
+
+
+def _shear(n=32, c=0.5):
+    """x⁺ = 0.5·x + c·x₂·e₁ (+ u): the only growth is from e₂ into e₁, a direction a random start in n dimensions
+    meets with a component of ~1/√n."""
+    A = 0.5 * np.eye(n)
+    A[0, 1] = c
+    At = torch.as_tensor(A)
+    return A, (lambda x, u: x @ At.T + u.sum(dim=1, keepdim=True) * 0.0)
+
+
+def test_directed_pairs_find_the_violation_of_a_false_certificate_that_sampled_pairs_miss():
+    """A false claim: P ≈ I (eigenvectors the coordinate axes) with ᾱ = 0.65, i.e. |Δx₁| ≤ 0.653·|Δx₀|. It fails
+    only for starts near e₂ (|A e₂| = 0.707); 200 random starts in 32 dimensions stay below it (at most 0.97 of it
+    over seeds 0–19)."""
+    n = 32
+    A, step = _shear(n)
+    P = np.diag(np.linspace(1.0, 1.01, n))
+    claim = dict(certificate_P=P, certified_alpha=0.65)
+    sampled = empirical_contraction(step, n, 1, pairs=200, horizon=1, **claim)
+    directed = empirical_contraction(step, n, 1, pairs=200, horizon=1, dx_directions=metric_directions(P), **claim)
+    assert sampled.contradictions == [] and sampled.bound_share["sampled"] < 1.0
+    assert directed.directed_pairs == 2 * n and directed.contradictions
+    assert all(c["pair"] >= 200 for c in directed.contradictions)   # found by the directed pairs
+    assert directed.bound_share["directed"] == pytest.approx(np.linalg.norm(A[:, 1]) / (0.65 * metric_beta(P)),
+                                                             rel=1e-9)
+
+
+def test_directed_pairs_leave_the_sampled_fit_and_its_confidence_unchanged():
+    """The directed pairs are no random sample: (β, α), the envelope and ε must come from the sampled pairs alone."""
+    n = 8
+    _, step = _shear(n, c=3.0)
+    plain = empirical_contraction(step, n, 1, pairs=64, horizon=10, seed=4)
+    with_dirs = empirical_contraction(step, n, 1, pairs=64, horizon=10, seed=4, dx_directions=np.eye(n))
+    assert with_dirs.directed_pairs == 2 * n and plain.directed_pairs == 0
+    assert (with_dirs.alpha, with_dirs.beta, with_dirs.epsilon) == (plain.alpha, plain.beta, plain.epsilon)
+    assert np.array_equal(with_dirs.envelope, plain.envelope, equal_nan=True)

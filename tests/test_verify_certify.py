@@ -71,6 +71,10 @@ def test_sdp_and_empirical_sections(tmp_path, capsys):
     emp = rep["empirical"]
     assert set(emp) >= {"alpha", "beta", "pairs", "confidence"} and emp["pairs"] == 200
     assert emp["alpha"] <= rep["contraction_rate"] + 1e-9 and emp["contradictions"] == []
+    # 2n more pairs along the certifying metric's eigenvectors; neither set may exceed the bound, and some of
+    # its share must be reached (a share of 0 would mean the pairs measured nothing)
+    assert emp["directed_pairs"] == 2 * 4
+    assert 0.01 < emp["bound_share"]["sampled"] <= 1.0 and 0.01 < emp["bound_share"]["directed"] <= 1.0
     # the reported bound is one certificate's (α, β) — the one with the lowest rate —, never a rate
     # from one certificate with the β of another (the empirical contradiction test uses this pair)
     rates = [c["sharpest_rate"] for c in rep["checks"] if "sharpest_rate" in c]

@@ -198,22 +198,26 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         if not acyclic:
             report["notes"].append("empirical test skipped: D11 is not strictly lower triangular")
         else:
-            from contraction.empirical import empirical_contraction
+            from contraction.empirical import empirical_contraction, metric_directions
             t0 = time.perf_counter()
             _, step = _explicit_step(loaded.matrices, loaded.activation)
             beta = _sqrt_cond(bound_P) if contraction_ok and bound_P is not None else None
             if M.n == 0:
                 report["notes"].append("empirical test skipped: the model has no state")
             else:
+                # with a certificate, its metric's eigenvectors first: where its bound can be tight
+                directions = metric_directions(bound_P) if contraction_ok and bound_P is not None else None
                 er = empirical_contraction(step, M.n, M.m, pairs=pairs, horizon=horizon, seed=seed, beta=beta,
                                            certificate_P=bound_P if contraction_ok else None,
-                                           certified_alpha=cert_alpha if contraction_ok else None)
+                                           certified_alpha=cert_alpha if contraction_ok else None,
+                                           dx_directions=directions)
                 timings["empirical_s"] = time.perf_counter() - t0
                 report["empirical"] = {"alpha": er.alpha, "beta": er.beta, "pairs": er.pairs, "horizon": er.horizon,
                                        "confidence": {"epsilon": er.epsilon, "delta": er.delta,
                                                       "statement": er.confidence_statement()},
                                        "pareto_front": [{"alpha": a, "beta": b} for a, b in er.front[:10]],
-                                       "contradictions": er.contradictions}
+                                       "contradictions": er.contradictions, "directed_pairs": er.directed_pairs,
+                                       "bound_share": er.bound_share}
                 if er.contradictions:
                     report["notes"].append("CONTRADICTION: simulation violated the certified bound "
                                            "|Δx_t| ≤ √cond(P)·ᾱᵗ|Δx_0| — this is a bug; verdict withdrawn")
@@ -378,6 +382,12 @@ def render(report: dict) -> str:
                          f"{_fmt(e['beta'])} (evidence against contraction, not a proof either way)")
         else:
             lines.append(f"    {e['confidence']['statement']}")
+        share = e.get("bound_share")
+        if share and share.get("sampled") is not None:
+            directed = (f", {e['directed_pairs']} more along the metric's eigenvectors {_fmt(share['directed'], '.3g')}"
+                        if share.get("directed") is not None else "")
+            lines.append(f"    largest share of the certified bound √cond(P)·ᾱᵗ reached: sampled pairs "
+                         f"{_fmt(share['sampled'], '.3g')}{directed} (1 would be the bound attained)")
         if e["contradictions"]:
             lines.append(f"    !!! {len(e['contradictions'])} CONTRADICTIONS of the certified bound, e.g. {e['contradictions'][0]}")
     fp = report.get("fixed_points")
