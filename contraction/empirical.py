@@ -207,7 +207,9 @@ def empirical_contraction(step: Callable, state_dim: int, input_dim: int, *, pai
     U = inputs if inputs is not None else g.standard_normal((pairs, horizon, input_dim)) * u_scale
     directed = 0
     if dx_directions is not None:   # drawn after the sampled pairs, which stay what they were without directions
-        D = np.asarray(dx_directions, dtype=np.float64).reshape(-1, state_dim)
+        D = np.asarray(dx_directions, dtype=np.float64)
+        if D.ndim != 2 or D.shape[1] != state_dim or not np.all(np.isfinite(D)):
+            raise ValueError(f"dx_directions must be a finite (k, {state_dim}) array, got shape {D.shape}")
         D = D[np.linalg.norm(D, axis=1) > 0]
         D = np.repeat(D / np.linalg.norm(D, axis=1, keepdims=True), 2, axis=0)
         directed = D.shape[0]

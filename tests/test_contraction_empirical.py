@@ -301,3 +301,10 @@ def test_directed_pairs_leave_the_sampled_fit_and_its_confidence_unchanged():
     assert with_dirs.directed_pairs == 2 * n and plain.directed_pairs == 0
     assert (with_dirs.alpha, with_dirs.beta, with_dirs.epsilon) == (plain.alpha, plain.beta, plain.epsilon)
     assert np.array_equal(with_dirs.envelope, plain.envelope, equal_nan=True)
+
+
+@pytest.mark.parametrize("bad", [np.ones(8), np.ones((2, 7)), np.full((1, 8), np.nan)])
+def test_directions_of_the_wrong_shape_or_not_finite_are_refused_by_name(bad):
+    _, step = _shear(8)
+    with pytest.raises(ValueError, match="dx_directions"):
+        empirical_contraction(step, 8, 1, pairs=4, horizon=2, dx_directions=bad)
