@@ -156,7 +156,7 @@ def _find_ren(obj, depth=0, where="") -> Optional[tuple]:
 def load_model(path_str: str) -> LoadedModel:
     """Load ``path_str`` as a REN file, a checkpoint containing one, or an explicit ``.npz``."""
     import torch
-    from ren.errors import RENFileError
+    from ren.errors import RENConstructionError, RENFileError
     from ren.io import from_payload, load_payload
     path = Path(path_str)
     if not path.exists():
@@ -183,8 +183,11 @@ def load_model(path_str: str) -> LoadedModel:
         model = from_payload(payload, str(path))
     except RENFileError as exc:
         raise InputError(str(exc)) from None
-    with torch.no_grad():
-        mats = model.explicit(torch.float64).numpy()
+    try:
+        with torch.no_grad():
+            mats = model.explicit(torch.float64).numpy()
+    except RENConstructionError as exc:
+        raise InputError(f"{path}: {exc}") from None
     source = "ren" if where == "<top>" else "checkpoint"
     desc = f"{type(model).__name__} ({model.kind})" + ("" if source == "ren" else f" found at '{where}' in a checkpoint")
     return LoadedModel(source, desc, mats, model.activation, model, None if source == "ren" else where)
