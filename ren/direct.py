@@ -269,11 +269,20 @@ class REN(nn.Module):
         if dtype is None:
             dtype = self.X.dtype
         d = self._direct(dtype)
-        H, D22 = self._implicit(d)
-        H = 0.5 * (H + H.T)
-        return implicit_to_explicit(H, d["Y1"], d["B2"], d["D12"], d["C2"], d["D21"], D22,
-                                    d["bx"], d["bv"], d["by"], self.alpha_bar,
-                                    self.state_dim, self.hidden_dim, self.activation)
+        # Every matrix inverted on the way (E, the Cayley transforms' I + M, …) is invertible in exact arithmetic for
+        # every parameter value; one singular in this precision means parameters of absurd scale (a file's ×10²⁰)
+        try:
+            H, D22 = self._implicit(d)
+            H = 0.5 * (H + H.T)
+            return implicit_to_explicit(H, d["Y1"], d["B2"], d["D12"], d["C2"], d["D21"], D22,
+                                        d["bx"], d["bv"], d["by"], self.alpha_bar,
+                                        self.state_dim, self.hidden_dim, self.activation)
+        except torch.linalg.LinAlgError as exc:
+            largest = max((float(v.detach().abs().max()) for v in d.values() if v.numel()), default=0.0)
+            reason = str(exc).split(":")[0] if ":" in str(exc) else type(exc).__name__
+            raise RENConstructionError(
+                f"the direct parameters (largest |entry| {largest:.3g}) cannot be built into an explicit model in "
+                f"{dtype}: a matrix that is invertible in exact arithmetic is singular here ({reason})") from None
 
     def explicit(self, dtype: Optional[torch.dtype] = None) -> Explicit:
         """The explicit model, computed from the direct parameters (differentiable).

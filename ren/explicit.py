@@ -133,15 +133,8 @@ def implicit_to_explicit(H, Y1, B2_imp, D12_imp, C2, D21, D22, bx, bv, by, alpha
     D11_imp = -torch.tril(H22, -1)
     C1_imp = -H21
     if n > 0:
-        # One solve for all three E⁻¹ products. E + Eᵀ ≻ 0 by construction, so E is invertible in exact arithmetic;
-        # a singular E means the direct parameters are too large for the precision (e.g. a file's weights ×10³⁰).
-        try:
-            AB = torch.linalg.solve(E, torch.cat([H31, H32, B2_imp], dim=1))
-        except torch.linalg.LinAlgError:
-            from .errors import RENConstructionError
-            raise RENConstructionError(
-                f"E is singular in {E.dtype} (largest |H| entry {float(H.abs().max()):.3g}): the direct parameters "
-                "are too large to build the explicit model in this precision") from None
+        # One solve for all three E⁻¹ products.
+        AB = torch.linalg.solve(E, torch.cat([H31, H32, B2_imp], dim=1))
         A, B1, B2 = AB[:, :n], AB[:, n:n + q], AB[:, n + q:]
     else:
         A, B1, B2 = H31, H32, B2_imp

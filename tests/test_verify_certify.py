@@ -439,16 +439,18 @@ def _mutated_array(data, a, dtypes, name):
     return data.draw(st.sampled_from(([1.0, 2.0], "A", None, 3.0)), label="replacement")
 
 
-def test_direct_parameters_too_large_for_float64_are_the_files_fault_in_one_line(tmp_path, capsys):
-    """Found by the property test below (C2 × 10³⁰): E is invertible in exact arithmetic but singular in float64.
-    That is the input's fault, named as such (exit 2, one line) — not an internal error, not a verdict."""
+@pytest.mark.parametrize("key, scale", [("C2", 1e30), ("Z3", 1e20)])
+def test_direct_parameters_too_large_for_float64_are_the_files_fault_in_one_line(tmp_path, capsys, key, scale):
+    """Found by the file-mutation property test below and a sweep of its scale mutation: with C2 × 10³⁰ the matrix E,
+    with Z3 × 10²⁰ the Cayley transform's I + M — both invertible in exact arithmetic — are singular in float64. That
+    is the input's fault, named as such (exit 2, one line): not an internal error, not a verdict."""
     ren.save(ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=0), tmp_path / "good.pt")
     payload = torch.load(tmp_path / "good.pt", weights_only=True)
-    payload["direct"]["C2"] = payload["direct"]["C2"] * 1e30
+    payload["direct"][key] = payload["direct"][key] * scale
     torch.save(payload, tmp_path / "huge.pt")
     code, out, err = _run(capsys, tmp_path / "huge.pt")
     lines = err.strip().splitlines()
-    assert code == 2 and len(lines) == 1 and "E is singular in torch.float64" in lines[0], err
+    assert code == 2 and len(lines) == 1 and "cannot be built into an explicit model in torch.float64" in lines[0], err
     assert "could not check" not in lines[0] and "VERDICT" not in out
 
 
