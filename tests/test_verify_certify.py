@@ -454,6 +454,28 @@ def test_direct_parameters_too_large_for_float64_are_the_files_fault_in_one_line
     assert "could not check" not in lines[0] and "VERDICT" not in out
 
 
+def test_every_direct_parameter_at_every_absurd_scale_gets_a_verdict_or_one_line(tmp_path, capsys):
+    """The deterministic sweep behind the test above: each direct parameter of a REN file ×10^e for e in
+    {−300, −30, 10, 20, 30, 160, 300} gives a verdict (exit 0 / 1) or one line naming the file's fault (exit 2), never
+    an internal error ('could not check')."""
+    ren.save(ren.LipschitzREN(3, 4, 8, 2, gamma=1.0, seed=0), tmp_path / "good.pt")
+    keys = sorted(torch.load(tmp_path / "good.pt", weights_only=True)["direct"])
+    assert len(keys) >= 10
+    codes = set()
+    for key in keys:
+        for e in (-300, -30, 10, 20, 30, 160, 300):
+            payload = torch.load(tmp_path / "good.pt", weights_only=True)
+            payload["direct"][key] = payload["direct"][key] * float(np.float64(10.0) ** e)
+            torch.save(payload, tmp_path / "m.pt")
+            code, out, err = _run(capsys, tmp_path / "m.pt", "--quiet")
+            lines = err.strip().splitlines()
+            assert code in (0, 1, 2) and "Traceback" not in out + err, (key, e, err)
+            if code == 2:
+                assert len(lines) == 1 and lines[0].startswith("error:") and "could not check" not in lines[0], (key, e)
+            codes.add(code)
+    assert codes >= {0, 2}   # some scales are harmless, some are the file's fault: the sweep reaches both
+
+
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_no_change_to_a_good_file_gets_a_traceback_an_internal_error_or_a_model_other_than_its_own(
