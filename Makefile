@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: demo test bench reproduce compare train train-chain train-apg train-stage1 clean
+.PHONY: demo test test-explore bench reproduce compare train train-chain train-apg train-stage1 clean
 
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,10 @@ demo: $(STAMP)
 # workers (pytest-xdist): the single-threaded distillation and training tests (5–40 s each) dominate the suite
 test: $(STAMP)
 	$(PY) -m pytest -n auto --maxprocesses=4 --dist worksteal tests
+
+# the property tests with fresh random examples (make test's are fixed, for a reproducible verdict); by hand
+test-explore: $(STAMP)
+	HYPOTHESIS_PROFILE=explore $(PY) -m pytest -n auto --maxprocesses=4 --dist worksteal tests
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_ren.py

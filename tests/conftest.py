@@ -8,9 +8,12 @@ from hypothesis import HealthCheck, settings, strategies as st
 import ren
 
 torch.set_num_threads(1)
-settings.register_profile("default", deadline=None, max_examples=25, print_blob=True,
+# "default" (make test, CI): the same examples on every run, so a clean clone's verdict is reproducible; "explore"
+# (make test-explore): fresh random examples, 300 per test where a test does not fix its own count — how the
+# file-mutation test found a singular-matrix crash on 2026-12-25 that the fixed examples had never drawn
+settings.register_profile("default", deadline=None, max_examples=25, print_blob=True, derandomize=True,
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-settings.register_profile("thorough", deadline=None, max_examples=300,
+settings.register_profile("explore", deadline=None, max_examples=300, print_blob=True,
                           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
