@@ -196,7 +196,8 @@ def empirical_contraction(step: Callable, state_dim: int, input_dim: int, *, pai
     they are checked against the certificate, but (β, α) and the scenario confidence come from the sampled pairs
     alone. ``bound_share`` (with a certificate): the largest share of the certified bound that the sampled and the
     directed pairs reached (1 would be the bound attained). A violation of the certified bound, impossible for a
-    valid certificate, is listed in ``contradictions`` (``verify.certify`` withdraws its verdict on any).
+    valid certificate, is listed in ``contradictions`` (``verify.certify`` withdraws its verdict on any); a
+    ``"pair"`` index from ``pairs`` on is a directed pair's.
     """
     g = np.random.default_rng(seed)
     x0 = g.standard_normal((pairs, state_dim)) * x_scale
