@@ -40,7 +40,7 @@ _SUBMODULES = {
     "empirical": ("twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
                   "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
                   "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
-                  "metric_directions", "FixedPointTest", "fixed_point_test"),
+                  "metric_directions", "adversarial_bound_share", "FixedPointTest", "fixed_point_test"),
     "barrier": ("BarrierResult", "BarrierUnsupported", "solve_conic", "solve_problem"),
     "feedforward": ("feedforward_matrices", "feedforward_lipschitz", "FeedforwardBound", "UnsupportedLayer"),
 }

@@ -21,7 +21,7 @@ import torch
 __all__ = ["twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
            "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
            "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
-           "metric_directions", "FixedPointTest", "fixed_point_test"]
+           "metric_directions", "adversarial_bound_share", "FixedPointTest", "fixed_point_test"]
 
 
 class ContractionContradiction(AssertionError):
@@ -243,6 +243,25 @@ def _bound_share(dist: np.ndarray, P: np.ndarray, alpha_bar: float, sampled: int
     def top(rows):
         return float(np.nanmax(rows)) if rows.size and np.any(np.isfinite(rows)) else None
     return {"sampled": top(share[:sampled]), "directed": top(share[sampled:])}
+
+
+def adversarial_bound_share(step: Callable, P: np.ndarray, alpha_bar: float, input_dim: int, *, horizon: int = 30,
+                            iters: int = 40, dx: float = 1e-3, seed: int = 0) -> dict:
+    """The largest share of a certificate's bound √cond(P)·ᾱᵗ that gradient ascent on twin pairs reaches.
+
+    One pair per eigenvector of P (:func:`metric_directions`), from random x0 (n,) and inputs (horizon, m), the
+    pair's offset, start and shared inputs fixed in size only (``dx`` is the offset's starting length; the ascent
+    moves it and x0): :func:`adversarial_growth` at rate ``alpha_bar``, then exp(best − log β). A share above 1 is a
+    contradiction of the certificate, which cannot hold for a valid one; near 1 the bound is tight somewhere.
+    Returns ``{"share", "pairs", "horizon", "iters"}``.
+    """
+    D = metric_directions(P)
+    g = np.random.default_rng(seed)
+    x0 = g.standard_normal(D.shape)
+    U = g.standard_normal((D.shape[0], horizon, input_dim))
+    best = adversarial_growth(step, x0, dx * D, U, iters=iters, alpha=alpha_bar)
+    share = math.exp(best - math.log(metric_beta(P))) if math.isfinite(best) else 0.0
+    return {"share": share, "pairs": int(D.shape[0]), "horizon": int(horizon), "iters": int(iters)}
 
 
 def metric_directions(P: np.ndarray) -> np.ndarray:

@@ -7,9 +7,10 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 import ren
-from contraction.empirical import (adversarial_growth, alpha_for_beta, beta_for_alpha, certificate_contradictions,
-                                   empirical_contraction, fixed_point_test, log_growth_envelope, metric_beta,
-                                   metric_directions, pareto_front, scenario_epsilon, twin_distances)
+from contraction.empirical import (adversarial_bound_share, adversarial_growth, alpha_for_beta, beta_for_alpha,
+                                   certificate_contradictions, empirical_contraction, fixed_point_test,
+                                   log_growth_envelope, metric_beta, metric_directions, pareto_front,
+                                   scenario_epsilon, twin_distances)
 from contraction.lmi import sharpest_rate
 from contraction.sdp import search_contraction
 from conftest import build, ren_specs
@@ -308,3 +309,32 @@ def test_directions_of_the_wrong_shape_or_not_finite_are_refused_by_name(bad):
     _, step = _shear(8)
     with pytest.raises(ValueError, match="dx_directions"):
         empirical_contraction(step, 8, 1, pairs=4, horizon=2, dx_directions=bad)
+
+
+def test_gradient_ascent_breaks_a_false_claim_whose_worst_direction_is_no_eigenvector_of_the_metric():
+    """x⁺ = 0.5·x + 0.5·e₁vᵀx, v = (e₁ + e₂ + e₃ + e₄)/2: growth ‖A‖₂ = 0.911 at most (0.866 along v), at most 0.75
+    along any axis (the eigenvectors of P ≈ I). A claim of ᾱ = 0.8 (bound 0.804 at t = 1) survives the sampled and
+    the directed pairs; the ascent from the axes must find the growth beyond it."""
+    n = 32
+    v = np.zeros(n)
+    v[:4] = 0.5
+    A = 0.5 * np.eye(n) + 0.5 * np.outer(np.eye(n)[0], v)
+    At = torch.as_tensor(A)
+    step = lambda x, u: x @ At.T + 0.0 * u.sum(dim=1, keepdim=True)   # noqa: E731
+    P = np.diag(np.linspace(1.0, 1.01, n))
+    plain = empirical_contraction(step, n, 1, pairs=200, horizon=1, certificate_P=P, certified_alpha=0.8,
+                                  dx_directions=metric_directions(P))
+    assert plain.contradictions == [] and max(plain.bound_share.values()) < 1.0
+    adv = adversarial_bound_share(step, P, 0.8, 1, horizon=1, iters=60)
+    assert adv["pairs"] == n and adv["share"] > 1.0 + 1e-3
+    assert adv["share"] <= np.linalg.norm(A, 2) / (0.8 * metric_beta(P)) * (1 + 1e-9)   # never above the truth
+
+
+def test_gradient_ascent_on_a_tight_certificate_reaches_the_bound_and_no_further():
+    """x⁺ = 0.9·R(θ)x with P = I and ᾱ = 0.9: every pair attains the bound exactly, so the share is 1 to rounding —
+    the contradiction threshold (share > 1 + 10⁻⁶ in verify.certify) must not fire on a valid, tight certificate."""
+    c, s = math.cos(0.7), math.sin(0.7)
+    At = torch.as_tensor(0.9 * np.array([[c, -s], [s, c]]))
+    step = lambda x, u: x @ At.T + u   # noqa: E731
+    adv = adversarial_bound_share(step, np.eye(2), 0.9, 2, horizon=20, iters=10)
+    assert adv["share"] == pytest.approx(1.0, abs=1e-9)

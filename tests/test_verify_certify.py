@@ -75,6 +75,8 @@ def test_sdp_and_empirical_sections(tmp_path, capsys):
     # its share must be reached (a share of 0 would mean the pairs measured nothing)
     assert emp["directed_pairs"] == 2 * 4
     assert 0.01 < emp["bound_share"]["sampled"] <= 1.0 and 0.01 < emp["bound_share"]["directed"] <= 1.0
+    assert emp["adversarial"]["pairs"] == 4 and emp["adversarial"]["horizon"] == 30
+    assert 0.01 < emp["adversarial"]["share"] <= 1.0
     # the reported bound is one certificate's (α, β) — the one with the lowest rate —, never a rate
     # from one certificate with the β of another (the empirical contradiction test uses this pair)
     rates = [c["sharpest_rate"] for c in rep["checks"] if "sharpest_rate" in c]

@@ -28,6 +28,10 @@ __all__ = ["certify", "main", "render"]
 # below this prescribed γ a Lipschitz REN's closed-form margin shrinks like γ² and drowns in rounding (measured:
 # γ = 10⁻⁴ fails the Lipschitz check by a factor 3 000, γ = 10⁻⁸ the contraction check too; γ = 10⁻² passes both)
 SMALL_GAMMA = 1e-4
+# --empirical's gradient ascent on twin pairs: steps per pair (of --horizon at most), and the share of the certified
+# bound above 1 that counts as a contradiction (float64 rounding of the simulation itself stays far below it)
+ADVERSARIAL_HORIZON = 30
+ADVERSARIAL_RTOL = 1e-6
 
 EXIT_CERTIFIED, EXIT_NOT_CERTIFIED, EXIT_ERROR = 0, 1, 2
 
@@ -198,7 +202,7 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         if not acyclic:
             report["notes"].append("empirical test skipped: D11 is not strictly lower triangular")
         else:
-            from contraction.empirical import empirical_contraction, metric_directions
+            from contraction.empirical import adversarial_bound_share, empirical_contraction, metric_directions
             t0 = time.perf_counter()
             _, step = _explicit_step(loaded.matrices, loaded.activation)
             beta = _sqrt_cond(bound_P) if contraction_ok and bound_P is not None else None
@@ -218,7 +222,13 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                                        "pareto_front": [{"alpha": a, "beta": b} for a, b in er.front[:10]],
                                        "contradictions": er.contradictions, "directed_pairs": er.directed_pairs,
                                        "bound_share": er.bound_share}
-                if er.contradictions:
+                adversarial = None
+                if directions is not None:   # then gradient ascent from the metric's eigenvectors
+                    adversarial = adversarial_bound_share(step, bound_P, cert_alpha, M.m, seed=seed,
+                                                          horizon=min(horizon, ADVERSARIAL_HORIZON))
+                    report["empirical"]["adversarial"] = adversarial
+                    timings["empirical_s"] = time.perf_counter() - t0
+                if er.contradictions or (adversarial is not None and adversarial["share"] > 1.0 + ADVERSARIAL_RTOL):
                     report["notes"].append("CONTRADICTION: simulation violated the certified bound "
                                            "|Δx_t| ≤ √cond(P)·ᾱᵗ|Δx_0| — this is a bug; verdict withdrawn")
                     contraction_ok = False
@@ -388,6 +398,10 @@ def render(report: dict) -> str:
                         if share.get("directed") is not None else "")
             lines.append(f"    largest share of the certified bound √cond(P)·ᾱᵗ reached: sampled pairs "
                          f"{_fmt(share['sampled'], '.3g')}{directed} (1 would be the bound attained)")
+        adv = e.get("adversarial")
+        if adv:
+            lines.append(f"    gradient ascent from the {adv['pairs']} eigenvector pairs ({adv['iters']} steps, "
+                         f"{adv['horizon']}-step horizon) reached {_fmt(adv['share'], '.3g')} of it")
         if e["contradictions"]:
             lines.append(f"    !!! {len(e['contradictions'])} CONTRADICTIONS of the certified bound, e.g. {e['contradictions'][0]}")
     fp = report.get("fixed_points")
