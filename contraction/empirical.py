@@ -149,7 +149,6 @@ class EmpiricalResult:
     front: list
     envelope: np.ndarray
     contradictions: list = field(default_factory=list)
-    adversarial_log_growth: Optional[float] = None
     directed_pairs: int = 0
     bound_share: Optional[dict] = None
 
@@ -162,8 +161,7 @@ class EmpiricalResult:
         return {"alpha": self.alpha, "beta": self.beta, "pairs": self.pairs, "horizon": self.horizon,
                 "confidence": {"epsilon": self.epsilon, "delta": self.delta, "statement": self.confidence_statement()},
                 "pareto_front": [{"alpha": a, "beta": b} for a, b in self.front],
-                "contradictions": self.contradictions, "adversarial_log_growth": self.adversarial_log_growth,
-                "directed_pairs": self.directed_pairs, "bound_share": self.bound_share}
+                "contradictions": self.contradictions, "directed_pairs": self.directed_pairs, "bound_share": self.bound_share}
 
 
 def certificate_contradictions(dist: np.ndarray, P: np.ndarray, alpha_bar: float, rtol: float = 1e-6) -> list:

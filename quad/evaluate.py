@@ -277,8 +277,7 @@ def _main(argv=None) -> int:
             else:
                 raise ValueError(f"unknown trajectory {t!r}; expected one of {', '.join(TRAJECTORIES)}, lissajous")
         # ngtc:PATH flies the Q of PATH, e2e:PATH the policy of PATH
-        models = [f"ngtc:{o['model']}" for name, o in map(parse_spec, ctrls) if name == "ngtc" and "model" in o]
-        policies = [c for c in ctrls if parse_spec(c)[0] == "e2e"]
+        file_specs = [c for c in ctrls if "model" in parse_spec(c)[1]]
         for m in mism:
             if m not in MISMATCHES:
                 raise ValueError(f"unknown mismatch {m!r}; expected one of {', '.join(MISMATCHES)}")
@@ -291,13 +290,13 @@ def _main(argv=None) -> int:
         from .ngtc import split_low_pass
         if args.ngtc_model:   # the names ngtc:PATH takes, PATH@surprise_tau=T included; checked below
             os.environ["NGTC_MODEL"] = args.ngtc_model
-            models.append(f"ngtc:{args.ngtc_model}")
+            file_specs.append(f"ngtc:{args.ngtc_model}")
         elif "ngtc" in ctrls:
             model = os.environ.get("NGTC_MODEL", "models/ngtc.pt")
             if not Path(split_low_pass(model)[0]).is_file():
                 raise ValueError("controller ngtc needs models/ngtc.pt (train it with python -m quad.train) or --ngtc-model")
-            models.append(f"ngtc:{model}")
-        for spec in dict.fromkeys(models + policies):
+            file_specs.append(f"ngtc:{model}")
+        for spec in dict.fromkeys(file_specs):
             check_spec_file(spec)   # here, in one line, not inside a worker
     except (ValueError, RENFileError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -215,7 +215,6 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                                            certificate_P=bound_P if contraction_ok else None,
                                            certified_alpha=cert_alpha if contraction_ok else None,
                                            dx_directions=directions)
-                timings["empirical_s"] = time.perf_counter() - t0
                 report["empirical"] = {"alpha": er.alpha, "beta": er.beta, "pairs": er.pairs, "horizon": er.horizon,
                                        "confidence": {"epsilon": er.epsilon, "delta": er.delta,
                                                       "statement": er.confidence_statement()},
@@ -227,7 +226,7 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                     adversarial = adversarial_bound_share(step, bound_P, cert_alpha, M.m, seed=seed,
                                                           horizon=min(horizon, ADVERSARIAL_HORIZON))
                     report["empirical"]["adversarial"] = adversarial
-                    timings["empirical_s"] = time.perf_counter() - t0
+                timings["empirical_s"] = time.perf_counter() - t0
                 if er.contradictions or (adversarial is not None and adversarial["share"] > 1.0 + ADVERSARIAL_RTOL):
                     report["notes"].append("CONTRADICTION: simulation violated the certified bound "
                                            "|Δx_t| ≤ √cond(P)·ᾱᵗ|Δx_0| — this is a bug; verdict withdrawn")
