@@ -38,6 +38,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_feedforward.py
 	$(PY) benchmarks/bench_sdp_solvers.py
 	$(PY) benchmarks/bench_barrier_extend.py
+	$(PY) benchmarks/bench_limits.py
+	$(PY) benchmarks/bench_limits_share.py
 
 comma      := ,
 empty      :=

@@ -12,6 +12,9 @@
   the cone's size, so it runs at paper size, where Clarabel does not fit.
 - :mod:`contraction.feedforward` — a feed-forward network as an explicit model without a state, so that the
   Lipschitz search certifies it (LipSDP-Neuron, re-checked in float64), bracketed by a gradient-ascent lower bound.
+- :mod:`contraction.limits` — lower ends no certificate of these LMIs can beat: the spectral radius and H∞ norm of
+  the model with its activation's slopes fixed, maximised over the slopes (how far a found ᾱ or γ can still be
+  from the best one; where a slope choice is unstable, no certificate of this form exists).
 - :mod:`contraction.empirical` — twin trajectories, fitted (β, α) in |Δx_t| ≤ β αᵗ |Δx_0|, scenario
   confidence, falsification of a certified bound, and :func:`fixed_point_test`, which refutes contraction
   outright where a fixed point's Jacobian has spectral radius ≥ 1 (on relu's kink: where a linear piece stretches a
@@ -43,6 +46,7 @@ _SUBMODULES = {
                   "metric_directions", "adversarial_bound_share", "FixedPointTest", "fixed_point_test"),
     "barrier": ("BarrierResult", "BarrierUnsupported", "solve_conic", "solve_problem"),
     "feedforward": ("feedforward_matrices", "feedforward_lipschitz", "FeedforwardBound", "UnsupportedLayer"),
+    "limits": ("CertificateLimits", "LimitsUnavailable", "certificate_limits", "slope_linearisation"),
 }
 _WHERE = {name: mod for mod, names in _SUBMODULES.items() for name in names}
 

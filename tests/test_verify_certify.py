@@ -546,3 +546,52 @@ def test_no_change_to_a_good_file_gets_a_traceback_an_internal_error_or_a_model_
         if loaded is not None:
             for name, prm in loaded.named_parameters(recurse=False):
                 assert torch.equal(prm.detach().double(), direct[name].double()), name
+
+
+def test_limits_bracket_the_certified_rate_and_bound(tmp_path, capsys):
+    model = ren.LipschitzREN(3, 4, 8, 2, gamma=2.0, seed=1)
+    ren.save(model, tmp_path / "m.pt")
+    code, out, err = _run(capsys, tmp_path / "m.pt", "--limits", "--json", tmp_path / "r.json")
+    assert code == 0, err
+    rep = json.loads((tmp_path / "r.json").read_text())
+    lim = rep["limits"]
+    assert 0 < lim["rate_lower"] <= rep["contraction_rate"] and 0 < lim["gain_lower"] <= rep["lipschitz_bound"]
+    assert lim["certifiable"] and sum(lim["slopes_at_rate"].values()) == 8 * lim["product_length"]
+    assert "no certificate proves a rate below ᾱ" in out and "no certificate proves a Lipschitz bound below" in out
+    code, out, _ = _run(capsys, tmp_path / "m.pt", "--json", tmp_path / "s.json")   # off by default without --sdp
+    assert code == 0 and "limits" not in json.loads((tmp_path / "s.json").read_text())
+
+
+@pytest.mark.parametrize("what", ["rate", "gain"])
+def test_a_lower_end_above_the_certified_value_withdraws_it(tmp_path, capsys, monkeypatch, what):
+    # a slope choice that contracts slower (or amplifies more) than certified would mean a wrong certificate:
+    # the report must not keep the claim
+    import contraction.limits as limits
+    real = limits.certificate_limits
+
+    def above(*args, **kwargs):
+        res = real(*args, **kwargs)
+        if what == "rate":
+            res.rate_lower = 0.99999
+        else:
+            res.gain_lower = 2.5
+        return res
+    monkeypatch.setattr(limits, "certificate_limits", above)
+    ren.save(ren.LipschitzREN(3, 4, 8, 2, gamma=2.0, alpha_bar=0.9, seed=1), tmp_path / "m.pt")
+    code, out, _ = _run(capsys, tmp_path / "m.pt", "--limits", "--json", tmp_path / "r.json")
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert any(n.startswith("CONTRADICTION") for n in rep["notes"])
+    if what == "rate":
+        assert code == 1 and rep["verdict"] == "not certified"
+    else:
+        assert code == 0 and rep["lipschitz_bound"] is None
+
+
+def test_a_model_no_certificate_of_this_form_can_cover_is_named_so(tmp_path, capsys):
+    z = np.zeros((1, 1))
+    np.savez(tmp_path / "m.npz", A=np.array([[0.5]]), B1=np.array([[1.0]]), B2=np.ones((1, 1)), C1=np.array([[0.6]]),
+             D11=z, D12=z, C2=np.ones((1, 1)), D21=z, D22=z)
+    code, out, _ = _run(capsys, tmp_path / "m.npz", "--json", tmp_path / "r.json")   # no certificate: --sdp, limits
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert code == 1 and not rep["limits"]["certifiable"] and rep["limits"]["rate_lower"] == pytest.approx(1.1)
+    assert "no contraction certificate of this LMI form exists" in out

@@ -32,6 +32,9 @@ SMALL_GAMMA = 1e-4
 # bound above 1 that counts as a contradiction (float64 rounding of the simulation itself stays far below it)
 ADVERSARIAL_HORIZON = 30
 ADVERSARIAL_RTOL = 1e-6
+# the share above a certified ᾱ or γ at which a lower end of the LMI form (a float64 eigenvalue or singular value,
+# accurate far below it) contradicts the certificate
+LIMIT_RTOL = 1e-6
 
 EXIT_CERTIFIED, EXIT_NOT_CERTIFIED, EXIT_ERROR = 0, 1, 2
 
@@ -63,10 +66,12 @@ def _explicit_step(M: dict, activation: str):
 
 def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: float = 0.0,
             solver: Optional[str] = None, pairs: int = 1000, horizon: int = 100, seed: int = 0,
-            best_rate: bool = True, progress: bool = False) -> dict:
+            best_rate: bool = True, progress: bool = False, limits: Optional[bool] = None) -> dict:
     """Run the checks and return the report dictionary (see the module docstring for the verdict).
 
     ``progress``: show the SDP searches' progress on stderr (a terminal only; they take minutes at paper size).
+    ``limits``: also search the lower ends no certificate of this form can beat (:mod:`contraction.limits`);
+    None: with ``sdp`` only (at paper size the search takes 10–30 s).
     """
     from contraction.lmi import as_matrices, check_certificate, sharpest_rate
     from .loading import load_model, sha256_of
@@ -197,7 +202,39 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                 report["checks"][-1]["sharpest_rate"] = _rate_entry(rate, lres.P)
                 contraction_ok, cert_alpha, bound_P = True, rate.alpha_bar, lres.P
 
-    # 3. empirical twin trajectories
+    # 3. the lower ends of the LMI form: a rate or bound certified below them would be a bug in the checks
+    lim = None
+    if sdp if limits is None else limits:
+        from contraction.limits import LimitsUnavailable, certificate_limits
+        t0 = time.perf_counter()
+        try:
+            lim = certificate_limits(M, gain=M.m > 0 and M.p > 0, seed=seed)
+        except LimitsUnavailable as exc:
+            lim = None
+            report["notes"].append(f"limits of the LMI form not searched: {exc}")
+        timings["limits_s"] = time.perf_counter() - t0
+    if lim is not None:
+        report["limits"] = lim.as_dict()
+        k = lim.extra.get("product_length", 1)
+        which = ("the model has spectral radius" if k == 1 else
+                 f"a product of {k} such models has spectral radius^(1/{k})")
+        if contraction_ok and lim.rate_lower > cert_alpha * (1.0 + LIMIT_RTOL):
+            report["notes"].append(f"CONTRADICTION: with the slopes fixed {which} "
+                                   f"{lim.rate_lower:.6g} > the certified rate {cert_alpha:.6g} — this is a bug; "
+                                   "verdict withdrawn")
+            contraction_ok = False
+        if contraction_ok and cert_gamma is not None and lim.gain_lower is not None and \
+                lim.gain_lower > cert_gamma * (1.0 + LIMIT_RTOL):
+            report["notes"].append(f"CONTRADICTION: with the slopes fixed the model's gain is {lim.gain_lower:.6g} > "
+                                   f"the certified Lipschitz bound {cert_gamma:.6g} — this is a bug; bound withdrawn")
+            cert_gamma = None
+        if not lim.certifiable:
+            report["notes"].append(f"no contraction certificate of this LMI form exists: with the activation's slopes "
+                                   f"fixed ({_slopes_text(report['limits']['slopes_at_rate'])}) {which} "
+                                   f"{lim.rate_lower:.6g} ≥ 1 (the model itself may still contract: "
+                                   "its slopes are the activation's, which the LMIs do not use)")
+
+    # 4. empirical twin trajectories
     if empirical:
         if not acyclic:
             report["notes"].append("empirical test skipped: D11 is not strictly lower triangular")
@@ -232,7 +269,7 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                                            "|Δx_t| ≤ √cond(P)·ᾱᵗ|Δx_0| — this is a bug; verdict withdrawn")
                     contraction_ok = False
 
-    # 4. fixed points: one whose Jacobian has spectral radius ≥ 1 refutes contraction in any metric; with a
+    # 5. fixed points: one whose Jacobian has spectral radius ≥ 1 refutes contraction in any metric; with a
     # certificate, ρ there can be at most the certified rate (‖∂f/∂x‖_P ≤ ᾱ at every state)
     fp = None
     if acyclic and M.n > 0:
@@ -326,6 +363,11 @@ def _sqrt_cond(P) -> float:
     return 1.0 if P is None else metric_beta(P)
 
 
+def _slopes_text(d: dict) -> str:
+    parts = [f"{d[k]} at {k}" for k in ("zero", "one") if d[k]] + ([f"{d['between']} between"] if d["between"] else [])
+    return ", ".join(parts)
+
+
 def _fmt(x, spec=".4g"):
     return "—" if x is None else format(x, spec)
 
@@ -382,6 +424,25 @@ def render(report: dict) -> str:
         if sr and sr["alpha_bar"] < sr["prescribed"]:
             lines.append(f"        same (P, Λ) at ᾱ = {_fmt(sr['alpha_bar'], '.6g')} (from {_fmt(sr['prescribed'], '.6g')}): λ_min = {_fmt(sr['contraction']['lambda_min'])}, "
                          f"τ = {_fmt(sr['contraction']['tau'])}, verified (the sharpest rate this certificate proves)")
+    lim = report.get("limits")
+    if lim:
+        lines += ["", f"  limits of the LMI form (the activation's slopes fixed; search by gradient ascent, "
+                      f"{lim['evaluations']} linear models)"]
+        certified = report["checks"] and report.get("contracting")
+        rate = report.get("contraction_rate") if certified else None
+        k = lim.get("product_length", 1)
+        where = (f"at slopes {_slopes_text(lim['slopes_at_rate'])}" if k == 1 else
+                 f"of a product of {k} models with slopes fixed ({_slopes_text(lim['slopes_at_rate'])}), to the 1/{k}")
+        lines.append(f"    no certificate proves a rate below ᾱ = {_fmt(lim['rate_lower'], '.6g')} "
+                     f"(spectral radius {where})"
+                     + (f"; certified {_fmt(rate, '.6g')}, {_fmt(rate - lim['rate_lower'], '.3g')} above it"
+                        if rate is not None else ""))
+        if lim.get("gain_lower") is not None:
+            gamma = report.get("lipschitz_bound") if certified else None
+            lines.append(f"    no certificate proves a Lipschitz bound below γ = {_fmt(lim['gain_lower'], '.6g')} "
+                         f"(H∞ norm at slopes {_slopes_text(lim['slopes_at_gain'])})"
+                         + (f"; certified {_fmt(gamma, '.6g')}, {_fmt(gamma / lim['gain_lower'], '.4g')}× it"
+                            if gamma is not None else ""))
     if "empirical" in report:
         e = report["empirical"]
         lines += ["", "  empirical (twin trajectories, same inputs)",
@@ -445,6 +506,8 @@ def _parser():
     ap.add_argument("--json", metavar="OUT", help="also write the report as JSON to OUT")
     ap.add_argument("--sdp", action="store_true", help="also search a certificate by SDP (best rate, smallest γ)")
     ap.add_argument("--empirical", action="store_true", help="also run twin-trajectory tests and fit (β, α)")
+    ap.add_argument("--limits", action="store_true",
+                    help="also search the lowest rate and bound any certificate of this form can prove (on with --sdp)")
     ap.add_argument("--margin", type=float, default=0.0,
                     help="smallest relative LMI margin λ_min/‖M‖ accepted (default 0: any verified margin)")
     ap.add_argument("--solver", choices=["CLARABEL", "SCS", "BARRIER", "clarabel", "scs", "barrier"],
@@ -466,7 +529,8 @@ def main(argv=None) -> int:
     from ._cli import run_check, write_json
     report = run_check(lambda: certify(args.path, sdp=args.sdp, empirical=args.empirical, margin=args.margin,
                                        solver=args.solver.upper() if args.solver else None, pairs=args.pairs,
-                                       horizon=args.horizon, seed=args.seed, progress=not args.quiet),
+                                       horizon=args.horizon, seed=args.seed, progress=not args.quiet,
+                                       limits=True if args.limits else None),
                        args.path, args.debug)
     if report is None or not write_json(args.json, report, _json_default):
         return EXIT_ERROR
