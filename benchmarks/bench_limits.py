@@ -4,7 +4,8 @@
 slopes fixed, maximised over the slopes by gradient ascent); the SDP searches give upper ends (the best rate by
 ``best_contraction_rate``, the smallest γ by ``search_lipschitz``, each re-verified). The best certificate of the form
 lies between. Measured on random RENs (contracting and Lipschitz, γ = 2; their direct parameters at the
-initialisation and ×2) at two sizes, and on the shipped NGTC Q (``models/ngtc.pt``, whose SDP searches take minutes).
+initialisation and ×2) at two sizes, and on the shipped NGTC Q (``models/ngtc.pt``; its SDP ends are read from
+``results/ngtc_certificate_sdp.json``, written by ``verify.certify models/ngtc.pt --sdp``, minutes).
 Reported per model: both ends, the gap (upper − lower) / upper, the closed-form certificate's rate and bound, and the
 time of the lower ends' search.
 
@@ -28,6 +29,7 @@ SIZES = ((4, 16), (8, 32))   # (state, hidden); input 3, output 2 (at 16, 64 the
 SEEDS = (0, 1)
 SCALES = (1.0, 2.0)
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "ngtc.pt"
+SDP_REPORT = Path(__file__).resolve().parents[1] / "results" / "ngtc_certificate_sdp.json"
 
 
 def measure(name, M, closed_rate, closed_gamma, tol=1e-4):
@@ -73,12 +75,27 @@ def main():
                                  **measure(f"{kind} n{n} q{q} s{seed} ×{scale:g}", M, closed, cert.gamma)})
     shipped = None
     if SHIPPED.exists():
+        # the SDP side from the committed `verify.certify --sdp` report (its searches take minutes here)
+        import json
         from verify.loading import load_model
         loaded = load_model(str(SHIPPED))
         M = as_matrices(loaded.matrices)
         cert = loaded.ren_model.certificate()
         closed = sharpest_rate(M, cert.P, cert.multiplier, cert.alpha_bar).alpha_bar
-        shipped = measure("shipped NGTC Q", M, closed, cert.gamma, tol=1e-3)
+        t0 = time.perf_counter()
+        lim = certificate_limits(M)
+        t_lim = time.perf_counter() - t0
+        shipped = {"model": "shipped NGTC Q", "rate_lower": lim.rate_lower, "rate_closed_form": closed,
+                   "gain_lower": lim.gain_lower, "gamma_closed_form": cert.gamma, "limits_s": round(t_lim, 2),
+                   "limits_evaluations": lim.evaluations, "product_length": lim.extra["product_length"]}
+        if SDP_REPORT.exists():
+            rep = json.loads(SDP_REPORT.read_text())
+            shipped.update({"rate_sdp": rep["contraction_rate"], "gamma_sdp": rep["lipschitz_bound"],
+                            "sdp_report": str(SDP_REPORT.relative_to(SHIPPED.parents[1])),
+                            "sdp_report_sha256": rep["sha256"]})
+            shipped["rate_gap"] = (shipped["rate_sdp"] - lim.rate_lower) / shipped["rate_sdp"]
+            shipped["gamma_gap"] = (shipped["gamma_sdp"] - lim.gain_lower) / shipped["gamma_sdp"]
+        print(shipped, flush=True)
     gaps = [r["rate_gap"] for r in rows if "rate_gap" in r]
     ggaps = [r["gamma_gap"] for r in rows if "gamma_gap" in r]
     summary = {"random_models": len(rows), "rate_gap_median": float(np.median(gaps)), "rate_gap_max": float(max(gaps)),

@@ -67,7 +67,7 @@ class CertificateLimits:
         asked, or when ``rate_lower`` ≥ 1 (then no certificate exists and the gain is infinite for that j).
     gain_slopes : (q,) ndarray or None
     certifiable : bool
-        False where some A_J has ρ ≥ 1: no contraction certificate of this form exists.
+        False where some A_J (or product, to the 1/k) has ρ ≥ 1: no contraction certificate of this form exists.
     evaluations : int
         Linear models evaluated.
     wall_s : float
@@ -251,7 +251,7 @@ def slope_linearisation(model, slopes):
 
 
 def certificate_limits(model, *, gain: bool = True, iterations: int = 100, starts=None, products: int = 3,
-                       seed: Optional[int] = 0) -> CertificateLimits:
+                       random_starts: int = 8, seed: Optional[int] = 0) -> CertificateLimits:
     """Lower ends for the rate ᾱ and the bound γ that any LMI certificate of this package can prove.
 
     Parameters
@@ -260,14 +260,18 @@ def certificate_limits(model, *, gain: bool = True, iterations: int = 100, start
     gain : bool
         Also search the gain's lower end (about as long again as the rate's).
     iterations : int
-        Ascent steps per start.
+        Ascent steps of the three best starts; every start first takes a fifth of them (at least 10; half for the
+        gain).
     starts : sequence of (q,) arrays, optional
-        Slopes to start from. Default: all ½, all 0, all 1 and one draw uniform on [0, 1]^q (``seed``).
+        Slopes to start from. Default: all ½, all 0, all 1 and ``random_starts`` draws (``seed``), uniform on
+        [0, 1]^q and on its vertices in turn.
     products : int
         Also search products of up to this many linear models, each with slopes of its own:
         ρ(A_Jk ⋯ A_J1)^(1/k) is a lower end too (every A_J contracts in the certificate's one metric), and can
-        exceed every single radius (measured on random RENs: 0.516 → 0.585 at k = 2, the SDP's best 0.684).
-        Starts: the best sequence one shorter with the best single slopes appended, and the same with a draw.
+        exceed every single radius (measured on a random REN: 0.534 → 0.616 at k = 2).
+        Starts: the best sequence one shorter with the best single slopes appended, the same with a draw, and a
+        draw of all k.
+    random_starts : int
     seed : int or None
 
     Returns
@@ -292,57 +296,67 @@ def certificate_limits(model, *, gain: bool = True, iterations: int = 100, start
     0.8
     """
     with np.errstate(all="ignore"):   # overflowing slopes are skipped by _evaluate, not warned about
-        return _certificate_limits(as_matrices(model), gain, iterations, starts, products, seed)
+        return _certificate_limits(as_matrices(model), gain, iterations, starts, products, random_starts, seed)
 
 
-def _certificate_limits(M, gain, iterations, starts, products, seed) -> CertificateLimits:
+def _multistart(f, starts, iterations, keep=3, first=5, all_finished=False):
+    """Every start ascended briefly, the best ``keep`` of them to the end: the ascent's local maxima are many
+    (measured: one draw of eight found 0.733 where the fixed starts stopped at 0.574), and most starts are
+    settled early."""
+    short = [(found, s) for s in starts if (found := _ascend(f, s, max(10, iterations // first))) is not None]
+    short.sort(key=lambda item: -item[0][0])
+    finished = []
+    for (val, j), _ in short[:keep]:
+        found = _ascend(f, j, iterations)
+        finished.append(found if found is not None and found[0] >= val else (val, j))
+    finished.sort(key=lambda item: -item[0])
+    return finished if all_finished else (finished[0] if finished else None)
+
+
+def _certificate_limits(M, gain, iterations, starts, products, random_starts, seed) -> CertificateLimits:
     t0 = time.perf_counter()
     q = M.q
     lin = _Slopes(M)
+    rng = np.random.default_rng(seed)
     if starts is None:
-        rng = np.random.default_rng(seed)
-        starts = [np.full(q, 0.5), np.zeros(q), np.ones(q), rng.uniform(0.0, 1.0, q)]
+        # the middle, both ends, and draws: uniform on [0, 1]^q and on its vertices, in turn
+        starts = [np.full(q, 0.5), np.zeros(q), np.ones(q)] + [
+            rng.uniform(0.0, 1.0, q) if i % 2 == 0 else (rng.uniform(size=q) < 0.5).astype(float)
+            for i in range(random_starts)]
     starts = [np.clip(np.asarray(s, dtype=np.float64).reshape(-1), 0.0, 1.0) for s in starts]
     if any(s.shape != (q,) for s in starts):
         raise ValueError(f"each start must have {q} slopes")
     if M.n == 0:
-        best_rate, best_j = 0.0, starts[0]
+        best_rate, best_j, rate_points = 0.0, starts[0], []
     else:
-        best_rate, best_j = -1.0, starts[0]
-        for s in starts:
-            found = _ascend(lin.rate, s, iterations)
-            if found is not None and found[0] > best_rate:
-                best_rate, best_j = found
-        if best_rate < 0.0:
+        finished = _multistart(lin.rate, starts, iterations, all_finished=True)
+        if not finished:
             raise LimitsUnavailable("no slope choice gives a linear model that float64 can evaluate")
+        (best_rate, best_j), rate_points = finished[0], [j for _, j in finished]
     single_j, length = best_j, 1
     if M.n and q and best_rate < 1.0:   # without hidden units every A_J is A
-        rng = np.random.default_rng(None if seed is None else seed + 1)
         seq = single_j
         for k in range(2, products + 1):
-            best_k, seq_k = -1.0, None
-            for s in (np.concatenate([seq, single_j]), np.concatenate([seq, rng.uniform(0.0, 1.0, q)])):
-                found = _ascend(lin.product_rate, s, iterations)
-                if found is not None and found[0] > best_k:
-                    best_k, seq_k = found
-            if seq_k is None:
+            found = _multistart(lin.product_rate, [np.concatenate([seq, single_j]),
+                                                   np.concatenate([seq, rng.uniform(0.0, 1.0, q)]),
+                                                   rng.uniform(0.0, 1.0, k * q)], iterations)
+            if found is None:
                 break
-            seq = seq_k
-            if best_k > best_rate:
-                best_rate, best_j, length = best_k, seq_k, k
+            seq = found[1]
+            if found[0] > best_rate:
+                best_rate, best_j, length = found[0], found[1], k
     result = CertificateLimits(rate_lower=float(best_rate), rate_slopes=best_j.reshape(length, q),
                                certifiable=bool(best_rate < 1.0), extra={"product_length": length})
     if gain and result.certifiable:
         from .sdp import frequency_peak
-        best_gain, best_gj = -1.0, None
-        for s in [single_j] + starts:
-            found = _ascend(lin.gain, s, iterations)
-            if found is not None and found[0] > best_gain:
-                best_gain, best_gj = found
-        if best_gj is not None:
+        # where the radius peaks a resonance is near: the rate's three finished points start the gain, with the
+        # middle and both ends; the gain climbs more slowly than the radius (from all 1: 2.16 after 20 steps, 2.52
+        # after 100 on the shipped Q), so its starts are ranked after half the steps
+        found = _multistart(lin.gain, rate_points + starts[:3], iterations, first=2)
+        if found is not None:
             # the grid's peak refined between its neighbours: a larger value at the same slopes
-            result.gain_lower = max(best_gain, float(frequency_peak(*lin.linear(best_gj))))
-            result.gain_slopes = best_gj
+            result.gain_lower = max(found[0], float(frequency_peak(*lin.linear(found[1]))))
+            result.gain_slopes = found[1]
     result.evaluations = lin.evaluations
     result.wall_s = time.perf_counter() - t0
     return result

@@ -86,11 +86,11 @@ def test_the_gain_lower_end_is_a_frequency_peak_at_its_slopes_and_the_ascent_bea
 def test_products_of_slope_choices_raise_the_lower_end_and_stay_below_the_sdp_rate():
     # a product of two linear models contracts slower than either: a sharper lower end, which the SDP's
     # verified best rate must still respect (the two ends come from independent computations)
-    net = ren.ContractingREN(3, 4, 16, 2, seed=1, dtype=torch.float64)
+    net = ren.LipschitzREN(3, 4, 16, 2, gamma=2.0, seed=11, dtype=torch.float64)
     M = as_matrices(net.explicit(torch.float64))
     single = certificate_limits(M, gain=False, products=1)
     lim = certificate_limits(M, gain=False, products=3)
-    assert lim.extra["product_length"] > 1 and lim.rate_lower > single.rate_lower + 0.03
+    assert lim.extra["product_length"] > 1 and lim.rate_lower > single.rate_lower + 0.05
     best = best_contraction_rate(M, tol=1e-3)
     assert best.verified and lim.rate_lower <= best.alpha_bar
 
