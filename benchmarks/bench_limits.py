@@ -6,8 +6,9 @@ slopes fixed, maximised over the slopes by gradient ascent); the SDP searches gi
 lies between. Measured on random RENs (contracting and Lipschitz, γ = 2; their direct parameters at the
 initialisation and ×2) at two sizes, and on the shipped NGTC Q (``models/ngtc.pt``; its SDP ends are read from
 ``results/ngtc_certificate_sdp.json``, written by ``verify.certify models/ngtc.pt --sdp``, minutes).
-Reported per model: both ends, the gap (upper − lower) / upper, the closed-form certificate's rate and bound, and the
-time of the lower ends' search.
+Reported per model: both ends, the gap (upper − lower) / upper, the closed-form certificate's rate and bound, the
+time of the lower ends' search, and the SDP bisection for the best rate with its bracket from 0 and from the lower end
+(``best_contraction_rate(lower=…)``, as ``verify.certify --sdp`` runs it): probes, time, rate.
 
 Run: ``python benchmarks/bench_limits.py``; writes benchmarks/results/bench_limits.json.
 """
@@ -38,13 +39,21 @@ def measure(name, M, closed_rate, closed_gamma, tol=1e-4):
     t_lim = time.perf_counter() - t0
     t0 = time.perf_counter()
     rate = best_contraction_rate(M, tol=tol)
+    t_rate = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    started = best_contraction_rate(M, tol=tol, lower=lim.rate_lower)   # the bracket from the lower end
+    t_started = time.perf_counter() - t0
+    t0 = time.perf_counter()
     gam = search_lipschitz(M)
-    t_sdp = time.perf_counter() - t0
+    t_sdp = t_rate + time.perf_counter() - t0
     row = {"model": name, "rate_lower": lim.rate_lower, "rate_sdp": rate.alpha_bar if rate.verified else None,
            "rate_closed_form": closed_rate, "gain_lower": lim.gain_lower,
            "gamma_sdp": gam.gamma if gam.verified else None, "gamma_closed_form": closed_gamma,
            "limits_s": round(t_lim, 3), "limits_evaluations": lim.evaluations, "sdp_s": round(t_sdp, 2),
-           "solver": rate.solver}
+           "solver": rate.solver, "product_length": lim.extra["product_length"],
+           "bisection": {"probes": rate.extra["bisection_probes"], "s": round(t_rate, 2),
+                         "from_lower_probes": started.extra["bisection_probes"], "from_lower_s": round(t_started, 2),
+                         "from_lower_rate": started.alpha_bar if started.verified else None}}
     if row["rate_sdp"] is not None:
         row["rate_gap"] = (row["rate_sdp"] - lim.rate_lower) / row["rate_sdp"]
     if row["gamma_sdp"] is not None and lim.gain_lower is not None:
@@ -100,7 +109,13 @@ def main():
     ggaps = [r["gamma_gap"] for r in rows if "gamma_gap" in r]
     summary = {"random_models": len(rows), "rate_gap_median": float(np.median(gaps)), "rate_gap_max": float(max(gaps)),
                "gamma_gap_median": float(np.median(ggaps)), "gamma_gap_max": float(max(ggaps)),
-               "limits_s_median": float(np.median([r["limits_s"] for r in rows]))}
+               "limits_s_median": float(np.median([r["limits_s"] for r in rows])),
+               "bisection_time_ratio_median": float(np.median([r["bisection"]["from_lower_s"] / r["bisection"]["s"]
+                                                               for r in rows])),
+               "bisection_time_ratio_with_limits_median": float(np.median(
+                   [(r["bisection"]["from_lower_s"] + r["limits_s"]) / r["bisection"]["s"] for r in rows])),
+               "bisection_rate_diff_max": float(max(abs(r["bisection"]["from_lower_rate"] - r["rate_sdp"])
+                                                    for r in rows))}
     print(summary)
     write("bench_limits", {"summary": summary, "random": rows, "shipped": shipped})
 

@@ -703,7 +703,7 @@ def tightest_gamma(model, P, lam, alpha_bar: float = 1.0, hint: Optional[float] 
 def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = None, margin: float = 1e-7,
                           verbose: bool = False, balance: Optional[bool] = None,
                           callback: Optional[Callable[[int, Optional[int], SDPResult], None]] = None,
-                          method: Optional[str] = None) -> SDPResult:
+                          method: Optional[str] = None, lower: Optional[float] = None) -> SDPResult:
     """Smallest certifiable ᾱ on (0, 1] (the problem is quasi-convex in ᾱ); each probe is verified.
 
     Parameters
@@ -717,10 +717,14 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
         As in :func:`search_contraction`.
     callback : callable, optional
         ``callback(probe, probes, result)`` after each probe: its number (1-based), the number of probes the
-        search makes (bisection: ``1 + ⌈log₂(1/tol)⌉``, fewer when the first, ᾱ = 1, fails; centers: None,
+        search makes (bisection: ``1 + ⌈log₂((1 − lower)/tol)⌉``, fewer when the first, ᾱ = 1, fails; centers: None,
         not known in advance) and its :class:`SDPResult` (``result.alpha_bar`` the
         rate probed, ``result.verified`` the re-check). For a progress display: at paper size (LMI size 320) a
         search takes minutes.
+    lower : float, optional
+        A rate below which no certificate exists, e.g. ``contraction.certificate_limits(model).rate_lower``: the
+        bisection's bracket starts there instead of at 0, which saves the probes below it (infeasible ones, the
+        slow kind for an interior-point solver). Ignored by ``"centers"``, which probes only feasible rates.
     method : {"bisection", "centers"}, optional
         ``"bisection"`` halves a bracket, probing rates on both sides of the answer. ``"centers"`` (the method
         of centres for this generalised eigenvalue problem) probes only rates a certificate already proves: each
@@ -749,17 +753,18 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
     >>> res.verified, res.alpha_bar < 0.9, len(seen), seen[0]   # built at 0.9; the SDP finds a sharper rate
     (True, True, 8, (1, 8, True))
     """
-    return _with_fallback(lambda s: _best_contraction_rate(model, tol, s, margin, verbose, balance, callback, method),
-                          solver)
+    return _with_fallback(lambda s: _best_contraction_rate(model, tol, s, margin, verbose, balance, callback, method,
+                                                           lower), solver)
 
 
-def _best_contraction_rate(model, tol, solver, margin, verbose, balance, callback, method) -> SDPResult:
+def _best_contraction_rate(model, tol, solver, margin, verbose, balance, callback, method, lower=None) -> SDPResult:
     """:func:`best_contraction_rate` with one solver."""
     chosen = choose_solver([2 * as_matrices(model).n + as_matrices(model).q], solver)
     method = method or ("centers" if chosen == "BARRIER" else "bisection")
     if method not in ("bisection", "centers"):
         raise SDPError(f"unknown method {method!r} (bisection or centers)")
-    width, steps = 1.0, 0
+    floor = 0.0 if lower is None or not np.isfinite(lower) else min(max(float(lower), 0.0), 1.0)
+    width, steps = 1.0 - floor, 0
     while width > tol:
         width, steps = 0.5 * width, steps + 1
     planned = 1 + steps if method == "bisection" else None
@@ -793,7 +798,7 @@ def _best_contraction_rate(model, tol, solver, margin, verbose, balance, callbac
                 break
             best = res
     elif best.verified:
-        lo, hi = 0.0, 1.0
+        lo, hi = floor, 1.0
         while hi - lo > tol:
             mid = 0.5 * (lo + hi)
             res = probe(mid)
@@ -802,5 +807,6 @@ def _best_contraction_rate(model, tol, solver, margin, verbose, balance, callbac
                 hi, best = mid, res
             else:
                 lo = mid
-    best.extra.update(bisection_probes=len(log), total_solve_time_s=total, probes=log, method=method)
+    best.extra.update(bisection_probes=len(log), total_solve_time_s=total, probes=log, method=method,
+                      bracket_floor=floor)
     return best

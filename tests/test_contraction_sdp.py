@@ -83,6 +83,19 @@ def test_the_best_rate_is_the_smallest_probe_that_verified_and_every_probe_is_re
     assert check_certificate(M, res.P, res.multiplier, res.alpha_bar).verified   # the answer is a true certificate
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_bracket_started_at_the_lower_end_finds_the_same_rate_with_fewer_probes(seed):
+    from contraction.limits import certificate_limits
+    M = as_matrices(ren.LipschitzREN(2, 3, 8, 2, gamma=2.0, seed=seed, dtype=torch.float64).explicit(torch.float64))
+    lower = certificate_limits(M, gain=False).rate_lower
+    plain = best_contraction_rate(M, tol=1e-3)
+    started = best_contraction_rate(M, tol=1e-3, lower=lower)
+    assert plain.verified and started.verified and lower <= started.alpha_bar
+    assert abs(started.alpha_bar - plain.alpha_bar) <= 1e-3   # both within tol of the smallest certifiable rate
+    assert started.extra["bisection_probes"] < plain.extra["bisection_probes"] == 11
+    assert started.extra["bracket_floor"] == lower and plain.extra["bracket_floor"] == 0.0
+
+
 def _spoil_the_first_solve(monkeypatch, spoil):
     """Make ``spoil(result)`` change the first SDP solve of each γ search; returns the (solver, tolerance) calls."""
     from contraction import sdp

@@ -88,7 +88,11 @@ def test_sdp_and_empirical_sections(tmp_path, capsys):
     assert any(c["check"].startswith("SDP") for c in rep["checks"])
     bisection = next(c for c in rep["checks"] if c["check"].startswith("SDP contraction search"))
     probes = bisection["probes"]
-    assert len(probes) == bisection["bisection_probes"] == 11   # tol 10⁻³ on (0, 1]: ᾱ = 1, then ten halvings
+    # the bracket starts at the lower end no certificate beats (not 0): ᾱ = 1, then halvings of [floor, 1] to 10⁻³
+    floor = bisection["bracket_floor"]
+    assert floor == rep["limits"]["rate_lower"] > 0.3
+    assert len(probes) == bisection["bisection_probes"] == 1 + int(np.ceil(np.log2((1 - floor) / 1e-3))) < 11
+    assert all(p["alpha_bar"] > floor for p in probes)
     assert bisection["alpha_bar"] == min(p["alpha_bar"] for p in probes if p["verified"])
     assert err == ""   # the progress bar is for a terminal: none in a captured stream
 

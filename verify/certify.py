@@ -151,6 +151,17 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         report["notes"].append("the file carries no certificate of its own: only the SDP search can certify it")
         sdp = True
 
+    # the lower ends of the LMI form (checked against the certificates in 3.); they also start the SDP's bisection
+    lim = None
+    if sdp if limits is None else limits:
+        from contraction.limits import LimitsUnavailable, certificate_limits
+        t0 = time.perf_counter()
+        try:
+            lim = certificate_limits(M, gain=M.m > 0 and M.p > 0, seed=seed)
+        except LimitsUnavailable as exc:
+            report["notes"].append(f"limits of the LMI form not searched: {exc}")
+        timings["limits_s"] = time.perf_counter() - t0
+
     # 2. SDP search
     if sdp:
         from contraction.sdp import SDPError, best_contraction_rate, search_contraction, search_lipschitz
@@ -158,7 +169,8 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
         bar = _bar(progress, "SDP best rate" if best_rate else "SDP contraction search")
         try:
             if best_rate:
-                res = best_contraction_rate(M, solver=solver, callback=lambda i, k, r: _advance(bar, i, k, r))
+                res = best_contraction_rate(M, solver=solver, callback=lambda i, k, r: _advance(bar, i, k, r),
+                                            lower=None if lim is None else lim.rate_lower)
             else:
                 res = search_contraction(M, 1.0, solver=solver)
         except SDPError as exc:
@@ -203,16 +215,6 @@ def certify(path: str, *, sdp: bool = False, empirical: bool = False, margin: fl
                 contraction_ok, cert_alpha, bound_P = True, rate.alpha_bar, lres.P
 
     # 3. the lower ends of the LMI form: a rate or bound certified below them would be a bug in the checks
-    lim = None
-    if sdp if limits is None else limits:
-        from contraction.limits import LimitsUnavailable, certificate_limits
-        t0 = time.perf_counter()
-        try:
-            lim = certificate_limits(M, gain=M.m > 0 and M.p > 0, seed=seed)
-        except LimitsUnavailable as exc:
-            lim = None
-            report["notes"].append(f"limits of the LMI form not searched: {exc}")
-        timings["limits_s"] = time.perf_counter() - t0
     if lim is not None:
         report["limits"] = lim.as_dict()
         k = lim.extra.get("product_length", 1)
