@@ -717,9 +717,9 @@ def best_contraction_rate(model, *, tol: float = 1e-3, solver: Optional[str] = N
         As in :func:`search_contraction`.
     callback : callable, optional
         ``callback(probe, probes, result)`` after each probe: its number (1-based), the number of probes the
-        search makes (bisection: ``1 + ⌈log₂((1 − lower)/tol)⌉``, fewer when the first, ᾱ = 1, fails; centers: None,
-        not known in advance) and its :class:`SDPResult` (``result.alpha_bar`` the
-        rate probed, ``result.verified`` the re-check). For a progress display: at paper size (LMI size 320) a
+        search makes (bisection: ``1 + ⌈log₂((1 − lower)/tol)⌉``, fewer when the first, ᾱ = 1, fails; centers:
+        None, not known in advance) and its :class:`SDPResult` (``result.alpha_bar`` the rate probed,
+        ``result.verified`` the re-check). For a progress display: at paper size (LMI size 320) a
         search takes minutes.
     lower : float, optional
         A rate below which no certificate exists, e.g. ``contraction.certificate_limits(model).rate_lower``: the
