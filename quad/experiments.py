@@ -1476,7 +1476,8 @@ SMALL_GAIN_MISMATCHES = ("none", "drag_x1.5", "tau_x1.3", "mass_x0.7", "mass_x1.
 
 
 def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, references: int = 4,
-               seconds: float = 1.0, a_scale: float = 0.1, power_iters: int = 8, iters: int = 10) -> dict:
+               seconds: float = 1.0, a_scale: float = 0.1, power_iters: int = 8, iters: int = 10,
+               floor_iterations: int = 100) -> dict:
     """Does the small-gain argument cover NGTC under Table III's mismatches? For each mismatch the true plant is the
     evaluation plant with it (drag, motor lag; the nominal model Ĝ has no drag, so even ``none`` has a mismatch),
     and :func:`youla.small_gain_check` estimates the incremental gain γ̂_Δ of the channel a_Q ↦ Q's input (the
@@ -1484,7 +1485,11 @@ def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, 
     Lissajous references of Table III, ``seconds`` from their start, with inputs a_Q of size ``a_scale`` [m/s²]
     around zero (power iteration, then gradient ascent). γ̂_Δ is a lower bound, so γ_Q · γ̂_Δ ≥ 1 proves that
     the condition cannot be used for this Q; below 1 it is evidence for small a_Q only. ``gamma_q_max`` = 1/γ̂_Δ:
-    no Q with a larger bound can be covered. Returns ``{"mismatches": {name: {...}}, "_settings": {...}}``."""
+    no Q with a larger bound can be covered. ``gamma_q_floor``: the smallest γ_Q any certificate of the REN's LMI
+    form could give (:func:`contraction.certificate_limits`' gain lower end, through the same feature gain), so where
+    ``gamma_q_floor`` · γ̂_Δ ≥ 1 no better certificate of this Q rescues the argument either (``floor_iterations``:
+    that search's ascent steps).
+    Returns ``{"mismatches": {name: {...}}, "_settings": {...}}``."""
     import torch
     import youla
     from .distill import _controller
@@ -1505,22 +1510,39 @@ def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, 
     t = np.arange(steps) * P.dt
     refs = torch.as_tensor(np.stack([ngtc_reference(tr, t) for tr in trajs]))
     x0 = torch.as_tensor(np.stack([tr.initial_state(P) for tr in trajs]))
+    floor = _gain_floor(model, floor_iterations)
     out = {}
     for name in mismatches:
         plant = QuadDynamics(apply_mismatch(P, name), drag=True, motor_lag=True)
         rep = youla.small_gain_check(plant, ngtc.youla, x0, steps, refs=refs, a_scale=a_scale, iters=iters,
                                      power_iters=power_iters, through_features=True)
         g = rep.gamma_delta_estimate
+        # the floor through the same feature gain as the certified bound: γ_Q = γ · feature gain
+        q_floor = (None if floor is None or rep.gamma_q is None else
+                   floor["gain_lower"] * rep.gamma_q / floor["certified_gamma"])
         out[name] = {"gamma_q": rep.gamma_q, "gamma_q_source": rep.gamma_q_source, "gamma_delta_estimate": g,
                      "product": rep.product,
                      "verdict": ("no certified bound on Q" if rep.holds is None else
                                  "fails" if not rep.holds else "holds (estimated, small a_Q)"),
-                     "gamma_q_max": (1.0 / g) if g > 0 else None}
+                     "gamma_q_max": (1.0 / g) if g > 0 else None, "gamma_q_floor": q_floor,
+                     "fails_for_any_certificate": bool(q_floor is not None and q_floor * g >= 1.0)}
     return {"mismatches": out, "_settings": {"model": model, "references": names, "seconds": seconds,
                                             "a_scale_m_s2": a_scale, "power_iters": power_iters, "iters": iters,
                                             "gain": "a_Q [m/s²] to Q's input (the scaled surprise), incremental ℓ2",
                                             "statement": "gamma_delta_estimate is a lower bound: 'fails' is conclusive, "
                                                          "'holds' is evidence"}}
+
+
+def _gain_floor(model: str, iterations: int) -> Optional[dict]:
+    """Q's certified γ and the lower end no certificate of its LMI form beats (None without a γ certificate)."""
+    from contraction.limits import certificate_limits
+    from verify.loading import load_model
+    loaded = load_model(model)
+    cert = loaded.ren_model.certificate() if loaded.ren_model is not None else None
+    if cert is None or cert.gamma is None:
+        return None
+    lim = certificate_limits(loaded.matrices, iterations=iterations)
+    return None if lim.gain_lower is None else {"gain_lower": lim.gain_lower, "certified_gamma": float(cert.gamma)}
 
 
 def _small_gain_markdown(res: dict) -> str:
@@ -1529,12 +1551,17 @@ def _small_gain_markdown(res: dict) -> str:
              f"a_Q ↦ Q's input (the scaled surprise) through the true plant, estimated from below along "
              f"{len(st['references'])} feasible Lissajous references ({st['seconds']} s, a_Q of size "
              f"{st['a_scale_m_s2']} m/s²). \"fails\" is conclusive; \"holds\" is evidence for small a_Q only. "
-             "γ_Q,max = 1/γ̂_Δ: no Q with a larger bound is covered.", "",
-             "| mismatch | γ_Q | γ̂_Δ | γ_Q · γ̂_Δ | verdict | γ_Q,max |", "|---|---|---|---|---|---|"]
+             "γ_Q,max = 1/γ̂_Δ: no Q with a larger bound is covered. γ_Q,floor: no certificate of this Q's LMI form "
+             "proves a smaller γ_Q (`contraction.certificate_limits`); where it exceeds γ_Q,max, a better certificate "
+             "of the same Q would fail too.", "",
+             "| mismatch | γ_Q | γ̂_Δ | γ_Q · γ̂_Δ | verdict | γ_Q,max | γ_Q,floor |", "|---|---|---|---|---|---|---|"]
     for name, v in res["mismatches"].items():
         gmax = "∞" if v["gamma_q_max"] is None else f"{v['gamma_q_max']:.3g}"
         gq, prod = (("none", "–") if v["gamma_q"] is None else (f"{v['gamma_q']:.3g}", f"{v['product']:.3g}"))
-        lines.append(f"| {name} | {gq} | {v['gamma_delta_estimate']:.4g} | {prod} | {v['verdict']} | {gmax} |")
+        fl = v.get("gamma_q_floor")
+        verdict = v["verdict"] + (" (for any certificate of Q's form)" if v.get("fails_for_any_certificate") else "")
+        lines.append(f"| {name} | {gq} | {v['gamma_delta_estimate']:.4g} | {prod} | {verdict} | {gmax} | "
+                     f"{'–' if fl is None else f'{fl:.3g}'} |")
     return "\n".join(lines) + "\n"
 
 

@@ -1001,9 +1001,13 @@ def test_small_gain_experiment_sees_no_channel_without_a_mismatch_and_a_conclusi
     line, exit 2."""
     import youla
     from quad.experiments import main as experiments_main, small_gain
-    res = small_gain("models/ngtc.pt", ("none", "tau_x1.3"), references=1, seconds=0.1, power_iters=2, iters=1)
+    res = small_gain("models/ngtc.pt", ("none", "tau_x1.3"), references=1, seconds=0.1, power_iters=2, iters=1,
+                     floor_iterations=10)
     for v in res["mismatches"].values():
         assert v["gamma_q"] == pytest.approx(30.0) and v["gamma_q_source"] == "checked"
+        # no certificate proves less than the floor, and the model's own proves 30: the floor lies below it
+        assert 10.0 < v["gamma_q_floor"] <= 30.0
+        assert v["fails_for_any_certificate"] == (v["gamma_q_floor"] * v["gamma_delta_estimate"] >= 1)
         assert v["gamma_delta_estimate"] > 0 and v["product"] == pytest.approx(30.0 * v["gamma_delta_estimate"])
         assert (v["verdict"] == "fails") == (v["product"] >= 1) and v["gamma_q_max"] == 1 / v["gamma_delta_estimate"]
     q, _ = load_q("models/ngtc.pt")
