@@ -527,7 +527,8 @@ def test_no_change_to_a_good_file_gets_a_traceback_an_internal_error_or_a_model_
             k = data.draw(st.sampled_from(("format", "format_version", "config", "direct")), label="top key")
             payload[k] = data.draw(st.sampled_from(_CONFIG_VALUES), label="value")
         torch.save(payload if form == "ren" else {"step": 3, "ren": payload}, path)
-    code = main([str(path), "--json", str(report)])
+    # --limits too: its search runs on whatever the changed file holds (entries near float64's limits included)
+    code = main([str(path), "--limits", "--json", str(report)])
     out, err = capsys.readouterr()
     event(f"exit {code}")
     assert "Traceback" not in out + err
