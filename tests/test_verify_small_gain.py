@@ -218,3 +218,36 @@ def test_any_change_to_a_loop_file_gets_a_verdict_its_numbers_support_or_one_lin
         assert not r["base_stable"] or gamma_q * lower >= 1
     else:
         assert r["base_stable"] and gamma_q * lower < 1 and (bound is None or r["product"] >= 1)
+
+
+def test_limits_say_whether_a_failure_holds_for_every_certificate_of_q_or_only_for_this_one(tmp_path, capsys,
+                                                                                              trained_q):
+    import ren
+    loop = _loop(tmp_path)
+    q = tmp_path / "q.pt"
+    ren.save(ren.LipschitzREN(2, 4, 8, 1, gamma=2.0, seed=0), q)
+    assert main([str(loop), "--q", str(q), "--limits", "--json", str(tmp_path / "r.json")]) == 0
+    r = json.loads((tmp_path / "r.json").read_text())
+    floor, lower, gamma = r["gamma_q_floor"], r["gamma_delta_lower"], r["gamma_q"]
+    assert gamma == 2.0 and 0.1 < floor <= gamma and r["fails_for_any_certificate"] is False
+    # the feature gain where even the floor fails: every certificate of this Q fails
+    assert main([str(loop), "--q", str(q), "--limits", "--feature-gain", str(1.5 / (floor * lower)),
+                 "--json", str(tmp_path / "a.json")]) == 1
+    a = json.loads((tmp_path / "a.json").read_text())
+    assert a["verdict"] == "FAILS" and a["fails_for_any_certificate"] is True
+    assert "with any certificate of Q's form" in capsys.readouterr().out
+    # between the floor and the certified γ: this certificate fails, a sharper one might not
+    fg = 1.0 / (0.5 * (floor + gamma) * lower)
+    assert main([str(loop), "--q", str(q), "--limits", "--feature-gain", str(fg),
+                 "--json", str(tmp_path / "b.json")]) == 1
+    b = json.loads((tmp_path / "b.json").read_text())
+    assert b["verdict"] == "FAILS" and b["fails_for_any_certificate"] is False
+    assert "a sharper one of Q's form might" in capsys.readouterr().out
+    # an untrained Q (zero output) has floor 0: its certificate's γ is all looseness
+    q0, _, _ = trained_q
+    assert main([str(loop), "--q", str(q0), "--limits", "--json", str(tmp_path / "z.json")]) == 0
+    assert json.loads((tmp_path / "z.json").read_text())["gamma_q_floor"] == 0.0
+    # --limits needs Q's file
+    assert main([str(loop), "--gamma-q", "1", "--limits"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --limits needs --q")

@@ -100,10 +100,14 @@ def load_loop(path: str) -> dict:
 
 
 def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, *, gamma_q_source: str = "given",
-               solver: Optional[str] = None) -> dict:
+               solver: Optional[str] = None, gamma_q_floor: Optional[float] = None) -> dict:
     """The small-gain report of a Q with Lipschitz bound ``gamma_q`` (None: unknown) on ``loop``
     (:func:`load_loop`'s arrays): ``{"verdict", "holds", "gamma_delta_bound", "gamma_delta_lower",
-    "base_spectral_radius", "gamma_q", "feature_gain", "product", ...}``."""
+    "base_spectral_radius", "gamma_q", "feature_gain", "product", ...}``.
+
+    ``gamma_q_floor``: a γ below which no certificate of Q's form exists (``contraction.certificate_limits``'
+    ``gain_lower``); the report then says whether the condition fails for every such certificate
+    (``fails_for_any_certificate``: floor · feature gain · the lower bound on γ_Δ ≥ 1), not only for this one."""
     import youla
     from youla.plants import LinearDynamicFeedback, LinearPlant, LinearStateFeedback
     plant = LinearPlant(loop["A"], loop["B"], discrete=True)
@@ -125,6 +129,10 @@ def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, 
             "gamma_delta_bound": rep.gamma_delta_bound, "gamma_delta_lower": rep.gamma_delta_estimate,
             "gamma_q": gamma_q, "gamma_q_source": gamma_q_source if gamma_q is not None else None,
             "feature_gain": feature_gain, "product": None if gamma_q is None else rep.product,
+            "gamma_q_floor": gamma_q_floor,
+            "fails_for_any_certificate": (None if gamma_q_floor is None else
+                                          bool(rep.base_spectral_radius >= 1
+                                               or gamma_q_floor * feature_gain * rep.gamma_delta_estimate >= 1.0)),
             "assumptions": rep.assumptions}
 
 
@@ -147,14 +155,22 @@ def render(report: dict) -> str:
         lines.append("Q          no certified Lipschitz bound")
     else:
         lines.append(f"Q          γ_Q = {report['gamma_q']:.6g} ({report['gamma_q_source']}) × feature gain "
-                     f"{report['feature_gain']:.6g}")
+                     f"{report['feature_gain']:.6g}"
+                     + (f"; no certificate of Q's form proves γ below {report['gamma_q_floor']:.6g}"
+                        if report.get("gamma_q_floor") is not None else ""))
     v = report["verdict"]
     if v == "HOLDS":
         why = f"γ_Q·γ_Δ ≤ {report['product']:.6g} < 1: the loop through Q inherits incremental stability (proven)"
     elif v == "FAILS":
+        reached = report["gamma_q"] * report["feature_gain"] * report["gamma_delta_lower"]
         why = ("the base loop is unstable" if not report["base_stable"] else
-               f"already γ_Q·(lower bound) = {report['gamma_q'] * report['feature_gain'] * report['gamma_delta_lower']:.6g}"
-               " ≥ 1: the condition cannot be used")
+               f"already γ_Q·(lower bound) = {reached:.6g} ≥ 1: the condition cannot be used")
+        if report["base_stable"] and report.get("fails_for_any_certificate"):
+            why += (f", with any certificate of Q's form (its floor gives "
+                    f"{report['gamma_q_floor'] * report['feature_gain'] * report['gamma_delta_lower']:.6g} ≥ 1)")
+        elif report["base_stable"] and report.get("fails_for_any_certificate") is False:
+            why += (f" with this certificate; a sharper one of Q's form might (its floor gives "
+                    f"{report['gamma_q_floor'] * report['feature_gain'] * report['gamma_delta_lower']:.6g} < 1)")
     else:
         why = ("Q has no certified Lipschitz bound" if report["gamma_q"] is None else
                "between the bounds: neither proven nor refuted")
@@ -173,6 +189,9 @@ def _parser():
     src.add_argument("--gamma-q", type=float, metavar="G", help="Q's Lipschitz bound, given")
     ap.add_argument("--feature-gain", type=float, default=1.0,
                     help="Lipschitz constant of Q's features in the surprise (default 1; 1/dt for surprise/dt)")
+    ap.add_argument("--limits", action="store_true",
+                    help="with --q: also the smallest γ any certificate of Q's LMI form could prove, and whether the "
+                         "condition fails for every such certificate (verify.certify --limits; 30 s at paper size)")
     ap.add_argument("--json", metavar="OUT", help="also write the report as JSON to OUT")
     ap.add_argument("--debug", action="store_true", help="show tracebacks of internal errors")
     return ap
@@ -181,6 +200,9 @@ def _parser():
 def main(argv=None) -> int:
     """The command ``python -m verify.small_gain``; returns 0 holds, 1 fails or not shown, 2 unusable input."""
     args = _parser().parse_args(argv)
+    if args.limits and args.q is None:
+        print("error: --limits needs --q (the lower end is searched in Q's file)", file=sys.stderr)
+        return EXIT_ERROR
     from ._cli import run_check, write_json
     from .certify import certify
     for name, value in (("--gamma-q", args.gamma_q), ("--feature-gain", args.feature_gain)):
@@ -190,12 +212,14 @@ def main(argv=None) -> int:
 
     def work():
         loop = load_loop(args.loop)
+        floor = None
         if args.q is not None:
-            q_report = certify(args.q, best_rate=False)
+            q_report = certify(args.q, best_rate=False, limits=args.limits)
             gamma_q, source = q_report["lipschitz_bound"], "verify.certify: " + q_report["verdict"]
+            floor = (q_report.get("limits") or {}).get("gain_lower") if gamma_q is not None else None
         else:
             gamma_q, source = args.gamma_q, "given"
-        return check_loop(loop, gamma_q, args.feature_gain, gamma_q_source=source)
+        return check_loop(loop, gamma_q, args.feature_gain, gamma_q_source=source, gamma_q_floor=floor)
 
     report = run_check(work, args.loop, args.debug)
     if report is None or not write_json(args.json, report):
