@@ -10,6 +10,9 @@ Cholesky test. A solver status alone never certifies; an empirical test never ce
 "Refuted" (``contraction_refuted``) means the opposite was shown: a fixed point under a constant input whose
 Jacobian has spectral radius ≥ 1, or, on relu's kink, a ray from it that the model stretches by λ ≥ 1 per step
 (:func:`contraction.empirical.fixed_point_test`).
+With ``--limits`` (on with ``--sdp``) the report also gives the other end: the lowest rate and bound any
+certificate of the LMI form could prove (:func:`contraction.certificate_limits`); one above a certified value
+withdraws it, and where some fixed choice of slopes is unstable no certificate of the form exists.
 """
 from __future__ import annotations
 
