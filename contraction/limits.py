@@ -142,7 +142,7 @@ class _Slopes:
         import scipy.linalg as sla
         M = self.M
         q, n = M.q, M.n
-        js = stacked.reshape(-1, q)
+        js = stacked.reshape(-1, q) if q else np.zeros((1, 0))   # without hidden units: the one model A
         k = js.shape[0]
         As = [self.linear(j, state_only=True) for j in js]
         # suffix (A_k ⋯ A_{i+1}) and prefix (A_{i−1} ⋯ A_1) products: dΠ = suffix_i dA_i prefix_i

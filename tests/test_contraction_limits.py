@@ -125,3 +125,23 @@ def test_bad_slopes_are_refused():
         slope_linearisation(_scalar(0.5, 1.0, 0.3), [1.5])
     with pytest.raises(ValueError, match="start"):
         certificate_limits(_scalar(0.5, 1.0, 0.3), starts=[np.zeros(2)])
+
+
+def test_without_hidden_units_the_lower_ends_are_the_linear_models_own():
+    z = np.zeros
+    A = np.array([[0.5, 1.0], [0.0, 0.7]])
+    M = {"A": A, "B1": z((2, 0)), "B2": np.ones((2, 1)), "C1": z((0, 2)), "D11": z((0, 0)), "D12": z((0, 1)),
+         "C2": np.ones((1, 2)), "D21": z((1, 0)), "D22": z((1, 1))}
+    lim = certificate_limits(M)
+    assert lim.rate_lower == pytest.approx(0.7, abs=1e-12)
+    assert lim.gain_lower == pytest.approx(12.0, rel=1e-9)   # the DC gain C (I − A)⁻¹ B, the peak here
+
+
+def test_without_a_state_the_gain_floor_lies_below_the_feedforward_certificate():
+    from contraction.feedforward import feedforward_lipschitz, feedforward_matrices
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 8), torch.nn.Tanh(),
+                              torch.nn.Linear(8, 2)).double()
+    lim = certificate_limits(feedforward_matrices(net))
+    bound = feedforward_lipschitz(net)
+    assert lim.rate_lower == 0.0 and bound.verified and 0.0 < lim.gain_lower <= bound.gamma
