@@ -163,7 +163,8 @@ def test_stable_linear_npz_is_certified_and_unstable_is_not(tmp_path, capsys):
     rep = json.loads((tmp_path / "s.json").read_text())
     assert 0.7 <= rep["contraction_rate"] <= 0.71 and rep["lipschitz_bound"] is not None
     # no certificate of a linear model beats its spectral radius, nor its H∞ norm: the lower ends are those
-    assert rep["limits"]["rate_lower"] == pytest.approx(0.7, abs=1e-12) <= rep["contraction_rate"]
+    assert rep["limits"]["rate_lower"] == pytest.approx(0.7, abs=1e-12)
+    assert rep["limits"]["rate_lower"] <= rep["contraction_rate"]
     assert rep["limits"]["gain_lower"] <= rep["lipschitz_bound"]
     code, _, _ = _run(capsys, _lin_npz(tmp_path / "u.npz", np.array([[1.02, 0.0], [0.0, 0.3]])), "--json", tmp_path / "u.json")
     assert code == 1
