@@ -17,8 +17,9 @@ product has ρ ≥ 1, no certificate of contraction of this form exists at all (
 its slopes are the activation's, not the chosen ones).
 
 :func:`certificate_limits` searches the slopes by projected gradient ascent (analytic gradients of the spectral
-radius and of the largest singular value at the peak frequency), single models first, then products of up to three.
-The values it returns are float64 evaluations at the slopes it returns, not rigorous enclosures. They tell a user
+radius and of the largest singular value at the peak frequency), single models first, then products of up to
+three; for the gain, then slopes switching between two choices (the norm of the lifted system, which one
+certificate's metric also covers; gradient by autograd). The values it returns are float64 evaluations at the slopes it returns, not rigorous enclosures. They tell a user
 how far a found ᾱ or γ can still be from the best one; they never make a verdict, and ``verify.certify`` withdraws
 one that a lower end exceeds (that would be a bug in a check).
 
@@ -63,9 +64,11 @@ class CertificateLimits:
     rate_slopes : (k, q) ndarray
         The slopes at which it was found: one row per factor of the product A_Jk ⋯ A_J1 (k = 1: one model).
     gain_lower : float or None
-        max ‖G_J‖∞ found (at the slopes ``gain_slopes``): no Lipschitz certificate proves γ below it. None when not
-        asked, or when ``rate_lower`` ≥ 1 (then no certificate exists and the gain is infinite for that j).
-    gain_slopes : (q,) ndarray or None
+        max ‖G_J‖∞ found, or the ℓ2 gain of slopes switching between two choices where that is larger (at the slopes
+        ``gain_slopes``): no Lipschitz certificate proves γ below it. None when not asked, or when ``rate_lower`` ≥ 1
+        (then no certificate exists and the gain is infinite for that j).
+    gain_slopes : (k, q) ndarray or None
+        One row per slope choice the gain switches through (k = 1: constant slopes).
     certifiable : bool
         False where some A_J (or product, to the 1/k) has ρ ≥ 1: no contraction certificate of this form exists.
     evaluations : int
@@ -105,6 +108,7 @@ class _Slopes:
         # a REN's D11 is strictly lower triangular: then both solves are triangular, with a unit diagonal
         self.lower = bool(np.all(np.triu(M.D11) == 0))
         self.CD = np.hstack([M.C1, M.D12])
+        self._torch = None   # the matrices as tensors, for the switching gain's autograd
 
     def _solve(self, j, rhs, transposed_left=False):
         """(I − D11 J)⁻¹ rhs, or with ``transposed_left`` (I − J D11)⁻ᵀ rhs."""
@@ -168,6 +172,60 @@ class _Slopes:
             b = self._solve(js[t], M.C1 @ (prefix[t] @ v))
             grad[t] = scale * (np.conj(lam) * (a * b / denom)).real / rho
         return value, grad.reshape(-1)
+
+    def switching_gain(self, stacked, points=_GAIN_GRID, with_gradient=True):
+        """The ℓ2 gain of the model whose slopes switch periodically through the k rows of ``stacked`` (k·q,),
+        as the H∞ norm of its lifted system (x_{t+k} from x_t and the k inputs between), largest on a grid of
+        ``points`` lifted frequencies; its gradient by torch's autograd. One certificate's metric and γ cover every
+        slope sequence, so this bounds every certifiable γ from below too."""
+        import torch
+        M = self.M
+        n, q, m, p = M.n, M.q, M.m, M.p
+        if self._torch is None:
+            self._torch = {f: torch.as_tensor(getattr(M, f)) for f in ("A", "B1", "B2", "C1", "D11", "D21", "D22",
+                                                                         "C2")}
+            self._torch["CD"] = torch.as_tensor(self.CD)
+            self._torch["I"] = torch.eye(q, dtype=torch.float64)
+        T = self._torch
+        js = torch.tensor(stacked.reshape(-1, q), dtype=torch.float64, requires_grad=with_gradient)
+        k = js.shape[0]
+        with torch.set_grad_enabled(with_gradient):
+            parts = []
+            for i in range(k):
+                mat = T["I"] - T["D11"] * js[i][None, :]
+                X = js[i][:, None] * (torch.linalg.solve_triangular(mat, T["CD"], upper=False, unitriangular=True)
+                                      if self.lower else torch.linalg.solve(mat, T["CD"]))
+                parts.append((T["A"] + T["B1"] @ X[:, :n], T["B2"] + T["B1"] @ X[:, n:],
+                              T["C2"] + T["D21"] @ X[:, :n], T["D22"] + T["D21"] @ X[:, n:]))
+            self.evaluations += k
+            eye = torch.eye(n, dtype=torch.float64)
+            prefix = [eye]                       # A_i ⋯ A_1 after i steps
+            for A, *_ in parts:
+                prefix.append(A @ prefix[-1])
+            Phi = prefix[-1]
+            if n and float(np.max(np.abs(np.linalg.eigvals(Phi.detach().numpy())))) >= 1.0:
+                return np.inf, np.zeros_like(stacked)
+
+            def carry(j0, i):                     # A_{i−1} ⋯ A_{j0+1} B_{j0}: input j0 to the state before step i
+                X = parts[j0][1]
+                for A, *_ in parts[j0 + 1:i]:
+                    X = A @ X
+                return X
+            Gam = torch.cat([carry(j0, k) for j0 in range(k)], 1)
+            Psi = torch.cat([parts[i][2] @ prefix[i] for i in range(k)], 0)
+            Del = torch.cat([torch.cat([parts[i][3] if i == j0 else parts[i][2] @ carry(j0, i) if j0 < i else
+                                        torch.zeros(p, m, dtype=torch.float64) for j0 in range(k)], 1)
+                             for i in range(k)], 0)
+            w = torch.linspace(0.0, np.pi, points, dtype=torch.float64)
+            z = torch.exp(1j * w)[:, None, None]
+            R = torch.linalg.solve(z * eye.to(torch.complex128)[None] - Phi.to(torch.complex128)[None],
+                                   Gam.to(torch.complex128)[None].expand(points, -1, -1))
+            G = Psi.to(torch.complex128)[None] @ R + Del.to(torch.complex128)[None]
+            best = torch.linalg.matrix_norm(G, ord=2).max()
+            if not with_gradient:
+                return float(best), None
+            best.backward()
+        return float(best.detach()), js.grad.numpy().reshape(-1).copy()
 
     def gain(self, j, with_gradient=True):
         """The largest singular value of G_J on the grid (and A_J's eigenvalue angles), its gradient in j."""
@@ -356,7 +414,20 @@ def _certificate_limits(M, gain, iterations, starts, products, random_starts, se
         if found is not None:
             # the grid's peak refined between its neighbours: a larger value at the same slopes
             result.gain_lower = max(found[0], float(frequency_peak(*lin.linear(found[1]))))
-            result.gain_slopes = found[1]
+            result.gain_slopes = found[1].reshape(1, q)
+            if products >= 2 and M.n and q:
+                # slopes switching between two choices: the lifted system's norm can exceed every constant one's
+                # (measured on a random REN: 1.527 → 1.584, the SDP's γ 1.743)
+                single = found[1]
+                pair = _multistart(lin.switching_gain, [np.concatenate([single, single]),
+                                                        np.concatenate([single, rng.uniform(0.0, 1.0, q)]),
+                                                        rng.uniform(0.0, 1.0, 2 * q)], iterations // 2, keep=2)
+                if pair is not None:
+                    fine = lin.switching_gain(pair[1], points=8 * _GAIN_GRID, with_gradient=False)[0]
+                    value = max(pair[0], fine if np.isfinite(fine) else 0.0)
+                    if value > result.gain_lower:
+                        result.gain_lower, result.gain_slopes = value, pair[1].reshape(2, q)
+            result.extra["gain_product_length"] = len(result.gain_slopes)
     result.evaluations = lin.evaluations
     result.wall_s = time.perf_counter() - t0
     return result

@@ -72,8 +72,8 @@ def test_gradients_in_the_slopes_match_finite_differences(kind):
 def test_the_gain_lower_end_is_a_frequency_peak_at_its_slopes_and_the_ascent_beats_its_starts():
     net = ren.LipschitzREN(3, 6, 16, 2, gamma=2.0, seed=5, dtype=torch.float64)
     M = as_matrices(net.explicit(torch.float64))
-    lim = certificate_limits(M)
-    assert lim.gain_lower == pytest.approx(frequency_peak(*slope_linearisation(M, lim.gain_slopes)), rel=1e-9)
+    lim = certificate_limits(M, products=1)   # constant slopes only: the floor is one linear model's norm
+    assert lim.gain_lower == pytest.approx(frequency_peak(*slope_linearisation(M, lim.gain_slopes[0])), rel=1e-9)
     prod = np.eye(6)
     for row in lim.rate_slopes:   # the product A_Jk ⋯ A_J1, rebuilt factor by factor
         prod = slope_linearisation(M, row)[0] @ prod
@@ -145,3 +145,18 @@ def test_without_a_state_the_gain_floor_lies_below_the_feedforward_certificate()
     lim = certificate_limits(feedforward_matrices(net))
     bound = feedforward_lipschitz(net)
     assert lim.rate_lower == 0.0 and bound.verified and 0.0 < lim.gain_lower <= bound.gamma
+
+
+def test_slopes_switching_between_two_choices_raise_the_gain_floor_and_stay_below_the_sdp_bound():
+    from contraction.sdp import search_lipschitz
+    M = as_matrices(ren.LipschitzREN(3, 4, 16, 2, gamma=2.0, seed=0, dtype=torch.float64).explicit(torch.float64))
+    lin = _Slopes(M)
+    constant = certificate_limits(M, products=1)
+    # the lifted system of a "switching" between equal slopes is the constant one: the same norm
+    j = constant.gain_slopes[0]
+    assert lin.switching_gain(np.concatenate([j, j]), points=513, with_gradient=False)[0] == pytest.approx(
+        frequency_peak(*slope_linearisation(M, j)), rel=1e-3)
+    lim = certificate_limits(M)
+    assert lim.extra["gain_product_length"] == 2 and lim.gain_lower > constant.gain_lower * 1.01
+    best = search_lipschitz(M)
+    assert best.verified and lim.gain_lower <= best.gamma
