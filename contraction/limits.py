@@ -19,9 +19,10 @@ its slopes are the activation's, not the chosen ones).
 :func:`certificate_limits` searches the slopes by projected gradient ascent (analytic gradients of the spectral
 radius and of the largest singular value at the peak frequency), single models first, then products of up to
 three; for the gain, then slopes switching between two choices (the norm of the lifted system, which one
-certificate's metric also covers; gradient by autograd). The values it returns are float64 evaluations at the slopes it returns, not rigorous enclosures. They tell a user
-how far a found ᾱ or γ can still be from the best one; they never make a verdict, and ``verify.certify`` withdraws
-one that a lower end exceeds (that would be a bug in a check).
+certificate's metric also covers; gradient by autograd). The values it returns are float64 evaluations at the
+slopes it returns, not rigorous enclosures. They tell a user how far a found ᾱ or γ can still be from the best one;
+they never make a verdict, and ``verify.certify`` withdraws one that a lower end exceeds (that would be a bug in a
+check).
 
 Examples
 --------
