@@ -42,6 +42,7 @@ from typing import Optional
 import numpy as np
 
 from .lmi import as_matrices
+from .sdp import frequency_grid, frequency_peak
 
 __all__ = ["CertificateLimits", "LimitsUnavailable", "certificate_limits", "slope_linearisation"]
 
@@ -71,7 +72,8 @@ class CertificateLimits:
     gain_slopes : (k, q) ndarray or None
         One row per slope choice the gain switches through (k = 1: constant slopes).
     certifiable : bool
-        False where some A_J (or product, to the 1/k) has ρ ≥ 1: no contraction certificate of this form exists.
+        ``rate_lower < 1``. False where some A_J (or product, to the 1/k) has ρ ≥ 1: no contraction certificate of
+        this form exists.
     evaluations : int
         Linear models evaluated.
     wall_s : float
@@ -81,10 +83,13 @@ class CertificateLimits:
     rate_slopes: np.ndarray
     gain_lower: Optional[float] = None
     gain_slopes: Optional[np.ndarray] = None
-    certifiable: bool = True
     evaluations: int = 0
     wall_s: float = 0.0
     extra: dict = field(default_factory=dict)
+
+    @property
+    def certifiable(self) -> bool:
+        return bool(self.rate_lower < 1.0)
 
     def as_dict(self) -> dict:
         return {"rate_lower": self.rate_lower, "gain_lower": self.gain_lower, "certifiable": self.certifiable,
@@ -237,7 +242,7 @@ class _Slopes:
         if n and np.max(np.abs(eig)) >= 1.0:
             return np.inf, np.zeros_like(j)
         # without a state the gain is ‖D_J‖ at every frequency: one point does
-        w = np.unique(np.concatenate([np.linspace(0.0, np.pi, _GAIN_GRID if n else 1), np.abs(np.angle(eig))]))
+        w = frequency_grid(eig, _GAIN_GRID if n else 1)
         Rz = np.linalg.inv(np.exp(1j * w)[:, None, None] * np.eye(n)[None] - A[None])
         G = D[None] + C[None] @ Rz @ B[None]
         s = np.linalg.norm(G, ord=2, axis=(1, 2))
@@ -405,9 +410,8 @@ def _certificate_limits(M, gain, iterations, starts, products, random_starts, se
             if found[0] > best_rate:
                 best_rate, best_j, length = found[0], found[1], k
     result = CertificateLimits(rate_lower=float(best_rate), rate_slopes=best_j.reshape(length, q),
-                               certifiable=bool(best_rate < 1.0), extra={"product_length": length})
+                               extra={"product_length": length})
     if gain and result.certifiable:
-        from .sdp import frequency_peak
         # where the radius peaks a resonance is near: the rate's three finished points start the gain, with the
         # middle and both ends; the gain climbs more slowly than the radius (from all 1: 2.16 after 20 steps, 2.52
         # after 100 on the shipped Q), so its starts are ranked after half the steps

@@ -39,8 +39,8 @@ import numpy as np
 from .lmi import _NAMES, CertificateCheck, ExplicitMatrices, as_matrices, check_certificate
 
 __all__ = ["SDPResult", "search_contraction", "search_lipschitz", "best_contraction_rate", "tightest_gamma",
-           "choose_solver", "clarabel_memory_estimate", "balance_scaling", "frequency_peak", "riccati_lipschitz",
-           "SDPError"]
+           "choose_solver", "clarabel_memory_estimate", "balance_scaling", "frequency_grid", "frequency_peak",
+           "riccati_lipschitz", "SDPError"]
 
 CLARABEL_MEMORY_LIMIT = 1.0e9  # bytes
 # search_lipschitz asks SCS for 10⁻⁵ (its point is only a hint), but on 2 of 16 random RENs (LMI sizes 72, 88) that
@@ -553,6 +553,13 @@ def riccati_lipschitz(model, lower: Optional[float] = None,
                      extra={"lower": float(lower)})
 
 
+def frequency_grid(eigenvalues, points: int) -> np.ndarray:
+    """``points`` frequencies evenly in [0, π] joined by the angles of a discrete-time system's eigenvalues (where
+    lightly damped peaks sit), sorted and unique: where :func:`frequency_peak` and
+    :func:`contraction.certificate_limits` look for a frequency response's largest gain."""
+    return np.unique(np.concatenate([np.linspace(0.0, np.pi, points), np.abs(np.angle(np.asarray(eigenvalues)))]))
+
+
 def frequency_peak(A, B, C, D, points: int = 513) -> float:
     """The largest singular value found of the frequency response C (zI − A)⁻¹ B + D of a discrete-time system on
     the unit circle: a grid of ``points`` frequencies in [0, π] joined by the angles of A's eigenvalues (where lightly
@@ -571,7 +578,7 @@ def frequency_peak(A, B, C, D, points: int = 513) -> float:
                                       np.broadcast_to(B, w.shape + B.shape)) + D[None]
         return np.linalg.norm(G, ord=2, axis=(1, 2))
 
-    w = np.unique(np.concatenate([np.linspace(0.0, np.pi, points), np.abs(np.angle(np.linalg.eigvals(A)))]))
+    w = frequency_grid(np.linalg.eigvals(A), points)
     g = gain(w)
     best = float(g.max())
     for k in np.argsort(g)[-4:]:

@@ -1511,21 +1511,21 @@ def small_gain(model: str = "models/ngtc.pt", mismatches=SMALL_GAIN_MISMATCHES, 
     refs = torch.as_tensor(np.stack([ngtc_reference(tr, t) for tr in trajs]))
     x0 = torch.as_tensor(np.stack([tr.initial_state(P) for tr in trajs]))
     floor = _gain_floor(model, floor_iterations)
+    # the operator's bound is γ_Q = s_out · γ (its wiring's scale times the REN's); the REN's floor takes the same scale
+    q_bound = getattr(ngtc.youla.operator, "lipschitz_bound", None)
+    q_floor = (None if floor is None or q_bound is None else floor["gain_lower"] * q_bound / floor["certified_gamma"])
     out = {}
     for name in mismatches:
         plant = QuadDynamics(apply_mismatch(P, name), drag=True, motor_lag=True)
         rep = youla.small_gain_check(plant, ngtc.youla, x0, steps, refs=refs, a_scale=a_scale, iters=iters,
-                                     power_iters=power_iters, through_features=True)
+                                     power_iters=power_iters, through_features=True, gamma_q_floor=q_floor)
         g = rep.gamma_delta_estimate
-        # the floor through the same feature gain as the certified bound: γ_Q = γ · feature gain
-        q_floor = (None if floor is None or rep.gamma_q is None else
-                   floor["gain_lower"] * rep.gamma_q / floor["certified_gamma"])
         out[name] = {"gamma_q": rep.gamma_q, "gamma_q_source": rep.gamma_q_source, "gamma_delta_estimate": g,
                      "product": rep.product,
                      "verdict": ("no certified bound on Q" if rep.holds is None else
                                  "fails" if not rep.holds else "holds (estimated, small a_Q)"),
-                     "gamma_q_max": (1.0 / g) if g > 0 else None, "gamma_q_floor": q_floor,
-                     "fails_for_any_certificate": bool(q_floor is not None and q_floor * g >= 1.0)}
+                     "gamma_q_max": (1.0 / g) if g > 0 else None, "gamma_q_floor": rep.gamma_q_floor,
+                     "fails_for_any_certificate": bool(rep.fails_for_any_certificate)}
     return {"mismatches": out, "_settings": {"model": model, "references": names, "seconds": seconds,
                                             "a_scale_m_s2": a_scale, "power_iters": power_iters, "iters": iters,
                                             "gain": "a_Q [m/s²] to Q's input (the scaled surprise), incremental ℓ2",

@@ -119,7 +119,8 @@ def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, 
     if "C" in loop:
         ctrl = youla.OutputFeedback(ctrl, youla.LinearObserver(loop["C"], loop["L"]))
     rep = youla.small_gain_check(plant, ctrl, gamma_q=gamma_q if gamma_q is not None else 0.0,
-                                 feature_gain=feature_gain, method="certified", solver=solver)
+                                 feature_gain=feature_gain, method="certified", solver=solver,
+                                 gamma_q_floor=gamma_q_floor)
     holds = None if gamma_q is None and rep.base_spectral_radius < 1 else rep.holds
     verdict = {True: "HOLDS", False: "FAILS", None: "NOT SHOWN"}[holds]
     return {"verdict": verdict, "holds": holds, "states": n, "inputs": m,
@@ -129,10 +130,8 @@ def check_loop(loop: dict, gamma_q: Optional[float], feature_gain: float = 1.0, 
             "gamma_delta_bound": rep.gamma_delta_bound, "gamma_delta_lower": rep.gamma_delta_estimate,
             "gamma_q": gamma_q, "gamma_q_source": gamma_q_source if gamma_q is not None else None,
             "feature_gain": feature_gain, "product": None if gamma_q is None else rep.product,
-            "gamma_q_floor": gamma_q_floor,
-            "fails_for_any_certificate": (None if gamma_q_floor is None else
-                                          bool(rep.base_spectral_radius >= 1
-                                               or gamma_q_floor * feature_gain * rep.gamma_delta_estimate >= 1.0)),
+            "gamma_q_floor": gamma_q_floor, "fails_for_any_certificate": rep.fails_for_any_certificate,
+            "floor_product": None if rep.gamma_q_floor is None else rep.gamma_q_floor * rep.gamma_delta_estimate,
             "assumptions": rep.assumptions}
 
 
@@ -166,11 +165,10 @@ def render(report: dict) -> str:
         why = ("the base loop is unstable" if not report["base_stable"] else
                f"already γ_Q·(lower bound) = {reached:.6g} ≥ 1: the condition cannot be used")
         if report["base_stable"] and report.get("fails_for_any_certificate"):
-            why += (f", with any certificate of Q's form (its floor gives "
-                    f"{report['gamma_q_floor'] * report['feature_gain'] * report['gamma_delta_lower']:.6g} ≥ 1)")
+            why += f", with any certificate of Q's form (its floor gives {report['floor_product']:.6g} ≥ 1)"
         elif report["base_stable"] and report.get("fails_for_any_certificate") is False:
             why += (f" with this certificate; a sharper one of Q's form might (its floor gives "
-                    f"{report['gamma_q_floor'] * report['feature_gain'] * report['gamma_delta_lower']:.6g} < 1)")
+                    f"{report['floor_product']:.6g} < 1)")
     else:
         why = ("Q has no certified Lipschitz bound" if report["gamma_q"] is None else
                "between the bounds: neither proven nor refuted")

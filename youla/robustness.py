@@ -52,7 +52,10 @@ class SmallGainReport:
     γ_Q · estimate ≥ 1 (the condition cannot be used) and None in between or when Q has no bound.
     ``gamma_q_source``: ``"checked"`` (Q's REN certificate re-checked at γ_Q), ``"declared"`` (the operator's
     bound, not re-checked here) or ``"given"`` (the caller's number). ``through_features``: γ̂_Δ is the gain up
-    to Q's input (the features of the surprise), not up to the surprise.
+    to Q's input (the features of the surprise), not up to the surprise. ``gamma_q_floor``: where given, a γ_Q
+    below which no certificate of Q's form exists (same units as ``gamma_q``); ``fails_for_any_certificate``
+    then says whether floor · γ̂_Δ ≥ 1 (or the base loop is unstable): the condition fails for every such
+    certificate, not only for this one.
     """
 
     gamma_q: Optional[float]
@@ -67,6 +70,14 @@ class SmallGainReport:
     gamma_q_source: Optional[str] = None
     base_spectral_radius: Optional[float] = None
     through_features: bool = False
+    gamma_q_floor: Optional[float] = None
+
+    @property
+    def fails_for_any_certificate(self) -> Optional[bool]:
+        if self.gamma_q_floor is None:
+            return None
+        unstable = self.base_spectral_radius is not None and self.base_spectral_radius >= 1
+        return bool(unstable or self.gamma_q_floor * self.gamma_delta_estimate >= 1.0)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -277,7 +288,7 @@ def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q:
                      feature_gain: float = 1.0, a_scale: float = 1.0, disturbances=None, refs=None,
                      iters: int = 60, lr: float = 0.05, seed: int = 0, method: Optional[str] = None,
                      solver: Optional[str] = None, through_features: bool = False,
-                     power_iters: int = 8) -> SmallGainReport:
+                     power_iters: int = 8, gamma_q_floor: Optional[float] = None) -> SmallGainReport:
     """Bound or estimate γ_Δ of the channel a ↦ x̃ and compare γ_Q · γ_Δ with 1.
 
     Parameters
@@ -305,6 +316,9 @@ def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q:
         Estimate the gain of a ↦ ``controller.features(x̃, r)``, Q's own input, instead of a ↦ x̃ (then
         ``feature_gain`` must stay 1): tighter where the features weigh the surprise's components unequally,
         since the product of the two gains is then not needed. The estimate only.
+    gamma_q_floor : float, optional
+        A γ below which no certificate of Q's form exists (``contraction.certificate_limits``' ``gain_lower``, in
+        the units of ``gamma_q``); times ``feature_gain`` it gives the report's ``fails_for_any_certificate``.
     """
     if through_features and (feature_gain != 1.0 or method == "certified"):
         raise ValueError("through_features estimates the gain up to Q's input: feature_gain stays 1 and the "
@@ -321,20 +335,21 @@ def small_gain_check(plant, controller, x0=None, horizon: int = 100, *, gamma_q:
     else:
         source = "given"
     gq = None if gamma_q is None else float(gamma_q) * feature_gain
+    floor = None if gamma_q_floor is None else float(gamma_q_floor) * feature_gain
     if method == "certified":
         g = mismatch_gain_bound(plant, controller, solver=solver)
         prod = None if gq is None or g.bound is None else gq * g.bound
         refuted = not g.stable or (gq is not None and gq * g.lower >= 1.0)
         holds = True if prod is not None and prod < 1.0 else (False if refuted else None)
         return SmallGainReport(gq, g.lower, prod, holds, None, 0, ASSUMPTIONS_CERTIFIED, "certified", g.bound, source,
-                               g.spectral_radius)
+                               g.spectral_radius, gamma_q_floor=floor)
     if x0 is None:
         raise ValueError("the estimate needs initial states x0 (B, n)")
     best = _estimate_gain(plant, controller, x0.double(), horizon, a_scale, disturbances, refs, iters, lr, seed,
                           through_features, power_iters)
     prod = None if gq is None else gq * best
     return SmallGainReport(gq, best, prod, None if prod is None else prod < 1.0, horizon, x0.shape[0],
-                           gamma_q_source=source, through_features=through_features)
+                           gamma_q_source=source, through_features=through_features, gamma_q_floor=floor)
 
 
 def _unit_rows(v):
