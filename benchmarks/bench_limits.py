@@ -65,9 +65,9 @@ def measure(name, M, closed_rate, closed_gamma, tol=1e-4):
     return row
 
 
-def main():
-    no_options(__doc__)
-    rows = []
+def random_models():
+    """The benchmark's random RENs, in order: (name, fields, net, explicit matrices); bench_limits_periods.py uses
+    the same."""
     for n, q in SIZES:
         for seed in SEEDS:
             for scale in SCALES:
@@ -77,11 +77,17 @@ def main():
                     with torch.no_grad():
                         for p in net.parameters():
                             p.mul_(scale)
-                    M = as_matrices(net.explicit(torch.float64))
-                    cert = net.certificate()
-                    closed = sharpest_rate(M, cert.P, cert.multiplier, cert.alpha_bar, decimals=6).alpha_bar
-                    rows.append({"kind": kind, "state": n, "hidden": q, "seed": seed, "scale": scale,
-                                 **measure(f"{kind} n{n} q{q} s{seed} ×{scale:g}", M, closed, cert.gamma)})
+                    fields = {"kind": kind, "state": n, "hidden": q, "seed": seed, "scale": scale}
+                    yield f"{kind} n{n} q{q} s{seed} ×{scale:g}", fields, net, as_matrices(net.explicit(torch.float64))
+
+
+def main():
+    no_options(__doc__)
+    rows = []
+    for name, fields, net, M in random_models():
+        cert = net.certificate()
+        closed = sharpest_rate(M, cert.P, cert.multiplier, cert.alpha_bar, decimals=6).alpha_bar
+        rows.append({**fields, **measure(name, M, closed, cert.gamma)})
     shipped = None
     if SHIPPED.exists():
         # the SDP side from the committed `verify.certify --sdp` report (its searches take minutes here)

@@ -18,11 +18,11 @@ its slopes are the activation's, not the chosen ones).
 
 :func:`certificate_limits` searches the slopes by projected gradient ascent (analytic gradients of the spectral
 radius and of the largest singular value at the peak frequency), single models first, then products of up to
-three; for the gain, then slopes switching between two choices (the norm of the lifted system, which one
-certificate's metric also covers; gradient by autograd). The values it returns are float64 evaluations at the
-slopes it returns, not rigorous enclosures. They tell a user how far a found ᾱ or γ can still be from the best one;
-they never make a verdict, and ``verify.certify`` withdraws one that a lower end exceeds (that would be a bug in a
-check).
+three; for the gain, then slopes switching periodically through up to three choices (``switching``; the norm of
+the lifted system, which one certificate's metric also covers; gradient by autograd). The values it returns are
+float64 evaluations at the slopes it returns, not rigorous enclosures. They tell a user how far a found ᾱ or γ can
+still be from the best one; they never make a verdict, and ``verify.certify`` withdraws one that a lower end exceeds
+(that would be a bug in a check).
 
 Examples
 --------
@@ -49,6 +49,9 @@ __all__ = ["CertificateLimits", "LimitsUnavailable", "certificate_limits", "slop
 # the grid of frequencies in [0, π] on which the ascent follows the gain's peak (the result is refined by
 # contraction.sdp.frequency_peak); A_J's eigenvalue angles are added, where lightly damped peaks sit
 _GAIN_GRID = 65
+# a longer product or cycle is reported only where it raises the lower end by more than this (relative): a cycle
+# that repeats one choice gives the constant slopes' value to rounding, and must not be called a switching
+_RISE = 1e-9
 
 
 class LimitsUnavailable(ValueError):
@@ -66,8 +69,9 @@ class CertificateLimits:
     rate_slopes : (k, q) ndarray
         The slopes at which it was found: one row per factor of the product A_Jk ⋯ A_J1 (k = 1: one model).
     gain_lower : float or None
-        max ‖G_J‖∞ found, or the ℓ2 gain of slopes switching between two choices where that is larger (at the slopes
-        ``gain_slopes``): no Lipschitz certificate proves γ below it. None when not asked, or when ``rate_lower`` ≥ 1
+        max ‖G_J‖∞ found, or the ℓ2 gain of slopes switching periodically through k choices where that is larger
+        (at the slopes ``gain_slopes``): no Lipschitz certificate proves γ below it. None when not asked, or when
+        ``rate_lower`` ≥ 1
         (then no certificate exists and the gain is infinite for that j).
     gain_slopes : (k, q) ndarray or None
         One row per slope choice the gain switches through (k = 1: constant slopes).
@@ -315,7 +319,8 @@ def slope_linearisation(model, slopes):
 
 
 def certificate_limits(model, *, gain: bool = True, iterations: int = 100, starts=None, products: int = 3,
-                       random_starts: int = 8, seed: Optional[int] = 0) -> CertificateLimits:
+                       switching: Optional[int] = None, random_starts: int = 8,
+                       seed: Optional[int] = 0) -> CertificateLimits:
     """Lower ends for the rate ᾱ and the bound γ that any LMI certificate of this package can prove.
 
     Parameters
@@ -335,6 +340,12 @@ def certificate_limits(model, *, gain: bool = True, iterations: int = 100, start
         exceed every single radius (measured on a random REN: 0.534 → 0.616 at k = 2).
         Starts: the best sequence one shorter with the best single slopes appended, the same with a draw, and a
         draw of all k.
+    switching : int, optional
+        For the gain, also slopes switching periodically through up to this many choices (the ℓ2 gain of the
+        lifted system; 1: constant slopes only). Default: ``products``. Each period starts as the products do, from
+        the best cycle one shorter. Measured on 16 random RENs (``benchmarks/bench_limits_periods.py``): period 3
+        raised the floor over period 2 on 4 of them, by up to 4.6 %, for 1.7× the search's time; period 4 on 2
+        more, by up to 2.8 %.
     random_starts : int
     seed : int or None
 
@@ -360,7 +371,8 @@ def certificate_limits(model, *, gain: bool = True, iterations: int = 100, start
     0.8
     """
     with np.errstate(all="ignore"):   # overflowing slopes are skipped by _evaluate, not warned about
-        return _certificate_limits(as_matrices(model), gain, iterations, starts, products, random_starts, seed)
+        return _certificate_limits(as_matrices(model), gain, iterations, starts, products, switching, random_starts,
+                                   seed)
 
 
 def _multistart(f, starts, iterations, keep=3, first=5, all_finished=False):
@@ -377,7 +389,10 @@ def _multistart(f, starts, iterations, keep=3, first=5, all_finished=False):
     return finished if all_finished else (finished[0] if finished else None)
 
 
-def _certificate_limits(M, gain, iterations, starts, products, random_starts, seed) -> CertificateLimits:
+def _certificate_limits(M, gain, iterations, starts, products, switching, random_starts, seed) -> CertificateLimits:
+    periods = products if switching is None else switching
+    if isinstance(periods, bool) or not isinstance(periods, (int, np.integer)) or periods < 1:
+        raise ValueError(f"switching must be a whole number ≥ 1, got {switching!r}")
     t0 = time.perf_counter()
     q = M.q
     lin = _Slopes(M)
@@ -407,7 +422,7 @@ def _certificate_limits(M, gain, iterations, starts, products, random_starts, se
             if found is None:
                 break
             seq = found[1]
-            if found[0] > best_rate:
+            if found[0] > best_rate * (1.0 + _RISE):
                 best_rate, best_j, length = found[0], found[1], k
     result = CertificateLimits(rate_lower=float(best_rate), rate_slopes=best_j.reshape(length, q),
                                extra={"product_length": length})
@@ -420,18 +435,21 @@ def _certificate_limits(M, gain, iterations, starts, products, random_starts, se
             # the grid's peak refined between its neighbours: a larger value at the same slopes
             result.gain_lower = max(found[0], float(frequency_peak(*lin.linear(found[1]))))
             result.gain_slopes = found[1].reshape(1, q)
-            if products >= 2 and M.n and q:
-                # slopes switching between two choices: the lifted system's norm can exceed every constant one's
-                # (measured on a random REN: 1.527 → 1.584, the SDP's γ 1.743)
-                single = found[1]
-                pair = _multistart(lin.switching_gain, [np.concatenate([single, single]),
-                                                        np.concatenate([single, rng.uniform(0.0, 1.0, q)]),
-                                                        rng.uniform(0.0, 1.0, 2 * q)], iterations // 2, keep=2)
-                if pair is not None:
-                    fine = lin.switching_gain(pair[1], points=8 * _GAIN_GRID, with_gradient=False)[0]
-                    value = max(pair[0], fine if np.isfinite(fine) else 0.0)
-                    if value > result.gain_lower:
-                        result.gain_lower, result.gain_slopes = value, pair[1].reshape(2, q)
+            if M.n and q:
+                # slopes switching periodically: the lifted system's norm can exceed every constant one's
+                # (measured on a random REN at period 2: 1.527 → 1.567, the SDP's γ 1.743)
+                single = seq = found[1]
+                for k in range(2, periods + 1):
+                    cycle = _multistart(lin.switching_gain, [np.concatenate([seq, single]),
+                                                             np.concatenate([seq, rng.uniform(0.0, 1.0, q)]),
+                                                             rng.uniform(0.0, 1.0, k * q)], iterations // 2, keep=2)
+                    if cycle is None:
+                        break
+                    seq = cycle[1]
+                    fine = lin.switching_gain(seq, points=8 * _GAIN_GRID, with_gradient=False)[0]
+                    value = max(cycle[0], fine if np.isfinite(fine) else 0.0)
+                    if value > result.gain_lower * (1.0 + _RISE):
+                        result.gain_lower, result.gain_slopes = value, seq.reshape(k, q)
             result.extra["gain_product_length"] = len(result.gain_slopes)
     result.evaluations = lin.evaluations
     result.wall_s = time.perf_counter() - t0

@@ -160,3 +160,59 @@ def test_slopes_switching_between_two_choices_raise_the_gain_floor_and_stay_belo
     assert lim.extra["gain_product_length"] == 2 and lim.gain_lower > constant.gain_lower * 1.01
     best = search_lipschitz(M)
     assert best.verified and lim.gain_lower <= best.gamma
+
+
+def _periodic_operator_gain(M, slopes, horizon):
+    """The largest singular value of the input-to-output map over ``horizon`` steps from x = 0 of the model whose
+    slopes switch through the rows of ``slopes``, formed as one matrix by simulating each unit input: a lower
+    estimate of its ℓ2 gain, written independently of the lifting."""
+    lins = [slope_linearisation(M, j) for j in slopes]
+    n, m = lins[0][1].shape
+    p = lins[0][2].shape[0]
+    op = np.zeros((horizon * p, horizon * m))
+    for s in range(horizon):
+        for i in range(m):
+            x, u = np.zeros(n), np.zeros(m)
+            for t in range(s, horizon):
+                A, B, C, D = lins[t % len(lins)]
+                u[:] = 0.0
+                if t == s:
+                    u[i] = 1.0
+                op[t * p:(t + 1) * p, s * m + i] = C @ x + D @ u
+                x = A @ x + B @ u
+    return np.linalg.norm(op, 2)
+
+
+def test_the_lifted_gain_of_three_switching_slopes_is_the_periodic_models_gain():
+    # the lifting (x_{t+k} from x_t and k inputs) against the periodic model's operator over a long horizon, formed
+    # by simulation; the two lower estimates of the same ℓ2 gain must agree (the horizon's from below)
+    M = as_matrices(ren.ContractingREN(3, 4, 6, 2, seed=2, dtype=torch.float64).explicit(torch.float64))
+    slopes = np.random.default_rng(0).uniform(0.0, 1.0, (3, M.q))
+    lifted = _Slopes(M).switching_gain(slopes.reshape(-1), points=4097, with_gradient=False)[0]
+    simulated = _periodic_operator_gain(M, slopes, horizon=240)
+    assert simulated <= lifted * (1 + 1e-9) and simulated == pytest.approx(lifted, rel=2e-3)
+    # the order of the slopes within the period matters to the lifting only through a shift: a rotation of the
+    # cycle is the same model started one step later, with the same gain
+    rotated = _Slopes(M).switching_gain(np.roll(slopes, 1, axis=0).reshape(-1), points=4097, with_gradient=False)[0]
+    assert rotated == pytest.approx(lifted, rel=1e-6)
+
+
+def test_longer_switching_periods_only_raise_the_gain_floor_and_stay_below_the_sdp_bound():
+    from contraction.sdp import search_lipschitz
+    M = as_matrices(ren.LipschitzREN(3, 4, 16, 2, gamma=2.0, seed=0, dtype=torch.float64).explicit(torch.float64))
+    by_period = [certificate_limits(M, switching=k) for k in (1, 2, 3, 4)]
+    assert by_period[0].extra["gain_product_length"] == 1 and by_period[1].extra["gain_product_length"] == 2
+    # the same draws up to each period, so a longer one can only add; a cycle is reported where it adds
+    floors = [lim.gain_lower for lim in by_period]
+    assert floors == sorted(floors) and floors[1] > floors[0] * 1.01
+    for k, lim in enumerate(by_period, 1):
+        assert lim.gain_slopes.shape[0] == lim.extra["gain_product_length"] <= k
+    assert certificate_limits(M).gain_lower == floors[2]      # the default is products' 3
+    best = search_lipschitz(M)
+    assert best.verified and floors[-1] <= best.gamma
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "2"])
+def test_a_switching_period_that_is_not_a_whole_number_from_one_is_refused(bad):
+    with pytest.raises(ValueError, match="switching"):
+        certificate_limits(_scalar(0.5, 1.0, 0.3), switching=bad)

@@ -444,8 +444,9 @@ def render(report: dict) -> str:
                         if rate is not None else ""))
         if lim.get("gain_lower") is not None:
             gamma = report.get("lipschitz_bound") if certified else None
-            how = ("H∞ norm at slopes" if lim.get("gain_product_length", 1) == 1 else
-                   "ℓ2 gain with the slopes switching between two choices,")
+            periods = lim.get("gain_product_length", 1)
+            how = ("H∞ norm at slopes" if periods == 1 else "ℓ2 gain with the slopes switching between two choices,"
+                   if periods == 2 else f"ℓ2 gain with the slopes switching periodically through {periods} choices,")
             lines.append(f"    no certificate proves a Lipschitz bound below γ = {_fmt(lim['gain_lower'], '.6g')} "
                          f"({how} {_slopes_text(lim['slopes_at_gain'])})"
                          + (f"; certified {_fmt(gamma, '.6g')}, {_fmt(gamma / lim['gain_lower'], '.4g')}× it"
