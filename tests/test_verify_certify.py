@@ -571,6 +571,18 @@ def test_limits_bracket_the_certified_rate_and_bound(tmp_path, capsys):
     assert code == 0 and "limits" not in json.loads((tmp_path / "s.json").read_text())
 
 
+def test_the_gain_floor_of_slopes_switching_through_three_choices_is_reported_as_such(tmp_path, capsys):
+    # a model where a period-3 cycle raises the floor above every constant and period-2 choice (measured:
+    # 7.007 → 7.327, benchmarks/bench_limits_periods.py): the report names the cycle and its rows
+    import torch
+    ren.save(ren.ContractingREN(3, 8, 32, 2, seed=1, dtype=torch.float64), tmp_path / "m.pt")
+    code, out, err = _run(capsys, tmp_path / "m.pt", "--limits", "--json", tmp_path / "r.json")
+    assert code == 0, err
+    lim = json.loads((tmp_path / "r.json").read_text())["limits"]
+    assert lim["gain_product_length"] == 3 and sum(lim["slopes_at_gain"].values()) == 3 * 32
+    assert "switching periodically through 3 choices" in out
+
+
 @pytest.mark.parametrize("what", ["rate", "gain"])
 def test_a_lower_end_above_the_certified_value_withdraws_it(tmp_path, capsys, monkeypatch, what):
     # a slope choice that contracts slower (or amplifies more) than certified would mean a wrong certificate:
