@@ -27,6 +27,8 @@ from benchmarks._common import RESULTS, machine  # noqa: E402
 from benchmarks.bench_sdp_solvers import IO, _model  # noqa: E402
 
 SETTINGS = ("plain", "extended")
+# the barrier's module constants each setting changes (none: as shipped)
+CONSTANTS = {"plain": {"EXTEND_MAX": 1.0}, "extended": {}}
 
 
 def _shipped():
@@ -34,7 +36,24 @@ def _shipped():
     return load_model(ROOT / "models" / "ngtc.pt").matrices   # as verify.certify reads it
 
 
-def _run(task: str, M, setting: str) -> dict:
+def _models(ap, sizes, count: int, shipped: bool) -> list:
+    """The benchmark's models, checked (a bad choice ends the command in one line): (name, index, explicit matrices)
+    of ``count`` random RENs per size and, with ``shipped``, the shipped Q; sets one torch thread."""
+    if any(s < 8 for s in sizes) or count < 1:
+        ap.error("sizes must be at least 8 and --models at least 1")
+    if not sizes and not shipped:
+        ap.error("nothing to run: give --sizes or --shipped")
+    import torch
+    torch.set_num_threads(1)
+    models = [(f"random size {s} #{i}", s, i) for s in sizes for i in range(count)]
+    if shipped:
+        models.append(("shipped Q", None, len(models)))
+    return [(name, index, _shipped() if size is None else _model(size, index)[0]) for name, size, index in models]
+
+
+def _run(task: str, M, setting: str, constants: dict) -> dict:
+    """One search with ``solver="BARRIER"`` and the barrier's module ``constants`` set for its duration: wall time,
+    barrier solves, Newton and extended steps summed over them, the verified value."""
     from contraction import barrier
     from contraction.sdp import best_contraction_rate, search_lipschitz
     counts = {"newton": 0, "extended": 0, "solves": 0}
@@ -47,8 +66,10 @@ def _run(task: str, M, setting: str) -> dict:
         counts["extended"] += sum(h.get("extended", 0) for h in res.history)
         return res
 
-    extend_max = barrier.EXTEND_MAX
-    barrier.solve_conic, barrier.EXTEND_MAX = counted, (1.0 if setting == "plain" else extend_max)
+    saved = {name: getattr(barrier, name) for name in constants}
+    barrier.solve_conic = counted
+    for name, setting_value in constants.items():
+        setattr(barrier, name, setting_value)
     try:
         t0 = time.perf_counter()
         if task == "rate":
@@ -59,8 +80,11 @@ def _run(task: str, M, setting: str) -> dict:
             value = res.gamma if res.verified else None
         wall = time.perf_counter() - t0
     finally:
-        barrier.solve_conic, barrier.EXTEND_MAX = solve_conic, extend_max
-    return {"setting": setting, "wall_s": round(wall, 3), "verified": bool(res.verified), "value": value,
+        barrier.solve_conic = solve_conic
+        for name, shipped_value in saved.items():
+            setattr(barrier, name, shipped_value)
+    return {"setting": setting, "constants": constants, "wall_s": round(wall, 3), "verified": bool(res.verified),
+            "value": value,
             "fallback": res.extra.get("fallback"), **counts}
 
 
@@ -78,25 +102,15 @@ def main() -> None:
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     except ValueError:
         ap.error(f"--sizes must be integers separated by commas, got {args.sizes!r}")
-    if any(s < 8 for s in sizes) or args.models < 1:
-        ap.error("sizes must be at least 8 and --models at least 1")
     tasks = tuple(t.strip() for t in args.tasks.split(",") if t.strip())
     if not tasks or any(t not in ("rate", "gamma") for t in tasks):
         ap.error(f"--tasks must name rate and/or gamma, got {args.tasks!r}")
-    if not sizes and not args.shipped:
-        ap.error("nothing to run: give --sizes or --shipped")
-    import torch
-    torch.set_num_threads(1)
-    models = [(f"random size {s} #{i}", s, i) for s in sizes for i in range(args.models)]
-    if args.shipped:
-        models.append(("shipped Q", None, len(models)))
     rows = []
-    for name, size, index in models:
-        M = _shipped() if size is None else _model(size, index)[0]
+    for name, index, M in _models(ap, sizes, args.models, args.shipped):
         n, q = M["A"].shape[0], M["D11"].shape[0]
         for task in tasks:
             order = SETTINGS if index % 2 == 0 else SETTINGS[::-1]
-            by = {r["setting"]: r for r in (_run(task, M, s) for s in order)}
+            by = {r["setting"]: r for r in (_run(task, M, s, CONSTANTS[s]) for s in order)}
             a, b = by["plain"], by["extended"]
             agree = (a["value"] is not None and b["value"] is not None
                      and abs(a["value"] - b["value"]) <= 1e-6 * abs(a["value"]))

@@ -48,8 +48,12 @@ TAU_FACTOR = 4.0
 PHASE1_TRACE_FACTOR = 1e4
 # ... and from a warm start (the previous rate probe's point, already at its scale) this much
 PHASE1_WARM_TRACE_FACTOR = 4.0
-# a feasibility problem ends phase I once its margin t < 0 is known to within this share of itself
-PHASE1_RELATIVE_GAP = 0.1
+# a feasibility problem ends phase I once its margin t < 0 is known to within this share of itself (so the point keeps
+# at least 1/1.3 of the largest margin): 0.3 against 0.1 took 0.83–0.88× the Newton steps and 0.73–0.87× the time of
+# the method of centres' rate search, the same probes or one fewer, every rate within 2·10⁻⁴ of the other (the
+# search's tolerance is 10⁻³) and verified (benchmarks/bench_barrier_phase1.py: 8 random RENs at LMI sizes 48 and 80,
+# and the shipped Q, 201 → 147 s); 0.5 saved no more there
+PHASE1_RELATIVE_GAP = 0.3
 # phase I's first τ is this over t at the start for a problem with an objective (1 for a feasibility problem):
 # 0.1 / 1 / 10 / 100 took 36 / 104 / 263 / 257 Newton steps to t < 0 (γ search, LMI size 72), 50 against 143 at 120
 PHASE1_TAU_SCALE = 0.1
