@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_sdp_solvers.py
 	$(PY) benchmarks/bench_barrier_extend.py
 	$(PY) benchmarks/bench_barrier_phase1.py
+	$(PY) benchmarks/bench_barrier_hessian.py
 	$(PY) benchmarks/bench_limits.py
 	$(PY) benchmarks/bench_limits_share.py
 	$(PY) benchmarks/bench_limits_periods.py

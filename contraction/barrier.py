@@ -144,9 +144,15 @@ class _PsdCone:
             T[i:i + block] += G[i:i + block] * np.ascontiguousarray(G[:, i:i + block].T)
         T *= 2.0
         g[self.variables] = np.add.reduceat(2.0 * np.diag(G), self.starts)
-        Hs = np.add.reduceat(np.add.reduceat(T, self.starts, axis=0), self.starts, axis=1)
-        H[np.ix_(self.variables, self.variables)] = Hs
+        H[np.ix_(self.variables, self.variables)] = self.sum_runs(T)
         return g, H
+
+    def sum_runs(self, T: np.ndarray) -> np.ndarray:
+        """The R × R matrix ``T`` of term pairs summed over each variable's run of terms, rows and columns.
+
+        Gathers by position within the runs took 0.37× the time of these two passes alone at paper size, but the
+        whole probe 0.82–1.02× over three runs (benchmarks/bench_barrier_hessian.py): not adopted."""
+        return np.add.reduceat(np.add.reduceat(T, self.starts, axis=0), self.starts, axis=1)
 
 
 class _Conic:

@@ -63,6 +63,32 @@ def test_low_rank_factors_rebuild_every_coefficient_matrix(k, m, density, seed):
         np.testing.assert_allclose(rebuilt, F, atol=1e-14)
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 9), st.integers(1, 6), st.floats(0.05, 0.9), st.integers(0, 2 ** 31 - 1))
+def test_the_cones_hessian_is_the_trace_formula_for_every_run_of_terms(k, m, density, seed):
+    """tr(W F_i W F_j) and tr(W F_j), formed from the dense F_j, whatever the number of terms each variable has
+    (none, one, several): the rank-2 products and the sums over each variable's run of terms."""
+    rng = np.random.default_rng(seed)
+    r, c = np.triu_indices(k)
+    A = sp.random(k * (k + 1) // 2, m, density=density, random_state=rng, data_rvs=rng.standard_normal).tocsc()
+    cone = barrier._PsdCone(k, A, np.zeros(k * (k + 1) // 2))
+    X = rng.standard_normal((k, k))
+    W = X @ X.T + 0.1 * np.eye(k)
+    F = []
+    for j in range(m):
+        Fj = np.zeros((k, k))
+        col = A[:, j].toarray().ravel() * np.where(r == c, 1.0, 1 / np.sqrt(2.0))
+        Fj[r, c] = col
+        Fj[c, r] = col
+        F.append(Fj)
+    g, H = cone.grad_hess(W)
+    scale = max(1.0, np.abs(H).max())
+    for i in range(m):
+        assert g[i] == pytest.approx(np.trace(W @ F[i]), abs=1e-12 * max(1.0, np.abs(g).max()))
+        for j in range(m):
+            assert H[i, j] == pytest.approx(np.trace(W @ F[i] @ W @ F[j]), abs=1e-12 * scale)
+
+
 def test_gradient_and_hessian_match_finite_differences():
     rng = np.random.default_rng(3)
     k, m = 5, 4
