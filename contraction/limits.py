@@ -71,8 +71,7 @@ class CertificateLimits:
     gain_lower : float or None
         max ‖G_J‖∞ found, or the ℓ2 gain of slopes switching periodically through k choices where that is larger
         (at the slopes ``gain_slopes``): no Lipschitz certificate proves γ below it. None when not asked, or when
-        ``rate_lower`` ≥ 1
-        (then no certificate exists and the gain is infinite for that j).
+        ``rate_lower`` ≥ 1 (then no certificate exists and the gain is infinite for that j).
     gain_slopes : (k, q) ndarray or None
         One row per slope choice the gain switches through (k = 1: constant slopes).
     certifiable : bool
@@ -389,6 +388,21 @@ def _multistart(f, starts, iterations, keep=3, first=5, all_finished=False):
     return finished if all_finished else (finished[0] if finished else None)
 
 
+def _lengthened(f, single, longest, iterations, rng, keep=3):
+    """Sequences of 2, 3, … ``longest`` slope choices ascended for ``f`` (a product's radius, a cycle's gain), each
+    started from the best one shorter with ``single`` appended, the same with a draw, and a draw of all k; yields
+    (k, value, sequence) until a length finds nothing float64 can evaluate."""
+    q = single.size
+    seq = single
+    for k in range(2, longest + 1):
+        found = _multistart(f, [np.concatenate([seq, single]), np.concatenate([seq, rng.uniform(0.0, 1.0, q)]),
+                                rng.uniform(0.0, 1.0, k * q)], iterations, keep=keep)
+        if found is None:
+            return
+        seq = found[1]
+        yield k, found[0], seq
+
+
 def _certificate_limits(M, gain, iterations, starts, products, switching, random_starts, seed) -> CertificateLimits:
     periods = products if switching is None else switching
     if isinstance(periods, bool) or not isinstance(periods, (int, np.integer)) or periods < 1:
@@ -412,18 +426,11 @@ def _certificate_limits(M, gain, iterations, starts, products, switching, random
         if not finished:
             raise LimitsUnavailable("no slope choice gives a linear model that float64 can evaluate")
         (best_rate, best_j), rate_points = finished[0], [j for _, j in finished]
-    single_j, length = best_j, 1
+    length = 1
     if M.n and q and best_rate < 1.0:   # without hidden units every A_J is A
-        seq = single_j
-        for k in range(2, products + 1):
-            found = _multistart(lin.product_rate, [np.concatenate([seq, single_j]),
-                                                   np.concatenate([seq, rng.uniform(0.0, 1.0, q)]),
-                                                   rng.uniform(0.0, 1.0, k * q)], iterations)
-            if found is None:
-                break
-            seq = found[1]
-            if found[0] > best_rate * (1.0 + _RISE):
-                best_rate, best_j, length = found[0], found[1], k
+        for k, value, seq in _lengthened(lin.product_rate, best_j, products, iterations, rng):
+            if value > best_rate * (1.0 + _RISE):
+                best_rate, best_j, length = value, seq, k
     result = CertificateLimits(rate_lower=float(best_rate), rate_slopes=best_j.reshape(length, q),
                                extra={"product_length": length})
     if gain and result.certifiable:
@@ -438,16 +445,9 @@ def _certificate_limits(M, gain, iterations, starts, products, switching, random
             if M.n and q:
                 # slopes switching periodically: the lifted system's norm can exceed every constant one's
                 # (measured on a random REN at period 2: 1.527 → 1.567, the SDP's γ 1.743)
-                single = seq = found[1]
-                for k in range(2, periods + 1):
-                    cycle = _multistart(lin.switching_gain, [np.concatenate([seq, single]),
-                                                             np.concatenate([seq, rng.uniform(0.0, 1.0, q)]),
-                                                             rng.uniform(0.0, 1.0, k * q)], iterations // 2, keep=2)
-                    if cycle is None:
-                        break
-                    seq = cycle[1]
+                for k, value, seq in _lengthened(lin.switching_gain, found[1], periods, iterations // 2, rng, keep=2):
                     fine = lin.switching_gain(seq, points=8 * _GAIN_GRID, with_gradient=False)[0]
-                    value = max(cycle[0], fine if np.isfinite(fine) else 0.0)
+                    value = max(value, fine if np.isfinite(fine) else 0.0)
                     if value > result.gain_lower * (1.0 + _RISE):
                         result.gain_lower, result.gain_slopes = value, seq.reshape(k, q)
             result.extra["gain_product_length"] = len(result.gain_slopes)
