@@ -14,6 +14,7 @@ Models: random contracting RENs as in ``bench_sdp_solvers.py`` (``--sizes``, ``-
 Run: ``python benchmarks/bench_barrier_extend.py [--sizes 48,80] [--models 4] [--tasks rate,gamma] [--shipped]
 [--out FILE]``; writes ``benchmarks/results/barrier_extend.json``.
 """
+import contextlib
 import json
 import sys
 import time
@@ -51,26 +52,36 @@ def _models(ap, sizes, count: int, shipped: bool) -> list:
     return [(name, index, _shipped() if size is None else _model(size, index)[0]) for name, size, index in models]
 
 
-def _run(task: str, M, setting: str, constants: dict) -> dict:
-    """One search with ``solver="BARRIER"`` and the barrier's module ``constants`` set for its duration: wall time,
-    barrier solves, Newton and extended steps summed over them, the verified value."""
+@contextlib.contextmanager
+def barrier_solves(constants=None):
+    """Within it, every ``contraction.barrier.solve_conic`` call is recorded — ``(arguments, result)`` appended to
+    the list it yields — and the barrier's module ``constants`` (name → value) are set; both restored after."""
     from contraction import barrier
-    from contraction.sdp import best_contraction_rate, search_lipschitz
-    counts = {"newton": 0, "extended": 0, "solves": 0}
+    calls = []
     solve_conic = barrier.solve_conic
+    constants = constants or {}
 
-    def counted(*args, **kwargs):
+    def recorded(*args, **kwargs):
         res = solve_conic(*args, **kwargs)
-        counts["solves"] += 1
-        counts["newton"] += res.newton_steps
-        counts["extended"] += sum(h.get("extended", 0) for h in res.history)
+        calls.append((args, res))
         return res
-
     saved = {name: getattr(barrier, name) for name in constants}
-    barrier.solve_conic = counted
+    barrier.solve_conic = recorded
     for name, setting_value in constants.items():
         setattr(barrier, name, setting_value)
     try:
+        yield calls
+    finally:
+        barrier.solve_conic = solve_conic
+        for name, shipped_value in saved.items():
+            setattr(barrier, name, shipped_value)
+
+
+def _run(task: str, M, setting: str, constants: dict) -> dict:
+    """One search with ``solver="BARRIER"`` and the barrier's module ``constants`` set for its duration: wall time,
+    barrier solves, Newton and extended steps summed over them, the verified value."""
+    from contraction.sdp import best_contraction_rate, search_lipschitz
+    with barrier_solves(constants) as calls:
         t0 = time.perf_counter()
         if task == "rate":
             res = best_contraction_rate(M, solver="BARRIER")
@@ -79,13 +90,10 @@ def _run(task: str, M, setting: str, constants: dict) -> dict:
             res = search_lipschitz(M, solver="BARRIER")
             value = res.gamma if res.verified else None
         wall = time.perf_counter() - t0
-    finally:
-        barrier.solve_conic = solve_conic
-        for name, shipped_value in saved.items():
-            setattr(barrier, name, shipped_value)
+    counts = {"newton": sum(r.newton_steps for _, r in calls),
+              "extended": sum(h.get("extended", 0) for _, r in calls for h in r.history), "solves": len(calls)}
     return {"setting": setting, "constants": constants, "wall_s": round(wall, 3), "verified": bool(res.verified),
-            "value": value,
-            "fallback": res.extra.get("fallback"), **counts}
+            "value": value, "fallback": res.extra.get("fallback"), **counts}
 
 
 def main() -> None:

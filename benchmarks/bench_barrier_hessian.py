@@ -23,26 +23,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from benchmarks._common import write  # noqa: E402
-from benchmarks.bench_barrier_extend import _shipped  # noqa: E402
+from benchmarks.bench_barrier_extend import _shipped, barrier_solves  # noqa: E402
 
 
 def _probe_point():
     """The conic data of the shipped Q's rate probe at ᾱ = 1 and the barrier's point for it."""
-    from contraction import barrier
     from contraction.sdp import search_contraction
-    seen = {}
-    solve_conic = barrier.solve_conic
-
-    def recorded(c, A, b, nonneg, psd_sizes, **kwargs):
-        res = solve_conic(c, A, b, nonneg, psd_sizes, **kwargs)
-        seen.update(data=(c, A, b, nonneg, list(psd_sizes)), x=res.x, newton=res.newton_steps,
-                    solve_s=res.solve_time_s)
-        return res
-    barrier.solve_conic = recorded
-    try:
+    with barrier_solves() as calls:
         res = search_contraction(_shipped(), 1.0, solver="BARRIER")
-    finally:
-        barrier.solve_conic = solve_conic
+    (c, A, b, nonneg, psd_sizes), solved = calls[-1]
+    seen = {"data": (c, A, b, nonneg, list(psd_sizes)), "x": solved.x, "newton": solved.newton_steps,
+            "solve_s": solved.solve_time_s}
     return seen, bool(res.verified)
 
 
