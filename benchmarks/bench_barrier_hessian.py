@@ -1,14 +1,17 @@
-"""The barrier's Hessian at paper size: summing its terms over each variable by gathers, tried and not adopted.
+"""The barrier's Hessian at paper size: the shipped form against the previous one, alone and in a whole probe.
 
-One Newton step of the barrier forms tr(S⁻¹F_iS⁻¹F_j) from the LMI's rank-2 terms (R × R entries, R ≈ 3 400 at paper
-size) and sums them over each variable's run of terms by two ``numpy.add.reduceat`` passes
-(``contraction.barrier._PsdCone.sum_runs``). The alternative measured here: gathers of the runs' i-th terms for runs
-up to ``SHORT_RUN`` long (left to right: reduceat's bits where runs have one or two terms) and slice sums beyond
-(phase I's t, F = I, has a run of k). On the shipped Q's first rate probe (ᾱ = 1, ``verify.certify --sdp``'s first;
-about 30 s), in the probe's own problem (phase I) and without t (phase II's form): both sums and the whole cone
-Hessian, interleaved, ``--repeat`` times each (medians; the machine is shared: compare ratios; the Hessian with
-gathers is estimated: its time less reduceat's, plus the gathers'). Then the whole probe with each way of summing,
-interleaved ``--probes`` rounds: Newton steps and the time per step.
+One Newton step of the barrier forms tr(S⁻¹F_iS⁻¹F_j) from the LMI's rank-2 terms (R × R term pairs, R ≈ 3 400 at
+paper size) and sums them over each variable's terms. The previous form (``previous_grad_hess``, shipped until
+2026-12-25) took one dense product VᵀS⁻¹V over every term's vector and summed by two ``numpy.add.reduceat`` passes;
+the shipped one (``contraction.barrier._PsdCone.add_grad_hess``) takes the terms whose vector is a single entry
+(2 080 of 3 360 there) by gathers of S⁻¹, the dense product only over the rest and over the rows their vectors
+use, and sums by a sparse 0/1 matrix. An earlier version of this benchmark (commit 69e19f8) measured sums by
+gathers instead of reduceat, not adopted (docs/benchmarks.md).
+
+On the shipped Q's first rate probe (ᾱ = 1, ``verify.certify --sdp``'s first), in the probe's own problem (phase I,
+with t's run of k terms) and without t (phase II's form): the cone's Hessian and gradient both ways, interleaved,
+``--repeat`` times each (medians; the machine is shared: compare ratios), and their largest difference. Then the
+whole probe with each form, interleaved ``--probes`` rounds: Newton steps, the time per step, the rate's point.
 
 Run: ``python benchmarks/bench_barrier_hessian.py [--repeat 15] [--probes 2]``; writes
 benchmarks/results/barrier_hessian.json.
@@ -37,30 +40,30 @@ def _probe_point():
     return seen, bool(res.verified)
 
 
-SHORT_RUN = 8
+def previous_grad_hess(cone, W):
+    """The cone's gradient and Hessian as shipped until 2026-12-25: one dense VᵀWV, sums by reduceat."""
+    g = np.zeros(cone.m)
+    H = np.zeros((cone.m, cone.m))
+    if not cone.p.size:
+        return g, H
+    Y = W @ cone.V
+    G = Y[cone.p, :]
+    T = cone.V.T @ Y
+    T *= W[np.ix_(cone.p, cone.p)]
+    block = 256
+    for i in range(0, G.shape[0], block):
+        T[i:i + block] += G[i:i + block] * np.ascontiguousarray(G[:, i:i + block].T)
+    T *= 2.0
+    g[cone.variables] = np.add.reduceat(2.0 * np.diag(G), cone.starts)
+    H[np.ix_(cone.variables, cone.variables)] = np.add.reduceat(np.add.reduceat(T, cone.starts, axis=0),
+                                                                cone.starts, axis=1)
+    return g, H
 
 
-def gathers(cone):
-    """The tried alternative to ``cone.sum_runs``: a function of T summing by gathers and slices."""
-    lengths = np.diff(np.append(cone.starts, cone.p.size))
-    short = lengths <= SHORT_RUN
-    later = [(runs, cone.starts[runs] + i) for i in range(1, SHORT_RUN)
-             for runs in [np.flatnonzero(short & (lengths > i))] if runs.size]
-    long_runs = [(int(r), int(cone.starts[r]), int(cone.starts[r] + lengths[r])) for r in np.flatnonzero(~short)]
-
-    def summed(T):
-        rows = T[cone.starts]
-        for runs, terms in later:
-            rows[runs] += T[terms]
-        for run, lo, hi in long_runs:
-            rows[run] += T[lo + 1:hi].sum(axis=0)
-        Hs = rows[:, cone.starts]
-        for runs, terms in later:
-            Hs[:, runs] += rows[:, terms]
-        for run, lo, hi in long_runs:
-            Hs[:, run] += rows[:, lo + 1:hi].sum(axis=1)
-        return Hs
-    return summed
+def _previous_add(cone, W, g, H):
+    gc, Hc = previous_grad_hess(cone, W)
+    g += gc
+    H += Hc
 
 
 def main():
@@ -70,8 +73,8 @@ def main():
     from verify._cli import ArgumentParser
     ap = ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=15, help="timed calls of each (at least 3)")
-    ap.add_argument("--probes", type=int, default=2, help="rounds of the whole first probe with each way of summing "
-                                                         "(about a minute each; 0: none)")
+    ap.add_argument("--probes", type=int, default=2, help="rounds of the whole first probe with each form "
+                                                         "(about half a minute each; 0: none)")
     args = ap.parse_args()
     if args.repeat < 3 or args.probes < 0:
         ap.error("--repeat must be at least 3 and --probes at least 0")
@@ -92,51 +95,44 @@ def main():
         L = cache[1][prob.cones.index(cone)]
         W = sla.cho_solve((L, True), np.eye(cone.k))
         W = 0.5 * (W + W.T)
-        Y = W @ cone.V
-        T = cone.V.T @ Y       # any R × R matrix serves for the sums; this one is the Hessian's first product
-
-        alternative = gathers(cone)
-        times = {"cone_hessian": [], "sums_reduceat": [], "sums_gathers": []}
-        for _ in range(args.repeat):
-            for name, fn in (("cone_hessian", lambda: cone.grad_hess(W)), ("sums_reduceat", lambda: cone.sum_runs(T)),
-                             ("sums_gathers", lambda: alternative(T))):
+        times = {"previous": [], "shipped": []}
+        for rnd in range(args.repeat):
+            forms = (("previous", lambda: previous_grad_hess(cone, W)), ("shipped", lambda: cone.grad_hess(W)))
+            for name, fn in forms[::1 if rnd % 2 == 0 else -1]:
                 t0 = time.perf_counter()
                 fn()
                 times[name].append(time.perf_counter() - t0)
         med = {k: statistics.median(v) for k, v in times.items()}
+        (g0, H0), (g1, H1) = previous_grad_hess(cone, W), cone.grad_hess(W)
         runs = np.diff(np.append(cone.starts, cone.p.size))
-        summed, reduced = alternative(T), cone.sum_runs(T)
-        row = {"lmi_size": cone.k, "terms": int(cone.p.size), "variables": int(prob.m),
-               "longest_run": int(runs.max()), "identical": bool(np.array_equal(summed, reduced)),
-               "relative_difference": float(np.abs(summed - reduced).max() / np.abs(reduced).max()),
-               "median_s": med, "sums_ratio": med["sums_gathers"] / med["sums_reduceat"],
-               "cone_hessian_with_gathers_estimate_s": med["cone_hessian"] - med["sums_reduceat"]
-               + med["sums_gathers"]}
-        row["cone_hessian_ratio"] = row["cone_hessian_with_gathers_estimate_s"] / med["cone_hessian"]
+        unit = int(cone._n_unit)
+        row = {"lmi_size": cone.k, "terms": int(cone.p.size), "single_entry_terms": unit,
+               "rows_of_the_others": int(cone._spread_rows.size), "variables": int(prob.m),
+               "longest_run": int(runs.max()), "median_s": med, "ratio": med["shipped"] / med["previous"],
+               "hessian_relative_difference": float(np.abs(H1 - H0).max() / np.abs(H0).max()),
+               "gradient_relative_difference": float(np.abs(g1 - g0).max() / np.abs(g0).max())}
         out["problems"][label] = row
         print(label, row, flush=True)
-    # the whole first probe with each way of summing, interleaved: the same Newton steps, the time per step
-    shipped_sums = barrier._PsdCone.sum_runs
-
-    def gathered_sums(cone, T):   # the gathers' index lists made once per cone, as they would be in __init__
-        if "_tried_gathers" not in cone.__dict__:
-            cone._tried_gathers = gathers(cone)
-        return cone._tried_gathers(T)
-    probes = []
+    # the whole first probe with each form, interleaved: the same Newton steps, the time per step
+    shipped_add = barrier._PsdCone.add_grad_hess
+    probes, points_seen = [], {}
     try:
         for rnd in range(args.probes):
-            for label, sums in (("reduceat", shipped_sums), ("gathers", gathered_sums))[::1 if rnd % 2 == 0 else -1]:
-                barrier._PsdCone.sum_runs = sums
+            for label, add in (("previous", _previous_add), ("shipped", shipped_add))[::1 if rnd % 2 == 0 else -1]:
+                barrier._PsdCone.add_grad_hess = add
                 again, ok = _probe_point()
-                probes.append({"sums": label, "newton_steps": again["newton"], "solve_s": round(again["solve_s"], 2),
+                points_seen[label] = again["x"]
+                probes.append({"form": label, "newton_steps": again["newton"], "solve_s": round(again["solve_s"], 2),
                                "per_step_s": again["solve_s"] / again["newton"], "verified": ok})
                 print(probes[-1], flush=True)
     finally:
-        barrier._PsdCone.sum_runs = shipped_sums
+        barrier._PsdCone.add_grad_hess = shipped_add
     out["whole_probe"] = probes
     if probes:
-        per = {k: statistics.median(p["per_step_s"] for p in probes if p["sums"] == k) for k in ("reduceat", "gathers")}
-        out["whole_probe_per_step_ratio"] = per["gathers"] / per["reduceat"]
+        per = {k: statistics.median(p["per_step_s"] for p in probes if p["form"] == k) for k in ("previous", "shipped")}
+        out["whole_probe_per_step_ratio"] = per["shipped"] / per["previous"]
+        x0, x1 = points_seen["previous"], points_seen["shipped"]
+        out["probe_point_relative_difference"] = float(np.abs(x1 - x0).max() / np.abs(x0).max())
     write("barrier_hessian", out)
 
 

@@ -7,7 +7,8 @@ failed the re-check). These problems have few variables (E, 𝒫, λ, γ: about 
 cone (88 000 entries), and every variable enters the LMI as a matrix of rank 2 or 4 (a row and column of the LMI:
 ``E_ij`` scales row j of [A B1 B2] into one row, λ_i one row of the w-block). So Newton's method on the barrier of
 the variables is cheap: its Hessian tr(S⁻¹F_iS⁻¹F_j) is formed from S⁻¹ and those low-rank factors in
-O(R²k) (R ≈ 2 × the number of variables, k the LMI size), with no dense k² × k² block.
+O(R²k) (R ≈ 2 × the number of variables, k the LMI size), with no dense k² × k² block, and in O(R²) for the
+factors that are single entries of the LMI (most of them at paper size).
 
 The problem is taken in the conic form cvxpy compiles for SCS (``problem.get_problem_data(cvxpy.SCS)``)::
 
@@ -21,8 +22,9 @@ S(x) + tI ≻ 0 (the trace of that slack bounded, which keeps it bounded), then 
 tangent, damped Newton with backtracking and a Cholesky test of every trial point, and a full step doubled while it
 keeps lowering the objective (far from the centre a block of the certificate may have to grow by orders of
 magnitude, and a Newton step of a log barrier grows it by a bounded factor: at paper size one centring took 58
-Newton steps). A problem with no objective (the contraction probes) ends with phase I at the most interior point it finds — the largest margin relative to
-the slack's size — which is what the rigorous re-check needs, and a point ``sharpest_rate`` gains much from.
+Newton steps). A problem with no objective (the contraction probes) ends with phase I at the most interior point it
+finds — the largest margin relative to the slack's size — which is what the rigorous re-check needs, and a point
+``sharpest_rate`` gains much from.
 
 Nothing here certifies anything: :mod:`contraction.sdp` re-checks every point this returns, exactly as it does
 SCS's and Clarabel's.
@@ -120,6 +122,23 @@ class _PsdCone:
         self.m = A_rows.shape[1]
         self.A_rows = A_rows
         self.b_rows = b_rows
+        # The Hessian is formed with the terms in another order: first those whose vector is one entry v·e_q (at paper
+        # size 2 080 of 3 360: the entries of 𝒫 and E on the diagonal blocks), whose products with S⁻¹ are gathers of
+        # S⁻¹, then the rest, whose vectors share the rows ``_spread_rows`` (288 of 320 there), by one dense product
+        # over those rows. Each variable's terms are summed by a sparse 0/1 matrix, which allows any order.
+        nonzero = np.count_nonzero(self.V, axis=0)
+        unit, spread = np.flatnonzero(nonzero <= 1), np.flatnonzero(nonzero > 1)
+        self._order = np.concatenate([unit, spread])
+        self._n_unit = unit.size
+        self._unit_rows = np.argmax(self.V[:, unit] != 0, axis=0)
+        self._unit_values = self.V[self._unit_rows, unit]
+        self._spread_rows = np.flatnonzero(np.any(self.V[:, spread] != 0, axis=1))
+        self._spread_V = np.ascontiguousarray(self.V[np.ix_(self._spread_rows, spread)])
+        self._pivots = self.p[self._order]
+        run = np.repeat(np.arange(self.variables.size), np.diff(np.append(self.starts, self.p.size)))
+        self._run_sums = sp.csr_matrix((np.ones(self.p.size), (run[self._order], np.arange(self.p.size))),
+                                       shape=(self.variables.size, self.p.size))
+        self._all_variables = bool(self.variables.size == self.m)  # then variables is arange(m): no scatter
 
     def matrix(self, x: np.ndarray) -> np.ndarray:
         """S(x), k×k."""
@@ -130,29 +149,48 @@ class _PsdCone:
         return S
 
     def grad_hess(self, W: np.ndarray):
-        """Gradient tr(W F_j) and Hessian tr(W F_i W F_j) for W = S⁻¹."""
+        """Gradient tr(W F_j) and Hessian tr(W F_i W F_j) for W = S⁻¹, shapes (m,) and (m, m)."""
         g = np.zeros(self.m)
         H = np.zeros((self.m, self.m))
-        if not self.p.size:
-            return g, H
-        Y = W @ self.V
-        G = Y[self.p, :]
-        T = self.V.T @ Y
-        T *= W[np.ix_(self.p, self.p)]
-        block = 256  # G ∘ Gᵀ by row blocks: the strided transpose read whole is ~2× slower (measured, R = 3 459)
-        for i in range(0, G.shape[0], block):
-            T[i:i + block] += G[i:i + block] * np.ascontiguousarray(G[:, i:i + block].T)
-        T *= 2.0
-        g[self.variables] = np.add.reduceat(2.0 * np.diag(G), self.starts)
-        H[np.ix_(self.variables, self.variables)] = self.sum_runs(T)
+        self.add_grad_hess(W, g, H)
         return g, H
 
-    def sum_runs(self, T: np.ndarray) -> np.ndarray:
-        """The R × R matrix ``T`` of term pairs summed over each variable's run of terms, rows and columns.
+    def add_grad_hess(self, W: np.ndarray, g: np.ndarray, H: np.ndarray) -> None:
+        """Add tr(W F_j) to ``g`` and tr(W F_i W F_j) to ``H`` in place, W = S⁻¹ symmetric k × k.
 
-        Gathers by position within the runs took 0.37× the time of these two passes alone at paper size, but the
-        whole probe 0.82–1.02× over three runs (benchmarks/bench_barrier_hessian.py): not adopted."""
-        return np.add.reduceat(np.add.reduceat(T, self.starts, axis=0), self.starts, axis=1)
+        For terms a = (p, u), b = (q, v) the pair's share is 2[(uᵀWv)·W_pq + (Wv)_p·(Wu)_q]; the R × R matrix of
+        those (less the 2) is formed in the order ``_order`` and summed over each variable's terms, rows and columns.
+        Measured against the previous form (one dense VᵀWV over all terms, sums by ``numpy.add.reduceat``):
+        benchmarks/bench_barrier_hessian.py."""
+        R = self.p.size
+        if not R:
+            return
+        n = self._n_unit
+        unit_rows, unit_values, rows = self._unit_rows, self._unit_values, self._spread_rows
+        Y = np.empty((self.k, R))                      # W v for every term's vector v, in ``_order``
+        Y[:, :n] = np.take(W, unit_rows, axis=1) * unit_values
+        Y[:, n:] = np.take(W, rows, axis=1) @ self._spread_V
+        T = np.empty((R, R))
+        T[:n, :n] = np.take(np.take(W, unit_rows, axis=0), unit_rows, axis=1)
+        T[:n, :n] *= unit_values[:, None] * unit_values[None, :]
+        T[:n, n:] = np.take(Y[:, n:], unit_rows, axis=0) * unit_values[:, None]
+        T[n:, :n] = T[:n, n:].T
+        T[n:, n:] = self._spread_V.T @ np.take(Y[:, n:], rows, axis=0)
+        T *= np.take(np.take(W, self._pivots, axis=0), self._pivots, axis=1)
+        G = np.take(Y, self._pivots, axis=0)           # G[a, b] = (W v_b)_{p_a}
+        block = 256  # G ∘ Gᵀ by row blocks: the strided transpose read whole is ~2× slower (measured, R = 3 459)
+        for i in range(0, R, block):
+            T[i:i + block] += G[i:i + block] * np.ascontiguousarray(G[:, i:i + block].T)
+        sums = self._run_sums
+        g_runs = sums @ (2.0 * np.diagonal(G))
+        H_runs = sums @ np.ascontiguousarray((sums @ T).T)   # T is symmetric: (SᵀT)ᵀ = T S
+        H_runs *= 2.0
+        if self._all_variables:
+            g += g_runs
+            H += H_runs
+        else:
+            g[self.variables] += g_runs
+            H[np.ix_(self.variables, self.variables)] += H_runs
 
 
 class _Conic:
@@ -194,15 +232,13 @@ class _Conic:
     def grad_hess(self, x, cache):
         s, chols = cache
         inv_s = 1.0 / s
-        g = self.A_lp.T @ inv_s
+        g = np.array(self.A_lp.T @ inv_s, dtype=np.float64)
         Als = sp.diags(inv_s) @ self.A_lp
         H = (Als.T @ Als).toarray()
         for cone, L in zip(self.cones, chols):
             W = sla.cho_solve((L, True), np.eye(cone.k))
             W = 0.5 * (W + W.T)
-            gc, Hc = cone.grad_hess(W)
-            g = g + gc
-            H += Hc
+            cone.add_grad_hess(W, g, H)
         return g, H
 
     def min_eig(self, x) -> float:

@@ -89,6 +89,53 @@ def test_the_cones_hessian_is_the_trace_formula_for_every_run_of_terms(k, m, den
             assert H[i, j] == pytest.approx(np.trace(W @ F[i] @ W @ F[j]), abs=1e-12 * scale)
 
 
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 8), st.lists(st.sampled_from(["empty", "entry", "diagonal", "row", "dense"]), min_size=1,
+                                   max_size=7), st.integers(0, 2 ** 31 - 1))
+def test_the_cones_hessian_adds_the_trace_formula_whatever_kinds_of_terms_it_has(k, kinds, seed):
+    """The Hessian takes single-entry terms by gathers and the others by a product over the rows they use: every
+    mix of the two (all of one kind, none of either, variables with no terms) must add exactly tr(W F_i W F_j) and
+    tr(W F_j) to what ``g`` and ``H`` already hold, and nothing to the variables the cone does not have."""
+    rng = np.random.default_rng(seed)
+    r, c = np.triu_indices(k)
+    rows = k * (k + 1) // 2
+    m = len(kinds)
+    A = np.zeros((rows, m))
+    for j, kind in enumerate(kinds):
+        if kind == "entry":          # one off-diagonal (or, for k = 1, diagonal) entry: a single-entry term
+            A[rng.integers(rows), j] = rng.standard_normal()
+        elif kind == "diagonal":     # several diagonal entries: one single-entry term each
+            d = np.flatnonzero(r == c)
+            A[rng.choice(d, size=rng.integers(1, d.size + 1), replace=False), j] = rng.standard_normal()
+        elif kind == "row":          # a row and column of the LMI: one term whose vector spreads over rows
+            p = rng.integers(k)
+            sel = (r == p) | (c == p)
+            A[sel, j] = rng.standard_normal(int(sel.sum()))
+        elif kind == "dense":
+            A[:, j] = rng.standard_normal(rows)
+    cone = barrier._PsdCone(k, sp.csc_matrix(A), np.zeros(rows))
+    X = rng.standard_normal((k, k))
+    W = X @ X.T + 0.1 * np.eye(k)
+    F = []
+    for j in range(m):
+        Fj = np.zeros((k, k))
+        col = A[:, j] * np.where(r == c, 1.0, 1 / np.sqrt(2.0))
+        Fj[r, c] = col
+        Fj[c, r] = col
+        F.append(Fj)
+    g0, H0 = rng.standard_normal(m), rng.standard_normal((m, m))
+    g, H = g0.copy(), H0.copy()
+    cone.add_grad_hess(W, g, H)
+    g_exact = np.array([np.trace(W @ Fi) for Fi in F])
+    H_exact = np.array([[np.trace(W @ Fi @ W @ Fj) for Fj in F] for Fi in F])
+    scale = max(1.0, np.abs(H_exact).max())
+    np.testing.assert_allclose(g - g0, g_exact, rtol=0, atol=1e-12 * max(1.0, np.abs(g_exact).max()))
+    np.testing.assert_allclose(H - H0, H_exact, rtol=0, atol=1e-12 * scale)
+    empty = [j for j, kind in enumerate(kinds) if kind == "empty"]
+    assert np.array_equal(g[empty], g0[empty]) and np.array_equal(H[empty], H0[empty])
+    assert np.array_equal(H[:, empty], H0[:, empty])
+
 def test_gradient_and_hessian_match_finite_differences():
     rng = np.random.default_rng(3)
     k, m = 5, 4
