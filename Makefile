@@ -40,6 +40,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_barrier_extend.py
 	$(PY) benchmarks/bench_barrier_phase1.py
 	$(PY) benchmarks/bench_barrier_hessian.py
+	$(PY) benchmarks/bench_blas_threads.py
 	$(PY) benchmarks/bench_limits.py
 	$(PY) benchmarks/bench_limits_share.py
 	$(PY) benchmarks/bench_limits_periods.py

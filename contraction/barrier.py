@@ -39,6 +39,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from ._blas import one_blas_thread
+
 __all__ = ["BarrierResult", "BarrierUnsupported", "solve_conic", "solve_problem"]
 
 TAU_FACTOR = 4.0
@@ -319,6 +321,7 @@ def _extend(prob: _Conic, tau, x, dx, xn, phin, cachen, fn):
     return step, xn, phin, cachen, fn
 
 
+@one_blas_thread   # 0.76× the time of the first rate probe on the shipped Q (benchmarks/bench_blas_threads.py)
 def solve_conic(c, A, b, nonneg: int, psd_sizes, *, rtol: float = 1e-8, max_newton: int = 400,
                 x0: Optional[np.ndarray] = None) -> BarrierResult:
     """Minimise cᵀx subject to b − Ax ∈ ℝ₊^``nonneg`` × 𝕊₊^k₁ × … (SCS's vectorisation of the PSD cones).

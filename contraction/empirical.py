@@ -18,6 +18,8 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from ._blas import one_blas_thread
+
 __all__ = ["twin_distances", "log_growth_envelope", "beta_for_alpha", "alpha_for_beta", "pareto_front",
            "scenario_epsilon", "EmpiricalResult", "empirical_contraction", "adversarial_growth",
            "adversarial_gain", "certificate_contradictions", "ContractionContradiction", "metric_beta",
@@ -410,16 +412,23 @@ class _ExplicitMap:
         _, w = self.equilibrium(X, U)
         return X @ M["A"].T + w @ M["B1"].T + U @ M["B2"].T + M["bx"]
 
-    def jacobian(self, s: np.ndarray):
-        """(∂f/∂x, ∂v/∂x) of the piece where σ has the slopes ``s`` (q,)."""
+    def jacobian(self, s: np.ndarray, pre_activation: bool = False):
+        """∂f/∂x of the piece where σ has the slopes ``s`` (q,); with ``pre_activation``, (∂f/∂x, ∂v/∂x).
+
+        ∂v/∂x only on request: its q × q product, between the small operations of a Newton step, wakes a
+        multi-threaded BLAS whose threads then sleep again, and the triangular solve of the next step waits for them
+        (a scheduler tick, 4 ms here, twice per step: 10× the fixed-point search's time at paper size;
+        benchmarks/bench_certify.py's ``fixed`` part)."""
         from scipy.linalg import solve_triangular
         M = self.M
         q = M["D11"].shape[0]
         if not q:
-            return M["A"] + 0.0, np.zeros((0, M["A"].shape[0]))
+            J = M["A"] + 0.0
+            return (J, np.zeros((0, M["A"].shape[0]))) if pre_activation else J
         # ∂w/∂x = (I − diag(s) D11)⁻¹ diag(s) C1; the matrix is unit lower triangular as D11 is strictly lower
         dw = solve_triangular(np.eye(q) - s[:, None] * M["D11"], s[:, None] * M["C1"], lower=True, unit_diagonal=True)
-        return M["A"] + M["B1"] @ dw, M["C1"] + M["D11"] @ dw
+        J = M["A"] + M["B1"] @ dw
+        return (J, M["C1"] + M["D11"] @ dw) if pre_activation else J
 
     def step_and_jacobian(self, x: np.ndarray, u: np.ndarray):
         """f(x, u), ∂f/∂x and whether σ is differentiable at this state."""
@@ -427,9 +436,10 @@ class _ExplicitMap:
         v, w = (r[0] for r in self.equilibrium(x[None], u[None]))
         s, smooth = _slopes(v, self.activation)
         fx = M["A"] @ x + M["B1"] @ w + M["B2"] @ u + M["bx"]
-        return fx, self.jacobian(s)[0], smooth
+        return fx, self.jacobian(s), smooth
 
 
+@one_blas_thread
 def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, starts: int = 4, seed: int = 0,
                      iterations: int = 40, forward_steps: int = 50, margin: float = 1e-6,
                      equilibrium: Optional[Callable] = None) -> FixedPointTest:
@@ -571,7 +581,7 @@ def _cone_growth(f: _ExplicitMap, x: np.ndarray, u: np.ndarray, steps: int = 20)
     for pattern in range(2 ** len(kinked)):
         s = s0.copy()
         s[kinked] = [(pattern >> i) & 1 for i in range(len(kinked))]
-        J, dv = f.jacobian(s)
+        J, dv = f.jacobian(s, pre_activation=True)
         eig, vec = np.linalg.eig(J)
         for lam, d in zip(eig, vec.T):
             if abs(lam.imag) > 1e-12 * max(1.0, abs(lam)) or lam.real <= 0 or (best and lam.real <= best[0]):

@@ -41,6 +41,7 @@ from typing import Optional
 
 import numpy as np
 
+from ._blas import one_blas_thread
 from .lmi import as_matrices
 from .sdp import frequency_grid, frequency_peak
 
@@ -317,6 +318,7 @@ def slope_linearisation(model, slopes):
     return _Slopes(M).linear(j)
 
 
+@one_blas_thread
 def certificate_limits(model, *, gain: bool = True, iterations: int = 100, starts=None, products: int = 3,
                        switching: Optional[int] = None, random_starts: int = 8,
                        seed: Optional[int] = 0) -> CertificateLimits:
