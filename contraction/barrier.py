@@ -65,6 +65,8 @@ PHASE1_TAU_SCALE = 0.1
 # where the decrement λ² exceeds EXTEND_DECREMENT: inside the region of quadratic convergence a full step is right.
 EXTEND_MAX = 64.0
 EXTEND_DECREMENT = 0.5
+# a centring ends once λ²/2 is below this many rounding units of the objective τcᵀx + φ(x), if not at ``tol`` before
+NEWTON_ROUNDING = 8.0
 
 
 class BarrierUnsupported(ValueError):
@@ -277,7 +279,9 @@ def _center(prob: _Conic, x, tau, budget, stop=None, tol=1e-6):
         g = tau * prob.c + g
         dx = _newton_solve(H, g)
         dec2 = -float(g @ dx)
-        if not np.isfinite(dec2) or dec2 / 2 <= tol:
+        # λ²/2 is the decrease a full step predicts; below the rounding of f itself (large τ) no line search can see
+        # it, and steps were accepted by chance: 34 steps of 225 at the last τ of a γ search, none of them a decrease
+        if not np.isfinite(dec2) or dec2 / 2 <= max(tol, NEWTON_ROUNDING * np.finfo(float).eps * abs(f)):
             break
         step = 1.0
         while step > 1e-12:

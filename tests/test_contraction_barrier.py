@@ -36,6 +36,21 @@ def test_largest_eigenvalue_is_found_to_the_gap_it_reports(k, seed):
     assert exact < res.objective <= exact + res.gap_bound + 1e-9 * max(1.0, abs(exact))
 
 
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(2, 30), st.sampled_from([1e6, 1e9, 1e12]), st.integers(0, 2 ** 31 - 1))
+def test_the_gap_it_reports_holds_where_the_objective_is_far_above_its_rounding(k, scale, seed):
+    """At large τ·|cᵀx| a centring stops once the decrease a Newton step predicts is below the objective's rounding
+    (``NEWTON_ROUNDING``): the point must still be strictly feasible and within the reported gap of the optimum."""
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((k, k)) * scale
+    S = 0.5 * (X + X.T)
+    res = barrier.solve_conic(*_lmax_problem(S), 0, [k])
+    exact = float(np.linalg.eigvalsh(S)[-1])
+    assert res.status == "optimal"
+    assert exact < res.objective <= exact + res.gap_bound + 1e-9 * abs(exact)
+    assert res.gap_bound <= 1e-8 * max(1.0, abs(res.objective))
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(2, 9), st.integers(1, 4), st.floats(0.05, 0.6), st.integers(0, 2 ** 31 - 1))
 def test_low_rank_factors_rebuild_every_coefficient_matrix(k, m, density, seed):
