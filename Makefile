@@ -44,6 +44,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_limits.py
 	$(PY) benchmarks/bench_limits_share.py
 	$(PY) benchmarks/bench_limits_periods.py
+	$(PY) benchmarks/bench_limits_gradient.py
 
 comma      := ,
 empty      :=

@@ -183,11 +183,13 @@ class _Slopes:
             grad[t] = scale * (np.conj(lam) * (a * b / denom)).real / rho
         return value, grad.reshape(-1)
 
-    def switching_gain(self, stacked, points=_GAIN_GRID, with_gradient=True):
+    def switching_gain(self, stacked, points=_GAIN_GRID, with_gradient=True, gradient_through="peak"):
         """The ℓ2 gain of the model whose slopes switch periodically through the k rows of ``stacked`` (k·q,),
         as the H∞ norm of its lifted system (x_{t+k} from x_t and the k inputs between), largest on a grid of
         ``points`` lifted frequencies; its gradient by torch's autograd. One certificate's metric and γ cover every
-        slope sequence, so this bounds every certifiable γ from below too."""
+        slope sequence, so this bounds every certifiable γ from below too. ``gradient_through="grid"``: the
+        backward pass through every grid point, as until 2026-12-25 (the same gradient, slower; kept for
+        benchmarks/bench_limits_gradient.py)."""
         import torch
         M = self.M
         n, q, m, p = M.n, M.q, M.m, M.p
@@ -227,15 +229,27 @@ class _Slopes:
                                         torch.zeros(p, m, dtype=torch.float64) for j0 in range(k)], 1)
                              for i in range(k)], 0)
             w = torch.linspace(0.0, np.pi, points, dtype=torch.float64)
-            z = torch.exp(1j * w)[:, None, None]
-            R = torch.linalg.solve(z * eye.to(torch.complex128)[None] - Phi.to(torch.complex128)[None],
-                                   Gam.to(torch.complex128)[None].expand(points, -1, -1))
-            G = Psi.to(torch.complex128)[None] @ R + Del.to(torch.complex128)[None]
-            best = torch.linalg.matrix_norm(G, ord=2).max()
+
+            def peak(z, Phi, Gam, Psi, Del):     # the largest σ̄ of the lifted frequency response at the points z
+                shifted = z[:, None, None] * eye.to(torch.complex128)[None] - Phi.to(torch.complex128)[None]
+                R = torch.linalg.solve(shifted, Gam.to(torch.complex128)[None].expand(z.shape[0], -1, -1))
+                G = Psi.to(torch.complex128)[None] @ R + Del.to(torch.complex128)[None]
+                return torch.linalg.matrix_norm(G, ord=2)
+            z = torch.exp(1j * w)
+            if with_gradient and gradient_through == "grid":
+                best = peak(z, Phi, Gam, Psi, Del).max()
+                best.backward()
+                return float(best.detach()), js.grad.numpy().reshape(-1).copy()
+            with torch.no_grad():
+                sigma = peak(z, Phi.detach(), Gam.detach(), Psi.detach(), Del.detach())
+            top = int(torch.argmax(sigma))
             if not with_gradient:
-                return float(best), None
+                return float(sigma[top]), None
+            # the max's gradient is the gradient at its frequency: the grid's other points are not differentiated
+            # (the backward pass through all of them was half the search's time)
+            best = peak(z[top:top + 1], Phi, Gam, Psi, Del)[0]
             best.backward()
-        return float(best.detach()), js.grad.numpy().reshape(-1).copy()
+        return float(sigma[top]), js.grad.numpy().reshape(-1).copy()
 
     def gain(self, j, with_gradient=True):
         """The largest singular value of G_J on the grid (and A_J's eigenvalue angles), its gradient in j."""

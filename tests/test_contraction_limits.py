@@ -69,6 +69,26 @@ def test_gradients_in_the_slopes_match_finite_differences(kind):
         assert g[i] == pytest.approx((f(j + e)[0] - f(j - e)[0]) / 2e-6, rel=1e-4, abs=1e-8)
 
 
+
+@pytest.mark.parametrize("period", [2, 3])
+def test_the_switching_gains_gradient_matches_finite_differences_of_the_grids_largest_value(period):
+    """The gradient is taken at the grid point where σ̄ is largest only; it must be the gradient of the grid's
+    maximum itself (on a model and slopes whose peak is not at frequency 0, the grid's first point)."""
+    net = ren.LipschitzREN(3, 5, 16, 2, gamma=2.0, seed=18, dtype=torch.float64)
+    lin = _Slopes(as_matrices(net.explicit(torch.float64)))
+    j = np.random.default_rng(period).uniform(0.2, 0.8, 16 * period)
+    value, g = lin.switching_gain(j)
+    assert value == lin.switching_gain(j, with_gradient=False)[0]
+    assert value > 1.005 * lin.switching_gain(j, points=1, with_gradient=False)[0]
+    through_grid = lin.switching_gain(j, gradient_through="grid")   # the backward pass through every point
+    assert through_grid[0] == pytest.approx(value, rel=1e-14)   # σ̄ with a graph rounds apart: an ulp or two
+    np.testing.assert_allclose(g, through_grid[1], rtol=1e-10, atol=1e-13)
+    for i in (0, 9, 16 * period - 1):
+        e = np.zeros(16 * period)
+        e[i] = 1e-6
+        fd = (lin.switching_gain(j + e, with_gradient=False)[0] - lin.switching_gain(j - e, with_gradient=False)[0])
+        assert g[i] == pytest.approx(fd / 2e-6, rel=1e-4, abs=1e-8)
+
 def test_the_gain_lower_end_is_a_frequency_peak_at_its_slopes_and_the_ascent_beats_its_starts():
     net = ren.LipschitzREN(3, 6, 16, 2, gamma=2.0, seed=5, dtype=torch.float64)
     M = as_matrices(net.explicit(torch.float64))
