@@ -4,9 +4,10 @@ numpy and scipy each load their own OpenBLAS (``numpy.libs`` and ``scipy.libs``)
 of threads, which keep spinning for a while after a call. Where small calls of the two alternate — a triangular
 solve by scipy, then a product by numpy, as in a Newton step of the fixed-point search or a linearisation of
 :func:`contraction.certificate_limits` — each call waits until the other pool's spinning threads give up the core.
-Measured on the 2-core host of the README (``benchmarks/bench_blas_threads.py``): ``certificate_limits`` on the
-shipped Q 2.6× faster with one BLAS thread, the fixed-point search as fast, and the barrier method's first rate
-probe there 1.3× faster (its products of a few hundred rows alternate with scipy's Cholesky factors). Wrapped:
+Measured on the 2-core host of the README (``benchmarks/bench_blas_threads.py``, two runs): ``certificate_limits``
+on the shipped Q 2–2.6× faster with one BLAS thread, the fixed-point search as fast or faster (0.6–0.92× the time),
+and the barrier method's first rate probe there 1.2–1.3× faster (its products of a few hundred rows alternate with
+scipy's Cholesky factors). Wrapped:
 ``certificate_limits``, ``fixed_point_test`` and ``barrier.solve_conic``. Where a machine has many cores the
 barrier's Cholesky factor of its Newton system (1 809 variables at paper size, 0.07 s of a 0.3 s step here) is what a
 second thread could speed up; not measured, as no such machine is at hand.

@@ -415,10 +415,9 @@ class _ExplicitMap:
     def jacobian(self, s: np.ndarray, pre_activation: bool = False):
         """∂f/∂x of the piece where σ has the slopes ``s`` (q,); with ``pre_activation``, (∂f/∂x, ∂v/∂x).
 
-        ∂v/∂x only on request: its q × q product, between the small operations of a Newton step, wakes a
-        multi-threaded BLAS whose threads then sleep again, and the triangular solve of the next step waits for them
-        (a scheduler tick, 4 ms here, twice per step: 10× the fixed-point search's time at paper size;
-        benchmarks/bench_certify.py's ``fixed`` part)."""
+        ∂v/∂x only on request: its q × q product is numpy's, between scipy's triangular solves, and the two libraries'
+        own BLAS thread pools each waited for the other's spinning threads (4 ms a call here, twice a Newton step:
+        10× the fixed-point search's time at paper size; contraction/_blas.py, benchmarks/bench_blas_threads.py)."""
         from scipy.linalg import solve_triangular
         M = self.M
         q = M["D11"].shape[0]
