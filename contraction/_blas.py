@@ -37,7 +37,10 @@ def _blas_controller():
 
 
 def one_blas_thread(fn):
-    """Decorate ``fn`` to run with every loaded BLAS limited to one thread, restored after (nesting is fine)."""
+    """Decorate ``fn`` to run with every loaded BLAS limited to one thread, restored after (nesting is fine).
+
+    The limit is the process's, not the calling thread's: while a wrapped call runs, BLAS calls from other Python
+    threads run on one thread too."""
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
         with _blas_controller().limit(limits=1, user_api="blas"):
