@@ -163,7 +163,8 @@ class EmpiricalResult:
         return {"alpha": self.alpha, "beta": self.beta, "pairs": self.pairs, "horizon": self.horizon,
                 "confidence": {"epsilon": self.epsilon, "delta": self.delta, "statement": self.confidence_statement()},
                 "pareto_front": [{"alpha": a, "beta": b} for a, b in self.front],
-                "contradictions": self.contradictions, "directed_pairs": self.directed_pairs, "bound_share": self.bound_share}
+                "contradictions": self.contradictions, "directed_pairs": self.directed_pairs,
+                "bound_share": self.bound_share}
 
 
 def certificate_contradictions(dist: np.ndarray, P: np.ndarray, alpha_bar: float, rtol: float = 1e-6) -> list:
@@ -179,7 +180,8 @@ def certificate_contradictions(dist: np.ndarray, P: np.ndarray, alpha_bar: float
 
 
 def empirical_contraction(step: Callable, state_dim: int, input_dim: int, *, pairs: int = 2000, horizon: int = 100,
-                          x_scale: float = 1.0, u_scale: float = 1.0, dx_scales=(1e-4, 1.0), beta: Optional[float] = None,
+                          x_scale: float = 1.0, u_scale: float = 1.0, dx_scales=(1e-4, 1.0),
+                          beta: Optional[float] = None,
                           delta: float = 1e-3, seed: int = 0, certificate_P: Optional[np.ndarray] = None,
                           certified_alpha: Optional[float] = None, inputs: Optional[np.ndarray] = None,
                           dx_directions: Optional[np.ndarray] = None) -> EmpiricalResult:
@@ -330,7 +332,8 @@ def adversarial_gain(io_map: Callable, u0, du0, *, iters: int = 200, lr: float =
     opt = torch.optim.Adam([u, du], lr=lr)
     best = 0.0
     for _ in range(iters):
-        ratio = torch.linalg.norm((io_map(u + du) - io_map(u)).flatten(1), dim=1) / torch.linalg.norm(du.flatten(1), dim=1)
+        change = torch.linalg.norm((io_map(u + du) - io_map(u)).flatten(1), dim=1)
+        ratio = change / torch.linalg.norm(du.flatten(1), dim=1)
         best = max(best, float(ratio.detach().max()))
         opt.zero_grad()
         (-ratio.sum()).backward()
@@ -452,8 +455,8 @@ def fixed_point_test(matrices: dict, activation: str = "tanh", *, inputs=None, s
     linear pieces meeting there is mapped into itself (its growth flown through the model).
     ``equilibrium(b) -> w``: a solver of w = σ(b + D11 w) for rows b (B, q) (numpy in and out), e.g. a compiled
     one; by default a row-by-row numpy solve. ``refuted`` when some point has ρ ≥ 1 + ``margin``·max(1, ‖∂f/∂x‖₂):
-    the margin keeps the rounding of float64 eigenvalues (and of x*) from reading a ρ just below 1 as one above it. Finding no such point shows
-    nothing: a search, not a proof of contraction.
+    the margin keeps the rounding of float64 eigenvalues (and of x*) from reading a ρ just below 1 as one above it.
+    Finding no such point shows nothing: a search, not a proof of contraction.
 
     Examples
     --------
@@ -523,7 +526,8 @@ def _fixed_points(f: _ExplicitMap, U, g, starts, iterations, forward_steps) -> l
     for u in U:
         # Newton from random states finds repelling fixed points as well as attracting ones, each in its own basin;
         # the same states simulated forward first land near the attracting ones
-        X = np.vstack([np.zeros((1, n))] + [g.standard_normal((1, n)) * s for s in np.geomspace(0.1, 10.0, max(starts, 0))])
+        scales = np.geomspace(0.1, 10.0, max(starts, 0))
+        X = np.vstack([np.zeros((1, n))] + [g.standard_normal((1, n)) * s for s in scales])
         X_run = X.copy()
         for _ in range(forward_steps):
             X_run = f.step(X_run, np.broadcast_to(u, (X.shape[0], m)))
