@@ -5,7 +5,7 @@ paper size) and sums them over each variable's terms. The previous form (``previ
 2026-12-25) took one dense product VᵀS⁻¹V over every term's vector and summed by two ``numpy.add.reduceat`` passes;
 the shipped one (``contraction.barrier._PsdCone.add_grad_hess``) takes the terms whose vector is a single entry
 (2 080 of 3 360 there) by gathers of S⁻¹, the dense product only over the rest and over the rows their vectors
-use, and sums by a sparse 0/1 matrix. An earlier version of this benchmark (commit 69e19f8) measured sums by
+use, and sums by a sparse 0/1 matrix; and a variable whose F_j = c·I (phase I's t: 320 terms before) by traces. An earlier version of this benchmark (commit 69e19f8) measured sums by
 gathers instead of reduceat, not adopted (docs/benchmarks.md).
 
 On the shipped Q's first rate probe (ᾱ = 1, ``verify.certify --sdp``'s first), in the probe's own problem (phase I,
@@ -40,23 +40,42 @@ def _probe_point():
     return seen, bool(res.verified)
 
 
+def _previous_terms(cone):
+    """The cone's terms as they were until 2026-12-25: a variable whose F_j = c·I had k of them too, c e_i e_iᵀ
+    each (pivot i, vector c/2·e_i); every variable's terms one run, in the variables' order."""
+    if "_previous_terms" not in cone.__dict__:
+        runs = np.diff(np.append(cone.starts, cone.p.size))
+        owners = [np.repeat(cone.variables, runs)]
+        pivots, vectors = [cone.p], [cone.V]
+        for j, c in cone.identity:
+            owners.append(np.full(cone.k, j))
+            pivots.append(np.arange(cone.k))
+            vectors.append(0.5 * c * np.eye(cone.k))
+        owners = np.concatenate(owners)
+        order = np.argsort(owners, kind="stable")
+        variables, starts = np.unique(owners[order], return_index=True)
+        cone._previous_terms = (np.concatenate(pivots)[order], np.hstack(vectors)[:, order], variables, starts)
+    return cone._previous_terms
+
+
 def previous_grad_hess(cone, W):
-    """The cone's gradient and Hessian as shipped until 2026-12-25: one dense VᵀWV, sums by reduceat."""
+    """The cone's gradient and Hessian as shipped until 2026-12-25: one dense VᵀWV over every term, c·I included,
+    sums by reduceat."""
     g = np.zeros(cone.m)
     H = np.zeros((cone.m, cone.m))
-    if not cone.p.size:
+    p, V, variables, starts = _previous_terms(cone)
+    if not p.size:
         return g, H
-    Y = W @ cone.V
-    G = Y[cone.p, :]
-    T = cone.V.T @ Y
-    T *= W[np.ix_(cone.p, cone.p)]
+    Y = W @ V
+    G = Y[p, :]
+    T = V.T @ Y
+    T *= W[np.ix_(p, p)]
     block = 256
     for i in range(0, G.shape[0], block):
         T[i:i + block] += G[i:i + block] * np.ascontiguousarray(G[:, i:i + block].T)
     T *= 2.0
-    g[cone.variables] = np.add.reduceat(2.0 * np.diag(G), cone.starts)
-    H[np.ix_(cone.variables, cone.variables)] = np.add.reduceat(np.add.reduceat(T, cone.starts, axis=0),
-                                                                cone.starts, axis=1)
+    g[variables] = np.add.reduceat(2.0 * np.diag(G), starts)
+    H[np.ix_(variables, variables)] = np.add.reduceat(np.add.reduceat(T, starts, axis=0), starts, axis=1)
     return g, H
 
 
@@ -106,7 +125,8 @@ def main():
         (g0, H0), (g1, H1) = previous_grad_hess(cone, W), cone.grad_hess(W)
         runs = np.diff(np.append(cone.starts, cone.p.size))
         unit = int(cone._n_unit)
-        row = {"lmi_size": cone.k, "terms": int(cone.p.size), "single_entry_terms": unit,
+        row = {"lmi_size": cone.k, "terms": int(cone.p.size), "previous_terms": int(_previous_terms(cone)[0].size),
+               "identity_variables": len(cone.identity), "single_entry_terms": unit,
                "rows_of_the_others": int(cone._spread_rows.size), "variables": int(prob.m),
                "longest_run": int(runs.max()), "median_s": med, "ratio": med["shipped"] / med["previous"],
                "hessian_relative_difference": float(np.abs(H1 - H0).max() / np.abs(H0).max()),

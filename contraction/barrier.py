@@ -90,7 +90,8 @@ class BarrierResult:
 
 class _PsdCone:
     """One k×k PSD block of s = b − Ax: S(x) = mat(b) − Σ_j x_j F_j, each F_j = mat(A_j) stored as its terms
-    Σ_t (e_p bᵀ + b e_pᵀ), a pivot row p and a vector b per term (``p``, ``V``), a variable's terms contiguous."""
+    Σ_t (e_p bᵀ + b e_pᵀ), a pivot row p and a vector b per term (``p``, ``V``), a variable's terms contiguous;
+    except a variable whose F_j is a multiple c·I of the identity (phase I's t), kept as (j, c) in ``identity``."""
 
     def __init__(self, k: int, A_rows: sp.csc_matrix, b_rows: np.ndarray):
         self.k = k
@@ -98,13 +99,20 @@ class _PsdCone:
         scale = np.where(r == c, 1.0, 1.0 / np.sqrt(2.0))
         self._r, self._c, self._scale = r, c, scale
         pivots, owners, vectors = [], [], []
+        self.identity = []
+        diagonal = np.flatnonzero(r == c)
         A_rows = A_rows.tocsc()
         for j in range(A_rows.shape[1]):
             lo, hi = A_rows.indptr[j], A_rows.indptr[j + 1]
             if lo == hi:
                 continue
             idx = A_rows.indices[lo:hi]
-            rr, cc, vv = r[idx], c[idx], A_rows.data[lo:hi] * scale[idx]
+            data = A_rows.data[lo:hi]
+            # c·I would be k terms, a seventh of the pairs at paper size; its Hessian entries are traces instead
+            if idx.size == k and data[0] != 0 and np.array_equal(np.sort(idx), diagonal) and np.all(data == data[0]):
+                self.identity.append((j, float(data[0])))
+                continue
+            rr, cc, vv = r[idx], c[idx], data * scale[idx]
             # greedy cover of the entries by rows: each pivot row p takes every remaining entry in row/column p
             while rr.size:
                 counts = np.bincount(rr, minlength=k) + np.bincount(cc, minlength=k)
@@ -142,7 +150,11 @@ class _PsdCone:
         run = np.repeat(np.arange(self.variables.size), np.diff(np.append(self.starts, self.p.size)))
         self._run_sums = sp.csr_matrix((np.ones(self.p.size), (run[self._order], np.arange(self.p.size))),
                                        shape=(self.variables.size, self.p.size))
-        self._all_variables = bool(self.variables.size == self.m)  # then variables is arange(m): no scatter
+        # where the variables with terms are a contiguous range (all of them, or all but phase I's t), H takes their
+        # block as a slice, not a scatter
+        v = self.variables
+        contiguous = v.size and np.array_equal(v, np.arange(v[0], v[0] + v.size))
+        self._variable_block = slice(int(v[0]), int(v[0]) + v.size) if contiguous else None
 
     def matrix(self, x: np.ndarray) -> np.ndarray:
         """S(x), k×k."""
@@ -167,6 +179,8 @@ class _PsdCone:
         Measured against the previous form (one dense VᵀWV over all terms, sums by ``numpy.add.reduceat``):
         benchmarks/bench_barrier_hessian.py."""
         R = self.p.size
+        if self.identity:
+            self._add_identity_terms(W, g, H)
         if not R:
             return
         n = self._n_unit
@@ -189,12 +203,25 @@ class _PsdCone:
         g_runs = sums @ (2.0 * np.diagonal(G))
         H_runs = sums @ np.ascontiguousarray((sums @ T).T)   # T is symmetric: (SᵀT)ᵀ = T S
         H_runs *= 2.0
-        if self._all_variables:
-            g += g_runs
-            H += H_runs
+        if self._variable_block is not None:
+            g[self._variable_block] += g_runs
+            H[self._variable_block, self._variable_block] += H_runs
         else:
             g[self.variables] += g_runs
             H[np.ix_(self.variables, self.variables)] += H_runs
+        if self.identity:   # tr(W F_i W cI) = c·tr(W² F_i) = c Σ_a 2 (W W v_a)_{p_a} over F_i's terms a
+            cross = 2.0 * (sums @ np.einsum("al,la->a", np.take(W, self._pivots, axis=0), Y))
+            for j, c in self.identity:
+                H[j, self.variables] += c * cross
+                H[self.variables, j] += c * cross
+
+    def _add_identity_terms(self, W: np.ndarray, g: np.ndarray, H: np.ndarray) -> None:
+        """The gradient and Hessian entries among the variables whose F_j = c_j·I: c_j·tr W and c_i c_j·tr W²."""
+        trace, trace_sq = float(np.trace(W)), float(np.sum(W * W))   # W symmetric: tr W² = ‖W‖_F²
+        for i, ci in self.identity:
+            g[i] += ci * trace
+            for j, cj in self.identity:
+                H[i, j] += ci * cj * trace_sq
 
 
 class _Conic:

@@ -52,21 +52,27 @@ def test_the_gap_it_reports_holds_where_the_objective_is_far_above_its_rounding(
     assert res.gap_bound <= 1e-8 * max(1.0, abs(res.objective))
 
 @settings(max_examples=25, deadline=None)
-@given(st.integers(2, 9), st.integers(1, 4), st.floats(0.05, 0.6), st.integers(0, 2 ** 31 - 1))
-def test_low_rank_factors_rebuild_every_coefficient_matrix(k, m, density, seed):
-    """F_j = Σ_t (e_p bᵀ + b e_pᵀ) must equal mat(A_j) exactly whatever the sparsity pattern, diagonal included."""
+@given(st.integers(2, 9), st.integers(1, 4), st.floats(0.05, 0.6), st.booleans(), st.integers(0, 2 ** 31 - 1))
+def test_low_rank_factors_rebuild_every_coefficient_matrix(k, m, density, with_identity, seed):
+    """F_j = Σ_t (e_p bᵀ + b e_pᵀ) must equal mat(A_j) exactly whatever the sparsity pattern, diagonal included;
+    a variable whose F_j = c·I (phase I's t) is kept as (j, c), with no terms."""
     rng = np.random.default_rng(seed)
     rows = k * (k + 1) // 2
     A = sp.random(rows, m, density=density, random_state=rng, data_rvs=rng.standard_normal).tocsc()
+    if with_identity:
+        A = sp.hstack([A, sp.csc_matrix(-2.5 * _svec(np.eye(k))[:, None])]).tocsc()
+        m += 1
     b = rng.standard_normal(rows)
     cone = barrier._PsdCone(k, A, b)
+    assert (m - 1, -2.5) in cone.identity if with_identity else True
     r, c = np.triu_indices(k)
     for j in range(m):
         F = np.zeros((k, k))
         col = A[:, j].toarray().ravel() * np.where(r == c, 1.0, 1 / np.sqrt(2.0))
         F[r, c] = col
         F[c, r] = col
-        rebuilt = np.zeros((k, k))
+        rebuilt = sum((cj * np.eye(k) for i, cj in cone.identity if i == j), np.zeros((k, k)))
+        assert not (any(i == j for i, _ in cone.identity) and np.any(cone.variables == j))   # one or the other
         run = np.flatnonzero(cone.variables == j)
         if run.size:
             start = cone.starts[run[0]]
@@ -106,12 +112,14 @@ def test_the_cones_hessian_is_the_trace_formula_for_every_run_of_terms(k, m, den
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(1, 8), st.lists(st.sampled_from(["empty", "entry", "diagonal", "row", "dense"]), min_size=1,
-                                   max_size=7), st.integers(0, 2 ** 31 - 1))
+@given(st.integers(1, 8), st.lists(st.sampled_from(["empty", "entry", "diagonal", "row", "dense", "identity",
+                                                    "uneven_diagonal"]), min_size=1, max_size=7),
+       st.integers(0, 2 ** 31 - 1))
 def test_the_cones_hessian_adds_the_trace_formula_whatever_kinds_of_terms_it_has(k, kinds, seed):
-    """The Hessian takes single-entry terms by gathers and the others by a product over the rows they use: every
-    mix of the two (all of one kind, none of either, variables with no terms) must add exactly tr(W F_i W F_j) and
-    tr(W F_j) to what ``g`` and ``H`` already hold, and nothing to the variables the cone does not have."""
+    """The Hessian takes single-entry terms by gathers, the others by a product over the rows they use, and c·I
+    by traces: every mix of them (all of one kind, none of either, variables with no terms) must add exactly
+    tr(W F_i W F_j) and tr(W F_j) to what ``g`` and ``H`` already hold, and nothing to the variables the cone does
+    not have."""
     rng = np.random.default_rng(seed)
     r, c = np.triu_indices(k)
     rows = k * (k + 1) // 2
@@ -129,6 +137,10 @@ def test_the_cones_hessian_adds_the_trace_formula_whatever_kinds_of_terms_it_has
             A[sel, j] = rng.standard_normal(int(sel.sum()))
         elif kind == "dense":
             A[:, j] = rng.standard_normal(rows)
+        elif kind == "identity":     # c·I: its Hessian entries by traces, no terms
+            A[r == c, j] = rng.standard_normal()
+        elif kind == "uneven_diagonal":   # the whole diagonal, not one value: terms, not c·I
+            A[r == c, j] = rng.standard_normal() + np.arange(k)
     cone = barrier._PsdCone(k, sp.csc_matrix(A), np.zeros(rows))
     X = rng.standard_normal((k, k))
     W = X @ X.T + 0.1 * np.eye(k)
