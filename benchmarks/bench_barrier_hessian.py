@@ -5,11 +5,12 @@ paper size) and sums them over each variable's terms. The previous form (``previ
 2026-12-25) took one dense product VᵀS⁻¹V over every term's vector and summed by two ``numpy.add.reduceat`` passes;
 the shipped one (``contraction.barrier._PsdCone.add_grad_hess``) takes the terms whose vector is a single entry
 (2 080 of 3 360 there) by gathers of S⁻¹, the dense product only over the rest and over the rows their vectors
-use, and sums by a sparse 0/1 matrix; and a variable whose F_j = c·I (phase I's t: 320 terms before) by traces. An earlier version of this benchmark (commit 69e19f8) measured sums by
-gathers instead of reduceat, not adopted (docs/benchmarks.md).
+use, and sums by a sparse 0/1 matrix; and a variable whose F_j = c·I (phase I's t: 320 terms before) by traces.
+An earlier version of this benchmark (commit 69e19f8) measured sums by gathers instead of reduceat, not adopted
+(docs/benchmarks.md).
 
 On the shipped Q's first rate probe (ᾱ = 1, ``verify.certify --sdp``'s first), in the probe's own problem (phase I,
-with t's run of k terms) and without t (phase II's form): the cone's Hessian and gradient both ways, interleaved,
+with t, F_t = −I) and without t (phase II's form): the cone's Hessian and gradient both ways, interleaved,
 ``--repeat`` times each (medians; the machine is shared: compare ratios), and their largest difference. Then the
 whole probe with each form, interleaved ``--probes`` rounds: Newton steps, the time per step, the rate's point.
 
