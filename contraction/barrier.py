@@ -194,7 +194,8 @@ class _PsdCone:
         T[:n, n:] = np.take(Y[:, n:], unit_rows, axis=0) * unit_values[:, None]
         T[n:, :n] = T[:n, n:].T
         T[n:, n:] = self._spread_V.T @ np.take(Y[:, n:], rows, axis=0)
-        T *= np.take(np.take(W, self._pivots, axis=0), self._pivots, axis=1)
+        W_pivots = np.take(W, self._pivots, axis=0)   # R × k: S⁻¹'s rows at the terms' pivots
+        T *= np.take(W_pivots, self._pivots, axis=1)
         G = np.take(Y, self._pivots, axis=0)           # G[a, b] = (W v_b)_{p_a}
         block = 256  # G ∘ Gᵀ by row blocks: the strided transpose read whole is ~2× slower (measured, R = 3 459)
         for i in range(0, R, block):
@@ -210,7 +211,7 @@ class _PsdCone:
             g[self.variables] += g_runs
             H[np.ix_(self.variables, self.variables)] += H_runs
         if self.identity:   # tr(W F_i W cI) = c·tr(W² F_i) = c Σ_a 2 (W W v_a)_{p_a} over F_i's terms a
-            cross = 2.0 * (sums @ np.einsum("al,la->a", np.take(W, self._pivots, axis=0), Y))
+            cross = 2.0 * (sums @ np.einsum("al,la->a", W_pivots, Y))
             for j, c in self.identity:
                 H[j, self.variables] += c * cross
                 H[self.variables, j] += c * cross

@@ -64,7 +64,8 @@ def test_low_rank_factors_rebuild_every_coefficient_matrix(k, m, density, with_i
         m += 1
     b = rng.standard_normal(rows)
     cone = barrier._PsdCone(k, A, b)
-    assert (m - 1, -2.5) in cone.identity if with_identity else True
+    if with_identity:
+        assert (m - 1, -2.5) in cone.identity
     r, c = np.triu_indices(k)
     for j in range(m):
         F = np.zeros((k, k))
